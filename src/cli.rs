@@ -1,0 +1,421 @@
+//! The `placemap` command line: parse, dispatch, print. No logic of its own
+//! beyond formatting; every subcommand calls the library.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+use serde_json::json;
+
+use crate::cloud::PointCloud;
+use crate::dataset::Dataset;
+use crate::error::{Error, Result};
+use crate::io::{PcdData, PlyEncoding, WriteOptions, read_cloud, write_cloud};
+use crate::pose::{Trajectory, revisit_frames};
+use crate::render::{Colouring, render_bev};
+use crate::sim::{LidarModel, SensorPreset, SimulateJob, Simulator, simulate_dataset};
+use crate::stats::{RANGE_EDGES, ScanStats, scan_stats};
+
+#[derive(Debug, Parser)]
+#[command(name = "placemap", version, about = "LiDAR place recognition and relocalization map server")]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Simulate a LiDAR along a trajectory and write a KITTI-layout dataset.
+    Simulate(SimulateArgs),
+    /// Describe a scan, a pose file or a dataset folder.
+    Info {
+        path: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Convert a point file between KITTI .bin, PCD, PLY (and from LAS).
+    Convert {
+        input: PathBuf,
+        output: PathBuf,
+        /// PCD DATA encoding.
+        #[arg(long, value_enum, default_value = "binary")]
+        pcd_data: PcdData,
+        /// PLY encoding.
+        #[arg(long, value_enum, default_value = "binary-little-endian")]
+        ply_encoding: PlyEncoding,
+    },
+    /// Compare two sets of scans (real against simulated): points, ranges,
+    /// ground fraction, beam pattern; optionally a bird's-eye PNG.
+    CompareScans {
+        /// A scan file, a folder of .bin scans or a dataset folder.
+        a: PathBuf,
+        b: PathBuf,
+        #[arg(long)]
+        bev: Option<PathBuf>,
+        #[arg(long, default_value_t = 1.73)]
+        sensor_height: f32,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Benchmarks that print a table.
+    Bench {
+        #[command(subcommand)]
+        which: BenchCommand,
+    },
+}
+
+#[derive(Debug, clap::Args)]
+pub struct SimulateArgs {
+    /// KITTI (12 numbers a line) or TUM (`t x y z qx qy qz qw`) poses.
+    #[arg(long)]
+    pub trajectory: PathBuf,
+    #[arg(long)]
+    pub out: PathBuf,
+    /// KITTI calib (or a bare Tr) when the poses are in the camera frame.
+    #[arg(long)]
+    pub calib: Option<PathBuf>,
+    #[arg(long, value_enum, default_value = "hdl64")]
+    pub sensor: SensorPreset,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Keep every K-th pose.
+    #[arg(long, default_value_t = 1)]
+    pub stride: usize,
+    /// Frames A..B of the trajectory (B exclusive; either side may be empty).
+    #[arg(long, value_parser = parse_range)]
+    pub frames: Option<(usize, Option<usize>)>,
+    /// Leave out the cars that drive along the route.
+    #[arg(long)]
+    pub no_moving_cars: bool,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Scans a second of the simulator along a trajectory.
+    Simulate {
+        #[arg(long)]
+        trajectory: PathBuf,
+        #[arg(long)]
+        calib: Option<PathBuf>,
+        #[arg(long, value_enum, default_value = "hdl64")]
+        sensor: SensorPreset,
+        /// Scans to render.
+        #[arg(long, default_value_t = 60)]
+        scans: usize,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn parse_range(s: &str) -> std::result::Result<(usize, Option<usize>), String> {
+    let (a, b) = s
+        .split_once("..")
+        .ok_or_else(|| format!("{s:?} is not A..B"))?;
+    let a = if a.is_empty() { 0 } else { a.parse().map_err(|_| format!("bad start {a:?}"))? };
+    let b = if b.is_empty() { None } else { Some(b.parse().map_err(|_| format!("bad end {b:?}"))?) };
+    Ok((a, b))
+}
+
+/// Entry point: logs to stderr through `tracing`, errors exit non-zero.
+pub fn main() -> ExitCode {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Runs one parsed command.
+pub fn run(cli: Cli) -> Result<()> {
+    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    match cli.command {
+        Command::Simulate(a) => {
+            let job = SimulateJob {
+                trajectory: a.trajectory,
+                calib: a.calib,
+                out: a.out.clone(),
+                sensor: LidarModel::preset(a.sensor),
+                seed: a.seed,
+                stride: a.stride,
+                frames: a.frames.unwrap_or((0, None)),
+                moving_cars: !a.no_moving_cars,
+            };
+            let r = simulate_dataset(&job, tty)?;
+            if a.json {
+                print_json(&json!(r));
+            } else {
+                println!(
+                    "wrote {} frames ({:.0} points a scan) to {} in {:.1} s ({:.1} scans/s; world of {} primitives along {:.0} m built in {:.2} s)",
+                    r.frames,
+                    r.points as f64 / r.frames.max(1) as f64,
+                    a.out.display(),
+                    r.scans_s,
+                    r.scans_per_s,
+                    r.world_primitives,
+                    r.route_m,
+                    r.world_s
+                );
+            }
+            Ok(())
+        }
+        Command::Info { path, json } => info(&path, json),
+        Command::Convert {
+            input,
+            output,
+            pcd_data,
+            ply_encoding,
+        } => {
+            let cloud = read_cloud(&input)?;
+            write_cloud(
+                &output,
+                &cloud,
+                WriteOptions {
+                    pcd: pcd_data,
+                    ply: ply_encoding,
+                },
+            )?;
+            println!("{} points: {} -> {}", cloud.len(), input.display(), output.display());
+            Ok(())
+        }
+        Command::CompareScans {
+            a,
+            b,
+            bev,
+            sensor_height,
+            json,
+        } => compare_scans(&a, &b, bev.as_deref(), sensor_height, json),
+        Command::Bench { which } => match which {
+            BenchCommand::Simulate {
+                trajectory,
+                calib,
+                sensor,
+                scans,
+                json,
+            } => bench_simulate(&trajectory, calib.as_deref(), sensor, scans, json),
+        },
+    }
+}
+
+fn print_json(v: &serde_json::Value) {
+    println!("{}", serde_json::to_string_pretty(v).unwrap_or_default());
+}
+
+fn info(path: &Path, as_json: bool) -> Result<()> {
+    if path.is_dir() {
+        let ds = Dataset::open(path, None)?;
+        let (length, poses, frame_revisits, pose_revisits) = match &ds.trajectory {
+            Some(t) => {
+                let frames: Vec<_> = ds.scans.iter().filter_map(|(i, _)| ds.pose(*i)).collect();
+                let pos: Vec<_> = frames.iter().map(|p| p.translation()).collect();
+                (
+                    t.length(),
+                    t.len(),
+                    revisits_by_frame_number(&ds, &pos),
+                    revisit_frames(&t.positions(), 4.0, 50).len(),
+                )
+            }
+            None => (0.0, 0, 0, 0),
+        };
+        let v = json!({
+            "kind": "dataset",
+            "path": path,
+            "frames": ds.len(),
+            "poses": poses,
+            "trajectory_m": length,
+            "revisits": frame_revisits,
+            "pose_revisits": pose_revisits,
+            "calibrated": ds.calib.is_some(),
+        });
+        if as_json {
+            print_json(&v);
+        } else {
+            println!("dataset   {}", path.display());
+            println!("frames    {}", ds.len());
+            println!("poses     {poses} ({length:.1} m)");
+            println!("revisits  {frame_revisits} of the scanned frames ({pose_revisits} over all poses; within 4 m of a frame > 50 earlier)");
+        }
+        return Ok(());
+    }
+    if path.extension().and_then(|e| e.to_str()) == Some("txt") {
+        let t = Trajectory::read(path, None)?;
+        let rev = revisit_frames(&t.positions(), 4.0, 50).len();
+        let v = json!({"kind": "trajectory", "path": path, "poses": t.len(), "frames": t.len(), "trajectory_m": t.length(), "revisits": rev});
+        if as_json {
+            print_json(&v);
+        } else {
+            println!("trajectory {}: {} poses, {:.1} m, {rev} revisits", path.display(), t.len(), t.length());
+        }
+        return Ok(());
+    }
+    let cloud = read_cloud(path)?;
+    let b = cloud.bounds();
+    let v = json!({
+        "kind": "scan",
+        "path": path,
+        "points": cloud.len(),
+        "fields": cloud.fields(),
+        "bounds": b,
+    });
+    if as_json {
+        print_json(&v);
+    } else {
+        println!("scan    {}", path.display());
+        println!("points  {}", cloud.len());
+        println!("fields  {}", cloud.fields().join(" "));
+        if let Some(b) = b {
+            println!(
+                "bounds  x {:.2}..{:.2}  y {:.2}..{:.2}  z {:.2}..{:.2}",
+                b.min[0], b.max[0], b.min[1], b.max[1], b.min[2], b.max[2]
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Revisits among the frames on disk, with the 50-frame gap counted in frame
+/// numbers (so a partial copy of a sequence counts as the full one would).
+fn revisits_by_frame_number(ds: &Dataset, pos: &[nalgebra::Vector3<f64>]) -> usize {
+    let idx: Vec<usize> = ds.scans.iter().filter(|(i, _)| ds.pose(*i).is_some()).map(|(i, _)| *i).collect();
+    (0..idx.len())
+        .filter(|&a| (0..a).any(|b| idx[b] + 50 < idx[a] && (pos[a] - pos[b]).norm() <= 4.0))
+        .count()
+}
+
+/// Scan files behind a path: the file itself, a folder of .bin, or a
+/// dataset's `velodyne/`.
+fn scan_files(path: &Path) -> Result<Vec<PathBuf>> {
+    if path.is_file() {
+        return Ok(vec![path.to_path_buf()]);
+    }
+    let dir = if path.join("velodyne").is_dir() { path.join("velodyne") } else { path.to_path_buf() };
+    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .map_err(|e| Error::io(&dir, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| crate::io::Format::from_path(p).is_ok())
+        .collect();
+    files.sort();
+    if files.is_empty() {
+        return Err(Error::InvalidArgument(format!("{}: no scans", path.display())));
+    }
+    Ok(files)
+}
+
+fn mean_stats(files: &[PathBuf], h: f32) -> Result<(ScanStats, PointCloud)> {
+    let mut all = Vec::new();
+    let mut first = None;
+    for f in files {
+        let c = read_cloud(f)?;
+        all.push(scan_stats(&c, h));
+        first.get_or_insert(c);
+    }
+    let n = all.len() as f64;
+    let avg = |f: &dyn Fn(&ScanStats) -> f64| all.iter().map(f).sum::<f64>() / n;
+    let avg_vec = |f: &dyn Fn(&ScanStats) -> &Vec<f64>| {
+        let len = f(&all[0]).len();
+        (0..len).map(|k| all.iter().map(|s| f(s)[k]).sum::<f64>() / n).collect::<Vec<f64>>()
+    };
+    let stats = ScanStats {
+        points: avg(&|s| s.points as f64).round() as usize,
+        range_hist: avg_vec(&|s| &s.range_hist),
+        mean_range: avg(&|s| s.mean_range),
+        ground_fraction: avg(&|s| s.ground_fraction),
+        elevation_hist: avg_vec(&|s| &s.elevation_hist),
+        occupied_elevation_bins: avg(&|s| s.occupied_elevation_bins as f64).round() as usize,
+        mean_intensity: all[0].mean_intensity.map(|_| avg(&|s| s.mean_intensity.unwrap_or(0.0))),
+    };
+    Ok((stats, first.unwrap_or_default()))
+}
+
+fn compare_scans(a: &Path, b: &Path, bev: Option<&Path>, h: f32, as_json: bool) -> Result<()> {
+    let (fa, fb) = (scan_files(a)?, scan_files(b)?);
+    let (sa, ca) = mean_stats(&fa, h)?;
+    let (sb, cb) = mean_stats(&fb, h)?;
+    if let Some(png) = bev {
+        render_bev(png, &[(&ca, Colouring::Height(-2.5, 3.0)), (&cb, Colouring::Height(-2.5, 3.0))], 50.0, 800)?;
+    }
+    if as_json {
+        print_json(&json!({"a": {"scans": fa.len(), "stats": sa}, "b": {"scans": fb.len(), "stats": sb}}));
+        return Ok(());
+    }
+    println!("| metric | A ({} scans) | B ({} scans) |", fa.len(), fb.len());
+    println!("|---|---|---|");
+    println!("| points a scan | {} | {} |", sa.points, sb.points);
+    println!("| mean range (m) | {:.1} | {:.1} |", sa.mean_range, sb.mean_range);
+    for (k, w) in RANGE_EDGES.windows(2).enumerate() {
+        println!("| range {:.0}–{:.0} m | {:.1} % | {:.1} % |", w[0], w[1], 100.0 * sa.range_hist[k], 100.0 * sb.range_hist[k]);
+    }
+    println!("| ground fraction | {:.1} % | {:.1} % |", 100.0 * sa.ground_fraction, 100.0 * sb.ground_fraction);
+    println!("| 1° elevation bins with ≥ 0.2 % | {} | {} |", sa.occupied_elevation_bins, sb.occupied_elevation_bins);
+    for k in (0..28).step_by(4) {
+        let (x, y): (f64, f64) = (sa.elevation_hist[k..k + 4].iter().sum(), sb.elevation_hist[k..k + 4].iter().sum());
+        println!("| elevation {}° to {}° | {:.1} % | {:.1} % |", 3 - k as i32, -1 - k as i32, 100.0 * x, 100.0 * y);
+    }
+    if let (Some(x), Some(y)) = (sa.mean_intensity, sb.mean_intensity) {
+        println!("| mean intensity | {x:.3} | {y:.3} |");
+    }
+    Ok(())
+}
+
+fn bench_simulate(trajectory: &Path, calib: Option<&Path>, sensor: SensorPreset, scans: usize, as_json: bool) -> Result<()> {
+    use rayon::prelude::*;
+    let mut traj = Trajectory::read(trajectory, None)?;
+    if let Some(c) = calib {
+        traj = traj.camera_to_lidar(&crate::pose::read_calib_tr(c)?)?;
+    }
+    let model = LidarModel::preset(sensor);
+    let rays = model.rays();
+    let t0 = std::time::Instant::now();
+    let sim = Simulator::new(&traj, model, 0, true);
+    let world_s = t0.elapsed().as_secs_f64();
+    let step = (traj.len() / scans.max(1)).max(1);
+    let frames: Vec<usize> = (0..traj.len()).step_by(step).take(scans).collect();
+    // one scan at a time (latency), then frames in parallel (throughput)
+    let t1 = std::time::Instant::now();
+    let mut lat = Vec::new();
+    for &i in frames.iter().take(10) {
+        let t = std::time::Instant::now();
+        std::hint::black_box(sim.scan(&traj.poses[i], traj.time(i), i as u64));
+        lat.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let _ = t1;
+    let t2 = std::time::Instant::now();
+    let pts: usize = frames
+        .par_iter()
+        .map(|&i| sim.scan(&traj.poses[i], traj.time(i), i as u64).cloud.len())
+        .sum();
+    let dt = t2.elapsed().as_secs_f64();
+    lat.sort_by(f64::total_cmp);
+    let v = json!({
+        "sensor": format!("{sensor:?}"),
+        "threads": rayon::current_num_threads(),
+        "world_build_s": world_s,
+        "primitives": sim.world.scene.prims.len(),
+        "scans": frames.len(),
+        "scans_per_s": frames.len() as f64 / dt,
+        "rays_per_s": (frames.len() * rays) as f64 / dt,
+        "points_per_scan": pts as f64 / frames.len().max(1) as f64,
+        "scan_ms_median": lat.get(lat.len() / 2).copied().unwrap_or(0.0),
+    });
+    if as_json {
+        print_json(&v);
+    } else {
+        println!("| simulate ({:?}, {} threads) | value |", sensor, rayon::current_num_threads());
+        println!("|---|---|");
+        println!("| world build | {:.2} s ({} primitives) |", world_s, sim.world.scene.prims.len());
+        println!("| scans / s (frames in parallel) | {:.1} |", frames.len() as f64 / dt);
+        println!("| rays / s | {:.2} M |", (frames.len() * rays) as f64 / dt / 1e6);
+        println!("| one scan, median | {:.1} ms |", v["scan_ms_median"].as_f64().unwrap_or(0.0));
+        println!("| points a scan | {:.0} |", pts as f64 / frames.len().max(1) as f64);
+    }
+    Ok(())
+}

@@ -1,0 +1,181 @@
+//! A KITTI-odometry-layout dataset: scans on disk, poses in the LiDAR frame.
+//!
+//! Accepts a sequence folder (`velodyne/*.bin` with `poses.txt` or a sibling
+//! `../poses/NN.txt`, `calib.txt`, `times.txt`), which is what `simulate`
+//! writes, or a KITTI root with a sequence number. Scans load lazily: a
+//! sequence is gigabytes, and evaluation streams it.
+
+use std::path::{Path, PathBuf};
+
+use nalgebra::Matrix4;
+
+use crate::cloud::PointCloud;
+use crate::error::{Error, Result};
+use crate::io::read_kitti_bin;
+use crate::pose::{Pose, Trajectory, read_calib_tr};
+
+/// One scan with its ground-truth pose.
+#[derive(Debug, Clone)]
+pub struct Frame {
+    /// The frame number (the scan's file name).
+    pub index: usize,
+    pub pose: Option<Pose>,
+    pub time: Option<f64>,
+    pub cloud: PointCloud,
+}
+
+/// A sequence of scans and, when known, their LiDAR-frame poses.
+#[derive(Debug, Clone)]
+pub struct Dataset {
+    /// The sequence folder.
+    pub dir: PathBuf,
+    /// (frame number, scan file), sorted by frame number.
+    pub scans: Vec<(usize, PathBuf)>,
+    /// LiDAR-frame poses indexed by frame number, when a pose file exists.
+    pub trajectory: Option<Trajectory>,
+    /// The velodyne → cam0 calibration that was applied, if any.
+    pub calib: Option<Matrix4<f64>>,
+}
+
+impl Dataset {
+    /// Opens `dir` as a sequence folder, or `dir/sequences/NN` (or `dir/NN`)
+    /// when `seq` is given.
+    pub fn open(dir: &Path, seq: Option<&str>) -> Result<Dataset> {
+        let seq_dir = match seq {
+            None => dir.to_path_buf(),
+            Some(s) => [dir.join("sequences").join(s), dir.join(s)]
+                .into_iter()
+                .find(|p| p.is_dir())
+                .ok_or_else(|| Error::InvalidArgument(format!(
+                    "{}: neither sequences/{s} nor {s} is a folder",
+                    dir.display()
+                )))?,
+        };
+        let velo = seq_dir.join("velodyne");
+        let entries = std::fs::read_dir(&velo).map_err(|e| Error::io(&velo, e))?;
+        let mut scans = Vec::new();
+        for entry in entries {
+            let path = entry.map_err(|e| Error::io(&velo, e))?.path();
+            if path.extension().and_then(|e| e.to_str()) != Some("bin") {
+                continue;
+            }
+            let index = path
+                .file_stem()
+                .and_then(|s| s.to_str())
+                .and_then(|s| s.parse::<usize>().ok())
+                .ok_or_else(|| {
+                    Error::malformed(&path, "KITTI dataset", "scan file name is not a frame number")
+                })?;
+            scans.push((index, path));
+        }
+        scans.sort();
+        let name = seq_dir
+            .file_name()
+            .and_then(|s| s.to_str())
+            .unwrap_or_default()
+            .to_string();
+        let pose_file = [
+            seq_dir.join("poses.txt"),
+            seq_dir.join("..").join("poses").join(format!("{name}.txt")),
+            seq_dir.join("../..").join("poses").join(format!("{name}.txt")),
+        ]
+        .into_iter()
+        .find(|p| p.is_file());
+        let calib_file = seq_dir.join("calib.txt");
+        let calib = if calib_file.is_file() {
+            Some(read_calib_tr(&calib_file)?)
+        } else {
+            None
+        };
+        let mut trajectory = match &pose_file {
+            None => None,
+            Some(p) => {
+                let cam = Trajectory::read(p, None)?;
+                Some(match &calib {
+                    Some(tr) => cam.camera_to_lidar(tr)?,
+                    None => {
+                        tracing::warn!(
+                            "{}: no calib.txt, taking the poses as LiDAR-frame poses",
+                            seq_dir.display()
+                        );
+                        cam
+                    }
+                })
+            }
+        };
+        let times_file = seq_dir.join("times.txt");
+        if let (Some(traj), true) = (trajectory.as_mut(), times_file.is_file()) {
+            traj.times = Some(read_times(&times_file)?);
+        }
+        if let (Some(traj), Some((last, path))) = (&trajectory, scans.last())
+            && *last >= traj.len()
+        {
+            return Err(Error::malformed(
+                path,
+                "KITTI dataset",
+                format!(
+                    "frame {last} has no pose: {} holds {} poses",
+                    pose_file.as_deref().unwrap_or(Path::new("?")).display(),
+                    traj.len()
+                ),
+            ));
+        }
+        Ok(Dataset {
+            dir: seq_dir,
+            scans,
+            trajectory,
+            calib,
+        })
+    }
+
+    /// Number of scans on disk.
+    pub fn len(&self) -> usize {
+        self.scans.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.scans.is_empty()
+    }
+
+    /// The LiDAR-frame pose of frame number `index`.
+    pub fn pose(&self, index: usize) -> Option<Pose> {
+        self.trajectory.as_ref()?.poses.get(index).copied()
+    }
+
+    /// Loads the `k`-th scan on disk (not frame number `k`).
+    pub fn load(&self, k: usize) -> Result<Frame> {
+        let (index, path) = self.scans.get(k).ok_or_else(|| {
+            Error::InvalidArgument(format!("scan {k} of {} does not exist", self.len()))
+        })?;
+        Ok(Frame {
+            index: *index,
+            pose: self.pose(*index),
+            time: self.trajectory.as_ref().map(|t| t.time(*index)),
+            cloud: read_kitti_bin(path)?,
+        })
+    }
+
+    /// Every scan in frame order, read as the iterator advances.
+    pub fn frames(&self) -> impl Iterator<Item = Result<Frame>> + '_ {
+        (0..self.len()).map(|k| self.load(k))
+    }
+}
+
+fn read_times(path: &Path) -> Result<Vec<f64>> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| {
+            l.trim().parse::<f64>().map_err(|_| {
+                Error::malformed(path, "KITTI times", format!("line {}: {l:?} is not a number", i + 1))
+            })
+        })
+        .collect()
+}
+
+/// Writes one time a line, as KITTI's `times.txt`.
+pub fn write_times(path: &Path, times: &[f64]) -> Result<()> {
+    let s: String = times.iter().map(|t| format!("{t:.6e}\n")).collect();
+    std::fs::write(path, s).map_err(|e| Error::io(path, e))
+}

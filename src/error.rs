@@ -1,0 +1,52 @@
+//! The one error type of placemap.
+//!
+//! Every fallible public function returns [`Error`]. Reader errors always name
+//! the file and say what was wrong and where, because a user pointing the tool
+//! at a thousand scans needs to know which one is broken and why.
+
+use std::path::{Path, PathBuf};
+
+/// Typed errors; transports map these once to status codes.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// The operating system refused a read or write.
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// A file exists but its contents are not what its format requires.
+    #[error("{}: malformed {format} file: {detail}", path.display())]
+    Malformed {
+        path: PathBuf,
+        format: &'static str,
+        detail: String,
+    },
+    /// A file whose format we do not handle (by extension or by header).
+    #[error("{}: unsupported format: {detail}", path.display())]
+    Unsupported { path: PathBuf, detail: String },
+    /// A caller passed a value that cannot be used.
+    #[error("invalid argument: {0}")]
+    InvalidArgument(String),
+}
+
+/// Result alias used across the crate.
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+impl Error {
+    pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
+        Error::Io {
+            path: path.to_path_buf(),
+            source,
+        }
+    }
+
+    pub(crate) fn malformed(path: &Path, format: &'static str, detail: impl Into<String>) -> Self {
+        Error::Malformed {
+            path: path.to_path_buf(),
+            format,
+            detail: detail.into(),
+        }
+    }
+}

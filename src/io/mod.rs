@@ -1,0 +1,94 @@
+//! Point-cloud file formats: one module a format, one entry point for all.
+//!
+//! [`read_cloud`] and [`write_cloud`] pick the format from the extension.
+//! Every reader either returns a whole, valid cloud or an error that names the
+//! file and the problem: no panic and no partial result.
+
+mod kitti_bin;
+mod las;
+mod pcd;
+mod ply;
+
+use std::path::Path;
+
+pub use kitti_bin::{read_kitti_bin, read_kitti_bin_bytes, write_kitti_bin};
+pub use las::read_las;
+pub use pcd::{PcdData, read_pcd, write_pcd};
+pub use ply::{PlyEncoding, read_ply, write_ply};
+
+use crate::cloud::PointCloud;
+use crate::error::{Error, Result};
+
+/// The point formats placemap reads (and, but for LAS, writes).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Format {
+    KittiBin,
+    Pcd,
+    Ply,
+    Las,
+}
+
+impl Format {
+    /// The format a path's extension names.
+    pub fn from_path(path: &Path) -> Result<Format> {
+        let ext = path
+            .extension()
+            .and_then(|e| e.to_str())
+            .map(|e| e.to_ascii_lowercase());
+        match ext.as_deref() {
+            Some("bin") => Ok(Format::KittiBin),
+            Some("pcd") => Ok(Format::Pcd),
+            Some("ply") => Ok(Format::Ply),
+            Some("las") => Ok(Format::Las),
+            other => Err(Error::Unsupported {
+                path: path.to_path_buf(),
+                detail: format!(
+                    "extension {:?} is none of .bin (KITTI), .pcd, .ply, .las",
+                    other.unwrap_or("")
+                ),
+            }),
+        }
+    }
+}
+
+/// Options for writers that have several encodings.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct WriteOptions {
+    pub pcd: PcdData,
+    pub ply: PlyEncoding,
+}
+
+/// Reads any supported point file, by extension.
+pub fn read_cloud(path: &Path) -> Result<PointCloud> {
+    match Format::from_path(path)? {
+        Format::KittiBin => read_kitti_bin(path),
+        Format::Pcd => read_pcd(path),
+        Format::Ply => read_ply(path),
+        Format::Las => read_las(path),
+    }
+}
+
+/// Writes a cloud in the format its extension names.
+pub fn write_cloud(path: &Path, cloud: &PointCloud, opts: WriteOptions) -> Result<()> {
+    cloud.validate()?;
+    match Format::from_path(path)? {
+        Format::KittiBin => write_kitti_bin(path, cloud),
+        Format::Pcd => write_pcd(path, cloud, &[], opts.pcd),
+        Format::Ply => write_ply(path, cloud, opts.ply),
+        Format::Las => Err(Error::Unsupported {
+            path: path.to_path_buf(),
+            detail: "LAS is read-only in placemap".into(),
+        }),
+    }
+}
+
+/// Finds the first non-finite coordinate, for readers' error messages.
+pub(crate) fn first_non_finite(points: &[[f32; 3]]) -> Option<(usize, usize)> {
+    points.iter().enumerate().find_map(|(i, p)| {
+        p.iter()
+            .position(|v| !v.is_finite())
+            .map(|axis| (i, axis))
+    })
+}
+
+pub(crate) const AXES: [&str; 3] = ["x", "y", "z"];

@@ -1,0 +1,162 @@
+//! PCD v0.7 (PCL's format): ascii, binary and binary_compressed, via `pcd-rs`.
+//!
+//! Points whose x, y or z is NaN are dropped on read: that is PCL's marker for
+//! "no return" in organized clouds, not corruption. Infinite values are
+//! corruption and are refused.
+
+use std::path::Path;
+
+use pcd_rs::{DataKind, DynReader, DynRecord, Field, Schema, ValueKind, WriterInit};
+
+use super::AXES;
+use crate::cloud::PointCloud;
+use crate::error::{Error, Result};
+
+const FORMAT: &str = "PCD";
+
+/// The PCD `DATA` encodings.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum PcdData {
+    Ascii,
+    #[default]
+    Binary,
+    BinaryCompressed,
+}
+
+fn first_scalar(f: &Field) -> Option<f64> {
+    match f {
+        Field::I8(v) => v.first().map(|&x| x as f64),
+        Field::I16(v) => v.first().map(|&x| x as f64),
+        Field::I32(v) => v.first().map(|&x| x as f64),
+        Field::I64(v) => v.first().map(|&x| x as f64),
+        Field::U8(v) => v.first().map(|&x| x as f64),
+        Field::U16(v) => v.first().map(|&x| x as f64),
+        Field::U32(v) => v.first().map(|&x| x as f64),
+        Field::U64(v) => v.first().map(|&x| x as f64),
+        Field::F32(v) => v.first().map(|&x| x as f64),
+        Field::F64(v) => v.first().copied(),
+    }
+}
+
+/// Reads a PCD file of any of the three encodings.
+pub fn read_pcd(path: &Path) -> Result<PointCloud> {
+    let bad = |detail: String| Error::malformed(path, FORMAT, detail);
+    let reader = DynReader::open(path).map_err(|e| match e {
+        pcd_rs::Error::IoError(io) => Error::io(path, io),
+        other => bad(format!("header: {other}")),
+    })?;
+    let meta = reader.meta().clone();
+    let find = |names: &[&str]| {
+        meta.field_defs
+            .iter()
+            .position(|f| names.contains(&f.name.as_str()) && f.count == 1)
+    };
+    let xyz = [find(&["x"]), find(&["y"]), find(&["z"])];
+    let [Some(ix), Some(iy), Some(iz)] = xyz else {
+        return Err(bad("fields x, y and z (count 1) are required".into()));
+    };
+    let ii = find(&["intensity", "reflectance", "reflectivity", "i"]);
+    let ir = find(&["ring", "laser_id"]);
+    let n = meta.num_points as usize;
+    let mut cloud = PointCloud {
+        points: Vec::with_capacity(n),
+        intensity: ii.map(|_| Vec::with_capacity(n)),
+        ring: ir.map(|_| Vec::with_capacity(n)),
+    };
+    let mut seen = 0usize;
+    for rec in reader {
+        let DynRecord(fields) =
+            rec.map_err(|e| bad(format!("point {seen} of {n} (data {:?}): {e}", meta.data)))?;
+        let get = |k: usize| fields.get(k).and_then(first_scalar);
+        let (Some(x), Some(y), Some(z)) = (get(ix), get(iy), get(iz)) else {
+            return Err(bad(format!("point {seen}: missing coordinate")));
+        };
+        let p = [x as f32, y as f32, z as f32];
+        seen += 1;
+        if p.iter().any(|v| v.is_nan()) {
+            continue;
+        }
+        if let Some(axis) = p.iter().position(|v| v.is_infinite()) {
+            return Err(bad(format!(
+                "point {} has an infinite {}",
+                seen - 1,
+                AXES[axis]
+            )));
+        }
+        cloud.points.push(p);
+        if let (Some(k), Some(v)) = (ii, cloud.intensity.as_mut()) {
+            v.push(get(k).unwrap_or(0.0) as f32);
+        }
+        if let (Some(k), Some(v)) = (ir, cloud.ring.as_mut()) {
+            v.push(get(k).unwrap_or(0.0) as u16);
+        }
+    }
+    if seen != n {
+        return Err(bad(format!("header says {n} points, data holds {seen}")));
+    }
+    Ok(cloud)
+}
+
+/// Writes x, y, z, the cloud's intensity and ring, then `extra` float fields
+/// (for example `ground_prob`), one value a point in cloud order.
+pub fn write_pcd(
+    path: &Path,
+    cloud: &PointCloud,
+    extra: &[(&str, &[f32])],
+    data: PcdData,
+) -> Result<()> {
+    let n = cloud.len();
+    if let Some((name, v)) = extra.iter().find(|(_, v)| v.len() != n) {
+        return Err(Error::InvalidArgument(format!(
+            "extra field {name} has {} values for {n} points",
+            v.len()
+        )));
+    }
+    let mut schema: Vec<(&str, ValueKind, u64)> = vec![
+        ("x", ValueKind::F32, 1),
+        ("y", ValueKind::F32, 1),
+        ("z", ValueKind::F32, 1),
+    ];
+    if cloud.intensity.is_some() {
+        schema.push(("intensity", ValueKind::F32, 1));
+    }
+    if cloud.ring.is_some() {
+        schema.push(("ring", ValueKind::U16, 1));
+    }
+    schema.extend(extra.iter().map(|(name, _)| (*name, ValueKind::F32, 1)));
+    let data_kind = match data {
+        PcdData::Ascii => DataKind::Ascii,
+        PcdData::Binary => DataKind::Binary,
+        PcdData::BinaryCompressed => DataKind::BinaryCompressed,
+    };
+    let wrap = |e: pcd_rs::Error| match e {
+        pcd_rs::Error::IoError(io) => Error::io(path, io),
+        other => Error::malformed(path, FORMAT, format!("writing: {other}")),
+    };
+    let mut writer = WriterInit {
+        width: n as u64,
+        height: 1,
+        viewpoint: Default::default(),
+        data_kind,
+        schema: Some(schema.into_iter().collect::<Schema>()),
+        version: None,
+    }
+    .create::<DynRecord, _>(path)
+    .map_err(wrap)?;
+    for (i, p) in cloud.points.iter().enumerate() {
+        let mut rec = vec![
+            Field::F32(vec![p[0]]),
+            Field::F32(vec![p[1]]),
+            Field::F32(vec![p[2]]),
+        ];
+        if let Some(v) = &cloud.intensity {
+            rec.push(Field::F32(vec![v[i]]));
+        }
+        if let Some(v) = &cloud.ring {
+            rec.push(Field::U16(vec![v[i]]));
+        }
+        rec.extend(extra.iter().map(|(_, v)| Field::F32(vec![v[i]])));
+        writer.push(&DynRecord(rec)).map_err(wrap)?;
+    }
+    writer.finish().map_err(wrap)
+}

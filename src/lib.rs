@@ -1,0 +1,27 @@
+//! placemap: LiDAR place recognition and relocalization as a service.
+//!
+//! The pipeline, in the order a query flows through it:
+//!
+//! 1. [`cloud`], [`io`], [`voxel`]: a scan arrives as a point cloud;
+//! 2. (ground, descriptor and features, index, UOT and pose follow in later
+//!    stages);
+//!
+//! Around it: [`pose`] and [`dataset`] for trajectories and KITTI-layout
+//! data, [`sim`] for the LiDAR simulator that gives us loops and reverse
+//! revisits along real trajectories, [`stats`] and [`render`] for looking at
+//! scans, and [`cli`] for the `placemap` command.
+
+pub mod cli;
+pub mod cloud;
+pub mod dataset;
+pub mod error;
+pub mod io;
+pub mod pose;
+pub mod render;
+pub mod sim;
+pub mod stats;
+pub mod voxel;
+
+pub use cloud::PointCloud;
+pub use error::{Error, Result};
+pub use pose::{Pose, Trajectory};

@@ -1,0 +1,367 @@
+//! Poses and trajectories: SE(3) on nalgebra, KITTI and TUM files, and the
+//! camera-to-LiDAR conversion KITTI needs.
+//!
+//! KITTI ground truth is the pose of the left camera (cam0) in cam0's frame
+//! of frame 0. Everything placemap does happens in the LiDAR frame, so the
+//! conversion `inv(Tr) · P · Tr` (Tr: velodyne → cam0) is applied once, where
+//! poses enter.
+
+use std::path::Path;
+
+use nalgebra::{Isometry3, Matrix3, Matrix4, Rotation3, Translation3, UnitQuaternion, Vector3};
+
+use crate::error::{Error, Result};
+
+/// A rigid transform, mapping points of a local frame into a parent frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Pose(pub Isometry3<f64>);
+
+impl Default for Pose {
+    fn default() -> Self {
+        Pose::identity()
+    }
+}
+
+impl std::ops::Mul for Pose {
+    type Output = Pose;
+    fn mul(self, rhs: Pose) -> Pose {
+        Pose(self.0 * rhs.0)
+    }
+}
+
+impl Pose {
+    pub fn identity() -> Pose {
+        Pose(Isometry3::identity())
+    }
+
+    /// From a (nearly) rigid 4×4 matrix. The rotation block is projected onto
+    /// SO(3), because KITTI's printed matrices are orthonormal only to 1e-6.
+    pub fn from_matrix(m: &Matrix4<f64>) -> Pose {
+        let r: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
+        let rot = Rotation3::from_matrix_eps(&r, 1e-12, 100, Rotation3::identity());
+        let t = Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]);
+        Pose(Isometry3::from_parts(
+            Translation3::from(t),
+            UnitQuaternion::from_rotation_matrix(&rot),
+        ))
+    }
+
+    /// From KITTI's 12 numbers: row-major 3×4 `[R | t]`.
+    pub fn from_kitti(v: &[f64; 12]) -> Pose {
+        Pose::from_matrix(&kitti_matrix(v))
+    }
+
+    /// KITTI's 12 numbers, row-major 3×4 `[R | t]`.
+    pub fn to_kitti(&self) -> [f64; 12] {
+        let m = self.0.to_homogeneous();
+        let mut out = [0.0; 12];
+        for r in 0..3 {
+            for c in 0..4 {
+                out[4 * r + c] = m[(r, c)];
+            }
+        }
+        out
+    }
+
+    pub fn from_parts(t: Vector3<f64>, q: UnitQuaternion<f64>) -> Pose {
+        Pose(Isometry3::from_parts(Translation3::from(t), q))
+    }
+
+    pub fn translation(&self) -> Vector3<f64> {
+        self.0.translation.vector
+    }
+
+    pub fn inverse(&self) -> Pose {
+        Pose(self.0.inverse())
+    }
+
+    /// Yaw (rotation about z) in radians.
+    pub fn yaw(&self) -> f64 {
+        self.0.rotation.euler_angles().2
+    }
+
+    pub fn transform_point(&self, p: [f32; 3]) -> [f32; 3] {
+        let q = self.0 * nalgebra::Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+        [q.x as f32, q.y as f32, q.z as f32]
+    }
+
+    /// Rotation angle of the relative rotation, in degrees.
+    pub fn rotation_angle_deg(&self) -> f64 {
+        self.0.rotation.angle().to_degrees()
+    }
+}
+
+fn kitti_matrix(v: &[f64; 12]) -> Matrix4<f64> {
+    Matrix4::new(
+        v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8], v[9], v[10], v[11], 0.0, 0.0, 0.0,
+        1.0,
+    )
+}
+
+/// A sequence of poses with optional timestamps (seconds).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Trajectory {
+    pub poses: Vec<Pose>,
+    pub times: Option<Vec<f64>>,
+}
+
+/// Pose file formats.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PoseFormat {
+    /// 12 floats a line, row-major 3×4.
+    Kitti,
+    /// `t tx ty tz qx qy qz qw`.
+    Tum,
+}
+
+fn parse_floats(path: &Path, format: &'static str, lineno: usize, line: &str) -> Result<Vec<f64>> {
+    line.split_whitespace()
+        .enumerate()
+        .map(|(k, tok)| {
+            let v: f64 = tok.parse().map_err(|_| {
+                Error::malformed(
+                    path,
+                    format,
+                    format!("line {lineno}, value {}: {tok:?} is not a number", k + 1),
+                )
+            })?;
+            if !v.is_finite() {
+                return Err(Error::malformed(
+                    path,
+                    format,
+                    format!("line {lineno}, value {}: {tok} is not finite", k + 1),
+                ));
+            }
+            Ok(v)
+        })
+        .collect()
+}
+
+impl Trajectory {
+    pub fn len(&self) -> usize {
+        self.poses.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.poses.is_empty()
+    }
+
+    /// Reads a pose file. The format is TUM when the first data line has 8
+    /// values and KITTI when it has 12, unless `format` says.
+    pub fn read(path: &Path, format: Option<PoseFormat>) -> Result<Trajectory> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let data: Vec<(usize, &str)> = text
+            .lines()
+            .enumerate()
+            .map(|(i, l)| (i + 1, l.trim()))
+            .filter(|(_, l)| !l.is_empty() && !l.starts_with('#'))
+            .collect();
+        let Some(&(_, first)) = data.first() else {
+            return Err(Error::malformed(path, "pose", "no poses in the file"));
+        };
+        let format = match format {
+            Some(f) => f,
+            None => match first.split_whitespace().count() {
+                12 => PoseFormat::Kitti,
+                8 => PoseFormat::Tum,
+                n => {
+                    return Err(Error::malformed(
+                        path,
+                        "pose",
+                        format!("line 1 has {n} values: neither KITTI (12) nor TUM (8)"),
+                    ));
+                }
+            },
+        };
+        let (name, width) = match format {
+            PoseFormat::Kitti => ("KITTI pose", 12),
+            PoseFormat::Tum => ("TUM pose", 8),
+        };
+        let mut traj = Trajectory {
+            poses: Vec::with_capacity(data.len()),
+            times: (format == PoseFormat::Tum).then(Vec::new),
+        };
+        for (lineno, line) in data {
+            let v = parse_floats(path, name, lineno, line)?;
+            if v.len() != width {
+                return Err(Error::malformed(
+                    path,
+                    name,
+                    format!("line {lineno} has {} values, expected {width}", v.len()),
+                ));
+            }
+            match format {
+                PoseFormat::Kitti => {
+                    let a: [f64; 12] = v.try_into().expect("length checked");
+                    traj.poses.push(Pose::from_kitti(&a));
+                }
+                PoseFormat::Tum => {
+                    let q = nalgebra::Quaternion::new(v[7], v[4], v[5], v[6]);
+                    if q.norm() < 1e-9 {
+                        return Err(Error::malformed(
+                            path,
+                            name,
+                            format!("line {lineno}: zero quaternion"),
+                        ));
+                    }
+                    traj.poses.push(Pose::from_parts(
+                        Vector3::new(v[1], v[2], v[3]),
+                        UnitQuaternion::from_quaternion(q),
+                    ));
+                    if let Some(t) = traj.times.as_mut() {
+                        t.push(v[0]);
+                    }
+                }
+            }
+        }
+        Ok(traj)
+    }
+
+    /// Writes the poses in KITTI's 12-number format.
+    pub fn write_kitti(&self, path: &Path) -> Result<()> {
+        let mut s = String::with_capacity(self.poses.len() * 160);
+        for p in &self.poses {
+            let v = p.to_kitti();
+            let line: Vec<String> = v.iter().map(|x| format!("{x:.9e}")).collect();
+            s.push_str(&line.join(" "));
+            s.push('\n');
+        }
+        std::fs::write(path, s).map_err(|e| Error::io(path, e))
+    }
+
+    /// Writes TUM lines; frames without times get their index × 0.1 s.
+    pub fn write_tum(&self, path: &Path) -> Result<()> {
+        let mut s = String::new();
+        for (i, p) in self.poses.iter().enumerate() {
+            let t = self.time(i);
+            let v = p.translation();
+            let q = p.0.rotation.quaternion();
+            s.push_str(&format!(
+                "{t:.6} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9}\n",
+                v.x, v.y, v.z, q.i, q.j, q.k, q.w
+            ));
+        }
+        std::fs::write(path, s).map_err(|e| Error::io(path, e))
+    }
+
+    /// The time of frame `i`: the file's, or KITTI's nominal 10 Hz.
+    pub fn time(&self, i: usize) -> f64 {
+        self.times
+            .as_ref()
+            .and_then(|t| t.get(i).copied())
+            .unwrap_or(i as f64 * 0.1)
+    }
+
+    /// Converts camera-frame poses to LiDAR-frame poses: `inv(Tr) · P · Tr`.
+    pub fn camera_to_lidar(&self, tr: &Matrix4<f64>) -> Result<Trajectory> {
+        let inv = tr
+            .try_inverse()
+            .ok_or_else(|| Error::InvalidArgument("Tr is not invertible".into()))?;
+        let poses = self
+            .poses
+            .iter()
+            .map(|p| Pose::from_matrix(&(inv * p.0.to_homogeneous() * tr)))
+            .collect();
+        Ok(Trajectory {
+            poses,
+            times: self.times.clone(),
+        })
+    }
+
+    /// Positions only, as the place-recognition ground truth uses them.
+    pub fn positions(&self) -> Vec<Vector3<f64>> {
+        self.poses.iter().map(|p| p.translation()).collect()
+    }
+
+    /// Path length in metres.
+    pub fn length(&self) -> f64 {
+        self.poses
+            .windows(2)
+            .map(|w| (w[1].translation() - w[0].translation()).norm())
+            .sum()
+    }
+}
+
+/// Frames that revisit a place: frame `i` counts when some frame
+/// `j < i − min_gap` lies within `radius` metres (LCDNet's rule is 4 m and
+/// 50 frames). Returns the revisiting frame indices.
+pub fn revisit_frames(positions: &[Vector3<f64>], radius: f64, min_gap: usize) -> Vec<usize> {
+    let r2 = radius * radius;
+    (0..positions.len())
+        .filter(|&i| {
+            i > min_gap
+                && positions[..i - min_gap]
+                    .iter()
+                    .any(|p| (p - positions[i]).norm_squared() <= r2)
+        })
+        .collect()
+}
+
+/// The KITTI calibration: `Tr` (velodyne → cam0), from a `calib.txt` with a
+/// `Tr:` line, or a file holding just the 12 numbers.
+pub fn read_calib_tr(path: &Path) -> Result<Matrix4<f64>> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let mut bare = None;
+    for (i, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if let Some(rest) = line
+            .strip_prefix("Tr:")
+            .or_else(|| line.strip_prefix("Tr_velo_to_cam:"))
+        {
+            return tr_from(path, i + 1, rest);
+        }
+        if bare.is_none() && !line.is_empty() && !line.contains(':') {
+            bare = Some((i + 1, line));
+        }
+    }
+    match bare {
+        Some((lineno, line)) => tr_from(path, lineno, line),
+        None => Err(Error::malformed(path, "KITTI calib", "no `Tr:` line")),
+    }
+}
+
+fn tr_from(path: &Path, lineno: usize, s: &str) -> Result<Matrix4<f64>> {
+    let v = parse_floats(path, "KITTI calib", lineno, s)?;
+    let a: [f64; 12] = v.try_into().map_err(|v: Vec<f64>| {
+        Error::malformed(
+            path,
+            "KITTI calib",
+            format!("line {lineno}: Tr has {} values, expected 12", v.len()),
+        )
+    })?;
+    Ok(kitti_matrix(&a))
+}
+
+/// Writes a KITTI `calib.txt` whose `Tr` is the identity, for data already in
+/// the LiDAR frame (what `simulate` writes). P0–P3 are placeholders so that
+/// KITTI tools that expect them still parse the file.
+pub fn write_identity_calib(path: &Path) -> Result<()> {
+    let id = "1 0 0 0 0 1 0 0 0 0 1 0";
+    let s = format!("P0: {id}\nP1: {id}\nP2: {id}\nP3: {id}\nTr: {id}\n");
+    std::fs::write(path, s).map_err(|e| Error::io(path, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kitti_round_trip() {
+        let q = UnitQuaternion::from_euler_angles(0.1, -0.2, 1.3);
+        let p = Pose::from_parts(Vector3::new(1.0, -2.0, 3.5), q);
+        let back = Pose::from_kitti(&p.to_kitti());
+        assert!((back.0.translation.vector - p.0.translation.vector).norm() < 1e-12);
+        assert!(back.0.rotation.angle_to(&p.0.rotation) < 1e-9);
+    }
+
+    #[test]
+    fn revisits_follow_the_rule() {
+        // out 0..60 m along x, then back along x: frames on the way back revisit.
+        let mut pos: Vec<Vector3<f64>> = (0..61).map(|i| Vector3::new(i as f64, 0.0, 0.0)).collect();
+        pos.extend((0..61).rev().map(|i| Vector3::new(i as f64, 0.5, 0.0)));
+        let r = revisit_frames(&pos, 4.0, 50);
+        // Frame 61 + k sits at x = 60 − k, and may only look at frames
+        // j ≤ 10 + k (x = j). |60 − k − j| ≤ √(16 − 0.25) first holds at k = 24.
+        assert_eq!(r, (85..=121).collect::<Vec<_>>());
+    }
+}

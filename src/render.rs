@@ -1,0 +1,78 @@
+//! Bird's-eye PNG renderings of clouds, for eyes rather than metrics.
+
+use std::path::Path;
+
+use plotters::prelude::*;
+
+use crate::cloud::PointCloud;
+use crate::error::{Error, Result};
+
+/// How to colour points.
+#[derive(Debug, Clone, Copy)]
+pub enum Colouring<'a> {
+    /// By height, over [lo, hi] metres.
+    Height(f32, f32),
+    /// By a per-point value in [0, 1] (a ground probability, say).
+    Values(&'a [f32]),
+}
+
+/// A perceptual-ish ramp from dark blue through green to yellow.
+pub fn ramp(v: f32) -> RGBColor {
+    let v = v.clamp(0.0, 1.0);
+    let stops = [
+        (0.0, [48, 18, 59]),
+        (0.25, [50, 120, 220]),
+        (0.5, [30, 190, 150]),
+        (0.75, [170, 220, 50]),
+        (1.0, [250, 230, 30]),
+    ];
+    let k = stops.iter().rposition(|s| s.0 <= v).unwrap_or(0).min(stops.len() - 2);
+    let (a, b) = (stops[k], stops[k + 1]);
+    let f = (v - a.0) / (b.0 - a.0);
+    let c = |i: usize| (a.1[i] as f32 + (b.1[i] as f32 - a.1[i] as f32) * f) as u8;
+    RGBColor(c(0), c(1), c(2))
+}
+
+/// Renders clouds side by side, each over ±`half_extent` metres around the
+/// sensor, `px` pixels square, x up the image (forward) and y to the left.
+pub fn render_bev(
+    path: &Path,
+    panels: &[(&PointCloud, Colouring<'_>)],
+    half_extent: f32,
+    px: u32,
+) -> Result<()> {
+    let fail = |e: String| Error::Io {
+        path: path.to_path_buf(),
+        source: std::io::Error::other(e),
+    };
+    let root = BitMapBackend::new(path, (px * panels.len() as u32, px)).into_drawing_area();
+    root.fill(&BLACK).map_err(|e| fail(e.to_string()))?;
+    let areas = root.split_evenly((1, panels.len().max(1)));
+    for (area, (cloud, colouring)) in areas.iter().zip(panels) {
+        let scale = px as f32 / (2.0 * half_extent);
+        // draw low points first so that tall structure stays visible
+        let mut order: Vec<usize> = (0..cloud.len()).collect();
+        order.sort_by(|&a, &b| cloud.points[a][2].total_cmp(&cloud.points[b][2]));
+        for i in order {
+            let p = cloud.points[i];
+            let (u, v) = ((half_extent - p[1]) * scale, (half_extent - p[0]) * scale);
+            if u < 0.0 || v < 0.0 || u >= px as f32 || v >= px as f32 {
+                continue;
+            }
+            let c = match colouring {
+                Colouring::Height(lo, hi) => ramp((p[2] - lo) / (hi - lo)),
+                Colouring::Values(vals) => ramp(vals.get(i).copied().unwrap_or(0.0)),
+            };
+            area.draw_pixel((u as i32, v as i32), &c)
+                .map_err(|e| fail(e.to_string()))?;
+        }
+        // the sensor, as a white cross
+        let m = (px / 2) as i32;
+        for d in -4..=4 {
+            area.draw_pixel((m + d, m), &WHITE).map_err(|e| fail(e.to_string()))?;
+            area.draw_pixel((m, m + d), &WHITE).map_err(|e| fail(e.to_string()))?;
+        }
+    }
+    root.present().map_err(|e| fail(e.to_string()))?;
+    Ok(())
+}

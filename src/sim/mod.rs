@@ -1,0 +1,313 @@
+//! The LiDAR simulator: real trajectories through a procedural world.
+//!
+//! There is no full KITTI here, and place recognition needs loops and
+//! reverse revisits, so we drive a simulated sensor along the real KITTI
+//! trajectories (00 loops forward, 08 in reverse) and write the result in
+//! KITTI's layout, which every other tool reads like real data.
+//!
+//! - [`world`]: the static world and its moving cars;
+//! - [`raycast`]: the acceleration structure and primitives;
+//! - [`sensor`]: beam layouts and noise;
+//! - this module: one scan, and a whole dataset on disk.
+
+pub mod noise;
+pub mod raycast;
+pub mod sensor;
+pub mod world;
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use rayon::prelude::*;
+
+use crate::cloud::PointCloud;
+use crate::dataset::write_times;
+use crate::error::{Error, Result};
+use crate::io::write_kitti_bin;
+use crate::pose::{Pose, Trajectory, read_calib_tr, write_identity_calib};
+use noise::{gauss, hash, unit};
+use raycast::{Class, Primitive};
+pub use sensor::{LidarModel, SensorPreset};
+pub use world::{World, WorldConfig, build_world};
+
+/// One simulated scan: the cloud (with intensity and ring) and the class of
+/// every point, which the simulator knows and real data does not.
+#[derive(Debug, Clone)]
+pub struct SimScan {
+    pub cloud: PointCloud,
+    pub labels: Vec<Class>,
+}
+
+/// A sensor in a world.
+#[derive(Debug, Clone)]
+pub struct Simulator {
+    pub world: World,
+    pub sensor: LidarModel,
+    /// Seeds the per-scan noise (independent of the world's seed use).
+    pub seed: u64,
+}
+
+impl Simulator {
+    /// Builds the world around the whole trajectory, with the sensor's mount
+    /// height, and pairs it with the sensor.
+    pub fn new(trajectory: &Trajectory, sensor: LidarModel, seed: u64, moving_cars: bool) -> Self {
+        let positions: Vec<[f64; 3]> = trajectory
+            .positions()
+            .iter()
+            .map(|p| [p.x, p.y, p.z])
+            .collect();
+        let world = build_world(
+            &positions,
+            WorldConfig {
+                seed,
+                mount_height: sensor.mount_height,
+                moving_cars,
+            },
+        );
+        Simulator { world, sensor, seed }
+    }
+
+    /// Renders one revolution from `pose` at `time`; `frame` seeds the noise.
+    pub fn scan(&self, pose: &Pose, time: f64, frame: u64) -> SimScan {
+        let s = &self.sensor;
+        let rot = pose.0.rotation.to_rotation_matrix();
+        let r: [[f32; 3]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| rot[(i, j)] as f32));
+        let t = pose.translation();
+        let o = [t.x as f32, t.y as f32, t.z as f32];
+        let dynamic = self.world.dynamic_objects(time, o);
+        let columns = azimuth_buckets(&dynamic, o, pose.yaw() as f32, s.azimuth_steps);
+        let (az_sin, az_cos): (Vec<f32>, Vec<f32>) = (0..s.azimuth_steps)
+            .map(|k| (std::f32::consts::TAU * k as f32 / s.azimuth_steps as f32).sin_cos())
+            .unzip();
+        let seed = self.seed;
+        let rows: Vec<(Vec<[f32; 3]>, Vec<f32>, Vec<Class>)> = s
+            .elevations_deg
+            .par_iter()
+            .enumerate()
+            .map(|(beam, &el)| {
+                // each laser sits a little off its nominal angle, as on a real unit
+                let el = (el + 0.04 * (unit(hash(&[seed, 0xE1, beam as u64])) - 0.5)).to_radians();
+                let (se, ce) = el.sin_cos();
+                let mut pts = Vec::with_capacity(s.azimuth_steps);
+                let mut inten = Vec::with_capacity(s.azimuth_steps);
+                let mut cls = Vec::with_capacity(s.azimuth_steps);
+                for k in 0..s.azimuth_steps {
+                    let ray = (beam * s.azimuth_steps + k) as u64;
+                    let h = hash(&[seed, frame, ray]);
+                    let ds = [ce * az_cos[k], ce * az_sin[k], se];
+                    let dw = [
+                        r[0][0] * ds[0] + r[0][1] * ds[1] + r[0][2] * ds[2],
+                        r[1][0] * ds[0] + r[1][1] * ds[1] + r[1][2] * ds[2],
+                        r[2][0] * ds[0] + r[2][1] * ds[1] + r[2][2] * ds[2],
+                    ];
+                    let passes = |id: u32, porosity: f32| unit(hash(&[h, id as u64])) < porosity;
+                    let Some(hit) = self.world.scene.cast(o, dw, s.max_range, &columns[k], passes)
+                    else {
+                        continue;
+                    };
+                    let cos_inc = -(hit.normal[0] * dw[0] + hit.normal[1] * dw[1] + hit.normal[2] * dw[2]);
+                    let cos_inc = cos_inc.abs().clamp(0.0, 1.0);
+                    let refl = hit.material.reflectivity;
+                    let power = refl * cos_inc * (20.0 / hit.t).powi(2);
+                    let mut p_drop = s.dropout;
+                    if cos_inc < 0.2 {
+                        p_drop += 0.6 * (0.2 - cos_inc) / 0.2;
+                    }
+                    if power < 0.04 {
+                        p_drop += 0.8 * (1.0 - power / 0.04);
+                    }
+                    if unit(mix2(h, 1)) < p_drop {
+                        continue;
+                    }
+                    let mut range = hit.t
+                        + s.range_noise * (1.0 + hit.t / 100.0) * gauss(mix2(h, 2), mix2(h, 3));
+                    if hit.material.class == Class::Vegetation && hit.material.porosity > 0.0 {
+                        range += 0.6 * unit(mix2(h, 4));
+                    }
+                    if range < s.min_range || range > s.max_range {
+                        continue;
+                    }
+                    pts.push([ds[0] * range, ds[1] * range, ds[2] * range]);
+                    let i = refl * (0.3 + 0.7 * cos_inc) + 0.03 * gauss(mix2(h, 5), mix2(h, 6));
+                    inten.push(i.clamp(0.0, 1.0));
+                    cls.push(hit.material.class);
+                }
+                (pts, inten, cls)
+            })
+            .collect();
+        let n: usize = rows.iter().map(|r| r.0.len()).sum();
+        let mut cloud = PointCloud {
+            points: Vec::with_capacity(n),
+            intensity: Some(Vec::with_capacity(n)),
+            ring: Some(Vec::with_capacity(n)),
+        };
+        let mut labels = Vec::with_capacity(n);
+        for (beam, (pts, inten, cls)) in rows.into_iter().enumerate() {
+            if let Some(v) = cloud.ring.as_mut() {
+                v.extend(std::iter::repeat_n(beam as u16, pts.len()));
+            }
+            if let Some(v) = cloud.intensity.as_mut() {
+                v.extend(inten);
+            }
+            cloud.points.extend(pts);
+            labels.extend(cls);
+        }
+        SimScan { cloud, labels }
+    }
+}
+
+#[inline]
+fn mix2(h: u64, k: u64) -> u64 {
+    noise::mix(h ^ k.wrapping_mul(0xA24B_AED4_963E_E407))
+}
+
+/// For every azimuth column, the dynamic primitives whose footprint it can
+/// see, so each ray tests only the few cars in its direction.
+fn azimuth_buckets(dynamic: &[Primitive], o: [f32; 3], yaw: f32, steps: usize) -> Vec<Vec<Primitive>> {
+    let mut cols = vec![Vec::new(); steps];
+    let step = std::f32::consts::TAU / steps as f32;
+    for p in dynamic {
+        let f = p.shape.footprint();
+        let angles: Vec<f32> = [[f[0], f[1]], [f[2], f[1]], [f[0], f[3]], [f[2], f[3]]]
+            .iter()
+            .map(|c| (c[1] - o[1]).atan2(c[0] - o[0]) - yaw)
+            .collect();
+        // the footprint spans less than π as seen from outside it
+        let a0 = angles[0];
+        let rel: Vec<f32> = angles
+            .iter()
+            .map(|a| (a - a0 + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU) - std::f32::consts::PI)
+            .collect();
+        let lo = rel.iter().copied().fold(f32::INFINITY, f32::min) + a0;
+        let hi = rel.iter().copied().fold(f32::NEG_INFINITY, f32::max) + a0;
+        let k0 = (lo / step).floor() as i64 - 3;
+        let k1 = (hi / step).ceil() as i64 + 3;
+        for k in k0..=k1 {
+            cols[k.rem_euclid(steps as i64) as usize].push(*p);
+        }
+    }
+    cols
+}
+
+/// What `simulate` is asked to do.
+#[derive(Debug, Clone)]
+pub struct SimulateJob {
+    pub trajectory: PathBuf,
+    pub calib: Option<PathBuf>,
+    pub out: PathBuf,
+    pub sensor: LidarModel,
+    pub seed: u64,
+    pub stride: usize,
+    /// Frames [start, end) of the trajectory.
+    pub frames: (usize, Option<usize>),
+    pub moving_cars: bool,
+}
+
+/// What `simulate` did.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct SimulateReport {
+    pub frames: usize,
+    pub points: usize,
+    pub world_primitives: usize,
+    pub route_m: f32,
+    pub world_s: f64,
+    pub scans_s: f64,
+    pub scans_per_s: f64,
+}
+
+/// Reads the trajectory, builds the world, and writes the KITTI layout:
+/// `velodyne/NNNNNN.bin`, `poses.txt` (LiDAR frame), `calib.txt` (identity
+/// `Tr`), `times.txt`, and `sim.json` saying how it was made.
+pub fn simulate_dataset(job: &SimulateJob, progress: bool) -> Result<SimulateReport> {
+    if job.stride == 0 {
+        return Err(Error::InvalidArgument("stride must be at least 1".into()));
+    }
+    let mut traj = Trajectory::read(&job.trajectory, None)?;
+    if let Some(c) = &job.calib {
+        traj = traj.camera_to_lidar(&read_calib_tr(c)?)?;
+    }
+    let end = job.frames.1.unwrap_or(traj.len()).min(traj.len());
+    if job.frames.0 >= end {
+        return Err(Error::InvalidArgument(format!(
+            "frame range {}..{end} is empty for a trajectory of {} poses",
+            job.frames.0,
+            traj.len()
+        )));
+    }
+    let selected: Vec<usize> = (job.frames.0..end).step_by(job.stride).collect();
+    let t0 = std::time::Instant::now();
+    let sim = Simulator::new(&traj, job.sensor.clone(), job.seed, job.moving_cars);
+    let world_s = t0.elapsed().as_secs_f64();
+    tracing::info!(
+        primitives = sim.world.scene.prims.len(),
+        route_m = sim.world.route_length(),
+        world_s,
+        "world built"
+    );
+    let velo = job.out.join("velodyne");
+    std::fs::create_dir_all(&velo).map_err(|e| Error::io(&velo, e))?;
+    let bar = progress_bar(selected.len() as u64, progress);
+    let points = AtomicUsize::new(0);
+    let t1 = std::time::Instant::now();
+    selected
+        .par_iter()
+        .enumerate()
+        .try_for_each(|(k, &i)| -> Result<()> {
+            let scan = sim.scan(&traj.poses[i], traj.time(i), i as u64);
+            points.fetch_add(scan.cloud.len(), Ordering::Relaxed);
+            write_kitti_bin(&velo.join(format!("{k:06}.bin")), &scan.cloud)?;
+            bar.inc(1);
+            Ok(())
+        })?;
+    bar.finish_and_clear();
+    let scans_s = t1.elapsed().as_secs_f64();
+    let out = Trajectory {
+        poses: selected.iter().map(|&i| traj.poses[i]).collect(),
+        times: Some(selected.iter().map(|&i| traj.time(i)).collect()),
+    };
+    out.write_kitti(&job.out.join("poses.txt"))?;
+    write_identity_calib(&job.out.join("calib.txt"))?;
+    write_times(&job.out.join("times.txt"), out.times.as_deref().unwrap_or(&[]))?;
+    let report = SimulateReport {
+        frames: selected.len(),
+        points: points.into_inner(),
+        world_primitives: sim.world.scene.prims.len(),
+        route_m: sim.world.route_length(),
+        world_s,
+        scans_s,
+        scans_per_s: selected.len() as f64 / scans_s.max(1e-9),
+    };
+    let meta = serde_json::json!({
+        "generator": concat!("placemap ", env!("CARGO_PKG_VERSION")),
+        "trajectory": job.trajectory,
+        "calib": job.calib,
+        "sensor": job.sensor,
+        "seed": job.seed,
+        "stride": job.stride,
+        "frames": [job.frames.0, end],
+        "source_frames": selected,
+        "moving_cars": job.moving_cars,
+        "report": report,
+    });
+    write_json(&job.out.join("sim.json"), &meta)?;
+    Ok(report)
+}
+
+fn write_json(path: &Path, v: &serde_json::Value) -> Result<()> {
+    let s = serde_json::to_string_pretty(v).map_err(|e| Error::InvalidArgument(e.to_string()))?;
+    std::fs::write(path, s).map_err(|e| Error::io(path, e))
+}
+
+/// A progress bar on stderr, or a hidden one.
+pub fn progress_bar(len: u64, visible: bool) -> indicatif::ProgressBar {
+    if !visible {
+        return indicatif::ProgressBar::hidden();
+    }
+    let bar = indicatif::ProgressBar::new(len);
+    if let Ok(style) = indicatif::ProgressStyle::with_template(
+        "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} frames ({per_sec}, eta {eta})",
+    ) {
+        bar.set_style(style);
+    }
+    bar
+}
