@@ -87,6 +87,10 @@ pub struct SimulateArgs {
     /// Leave out the cars that drive along the route.
     #[arg(long)]
     pub no_moving_cars: bool,
+    /// Also render a top-down view of the world (±60 m) around the first
+    /// frame to this PNG.
+    #[arg(long)]
+    pub overview: Option<PathBuf>,
     #[arg(long)]
     pub json: bool,
 }
@@ -151,6 +155,20 @@ pub fn run(cli: Cli) -> Result<()> {
                 moving_cars: !a.no_moving_cars,
             };
             let r = simulate_dataset(&job, tty)?;
+            if let Some(png) = &a.overview {
+                let traj = Trajectory::read(&a.out.join("poses.txt"), None)?;
+                let sim = Simulator::new(&Trajectory::read(&job.trajectory, None)?.camera_to_lidar(
+                    &match &job.calib {
+                        Some(c) => crate::pose::read_calib_tr(c)?,
+                        None => nalgebra::Matrix4::identity(),
+                    },
+                )?, job.sensor.clone(), job.seed, job.moving_cars);
+                let (top, shade) = sim.overview(&traj.poses[0], traj.time(0), 60.0, 0.1);
+                // rotate into the first frame's heading so it matches its scan
+                let inv = crate::pose::Pose::from_parts(nalgebra::Vector3::zeros(), traj.poses[0].0.rotation).inverse();
+                let top = PointCloud::from_points(top.points.iter().map(|p| inv.transform_point(*p)).collect());
+                render_bev(png, &[(&top, Colouring::Values(&shade))], 60.0, 800)?;
+            }
             if a.json {
                 print_json(&json!(r));
             } else {

@@ -95,6 +95,9 @@ impl Simulator {
                     let ray = (beam * s.azimuth_steps + k) as u64;
                     let h = hash(&[seed, frame, ray]);
                     let ds = [ce * az_cos[k], ce * az_sin[k], se];
+                    if s.occluded(ds) {
+                        continue;
+                    }
                     let dw = [
                         r[0][0] * ds[0] + r[0][1] * ds[1] + r[0][2] * ds[2],
                         r[1][0] * ds[0] + r[1][1] * ds[1] + r[1][2] * ds[2],
@@ -110,11 +113,15 @@ impl Simulator {
                     let refl = hit.material.reflectivity;
                     let power = refl * cos_inc * (20.0 / hit.t).powi(2);
                     let mut p_drop = s.dropout;
-                    if cos_inc < 0.2 {
-                        p_drop += 0.6 * (0.2 - cos_inc) / 0.2;
+                    if cos_inc < 0.06 {
+                        p_drop += 0.5 * (0.06 - cos_inc) / 0.06;
                     }
-                    if power < 0.04 {
-                        p_drop += 0.8 * (1.0 - power / 0.04);
+                    if power < 0.006 {
+                        p_drop += 0.9 * (1.0 - power / 0.006);
+                    }
+                    if hit.t < 6.0 {
+                        // near-range returns saturate the receiver
+                        p_drop += 0.25;
                     }
                     if unit(mix2(h, 1)) < p_drop {
                         continue;
@@ -128,7 +135,7 @@ impl Simulator {
                         continue;
                     }
                     pts.push([ds[0] * range, ds[1] * range, ds[2] * range]);
-                    let i = refl * (0.3 + 0.7 * cos_inc) + 0.03 * gauss(mix2(h, 5), mix2(h, 6));
+                    let i = refl * (0.55 + 0.45 * cos_inc) + 0.03 * gauss(mix2(h, 5), mix2(h, 6));
                     inten.push(i.clamp(0.0, 1.0));
                     cls.push(hit.material.class);
                 }
@@ -153,6 +160,48 @@ impl Simulator {
             labels.extend(cls);
         }
         SimScan { cloud, labels }
+    }
+}
+
+impl Simulator {
+    /// An orthographic top-down view of the world around `center`: one
+    /// straight-down ray every `step` metres. Returns the hits as a cloud in
+    /// world axes centred on `center`, and a shade a point in [0, 1] by what
+    /// was hit (dark road, light pavement, green-yellow objects), for
+    /// [`crate::render::render_bev`]. For looking at the world.
+    pub fn overview(&self, center: &Pose, time: f64, half: f32, step: f32) -> (PointCloud, Vec<f32>) {
+        use raycast::Surface;
+        let t = center.translation();
+        let o = [t.x as f32, t.y as f32, t.z as f32];
+        let dynamic = self.world.dynamic_objects(time, o);
+        let n = (2.0 * half / step) as usize;
+        let (mut points, mut shade) = (Vec::with_capacity(n * n), Vec::with_capacity(n * n));
+        let terrain = &self.world.scene.terrain;
+        for i in 0..n {
+            for j in 0..n {
+                let (dx, dy) = (-half + i as f32 * step, -half + j as f32 * step);
+                let from = [o[0] + dx, o[1] + dy, o[2] + 60.0];
+                let Some(hit) = self.world.scene.cast(from, [0.0, 0.0, -1.0], 200.0, &dynamic, |_, _| false) else {
+                    continue;
+                };
+                points.push([dx, dy, 60.0 - hit.t]);
+                shade.push(match hit.material.class {
+                    Class::Ground => match terrain.surface_at(from[0], from[1]) {
+                        Surface::Asphalt => 0.02,
+                        Surface::Marking => 1.0,
+                        Surface::Pavement => 0.2,
+                        Surface::Gravel => 0.28,
+                        Surface::Grass => 0.35,
+                    },
+                    Class::Vegetation => 0.55,
+                    Class::Car | Class::MovingCar => 0.7,
+                    Class::Wall => 0.8,
+                    Class::Building => 0.9,
+                    Class::Pole => 1.0,
+                });
+            }
+        }
+        (PointCloud::from_points(points), shade)
     }
 }
 

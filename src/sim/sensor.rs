@@ -32,6 +32,10 @@ pub struct LidarModel {
     pub range_noise: f32,
     /// Probability that a return is lost for no geometric reason.
     pub dropout: f32,
+    /// The carrying vehicle's body as boxes in the sensor frame
+    /// (min x, y, z, max x, y, z): rays into it give no return, which is why
+    /// real scans have few steep-beam points ahead of and behind the car.
+    pub self_occlusion: Vec<[f32; 6]>,
 }
 
 impl LidarModel {
@@ -45,12 +49,13 @@ impl LidarModel {
                     .map(|i| 2.0 - i as f32 / 3.0)
                     .chain((0..32).map(|i| -8.83 - i as f32 * (24.8 - 8.83) / 31.0))
                     .collect(),
-                azimuth_steps: 2000,
+                azimuth_steps: 2083,
                 max_range: 120.0,
                 min_range: 2.5,
                 mount_height: 1.73,
                 range_noise: 0.02,
-                dropout: 0.03,
+                dropout: 0.015,
+                self_occlusion: kitti_car(),
             },
             SensorPreset::Os1_128 => LidarModel {
                 name: "os1-128".into(),
@@ -60,9 +65,29 @@ impl LidarModel {
                 min_range: 0.8,
                 mount_height: 1.73,
                 range_noise: 0.03,
-                dropout: 0.04,
+                dropout: 0.02,
+                self_occlusion: kitti_car(),
             },
         }
+    }
+
+    /// Whether a sensor-frame ray direction runs into the vehicle.
+    pub fn occluded(&self, d: [f32; 3]) -> bool {
+        self.self_occlusion.iter().any(|b| {
+            let (mut tn, mut tf) = (0.0f32, f32::INFINITY);
+            for a in 0..3 {
+                if d[a].abs() < 1e-9 {
+                    if b[a] > 0.0 || b[a + 3] < 0.0 {
+                        return false;
+                    }
+                    continue;
+                }
+                let (t1, t2) = (b[a] / d[a], b[a + 3] / d[a]);
+                tn = tn.max(t1.min(t2));
+                tf = tf.min(t1.max(t2));
+            }
+            tn <= tf
+        })
     }
 
     pub fn beams(&self) -> usize {
@@ -73,6 +98,15 @@ impl LidarModel {
     pub fn rays(&self) -> usize {
         self.beams() * self.azimuth_steps
     }
+}
+
+/// KITTI's VW Passat below a roof-mounted HDL-64: the roof, then the
+/// lower bonnet and boot, longer towards the back.
+fn kitti_car() -> Vec<[f32; 6]> {
+    vec![
+        [-1.0, -0.78, -0.9, 0.7, 0.78, -0.42],
+        [-2.9, -0.9, -1.6, 2.2, 0.9, -0.85],
+    ]
 }
 
 #[cfg(test)]
@@ -87,5 +121,10 @@ mod tests {
         assert!((m.elevations_deg[63] + 24.8).abs() < 1e-4);
         assert!(m.elevations_deg.windows(2).all(|w| w[0] > w[1]));
         assert_eq!(LidarModel::preset(SensorPreset::Os1_128).beams(), 128);
+        // the steepest beam is blocked behind the car, not to its side
+        let el = -24.8f32.to_radians();
+        assert!(m.occluded([-el.cos(), 0.0, el.sin()]));
+        assert!(!m.occluded([0.0, el.cos(), el.sin()]));
+        assert!(!m.occluded([1.0, 0.0, 0.0]));
     }
 }

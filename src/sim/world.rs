@@ -416,7 +416,7 @@ fn populate(
             };
             if s >= next_lot[side] {
                 let frontage = rng.range(8.0, 28.0);
-                let placed = if rng.chance(0.3 + 0.6 * urban) {
+                let placed = if rng.chance(0.55 + 0.4 * urban) {
                     let depth = rng.range(8.0, 22.0);
                     let setback = rng.range(0.5, 2.0 + 6.0 * (1.0 - urban));
                     let off = wr + ws + setback + depth / 2.0;
@@ -427,28 +427,43 @@ fn populate(
                         hw: depth / 2.0,
                     };
                     let height = rng.range(4.0, 9.0) + urban * rng.range(0.0, 14.0);
-                    claim(f, layout, terrain, rect, 0.3).map(|z0| {
+                    let front = claim(f, layout, terrain, rect, 0.3).map(|z0| {
                         building(rng, rect, z0, height, prims);
-                    })
+                    });
+                    if rng.chance(0.7) {
+                        // a second row behind, which the upper beams see over gaps
+                        let back_depth = rng.range(8.0, 20.0);
+                        let back = Rect {
+                            c: at(frontage / 2.0 + rng.range(-4.0, 4.0), off + depth / 2.0 + rng.range(3.0, 12.0) + back_depth / 2.0),
+                            hw: back_depth / 2.0,
+                            hl: rng.range(5.0, 14.0),
+                            ..rect
+                        };
+                        let h = rng.range(5.0, 12.0) + urban * rng.range(0.0, 16.0);
+                        if let Some(z0) = claim(f, layout, terrain, back, 2.0) {
+                            building(rng, back, z0, h, prims);
+                        }
+                    }
+                    front
                 } else {
                     lot(rng, layout, terrain, f, r, at, frontage, wr, ws, prims);
                     Some(())
                 };
                 next_lot[side] = s
                     + match placed {
-                        Some(()) => frontage + if rng.chance(0.5) { rng.range(0.5, 3.0) } else { rng.range(4.0, 14.0) },
+                        Some(()) => frontage + if rng.chance(0.6) { rng.range(0.5, 3.0) } else { rng.range(3.0, 10.0) },
                         None => 3.0,
                     };
             }
             if s >= next_pole[side] {
-                let c = at(0.0, wr + 0.5);
+                let c = at(0.0, wr + 0.6);
                 if let Some(z0) = claim(f, layout, terrain, square(c, 0.3), -ws) {
                     street_furniture(rng, c, n, z0, prims);
                 }
                 next_pole[side] = s + rng.range(12.0, 45.0);
             }
             if s >= next_tree[side] {
-                if rng.chance(layout.trees(x, y)) {
+                if rng.chance(0.2 + 0.7 * layout.trees(x, y)) {
                     let off = if ws > 2.2 { wr + ws - 0.8 } else { wr + ws + 1.5 };
                     let c = at(0.0, off);
                     if let Some(z0) = claim(f, layout, terrain, square(c, 0.4), -ws) {
@@ -646,7 +661,7 @@ fn lot(
             });
         }
     }
-    for _ in 0..rng.range(0.0, 3.5) as usize {
+    for _ in 0..rng.range(1.0, 6.0) as usize {
         let c = at(rng.range(1.0, frontage - 1.0), edge + rng.range(2.5, 16.0));
         if rng.chance(0.6) {
             if let Some(z0) = claim(f, layout, terrain, square(c, 0.5), 0.5) {
