@@ -17,7 +17,11 @@ use crate::sim::{LidarModel, SensorPreset, SimulateJob, Simulator, simulate_data
 use crate::stats::{RANGE_EDGES, ScanStats, scan_stats};
 
 #[derive(Debug, Parser)]
-#[command(name = "placemap", version, about = "LiDAR place recognition and relocalization map server")]
+#[command(
+    name = "placemap",
+    version,
+    about = "LiDAR place recognition and relocalization map server"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
@@ -117,8 +121,16 @@ fn parse_range(s: &str) -> std::result::Result<(usize, Option<usize>), String> {
     let (a, b) = s
         .split_once("..")
         .ok_or_else(|| format!("{s:?} is not A..B"))?;
-    let a = if a.is_empty() { 0 } else { a.parse().map_err(|_| format!("bad start {a:?}"))? };
-    let b = if b.is_empty() { None } else { Some(b.parse().map_err(|_| format!("bad end {b:?}"))?) };
+    let a = if a.is_empty() {
+        0
+    } else {
+        a.parse().map_err(|_| format!("bad start {a:?}"))?
+    };
+    let b = if b.is_empty() {
+        None
+    } else {
+        Some(b.parse().map_err(|_| format!("bad end {b:?}"))?)
+    };
     Ok((a, b))
 }
 
@@ -157,16 +169,27 @@ pub fn run(cli: Cli) -> Result<()> {
             let r = simulate_dataset(&job, tty)?;
             if let Some(png) = &a.overview {
                 let traj = Trajectory::read(&a.out.join("poses.txt"), None)?;
-                let sim = Simulator::new(&Trajectory::read(&job.trajectory, None)?.camera_to_lidar(
-                    &match &job.calib {
-                        Some(c) => crate::pose::read_calib_tr(c)?,
-                        None => nalgebra::Matrix4::identity(),
-                    },
-                )?, job.sensor.clone(), job.seed, job.moving_cars);
+                let sim = Simulator::new(
+                    &Trajectory::read(&job.trajectory, None)?.camera_to_lidar(
+                        &match &job.calib {
+                            Some(c) => crate::pose::read_calib_tr(c)?,
+                            None => nalgebra::Matrix4::identity(),
+                        },
+                    )?,
+                    job.sensor.clone(),
+                    job.seed,
+                    job.moving_cars,
+                );
                 let (top, shade) = sim.overview(&traj.poses[0], traj.time(0), 60.0, 0.1);
                 // rotate into the first frame's heading so it matches its scan
-                let inv = crate::pose::Pose::from_parts(nalgebra::Vector3::zeros(), traj.poses[0].0.rotation).inverse();
-                let top = PointCloud::from_points(top.points.iter().map(|p| inv.transform_point(*p)).collect());
+                let inv = crate::pose::Pose::from_parts(
+                    nalgebra::Vector3::zeros(),
+                    traj.poses[0].0.rotation,
+                )
+                .inverse();
+                let top = PointCloud::from_points(
+                    top.points.iter().map(|p| inv.transform_point(*p)).collect(),
+                );
                 render_bev(png, &[(&top, Colouring::Values(&shade))], 60.0, 800)?;
             }
             if a.json {
@@ -202,7 +225,12 @@ pub fn run(cli: Cli) -> Result<()> {
                     ply: ply_encoding,
                 },
             )?;
-            println!("{} points: {} -> {}", cloud.len(), input.display(), output.display());
+            println!(
+                "{} points: {} -> {}",
+                cloud.len(),
+                input.display(),
+                output.display()
+            );
             Ok(())
         }
         Command::CompareScans {
@@ -260,7 +288,9 @@ fn info(path: &Path, as_json: bool) -> Result<()> {
             println!("dataset   {}", path.display());
             println!("frames    {}", ds.len());
             println!("poses     {poses} ({length:.1} m)");
-            println!("revisits  {frame_revisits} of the scanned frames ({pose_revisits} over all poses; within 4 m of a frame > 50 earlier)");
+            println!(
+                "revisits  {frame_revisits} of the scanned frames ({pose_revisits} over all poses; within 4 m of a frame > 50 earlier)"
+            );
         }
         return Ok(());
     }
@@ -271,7 +301,12 @@ fn info(path: &Path, as_json: bool) -> Result<()> {
         if as_json {
             print_json(&v);
         } else {
-            println!("trajectory {}: {} poses, {:.1} m, {rev} revisits", path.display(), t.len(), t.length());
+            println!(
+                "trajectory {}: {} poses, {:.1} m, {rev} revisits",
+                path.display(),
+                t.len(),
+                t.length()
+            );
         }
         return Ok(());
     }
@@ -303,7 +338,12 @@ fn info(path: &Path, as_json: bool) -> Result<()> {
 /// Revisits among the frames on disk, with the 50-frame gap counted in frame
 /// numbers (so a partial copy of a sequence counts as the full one would).
 fn revisits_by_frame_number(ds: &Dataset, pos: &[nalgebra::Vector3<f64>]) -> usize {
-    let idx: Vec<usize> = ds.scans.iter().filter(|(i, _)| ds.pose(*i).is_some()).map(|(i, _)| *i).collect();
+    let idx: Vec<usize> = ds
+        .scans
+        .iter()
+        .filter(|(i, _)| ds.pose(*i).is_some())
+        .map(|(i, _)| *i)
+        .collect();
     (0..idx.len())
         .filter(|&a| (0..a).any(|b| idx[b] + 50 < idx[a] && (pos[a] - pos[b]).norm() <= 4.0))
         .count()
@@ -315,7 +355,11 @@ fn scan_files(path: &Path) -> Result<Vec<PathBuf>> {
     if path.is_file() {
         return Ok(vec![path.to_path_buf()]);
     }
-    let dir = if path.join("velodyne").is_dir() { path.join("velodyne") } else { path.to_path_buf() };
+    let dir = if path.join("velodyne").is_dir() {
+        path.join("velodyne")
+    } else {
+        path.to_path_buf()
+    };
     let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
         .map_err(|e| Error::io(&dir, e))?
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -323,7 +367,10 @@ fn scan_files(path: &Path) -> Result<Vec<PathBuf>> {
         .collect();
     files.sort();
     if files.is_empty() {
-        return Err(Error::InvalidArgument(format!("{}: no scans", path.display())));
+        return Err(Error::InvalidArgument(format!(
+            "{}: no scans",
+            path.display()
+        )));
     }
     Ok(files)
 }
@@ -340,7 +387,9 @@ fn mean_stats(files: &[PathBuf], h: f32) -> Result<(ScanStats, PointCloud)> {
     let avg = |f: &dyn Fn(&ScanStats) -> f64| all.iter().map(f).sum::<f64>() / n;
     let avg_vec = |f: &dyn Fn(&ScanStats) -> &Vec<f64>| {
         let len = f(&all[0]).len();
-        (0..len).map(|k| all.iter().map(|s| f(s)[k]).sum::<f64>() / n).collect::<Vec<f64>>()
+        (0..len)
+            .map(|k| all.iter().map(|s| f(s)[k]).sum::<f64>() / n)
+            .collect::<Vec<f64>>()
     };
     let stats = ScanStats {
         points: avg(&|s| s.points as f64).round() as usize,
@@ -349,7 +398,9 @@ fn mean_stats(files: &[PathBuf], h: f32) -> Result<(ScanStats, PointCloud)> {
         ground_fraction: avg(&|s| s.ground_fraction),
         elevation_hist: avg_vec(&|s| &s.elevation_hist),
         occupied_elevation_bins: avg(&|s| s.occupied_elevation_bins as f64).round() as usize,
-        mean_intensity: all[0].mean_intensity.map(|_| avg(&|s| s.mean_intensity.unwrap_or(0.0))),
+        mean_intensity: all[0]
+            .mean_intensity
+            .map(|_| avg(&|s| s.mean_intensity.unwrap_or(0.0))),
     };
     Ok((stats, first.unwrap_or_default()))
 }
@@ -359,24 +410,63 @@ fn compare_scans(a: &Path, b: &Path, bev: Option<&Path>, h: f32, as_json: bool) 
     let (sa, ca) = mean_stats(&fa, h)?;
     let (sb, cb) = mean_stats(&fb, h)?;
     if let Some(png) = bev {
-        render_bev(png, &[(&ca, Colouring::Height(-2.5, 3.0)), (&cb, Colouring::Height(-2.5, 3.0))], 50.0, 800)?;
+        render_bev(
+            png,
+            &[
+                (&ca, Colouring::Height(-2.5, 3.0)),
+                (&cb, Colouring::Height(-2.5, 3.0)),
+            ],
+            50.0,
+            800,
+        )?;
     }
     if as_json {
-        print_json(&json!({"a": {"scans": fa.len(), "stats": sa}, "b": {"scans": fb.len(), "stats": sb}}));
+        print_json(
+            &json!({"a": {"scans": fa.len(), "stats": sa}, "b": {"scans": fb.len(), "stats": sb}}),
+        );
         return Ok(());
     }
-    println!("| metric | A ({} scans) | B ({} scans) |", fa.len(), fb.len());
+    println!(
+        "| metric | A ({} scans) | B ({} scans) |",
+        fa.len(),
+        fb.len()
+    );
     println!("|---|---|---|");
     println!("| points a scan | {} | {} |", sa.points, sb.points);
-    println!("| mean range (m) | {:.1} | {:.1} |", sa.mean_range, sb.mean_range);
+    println!(
+        "| mean range (m) | {:.1} | {:.1} |",
+        sa.mean_range, sb.mean_range
+    );
     for (k, w) in RANGE_EDGES.windows(2).enumerate() {
-        println!("| range {:.0}–{:.0} m | {:.1} % | {:.1} % |", w[0], w[1], 100.0 * sa.range_hist[k], 100.0 * sb.range_hist[k]);
+        println!(
+            "| range {:.0}–{:.0} m | {:.1} % | {:.1} % |",
+            w[0],
+            w[1],
+            100.0 * sa.range_hist[k],
+            100.0 * sb.range_hist[k]
+        );
     }
-    println!("| ground fraction | {:.1} % | {:.1} % |", 100.0 * sa.ground_fraction, 100.0 * sb.ground_fraction);
-    println!("| 1° elevation bins with ≥ 0.2 % | {} | {} |", sa.occupied_elevation_bins, sb.occupied_elevation_bins);
+    println!(
+        "| ground fraction | {:.1} % | {:.1} % |",
+        100.0 * sa.ground_fraction,
+        100.0 * sb.ground_fraction
+    );
+    println!(
+        "| 1° elevation bins with ≥ 0.2 % | {} | {} |",
+        sa.occupied_elevation_bins, sb.occupied_elevation_bins
+    );
     for k in (0..28).step_by(4) {
-        let (x, y): (f64, f64) = (sa.elevation_hist[k..k + 4].iter().sum(), sb.elevation_hist[k..k + 4].iter().sum());
-        println!("| elevation {}° to {}° | {:.1} % | {:.1} % |", 3 - k as i32, -1 - k as i32, 100.0 * x, 100.0 * y);
+        let (x, y): (f64, f64) = (
+            sa.elevation_hist[k..k + 4].iter().sum(),
+            sb.elevation_hist[k..k + 4].iter().sum(),
+        );
+        println!(
+            "| elevation {}° to {}° | {:.1} % | {:.1} % |",
+            3 - k as i32,
+            -1 - k as i32,
+            100.0 * x,
+            100.0 * y
+        );
     }
     if let (Some(x), Some(y)) = (sa.mean_intensity, sb.mean_intensity) {
         println!("| mean intensity | {x:.3} | {y:.3} |");
@@ -384,7 +474,13 @@ fn compare_scans(a: &Path, b: &Path, bev: Option<&Path>, h: f32, as_json: bool) 
     Ok(())
 }
 
-fn bench_simulate(trajectory: &Path, calib: Option<&Path>, sensor: SensorPreset, scans: usize, as_json: bool) -> Result<()> {
+fn bench_simulate(
+    trajectory: &Path,
+    calib: Option<&Path>,
+    sensor: SensorPreset,
+    scans: usize,
+    as_json: bool,
+) -> Result<()> {
     use rayon::prelude::*;
     let mut traj = Trajectory::read(trajectory, None)?;
     if let Some(c) = calib {
@@ -427,13 +523,33 @@ fn bench_simulate(trajectory: &Path, calib: Option<&Path>, sensor: SensorPreset,
     if as_json {
         print_json(&v);
     } else {
-        println!("| simulate ({:?}, {} threads) | value |", sensor, rayon::current_num_threads());
+        println!(
+            "| simulate ({:?}, {} threads) | value |",
+            sensor,
+            rayon::current_num_threads()
+        );
         println!("|---|---|");
-        println!("| world build | {:.2} s ({} primitives) |", world_s, sim.world.scene.prims.len());
-        println!("| scans / s (frames in parallel) | {:.1} |", frames.len() as f64 / dt);
-        println!("| rays / s | {:.2} M |", (frames.len() * rays) as f64 / dt / 1e6);
-        println!("| one scan, median | {:.1} ms |", v["scan_ms_median"].as_f64().unwrap_or(0.0));
-        println!("| points a scan | {:.0} |", pts as f64 / frames.len().max(1) as f64);
+        println!(
+            "| world build | {:.2} s ({} primitives) |",
+            world_s,
+            sim.world.scene.prims.len()
+        );
+        println!(
+            "| scans / s (frames in parallel) | {:.1} |",
+            frames.len() as f64 / dt
+        );
+        println!(
+            "| rays / s | {:.2} M |",
+            (frames.len() * rays) as f64 / dt / 1e6
+        );
+        println!(
+            "| one scan, median | {:.1} ms |",
+            v["scan_ms_median"].as_f64().unwrap_or(0.0)
+        );
+        println!(
+            "| points a scan | {:.0} |",
+            pts as f64 / frames.len().max(1) as f64
+        );
     }
     Ok(())
 }

@@ -46,10 +46,12 @@ impl Dataset {
             Some(s) => [dir.join("sequences").join(s), dir.join(s)]
                 .into_iter()
                 .find(|p| p.is_dir())
-                .ok_or_else(|| Error::InvalidArgument(format!(
-                    "{}: neither sequences/{s} nor {s} is a folder",
-                    dir.display()
-                )))?,
+                .ok_or_else(|| {
+                    Error::InvalidArgument(format!(
+                        "{}: neither sequences/{s} nor {s} is a folder",
+                        dir.display()
+                    ))
+                })?,
         };
         let velo = seq_dir.join("velodyne");
         let entries = std::fs::read_dir(&velo).map_err(|e| Error::io(&velo, e))?;
@@ -64,7 +66,11 @@ impl Dataset {
                 .and_then(|s| s.to_str())
                 .and_then(|s| s.parse::<usize>().ok())
                 .ok_or_else(|| {
-                    Error::malformed(&path, "KITTI dataset", "scan file name is not a frame number")
+                    Error::malformed(
+                        &path,
+                        "KITTI dataset",
+                        "scan file name is not a frame number",
+                    )
                 })?;
             scans.push((index, path));
         }
@@ -77,7 +83,10 @@ impl Dataset {
         let pose_file = [
             seq_dir.join("poses.txt"),
             seq_dir.join("..").join("poses").join(format!("{name}.txt")),
-            seq_dir.join("../..").join("poses").join(format!("{name}.txt")),
+            seq_dir
+                .join("../..")
+                .join("poses")
+                .join(format!("{name}.txt")),
         ]
         .into_iter()
         .find(|p| p.is_file());
@@ -168,7 +177,11 @@ fn read_times(path: &Path) -> Result<Vec<f64>> {
         .filter(|(_, l)| !l.trim().is_empty())
         .map(|(i, l)| {
             l.trim().parse::<f64>().map_err(|_| {
-                Error::malformed(path, "KITTI times", format!("line {}: {l:?} is not a number", i + 1))
+                Error::malformed(
+                    path,
+                    "KITTI times",
+                    format!("line {}: {l:?} is not a number", i + 1),
+                )
             })
         })
         .collect()

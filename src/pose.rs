@@ -357,7 +357,8 @@ mod tests {
     #[test]
     fn revisits_follow_the_rule() {
         // out 0..60 m along x, then back along x: frames on the way back revisit.
-        let mut pos: Vec<Vector3<f64>> = (0..61).map(|i| Vector3::new(i as f64, 0.0, 0.0)).collect();
+        let mut pos: Vec<Vector3<f64>> =
+            (0..61).map(|i| Vector3::new(i as f64, 0.0, 0.0)).collect();
         pos.extend((0..61).rev().map(|i| Vector3::new(i as f64, 0.5, 0.0)));
         let r = revisit_frames(&pos, 4.0, 50);
         // Frame 61 + k sits at x = 60 − k, and may only look at frames

@@ -26,7 +26,11 @@ pub fn ramp(v: f32) -> RGBColor {
         (0.75, [170, 220, 50]),
         (1.0, [250, 230, 30]),
     ];
-    let k = stops.iter().rposition(|s| s.0 <= v).unwrap_or(0).min(stops.len() - 2);
+    let k = stops
+        .iter()
+        .rposition(|s| s.0 <= v)
+        .unwrap_or(0)
+        .min(stops.len() - 2);
     let (a, b) = (stops[k], stops[k + 1]);
     let f = (v - a.0) / (b.0 - a.0);
     let c = |i: usize| (a.1[i] as f32 + (b.1[i] as f32 - a.1[i] as f32) * f) as u8;
@@ -69,8 +73,10 @@ pub fn render_bev(
         // the sensor, as a white cross
         let m = (px / 2) as i32;
         for d in -4..=4 {
-            area.draw_pixel((m + d, m), &WHITE).map_err(|e| fail(e.to_string()))?;
-            area.draw_pixel((m, m + d), &WHITE).map_err(|e| fail(e.to_string()))?;
+            area.draw_pixel((m + d, m), &WHITE)
+                .map_err(|e| fail(e.to_string()))?;
+            area.draw_pixel((m, m + d), &WHITE)
+                .map_err(|e| fail(e.to_string()))?;
         }
     }
     root.present().map_err(|e| fail(e.to_string()))?;

@@ -52,7 +52,11 @@ pub fn scan_stats(cloud: &PointCloud, sensor_height: f32) -> ScanStats {
         points: cloud.len(),
         range_hist,
         mean_range: sum_r / n,
-        ground_fraction: ground_mask(cloud, sensor_height).iter().filter(|&&g| g).count() as f64 / n,
+        ground_fraction: ground_mask(cloud, sensor_height)
+            .iter()
+            .filter(|&&g| g)
+            .count() as f64
+            / n,
         elevation_hist,
         occupied_elevation_bins,
         mean_intensity: cloud

@@ -22,7 +22,7 @@ pub fn read_kitti_bin_bytes(path: &Path, bytes: &[u8]) -> Result<PointCloud> {
     if bytes.is_empty() {
         return Err(Error::malformed(path, FORMAT, "the file is empty"));
     }
-    if bytes.len() % RECORD != 0 {
+    if !bytes.len().is_multiple_of(RECORD) {
         return Err(Error::malformed(
             path,
             FORMAT,
@@ -38,7 +38,9 @@ pub fn read_kitti_bin_bytes(path: &Path, bytes: &[u8]) -> Result<PointCloud> {
     let mut points = Vec::with_capacity(n);
     let mut intensity = Vec::with_capacity(n);
     for rec in bytes.chunks_exact(RECORD) {
-        let f = |k: usize| f32::from_le_bytes([rec[4 * k], rec[4 * k + 1], rec[4 * k + 2], rec[4 * k + 3]]);
+        let f = |k: usize| {
+            f32::from_le_bytes([rec[4 * k], rec[4 * k + 1], rec[4 * k + 2], rec[4 * k + 3]])
+        };
         points.push([f(0), f(1), f(2)]);
         intensity.push(f(3));
     }

@@ -84,11 +84,10 @@ pub fn write_cloud(path: &Path, cloud: &PointCloud, opts: WriteOptions) -> Resul
 
 /// Finds the first non-finite coordinate, for readers' error messages.
 pub(crate) fn first_non_finite(points: &[[f32; 3]]) -> Option<(usize, usize)> {
-    points.iter().enumerate().find_map(|(i, p)| {
-        p.iter()
-            .position(|v| !v.is_finite())
-            .map(|axis| (i, axis))
-    })
+    points
+        .iter()
+        .enumerate()
+        .find_map(|(i, p)| p.iter().position(|v| !v.is_finite()).map(|axis| (i, axis)))
 }
 
 pub(crate) const AXES: [&str; 3] = ["x", "y", "z"];

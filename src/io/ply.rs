@@ -55,9 +55,14 @@ pub fn read_ply(path: &Path) -> Result<PointCloud> {
     if !(has("x") && has("y") && has("z")) {
         return Err(bad("the vertex element lacks x, y or z".into()));
     }
-    let iname = ["intensity", "scalar_intensity", "reflectance", "reflectivity"]
-        .into_iter()
-        .find(|n| has(n));
+    let iname = [
+        "intensity",
+        "scalar_intensity",
+        "reflectance",
+        "reflectivity",
+    ]
+    .into_iter()
+    .find(|n| has(n));
     let rname = ["ring", "laser_id"].into_iter().find(|n| has(n));
     let verts = ply.payload.get("vertex").map(Vec::as_slice).unwrap_or(&[]);
     if verts.len() != def.count {

@@ -30,6 +30,9 @@ use raycast::{Class, Primitive};
 pub use sensor::{LidarModel, SensorPreset};
 pub use world::{World, WorldConfig, build_world};
 
+/// One beam's returns: points, intensities, classes.
+type BeamRow = (Vec<[f32; 3]>, Vec<f32>, Vec<Class>);
+
 /// One simulated scan: the cloud (with intensity and ring) and the class of
 /// every point, which the simulator knows and real data does not.
 #[derive(Debug, Clone)]
@@ -64,7 +67,11 @@ impl Simulator {
                 moving_cars,
             },
         );
-        Simulator { world, sensor, seed }
+        Simulator {
+            world,
+            sensor,
+            seed,
+        }
     }
 
     /// Renders one revolution from `pose` at `time`; `frame` seeds the noise.
@@ -80,7 +87,7 @@ impl Simulator {
             .map(|k| (std::f32::consts::TAU * k as f32 / s.azimuth_steps as f32).sin_cos())
             .unzip();
         let seed = self.seed;
-        let rows: Vec<(Vec<[f32; 3]>, Vec<f32>, Vec<Class>)> = s
+        let rows: Vec<BeamRow> = s
             .elevations_deg
             .par_iter()
             .enumerate()
@@ -104,11 +111,15 @@ impl Simulator {
                         r[2][0] * ds[0] + r[2][1] * ds[1] + r[2][2] * ds[2],
                     ];
                     let passes = |id: u32, porosity: f32| unit(hash(&[h, id as u64])) < porosity;
-                    let Some(hit) = self.world.scene.cast(o, dw, s.max_range, &columns[k], passes)
+                    let Some(hit) = self
+                        .world
+                        .scene
+                        .cast(o, dw, s.max_range, &columns[k], passes)
                     else {
                         continue;
                     };
-                    let cos_inc = -(hit.normal[0] * dw[0] + hit.normal[1] * dw[1] + hit.normal[2] * dw[2]);
+                    let cos_inc =
+                        -(hit.normal[0] * dw[0] + hit.normal[1] * dw[1] + hit.normal[2] * dw[2]);
                     let cos_inc = cos_inc.abs().clamp(0.0, 1.0);
                     let refl = hit.material.reflectivity;
                     let power = refl * cos_inc * (20.0 / hit.t).powi(2);
@@ -169,7 +180,13 @@ impl Simulator {
     /// world axes centred on `center`, and a shade a point in [0, 1] by what
     /// was hit (dark road, light pavement, green-yellow objects), for
     /// [`crate::render::render_bev`]. For looking at the world.
-    pub fn overview(&self, center: &Pose, time: f64, half: f32, step: f32) -> (PointCloud, Vec<f32>) {
+    pub fn overview(
+        &self,
+        center: &Pose,
+        time: f64,
+        half: f32,
+        step: f32,
+    ) -> (PointCloud, Vec<f32>) {
         use raycast::Surface;
         let t = center.translation();
         let o = [t.x as f32, t.y as f32, t.z as f32];
@@ -181,7 +198,11 @@ impl Simulator {
             for j in 0..n {
                 let (dx, dy) = (-half + i as f32 * step, -half + j as f32 * step);
                 let from = [o[0] + dx, o[1] + dy, o[2] + 60.0];
-                let Some(hit) = self.world.scene.cast(from, [0.0, 0.0, -1.0], 200.0, &dynamic, |_, _| false) else {
+                let Some(hit) =
+                    self.world
+                        .scene
+                        .cast(from, [0.0, 0.0, -1.0], 200.0, &dynamic, |_, _| false)
+                else {
                     continue;
                 };
                 points.push([dx, dy, 60.0 - hit.t]);
@@ -212,7 +233,12 @@ fn mix2(h: u64, k: u64) -> u64 {
 
 /// For every azimuth column, the dynamic primitives whose footprint it can
 /// see, so each ray tests only the few cars in its direction.
-fn azimuth_buckets(dynamic: &[Primitive], o: [f32; 3], yaw: f32, steps: usize) -> Vec<Vec<Primitive>> {
+fn azimuth_buckets(
+    dynamic: &[Primitive],
+    o: [f32; 3],
+    yaw: f32,
+    steps: usize,
+) -> Vec<Vec<Primitive>> {
     let mut cols = vec![Vec::new(); steps];
     let step = std::f32::consts::TAU / steps as f32;
     for p in dynamic {
@@ -225,7 +251,10 @@ fn azimuth_buckets(dynamic: &[Primitive], o: [f32; 3], yaw: f32, steps: usize) -
         let a0 = angles[0];
         let rel: Vec<f32> = angles
             .iter()
-            .map(|a| (a - a0 + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU) - std::f32::consts::PI)
+            .map(|a| {
+                (a - a0 + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU)
+                    - std::f32::consts::PI
+            })
             .collect();
         let lo = rel.iter().copied().fold(f32::INFINITY, f32::min) + a0;
         let hi = rel.iter().copied().fold(f32::NEG_INFINITY, f32::max) + a0;
@@ -316,7 +345,10 @@ pub fn simulate_dataset(job: &SimulateJob, progress: bool) -> Result<SimulateRep
     };
     out.write_kitti(&job.out.join("poses.txt"))?;
     write_identity_calib(&job.out.join("calib.txt"))?;
-    write_times(&job.out.join("times.txt"), out.times.as_deref().unwrap_or(&[]))?;
+    write_times(
+        &job.out.join("times.txt"),
+        out.times.as_deref().unwrap_or(&[]),
+    )?;
     let report = SimulateReport {
         frames: selected.len(),
         points: points.into_inner(),

@@ -94,7 +94,11 @@ impl Shape {
             Shape::Box { c, half, cs, z } => {
                 let (px, py) = (o[0] - c[0], o[1] - c[1]);
                 let lp = [px * cs[0] + py * cs[1], -px * cs[1] + py * cs[0], o[2]];
-                let ld = [d[0] * cs[0] + d[1] * cs[1], -d[0] * cs[1] + d[1] * cs[0], d[2]];
+                let ld = [
+                    d[0] * cs[0] + d[1] * cs[1],
+                    -d[0] * cs[1] + d[1] * cs[0],
+                    d[2],
+                ];
                 let lo = [-half[0], -half[1], z[0]];
                 let hi = [half[0], half[1], z[1]];
                 let (mut tn, mut tf, mut axis, mut sign) = (f32::NEG_INFINITY, t_max, 0, 0.0);
@@ -148,17 +152,18 @@ impl Shape {
                 if d[2] < -1e-9 {
                     let t = (z[1] - o[2]) / d[2];
                     let (qx, qy) = (px + d[0] * t, py + d[1] * t);
-                    if t > EPS
-                        && t < best.map_or(t_max, |b| b.0)
-                        && qx * qx + qy * qy <= r * r
-                    {
+                    if t > EPS && t < best.map_or(t_max, |b| b.0) && qx * qx + qy * qy <= r * r {
                         best = Some((t, [0.0, 0.0, 1.0]));
                     }
                 }
                 best
             }
             Shape::Ellipsoid { c, r } => {
-                let p = [(o[0] - c[0]) / r[0], (o[1] - c[1]) / r[1], (o[2] - c[2]) / r[2]];
+                let p = [
+                    (o[0] - c[0]) / r[0],
+                    (o[1] - c[1]) / r[1],
+                    (o[2] - c[2]) / r[2],
+                ];
                 let q = [d[0] / r[0], d[1] / r[1], d[2] / r[2]];
                 let a = q[0] * q[0] + q[1] * q[1] + q[2] * q[2];
                 let b = p[0] * q[0] + p[1] * q[1] + p[2] * q[2];
@@ -533,8 +538,14 @@ mod tests {
         // 10° down from 0 height: hits at 1.73 / sin(10°)
         let el = -10f32.to_radians();
         let d = [el.cos(), 0.0, el.sin()];
-        let hit = scene.cast([0.3, 0.2, 0.0], d, 120.0, &[], |_, _| false).unwrap();
-        assert!((hit.t - 1.73 / 10f32.to_radians().sin()).abs() < 2e-3, "{}", hit.t);
+        let hit = scene
+            .cast([0.3, 0.2, 0.0], d, 120.0, &[], |_, _| false)
+            .unwrap();
+        assert!(
+            (hit.t - 1.73 / 10f32.to_radians().sin()).abs() < 2e-3,
+            "{}",
+            hit.t
+        );
         assert_eq!(hit.material.class, Class::Ground);
         assert!(hit.normal[2] > 0.999);
     }
@@ -559,11 +570,15 @@ mod tests {
             material: mat(Class::Pole),
         };
         let scene = Scene::new(flat(-1.73), vec![wall, pole], 2.0);
-        let hit = scene.cast([0.0, 0.0, 0.0], [1.0, 0.0, 0.0], 120.0, &[], |_, _| false).unwrap();
+        let hit = scene
+            .cast([0.0, 0.0, 0.0], [1.0, 0.0, 0.0], 120.0, &[], |_, _| false)
+            .unwrap();
         assert!((hit.t - 9.8).abs() < 1e-3);
         assert_eq!(hit.material.class, Class::Pole);
         let d = normalize([1.0, 0.1, 0.0]);
-        let hit = scene.cast([0.0, 0.0, 0.0], d, 120.0, &[], |_, _| false).unwrap();
+        let hit = scene
+            .cast([0.0, 0.0, 0.0], d, 120.0, &[], |_, _| false)
+            .unwrap();
         assert_eq!(hit.material.class, Class::Building);
         assert!((hit.t * d[0] - 19.5).abs() < 1e-3);
         assert!((hit.normal[0] + 1.0).abs() < 1e-5);
@@ -572,13 +587,18 @@ mod tests {
             shape: Shape::Box {
                 c: [0.0, 10.0],
                 half: [1.0, 1.0],
-                cs: [std::f32::consts::FRAC_1_SQRT_2, std::f32::consts::FRAC_1_SQRT_2],
+                cs: [
+                    std::f32::consts::FRAC_1_SQRT_2,
+                    std::f32::consts::FRAC_1_SQRT_2,
+                ],
                 z: [-2.0, 2.0],
             },
             material: mat(Class::Car),
         };
         let scene = Scene::new(flat(-1.73), vec![rot], 2.0);
-        let hit = scene.cast([0.0, 0.0, 0.0], [0.0, 1.0, 0.0], 120.0, &[], |_, _| false).unwrap();
+        let hit = scene
+            .cast([0.0, 0.0, 0.0], [0.0, 1.0, 0.0], 120.0, &[], |_, _| false)
+            .unwrap();
         assert!((hit.t - (10.0 - 2f32.sqrt())).abs() < 1e-3);
     }
 
@@ -597,11 +617,17 @@ mod tests {
         };
         let scene = Scene::new(flat(-1.73), vec![crown], 2.0);
         let d = normalize([10.0, 0.0, 3.0]);
-        let hit = scene.cast([0.0, 0.0, 0.0], d, 120.0, &[], |_, _| false).unwrap();
+        let hit = scene
+            .cast([0.0, 0.0, 0.0], d, 120.0, &[], |_, _| false)
+            .unwrap();
         assert_eq!(hit.material.class, Class::Vegetation);
         let through = scene.cast([0.0, 0.0, 0.0], d, 120.0, &[], |_, _| true);
         assert!(through.is_none());
         // nothing up in the sky
-        assert!(scene.cast([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 120.0, &[], |_, _| false).is_none());
+        assert!(
+            scene
+                .cast([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 120.0, &[], |_, _| false)
+                .is_none()
+        );
     }
 }

@@ -213,7 +213,10 @@ fn resample(positions: &[[f64; 3]]) -> Vec<RoutePoint> {
     let mut pts: Vec<[f32; 3]> = Vec::new();
     for p in positions {
         let q = [p[0] as f32, p[1] as f32, p[2] as f32];
-        if pts.last().is_none_or(|l| (l[0] - q[0]).hypot(l[1] - q[1]) > 0.05) {
+        if pts
+            .last()
+            .is_none_or(|l| (l[0] - q[0]).hypot(l[1] - q[1]) > 0.05)
+        {
             pts.push(q);
         }
     }
@@ -316,12 +319,20 @@ fn fill_nan(v: &mut [f32], nx: usize, ny: usize) {
         let mut last = f32::NAN;
         for y in 0..ny {
             let k = y * nx + x;
-            if v[k].is_nan() { v[k] = last } else { last = v[k] }
+            if v[k].is_nan() {
+                v[k] = last
+            } else {
+                last = v[k]
+            }
         }
         let mut last = f32::NAN;
         for y in (0..ny).rev() {
             let k = y * nx + x;
-            if v[k].is_nan() { v[k] = last } else { last = v[k] }
+            if v[k].is_nan() {
+                v[k] = last
+            } else {
+                last = v[k]
+            }
         }
     }
     for x in v.iter_mut() {
@@ -348,10 +359,24 @@ fn terrain(f: &Fields, layout: &Layout, seed: u64) -> Terrain {
             let camber = -0.02 * d.min(wr) * d.min(wr) / wr;
             let (h, s) = if d < wr {
                 let marking = (wr - 0.5..wr - 0.35).contains(&d);
-                (camber, if marking { Surface::Marking } else { Surface::Asphalt })
+                (
+                    camber,
+                    if marking {
+                        Surface::Marking
+                    } else {
+                        Surface::Asphalt
+                    },
+                )
             } else if d < wr + ws {
-                let s = if curb > 0.0 { Surface::Pavement } else { Surface::Grass };
-                (camber + curb * smoothstep(wr, wr + 0.25, d) + 0.02 * (d - wr), s)
+                let s = if curb > 0.0 {
+                    Surface::Pavement
+                } else {
+                    Surface::Grass
+                };
+                (
+                    camber + curb * smoothstep(wr, wr + 0.25, d) + 0.02 * (d - wr),
+                    s,
+                )
             } else {
                 let edge = camber + curb + 0.02 * ws;
                 let away = smoothstep(0.0, 18.0, d - wr - ws);
@@ -434,7 +459,10 @@ fn populate(
                         // a second row behind, which the upper beams see over gaps
                         let back_depth = rng.range(8.0, 20.0);
                         let back = Rect {
-                            c: at(frontage / 2.0 + rng.range(-4.0, 4.0), off + depth / 2.0 + rng.range(3.0, 12.0) + back_depth / 2.0),
+                            c: at(
+                                frontage / 2.0 + rng.range(-4.0, 4.0),
+                                off + depth / 2.0 + rng.range(3.0, 12.0) + back_depth / 2.0,
+                            ),
                             hw: back_depth / 2.0,
                             hl: rng.range(5.0, 14.0),
                             ..rect
@@ -449,11 +477,17 @@ fn populate(
                     lot(rng, layout, terrain, f, r, at, frontage, wr, ws, prims);
                     Some(())
                 };
-                next_lot[side] = s
-                    + match placed {
-                        Some(()) => frontage + if rng.chance(0.6) { rng.range(0.5, 3.0) } else { rng.range(3.0, 10.0) },
-                        None => 3.0,
-                    };
+                next_lot[side] = s + match placed {
+                    Some(()) => {
+                        frontage
+                            + if rng.chance(0.6) {
+                                rng.range(0.5, 3.0)
+                            } else {
+                                rng.range(3.0, 10.0)
+                            }
+                    }
+                    None => 3.0,
+                };
             }
             if s >= next_pole[side] {
                 let c = at(0.0, wr + 0.6);
@@ -464,7 +498,11 @@ fn populate(
             }
             if s >= next_tree[side] {
                 if rng.chance(0.2 + 0.7 * layout.trees(x, y)) {
-                    let off = if ws > 2.2 { wr + ws - 0.8 } else { wr + ws + 1.5 };
+                    let off = if ws > 2.2 {
+                        wr + ws - 0.8
+                    } else {
+                        wr + ws + 1.5
+                    };
                     let c = at(0.0, off);
                     if let Some(z0) = claim(f, layout, terrain, square(c, 0.4), -ws) {
                         tree(rng, c, z0, prims);
@@ -487,7 +525,15 @@ fn populate(
                     }) {
                         mark(f, rect);
                         let z0 = terrain.height_at(rect.c[0], rect.c[1]);
-                        car(rect.c, rect.axis, z0, rng.range(0.05, 0.8), rng.chance(0.15), Class::Car, prims);
+                        car(
+                            rect.c,
+                            rect.axis,
+                            z0,
+                            rng.range(0.05, 0.8),
+                            rng.chance(0.15),
+                            Class::Car,
+                            prims,
+                        );
                     }
                 }
                 next_car[side] = s + rng.range(5.5, 9.0);
@@ -513,7 +559,13 @@ fn square(c: [f32; 2], h: f32) -> Rect {
 /// Claims a footprint when every sample is at least `clear` beyond the
 /// pavement's outer edge (a negative `clear` allows the pavement) and
 /// unoccupied. Returns the lowest ground height under it.
-fn claim(f: &mut Fields, layout: &Layout, terrain: &Terrain, rect: Rect, clear: f32) -> Option<f32> {
+fn claim(
+    f: &mut Fields,
+    layout: &Layout,
+    terrain: &Terrain,
+    rect: Rect,
+    clear: f32,
+) -> Option<f32> {
     let samples = rect.samples();
     let ok = samples.iter().all(|p| {
         f.vertex(p[0], p[1]).is_some_and(|k| {
@@ -560,12 +612,21 @@ fn building(rng: &mut SimRng, rect: Rect, z0: f32, height: f32, prims: &mut Vec<
         // a wing towards the street, making an L
         let hl = rect.hl * rng.range(0.25, 0.5);
         let hw = rng.range(1.5, 3.5);
-        let u = if rng.chance(0.5) { rect.hl - hl } else { hl - rect.hl };
+        let u = if rng.chance(0.5) {
+            rect.hl - hl
+        } else {
+            hl - rect.hl
+        };
         let c = [
             rect.c[0] + rect.axis[0] * u - n[0] * (rect.hw + hw - 0.1),
             rect.c[1] + rect.axis[1] * u - n[1] * (rect.hw + hw - 0.1),
         ];
-        let wing = Rect { c, axis: rect.axis, hl, hw };
+        let wing = Rect {
+            c,
+            axis: rect.axis,
+            hl,
+            hw,
+        };
         prims.push(Primitive {
             shape: wing.shape(z0, z0 + 0.4 + height * rng.range(0.4, 0.9)),
             material: m,
@@ -653,7 +714,10 @@ fn lot(
             }
         }
     } else if kind < 0.8 {
-        let hedge = Rect { hw: rng.range(0.4, 0.8), ..front };
+        let hedge = Rect {
+            hw: rng.range(0.4, 0.8),
+            ..front
+        };
         if let Some(z0) = claim(f, layout, terrain, hedge, 0.0) {
             prims.push(Primitive {
                 shape: hedge.shape(z0 - 0.1, z0 + rng.range(0.7, 1.8)),
@@ -690,7 +754,15 @@ fn lot(
                 hw: 1.0,
             };
             if let Some(z0) = claim(f, layout, terrain, rect, 0.5) {
-                car(rect.c, rect.axis, z0, rng.range(0.05, 0.8), rng.chance(0.15), Class::Car, prims);
+                car(
+                    rect.c,
+                    rect.axis,
+                    z0,
+                    rng.range(0.05, 0.8),
+                    rng.chance(0.15),
+                    Class::Car,
+                    prims,
+                );
             }
         }
     }
@@ -713,19 +785,33 @@ fn tree(rng: &mut SimRng, c: [f32; 2], z0: f32, prims: &mut Vec<Primitive>) {
             c: [c[0], c[1], z0 + trunk_h + 0.8 * rz],
             r: [rh, rh * rng.range(0.8, 1.2), rz],
         },
-        material: mat(Class::Vegetation, rng.range(0.35, 0.6), rng.range(0.25, 0.5)),
+        material: mat(
+            Class::Vegetation,
+            rng.range(0.35, 0.6),
+            rng.range(0.25, 0.5),
+        ),
     });
 }
 
 /// A street light, a sign or a bare pole at the curb; `n` points away from
 /// the road.
-fn street_furniture(rng: &mut SimRng, c: [f32; 2], n: [f32; 2], z0: f32, prims: &mut Vec<Primitive>) {
+fn street_furniture(
+    rng: &mut SimRng,
+    c: [f32; 2],
+    n: [f32; 2],
+    z0: f32,
+    prims: &mut Vec<Primitive>,
+) {
     let kind = rng.range(0.0, 1.0);
     let metal = mat(Class::Pole, rng.range(0.3, 0.6), 0.0);
     if kind < 0.5 {
         let h = rng.range(6.0, 9.5);
         prims.push(Primitive {
-            shape: Shape::Cylinder { c, r: rng.range(0.08, 0.15), z: [z0 - 0.2, z0 + h] },
+            shape: Shape::Cylinder {
+                c,
+                r: rng.range(0.08, 0.15),
+                z: [z0 - 0.2, z0 + h],
+            },
             material: metal,
         });
         let arm = Rect {
@@ -734,44 +820,92 @@ fn street_furniture(rng: &mut SimRng, c: [f32; 2], n: [f32; 2], z0: f32, prims: 
             hl: 0.9,
             hw: 0.06,
         };
-        prims.push(Primitive { shape: arm.shape(z0 + h - 0.15, z0 + h), material: metal });
+        prims.push(Primitive {
+            shape: arm.shape(z0 + h - 0.15, z0 + h),
+            material: metal,
+        });
         let head = Rect {
             c: [c[0] - n[0] * 1.7, c[1] - n[1] * 1.7],
             axis: n,
             hl: 0.35,
             hw: 0.2,
         };
-        prims.push(Primitive { shape: head.shape(z0 + h - 0.35, z0 + h - 0.05), material: metal });
-    } else if kind < 0.85 {
         prims.push(Primitive {
-            shape: Shape::Cylinder { c, r: 0.04, z: [z0 - 0.2, z0 + 2.6] },
+            shape: head.shape(z0 + h - 0.35, z0 + h - 0.05),
             material: metal,
         });
-        let plate = Rect { c, axis: n, hl: rng.range(0.3, 0.45), hw: 0.03 };
+    } else if kind < 0.85 {
+        prims.push(Primitive {
+            shape: Shape::Cylinder {
+                c,
+                r: 0.04,
+                z: [z0 - 0.2, z0 + 2.6],
+            },
+            material: metal,
+        });
+        let plate = Rect {
+            c,
+            axis: n,
+            hl: rng.range(0.3, 0.45),
+            hw: 0.03,
+        };
         prims.push(Primitive {
             shape: plate.shape(z0 + 1.9, z0 + 2.6),
             material: mat(Class::Pole, 0.95, 0.0),
         });
     } else {
         prims.push(Primitive {
-            shape: Shape::Cylinder { c, r: rng.range(0.1, 0.2), z: [z0 - 0.2, z0 + rng.range(3.0, 11.0)] },
+            shape: Shape::Cylinder {
+                c,
+                r: rng.range(0.1, 0.2),
+                z: [z0 - 0.2, z0 + rng.range(3.0, 11.0)],
+            },
             material: metal,
         });
     }
 }
 
 /// A car (body, cabin, wheels) or a van, centred at `c`, facing `axis`.
-fn car(c: [f32; 2], axis: [f32; 2], z0: f32, refl: f32, van: bool, class: Class, prims: &mut Vec<Primitive>) {
+fn car(
+    c: [f32; 2],
+    axis: [f32; 2],
+    z0: f32,
+    refl: f32,
+    van: bool,
+    class: Class,
+    prims: &mut Vec<Primitive>,
+) {
     let body = mat(class, refl, 0.0);
     let n = [-axis[1], axis[0]];
     let at = |u: f32, v: f32| [c[0] + axis[0] * u + n[0] * v, c[1] + axis[1] * u + n[1] * v];
     if van {
-        let r = Rect { c, axis, hl: 2.5, hw: 1.0 };
-        prims.push(Primitive { shape: r.shape(z0 + 0.3, z0 + 2.1), material: body });
+        let r = Rect {
+            c,
+            axis,
+            hl: 2.5,
+            hw: 1.0,
+        };
+        prims.push(Primitive {
+            shape: r.shape(z0 + 0.3, z0 + 2.1),
+            material: body,
+        });
     } else {
-        let r = Rect { c, axis, hl: 2.2, hw: 0.9 };
-        prims.push(Primitive { shape: r.shape(z0 + 0.3, z0 + 1.0), material: body });
-        let cabin = Rect { c: at(-0.3, 0.0), axis, hl: 1.2, hw: 0.8 };
+        let r = Rect {
+            c,
+            axis,
+            hl: 2.2,
+            hw: 0.9,
+        };
+        prims.push(Primitive {
+            shape: r.shape(z0 + 0.3, z0 + 1.0),
+            material: body,
+        });
+        let cabin = Rect {
+            c: at(-0.3, 0.0),
+            axis,
+            hl: 1.2,
+            hw: 0.8,
+        };
         prims.push(Primitive {
             shape: cabin.shape(z0 + 1.0, z0 + 1.48),
             material: mat(class, refl * 0.5, 0.0),
@@ -779,8 +913,16 @@ fn car(c: [f32; 2], axis: [f32; 2], z0: f32, refl: f32, van: bool, class: Class,
     }
     let tyre = mat(class, 0.05, 0.0);
     for (u, v) in [(1.4, 0.8), (1.4, -0.8), (-1.4, 0.8), (-1.4, -0.8)] {
-        let w = Rect { c: at(u, v), axis, hl: 0.32, hw: 0.12 };
-        prims.push(Primitive { shape: w.shape(z0 - 0.05, z0 + 0.62), material: tyre });
+        let w = Rect {
+            c: at(u, v),
+            axis,
+            hl: 0.32,
+            hw: 0.12,
+        };
+        prims.push(Primitive {
+            shape: w.shape(z0 - 0.05, z0 + 0.62),
+            material: tyre,
+        });
     }
 }
 
@@ -809,7 +951,15 @@ impl World {
             }
             let z0 = self.scene.terrain.height_at(c[0], c[1]);
             let axis = [r.t[0] * m.dir, r.t[1] * m.dir];
-            car(c, axis, z0, m.reflectivity, m.van, Class::MovingCar, &mut out);
+            car(
+                c,
+                axis,
+                z0,
+                m.reflectivity,
+                m.van,
+                Class::MovingCar,
+                &mut out,
+            );
         }
         out
     }

@@ -1,0 +1,31 @@
+//! Test helpers shared by the integration tests.
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+
+/// The shared real-data folder (`../shared/data` from the project root).
+/// Returns `None` when it is absent on a developer's machine, so those tests
+/// skip; under CI (`CI=true`) its absence fails loudly instead.
+pub fn shared_data() -> Option<PathBuf> {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data");
+    if dir.join("README.md").is_file() {
+        return Some(dir);
+    }
+    if std::env::var("CI").is_ok_and(|v| v == "true" || v == "1") {
+        panic!(
+            "CI=true but the shared data folder {} is missing",
+            dir.display()
+        );
+    }
+    eprintln!("skipping: {} not found", dir.display());
+    None
+}
+
+/// A tiny sensor so that simulator tests stay fast in debug builds.
+pub fn tiny_sensor() -> placemap::sim::LidarModel {
+    let mut m = placemap::sim::LidarModel::preset(placemap::sim::SensorPreset::Hdl64);
+    m.elevations_deg = (0..16).map(|i| 2.0 - i as f32 * 1.7).collect();
+    m.azimuth_steps = 360;
+    m.name = "tiny".into();
+    m
+}
