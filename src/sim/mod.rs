@@ -130,6 +130,10 @@ impl Simulator {
                     if power < 0.006 {
                         p_drop += 0.9 * (1.0 - power / 0.006);
                     }
+                    if hit.t > 70.0 {
+                        // past ~80 m the HDL-64 loses most returns
+                        p_drop += ((hit.t - 70.0) / 30.0).min(1.0);
+                    }
                     if hit.t < 6.0 {
                         // near-range returns saturate the receiver
                         p_drop += 0.25;

@@ -443,7 +443,7 @@ fn populate(
                 let frontage = rng.range(8.0, 28.0);
                 let placed = if rng.chance(0.55 + 0.4 * urban) {
                     let depth = rng.range(8.0, 22.0);
-                    let setback = rng.range(0.5, 2.0 + 6.0 * (1.0 - urban));
+                    let setback = rng.range(0.5, 2.0 + 5.0 * (1.0 - urban));
                     let off = wr + ws + setback + depth / 2.0;
                     let rect = Rect {
                         c: at(frontage / 2.0, off),
@@ -455,6 +455,20 @@ fn populate(
                     let front = claim(f, layout, terrain, rect, 0.3).map(|z0| {
                         building(rng, rect, z0, height, prims);
                     });
+                    if front.is_some() && setback > 1.5 {
+                        garden(
+                            rng,
+                            layout,
+                            terrain,
+                            f,
+                            r,
+                            &at,
+                            frontage,
+                            wr + ws,
+                            setback,
+                            prims,
+                        );
+                    }
                     if rng.chance(0.7) {
                         // a second row behind, which the upper beams see over gaps
                         let back_depth = rng.range(8.0, 20.0);
@@ -725,7 +739,7 @@ fn lot(
             });
         }
     }
-    for _ in 0..rng.range(1.0, 6.0) as usize {
+    for _ in 0..rng.range(2.0, 9.0) as usize {
         let c = at(rng.range(1.0, frontage - 1.0), edge + rng.range(2.5, 16.0));
         if rng.chance(0.6) {
             if let Some(z0) = claim(f, layout, terrain, square(c, 0.5), 0.5) {
@@ -764,6 +778,65 @@ fn lot(
                     prims,
                 );
             }
+        }
+    }
+}
+
+/// A front garden between the pavement and a building: a hedge or a fence
+/// along the frontage, and shrubs.
+#[allow(clippy::too_many_arguments)]
+fn garden(
+    rng: &mut SimRng,
+    layout: &Layout,
+    terrain: &Terrain,
+    f: &mut Fields,
+    r: &RoutePoint,
+    at: impl Fn(f32, f32) -> [f32; 2],
+    frontage: f32,
+    edge: f32,
+    depth: f32,
+    prims: &mut Vec<Primitive>,
+) {
+    let front = Rect {
+        c: at(frontage / 2.0, edge + 0.3),
+        axis: r.t,
+        hl: frontage / 2.0 - rng.range(0.5, 2.5),
+        hw: 0.1,
+    };
+    if rng.chance(0.45) {
+        let hedge = Rect {
+            hw: rng.range(0.3, 0.6),
+            ..front
+        };
+        if let Some(z0) = claim(f, layout, terrain, hedge, 0.0) {
+            prims.push(Primitive {
+                shape: hedge.shape(z0 - 0.1, z0 + rng.range(0.6, 1.6)),
+                material: mat(Class::Vegetation, rng.range(0.35, 0.55), 0.25),
+            });
+        }
+    } else if rng.chance(0.4)
+        && let Some(z0) = claim(f, layout, terrain, front, 0.0)
+    {
+        prims.push(Primitive {
+            shape: Rect { hw: 0.03, ..front }.shape(z0, z0 + rng.range(0.8, 1.4)),
+            material: mat(Class::Wall, rng.range(0.3, 0.6), rng.range(0.4, 0.8)),
+        });
+    }
+    for _ in 0..rng.range(0.0, 4.0) as usize {
+        let rx = rng.range(0.4, (depth / 2.0).clamp(0.5, 1.4));
+        let c = at(
+            rng.range(1.0, frontage - 1.0),
+            edge + 0.8 + rng.range(0.0, (depth - 1.0).max(0.1)),
+        );
+        if let Some(z0) = claim(f, layout, terrain, square(c, rx), 0.2) {
+            let rz = rng.range(0.4, 1.3);
+            prims.push(Primitive {
+                shape: Shape::Ellipsoid {
+                    c: [c[0], c[1], z0 + 0.6 * rz],
+                    r: [rx, rx * rng.range(0.7, 1.3), rz],
+                },
+                material: mat(Class::Vegetation, rng.range(0.35, 0.55), 0.2),
+            });
         }
     }
 }
