@@ -462,7 +462,7 @@ fn populate(
                             terrain,
                             f,
                             r,
-                            &at,
+                            at,
                             frontage,
                             wr + ws,
                             setback,
