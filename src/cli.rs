@@ -10,7 +10,8 @@ use serde_json::json;
 use crate::cloud::PointCloud;
 use crate::dataset::Dataset;
 use crate::error::{Error, Result};
-use crate::io::{PcdData, PlyEncoding, WriteOptions, read_cloud, write_cloud};
+use crate::ground::{GroundConfig, GroundProbability};
+use crate::io::{PcdData, PlyEncoding, WriteOptions, read_cloud, write_cloud, write_pcd};
 use crate::pose::{Trajectory, revisit_frames};
 use crate::render::{Colouring, render_bev};
 use crate::sim::{LidarModel, SensorPreset, SimulateJob, Simulator, simulate_dataset};
@@ -61,6 +62,26 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Ground probability P_G for a scan (or every scan of a folder, in
+    /// order, with the thresholds adapting): writes PCD with `ground_prob`.
+    Ground {
+        /// A scan file, or a folder of scans (then OUT is a folder).
+        input: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Also a bird's-eye PNG coloured by P_G (for a folder: of the last scan).
+        #[arg(long)]
+        png: Option<PathBuf>,
+        /// A TOML file of ground parameters (see `GroundConfig`).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long, value_enum, default_value = "hdl64")]
+        sensor: SensorPreset,
+        #[arg(long, value_enum, default_value = "binary")]
+        pcd_data: PcdData,
+        #[arg(long)]
+        json: bool,
+    },
     /// Benchmarks that print a table.
     Bench {
         #[command(subcommand)]
@@ -101,6 +122,15 @@ pub struct SimulateArgs {
 
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
+    /// Ground probability time a scan, one thread and all threads.
+    Ground {
+        /// A folder of scans (or a dataset folder).
+        scans: PathBuf,
+        #[arg(long, default_value_t = 5)]
+        repeat: usize,
+        #[arg(long)]
+        json: bool,
+    },
     /// Scans a second of the simulator along a trajectory.
     Simulate {
         #[arg(long)]
@@ -240,7 +270,29 @@ pub fn run(cli: Cli) -> Result<()> {
             sensor_height,
             json,
         } => compare_scans(&a, &b, bev.as_deref(), sensor_height, json),
+        Command::Ground {
+            input,
+            out,
+            png,
+            config,
+            sensor,
+            pcd_data,
+            json,
+        } => ground(
+            &input,
+            &out,
+            png.as_deref(),
+            config.as_deref(),
+            sensor,
+            pcd_data,
+            json,
+        ),
         Command::Bench { which } => match which {
+            BenchCommand::Ground {
+                scans,
+                repeat,
+                json,
+            } => bench_ground(&scans, repeat, json),
             BenchCommand::Simulate {
                 trajectory,
                 calib,
@@ -549,6 +601,125 @@ fn bench_simulate(
         println!(
             "| points a scan | {:.0} |",
             pts as f64 / frames.len().max(1) as f64
+        );
+    }
+    Ok(())
+}
+
+fn ground_config(config: Option<&Path>, sensor: SensorPreset) -> Result<GroundConfig> {
+    match config {
+        Some(p) => GroundConfig::from_toml(p),
+        None => Ok(GroundConfig::preset(sensor)),
+    }
+}
+
+fn ground(
+    input: &Path,
+    out: &Path,
+    png: Option<&Path>,
+    config: Option<&Path>,
+    sensor: SensorPreset,
+    data: PcdData,
+    as_json: bool,
+) -> Result<()> {
+    let mut g = GroundProbability::new(ground_config(config, sensor)?)?;
+    let files = scan_files(input)?;
+    let many = input.is_dir();
+    if many {
+        std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    }
+    let mut summary = Vec::new();
+    let mut last = None;
+    for f in &files {
+        let cloud = read_cloud(f)?;
+        let t = std::time::Instant::now();
+        let prob = g.estimate(&cloud);
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        let target = if many {
+            out.join(f.file_stem().unwrap_or_default())
+                .with_extension("pcd")
+        } else {
+            out.to_path_buf()
+        };
+        write_pcd(&target, &cloud, &[("ground_prob", &prob)], data)?;
+        let ground = prob.iter().filter(|&&p| p > 0.5).count();
+        summary.push(
+            json!({"scan": f, "out": target, "points": cloud.len(), "ground": ground, "ms": ms}),
+        );
+        last = Some((cloud, prob));
+    }
+    if let (Some(png), Some((cloud, prob))) = (png, &last) {
+        render_bev(png, &[(cloud, Colouring::Values(prob))], 50.0, 800)?;
+    }
+    if as_json {
+        print_json(&json!(summary));
+    } else {
+        for s in &summary {
+            println!(
+                "{}: {} of {} points ground (P_G > 0.5), {:.1} ms -> {}",
+                s["scan"].as_str().unwrap_or_default(),
+                s["ground"],
+                s["points"],
+                s["ms"].as_f64().unwrap_or(0.0),
+                s["out"].as_str().unwrap_or_default()
+            );
+        }
+    }
+    Ok(())
+}
+
+fn bench_ground(scans: &Path, repeat: usize, as_json: bool) -> Result<()> {
+    let clouds: Vec<PointCloud> = scan_files(scans)?
+        .iter()
+        .map(|f| read_cloud(f))
+        .collect::<Result<_>>()?;
+    let run = |threads: usize| -> Result<Vec<f64>> {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .map_err(|e| Error::InvalidArgument(e.to_string()))?;
+        pool.install(|| {
+            let mut times = Vec::new();
+            for _ in 0..repeat.max(1) {
+                let mut g = GroundProbability::new(GroundConfig::default())?;
+                for c in &clouds {
+                    let t = std::time::Instant::now();
+                    std::hint::black_box(g.estimate(c));
+                    times.push(t.elapsed().as_secs_f64() * 1e3);
+                }
+            }
+            Ok(times)
+        })
+    };
+    let stats = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        let mean = v.iter().sum::<f64>() / v.len().max(1) as f64;
+        (
+            mean,
+            v[v.len() / 2],
+            v[(v.len() * 99 / 100).min(v.len() - 1)],
+        )
+    };
+    let one = stats(run(1)?);
+    let all_threads = rayon::current_num_threads();
+    let all = stats(run(all_threads)?);
+    if as_json {
+        print_json(&json!({
+            "scans": clouds.len(), "repeat": repeat,
+            "one_thread_ms": {"mean": one.0, "median": one.1, "p99": one.2},
+            "all_threads": all_threads,
+            "all_threads_ms": {"mean": all.0, "median": all.1, "p99": all.2},
+        }));
+    } else {
+        println!(
+            "| ground P_G ({} scans × {repeat}) | mean ms | median ms | p99 ms |",
+            clouds.len()
+        );
+        println!("|---|---|---|---|");
+        println!("| 1 thread | {:.2} | {:.2} | {:.2} |", one.0, one.1, one.2);
+        println!(
+            "| {all_threads} threads | {:.2} | {:.2} | {:.2} |",
+            all.0, all.1, all.2
         );
     }
     Ok(())

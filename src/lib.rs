@@ -15,6 +15,7 @@ pub mod cli;
 pub mod cloud;
 pub mod dataset;
 pub mod error;
+pub mod ground;
 pub mod io;
 pub mod pose;
 pub mod render;
