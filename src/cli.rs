@@ -9,11 +9,14 @@ use serde_json::json;
 
 use crate::cloud::PointCloud;
 use crate::dataset::Dataset;
+use crate::descriptor::{GlobalDescriptor, GroundMode, ScanContext, ScanContextConfig};
 use crate::error::{Error, Result};
+use crate::eval::place_recognition::{PlaceRecognitionConfig, evaluate};
 use crate::ground::{GroundConfig, GroundProbability};
+use crate::index::{PlaceIndex, QueryOptions};
 use crate::io::{PcdData, PlyEncoding, WriteOptions, read_cloud, write_cloud, write_pcd};
 use crate::pose::{Trajectory, revisit_frames};
-use crate::render::{Colouring, render_bev};
+use crate::render::{Colouring, render_bev, render_pr_curves};
 use crate::sim::{LidarModel, SensorPreset, SimulateJob, Simulator, simulate_dataset};
 use crate::stats::{RANGE_EDGES, ScanStats, scan_stats};
 
@@ -82,6 +85,11 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Evaluations under the paper's protocols.
+    Eval {
+        #[command(subcommand)]
+        which: EvalCommand,
+    },
     /// Benchmarks that print a table.
     Bench {
         #[command(subcommand)]
@@ -121,7 +129,58 @@ pub struct SimulateArgs {
 }
 
 #[derive(Debug, Subcommand)]
+pub enum EvalCommand {
+    /// LCDNet's place-recognition protocols (AP 1 and 2, max F1, recall@1/5).
+    PlaceRecognition(PlaceRecognitionArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct PlaceRecognitionArgs {
+    /// A sequence folder (as `simulate` writes), or a KITTI root with --seq.
+    #[arg(long)]
+    pub dataset: PathBuf,
+    #[arg(long)]
+    pub seq: Option<String>,
+    /// How Scan Context treats the ground: keep, drop (P_G > 0.5), weight (× (1 − P_G)).
+    #[arg(long, value_enum, default_value = "keep")]
+    pub ground: GroundMode,
+    /// Key-space candidates re-ranked per query.
+    #[arg(long, default_value_t = 10)]
+    pub candidates: usize,
+    /// Protocol 1 against every database frame, not the index's candidates.
+    #[arg(long)]
+    pub brute_force: bool,
+    /// Search all 60 column shifts, not ±3 around the sector-key alignment.
+    #[arg(long)]
+    pub full_search: bool,
+    /// Skip Protocol 2 (all pairs).
+    #[arg(long)]
+    pub skip_protocol2: bool,
+    /// A TOML file of ground parameters.
+    #[arg(long)]
+    pub ground_config: Option<PathBuf>,
+    /// Plot both PR curves to this PNG.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Subcommand)]
 pub enum BenchCommand {
+    /// Scan Context: descriptor time a real scan, and query time against
+    /// 1k, 10k and 100k keyframes.
+    ScanContext {
+        /// A folder of scans (descriptor timing, and seeds for synthetic keyframes).
+        scans: PathBuf,
+        /// Database sizes.
+        #[arg(long, value_delimiter = ',', default_value = "1000,10000,100000")]
+        sizes: Vec<usize>,
+        #[arg(long, default_value_t = 500)]
+        queries: usize,
+        #[arg(long)]
+        json: bool,
+    },
     /// Ground probability time a scan, one thread and all threads.
     Ground {
         /// A folder of scans (or a dataset folder).
@@ -287,7 +346,16 @@ pub fn run(cli: Cli) -> Result<()> {
             pcd_data,
             json,
         ),
+        Command::Eval { which } => match which {
+            EvalCommand::PlaceRecognition(a) => eval_place_recognition(a, tty),
+        },
         Command::Bench { which } => match which {
+            BenchCommand::ScanContext {
+                scans,
+                sizes,
+                queries,
+                json,
+            } => bench_scan_context(&scans, &sizes, queries, json),
             BenchCommand::Ground {
                 scans,
                 repeat,
@@ -720,6 +788,160 @@ fn bench_ground(scans: &Path, repeat: usize, as_json: bool) -> Result<()> {
         println!(
             "| {all_threads} threads | {:.2} | {:.2} | {:.2} |",
             all.0, all.1, all.2
+        );
+    }
+    Ok(())
+}
+
+fn eval_place_recognition(a: PlaceRecognitionArgs, progress: bool) -> Result<()> {
+    let ds = Dataset::open(&a.dataset, a.seq.as_deref())?;
+    let cfg = PlaceRecognitionConfig {
+        scan_context: ScanContextConfig {
+            ground: a.ground,
+            full_search: a.full_search,
+            ..Default::default()
+        },
+        ground: ground_config(a.ground_config.as_deref(), SensorPreset::Hdl64)?,
+        candidates: a.candidates,
+        brute_force: a.brute_force,
+        skip_protocol2: a.skip_protocol2,
+        ..Default::default()
+    };
+    let r = evaluate(&ds, &cfg, progress)?;
+    if let Some(png) = &a.plot {
+        let c1: Vec<(f64, f64)> = r
+            .protocol1_curve
+            .iter()
+            .map(|p| (p.recall, p.precision))
+            .collect();
+        let c2: Vec<(f64, f64)> = r
+            .protocol2_curve
+            .iter()
+            .map(|p| (p.recall, p.precision))
+            .collect();
+        let title = format!(
+            "Scan Context ({:?} ground) on {}",
+            r.ground,
+            ds.dir.display()
+        );
+        render_pr_curves(png, &title, &[("protocol 1", &c1), ("protocol 2", &c2)])?;
+    }
+    if a.json {
+        print_json(&json!(r));
+        return Ok(());
+    }
+    let p2 = r
+        .protocol2_ap
+        .map_or("skipped".to_string(), |v| format!("{v:.3}"));
+    println!(
+        "| dataset | ground | frames | queries (with loop) | AP protocol 1 | AP protocol 2 | max F1 | R@1 | R@5 | query p50 / p99 ms |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|---|");
+    println!(
+        "| {} | {:?} | {} | {} ({}) | {:.3} | {} | {:.3} | {:.3} | {:.3} | {:.2} / {:.2} |",
+        ds.dir.display(),
+        r.ground,
+        r.frames,
+        r.queries,
+        r.queries_with_loop,
+        r.protocol1_ap,
+        p2,
+        r.max_f1,
+        r.recall_at_1,
+        r.recall_at_5,
+        r.query_ms_p50,
+        r.query_ms_p99
+    );
+    Ok(())
+}
+
+fn bench_scan_context(scans: &Path, sizes: &[usize], queries: usize, as_json: bool) -> Result<()> {
+    use crate::sim::noise::SimRng;
+    let sc = ScanContext::default();
+    let clouds: Vec<PointCloud> = scan_files(scans)?
+        .iter()
+        .map(|f| read_cloud(f))
+        .collect::<Result<_>>()?;
+    let mut desc_ms = Vec::new();
+    let mut seeds = Vec::new();
+    for _ in 0..5 {
+        for c in &clouds {
+            let t = std::time::Instant::now();
+            let d = sc.describe(c, None);
+            desc_ms.push(t.elapsed().as_secs_f64() * 1e3);
+            seeds.push(d);
+        }
+    }
+    desc_ms.sort_by(f64::total_cmp);
+    // synthetic keyframes: real descriptors, rolled to a random heading,
+    // with bins perturbed, so that keys spread like a large map's
+    let mut rng = SimRng::new(42);
+    let synth = |rng: &mut SimRng| {
+        let base = &seeds[(rng.next_u64() % seeds.len() as u64) as usize];
+        let shift = (rng.next_u64() % 60) as usize;
+        let mut pts = Vec::new();
+        for s in 0..60 {
+            for r in 0..20 {
+                let v = base.desc[((s + shift) % 60) * 20 + r];
+                if v > 0.0 {
+                    let h = (v * rng.range(0.7, 1.3)).max(0.01);
+                    let range = (r as f32 + 0.5) * 4.0;
+                    let a = (s as f32 + 0.5) * std::f32::consts::TAU / 60.0;
+                    pts.push([range * a.cos(), range * a.sin(), h - 1.73]);
+                }
+            }
+        }
+        sc.describe(&PointCloud::from_points(pts), None)
+    };
+    let mut rows = Vec::new();
+    let mut index: PlaceIndex<ScanContext, 20> = PlaceIndex::new(sc.clone());
+    for &size in sizes {
+        while index.len() < size {
+            let d = synth(&mut rng);
+            index.insert(index.len() as u64, d)?;
+        }
+        let t = std::time::Instant::now();
+        index.rebuild();
+        let rebuild_ms = t.elapsed().as_secs_f64() * 1e3;
+        let mut ms = Vec::new();
+        for _ in 0..queries {
+            let q = synth(&mut rng);
+            let t = std::time::Instant::now();
+            std::hint::black_box(index.query(
+                &q,
+                QueryOptions {
+                    k: 5,
+                    candidates: 10,
+                    exclude: None,
+                },
+            ));
+            ms.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        ms.sort_by(f64::total_cmp);
+        let pick = |q: f64| ms[((ms.len() - 1) as f64 * q).round() as usize];
+        rows.push(json!({"keyframes": size, "query_ms_p50": pick(0.5), "query_ms_p99": pick(0.99), "rebuild_ms": rebuild_ms}));
+    }
+    let pick = |q: f64| desc_ms[((desc_ms.len() - 1) as f64 * q).round() as usize];
+    let v = json!({"descriptor_ms_p50": pick(0.5), "descriptor_ms_p99": pick(0.99), "scans": clouds.len(), "queries": rows});
+    if as_json {
+        print_json(&v);
+        return Ok(());
+    }
+    println!(
+        "Scan Context descriptor on {} real scans: p50 {:.2} ms, p99 {:.2} ms",
+        clouds.len(),
+        pick(0.5),
+        pick(0.99)
+    );
+    println!("| keyframes | query p50 ms | query p99 ms | tree rebuild ms |");
+    println!("|---|---|---|---|");
+    for r in &rows {
+        println!(
+            "| {} | {:.3} | {:.3} | {:.1} |",
+            r["keyframes"],
+            r["query_ms_p50"].as_f64().unwrap_or(0.0),
+            r["query_ms_p99"].as_f64().unwrap_or(0.0),
+            r["rebuild_ms"].as_f64().unwrap_or(0.0)
         );
     }
     Ok(())

@@ -28,6 +28,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::cloud::PointCloud;
 use crate::error::{Error, Result};
+use crate::math::fast_atan2;
 use crate::sim::SensorPreset;
 
 /// Every parameter of the ground model. Defaults are Patchwork++'s for KITTI.
@@ -576,37 +577,6 @@ fn plane(pts: &[PatchPoint]) -> Plane {
             eig.eigenvalues[order[2]].max(0.0),
         ],
     }
-}
-
-/// atan2 to about 1e-5 rad: enough to bin sectors, several times cheaper
-/// than libm's.
-#[inline]
-fn fast_atan2(y: f32, x: f32) -> f32 {
-    use std::f32::consts::{FRAC_PI_2, PI};
-    let (ax, ay) = (x.abs(), y.abs());
-    if ax == 0.0 && ay == 0.0 {
-        return 0.0;
-    }
-    let (a, swap) = if ax >= ay {
-        (ay / ax, false)
-    } else {
-        (ax / ay, true)
-    };
-    let s = a * a;
-    // minimax polynomial for atan on [0, 1]
-    let mut r = ((((-0.004_054_058 * s + 0.021_859_442) * s - 0.055_909_887) * s + 0.096_897_9)
-        * s
-        - 0.139_085_34)
-        * s;
-    r = (r + 0.199_465_36) * s;
-    r = (r - 0.333_298_6) * s * a + a;
-    if swap {
-        r = FRAC_PI_2 - r;
-    }
-    if x < 0.0 {
-        r = PI - r;
-    }
-    if y < 0.0 { -r } else { r }
 }
 
 /// One point in a patch: position and cloud index.

@@ -14,9 +14,13 @@
 pub mod cli;
 pub mod cloud;
 pub mod dataset;
+pub mod descriptor;
 pub mod error;
+pub mod eval;
 pub mod ground;
+pub mod index;
 pub mod io;
+pub mod math;
 pub mod pose;
 pub mod render;
 pub mod sim;

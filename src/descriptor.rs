@@ -1,0 +1,347 @@
+//! Global descriptors: what a whole scan looks like, for retrieval.
+//!
+//! Scan Context (Kim & Kim, 2018) needs no training: a polar grid of 20 rings
+//! × 60 sectors out to 80 m, each bin holding the highest point above the
+//! road. Its ring key (the mean of each ring) does not change when the
+//! sensor turns, so a k-d tree over ring keys finds candidates at any
+//! heading; the full descriptor then re-ranks them by a column-wise cosine
+//! distance minimised over column shifts, and the best shift is a yaw
+//! estimate. A learned descriptor will implement the same trait.
+
+use serde::{Deserialize, Serialize};
+
+use crate::cloud::PointCloud;
+use crate::math::fast_atan2;
+
+/// A global place descriptor.
+pub trait GlobalDescriptor: Send + Sync {
+    /// The per-scan descriptor.
+    type Descriptor: Clone + Send + Sync;
+    /// Describes a scan; `ground_prob` (P_G a point) lets it leave out or
+    /// down-weight the ground.
+    fn describe(&self, cloud: &PointCloud, ground_prob: Option<&[f32]>) -> Self::Descriptor;
+    /// The rotation-invariant key the index searches.
+    fn key<'a>(&self, d: &'a Self::Descriptor) -> &'a [f32];
+    /// Distance in [0, 1] (0: identical) and, when the descriptor knows it,
+    /// the yaw (radians) that turns the query's frame into the candidate's.
+    fn distance(
+        &self,
+        query: &Self::Descriptor,
+        candidate: &Self::Descriptor,
+    ) -> (f32, Option<f32>);
+}
+
+/// How the ground enters the descriptor.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum GroundMode {
+    /// Every point counts (the original Scan Context).
+    #[default]
+    Keep,
+    /// Points with P_G > 0.5 are left out.
+    Drop,
+    /// Each point's height is scaled by 1 − P_G.
+    Weight,
+}
+
+/// Scan Context parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ScanContextConfig {
+    pub rings: usize,
+    pub sectors: usize,
+    pub max_range: f32,
+    /// Added to z, so that bins hold heights above the road.
+    pub sensor_height: f32,
+    /// Column shifts searched either side of the sector-key alignment.
+    pub search_radius: usize,
+    /// Search all column shifts instead.
+    pub full_search: bool,
+    pub ground: GroundMode,
+}
+
+impl Default for ScanContextConfig {
+    fn default() -> Self {
+        ScanContextConfig {
+            rings: 20,
+            sectors: 60,
+            max_range: 80.0,
+            sensor_height: 1.73,
+            search_radius: 3,
+            full_search: false,
+            ground: GroundMode::Keep,
+        }
+    }
+}
+
+/// One scan's Scan Context.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ScanContextDescriptor {
+    /// Column-major: `desc[sector * rings + ring]`.
+    pub desc: Vec<f32>,
+    /// Mean of each ring (rotation invariant).
+    pub ring_key: Vec<f32>,
+    /// Mean of each sector (for alignment).
+    pub sector_key: Vec<f32>,
+    /// Norm of each sector column.
+    col_norm: Vec<f32>,
+}
+
+/// The Scan Context descriptor.
+#[derive(Debug, Clone, Default)]
+pub struct ScanContext {
+    pub config: ScanContextConfig,
+}
+
+impl ScanContext {
+    pub fn new(config: ScanContextConfig) -> ScanContext {
+        ScanContext { config }
+    }
+
+    /// The column shift whose sector keys agree best (least squares).
+    fn align(&self, q: &ScanContextDescriptor, c: &ScanContextDescriptor) -> usize {
+        let n = self.config.sectors;
+        (0..n)
+            .map(|s| {
+                let e: f32 = (0..n)
+                    .map(|j| {
+                        let d = q.sector_key[j] - c.sector_key[(j + s) % n];
+                        d * d
+                    })
+                    .sum();
+                (s, e)
+            })
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .map_or(0, |(s, _)| s)
+    }
+
+    /// 1 − mean column cosine at column shift `s` (query column j against
+    /// candidate column j + s), over columns non-empty in both.
+    pub fn distance_at(
+        &self,
+        q: &ScanContextDescriptor,
+        c: &ScanContextDescriptor,
+        s: usize,
+    ) -> f32 {
+        let (r, n) = (self.config.rings, self.config.sectors);
+        let mut sum = 0.0f32;
+        let mut cols = 0usize;
+        for j in 0..n {
+            let k = (j + s) % n;
+            let (nq, nc) = (q.col_norm[j], c.col_norm[k]);
+            if nq == 0.0 || nc == 0.0 {
+                continue;
+            }
+            let a = &q.desc[j * r..(j + 1) * r];
+            let b = &c.desc[k * r..(k + 1) * r];
+            let dot: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+            sum += dot / (nq * nc);
+            cols += 1;
+        }
+        if cols == 0 {
+            1.0
+        } else {
+            1.0 - sum / cols as f32
+        }
+    }
+
+    /// The best distance and its column shift.
+    pub fn best_shift(&self, q: &ScanContextDescriptor, c: &ScanContextDescriptor) -> (f32, usize) {
+        let n = self.config.sectors;
+        let shifts: Box<dyn Iterator<Item = usize>> = if self.config.full_search {
+            Box::new(0..n)
+        } else {
+            let s0 = self.align(q, c) as isize;
+            let r = self.config.search_radius as isize;
+            Box::new((-r..=r).map(move |d| (s0 + d).rem_euclid(n as isize) as usize))
+        };
+        shifts
+            .map(|s| (self.distance_at(q, c, s), s))
+            .min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)))
+            .unwrap_or((1.0, 0))
+    }
+}
+
+impl GlobalDescriptor for ScanContext {
+    type Descriptor = ScanContextDescriptor;
+
+    fn describe(&self, cloud: &PointCloud, ground_prob: Option<&[f32]>) -> ScanContextDescriptor {
+        let c = &self.config;
+        let (nr, ns) = (c.rings, c.sectors);
+        let mut desc = vec![f32::NEG_INFINITY; nr * ns];
+        let ring_w = c.max_range / nr as f32;
+        let sec_w = std::f32::consts::TAU / ns as f32;
+        let max2 = c.max_range * c.max_range;
+        for (i, p) in cloud.points.iter().enumerate() {
+            let pg = ground_prob.and_then(|g| g.get(i)).copied().unwrap_or(0.0);
+            let mut h = p[2] + c.sensor_height;
+            match c.ground {
+                GroundMode::Keep => {}
+                GroundMode::Drop if pg > 0.5 => continue,
+                GroundMode::Drop => {}
+                GroundMode::Weight => h *= 1.0 - pg,
+            }
+            let r2 = p[0] * p[0] + p[1] * p[1];
+            if r2 >= max2 || r2 == 0.0 {
+                continue;
+            }
+            let r = r2.sqrt();
+            let mut theta = fast_atan2(p[1], p[0]);
+            if theta < 0.0 {
+                theta += std::f32::consts::TAU;
+            }
+            let ring = ((r / ring_w) as usize).min(nr - 1);
+            let sector = ((theta / sec_w) as usize).min(ns - 1);
+            let bin = &mut desc[sector * nr + ring];
+            *bin = bin.max(h);
+        }
+        for v in &mut desc {
+            if !v.is_finite() {
+                *v = 0.0;
+            }
+        }
+        let ring_key = (0..nr)
+            .map(|r| (0..ns).map(|s| desc[s * nr + r]).sum::<f32>() / ns as f32)
+            .collect();
+        let sector_key = (0..ns)
+            .map(|s| desc[s * nr..(s + 1) * nr].iter().sum::<f32>() / nr as f32)
+            .collect();
+        let col_norm = (0..ns)
+            .map(|s| {
+                desc[s * nr..(s + 1) * nr]
+                    .iter()
+                    .map(|v| v * v)
+                    .sum::<f32>()
+                    .sqrt()
+            })
+            .collect();
+        ScanContextDescriptor {
+            desc,
+            ring_key,
+            sector_key,
+            col_norm,
+        }
+    }
+
+    fn key<'a>(&self, d: &'a ScanContextDescriptor) -> &'a [f32] {
+        &d.ring_key
+    }
+
+    fn distance(&self, q: &ScanContextDescriptor, c: &ScanContextDescriptor) -> (f32, Option<f32>) {
+        let (d, s) = self.best_shift(q, c);
+        let n = self.config.sectors as f32;
+        let mut yaw = s as f32 * std::f32::consts::TAU / n;
+        if yaw > std::f32::consts::PI {
+            yaw -= std::f32::consts::TAU;
+        }
+        (d, Some(yaw))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A street: walls either side, a few poles, a building corner.
+    fn street() -> PointCloud {
+        let mut pts = Vec::new();
+        for i in 0..400 {
+            let x = -40.0 + i as f32 * 0.2;
+            for k in 0..10 {
+                pts.push([
+                    x,
+                    6.0,
+                    -1.7 + k as f32 * 0.5 * (1.0 + (x / 7.0).sin().abs()),
+                ]);
+                pts.push([x, -9.0, -1.7 + k as f32 * 0.3]);
+            }
+        }
+        for (px, py, h) in [
+            (5.0f32, 3.0f32, 6.0f32),
+            (-12.0, -4.0, 4.0),
+            (20.0, 2.0, 8.0),
+        ] {
+            for k in 0..30 {
+                pts.push([px, py, -1.7 + h * k as f32 / 30.0]);
+            }
+        }
+        PointCloud::from_points(pts)
+    }
+
+    fn rotate(c: &PointCloud, yaw: f32) -> PointCloud {
+        let (s, co) = yaw.sin_cos();
+        PointCloud::from_points(
+            c.points
+                .iter()
+                .map(|p| [co * p[0] - s * p[1], s * p[0] + co * p[1], p[2]])
+                .collect(),
+        )
+    }
+
+    #[test]
+    fn invariant_to_heading_with_a_yaw_estimate() {
+        let sc = ScanContext::default();
+        let a = sc.describe(&street(), None);
+        for deg in [0.0f32, 30.0, 90.0, 180.0, -143.0] {
+            let b = sc.describe(&rotate(&street(), deg.to_radians()), None);
+            let diff: f32 = a
+                .ring_key
+                .iter()
+                .zip(&b.ring_key)
+                .map(|(x, y)| (x - y) * (x - y))
+                .sum();
+            let norm: f32 = a.ring_key.iter().map(|x| x * x).sum();
+            assert!(
+                (diff / norm).sqrt() < 0.15,
+                "ring key changed at {deg}°: {}",
+                (diff / norm).sqrt()
+            );
+            // query = rotated scan, candidate = original: the yaw turns the
+            // query's frame into the candidate's, i.e. −deg
+            let (d, yaw) = sc.distance(&b, &a);
+            assert!(d < 0.1, "{deg}°: distance {d}");
+            let err = (yaw.unwrap().to_degrees() + deg + 540.0) % 360.0 - 180.0;
+            assert!(
+                err.abs() <= 6.0,
+                "{deg}°: yaw {} off by {err}",
+                yaw.unwrap().to_degrees()
+            );
+        }
+    }
+
+    #[test]
+    fn different_places_are_far() {
+        let sc = ScanContext::default();
+        let a = sc.describe(&street(), None);
+        let mut other = street();
+        for p in &mut other.points {
+            p[0] = -p[0] * 0.5 + 7.0;
+            p[2] = -1.7 + (p[2] + 1.7) * 0.3;
+        }
+        other
+            .points
+            .extend((0..500).map(|i| [i as f32 * 0.1 - 25.0, -20.0, 4.0]));
+        let b = sc.describe(&other, None);
+        assert!(sc.distance(&a, &b).0 > sc.distance(&a, &a).0 + 0.1);
+        assert!(sc.distance(&a, &a).0 < 1e-5);
+    }
+
+    #[test]
+    fn ground_modes() {
+        let cloud =
+            PointCloud::from_points(vec![[10.0, 0.0, -1.7], [10.0, 0.1, 1.0], [30.0, 0.0, -1.7]]);
+        let pg = [1.0, 0.0, 0.9];
+        let keep = ScanContext::default().describe(&cloud, Some(&pg));
+        let drop = ScanContext::new(ScanContextConfig {
+            ground: GroundMode::Drop,
+            ..Default::default()
+        })
+        .describe(&cloud, Some(&pg));
+        let nr = 20;
+        let r30 = (30.0 / 4.0) as usize;
+        assert!(keep.desc[r30] > 0.0);
+        assert_eq!(drop.desc[r30], 0.0);
+        assert!((drop.desc[10 / 4] - 2.73).abs() < 1e-5);
+        assert_eq!(drop.desc.len(), nr * 60);
+    }
+}

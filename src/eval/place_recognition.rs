@@ -1,0 +1,238 @@
+//! `placemap eval place-recognition`: LCDNet's two protocols on a sequence.
+//!
+//! Ground truth: frame i revisits when some frame j < i − 50 lies within
+//! 4 m; queries start at frame 100. Protocol 1 takes, for each query, the
+//! single best candidate the index returns among frames j < i − 50 (the
+//! database grows as the sequence plays, as it would on a vehicle).
+//! Protocol 2 scores every pair (i, j < i − 50) and labels it by distance.
+
+use std::time::Instant;
+
+use rayon::prelude::*;
+use serde::Serialize;
+
+use super::metrics::{PrPoint, Query1, average_precision, curve_ap, max_f1, protocol1_curve};
+use crate::dataset::Dataset;
+use crate::descriptor::{
+    GlobalDescriptor, GroundMode, ScanContext, ScanContextConfig, ScanContextDescriptor,
+};
+use crate::error::{Error, Result};
+use crate::ground::{GroundConfig, GroundProbability};
+use crate::index::{PlaceIndex, QueryOptions};
+use crate::pose::revisit_frames;
+use crate::sim::progress_bar;
+
+/// What to evaluate.
+#[derive(Debug, Clone, Serialize)]
+pub struct PlaceRecognitionConfig {
+    pub scan_context: ScanContextConfig,
+    #[serde(skip)]
+    pub ground: GroundConfig,
+    /// Key-space candidates re-ranked per query.
+    pub candidates: usize,
+    /// Protocol 1 over every database frame instead of the index's candidates.
+    pub brute_force: bool,
+    pub revisit_radius: f64,
+    pub min_gap: usize,
+    pub first_query: usize,
+    /// Skip Protocol 2 (all pairs), which is quadratic in the frames.
+    pub skip_protocol2: bool,
+}
+
+impl Default for PlaceRecognitionConfig {
+    fn default() -> Self {
+        PlaceRecognitionConfig {
+            scan_context: ScanContextConfig::default(),
+            ground: GroundConfig::default(),
+            candidates: 10,
+            brute_force: false,
+            revisit_radius: 4.0,
+            min_gap: 50,
+            first_query: 100,
+            skip_protocol2: false,
+        }
+    }
+}
+
+/// The results (the JSON of `--json`).
+#[derive(Debug, Clone, Serialize)]
+pub struct PlaceRecognitionReport {
+    pub dataset: String,
+    pub ground: GroundMode,
+    pub frames: usize,
+    pub queries: usize,
+    pub queries_with_loop: usize,
+    pub protocol1_ap: f64,
+    pub protocol2_ap: Option<f64>,
+    pub max_f1: f64,
+    pub recall_at_1: f64,
+    pub recall_at_5: f64,
+    pub pairs: usize,
+    pub ground_ms: f64,
+    pub descriptor_ms: f64,
+    pub query_ms_p50: f64,
+    pub query_ms_p99: f64,
+    pub config: PlaceRecognitionConfig,
+    pub protocol1_curve: Vec<PrPoint>,
+    pub protocol2_curve: Vec<PrPoint>,
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
+}
+
+/// Runs both protocols on `ds`.
+pub fn evaluate(
+    ds: &Dataset,
+    cfg: &PlaceRecognitionConfig,
+    progress: bool,
+) -> Result<PlaceRecognitionReport> {
+    let traj = ds.trajectory.as_ref().ok_or_else(|| {
+        Error::InvalidArgument(format!(
+            "{}: no poses, so no ground truth",
+            ds.dir.display()
+        ))
+    })?;
+    let n = ds.len();
+    if n <= cfg.first_query {
+        return Err(Error::InvalidArgument(format!(
+            "{} frames: the protocol queries from frame {}",
+            n, cfg.first_query
+        )));
+    }
+    let positions: Vec<_> = ds
+        .scans
+        .iter()
+        .map(|(i, _)| traj.poses[*i].translation())
+        .collect();
+    let sc = ScanContext::new(cfg.scan_context.clone());
+    let mut ground = GroundProbability::new(cfg.ground.clone())?;
+    let need_ground = cfg.scan_context.ground != GroundMode::Keep;
+
+    // 1. Describe every frame (P_G first when the descriptor uses it; P_G is
+    //    sequential because its thresholds adapt along the sequence).
+    let bar = progress_bar(n as u64, progress);
+    bar.set_message("describing");
+    let (mut ground_s, mut desc_s) = (0.0, 0.0);
+    let mut descs: Vec<ScanContextDescriptor> = Vec::with_capacity(n);
+    for k in 0..n {
+        let frame = ds.load(k)?;
+        let t = Instant::now();
+        let pg = need_ground.then(|| ground.estimate(&frame.cloud));
+        ground_s += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        descs.push(sc.describe(&frame.cloud, pg.as_deref()));
+        desc_s += t.elapsed().as_secs_f64();
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+
+    // 2. Ground truth.
+    let revisits: std::collections::HashSet<usize> =
+        revisit_frames(&positions, cfg.revisit_radius, cfg.min_gap)
+            .into_iter()
+            .collect();
+    let near = |i: usize, j: usize| (positions[i] - positions[j]).norm() <= cfg.revisit_radius;
+
+    // 3. Protocol 1 and recall@k, with the database growing as frames play.
+    let mut index: PlaceIndex<ScanContext, 20> = PlaceIndex::new(sc.clone());
+    let mut queries = Vec::new();
+    let (mut hit1, mut hit5, mut with_loop) = (0usize, 0usize, 0usize);
+    let mut query_ms = Vec::new();
+    let mut inserted = 0usize;
+    for i in cfg.first_query..n {
+        while inserted + cfg.min_gap < i {
+            index.insert(inserted as u64, descs[inserted].clone())?;
+            inserted += 1;
+        }
+        let opts = QueryOptions {
+            k: 5,
+            candidates: cfg.candidates,
+            exclude: None,
+        };
+        let t = Instant::now();
+        let top = if cfg.brute_force {
+            index.query_brute_force(&descs[i], opts)
+        } else {
+            index.query(&descs[i], opts)
+        };
+        query_ms.push(t.elapsed().as_secs_f64() * 1e3);
+        let Some(best) = top.first() else { continue };
+        let has_loop = revisits.contains(&i);
+        if has_loop {
+            with_loop += 1;
+            hit1 += near(i, best.id as usize) as usize;
+            hit5 += top.iter().any(|c| near(i, c.id as usize)) as usize;
+        }
+        queries.push(Query1 {
+            score: -best.distance,
+            has_loop,
+            correct: near(i, best.id as usize),
+        });
+    }
+    let curve1 = protocol1_curve(&queries);
+
+    // 4. Protocol 2: every pair.
+    let (protocol2_ap, curve2, pairs) = if cfg.skip_protocol2 {
+        (None, Vec::new(), 0)
+    } else {
+        let bar = progress_bar((n - cfg.first_query) as u64, progress);
+        let rows: Vec<(Vec<f32>, Vec<bool>)> = (cfg.first_query..n)
+            .into_par_iter()
+            .map(|i| {
+                let js = 0..i.saturating_sub(cfg.min_gap);
+                let scores = js
+                    .clone()
+                    .map(|j| -sc.distance(&descs[i], &descs[j]).0)
+                    .collect();
+                let labels = js.map(|j| near(i, j)).collect();
+                bar.inc(1);
+                (scores, labels)
+            })
+            .collect();
+        bar.finish_and_clear();
+        let scores: Vec<f32> = rows.iter().flat_map(|r| r.0.iter().copied()).collect();
+        let labels: Vec<bool> = rows.iter().flat_map(|r| r.1.iter().copied()).collect();
+        let (ap, curve) = average_precision(&scores, &labels, 2000);
+        (Some(ap), curve, scores.len())
+    };
+    query_ms.sort_by(f64::total_cmp);
+    let frac = |a: usize, b: usize| if b == 0 { 0.0 } else { a as f64 / b as f64 };
+    Ok(PlaceRecognitionReport {
+        dataset: ds.dir.display().to_string(),
+        ground: cfg.scan_context.ground,
+        frames: n,
+        queries: queries.len(),
+        queries_with_loop: with_loop,
+        protocol1_ap: curve_ap(&curve1),
+        protocol2_ap,
+        max_f1: max_f1(&curve1),
+        recall_at_1: frac(hit1, with_loop),
+        recall_at_5: frac(hit5, with_loop),
+        pairs,
+        ground_ms: ground_s * 1e3 / n as f64,
+        descriptor_ms: desc_s * 1e3 / n as f64,
+        query_ms_p50: percentile(&query_ms, 0.5),
+        query_ms_p99: percentile(&query_ms, 0.99),
+        config: cfg.clone(),
+        protocol1_curve: thin(curve1, 2000),
+        protocol2_curve: curve2,
+    })
+}
+
+fn thin(curve: Vec<PrPoint>, keep: usize) -> Vec<PrPoint> {
+    if curve.len() <= keep {
+        return curve;
+    }
+    let step = curve.len() as f64 / keep as f64;
+    let mut out: Vec<PrPoint> = (0..keep)
+        .map(|k| curve[(k as f64 * step) as usize])
+        .collect();
+    if let Some(last) = curve.last() {
+        out.push(*last);
+    }
+    out
+}

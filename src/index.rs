@@ -1,0 +1,319 @@
+//! The place index: global descriptors of every keyframe, searchable while
+//! uploads keep arriving.
+//!
+//! First stage: a k-d tree (kiddo) over the rotation-invariant keys returns
+//! a few candidates (10 by default). Second stage: the full descriptor
+//! distance re-ranks them into the top-k.
+//!
+//! Uploads arrive while queries run, so the index is incremental: new
+//! keyframes go to a small brute-force buffer, searched linearly next to
+//! the tree, and the tree is rebuilt from scratch once the buffer outgrows
+//! an eighth of the tree (at least 256 entries). We chose this over kiddo's
+//! mutable tree because ring keys of a street repeat exactly (empty outer
+//! rings are all zeros), and a mutable tree cannot split a bucket of equal
+//! values; an immutable tree built over everything has no such limit, and
+//! rebuilding costs little (milliseconds at 100k entries) amortised over
+//! the inserts that caused it. [`PlaceIndex::rebuild`] can also be called
+//! off the request path.
+
+use std::collections::HashMap;
+use std::num::NonZero;
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+
+use crate::descriptor::GlobalDescriptor;
+use crate::error::{Error, Result};
+
+/// One retrieval result.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Candidate {
+    pub id: u64,
+    /// Full descriptor distance (lower is closer).
+    pub distance: f32,
+    /// Yaw turning the query's frame into the candidate's, when known.
+    pub yaw: Option<f32>,
+}
+
+/// Query knobs.
+#[derive(Clone, Copy)]
+pub struct QueryOptions<'a> {
+    /// Results wanted.
+    pub k: usize,
+    /// Key-space candidates re-ranked by the full distance.
+    pub candidates: usize,
+    /// Ids to leave out (for example the query's own recent frames).
+    pub exclude: Option<&'a (dyn Fn(u64) -> bool + Sync)>,
+}
+
+impl Default for QueryOptions<'_> {
+    fn default() -> Self {
+        QueryOptions {
+            k: 5,
+            candidates: 10,
+            exclude: None,
+        }
+    }
+}
+
+struct Entry<D> {
+    id: u64,
+    descriptor: D,
+}
+
+/// An incremental two-stage index over descriptors with `K`-d keys.
+pub struct PlaceIndex<G: GlobalDescriptor, const K: usize> {
+    pub descriptor: G,
+    entries: Vec<Entry<G::Descriptor>>,
+    keys: Vec<[f32; K]>,
+    by_id: HashMap<u64, usize>,
+    tree: Option<ImmutableKdTree<f32, K>>,
+    /// Entries `..tree_len` are in the tree; the rest are the buffer.
+    tree_len: usize,
+}
+
+impl<G: GlobalDescriptor, const K: usize> PlaceIndex<G, K> {
+    pub fn new(descriptor: G) -> Self {
+        PlaceIndex {
+            descriptor,
+            entries: Vec::new(),
+            keys: Vec::new(),
+            by_id: HashMap::new(),
+            tree: None,
+            tree_len: 0,
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.entries.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
+    }
+
+    /// Entries not yet in the tree.
+    pub fn buffered(&self) -> usize {
+        self.entries.len() - self.tree_len
+    }
+
+    pub fn contains(&self, id: u64) -> bool {
+        self.by_id.contains_key(&id)
+    }
+
+    pub fn get(&self, id: u64) -> Option<&G::Descriptor> {
+        self.by_id.get(&id).map(|&i| &self.entries[i].descriptor)
+    }
+
+    /// Ids in insertion order.
+    pub fn ids(&self) -> impl Iterator<Item = u64> + '_ {
+        self.entries.iter().map(|e| e.id)
+    }
+
+    /// Adds a keyframe's descriptor. Ids are unique.
+    pub fn insert(&mut self, id: u64, descriptor: G::Descriptor) -> Result<()> {
+        if self.by_id.contains_key(&id) {
+            return Err(Error::InvalidArgument(format!(
+                "keyframe {id} is already indexed"
+            )));
+        }
+        let key = self.descriptor.key(&descriptor);
+        let key: [f32; K] = key.try_into().map_err(|_| {
+            Error::InvalidArgument(format!(
+                "descriptor key has {} values, the index takes {K}",
+                key.len()
+            ))
+        })?;
+        if key.iter().any(|v| !v.is_finite()) {
+            return Err(Error::InvalidArgument(format!(
+                "keyframe {id}: non-finite key"
+            )));
+        }
+        self.by_id.insert(id, self.entries.len());
+        self.entries.push(Entry { id, descriptor });
+        self.keys.push(key);
+        if self.buffered() > (self.tree_len / 8).max(256) {
+            self.rebuild();
+        }
+        Ok(())
+    }
+
+    /// Rebuilds the tree over every entry, emptying the buffer.
+    pub fn rebuild(&mut self) {
+        if self.keys.is_empty() {
+            return;
+        }
+        match ImmutableKdTree::<f32, K>::new_from_slice(&self.keys) {
+            Ok(tree) => {
+                self.tree = Some(tree);
+                self.tree_len = self.keys.len();
+            }
+            // cannot happen below 2^32 entries; keep serving from the buffer
+            Err(e) => tracing::error!("k-d tree rebuild failed: {e}"),
+        }
+    }
+
+    fn key_distance(a: &[f32; K], b: &[f32; K]) -> f32 {
+        a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
+    }
+
+    /// First stage: the `n` allowed entries nearest in key space
+    /// (entry positions, with squared key distance).
+    fn key_candidates(
+        &self,
+        key: &[f32; K],
+        n: usize,
+        exclude: Option<&(dyn Fn(u64) -> bool + Sync)>,
+    ) -> Vec<(usize, f32)> {
+        let allowed = |pos: usize| exclude.is_none_or(|f| !f(self.entries[pos].id));
+        let mut found: Vec<(usize, f32)> = Vec::with_capacity(2 * n);
+        if let Some(tree) = &self.tree {
+            let mut ask = n;
+            while let Some(m) = NonZero::new(ask.min(self.tree_len)) {
+                let res = tree
+                    .query(key)
+                    .nearest_n::<SquaredEuclidean<f32>>(m)
+                    .execute();
+                found.clear();
+                found.extend(
+                    res.iter()
+                        .map(|r| (r.item as usize, r.distance))
+                        .filter(|&(p, _)| allowed(p)),
+                );
+                if found.len() >= n || ask >= self.tree_len {
+                    break;
+                }
+                ask *= 4;
+            }
+            found.truncate(n);
+        }
+        found.extend(
+            (self.tree_len..self.entries.len())
+                .filter(|&p| allowed(p))
+                .map(|p| (p, Self::key_distance(key, &self.keys[p]))),
+        );
+        found.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+        found.truncate(n);
+        found
+    }
+
+    fn rank(
+        &self,
+        query: &G::Descriptor,
+        positions: impl Iterator<Item = usize>,
+        k: usize,
+    ) -> Vec<Candidate> {
+        let mut out: Vec<Candidate> = positions
+            .map(|p| {
+                let e = &self.entries[p];
+                let (distance, yaw) = self.descriptor.distance(query, &e.descriptor);
+                Candidate {
+                    id: e.id,
+                    distance,
+                    yaw,
+                }
+            })
+            .collect();
+        out.sort_by(|a, b| a.distance.total_cmp(&b.distance).then(a.id.cmp(&b.id)));
+        out.truncate(k);
+        out
+    }
+
+    /// Two-stage search: key candidates re-ranked by the full distance.
+    pub fn query(&self, query: &G::Descriptor, opts: QueryOptions<'_>) -> Vec<Candidate> {
+        let Ok(key) = <[f32; K]>::try_from(self.descriptor.key(query)) else {
+            return Vec::new();
+        };
+        let n = opts.candidates.max(opts.k);
+        let cands = self.key_candidates(&key, n, opts.exclude);
+        self.rank(query, cands.into_iter().map(|(p, _)| p), opts.k)
+    }
+
+    /// The full distance against every allowed entry: slow, exact, for
+    /// checking the two-stage search.
+    pub fn query_brute_force(
+        &self,
+        query: &G::Descriptor,
+        opts: QueryOptions<'_>,
+    ) -> Vec<Candidate> {
+        let allowed = |p: &usize| opts.exclude.is_none_or(|f| !f(self.entries[*p].id));
+        self.rank(query, (0..self.entries.len()).filter(allowed), opts.k)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::descriptor::{ScanContext, ScanContextDescriptor};
+    use crate::sim::noise::SimRng;
+
+    fn synthetic(rng: &mut SimRng) -> ScanContextDescriptor {
+        // a random street-like column profile, rolled by a random shift
+        let sc = ScanContext::default();
+        let mut pts = Vec::new();
+        for _ in 0..400 {
+            let r = rng.range(3.0, 70.0);
+            let a = rng.range(0.0, std::f32::consts::TAU);
+            pts.push([r * a.cos(), r * a.sin(), rng.range(-1.7, 8.0)]);
+        }
+        sc.describe(&crate::cloud::PointCloud::from_points(pts), None)
+    }
+
+    #[test]
+    fn tree_buffer_and_brute_force_agree() {
+        let mut rng = SimRng::new(1);
+        let mut idx: PlaceIndex<ScanContext, 20> = PlaceIndex::new(ScanContext::default());
+        let descs: Vec<_> = (0..1500).map(|_| synthetic(&mut rng)).collect();
+        for (i, d) in descs.iter().enumerate() {
+            idx.insert(i as u64, d.clone()).unwrap();
+        }
+        assert!(
+            idx.buffered() > 0 && idx.buffered() < 1500,
+            "buffer {}",
+            idx.buffered()
+        );
+        assert!(idx.insert(3, descs[3].clone()).is_err());
+        for q in [0usize, 700, 1499] {
+            let opts = QueryOptions {
+                k: 1,
+                candidates: 10,
+                exclude: None,
+            };
+            let fast = idx.query(&descs[q], opts);
+            assert_eq!(fast[0].id, q as u64);
+            assert!(fast[0].distance < 1e-5);
+            let brute = idx.query_brute_force(&descs[q], opts);
+            assert_eq!(brute[0].id, q as u64);
+        }
+        // excluding ids: the query itself and everything after 1000
+        let ex = |id: u64| id >= 1000 || id == 700;
+        let opts = QueryOptions {
+            k: 5,
+            candidates: 10,
+            exclude: Some(&ex),
+        };
+        let r = idx.query(&descs[700], opts);
+        assert_eq!(r.len(), 5);
+        assert!(r.iter().all(|c| c.id < 1000 && c.id != 700));
+        let all = QueryOptions {
+            k: 2000,
+            candidates: 2000,
+            exclude: Some(&ex),
+        };
+        assert_eq!(idx.query(&descs[5], all).len(), 999);
+    }
+
+    #[test]
+    fn identical_keys_are_fine() {
+        let mut idx: PlaceIndex<ScanContext, 20> = PlaceIndex::new(ScanContext::default());
+        let d = ScanContext::default().describe(
+            &crate::cloud::PointCloud::from_points(vec![[5.0, 0.0, 0.0]]),
+            None,
+        );
+        for i in 0..2000 {
+            idx.insert(i, d.clone()).unwrap();
+        }
+        idx.rebuild();
+        assert_eq!(idx.buffered(), 0);
+        assert_eq!(idx.query(&d, QueryOptions::default()).len(), 5);
+    }
+}
