@@ -303,6 +303,36 @@ mod tests {
     }
 
     #[test]
+    fn tree_candidates_equal_linear_key_search() {
+        let mut rng = SimRng::new(5);
+        let mut idx: PlaceIndex<ScanContext, 20> = PlaceIndex::new(ScanContext::default());
+        for i in 0..3000 {
+            idx.insert(i, synthetic(&mut rng)).unwrap();
+        }
+        idx.rebuild();
+        for _ in 0..20 {
+            let q = synthetic(&mut rng);
+            let key: [f32; 20] = q.ring_key.clone().try_into().unwrap();
+            let tree: Vec<usize> = idx
+                .key_candidates(&key, 10, None)
+                .iter()
+                .map(|c| c.0)
+                .collect();
+            let mut all: Vec<(usize, f32)> = (0..idx.len())
+                .map(|p| {
+                    (
+                        p,
+                        PlaceIndex::<ScanContext, 20>::key_distance(&key, &idx.keys[p]),
+                    )
+                })
+                .collect();
+            all.sort_by(|a, b| a.1.total_cmp(&b.1));
+            let linear: Vec<usize> = all[..10].iter().map(|c| c.0).collect();
+            assert_eq!(tree, linear);
+        }
+    }
+
+    #[test]
     fn identical_keys_are_fine() {
         let mut idx: PlaceIndex<ScanContext, 20> = PlaceIndex::new(ScanContext::default());
         let d = ScanContext::default().describe(

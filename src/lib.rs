@@ -3,8 +3,12 @@
 //! The pipeline, in the order a query flows through it:
 //!
 //! 1. [`cloud`], [`io`], [`voxel`]: a scan arrives as a point cloud;
-//! 2. (ground, descriptor and features, index, UOT and pose follow in later
-//!    stages);
+//! 2. [`ground`]: every point gets its ground probability P_G;
+//! 3. [`descriptor`]: a global descriptor (Scan Context) of the scan;
+//! 4. [`index`]: the map's keyframes nearest to it, re-ranked;
+//! 5. (local features, UOT and pose follow in later stages).
+//!
+//! [`eval`] runs the paper's protocols over whole sequences.
 //!
 //! Around it: [`pose`] and [`dataset`] for trajectories and KITTI-layout
 //! data, [`sim`] for the LiDAR simulator that gives us loops and reverse

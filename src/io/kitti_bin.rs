@@ -74,7 +74,9 @@ pub fn read_kitti_bin_bytes(path: &Path, bytes: &[u8]) -> Result<PointCloud> {
     })
 }
 
-/// Writes a KITTI scan; a cloud without intensity gets reflectance 0.
+/// Writes a KITTI scan; a cloud without intensity gets reflectance 0. The
+/// bytes go to a temporary file renamed into place, so a reader (or a crash)
+/// never sees half a scan.
 pub fn write_kitti_bin(path: &Path, cloud: &PointCloud) -> Result<()> {
     let mut out = Vec::with_capacity(cloud.len() * RECORD);
     for (i, p) in cloud.points.iter().enumerate() {
@@ -83,5 +85,7 @@ pub fn write_kitti_bin(path: &Path, cloud: &PointCloud) -> Result<()> {
             out.extend_from_slice(&v.to_le_bytes());
         }
     }
-    std::fs::write(path, out).map_err(|e| Error::io(path, e))
+    let tmp = path.with_extension("bin.partial");
+    std::fs::write(&tmp, out).map_err(|e| Error::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
 }

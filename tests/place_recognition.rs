@@ -1,0 +1,101 @@
+//! `placemap eval place-recognition` end to end on a small simulated loop
+//! driven twice, once each way round, through the real binary.
+
+mod common;
+
+use std::process::Command;
+
+use placemap::pose::{Pose, Trajectory};
+use placemap::sim::{SimulateJob, simulate_dataset};
+
+/// A 60 m × 40 m block, driven clockwise then anticlockwise, 1 m a frame.
+fn block_loop() -> Trajectory {
+    let corners = [
+        (0.0, 0.0),
+        (60.0, 0.0),
+        (60.0, 40.0),
+        (0.0, 40.0),
+        (0.0, 0.0),
+    ];
+    let mut pts = Vec::new();
+    for w in corners.windows(2) {
+        let ((x0, y0), (x1, y1)): ((f64, f64), (f64, f64)) = (w[0], w[1]);
+        let len = (x1 - x0).hypot(y1 - y0);
+        for k in 0..len as usize {
+            let f = k as f64 / len;
+            pts.push((x0 + (x1 - x0) * f, y0 + (y1 - y0) * f));
+        }
+    }
+    let back: Vec<_> = pts.iter().rev().copied().collect();
+    pts.extend(back);
+    let poses = (0..pts.len())
+        .map(|i| {
+            let (a, b) = (pts[i], pts[(i + 1) % pts.len()]);
+            let yaw = (b.1 - a.1).atan2(b.0 - a.0);
+            Pose::from_parts(
+                nalgebra::Vector3::new(a.0, a.1, 0.0),
+                nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.0, yaw),
+            )
+        })
+        .collect();
+    Trajectory { poses, times: None }
+}
+
+#[test]
+fn a_reverse_loop_is_recognised() {
+    let tmp = tempfile::tempdir().unwrap();
+    let traj_file = tmp.path().join("loop.txt");
+    block_loop().write_kitti(&traj_file).unwrap();
+    let mut sensor = placemap::sim::LidarModel::preset(placemap::sim::SensorPreset::Hdl64);
+    sensor.azimuth_steps = 900;
+    let out = tmp.path().join("seq");
+    simulate_dataset(
+        &SimulateJob {
+            trajectory: traj_file,
+            calib: None,
+            out: out.clone(),
+            sensor,
+            seed: 11,
+            stride: 1,
+            frames: (0, None),
+            moving_cars: true,
+        },
+        false,
+    )
+    .unwrap();
+    let run = |extra: &[&str]| {
+        let o = Command::new(env!("CARGO_BIN_EXE_placemap"))
+            .args(["eval", "place-recognition", "--json", "--dataset"])
+            .arg(&out)
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()
+    };
+    let plot = tmp.path().join("pr.png");
+    let v = run(&["--full-search", "--plot", plot.to_str().unwrap()]);
+    for k in [
+        "protocol1_ap",
+        "protocol2_ap",
+        "max_f1",
+        "recall_at_1",
+        "recall_at_5",
+    ] {
+        let x = v[k].as_f64().unwrap_or(-1.0);
+        assert!((0.0..=1.0).contains(&x), "{k} = {x}");
+    }
+    // the second lap (reverse) revisits every place of the first
+    assert!(
+        v["queries_with_loop"].as_u64().unwrap() > 150,
+        "{}",
+        v["queries_with_loop"]
+    );
+    assert!(v["recall_at_5"].as_f64().unwrap() > 0.5, "{v}");
+    assert!(v["protocol1_ap"].as_f64().unwrap() > 0.3, "{v}");
+    assert!(std::fs::metadata(&plot).unwrap().len() > 1000);
+    // brute force finds at least what the two-stage index finds
+    let b = run(&["--full-search", "--brute-force", "--skip-protocol2"]);
+    assert!(b["recall_at_1"].as_f64().unwrap() >= v["recall_at_1"].as_f64().unwrap() - 1e-9);
+    assert!(b["protocol2_ap"].is_null());
+}
