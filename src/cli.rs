@@ -618,14 +618,18 @@ fn bench_simulate(
     let mut lat = Vec::new();
     for &i in frames.iter().take(10) {
         let t = std::time::Instant::now();
-        std::hint::black_box(sim.scan(&traj.poses[i], traj.time(i), i as u64));
+        std::hint::black_box(sim.scan(&sim.render_pose(&traj.poses[i]), traj.time(i), i as u64));
         lat.push(t.elapsed().as_secs_f64() * 1e3);
     }
     let _ = t1;
     let t2 = std::time::Instant::now();
     let pts: usize = frames
         .par_iter()
-        .map(|&i| sim.scan(&traj.poses[i], traj.time(i), i as u64).cloud.len())
+        .map(|&i| {
+            sim.scan(&sim.render_pose(&traj.poses[i]), traj.time(i), i as u64)
+                .cloud
+                .len()
+        })
         .sum();
     let dt = t2.elapsed().as_secs_f64();
     lat.sort_by(f64::total_cmp);

@@ -63,7 +63,7 @@ fn agrees_with_the_simulators_ground_truth() {
     let mut g = GroundProbability::new(GroundConfig::default()).unwrap();
     let (mut tp, mut fp, mut fneg) = (0usize, 0usize, 0usize);
     for i in (200..260).step_by(6) {
-        let s = sim.scan(&t.poses[i], t.time(i), i as u64);
+        let s = sim.scan(&sim.render_pose(&t.poses[i]), t.time(i), i as u64);
         let p = g.estimate(&s.cloud);
         for ((q, &v), &c) in s.cloud.points.iter().zip(&p).zip(&s.labels) {
             let r = q[0].hypot(q[1]);

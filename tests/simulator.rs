@@ -73,10 +73,16 @@ fn same_seed_same_bytes_other_seed_other_world() {
         assert_eq!(x, y, "frame {k} differs between identical runs");
         assert_ne!(x, z, "frame {k} is the same under another seed");
     }
-    assert_eq!(
-        std::fs::read(a.join("poses.txt")).unwrap(),
-        std::fs::read(c.join("poses.txt")).unwrap()
+    // the poses are the trajectory's whatever the seed, up to the height at
+    // which each world's road carries the sensor
+    let (pa, pc) = (
+        Trajectory::read(&a.join("poses.txt"), None).unwrap(),
+        Trajectory::read(&c.join("poses.txt"), None).unwrap(),
     );
+    for (x, y) in pa.poses.iter().zip(&pc.poses) {
+        assert!((x.translation().xy() - y.translation().xy()).norm() < 1e-9);
+        assert!((x.translation().z - y.translation().z).abs() < 0.3);
+    }
 }
 
 #[test]
@@ -95,11 +101,21 @@ fn dataset_reads_back_with_the_real_revisits() {
     assert_eq!(ds.len(), 2271);
     let traj = ds.trajectory.as_ref().unwrap();
     let real = lidar_00(&data);
-    // every written pose is the real LiDAR pose of its source frame
+    // every written pose is the real LiDAR pose of its source frame, but for
+    // its height, which sits the sensor on the simulated road
+    let mut lift = Vec::new();
     for (k, p) in traj.poses.iter().enumerate() {
-        let d = (p.translation() - real.poses[2 * k].translation()).norm();
-        assert!(d < 1e-6, "frame {k}: {d}");
+        let (a, b) = (p.translation(), real.poses[2 * k].translation());
+        assert!((a.xy() - b.xy()).norm() < 1e-6, "frame {k}");
+        assert!(p.0.rotation.angle_to(&real.poses[2 * k].0.rotation) < 1e-9);
+        lift.push((a.z - b.z).abs());
     }
+    let mean = lift.iter().sum::<f64>() / lift.len() as f64;
+    let max = lift.iter().copied().fold(0.0, f64::max);
+    assert!(
+        mean < 0.2 && max < 2.5,
+        "height adjustment: mean {mean}, max {max}"
+    );
     assert!((traj.time(10) - 2.0 * real.time(10)).abs() < 0.05);
     // at stride 2 the 50-frame rule is 25 frames; the count halves
     let sim = revisit_frames(&traj.positions(), 4.0, 25).len() as f64;
@@ -110,6 +126,29 @@ fn dataset_reads_back_with_the_real_revisits() {
     );
 }
 
+/// KITTI 08 passes its streets twice with metres of drift in height: every
+/// frame must still see its surroundings (a sensor under the road sees none).
+#[test]
+fn no_frame_of_08_is_empty() {
+    let Some(data) = common::shared_data() else {
+        return;
+    };
+    let tr = read_calib_tr(&data.join("kitti/poses/Tr_04-12.txt")).unwrap();
+    let t = Trajectory::read(&data.join("kitti/poses/08.txt"), None)
+        .unwrap()
+        .camera_to_lidar(&tr)
+        .unwrap();
+    let sim = Simulator::new(&t, common::tiny_sensor(), 0, true);
+    let rays = common::tiny_sensor().rays();
+    for i in (0..t.len()).step_by(7) {
+        let n = sim
+            .scan(&sim.render_pose(&t.poses[i]), t.time(i), i as u64)
+            .cloud
+            .len();
+        assert!(n > rays / 3, "frame {i}: {n} points of {rays} rays");
+    }
+}
+
 #[test]
 fn scans_look_like_kitti() {
     let Some(data) = common::shared_data() else {
@@ -118,7 +157,7 @@ fn scans_look_like_kitti() {
     let t = lidar_00(&data);
     let sim = Simulator::new(&t, LidarModel::preset(SensorPreset::Hdl64), 0, true);
     for i in [300, 1500, 3000] {
-        let s = sim.scan(&t.poses[i], t.time(i), i as u64);
+        let s = sim.scan(&sim.render_pose(&t.poses[i]), t.time(i), i as u64);
         let n = s.cloud.len();
         assert!((80_000..135_000).contains(&n), "frame {i}: {n} points");
         let ground = s.labels.iter().filter(|&&c| c == Class::Ground).count() as f64 / n as f64;
@@ -174,11 +213,12 @@ fn a_revisit_sees_the_same_world() {
     assert!((pos[i] - pos[j]).norm() < 4.0);
     let sim = Simulator::new(&t, LidarModel::preset(SensorPreset::Hdl64), 3, false);
     let world = |k: usize| {
-        let s = sim.scan(&t.poses[k], t.time(k), k as u64);
+        let pose = sim.render_pose(&t.poses[k]);
+        let s = sim.scan(&pose, t.time(k), k as u64);
         s.cloud
             .points
             .iter()
-            .map(|p| t.poses[k].transform_point(*p))
+            .map(|p| pose.transform_point(*p))
             .collect::<Vec<_>>()
     };
     let (a, b) = (world(i), world(j));

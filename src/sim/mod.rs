@@ -74,6 +74,18 @@ impl Simulator {
         }
     }
 
+    /// The pose a scan is rendered from: the trajectory's, lifted or lowered
+    /// to sit `mount_height` above the simulated road. Real ground truth
+    /// drifts in height (KITTI 08 passes the same street metres apart in z),
+    /// and one street has one road surface; the dataset records this pose.
+    pub fn render_pose(&self, pose: &Pose) -> Pose {
+        let t = pose.translation();
+        let ground = self.world.scene.terrain.height_at(t.x as f32, t.y as f32) as f64;
+        let mut p = *pose;
+        p.0.translation.vector.z = ground + self.sensor.mount_height as f64;
+        p
+    }
+
     /// Renders one revolution from `pose` at `time`; `frame` seeds the noise.
     pub fn scan(&self, pose: &Pose, time: f64, frame: u64) -> SimScan {
         let s = &self.sensor;
@@ -319,6 +331,15 @@ pub fn simulate_dataset(job: &SimulateJob, progress: bool) -> Result<SimulateRep
     let selected: Vec<usize> = (job.frames.0..end).step_by(job.stride).collect();
     let t0 = std::time::Instant::now();
     let sim = Simulator::new(&traj, job.sensor.clone(), job.seed, job.moving_cars);
+    let rendered: Vec<Pose> = selected
+        .iter()
+        .map(|&i| sim.render_pose(&traj.poses[i]))
+        .collect();
+    let max_lift = selected
+        .iter()
+        .zip(&rendered)
+        .map(|(&i, p)| (p.translation().z - traj.poses[i].translation().z).abs())
+        .fold(0.0, f64::max);
     let world_s = t0.elapsed().as_secs_f64();
     tracing::info!(
         primitives = sim.world.scene.prims.len(),
@@ -335,7 +356,7 @@ pub fn simulate_dataset(job: &SimulateJob, progress: bool) -> Result<SimulateRep
         .par_iter()
         .enumerate()
         .try_for_each(|(k, &i)| -> Result<()> {
-            let scan = sim.scan(&traj.poses[i], traj.time(i), i as u64);
+            let scan = sim.scan(&rendered[k], traj.time(i), i as u64);
             points.fetch_add(scan.cloud.len(), Ordering::Relaxed);
             write_kitti_bin(&velo.join(format!("{k:06}.bin")), &scan.cloud)?;
             bar.inc(1);
@@ -344,7 +365,7 @@ pub fn simulate_dataset(job: &SimulateJob, progress: bool) -> Result<SimulateRep
     bar.finish_and_clear();
     let scans_s = t1.elapsed().as_secs_f64();
     let out = Trajectory {
-        poses: selected.iter().map(|&i| traj.poses[i]).collect(),
+        poses: rendered,
         times: Some(selected.iter().map(|&i| traj.time(i)).collect()),
     };
     out.write_kitti(&job.out.join("poses.txt"))?;
@@ -372,6 +393,7 @@ pub fn simulate_dataset(job: &SimulateJob, progress: bool) -> Result<SimulateRep
         "frames": [job.frames.0, end],
         "source_frames": selected,
         "moving_cars": job.moving_cars,
+        "max_height_adjustment_m": max_lift,
         "report": report,
     });
     write_json(&job.out.join("sim.json"), &meta)?;
