@@ -16,6 +16,7 @@ use crate::ground::{GroundConfig, GroundProbability};
 use crate::index::{PlaceIndex, QueryOptions};
 use crate::io::{PcdData, PlyEncoding, WriteOptions, read_cloud, write_cloud, write_pcd};
 use crate::pose::{Trajectory, revisit_frames};
+use crate::relocalize::{Relocalizer, RelocalizerConfig, Weighting};
 use crate::render::{Colouring, render_bev, render_pr_curves};
 use crate::sim::{LidarModel, SensorPreset, SimulateJob, Simulator, simulate_dataset};
 use crate::stats::{RANGE_EDGES, ScanStats, scan_stats};
@@ -85,6 +86,21 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Registers SOURCE onto TARGET with no prior: prints the transform
+    /// mapping SOURCE's frame into TARGET's (12 numbers, KITTI order) and its
+    /// confidence.
+    Register {
+        source: PathBuf,
+        target: PathBuf,
+        #[arg(long, value_enum, default_value = "nfc")]
+        weighting: Weighting,
+        #[arg(long, value_enum, default_value = "hdl64")]
+        sensor: SensorPreset,
+        #[arg(long, default_value_t = 1024)]
+        keypoints: usize,
+        #[arg(long)]
+        json: bool,
+    },
     /// Evaluations under the paper's protocols.
     Eval {
         #[command(subcommand)]
@@ -132,6 +148,49 @@ pub struct SimulateArgs {
 pub enum EvalCommand {
     /// LCDNet's place-recognition protocols (AP 1 and 2, max F1, recall@1/5).
     PlaceRecognition(PlaceRecognitionArgs),
+    /// LCDNet's registration protocol (success, RME, TME), or real pairs
+    /// under perturbation.
+    Registration(RegistrationArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct RegistrationArgs {
+    /// A sequence folder, or a KITTI root with --seq.
+    #[arg(long)]
+    pub dataset: PathBuf,
+    #[arg(long)]
+    pub seq: Option<String>,
+    /// One or more of uniform, ground, nfc (comma-separated) for the ablation.
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "nfc")]
+    pub weighting: Vec<Weighting>,
+    /// Explicit source:target frame pairs, e.g. 95:94,199:198.
+    #[arg(long, value_delimiter = ',', value_parser = parse_pair)]
+    pub pairs: Option<Vec<(usize, usize)>>,
+    /// Turn each source by 0, 90, 180 and −143° and shift it a few metres.
+    #[arg(long)]
+    pub perturb: bool,
+    /// At most this many revisit pairs, evenly spread.
+    #[arg(long)]
+    pub max_pairs: Option<usize>,
+    #[arg(long, default_value_t = 1024)]
+    pub keypoints: usize,
+    #[arg(long, value_enum, default_value = "hdl64")]
+    pub sensor: SensorPreset,
+    /// Write every pair's result too.
+    #[arg(long)]
+    pub details: bool,
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn parse_pair(s: &str) -> std::result::Result<(usize, usize), String> {
+    let (a, b) = s
+        .split_once(':')
+        .ok_or_else(|| format!("{s:?} is not SOURCE:TARGET"))?;
+    Ok((
+        a.parse().map_err(|_| format!("bad frame {a:?}"))?,
+        b.parse().map_err(|_| format!("bad frame {b:?}"))?,
+    ))
 }
 
 #[derive(Debug, clap::Args)]
@@ -168,6 +227,26 @@ pub struct PlaceRecognitionArgs {
 
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
+    /// The batched UOT kernel alone: ms a solve, GFLOP/s, GB/s, and the
+    /// memory-bandwidth floor.
+    Uot {
+        #[arg(long, value_delimiter = ',', default_value = "1,5,32")]
+        batch: Vec<usize>,
+        #[arg(long, value_delimiter = ',', default_value = "256,1024,4096")]
+        size: Vec<usize>,
+        #[arg(long, default_value_t = 5)]
+        iterations: usize,
+        #[arg(long, default_value_t = 3)]
+        repeat: usize,
+        /// Skip shapes whose working set would pass this many GiB.
+        #[arg(long, default_value_t = 6.0)]
+        max_gib: f64,
+        /// `cpu` (flex) or, when built with `--features wgpu`, `wgpu`.
+        #[arg(long, default_value = "cpu")]
+        device: String,
+        #[arg(long)]
+        json: bool,
+    },
     /// Scan Context: descriptor time a real scan, and query time against
     /// 1k, 10k and 100k keyframes.
     ScanContext {
@@ -346,10 +425,28 @@ pub fn run(cli: Cli) -> Result<()> {
             pcd_data,
             json,
         ),
+        Command::Register {
+            source,
+            target,
+            weighting,
+            sensor,
+            keypoints,
+            json,
+        } => register(&source, &target, weighting, sensor, keypoints, json),
         Command::Eval { which } => match which {
             EvalCommand::PlaceRecognition(a) => eval_place_recognition(a, tty),
+            EvalCommand::Registration(a) => eval_registration(a, tty),
         },
         Command::Bench { which } => match which {
+            BenchCommand::Uot {
+                batch,
+                size,
+                iterations,
+                repeat,
+                max_gib,
+                device,
+                json,
+            } => bench_uot(&batch, &size, iterations, repeat, max_gib, &device, json),
             BenchCommand::ScanContext {
                 scans,
                 sizes,
@@ -946,6 +1043,239 @@ fn bench_scan_context(scans: &Path, sizes: &[usize], queries: usize, as_json: bo
             r["query_ms_p50"].as_f64().unwrap_or(0.0),
             r["query_ms_p99"].as_f64().unwrap_or(0.0),
             r["rebuild_ms"].as_f64().unwrap_or(0.0)
+        );
+    }
+    Ok(())
+}
+
+fn register(
+    source: &Path,
+    target: &Path,
+    weighting: Weighting,
+    sensor: SensorPreset,
+    keypoints: usize,
+    as_json: bool,
+) -> Result<()> {
+    let cfg = RelocalizerConfig {
+        weighting,
+        keypoints,
+        ground: GroundConfig::preset(sensor),
+        ..Default::default()
+    };
+    let reloc = Relocalizer::new(cfg.clone());
+    let t = std::time::Instant::now();
+    let (a, b) = (read_cloud(source)?, read_cloud(target)?);
+    let mut g = GroundProbability::new(cfg.ground.clone())?;
+    let tb = reloc.prepare(&b, &mut g)?;
+    let prep_target_ms = t.elapsed().as_secs_f64() * 1e3;
+    let t = std::time::Instant::now();
+    let qa = reloc.prepare(&a, &mut g)?;
+    let prep_ms = t.elapsed().as_secs_f64() * 1e3;
+    let (answers, mut timings) = reloc.relocalize(&qa, &[&tb])?;
+    timings.prepare_ms = prep_ms;
+    let best = answers
+        .first()
+        .ok_or_else(|| Error::InvalidArgument("no answer".into()))?;
+    let m = best.pose.to_kitti();
+    if as_json {
+        print_json(&json!({
+            "transform": m,
+            "confidence": best.confidence,
+            "fitness": best.fitness,
+            "rmse": best.rmse,
+            "correspondences": best.correspondences,
+            "uot_transform": best.uot_pose.to_kitti(),
+            "timings_ms": timings,
+            "target_prepare_ms": prep_target_ms,
+        }));
+    } else {
+        let s: Vec<String> = m.iter().map(|v| format!("{v:.6}")).collect();
+        println!("{}", s.join(" "));
+        println!(
+            "confidence {:.3} (fitness {:.3}, rmse {:.3} m); yaw {:.2}°, |t| {:.2} m; {:.0} ms (prepare {:.0}, UOT {:.0}, pose {:.0}, ICP {:.0})",
+            best.confidence,
+            best.fitness,
+            best.rmse,
+            best.pose.yaw().to_degrees(),
+            best.pose.translation().norm(),
+            timings.prepare_ms + timings.uot_ms + timings.pose_ms + timings.icp_ms,
+            timings.prepare_ms,
+            timings.uot_ms,
+            timings.pose_ms,
+            timings.icp_ms
+        );
+    }
+    Ok(())
+}
+
+fn eval_registration(a: RegistrationArgs, progress: bool) -> Result<()> {
+    use crate::eval::registration::{RegistrationConfig, evaluate};
+    let ds = Dataset::open(&a.dataset, a.seq.as_deref())?;
+    let mut reports = Vec::new();
+    for &w in &a.weighting {
+        let cfg = RegistrationConfig {
+            relocalizer: RelocalizerConfig {
+                weighting: w,
+                keypoints: a.keypoints,
+                ground: GroundConfig::preset(a.sensor),
+                ..Default::default()
+            },
+            pairs: a.pairs.clone(),
+            max_pairs: a.max_pairs,
+            perturb: a.perturb,
+            ..Default::default()
+        };
+        let mut r = evaluate(&ds, &cfg, progress)?;
+        if !a.details {
+            r.results.clear();
+        }
+        reports.push(r);
+    }
+    if a.json {
+        if reports.len() == 1 {
+            print_json(&json!(reports[0]));
+        } else {
+            print_json(&json!(reports));
+        }
+        return Ok(());
+    }
+    println!(
+        "| dataset | weighting | pairs | success | RME ° (geodesic / yaw) | TME m | RME ° all | TME m all | ms a pair |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|");
+    for r in &reports {
+        println!(
+            "| {} | {:?} | {} | {:.1} % | {:.2} / {:.2} | {:.3} | {:.2} | {:.3} | {:.0} |",
+            ds.dir.display(),
+            r.weighting,
+            r.pairs,
+            100.0 * r.success_rate,
+            r.rme_deg,
+            r.rme_yaw_deg,
+            r.tme_m,
+            r.rme_all_deg,
+            r.tme_all_m,
+            r.ms_per_pair
+        );
+    }
+    Ok(())
+}
+
+/// The device a `--device` name asks for.
+pub fn device_named(name: &str) -> Result<burn::tensor::Device> {
+    match name {
+        "cpu" | "flex" => Ok(crate::uot::cpu_device()),
+        #[cfg(feature = "wgpu")]
+        "wgpu" | "gpu" => Ok(burn::tensor::Device::wgpu(Default::default())),
+        other => Err(Error::InvalidArgument(format!(
+            "device {other:?}: this build knows cpu{}",
+            if cfg!(feature = "wgpu") {
+                " and wgpu"
+            } else {
+                " (build with --features wgpu for a GPU)"
+            }
+        ))),
+    }
+}
+
+fn bench_uot(
+    batch: &[usize],
+    size: &[usize],
+    iterations: usize,
+    repeat: usize,
+    max_gib: f64,
+    device: &str,
+    as_json: bool,
+) -> Result<()> {
+    use crate::uot::{Iterations, UnbalancedSinkhorn};
+    use burn::tensor::{DType, Tensor, TensorData};
+    let dev = device_named(device)?;
+    // memory bandwidth, from streaming a 256 MiB buffer (the floor below)
+    let buf = vec![1.0f32; 64 << 20];
+    let t = std::time::Instant::now();
+    let mut s = 0.0f32;
+    for _ in 0..4 {
+        s += buf.iter().sum::<f32>();
+    }
+    std::hint::black_box(s);
+    let bw = 4.0 * buf.len() as f64 * 4.0 / t.elapsed().as_secs_f64() / 1e9;
+    let solver = UnbalancedSinkhorn {
+        lambda: 0.05,
+        rho: 1.0,
+        iterations: Iterations::Fixed(iterations),
+    };
+    let mut rows = Vec::new();
+    for &b in batch {
+        for &n in size {
+            let elems = (b * n * n) as f64;
+            // cost, its negation and about three temporaries live at once
+            let gib = elems * 4.0 * 5.0 / (1u64 << 30) as f64;
+            if gib > max_gib {
+                rows.push(json!({"batch": b, "n": n, "skipped": format!("working set {gib:.1} GiB > {max_gib} GiB")}));
+                continue;
+            }
+            let mut rng = crate::sim::noise::SimRng::new(7);
+            let cost: Vec<f32> = (0..b * n * n).map(|_| rng.range(0.0, 2.0)).collect();
+            let la = vec![-(n as f32).ln(); b * n];
+            let opts = (&dev, DType::F32);
+            let mut times = Vec::new();
+            for _ in 0..repeat.max(1) {
+                let k = Tensor::<3>::from_data(TensorData::new(cost.clone(), [b, n, n]), opts);
+                let a = Tensor::<3>::from_data(TensorData::new(la.clone(), [b, n, 1]), opts);
+                let bb = Tensor::<3>::from_data(TensorData::new(la.clone(), [b, 1, n]), opts);
+                let t = std::time::Instant::now();
+                let (plan, _) = solver.solve_tensors(k, a, bb);
+                std::hint::black_box(plan.sum().try_into_scalar::<f64>().unwrap_or(0.0));
+                times.push(t.elapsed().as_secs_f64());
+            }
+            times.sort_by(f64::total_cmp);
+            let sec = times[times.len() / 2];
+            // per element and iteration: two log-sum-exps of ~5 flops and an exp each
+            let flops = elems * iterations as f64 * 12.0 + elems * 3.0;
+            // the least traffic: K read twice an iteration, the plan written once
+            let floor_bytes = elems * 4.0 * (2.0 * iterations as f64 + 1.0);
+            rows.push(json!({
+                "batch": b, "n": n, "ms": sec * 1e3,
+                "gflops": flops / sec / 1e9,
+                "gbps_at_floor_traffic": floor_bytes / sec / 1e9,
+                "floor_ms": floor_bytes / (bw * 1e9) * 1e3,
+            }));
+        }
+    }
+    if as_json {
+        print_json(
+            &json!({"device": device, "iterations": iterations, "bandwidth_gbps": bw, "rows": rows}),
+        );
+        return Ok(());
+    }
+    println!(
+        "UOT, {iterations} iterations, f32, device {device}; streaming bandwidth {bw:.1} GB/s"
+    );
+    println!("| B | N = M | ms | GFLOP/s | GB/s (floor traffic) | floor ms | × floor |");
+    println!("|---|---|---|---|---|---|---|");
+    for r in &rows {
+        if let Some(s) = r.get("skipped") {
+            println!(
+                "| {} | {} | skipped: {} | | | | |",
+                r["batch"],
+                r["n"],
+                s.as_str().unwrap_or_default()
+            );
+            continue;
+        }
+        let (ms, floor) = (
+            r["ms"].as_f64().unwrap_or(0.0),
+            r["floor_ms"].as_f64().unwrap_or(1.0),
+        );
+        println!(
+            "| {} | {} | {:.1} | {:.2} | {:.2} | {:.1} | {:.1} |",
+            r["batch"],
+            r["n"],
+            ms,
+            r["gflops"].as_f64().unwrap_or(0.0),
+            r["gbps_at_floor_traffic"].as_f64().unwrap_or(0.0),
+            floor,
+            ms / floor
         );
     }
     Ok(())

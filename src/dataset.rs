@@ -53,7 +53,13 @@ impl Dataset {
                     ))
                 })?,
         };
-        let velo = seq_dir.join("velodyne");
+        // the KITTI layout keeps scans in velodyne/; a bare folder of scans
+        // with a poses.txt (as the Ouster samples come) works too
+        let velo = if seq_dir.join("velodyne").is_dir() {
+            seq_dir.join("velodyne")
+        } else {
+            seq_dir.clone()
+        };
         let entries = std::fs::read_dir(&velo).map_err(|e| Error::io(&velo, e))?;
         let mut scans = Vec::new();
         for entry in entries {

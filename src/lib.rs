@@ -21,14 +21,18 @@ pub mod dataset;
 pub mod descriptor;
 pub mod error;
 pub mod eval;
+pub mod features;
 pub mod ground;
 pub mod index;
 pub mod io;
 pub mod math;
 pub mod pose;
+pub mod registration;
+pub mod relocalize;
 pub mod render;
 pub mod sim;
 pub mod stats;
+pub mod uot;
 pub mod voxel;
 
 pub use cloud::PointCloud;

@@ -5,3 +5,4 @@
 
 pub mod metrics;
 pub mod place_recognition;
+pub mod registration;

@@ -1,0 +1,258 @@
+//! From weighted correspondences to a pose: weighted Kabsch (SVD), and
+//! point-to-plane ICP to refine it.
+
+use nalgebra::{Matrix3, Matrix6, Rotation3, UnitQuaternion, Vector3, Vector6};
+
+use crate::features::{PointTree, normals};
+use crate::pose::Pose;
+
+/// The rigid transform T minimising Σ w_i ‖T a_i − b_i‖² (Kabsch with the
+/// reflection fix). `None` when the weights vanish or the points are
+/// degenerate (all on a line).
+pub fn weighted_kabsch(a: &[[f32; 3]], b: &[[f32; 3]], w: &[f32]) -> Option<Pose> {
+    let total: f64 = w.iter().map(|&x| x.max(0.0) as f64).sum();
+    if a.len() != b.len() || a.len() != w.len() || total <= 1e-12 {
+        return None;
+    }
+    let v = |p: &[f32; 3]| Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+    let (mut ca, mut cb) = (Vector3::zeros(), Vector3::zeros());
+    for ((p, q), &wi) in a.iter().zip(b).zip(w) {
+        let wi = wi.max(0.0) as f64;
+        ca += v(p) * wi;
+        cb += v(q) * wi;
+    }
+    ca /= total;
+    cb /= total;
+    let mut h = Matrix3::<f64>::zeros();
+    for ((p, q), &wi) in a.iter().zip(b).zip(w) {
+        h += (v(p) - ca) * (v(q) - cb).transpose() * wi.max(0.0) as f64;
+    }
+    let svd = h.svd(true, true);
+    let (u, vt) = (svd.u?, svd.v_t?);
+    let sv = svd.singular_values;
+    if sv[1] < 1e-9 * sv[0].max(1e-30) {
+        return None;
+    }
+    let mut d = Matrix3::identity();
+    if (vt.transpose() * u.transpose()).determinant() < 0.0 {
+        d[(2, 2)] = -1.0;
+    }
+    let r = vt.transpose() * d * u.transpose();
+    let rot = Rotation3::from_matrix_unchecked(r);
+    let t = cb - rot * ca;
+    Some(Pose::from_parts(
+        t,
+        UnitQuaternion::from_rotation_matrix(&rot),
+    ))
+}
+
+/// Point-to-plane ICP settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IcpConfig {
+    /// Correspondences farther than this (m) are ignored.
+    pub max_distance: f32,
+    pub max_iterations: usize,
+    /// Stop when an update moves less than this (m, and rad).
+    pub epsilon: f64,
+    /// Inlier threshold for fitness and RMSE (m).
+    pub inlier_distance: f32,
+}
+
+impl Default for IcpConfig {
+    fn default() -> Self {
+        IcpConfig {
+            max_distance: 1.5,
+            max_iterations: 30,
+            epsilon: 1e-5,
+            inlier_distance: 0.5,
+        }
+    }
+}
+
+/// What ICP ended with.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IcpResult {
+    pub pose: Pose,
+    /// Fraction of source points within `inlier_distance` of the target.
+    pub fitness: f64,
+    /// RMSE of those inliers (m).
+    pub rmse: f64,
+    pub iterations: usize,
+}
+
+/// A target cloud prepared once (tree and normals) for many ICP runs.
+pub struct IcpTarget {
+    pub points: Vec<[f32; 3]>,
+    pub normals: Vec<[f32; 3]>,
+    tree: PointTree,
+}
+
+impl IcpTarget {
+    pub fn new(points: Vec<[f32; 3]>, normal_radius: f32) -> Option<IcpTarget> {
+        let tree = PointTree::new(&points)?;
+        let normals = normals(&points, &tree, normal_radius, 30);
+        Some(IcpTarget {
+            points,
+            normals,
+            tree,
+        })
+    }
+
+    /// From a tree and normals already built (for features, say).
+    pub fn from_parts(points: Vec<[f32; 3]>, normals: Vec<[f32; 3]>, tree: PointTree) -> IcpTarget {
+        IcpTarget {
+            points,
+            normals,
+            tree,
+        }
+    }
+
+    /// Fitness and inlier RMSE of `source` moved by `pose`.
+    pub fn score(&self, source: &[[f32; 3]], pose: &Pose, inlier: f32) -> (f64, f64) {
+        let (mut n, mut sq) = (0usize, 0.0f64);
+        for p in source {
+            let q = pose.transform_point(*p);
+            let (_, d2) = self.tree.nearest(&q);
+            if d2 <= inlier * inlier {
+                n += 1;
+                sq += d2 as f64;
+            }
+        }
+        let fitness = n as f64 / source.len().max(1) as f64;
+        (
+            fitness,
+            if n > 0 {
+                (sq / n as f64).sqrt()
+            } else {
+                f64::INFINITY
+            },
+        )
+    }
+
+    /// Refines `initial` (source → target) by point-to-plane ICP.
+    pub fn align(&self, source: &[[f32; 3]], initial: Pose, cfg: &IcpConfig) -> IcpResult {
+        let mut pose = initial;
+        let mut it = 0;
+        let max2 = cfg.max_distance * cfg.max_distance;
+        while it < cfg.max_iterations {
+            it += 1;
+            let mut ata = Matrix6::<f64>::zeros();
+            let mut atb = Vector6::<f64>::zeros();
+            let mut used = 0;
+            for p in source {
+                let q = pose.transform_point(*p);
+                let (j, d2) = self.tree.nearest(&q);
+                if d2 > max2 {
+                    continue;
+                }
+                let (t, n) = (self.points[j], self.normals[j]);
+                let qv = Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64);
+                let nv = Vector3::new(n[0] as f64, n[1] as f64, n[2] as f64);
+                let r = (qv - Vector3::new(t[0] as f64, t[1] as f64, t[2] as f64)).dot(&nv);
+                let c = qv.cross(&nv);
+                let row = Vector6::new(c.x, c.y, c.z, nv.x, nv.y, nv.z);
+                // a robust (Geman–McClure-like) weight keeps outliers quiet
+                let k = 0.3 * cfg.max_distance as f64;
+                let w = (k * k) / (k * k + r * r).powi(1);
+                ata += row * row.transpose() * w;
+                atb -= row * r * w;
+                used += 1;
+            }
+            if used < 6 {
+                break;
+            }
+            let Some(x) = ata.cholesky().map(|c| c.solve(&atb)) else {
+                break;
+            };
+            let delta = Pose::from_parts(
+                Vector3::new(x[3], x[4], x[5]),
+                UnitQuaternion::from_scaled_axis(Vector3::new(x[0], x[1], x[2])),
+            );
+            pose = delta * pose;
+            if x.norm() < cfg.epsilon {
+                break;
+            }
+        }
+        let (fitness, rmse) = self.score(source, &pose, cfg.inlier_distance);
+        IcpResult {
+            pose,
+            fitness,
+            rmse,
+            iterations: it,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cloud() -> Vec<[f32; 3]> {
+        let mut pts = Vec::new();
+        for i in 0..50 {
+            for j in 0..50 {
+                pts.push([-12.0 + i as f32 * 0.5, -12.0 + j as f32 * 0.5, -1.7]);
+            }
+        }
+        for i in 0..50 {
+            for k in 0..10 {
+                pts.push([8.0, -12.0 + i as f32 * 0.5, -1.7 + k as f32 * 0.4]);
+                pts.push([-12.0 + i as f32 * 0.5, 10.0, -1.7 + k as f32 * 0.4]);
+                pts.push([
+                    -6.0 + (i % 10) as f32 * 0.2,
+                    -5.0 + (i / 10) as f32 * 0.2,
+                    -1.7 + k as f32 * 0.3,
+                ]);
+            }
+        }
+        pts
+    }
+
+    #[test]
+    fn kabsch_recovers_a_motion() {
+        let truth = Pose::from_parts(
+            Vector3::new(1.5, -2.0, 0.3),
+            UnitQuaternion::from_euler_angles(0.02, -0.01, 2.5),
+        );
+        let a = cloud();
+        let b: Vec<[f32; 3]> = a.iter().map(|p| truth.transform_point(*p)).collect();
+        let w = vec![1.0; a.len()];
+        let est = weighted_kabsch(&a, &b, &w).unwrap();
+        assert!((est.translation() - truth.translation()).norm() < 1e-4);
+        assert!(est.0.rotation.angle_to(&truth.0.rotation) < 1e-5);
+        // weights: a few wild outliers with zero weight change nothing
+        let mut b2 = b.clone();
+        let mut w2 = w.clone();
+        for k in 0..50 {
+            b2[k * 7] = [100.0, 100.0, 100.0];
+            w2[k * 7] = 0.0;
+        }
+        let est = weighted_kabsch(&a, &b2, &w2).unwrap();
+        assert!((est.translation() - truth.translation()).norm() < 1e-4);
+        assert!(weighted_kabsch(&a, &b, &vec![0.0; a.len()]).is_none());
+    }
+
+    #[test]
+    fn icp_refines_a_rough_guess() {
+        let truth = Pose::from_parts(
+            Vector3::new(0.8, 0.4, 0.05),
+            UnitQuaternion::from_euler_angles(0.0, 0.0, 0.12),
+        );
+        let src = cloud();
+        let dst: Vec<[f32; 3]> = src.iter().map(|p| truth.transform_point(*p)).collect();
+        let target = IcpTarget::new(dst, 1.2).unwrap();
+        let r = target.align(&src, Pose::identity(), &IcpConfig::default());
+        assert!(
+            (r.pose.translation() - truth.translation()).norm() < 0.02,
+            "{:?}",
+            r.pose.translation()
+        );
+        assert!(r.pose.0.rotation.angle_to(&truth.0.rotation) < 0.005);
+        assert!(
+            r.fitness > 0.95 && r.rmse < 0.05,
+            "{} {}",
+            r.fitness,
+            r.rmse
+        );
+    }
+}

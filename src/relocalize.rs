@@ -1,0 +1,353 @@
+//! The relocalizer: a query scan and candidate keyframes in, ranked 6-DoF
+//! poses with a confidence out. No prior pose, any heading.
+//!
+//! The whole method, in the order of the paper's Fig. 2:
+//!
+//! 1. keypoints and local features (precomputed for map keyframes);
+//! 2. the UOT plan C between query and every candidate, one batched call;
+//! 3. NFC weights C′ = W ∘ C, W_ij = P_ij (1 − P_G(a_i)) (1 − P_G(b_j));
+//! 4. each query keypoint's match â_i = Σ_j C′_ij b_j / Σ_j C′_ij, weight
+//!    w_i = Σ_j C′_ij, and a weighted Kabsch pose;
+//! 5. (NFC, EM style) P_ij = exp(−‖T a_i − b_j‖² / σ²) from that pose, σ
+//!    shrinking, and back to 4, for a few rounds;
+//! 6. point-to-plane ICP on the downsampled clouds;
+//! 7. a confidence from ICP's fitness and residual.
+
+use std::time::Instant;
+
+use burn::tensor::{DType, Device, Tensor, TensorData};
+use serde::Serialize;
+
+use crate::cloud::PointCloud;
+use crate::error::{Error, Result};
+use crate::features::{Fpfh, LocalFeatures, PointTree, farthest_point_sampling, normals};
+use crate::ground::{GroundConfig, GroundProbability};
+use crate::pose::Pose;
+use crate::registration::{IcpConfig, IcpTarget, weighted_kabsch};
+use crate::uot::{Iterations, UnbalancedSinkhorn, cosine_cost, cpu_device};
+use crate::voxel::voxel_downsample;
+
+/// Which correspondence weights to use (the ablation of the paper).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Weighting {
+    /// LCDNet: the plan as it is.
+    Uniform,
+    /// Ground probability only.
+    Ground,
+    /// Ground plus geometric consistency, re-estimated EM style.
+    Nfc,
+}
+
+/// Every knob of the relocalizer.
+#[derive(Debug, Clone)]
+pub struct RelocalizerConfig {
+    /// Voxel for keypoints, features and ICP (m).
+    pub voxel: f32,
+    pub keypoints: usize,
+    pub fpfh: Fpfh,
+    pub uot: UnbalancedSinkhorn,
+    pub weighting: Weighting,
+    /// EM rounds after the first pose (NFC only).
+    pub em_rounds: usize,
+    /// σ of the first round (m), and its factor each round.
+    pub sigma: f32,
+    pub sigma_decay: f32,
+    pub icp: IcpConfig,
+    pub ground: GroundConfig,
+    pub dtype: DType,
+}
+
+impl Default for RelocalizerConfig {
+    fn default() -> Self {
+        RelocalizerConfig {
+            voxel: 0.4,
+            keypoints: 1024,
+            fpfh: Fpfh::default(),
+            uot: UnbalancedSinkhorn {
+                lambda: 0.01,
+                rho: 1.0,
+                iterations: Iterations::Fixed(5),
+            },
+            weighting: Weighting::Nfc,
+            em_rounds: 2,
+            sigma: 3.0,
+            sigma_decay: 0.5,
+            icp: IcpConfig::default(),
+            ground: GroundConfig::default(),
+            dtype: DType::F32,
+        }
+    }
+}
+
+/// A scan ready for matching: what the map stores for every keyframe.
+pub struct PreparedScan {
+    pub keypoints: Vec<[f32; 3]>,
+    /// Row-major keypoints × D, unit-normalised rows.
+    pub features: Vec<f32>,
+    pub dim: usize,
+    /// P_G of each keypoint.
+    pub ground_prob: Vec<f32>,
+    /// The downsampled cloud, as ICP's target.
+    pub icp: IcpTarget,
+}
+
+/// One candidate's answer.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Relocalization {
+    /// Position of the candidate in the input.
+    pub candidate: usize,
+    /// Query frame → candidate frame.
+    #[serde(serialize_with = "ser_pose")]
+    pub pose: Pose,
+    #[serde(serialize_with = "ser_pose")]
+    pub uot_pose: Pose,
+    pub fitness: f64,
+    pub rmse: f64,
+    /// Σ w_i over keypoints whose match is within 1 m after alignment.
+    pub correspondences: f64,
+    pub confidence: f64,
+}
+
+fn ser_pose<S: serde::Serializer>(p: &Pose, s: S) -> std::result::Result<S::Ok, S::Error> {
+    s.collect_seq(p.to_kitti())
+}
+
+/// Where the time went (ms).
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct Timings {
+    pub prepare_ms: f64,
+    pub uot_ms: f64,
+    pub pose_ms: f64,
+    pub icp_ms: f64,
+}
+
+pub struct Relocalizer {
+    pub config: RelocalizerConfig,
+    pub device: Device,
+}
+
+impl Relocalizer {
+    pub fn new(config: RelocalizerConfig) -> Relocalizer {
+        Relocalizer {
+            config,
+            device: cpu_device(),
+        }
+    }
+
+    /// Ground, keypoints, features and ICP target of a scan. `ground` is
+    /// the stream's P_G estimator (its thresholds adapt).
+    pub fn prepare(
+        &self,
+        cloud: &PointCloud,
+        ground: &mut GroundProbability,
+    ) -> Result<PreparedScan> {
+        if cloud.len() < 100 {
+            return Err(Error::InvalidArgument(format!(
+                "a scan of {} points is too small to match",
+                cloud.len()
+            )));
+        }
+        let c = &self.config;
+        // P_G rides through the voxel grid in the intensity channel, so
+        // each voxel's P_G is the mean of its points'
+        let carrier = PointCloud {
+            points: cloud.points.clone(),
+            intensity: Some(ground.estimate(cloud)),
+            ring: None,
+        };
+        let down = voxel_downsample(&carrier, c.voxel)?;
+        let pg = down.intensity.clone().unwrap_or_default();
+        let tree = PointTree::new(&down.points)
+            .ok_or_else(|| Error::InvalidArgument("cannot index an empty scan".into()))?;
+        let nrm = normals(&down.points, &tree, c.fpfh.normal_radius, 30);
+        let keys = farthest_point_sampling(&down.points, c.keypoints);
+        let mut features = c.fpfh.compute_with(&down.points, &tree, &nrm, &keys);
+        let dim = c.fpfh.dim();
+        // FPFH histograms are non-negative, so raw cosines all sit near 1 and
+        // the plan comes out nearly uniform; centring on the scan's mean
+        // histogram spreads them over [−1, 1]
+        let rows = (features.len() / dim).max(1) as f32;
+        let mean: Vec<f32> = (0..dim)
+            .map(|b| features.iter().skip(b).step_by(dim).sum::<f32>() / rows)
+            .collect();
+        for row in features.chunks_mut(dim) {
+            row.iter_mut().zip(&mean).for_each(|(v, m)| *v -= m);
+            let n = row.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+            row.iter_mut().for_each(|v| *v /= n);
+        }
+        Ok(PreparedScan {
+            keypoints: keys.iter().map(|&k| down.points[k]).collect(),
+            ground_prob: keys.iter().map(|&k| pg[k]).collect(),
+            features,
+            dim,
+            icp: IcpTarget::from_parts(down.points, nrm, tree),
+        })
+    }
+
+    /// The UOT plans between the query and every candidate, in one call.
+    fn plans(&self, query: &PreparedScan, candidates: &[&PreparedScan]) -> Result<Vec<Vec<f32>>> {
+        let c = &self.config;
+        let (n, d) = (query.keypoints.len(), query.dim);
+        let m = candidates
+            .iter()
+            .map(|s| s.keypoints.len())
+            .max()
+            .unwrap_or(0);
+        let b = candidates.len();
+        let mut fa = Vec::with_capacity(b * n * d);
+        let mut fb = vec![0.0f32; b * m * d];
+        let mut la = Vec::with_capacity(b * n);
+        let mut lb = vec![-1e20f32; b * m];
+        for (k, s) in candidates.iter().enumerate() {
+            fa.extend_from_slice(&query.features);
+            la.extend(std::iter::repeat_n(-(n as f32).ln(), n));
+            fb[k * m * d..k * m * d + s.features.len()].copy_from_slice(&s.features);
+            let mk = s.keypoints.len();
+            lb[k * m..k * m + mk]
+                .iter_mut()
+                .for_each(|v| *v = -(mk as f32).ln());
+        }
+        let opts = (&self.device, c.dtype);
+        let t = |v: Vec<f32>, shape: [usize; 3]| {
+            Tensor::<3>::from_data(TensorData::new(v, shape), opts)
+        };
+        let cost = cosine_cost(t(fa, [b, n, d]), t(fb, [b, m, d]));
+        let (plan, _) = c
+            .uot
+            .solve_tensors(cost, t(la, [b, n, 1]), t(lb, [b, 1, m]));
+        let data = plan
+            .try_into_data()
+            .map_err(|e| Error::InvalidArgument(format!("reading the plan back: {e:?}")))?
+            .try_into_vec_as::<f32>()
+            .map_err(|e| Error::InvalidArgument(format!("reading the plan back: {e:?}")))?;
+        Ok((0..b)
+            .map(|k| {
+                let mk = candidates[k].keypoints.len();
+                (0..n)
+                    .flat_map(|i| data[(k * n + i) * m..(k * n + i) * m + mk].iter().copied())
+                    .collect()
+            })
+            .collect())
+    }
+
+    /// Steps 3–5 for one candidate: weights, matches, Kabsch, EM rounds.
+    fn uot_pose(&self, query: &PreparedScan, cand: &PreparedScan, plan: &[f32]) -> (Pose, f64) {
+        let c = &self.config;
+        let (n, m) = (query.keypoints.len(), cand.keypoints.len());
+        let ground_w = |i: usize, j: usize| match c.weighting {
+            Weighting::Uniform => 1.0,
+            _ => (1.0 - query.ground_prob[i]) * (1.0 - cand.ground_prob[j]),
+        };
+        let solve = |geo: Option<(&Pose, f32)>| -> Option<(Pose, Vec<f32>, Vec<[f32; 3]>)> {
+            let mut matches = Vec::with_capacity(n);
+            let mut weights = Vec::with_capacity(n);
+            for i in 0..n {
+                let ta = geo.map(|(t, _)| t.transform_point(query.keypoints[i]));
+                let (mut w, mut acc) = (0.0f32, [0.0f32; 3]);
+                for j in 0..m {
+                    let mut cij = plan[i * m + j] * ground_w(i, j);
+                    if let (Some(p), Some((_, sigma))) = (ta, geo) {
+                        let q = cand.keypoints[j];
+                        let d2 =
+                            (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2);
+                        cij *= (-d2 / (sigma * sigma)).exp();
+                    }
+                    if cij > 0.0 {
+                        w += cij;
+                        let q = cand.keypoints[j];
+                        acc = [
+                            acc[0] + cij * q[0],
+                            acc[1] + cij * q[1],
+                            acc[2] + cij * q[2],
+                        ];
+                    }
+                }
+                weights.push(w);
+                matches.push(if w > 0.0 {
+                    [acc[0] / w, acc[1] / w, acc[2] / w]
+                } else {
+                    [0.0; 3]
+                });
+            }
+            weighted_kabsch(&query.keypoints, &matches, &weights).map(|t| (t, weights, matches))
+        };
+        let Some((mut pose, mut weights, mut matches)) = solve(None) else {
+            return (Pose::identity(), 0.0);
+        };
+        if c.weighting == Weighting::Nfc {
+            let mut sigma = c.sigma;
+            for _ in 0..c.em_rounds {
+                match solve(Some((&pose, sigma))) {
+                    Some((p, w, mt)) => (pose, weights, matches) = (p, w, mt),
+                    None => break,
+                }
+                sigma *= c.sigma_decay;
+            }
+        }
+        // weighted correspondences that agree with the pose within 1 m
+        let support: f64 = (0..n)
+            .filter(|&i| {
+                let p = pose.transform_point(query.keypoints[i]);
+                let q = matches[i];
+                (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2) < 1.0
+            })
+            .map(|i| weights[i] as f64)
+            .sum::<f64>()
+            / weights.iter().map(|&w| w as f64).sum::<f64>().max(1e-12);
+        (pose, support)
+    }
+
+    /// Registers a prepared query against prepared candidates: the answers,
+    /// best first, and the time each stage took.
+    pub fn relocalize(
+        &self,
+        query: &PreparedScan,
+        candidates: &[&PreparedScan],
+    ) -> Result<(Vec<Relocalization>, Timings)> {
+        let mut timings = Timings::default();
+        if candidates.is_empty() {
+            return Ok((Vec::new(), timings));
+        }
+        let t = Instant::now();
+        let plans = self.plans(query, candidates)?;
+        timings.uot_ms = t.elapsed().as_secs_f64() * 1e3;
+        let mut out = Vec::with_capacity(candidates.len());
+        for (k, cand) in candidates.iter().enumerate() {
+            let t = Instant::now();
+            let (uot_pose, support) = self.uot_pose(query, cand, &plans[k]);
+            timings.pose_ms += t.elapsed().as_secs_f64() * 1e3;
+            let t = Instant::now();
+            let source = query.icp.points.as_slice();
+            let icp = cand.icp.align(source, uot_pose, &self.config.icp);
+            timings.icp_ms += t.elapsed().as_secs_f64() * 1e3;
+            out.push(Relocalization {
+                candidate: k,
+                pose: icp.pose,
+                uot_pose,
+                fitness: icp.fitness,
+                rmse: icp.rmse,
+                correspondences: support,
+                confidence: confidence(
+                    icp.fitness,
+                    icp.rmse,
+                    self.config.icp.inlier_distance as f64,
+                ),
+            });
+        }
+        out.sort_by(|a, b| b.confidence.total_cmp(&a.confidence));
+        Ok((out, timings))
+    }
+}
+
+/// Confidence in [0, 1]: ICP's inlier fraction, discounted by how tight the
+/// inliers sit (a wrong alignment of two streets can overlap on the road,
+/// but not with a small residual everywhere).
+pub fn confidence(fitness: f64, rmse: f64, inlier: f64) -> f64 {
+    if !rmse.is_finite() {
+        return 0.0;
+    }
+    let tight = 1.0 - (rmse / inlier).clamp(0.0, 1.0);
+    let f = ((fitness - 0.2) / 0.5).clamp(0.0, 1.0);
+    (f * tight).clamp(0.0, 1.0)
+}

@@ -1,0 +1,124 @@
+//! The UOT solver reproduces POT's plans (`../shared/fixtures`).
+
+mod common;
+
+use burn::tensor::DType;
+use placemap::uot::{Iterations, Problem, UnbalancedSinkhorn, cpu_device};
+
+/// (name, problem, λ, ρ, POT's plan)
+type Case = (String, Problem, f64, f64, Vec<f64>);
+
+fn cases() -> Option<Vec<Case>> {
+    let data = common::shared_data()?;
+    let path = data.join("../fixtures/uot_pot_reference.json");
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap();
+    let nums = |x: &serde_json::Value| {
+        x.as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect::<Vec<_>>()
+    };
+    Some(
+        v["cases"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| {
+                let (n, m) = (
+                    c["n"].as_u64().unwrap() as usize,
+                    c["m"].as_u64().unwrap() as usize,
+                );
+                let p = Problem {
+                    n,
+                    m,
+                    cost: nums(&c["cost"]),
+                    a: Some(nums(&c["a"])),
+                    b: Some(nums(&c["b"])),
+                };
+                (
+                    c["name"].as_str().unwrap().to_string(),
+                    p,
+                    c["lam"].as_f64().unwrap(),
+                    c["rho"].as_f64().unwrap(),
+                    nums(&c["plan"]),
+                )
+            })
+            .collect(),
+    )
+}
+
+fn rel_frobenius(a: &[f64], b: &[f64]) -> f64 {
+    let num: f64 = a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum();
+    let den: f64 = b.iter().map(|y| y * y).sum();
+    (num / den).sqrt()
+}
+
+#[test]
+fn reproduces_pot_in_f64_and_f32() {
+    let Some(cases) = cases() else { return };
+    assert_eq!(cases.len(), 6);
+    let device = cpu_device();
+    for (dtype, limit, tol) in [(DType::F64, 1e-6, 1e-13), (DType::F32, 1e-3, 1e-6)] {
+        for (name, p, lam, rho, want) in &cases {
+            let solver = UnbalancedSinkhorn {
+                lambda: *lam,
+                rho: *rho,
+                iterations: Iterations::Tolerance { tol, max: 20_000 },
+            };
+            let (plans, it) = solver
+                .solve(std::slice::from_ref(p), &device, dtype)
+                .unwrap();
+            let err = rel_frobenius(&plans[0], want);
+            eprintln!("{name} {dtype:?}: relative Frobenius error {err:.2e} after {it} iterations");
+            assert!(
+                err <= limit,
+                "{name} {dtype:?}: relative error {err:e} after {it} iterations"
+            );
+        }
+    }
+}
+
+#[test]
+fn one_padded_batch_equals_separate_solves() {
+    let Some(cases) = cases() else { return };
+    let device = cpu_device();
+    // the same λ, ρ for all, so one batch can hold every case
+    let solver = UnbalancedSinkhorn {
+        lambda: 0.1,
+        rho: 1.0,
+        iterations: Iterations::Fixed(50),
+    };
+    let problems: Vec<Problem> = cases.iter().map(|c| c.1.clone()).collect();
+    let (batched, _) = solver.solve(&problems, &device, DType::F64).unwrap();
+    for (k, p) in problems.iter().enumerate() {
+        let (alone, _) = solver
+            .solve(std::slice::from_ref(p), &device, DType::F64)
+            .unwrap();
+        assert_eq!(batched[k].len(), p.n * p.m);
+        assert!(rel_frobenius(&batched[k], &alone[0]) < 1e-12, "case {k}");
+    }
+}
+
+#[test]
+fn bad_problems_are_refused() {
+    let device = cpu_device();
+    let s = UnbalancedSinkhorn::default();
+    let p = Problem {
+        n: 2,
+        m: 2,
+        cost: vec![0.0; 3],
+        a: None,
+        b: None,
+    };
+    assert!(s.solve(&[p], &device, DType::F32).is_err());
+    let bad = UnbalancedSinkhorn { lambda: 0.0, ..s };
+    let p = Problem {
+        n: 1,
+        m: 1,
+        cost: vec![0.0],
+        a: None,
+        b: None,
+    };
+    assert!(bad.solve(&[p], &device, DType::F32).is_err());
+}
