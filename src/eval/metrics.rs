@@ -127,15 +127,29 @@ pub fn average_precision(scores: &[f32], labels: &[bool], keep: usize) -> (f64, 
             recall: r,
         });
     }
-    if curve.len() > keep && keep > 1 {
-        let step = curve.len() as f64 / keep as f64;
-        let last = *curve.last().unwrap_or(&curve[0]);
-        curve = (0..keep)
-            .map(|k| curve[(k as f64 * step) as usize])
-            .collect();
-        curve.push(last);
+    (ap, thin_curve(curve, keep))
+}
+
+/// At most about `keep` points of a curve, kept where precision or recall
+/// moves (so the steep, high-precision start survives), with both ends.
+pub fn thin_curve(curve: Vec<PrPoint>, keep: usize) -> Vec<PrPoint> {
+    if curve.len() <= keep || keep < 2 {
+        return curve;
     }
-    (ap, curve)
+    let step = 2.0 / keep as f64;
+    let mut out = vec![curve[0]];
+    for p in &curve[1..] {
+        let last = out[out.len() - 1];
+        if (p.recall - last.recall).abs() >= step || (p.precision - last.precision).abs() >= step {
+            out.push(*p);
+        }
+    }
+    if let Some(l) = curve.last()
+        && out.last() != Some(l)
+    {
+        out.push(*l);
+    }
+    out
 }
 
 #[cfg(test)]

@@ -11,7 +11,9 @@ use std::time::Instant;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use super::metrics::{PrPoint, Query1, average_precision, curve_ap, max_f1, protocol1_curve};
+use super::metrics::{
+    PrPoint, Query1, average_precision, curve_ap, max_f1, protocol1_curve, thin_curve,
+};
 use crate::dataset::Dataset;
 use crate::descriptor::{
     GlobalDescriptor, GroundMode, ScanContext, ScanContextConfig, ScanContextDescriptor,
@@ -218,21 +220,7 @@ pub fn evaluate(
         query_ms_p50: percentile(&query_ms, 0.5),
         query_ms_p99: percentile(&query_ms, 0.99),
         config: cfg.clone(),
-        protocol1_curve: thin(curve1, 2000),
+        protocol1_curve: thin_curve(curve1, 2000),
         protocol2_curve: curve2,
     })
-}
-
-fn thin(curve: Vec<PrPoint>, keep: usize) -> Vec<PrPoint> {
-    if curve.len() <= keep {
-        return curve;
-    }
-    let step = curve.len() as f64 / keep as f64;
-    let mut out: Vec<PrPoint> = (0..keep)
-        .map(|k| curve[(k as f64 * step) as usize])
-        .collect();
-    if let Some(last) = curve.last() {
-        out.push(*last);
-    }
-    out
 }
