@@ -4,7 +4,6 @@ mod common;
 
 use placemap::ground::{GroundConfig, GroundProbability};
 use placemap::io::read_kitti_bin;
-use placemap::pose::{Trajectory, read_calib_tr};
 use placemap::sim::raycast::Class;
 use placemap::sim::{LidarModel, SensorPreset, Simulator};
 
@@ -54,11 +53,7 @@ fn agrees_with_the_simulators_ground_truth() {
     let Some(data) = common::shared_data() else {
         return;
     };
-    let tr = read_calib_tr(&data.join("kitti/00/calib.txt")).unwrap();
-    let t = Trajectory::read(&data.join("kitti/poses/00.txt"), None)
-        .unwrap()
-        .camera_to_lidar(&tr)
-        .unwrap();
+    let t = common::kitti_lidar_poses(&data, "00");
     let sim = Simulator::new(&t, LidarModel::preset(SensorPreset::Hdl64), 0, true);
     let mut g = GroundProbability::new(GroundConfig::default()).unwrap();
     let (mut tp, mut fp, mut fneg) = (0usize, 0usize, 0usize);

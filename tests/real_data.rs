@@ -29,20 +29,12 @@ fn all_real_scans_read() {
     assert_eq!(n, 16 + 3 + 2);
 }
 
-fn lidar_00(data: &std::path::Path) -> Trajectory {
-    let tr = read_calib_tr(&data.join("kitti/00/calib.txt")).unwrap();
-    Trajectory::read(&data.join("kitti/poses/00.txt"), None)
-        .unwrap()
-        .camera_to_lidar(&tr)
-        .unwrap()
-}
-
 #[test]
 fn kitti_00_relative_pose_94_95() {
     let Some(data) = common::shared_data() else {
         return;
     };
-    let t = lidar_00(&data);
+    let t = common::kitti_lidar_poses(&data, "00");
     assert_eq!(t.len(), 4541);
     let rel = t.poses[94].inverse() * t.poses[95];
     let d = rel.translation().norm();
@@ -86,7 +78,7 @@ fn real_trajectories_have_their_known_revisits() {
     let Some(data) = common::shared_data() else {
         return;
     };
-    let t = lidar_00(&data);
+    let t = common::kitti_lidar_poses(&data, "00");
     let pos = t.positions();
     // the data README: 804 frames within 5 m of a pose > 100 frames earlier
     assert_eq!(revisit_frames(&pos, 5.0, 100).len(), 804);

@@ -6,7 +6,7 @@ use std::process::Command;
 
 use placemap::ground::{GroundConfig, GroundProbability};
 use placemap::io::read_kitti_bin;
-use placemap::pose::{Pose, Trajectory, read_calib_tr};
+use placemap::pose::Pose;
 use placemap::relocalize::{Relocalizer, RelocalizerConfig, Weighting};
 
 #[test]
@@ -14,11 +14,7 @@ fn turned_round_pair_registers_with_nfc() {
     let Some(data) = common::shared_data() else {
         return;
     };
-    let tr = read_calib_tr(&data.join("kitti/00/calib.txt")).unwrap();
-    let t = Trajectory::read(&data.join("kitti/poses/00.txt"), None)
-        .unwrap()
-        .camera_to_lidar(&tr)
-        .unwrap();
+    let t = common::kitti_lidar_poses(&data, "00");
     let truth = t.poses[94].inverse() * t.poses[95];
     let a = read_kitti_bin(&data.join("kitti/00/velodyne/000095.bin")).unwrap();
     let b = read_kitti_bin(&data.join("kitti/00/velodyne/000094.bin")).unwrap();

@@ -8,17 +8,9 @@ use std::collections::HashSet;
 use std::path::Path;
 
 use placemap::dataset::Dataset;
-use placemap::pose::{Trajectory, read_calib_tr, revisit_frames};
+use placemap::pose::{Trajectory, revisit_frames};
 use placemap::sim::raycast::Class;
 use placemap::sim::{LidarModel, SensorPreset, SimulateJob, Simulator, simulate_dataset};
-
-fn lidar_00(data: &Path) -> Trajectory {
-    let tr = read_calib_tr(&data.join("kitti/00/calib.txt")).unwrap();
-    Trajectory::read(&data.join("kitti/poses/00.txt"), None)
-        .unwrap()
-        .camera_to_lidar(&tr)
-        .unwrap()
-}
 
 fn job(
     data: &Path,
@@ -100,7 +92,7 @@ fn dataset_reads_back_with_the_real_revisits() {
     let ds = Dataset::open(&out, None).unwrap();
     assert_eq!(ds.len(), 2271);
     let traj = ds.trajectory.as_ref().unwrap();
-    let real = lidar_00(&data);
+    let real = common::kitti_lidar_poses(&data, "00");
     // every written pose is the real LiDAR pose of its source frame, but for
     // its height, which sits the sensor on the simulated road
     let mut lift = Vec::new();
@@ -133,11 +125,7 @@ fn no_frame_of_08_is_empty() {
     let Some(data) = common::shared_data() else {
         return;
     };
-    let tr = read_calib_tr(&data.join("kitti/poses/Tr_04-12.txt")).unwrap();
-    let t = Trajectory::read(&data.join("kitti/poses/08.txt"), None)
-        .unwrap()
-        .camera_to_lidar(&tr)
-        .unwrap();
+    let t = common::kitti_lidar_poses(&data, "08");
     let sim = Simulator::new(&t, common::tiny_sensor(), 0, true);
     let rays = common::tiny_sensor().rays();
     for i in (0..t.len()).step_by(7) {
@@ -154,7 +142,7 @@ fn scans_look_like_kitti() {
     let Some(data) = common::shared_data() else {
         return;
     };
-    let t = lidar_00(&data);
+    let t = common::kitti_lidar_poses(&data, "00");
     let sim = Simulator::new(&t, LidarModel::preset(SensorPreset::Hdl64), 0, true);
     for i in [300, 1500, 3000] {
         let s = sim.scan(&sim.render_pose(&t.poses[i]), t.time(i), i as u64);
@@ -199,7 +187,7 @@ fn a_revisit_sees_the_same_world() {
     let Some(data) = common::shared_data() else {
         return;
     };
-    let t = lidar_00(&data);
+    let t = common::kitti_lidar_poses(&data, "00");
     let pos = t.positions();
     // a loop closure of 00: the frame near 4450 that comes back to the start
     let j = 4450;

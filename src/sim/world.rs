@@ -728,16 +728,16 @@ fn lot(
             }
         }
     } else if kind < 0.8 {
-        let hedge = Rect {
-            hw: rng.range(0.4, 0.8),
-            ..front
-        };
-        if let Some(z0) = claim(f, layout, terrain, hedge, 0.0) {
-            prims.push(Primitive {
-                shape: hedge.shape(z0 - 0.1, z0 + rng.range(0.7, 1.8)),
-                material: mat(Class::Vegetation, rng.range(0.35, 0.55), 0.25),
-            });
-        }
+        hedge(
+            rng,
+            layout,
+            terrain,
+            f,
+            front,
+            (0.4, 0.8),
+            (0.7, 1.8),
+            prims,
+        );
     }
     for _ in 0..rng.range(2.0, 9.0) as usize {
         let c = at(rng.range(1.0, frontage - 1.0), edge + rng.range(2.5, 16.0));
@@ -748,14 +748,7 @@ fn lot(
         } else {
             let rx = rng.range(0.5, 1.6);
             if let Some(z0) = claim(f, layout, terrain, square(c, rx), 0.5) {
-                let rz = rng.range(0.4, 1.1);
-                prims.push(Primitive {
-                    shape: Shape::Ellipsoid {
-                        c: [c[0], c[1], z0 + 0.6 * rz],
-                        r: [rx, rx * rng.range(0.7, 1.3), rz],
-                    },
-                    material: mat(Class::Vegetation, rng.range(0.35, 0.55), 0.2),
-                });
+                shrub(rng, c, rx, z0, (0.4, 1.1), prims);
             }
         }
     }
@@ -804,16 +797,16 @@ fn garden(
         hw: 0.1,
     };
     if rng.chance(0.45) {
-        let hedge = Rect {
-            hw: rng.range(0.3, 0.6),
-            ..front
-        };
-        if let Some(z0) = claim(f, layout, terrain, hedge, 0.0) {
-            prims.push(Primitive {
-                shape: hedge.shape(z0 - 0.1, z0 + rng.range(0.6, 1.6)),
-                material: mat(Class::Vegetation, rng.range(0.35, 0.55), 0.25),
-            });
-        }
+        hedge(
+            rng,
+            layout,
+            terrain,
+            f,
+            front,
+            (0.3, 0.6),
+            (0.6, 1.6),
+            prims,
+        );
     } else if rng.chance(0.4)
         && let Some(z0) = claim(f, layout, terrain, front, 0.0)
     {
@@ -829,16 +822,52 @@ fn garden(
             edge + 0.8 + rng.range(0.0, (depth - 1.0).max(0.1)),
         );
         if let Some(z0) = claim(f, layout, terrain, square(c, rx), 0.2) {
-            let rz = rng.range(0.4, 1.3);
-            prims.push(Primitive {
-                shape: Shape::Ellipsoid {
-                    c: [c[0], c[1], z0 + 0.6 * rz],
-                    r: [rx, rx * rng.range(0.7, 1.3), rz],
-                },
-                material: mat(Class::Vegetation, rng.range(0.35, 0.55), 0.2),
-            });
+            shrub(rng, c, rx, z0, (0.4, 1.3), prims);
         }
     }
+}
+
+/// A hedge along `front`, of half-width and height drawn from the ranges.
+#[allow(clippy::too_many_arguments)]
+fn hedge(
+    rng: &mut SimRng,
+    layout: &Layout,
+    terrain: &Terrain,
+    f: &mut Fields,
+    front: Rect,
+    half_width: (f32, f32),
+    height: (f32, f32),
+    prims: &mut Vec<Primitive>,
+) {
+    let hedge = Rect {
+        hw: rng.range(half_width.0, half_width.1),
+        ..front
+    };
+    if let Some(z0) = claim(f, layout, terrain, hedge, 0.0) {
+        prims.push(Primitive {
+            shape: hedge.shape(z0 - 0.1, z0 + rng.range(height.0, height.1)),
+            material: mat(Class::Vegetation, rng.range(0.35, 0.55), 0.25),
+        });
+    }
+}
+
+/// A shrub of radius `rx` standing at `c`, its height drawn from `rz`.
+fn shrub(
+    rng: &mut SimRng,
+    c: [f32; 2],
+    rx: f32,
+    z0: f32,
+    rz: (f32, f32),
+    prims: &mut Vec<Primitive>,
+) {
+    let rz = rng.range(rz.0, rz.1);
+    prims.push(Primitive {
+        shape: Shape::Ellipsoid {
+            c: [c[0], c[1], z0 + 0.6 * rz],
+            r: [rx, rx * rng.range(0.7, 1.3), rz],
+        },
+        material: mat(Class::Vegetation, rng.range(0.35, 0.55), 0.2),
+    });
 }
 
 fn tree(rng: &mut SimRng, c: [f32; 2], z0: f32, prims: &mut Vec<Primitive>) {

@@ -29,3 +29,16 @@ pub fn tiny_sensor() -> placemap::sim::LidarModel {
     m.name = "tiny".into();
     m
 }
+
+/// A real KITTI ground-truth trajectory (`00`, `08`, …) in the LiDAR frame.
+pub fn kitti_lidar_poses(data: &std::path::Path, seq: &str) -> placemap::Trajectory {
+    let tr_file = match seq {
+        "00" | "01" | "02" => "Tr_00-02.txt",
+        _ => "Tr_04-12.txt",
+    };
+    let tr = placemap::pose::read_calib_tr(&data.join("kitti/poses").join(tr_file)).unwrap();
+    placemap::Trajectory::read(&data.join(format!("kitti/poses/{seq}.txt")), None)
+        .unwrap()
+        .camera_to_lidar(&tr)
+        .unwrap()
+}
