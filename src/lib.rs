@@ -6,7 +6,10 @@
 //! 2. [`ground`]: every point gets its ground probability P_G;
 //! 3. [`descriptor`]: a global descriptor (Scan Context) of the scan;
 //! 4. [`index`]: the map's keyframes nearest to it, re-ranked;
-//! 5. (local features, UOT and pose follow in later stages).
+//! 5. [`features`]: keypoints with local features F;
+//! 6. [`uot`]: the unbalanced transport plan between query and candidates;
+//! 7. [`relocalize`]: NFC weights, weighted Kabsch ([`registration`]), ICP,
+//!    confidence.
 //!
 //! [`eval`] runs the paper's protocols over whole sequences.
 //!
