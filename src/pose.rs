@@ -192,8 +192,9 @@ impl Trajectory {
             }
             match format {
                 PoseFormat::Kitti => {
-                    let a: [f64; 12] = v.try_into().expect("length checked");
-                    traj.poses.push(Pose::from_kitti(&a));
+                    if let Ok(a) = <[f64; 12]>::try_from(v.as_slice()) {
+                        traj.poses.push(Pose::from_kitti(&a));
+                    }
                 }
                 PoseFormat::Tum => {
                     let q = nalgebra::Quaternion::new(v[7], v[4], v[5], v[6]);
