@@ -46,6 +46,51 @@ pub fn weighted_kabsch(a: &[[f32; 3]], b: &[[f32; 3]], w: &[f32]) -> Option<Pose
     ))
 }
 
+/// The translation and yaw minimising Σ w_i ‖T a_i − b_i‖² with T upright
+/// (rotation about z only): the closed-form 2-D Kabsch on x, y, and the
+/// weighted mean offset in z. A ground vehicle's relative pose is nearly
+/// upright, and without this prior a correspondence set dominated by
+/// vertical walls can flip the solution over; ICP then refines roll and
+/// pitch.
+pub fn weighted_kabsch_upright(a: &[[f32; 3]], b: &[[f32; 3]], w: &[f32]) -> Option<Pose> {
+    let total: f64 = w.iter().map(|&x| x.max(0.0) as f64).sum();
+    if a.len() != b.len() || a.len() != w.len() || total <= 1e-12 {
+        return None;
+    }
+    let (mut ca, mut cb) = ([0.0f64; 3], [0.0f64; 3]);
+    for ((p, q), &wi) in a.iter().zip(b).zip(w) {
+        let wi = wi.max(0.0) as f64;
+        for k in 0..3 {
+            ca[k] += p[k] as f64 * wi;
+            cb[k] += q[k] as f64 * wi;
+        }
+    }
+    ca.iter_mut().for_each(|v| *v /= total);
+    cb.iter_mut().for_each(|v| *v /= total);
+    let (mut sxx, mut sxy) = (0.0f64, 0.0f64);
+    for ((p, q), &wi) in a.iter().zip(b).zip(w) {
+        let wi = wi.max(0.0) as f64;
+        let (ax, ay) = (p[0] as f64 - ca[0], p[1] as f64 - ca[1]);
+        let (bx, by) = (q[0] as f64 - cb[0], q[1] as f64 - cb[1]);
+        sxx += wi * (ax * bx + ay * by);
+        sxy += wi * (ax * by - ay * bx);
+    }
+    if sxx == 0.0 && sxy == 0.0 {
+        return None;
+    }
+    let yaw = sxy.atan2(sxx);
+    let (s, c) = yaw.sin_cos();
+    let t = Vector3::new(
+        cb[0] - (c * ca[0] - s * ca[1]),
+        cb[1] - (s * ca[0] + c * ca[1]),
+        cb[2] - ca[2],
+    );
+    Some(Pose::from_parts(
+        t,
+        UnitQuaternion::from_euler_angles(0.0, 0.0, yaw),
+    ))
+}
+
 /// Point-to-plane ICP settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct IcpConfig {
@@ -230,6 +275,15 @@ mod tests {
         let est = weighted_kabsch(&a, &b2, &w2).unwrap();
         assert!((est.translation() - truth.translation()).norm() < 1e-4);
         assert!(weighted_kabsch(&a, &b, &vec![0.0; a.len()]).is_none());
+        // upright: exact for a pure yaw motion
+        let yaw_only = Pose::from_parts(
+            Vector3::new(-3.0, 1.0, 0.2),
+            UnitQuaternion::from_euler_angles(0.0, 0.0, -2.2),
+        );
+        let b3: Vec<[f32; 3]> = a.iter().map(|p| yaw_only.transform_point(*p)).collect();
+        let est = weighted_kabsch_upright(&a, &b3, &w).unwrap();
+        assert!((est.translation() - yaw_only.translation()).norm() < 1e-4);
+        assert!(est.0.rotation.angle_to(&yaw_only.0.rotation) < 1e-5);
     }
 
     #[test]

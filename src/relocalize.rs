@@ -23,7 +23,7 @@ use crate::error::{Error, Result};
 use crate::features::{Fpfh, LocalFeatures, PointTree, farthest_point_sampling, normals};
 use crate::ground::{GroundConfig, GroundProbability};
 use crate::pose::Pose;
-use crate::registration::{IcpConfig, IcpTarget, weighted_kabsch};
+use crate::registration::{IcpConfig, IcpTarget, weighted_kabsch, weighted_kabsch_upright};
 use crate::uot::{Iterations, UnbalancedSinkhorn, cosine_cost, cpu_device};
 use crate::voxel::voxel_downsample;
 
@@ -56,6 +56,9 @@ pub struct RelocalizerConfig {
     pub icp: IcpConfig,
     pub ground: GroundConfig,
     pub dtype: DType,
+    /// Solve the UOT pose upright (x, y, z, yaw) and leave roll and pitch
+    /// to ICP: a ground vehicle's relative pose is nearly upright.
+    pub upright: bool,
 }
 
 impl Default for RelocalizerConfig {
@@ -76,6 +79,7 @@ impl Default for RelocalizerConfig {
             icp: IcpConfig::default(),
             ground: GroundConfig::default(),
             dtype: DType::F32,
+            upright: true,
         }
     }
 }
@@ -270,7 +274,12 @@ impl Relocalizer {
                     [0.0; 3]
                 });
             }
-            weighted_kabsch(&query.keypoints, &matches, &weights).map(|t| (t, weights, matches))
+            let pose = if c.upright {
+                weighted_kabsch_upright(&query.keypoints, &matches, &weights)
+            } else {
+                weighted_kabsch(&query.keypoints, &matches, &weights)
+            };
+            pose.map(|t| (t, weights, matches))
         };
         let Some((mut pose, mut weights, mut matches)) = solve(None) else {
             return (Pose::identity(), 0.0);
