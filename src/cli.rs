@@ -169,6 +169,9 @@ pub struct RegistrationArgs {
     /// Turn each source by 0, 90, 180 and −143° and shift it a few metres.
     #[arg(long)]
     pub perturb: bool,
+    /// Use Scan Context's yaw as a second starting pose.
+    #[arg(long)]
+    pub yaw_hint: bool,
     /// At most this many revisit pairs, evenly spread.
     #[arg(long)]
     pub max_pairs: Option<usize>,
@@ -1123,6 +1126,7 @@ fn eval_registration(a: RegistrationArgs, progress: bool) -> Result<()> {
             pairs: a.pairs.clone(),
             max_pairs: a.max_pairs,
             perturb: a.perturb,
+            yaw_hint: a.yaw_hint,
             ..Default::default()
         };
         let mut r = evaluate(&ds, &cfg, progress)?;

@@ -236,7 +236,13 @@ impl Relocalizer {
     }
 
     /// Steps 3–5 for one candidate: weights, matches, Kabsch, EM rounds.
-    fn uot_pose(&self, query: &PreparedScan, cand: &PreparedScan, plan: &[f32]) -> (Pose, f64) {
+    fn uot_pose(
+        &self,
+        query: &PreparedScan,
+        cand: &PreparedScan,
+        plan: &[f32],
+        yaw_hint: Option<f32>,
+    ) -> (Pose, f64) {
         let c = &self.config;
         let (n, m) = (query.keypoints.len(), cand.keypoints.len());
         let ground_w = |i: usize, j: usize| match c.weighting {
@@ -281,30 +287,58 @@ impl Relocalizer {
             };
             pose.map(|t| (t, weights, matches))
         };
-        let Some((mut pose, mut weights, mut matches)) = solve(None) else {
+        let Some(first) = solve(None) else {
             return (Pose::identity(), 0.0);
         };
-        if c.weighting == Weighting::Nfc {
-            let mut sigma = c.sigma;
-            for _ in 0..c.em_rounds {
-                match solve(Some((&pose, sigma))) {
-                    Some((p, w, mt)) => (pose, weights, matches) = (p, w, mt),
-                    None => break,
+        // hypotheses for EM: the plan's own pose, and, with a yaw hint (Scan
+        // Context's), the same centroids turned by the hint
+        let mut starts = vec![first.0];
+        if let Some(yaw) = yaw_hint {
+            let total: f32 = first.1.iter().sum::<f32>().max(1e-12);
+            let centroid = |pts: &[[f32; 3]]| {
+                let mut c = [0.0f32; 3];
+                for (p, w) in pts.iter().zip(&first.1) {
+                    (0..3).for_each(|k| c[k] += p[k] * w / total);
                 }
-                sigma *= c.sigma_decay;
+                c
+            };
+            let (ca, cb) = (centroid(&query.keypoints), centroid(&first.2));
+            let rot = nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.0, yaw as f64);
+            let ra = rot * nalgebra::Vector3::new(ca[0] as f64, ca[1] as f64, ca[2] as f64);
+            let t = nalgebra::Vector3::new(cb[0] as f64, cb[1] as f64, cb[2] as f64) - ra;
+            starts.push(Pose::from_parts(t, rot));
+        }
+        let support_of = |pose: &Pose, weights: &[f32], matches: &[[f32; 3]]| -> f64 {
+            let total = weights.iter().map(|&w| w as f64).sum::<f64>().max(1e-12);
+            (0..n)
+                .filter(|&i| {
+                    let p = pose.transform_point(query.keypoints[i]);
+                    let q = matches[i];
+                    (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2) < 1.0
+                })
+                .map(|i| weights[i] as f64)
+                .sum::<f64>()
+                / total
+        };
+        let mut best: Option<(Pose, f64)> = None;
+        for start in starts {
+            let (mut pose, mut weights, mut matches) = (start, first.1.clone(), first.2.clone());
+            if c.weighting == Weighting::Nfc {
+                let mut sigma = c.sigma;
+                for _ in 0..c.em_rounds {
+                    match solve(Some((&pose, sigma))) {
+                        Some((p, w, mt)) => (pose, weights, matches) = (p, w, mt),
+                        None => break,
+                    }
+                    sigma *= c.sigma_decay;
+                }
+            }
+            let support = support_of(&pose, &weights, &matches);
+            if best.is_none_or(|b| support > b.1) {
+                best = Some((pose, support));
             }
         }
-        // weighted correspondences that agree with the pose within 1 m
-        let support: f64 = (0..n)
-            .filter(|&i| {
-                let p = pose.transform_point(query.keypoints[i]);
-                let q = matches[i];
-                (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2) < 1.0
-            })
-            .map(|i| weights[i] as f64)
-            .sum::<f64>()
-            / weights.iter().map(|&w| w as f64).sum::<f64>().max(1e-12);
-        (pose, support)
+        best.unwrap_or((first.0, 0.0))
     }
 
     /// Registers a prepared query against prepared candidates: the answers,
@@ -313,6 +347,18 @@ impl Relocalizer {
         &self,
         query: &PreparedScan,
         candidates: &[&PreparedScan],
+    ) -> Result<(Vec<Relocalization>, Timings)> {
+        self.relocalize_hinted(query, candidates, &[])
+    }
+
+    /// As [`Relocalizer::relocalize`], with an optional yaw hint per
+    /// candidate (query frame → candidate frame, radians; Scan Context's
+    /// column shift gives one), tried as a second starting pose.
+    pub fn relocalize_hinted(
+        &self,
+        query: &PreparedScan,
+        candidates: &[&PreparedScan],
+        yaw_hints: &[Option<f32>],
     ) -> Result<(Vec<Relocalization>, Timings)> {
         let mut timings = Timings::default();
         if candidates.is_empty() {
@@ -324,7 +370,8 @@ impl Relocalizer {
         let mut out = Vec::with_capacity(candidates.len());
         for (k, cand) in candidates.iter().enumerate() {
             let t = Instant::now();
-            let (uot_pose, support) = self.uot_pose(query, cand, &plans[k]);
+            let hint = yaw_hints.get(k).copied().flatten();
+            let (uot_pose, support) = self.uot_pose(query, cand, &plans[k], hint);
             timings.pose_ms += t.elapsed().as_secs_f64() * 1e3;
             let t = Instant::now();
             let source = query.icp.points.as_slice();

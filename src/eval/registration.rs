@@ -12,6 +12,7 @@ use nalgebra::{UnitQuaternion, Vector3};
 use serde::Serialize;
 
 use crate::dataset::Dataset;
+use crate::descriptor::{GlobalDescriptor, GroundMode, ScanContext, ScanContextConfig};
 use crate::error::{Error, Result};
 use crate::ground::GroundProbability;
 use crate::pose::Pose;
@@ -28,6 +29,8 @@ pub struct RegistrationConfig {
     pub max_pairs: Option<usize>,
     /// Turn and shift each source by the perturbation set.
     pub perturb: bool,
+    /// Give the relocalizer Scan Context's yaw (ground dropped) as a hint.
+    pub yaw_hint: bool,
     pub revisit_radius: f64,
     pub min_gap: usize,
     pub first_query: usize,
@@ -40,6 +43,7 @@ impl Default for RegistrationConfig {
             pairs: None,
             max_pairs: None,
             perturb: false,
+            yaw_hint: false,
             revisit_radius: 4.0,
             min_gap: 50,
             first_query: 100,
@@ -171,11 +175,19 @@ pub fn evaluate(
     let bar = progress_bar((targets.len() + pairs.len()) as u64, progress);
     let mut prepared: std::collections::HashMap<usize, PreparedScan> =
         std::collections::HashMap::new();
+    let mut target_clouds = std::collections::HashMap::new();
     for &k in &targets {
         let f = ds.load(k)?;
         prepared.insert(k, reloc.prepare(&f.cloud, &mut ground)?);
+        if cfg.yaw_hint {
+            target_clouds.insert(k, f.cloud);
+        }
         bar.inc(1);
     }
+    let sc = ScanContext::new(ScanContextConfig {
+        ground: GroundMode::Drop,
+        ..Default::default()
+    });
     let perturbations: &[(f64, [f64; 2])] = if cfg.perturb {
         &PERTURBATIONS
     } else {
@@ -199,7 +211,21 @@ pub fn evaluate(
             let t = Instant::now();
             let mut g = ground.clone();
             let q = reloc.prepare(&moved, &mut g)?;
-            let (answers, _) = reloc.relocalize(&q, &[&prepared[&j]])?;
+            let hint = if cfg.yaw_hint {
+                let target_cloud = &target_clouds[&j];
+                let (pq, pt) = (
+                    ground.estimate_frozen(&moved),
+                    ground.estimate_frozen(target_cloud),
+                );
+                let (dq, dt) = (
+                    sc.describe(&moved, Some(&pq)),
+                    sc.describe(target_cloud, Some(&pt)),
+                );
+                sc.distance(&dq, &dt).1
+            } else {
+                None
+            };
+            let (answers, _) = reloc.relocalize_hinted(&q, &[&prepared[&j]], &[hint])?;
             let ms = t.elapsed().as_secs_f64() * 1e3;
             let Some(best) = answers.first() else {
                 continue;
