@@ -108,7 +108,9 @@ pub struct Relocalization {
     pub uot_pose: Pose,
     pub fitness: f64,
     pub rmse: f64,
-    /// Σ w_i over keypoints whose match is within 1 m after alignment.
+    /// The share of the plan's weight (Σ w_i) on keypoints whose match lies
+    /// within 1 m after alignment: the weighted correspondences that agree,
+    /// as a fraction in [0, 1].
     pub correspondences: f64,
     pub confidence: f64,
 }
