@@ -10,6 +10,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use rayon::prelude::*;
+
 use crate::cloud::PointCloud;
 use crate::math::fast_atan2;
 
@@ -168,33 +170,51 @@ impl GlobalDescriptor for ScanContext {
     fn describe(&self, cloud: &PointCloud, ground_prob: Option<&[f32]>) -> ScanContextDescriptor {
         let c = &self.config;
         let (nr, ns) = (c.rings, c.sectors);
-        let mut desc = vec![f32::NEG_INFINITY; nr * ns];
         let ring_w = c.max_range / nr as f32;
         let sec_w = std::f32::consts::TAU / ns as f32;
         let max2 = c.max_range * c.max_range;
-        for (i, p) in cloud.points.iter().enumerate() {
-            let pg = ground_prob.and_then(|g| g.get(i)).copied().unwrap_or(0.0);
-            let mut h = p[2] + c.sensor_height;
-            match c.ground {
-                GroundMode::Keep => {}
-                GroundMode::Drop if pg > 0.5 => continue,
-                GroundMode::Drop => {}
-                GroundMode::Weight => h *= 1.0 - pg,
-            }
-            let r2 = p[0] * p[0] + p[1] * p[1];
-            if r2 >= max2 || r2 == 0.0 {
-                continue;
-            }
-            let r = r2.sqrt();
-            let mut theta = fast_atan2(p[1], p[0]);
-            if theta < 0.0 {
-                theta += std::f32::consts::TAU;
-            }
-            let ring = ((r / ring_w) as usize).min(nr - 1);
-            let sector = ((theta / sec_w) as usize).min(ns - 1);
-            let bin = &mut desc[sector * nr + ring];
-            *bin = bin.max(h);
-        }
+        // bins in parallel over chunks of points, merged by max
+        let chunk = 16_384;
+        let mut desc = cloud
+            .points
+            .par_chunks(chunk)
+            .enumerate()
+            .fold(
+                || vec![f32::NEG_INFINITY; nr * ns],
+                |mut bins, (k, pts)| {
+                    for (off, p) in pts.iter().enumerate() {
+                        let i = k * chunk + off;
+                        let pg = ground_prob.and_then(|g| g.get(i)).copied().unwrap_or(0.0);
+                        let mut h = p[2] + c.sensor_height;
+                        match c.ground {
+                            GroundMode::Keep => {}
+                            GroundMode::Drop if pg > 0.5 => continue,
+                            GroundMode::Drop => {}
+                            GroundMode::Weight => h *= 1.0 - pg,
+                        }
+                        let r2 = p[0] * p[0] + p[1] * p[1];
+                        if r2 >= max2 || r2 == 0.0 {
+                            continue;
+                        }
+                        let mut theta = fast_atan2(p[1], p[0]);
+                        if theta < 0.0 {
+                            theta += std::f32::consts::TAU;
+                        }
+                        let ring = ((r2.sqrt() / ring_w) as usize).min(nr - 1);
+                        let sector = ((theta / sec_w) as usize).min(ns - 1);
+                        let bin = &mut bins[sector * nr + ring];
+                        *bin = bin.max(h);
+                    }
+                    bins
+                },
+            )
+            .reduce(
+                || vec![f32::NEG_INFINITY; nr * ns],
+                |mut a, b| {
+                    a.iter_mut().zip(&b).for_each(|(x, y)| *x = x.max(*y));
+                    a
+                },
+            );
         for v in &mut desc {
             if !v.is_finite() {
                 *v = 0.0;
