@@ -2,6 +2,7 @@
 //! point-to-plane ICP to refine it.
 
 use nalgebra::{Matrix3, Matrix6, Rotation3, UnitQuaternion, Vector3, Vector6};
+use rayon::prelude::*;
 
 use crate::features::{PointTree, normals};
 use crate::pose::Pose;
@@ -181,28 +182,35 @@ impl IcpTarget {
         let max2 = cfg.max_distance * cfg.max_distance;
         while it < cfg.max_iterations {
             it += 1;
-            let mut ata = Matrix6::<f64>::zeros();
-            let mut atb = Vector6::<f64>::zeros();
-            let mut used = 0;
-            for p in source {
-                let q = pose.transform_point(*p);
-                let (j, d2) = self.tree.nearest(&q);
-                if d2 > max2 {
-                    continue;
-                }
-                let (t, n) = (self.points[j], self.normals[j]);
-                let qv = Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64);
-                let nv = Vector3::new(n[0] as f64, n[1] as f64, n[2] as f64);
-                let r = (qv - Vector3::new(t[0] as f64, t[1] as f64, t[2] as f64)).dot(&nv);
-                let c = qv.cross(&nv);
-                let row = Vector6::new(c.x, c.y, c.z, nv.x, nv.y, nv.z);
-                // a robust (Geman–McClure-like) weight keeps outliers quiet
-                let k = 0.3 * cfg.max_distance as f64;
-                let w = (k * k) / (k * k + r * r).powi(1);
-                ata += row * row.transpose() * w;
-                atb -= row * r * w;
-                used += 1;
-            }
+            let k = 0.3 * cfg.max_distance as f64;
+            let (ata, atb, used) = source
+                .par_iter()
+                .fold(
+                    || (Matrix6::<f64>::zeros(), Vector6::<f64>::zeros(), 0usize),
+                    |(mut ata, mut atb, mut used), p| {
+                        let q = pose.transform_point(*p);
+                        let (j, d2) = self.tree.nearest(&q);
+                        if d2 <= max2 {
+                            let (t, n) = (self.points[j], self.normals[j]);
+                            let qv = Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64);
+                            let nv = Vector3::new(n[0] as f64, n[1] as f64, n[2] as f64);
+                            let r =
+                                (qv - Vector3::new(t[0] as f64, t[1] as f64, t[2] as f64)).dot(&nv);
+                            let c = qv.cross(&nv);
+                            let row = Vector6::new(c.x, c.y, c.z, nv.x, nv.y, nv.z);
+                            // a robust (Geman–McClure-like) weight keeps outliers quiet
+                            let w = (k * k) / (k * k + r * r);
+                            ata += row * row.transpose() * w;
+                            atb -= row * r * w;
+                            used += 1;
+                        }
+                        (ata, atb, used)
+                    },
+                )
+                .reduce(
+                    || (Matrix6::<f64>::zeros(), Vector6::<f64>::zeros(), 0usize),
+                    |a, b| (a.0 + b.0, a.1 + b.1, a.2 + b.2),
+                );
             if used < 6 {
                 break;
             }

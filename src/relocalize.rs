@@ -16,6 +16,7 @@
 use std::time::Instant;
 
 use burn::tensor::{DType, Device, Tensor, TensorData};
+use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::cloud::PointCloud;
@@ -252,36 +253,39 @@ impl Relocalizer {
             _ => (1.0 - query.ground_prob[i]) * (1.0 - cand.ground_prob[j]),
         };
         let solve = |geo: Option<(&Pose, f32)>| -> Option<(Pose, Vec<f32>, Vec<[f32; 3]>)> {
-            let mut matches = Vec::with_capacity(n);
-            let mut weights = Vec::with_capacity(n);
-            for i in 0..n {
-                let ta = geo.map(|(t, _)| t.transform_point(query.keypoints[i]));
-                let (mut w, mut acc) = (0.0f32, [0.0f32; 3]);
-                for j in 0..m {
-                    let mut cij = plan[i * m + j] * ground_w(i, j);
-                    if let (Some(p), Some((_, sigma))) = (ta, geo) {
-                        let q = cand.keypoints[j];
-                        let d2 =
-                            (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2);
-                        cij *= (-d2 / (sigma * sigma)).exp();
+            // each keypoint's match is independent: rows in parallel
+            let (weights, matches): (Vec<f32>, Vec<[f32; 3]>) = (0..n)
+                .into_par_iter()
+                .map(|i| {
+                    let ta = geo.map(|(t, _)| t.transform_point(query.keypoints[i]));
+                    let (mut w, mut acc) = (0.0f32, [0.0f32; 3]);
+                    for j in 0..m {
+                        let mut cij = plan[i * m + j] * ground_w(i, j);
+                        if let (Some(p), Some((_, sigma))) = (ta, geo) {
+                            let q = cand.keypoints[j];
+                            let d2 = (p[0] - q[0]).powi(2)
+                                + (p[1] - q[1]).powi(2)
+                                + (p[2] - q[2]).powi(2);
+                            cij *= (-d2 / (sigma * sigma)).exp();
+                        }
+                        if cij > 0.0 {
+                            w += cij;
+                            let q = cand.keypoints[j];
+                            acc = [
+                                acc[0] + cij * q[0],
+                                acc[1] + cij * q[1],
+                                acc[2] + cij * q[2],
+                            ];
+                        }
                     }
-                    if cij > 0.0 {
-                        w += cij;
-                        let q = cand.keypoints[j];
-                        acc = [
-                            acc[0] + cij * q[0],
-                            acc[1] + cij * q[1],
-                            acc[2] + cij * q[2],
-                        ];
-                    }
-                }
-                weights.push(w);
-                matches.push(if w > 0.0 {
-                    [acc[0] / w, acc[1] / w, acc[2] / w]
-                } else {
-                    [0.0; 3]
-                });
-            }
+                    let matched = if w > 0.0 {
+                        [acc[0] / w, acc[1] / w, acc[2] / w]
+                    } else {
+                        [0.0; 3]
+                    };
+                    (w, matched)
+                })
+                .unzip();
             let pose = if c.upright {
                 weighted_kabsch_upright(&query.keypoints, &matches, &weights)
             } else {
