@@ -19,7 +19,7 @@ use crate::pose::{Trajectory, revisit_frames};
 use crate::relocalize::{Relocalizer, RelocalizerConfig, Weighting};
 use crate::render::{Colouring, render_bev, render_pr_curves};
 use crate::sim::{LidarModel, SensorPreset, SimulateJob, Simulator, simulate_dataset};
-use crate::stats::{RANGE_EDGES, ScanStats, scan_stats};
+use crate::stats::{RANGE_EDGES, ScanStats, percentile, scan_stats};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -336,33 +336,9 @@ pub fn run(cli: Cli) -> Result<()> {
                 stride: a.stride,
                 frames: a.frames.unwrap_or((0, None)),
                 moving_cars: !a.no_moving_cars,
+                overview: a.overview.clone(),
             };
             let r = simulate_dataset(&job, tty)?;
-            if let Some(png) = &a.overview {
-                let traj = Trajectory::read(&a.out.join("poses.txt"), None)?;
-                let sim = Simulator::new(
-                    &Trajectory::read(&job.trajectory, None)?.camera_to_lidar(
-                        &match &job.calib {
-                            Some(c) => crate::pose::read_calib_tr(c)?,
-                            None => nalgebra::Matrix4::identity(),
-                        },
-                    )?,
-                    job.sensor.clone(),
-                    job.seed,
-                    job.moving_cars,
-                );
-                let (top, shade) = sim.overview(&traj.poses[0], traj.time(0), 60.0, 0.1);
-                // rotate into the first frame's heading so it matches its scan
-                let inv = crate::pose::Pose::from_parts(
-                    nalgebra::Vector3::zeros(),
-                    traj.poses[0].0.rotation,
-                )
-                .inverse();
-                let top = PointCloud::from_points(
-                    top.points.iter().map(|p| inv.transform_point(*p)).collect(),
-                );
-                render_bev(png, &[(&top, Colouring::Values(&shade))], 60.0, 800)?;
-            }
             if a.json {
                 print_json(&json!(r));
             } else {
@@ -714,14 +690,12 @@ fn bench_simulate(
     let step = (traj.len() / scans.max(1)).max(1);
     let frames: Vec<usize> = (0..traj.len()).step_by(step).take(scans).collect();
     // one scan at a time (latency), then frames in parallel (throughput)
-    let t1 = std::time::Instant::now();
     let mut lat = Vec::new();
     for &i in frames.iter().take(10) {
         let t = std::time::Instant::now();
         std::hint::black_box(sim.scan(&sim.render_pose(&traj.poses[i]), traj.time(i), i as u64));
         lat.push(t.elapsed().as_secs_f64() * 1e3);
     }
-    let _ = t1;
     let t2 = std::time::Instant::now();
     let pts: usize = frames
         .par_iter()
@@ -866,11 +840,7 @@ fn bench_ground(scans: &Path, repeat: usize, as_json: bool) -> Result<()> {
     let stats = |mut v: Vec<f64>| {
         v.sort_by(f64::total_cmp);
         let mean = v.iter().sum::<f64>() / v.len().max(1) as f64;
-        (
-            mean,
-            v[v.len() / 2],
-            v[(v.len() * 99 / 100).min(v.len() - 1)],
-        )
+        (mean, percentile(&v, 0.5), percentile(&v, 0.99))
     };
     let one = stats(run(1)?);
     let all_threads = rayon::current_num_threads();
@@ -1022,10 +992,10 @@ fn bench_scan_context(scans: &Path, sizes: &[usize], queries: usize, as_json: bo
             ms.push(t.elapsed().as_secs_f64() * 1e3);
         }
         ms.sort_by(f64::total_cmp);
-        let pick = |q: f64| ms[((ms.len() - 1) as f64 * q).round() as usize];
+        let pick = |q: f64| percentile(&ms, q);
         rows.push(json!({"keyframes": size, "query_ms_p50": pick(0.5), "query_ms_p99": pick(0.99), "rebuild_ms": rebuild_ms}));
     }
-    let pick = |q: f64| desc_ms[((desc_ms.len() - 1) as f64 * q).round() as usize];
+    let pick = |q: f64| percentile(&desc_ms, q);
     let v = json!({"descriptor_ms_p50": pick(0.5), "descriptor_ms_p99": pick(0.99), "scans": clouds.len(), "queries": rows});
     if as_json {
         print_json(&v);

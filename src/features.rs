@@ -365,7 +365,12 @@ mod tests {
             let d: f32 =
                 x.iter().zip(y).map(|(p, q)| (p - q).abs()).sum::<f32>() / x.iter().sum::<f32>();
             assert!(d < 0.05, "keypoint {k}: relative L1 {d}");
-            assert!((x.iter().sum::<f32>() - 300.0).abs() < 30.0 || x.iter().sum::<f32>() > 0.0);
+            // each of the three sub-histograms: 100 from the neighbours, 100 own
+            let total: f32 = x.iter().sum();
+            assert!(
+                (total - 600.0).abs() < 0.1,
+                "keypoint {k}: histogram mass {total}"
+            );
         }
         // a wall point and a ground point differ
         let (g, w) = (&fa[0..33], &fa[3 * 33..4 * 33]);

@@ -680,7 +680,7 @@ mod tests {
             assert!(agree as f64 / counted as f64 > 0.97, "{agree}/{counted}");
             assert!(p.iter().all(|v| (0.0..=1.0).contains(v)));
         }
-        // a point 0.5 m above the road takes far less than the road itself
+        // the adapted elevation threshold of the nearest ring follows the road
         let (e, _) = g.thresholds();
         assert!(e[0] < -1.5, "elevation threshold {e:?}");
     }

@@ -85,3 +85,12 @@ pub fn ground_mask(cloud: &PointCloud, sensor_height: f32) -> Vec<bool> {
         })
         .collect()
 }
+
+/// The `q`-quantile of sorted values (nearest rank), 0 for none: one
+/// definition for every benchmark and evaluation table.
+pub fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    sorted[((sorted.len() - 1) as f64 * q.clamp(0.0, 1.0)).round() as usize]
+}

@@ -54,9 +54,17 @@ fn simulate_then_info_and_convert() {
         .arg(data.join("kitti/00/calib.txt"))
         .arg("--out")
         .arg(&out)
+        .arg("--overview")
+        .arg(tmp.path().join("overview.png"))
         .output()
         .unwrap();
     let report = json_of(&st);
+    assert!(
+        std::fs::metadata(tmp.path().join("overview.png"))
+            .unwrap()
+            .len()
+            > 1000
+    );
     assert_eq!(report["frames"], 6);
     for f in [
         "poses.txt",

@@ -59,6 +59,7 @@ fn a_reverse_loop_is_recognised() {
             stride: 1,
             frames: (0, None),
             moving_cars: true,
+            overview: None,
         },
         false,
     )

@@ -2,8 +2,6 @@
 
 mod common;
 
-use std::process::Command;
-
 use placemap::ground::{GroundConfig, GroundProbability};
 use placemap::io::read_kitti_bin;
 use placemap::pose::Pose;
@@ -69,19 +67,12 @@ fn register_and_eval_registration_cli() {
         return;
     };
     let d = data.join("kitti/00/velodyne");
-    let out = Command::new(env!("CARGO_BIN_EXE_placemap"))
-        .arg("register")
-        .arg(d.join("000199.bin"))
-        .arg(d.join("000198.bin"))
-        .arg("--json")
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v = common::placemap_json([
+        "register".as_ref(),
+        d.join("000199.bin").as_os_str(),
+        d.join("000198.bin").as_os_str(),
+        "--json".as_ref(),
+    ]);
     let m: Vec<f64> = v["transform"]
         .as_array()
         .unwrap()
@@ -91,26 +82,18 @@ fn register_and_eval_registration_cli() {
     assert_eq!(m.len(), 12);
     assert!((m[3].hypot(m[7]) - 0.51).abs() < 0.1, "{m:?}");
     assert!(v["confidence"].as_f64().unwrap() > 0.4);
-    let out = Command::new(env!("CARGO_BIN_EXE_placemap"))
-        .args([
-            "eval",
-            "registration",
-            "--seq",
-            "00",
-            "--pairs",
-            "199:198",
-            "--json",
-            "--dataset",
-        ])
-        .arg(data.join("kitti"))
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let kitti = data.join("kitti");
+    let v = common::placemap_json([
+        "eval".as_ref(),
+        "registration".as_ref(),
+        "--seq".as_ref(),
+        "00".as_ref(),
+        "--pairs".as_ref(),
+        "199:198".as_ref(),
+        "--json".as_ref(),
+        "--dataset".as_ref(),
+        kitti.as_os_str(),
+    ]);
     for k in ["pairs", "success_rate", "rme_deg", "tme_m", "ms_per_pair"] {
         assert!(v[k].is_number(), "{k} missing: {v}");
     }

@@ -29,6 +29,7 @@ fn job(
         stride,
         frames,
         moving_cars: true,
+        overview: None,
     }
 }
 

@@ -23,6 +23,7 @@ use crate::ground::{GroundConfig, GroundProbability};
 use crate::index::{PlaceIndex, QueryOptions};
 use crate::pose::revisit_frames;
 use crate::sim::progress_bar;
+use crate::stats::percentile;
 
 /// What to evaluate.
 #[derive(Debug, Clone, Serialize)]
@@ -77,13 +78,6 @@ pub struct PlaceRecognitionReport {
     pub config: PlaceRecognitionConfig,
     pub protocol1_curve: Vec<PrPoint>,
     pub protocol2_curve: Vec<PrPoint>,
-}
-
-fn percentile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return 0.0;
-    }
-    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
 }
 
 /// Runs both protocols on `ds`.

@@ -295,6 +295,9 @@ pub struct SimulateJob {
     /// Frames [start, end) of the trajectory.
     pub frames: (usize, Option<usize>),
     pub moving_cars: bool,
+    /// Also render a top-down view of the world (±60 m) around the first
+    /// frame, turned to its heading, to this PNG.
+    pub overview: Option<PathBuf>,
 }
 
 /// What `simulate` did.
@@ -397,6 +400,24 @@ pub fn simulate_dataset(job: &SimulateJob, progress: bool) -> Result<SimulateRep
         "report": report,
     });
     write_json(&job.out.join("sim.json"), &meta)?;
+    if let (Some(png), Some(first), Some(&i)) = (&job.overview, out.poses.first(), selected.first())
+    {
+        let (top, shade) = sim.overview(first, traj.time(i), 60.0, 0.1);
+        // turn world axes into the first frame's heading, so it matches its scan
+        let heading = Pose::from_parts(nalgebra::Vector3::zeros(), first.0.rotation).inverse();
+        let top = PointCloud::from_points(
+            top.points
+                .iter()
+                .map(|p| heading.transform_point(*p))
+                .collect(),
+        );
+        crate::render::render_bev(
+            png,
+            &[(&top, crate::render::Colouring::Values(&shade))],
+            60.0,
+            800,
+        )?;
+    }
     Ok(report)
 }
 

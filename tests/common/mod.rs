@@ -42,3 +42,21 @@ pub fn kitti_lidar_poses(data: &std::path::Path, seq: &str) -> placemap::Traject
         .camera_to_lidar(&tr)
         .unwrap()
 }
+
+/// Runs the `placemap` binary, requires success, and parses its stdout as JSON.
+pub fn placemap_json<I, S>(args: I) -> serde_json::Value
+where
+    I: IntoIterator<Item = S>,
+    S: AsRef<std::ffi::OsStr>,
+{
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_placemap"))
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
