@@ -30,6 +30,53 @@ pub fn fast_atan2(y: f32, x: f32) -> f32 {
     if y < 0.0 { -r } else { r }
 }
 
+/// e^x to a relative 3e-7 on [−86, 88], without a libm call, so loops over
+/// it vectorise: Cody–Waite reduction to r ∈ [−ln2/2, ln2/2], a degree-6
+/// Taylor polynomial, and 2ⁿ built in the exponent bits. Outside, x is
+/// clamped: below −86 it returns e⁻⁸⁶ ≈ 4e-38, never a denormal, which
+/// would cost a hundred cycles in every later multiply (the transport
+/// kernel only adds such values to sums of order one).
+#[inline(always)]
+pub fn fast_exp(x: f32) -> f32 {
+    const LOG2_E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    // 1.5 · 2²³: adding it rounds to an integer held in the low mantissa bits
+    const MAGIC: f32 = 12_582_912.0;
+    let x = x.clamp(-86.0, 88.0);
+    let t = x * LOG2_E + MAGIC;
+    let n = t - MAGIC;
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    // the low bits of t hold n (two's complement); shift it into the exponent
+    let e = t.to_bits().wrapping_sub(MAGIC.to_bits()).wrapping_add(127) << 23;
+    p * f32::from_bits(e)
+}
+
+/// Runs `f` in a function compiled for AVX2 and FMA when this CPU has them,
+/// and as is otherwise. The release build targets baseline x86-64 (SSE2)
+/// so it runs anywhere; the hot loops (`f` inlines into the wrapper) still
+/// get 8-wide vectors, and `floor` becomes one instruction.
+#[inline(always)]
+pub fn with_avx2<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2,fma")]
+        fn run<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU has both features, checked just above
+            return unsafe { run(f) };
+        }
+    }
+    f()
+}
+
 #[cfg(test)]
 mod tests {
     #[test]
@@ -45,5 +92,23 @@ mod tests {
         }
         assert_eq!(super::fast_atan2(0.0, 0.0), 0.0);
         assert!((super::fast_atan2(0.0, -1.0) - std::f32::consts::PI).abs() < 1e-6);
+    }
+
+    #[test]
+    fn fast_exp_is_close() {
+        for i in -98_850..=100_000 {
+            let x = i as f32 * 0.000_87;
+            let (got, want) = (super::fast_exp(x), x.exp());
+            assert!(((got - want) / want).abs() < 4e-7, "{x}: {got} vs {want}");
+        }
+        assert!(super::fast_exp(-1e20) < 5e-38 && super::fast_exp(-1e20).is_normal());
+        assert_eq!(super::fast_exp(0.0), 1.0);
+        assert!(super::fast_exp(1e20).is_finite());
+    }
+
+    #[test]
+    fn with_avx2_runs_the_closure() {
+        let v: Vec<f32> = (0..1000).map(|i| i as f32).collect();
+        assert_eq!(super::with_avx2(|| v.iter().sum::<f32>()), 499_500.0);
     }
 }

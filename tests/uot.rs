@@ -3,7 +3,7 @@
 mod common;
 
 use burn::tensor::DType;
-use placemap::uot::{Iterations, Problem, UnbalancedSinkhorn, cpu_device};
+use placemap::uot::{Engine, Iterations, Problem, UnbalancedSinkhorn, cpu_device};
 
 /// (name, problem, λ, ρ, POT's plan)
 type Case = (String, Problem, f64, f64, Vec<f64>);
@@ -55,25 +55,39 @@ fn rel_frobenius(a: &[f64], b: &[f64]) -> f64 {
 }
 
 #[test]
-fn reproduces_pot_in_f64_and_f32() {
+fn reproduces_pot_in_f64_and_f32_on_both_engines() {
     let Some(cases) = cases() else { return };
     assert_eq!(cases.len(), 6);
-    let device = cpu_device();
-    for (dtype, limit, tol) in [(DType::F64, 1e-6, 1e-13), (DType::F32, 1e-3, 1e-6)] {
+    let engines = [
+        (
+            "burn f64",
+            Engine::Tensor(cpu_device(), DType::F64),
+            1e-6,
+            1e-13,
+        ),
+        (
+            "burn f32",
+            Engine::Tensor(cpu_device(), DType::F32),
+            1e-3,
+            1e-6,
+        ),
+        ("fused f32", Engine::Cpu, 1e-3, 1e-6),
+    ];
+    for (engine_name, engine, limit, tol) in engines {
         for (name, p, lam, rho, want) in &cases {
             let solver = UnbalancedSinkhorn {
                 lambda: *lam,
                 rho: *rho,
                 iterations: Iterations::Tolerance { tol, max: 20_000 },
             };
-            let (plans, it) = solver
-                .solve(std::slice::from_ref(p), &device, dtype)
-                .unwrap();
+            let (plans, it) = solver.solve(std::slice::from_ref(p), &engine).unwrap();
             let err = rel_frobenius(&plans[0], want);
-            eprintln!("{name} {dtype:?}: relative Frobenius error {err:.2e} after {it} iterations");
+            eprintln!(
+                "{name} {engine_name}: relative Frobenius error {err:.2e} after {it} iterations"
+            );
             assert!(
                 err <= limit,
-                "{name} {dtype:?}: relative error {err:e} after {it} iterations"
+                "{name} {engine_name}: relative error {err:e} after {it} iterations"
             );
         }
     }
@@ -82,7 +96,7 @@ fn reproduces_pot_in_f64_and_f32() {
 #[test]
 fn one_padded_batch_equals_separate_solves() {
     let Some(cases) = cases() else { return };
-    let device = cpu_device();
+    let engine = Engine::Tensor(cpu_device(), DType::F64);
     // the same λ, ρ for all, so one batch can hold every case
     let solver = UnbalancedSinkhorn {
         lambda: 0.1,
@@ -90,19 +104,57 @@ fn one_padded_batch_equals_separate_solves() {
         iterations: Iterations::Fixed(50),
     };
     let problems: Vec<Problem> = cases.iter().map(|c| c.1.clone()).collect();
-    let (batched, _) = solver.solve(&problems, &device, DType::F64).unwrap();
+    let (batched, _) = solver.solve(&problems, &engine).unwrap();
+    let (fused, _) = solver.solve(&problems, &Engine::Cpu).unwrap();
     for (k, p) in problems.iter().enumerate() {
-        let (alone, _) = solver
-            .solve(std::slice::from_ref(p), &device, DType::F64)
-            .unwrap();
+        let (alone, _) = solver.solve(std::slice::from_ref(p), &engine).unwrap();
         assert_eq!(batched[k].len(), p.n * p.m);
         assert!(rel_frobenius(&batched[k], &alone[0]) < 1e-12, "case {k}");
+        // the fused kernel's padded batch matches too, to f32 precision
+        let e = rel_frobenius(&fused[k], &alone[0]);
+        assert!(e < 1e-4, "case {k}: fused batch off by {e:e}");
+    }
+}
+
+#[test]
+fn the_fused_kernel_matches_burn_on_a_large_sharp_batch() {
+    // relocalizer-like: cosine-range costs, small λ, unequal sizes
+    let solver = UnbalancedSinkhorn {
+        lambda: 0.01,
+        rho: 1.0,
+        iterations: Iterations::Fixed(5),
+    };
+    let mut seed = 12345u64;
+    let mut rnd = move || {
+        seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (seed >> 40) as f64 / (1u64 << 24) as f64
+    };
+    let problems: Vec<Problem> = [(300, 257), (300, 300), (300, 64)]
+        .iter()
+        .map(|&(n, m)| Problem {
+            n,
+            m,
+            cost: (0..n * m).map(|_| 2.0 * rnd()).collect(),
+            a: None,
+            b: None,
+        })
+        .collect();
+    let (want, _) = solver
+        .solve(&problems, &Engine::Tensor(cpu_device(), DType::F64))
+        .unwrap();
+    let (got, it) = solver.solve(&problems, &Engine::Cpu).unwrap();
+    assert_eq!(it, 5);
+    for k in 0..problems.len() {
+        let e = rel_frobenius(&got[k], &want[k]);
+        assert!(e < 1e-3, "problem {k}: fused off by {e:e}");
     }
 }
 
 #[test]
 fn bad_problems_are_refused() {
-    let device = cpu_device();
+    let engine = Engine::Tensor(cpu_device(), DType::F32);
     let s = UnbalancedSinkhorn::default();
     let p = Problem {
         n: 2,
@@ -111,7 +163,8 @@ fn bad_problems_are_refused() {
         a: None,
         b: None,
     };
-    assert!(s.solve(&[p], &device, DType::F32).is_err());
+    assert!(s.solve(std::slice::from_ref(&p), &engine).is_err());
+    assert!(s.solve(&[p], &Engine::Cpu).is_err());
     let bad = UnbalancedSinkhorn { lambda: 0.0, ..s };
     let p = Problem {
         n: 1,
@@ -120,5 +173,6 @@ fn bad_problems_are_refused() {
         a: None,
         b: None,
     };
-    assert!(bad.solve(&[p], &device, DType::F32).is_err());
+    assert!(bad.solve(std::slice::from_ref(&p), &engine).is_err());
+    assert!(bad.solve(&[p], &Engine::Cpu).is_err());
 }

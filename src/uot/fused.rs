@@ -1,0 +1,395 @@
+//! The CPU kernel: the same iteration as the tensor path, on plain slices.
+//!
+//! burn's CPU backend runs each tensor op as its own pass over [B, N, M]
+//! with a fresh buffer, about ten passes a half-step. Here:
+//!
+//! - a log-domain iteration is one pass: each row's log-sum-exp with the
+//!   row in L1, and, on the same visit, that row's share of every column's
+//!   log-sum-exp (against the previous column maxima, checked afterwards);
+//! - after it, the potentials are absorbed into a kernel K̃ = exp(X + f + g)
+//!   (the current plan, well scaled), and the next iterations are plain
+//!   scaling, u ← (a / K̃v)^τ, v ← (b / K̃ᵀu)^τ: two multiply-adds an entry
+//!   instead of two `exp`s. Entries too small for f32 in K̃ are plans
+//!   below 1e-38, which a few iterations cannot revive; should u or v still
+//!   leave [e⁻³⁰, e³⁰], they are absorbed and a log-domain iteration runs.
+//!
+//! That is the stabilised scaling of Schmitzer (2019), exact in exact
+//! arithmetic. Everything is in units of λ: X = −K/λ, potentials f/λ, g/λ.
+
+use rayon::prelude::*;
+
+use super::Iterations;
+use crate::math::{fast_exp, with_avx2};
+
+/// Lanes the reductions keep apart, so they vectorise (a float sum in one
+/// accumulator is a dependency chain the compiler may not reorder).
+const L: usize = 8;
+
+/// |log u|, |log v| past which scaling hands back to the log domain.
+const ABSORB_AT: f32 = 30.0;
+
+/// log of the smallest plan entry kept; below, an entry is 0 (no mass),
+/// never a denormal.
+const TINY: f32 = -80.0;
+
+/// In Tolerance mode, absorb at least this often.
+const ABSORB_EVERY: usize = 50;
+
+/// Σ_j x_j y_j, in lanes.
+fn dot(x: &[f32], y: &[f32]) -> f32 {
+    let body = x.len() / L * L;
+    let mut s = [0.0f32; L];
+    for (a, b) in x[..body].chunks_exact(L).zip(y[..body].chunks_exact(L)) {
+        for l in 0..L {
+            s[l] += a[l] * b[l];
+        }
+    }
+    let mut sum: f32 = s.iter().sum();
+    for j in body..x.len() {
+        sum += x[j] * y[j];
+    }
+    sum
+}
+
+/// log Σ_j exp(x_j + y_j), in lanes: the maximum, then the shifted sum.
+fn row_lse(x: &[f32], y: &[f32]) -> f32 {
+    let body = x.len() / L * L;
+    let mut mx = [f32::NEG_INFINITY; L];
+    for (a, b) in x[..body].chunks_exact(L).zip(y[..body].chunks_exact(L)) {
+        for l in 0..L {
+            mx[l] = mx[l].max(a[l] + b[l]);
+        }
+    }
+    let mut top = mx.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    for j in body..x.len() {
+        top = top.max(x[j] + y[j]);
+    }
+    let mut s = [0.0f32; L];
+    for (a, b) in x[..body].chunks_exact(L).zip(y[..body].chunks_exact(L)) {
+        for l in 0..L {
+            s[l] += fast_exp(a[l] + b[l] - top);
+        }
+    }
+    let mut sum: f32 = s.iter().sum();
+    for j in body..x.len() {
+        sum += fast_exp(x[j] + y[j] - top);
+    }
+    top + sum.ln()
+}
+
+/// The shape of a batch, and how its rows are split among threads.
+#[derive(Clone, Copy)]
+struct Shape {
+    b: usize,
+    n: usize,
+    m: usize,
+    blocks: usize,
+    rows_per: usize,
+}
+
+impl Shape {
+    /// Work item `t`: its problem and its rows.
+    fn block(&self, t: usize) -> (usize, std::ops::Range<usize>) {
+        let (k, blk) = (t / self.blocks, t % self.blocks);
+        let lo = (blk * self.rows_per).min(self.n);
+        (k, lo..((blk + 1) * self.rows_per).min(self.n))
+    }
+
+    /// Visits every row once, a block of rows per task: `visit(acc, k, r)`
+    /// returns row r's value (of problem k) and folds the row into the
+    /// task's accumulator. Returns the row values in order, and the
+    /// accumulators grouped by problem.
+    fn pass<A: Send>(
+        &self,
+        init: impl Fn() -> A + Sync,
+        visit: impl Fn(&mut A, usize, usize) -> f32 + Sync,
+    ) -> (Vec<f32>, Vec<Vec<A>>) {
+        let parts: Vec<(Vec<f32>, A)> = (0..self.b * self.blocks)
+            .into_par_iter()
+            .map(|t| {
+                with_avx2(|| {
+                    let (k, rows) = self.block(t);
+                    let mut acc = init();
+                    let vals = rows.map(|i| visit(&mut acc, k, k * self.n + i)).collect();
+                    (vals, acc)
+                })
+            })
+            .collect();
+        let mut values = Vec::with_capacity(self.b * self.n);
+        let mut out: Vec<Vec<A>> = (0..self.b).map(|_| Vec::new()).collect();
+        for (t, (vals, a)) in parts.into_iter().enumerate() {
+            values.extend(vals);
+            out[t / self.blocks].push(a);
+        }
+        (values, out)
+    }
+}
+
+/// One log-domain iteration: f from g, then g from the new f, in one pass:
+/// each row's log-sum-exp, then, on the same visit, the row's share of the
+/// column log-sum-exps, taken against `shift` (last iteration's column
+/// maxima). Columns whose true maximum strays more than 60 from the shift
+/// (all of them, the first time) are summed again in a second pass.
+fn log_iteration(
+    x: &[f32],
+    sh: Shape,
+    marg: (&[f32], &[f32]),
+    tau: f32,
+    f: &mut [f32],
+    g: &mut [f32],
+    shift: &mut [f32],
+) {
+    let m = sh.m;
+    let (log_a, log_b) = marg;
+    let (g_ro, shift_ro): (&[f32], &[f32]) = (g, shift);
+    let first = shift_ro.iter().all(|c| c.is_infinite());
+    let (new_f, parts) = sh.pass(
+        || (vec![f32::NEG_INFINITY; m], vec![0.0f32; m]),
+        |(mx, s), k, r| {
+            let row = &x[r * m..(r + 1) * m];
+            let fi = tau * (log_a[r] - row_lse(row, &g_ro[k * m..(k + 1) * m]));
+            let c = &shift_ro[k * m..(k + 1) * m];
+            if first {
+                // no shift yet: maxima only, the sums come in the second pass
+                mx.iter_mut()
+                    .zip(row)
+                    .for_each(|(mx, &v)| *mx = mx.max(v + fi));
+            } else {
+                for (((mx, s), &v), &c) in mx.iter_mut().zip(s.iter_mut()).zip(row).zip(c) {
+                    let e = v + fi;
+                    *mx = mx.max(e);
+                    *s += fast_exp((e - c).min(80.0));
+                }
+            }
+            fi
+        },
+    );
+    f.copy_from_slice(&new_f);
+    let mut mx = vec![f32::NEG_INFINITY; sh.b * m];
+    let mut sum = vec![0.0f32; sh.b * m];
+    for (k, parts) in parts.into_iter().enumerate() {
+        for (pm, ps) in parts {
+            mx[k * m..(k + 1) * m]
+                .iter_mut()
+                .zip(&pm)
+                .for_each(|(a, &b)| *a = a.max(b));
+            sum[k * m..(k + 1) * m]
+                .iter_mut()
+                .zip(&ps)
+                .for_each(|(a, &b)| *a += b);
+        }
+    }
+    let redo = mx
+        .iter()
+        .zip(shift.iter())
+        .any(|(t, c)| (t - c).abs() > 60.0);
+    if redo {
+        let f: &[f32] = f;
+        let top: &[f32] = &mx;
+        let (_, parts) = sh.pass(
+            || vec![0.0f32; m],
+            |s, k, r| {
+                let row = &x[r * m..(r + 1) * m];
+                let t = &top[k * m..(k + 1) * m];
+                s.iter_mut()
+                    .zip(row)
+                    .zip(t)
+                    .for_each(|((s, &v), &t)| *s += fast_exp(v + f[r] - t));
+                0.0
+            },
+        );
+        for (k, parts) in parts.into_iter().enumerate() {
+            for j in 0..m {
+                let idx = k * m + j;
+                if (mx[idx] - shift[idx]).abs() > 60.0 {
+                    sum[idx] = parts.iter().map(|p| p[j]).sum();
+                    shift[idx] = mx[idx];
+                }
+            }
+        }
+    }
+    for j in 0..sh.b * m {
+        g[j] = tau * (log_b[j] - (shift[j] + sum[j].ln()));
+        shift[j] = mx[j];
+    }
+}
+
+/// Solves `b` problems of `n` × `m` in place: `x` holds −K/λ, row-major
+/// [b, n, m], and ends as the plans. `log_a` is [b, n] and `log_b` [b, m]
+/// (padding at `NO_MASS`); `tau` = ρ / (ρ + λ). Returns the iterations run.
+pub(super) fn solve(
+    x: &mut [f32],
+    (b, n, m): (usize, usize, usize),
+    log_a: &[f32],
+    log_b: &[f32],
+    tau: f32,
+    iterations: Iterations,
+) -> usize {
+    debug_assert_eq!(x.len(), b * n * m);
+    if b * n * m == 0 {
+        return 0;
+    }
+    let blocks = (rayon::current_num_threads() * 2).clamp(1, n);
+    let sh = Shape {
+        b,
+        n,
+        m,
+        blocks,
+        rows_per: n.div_ceil(blocks),
+    };
+    let no_mass = super::NO_MASS as f32;
+    let padded: Vec<bool> = log_b.iter().map(|&l| l < no_mass / 2.0).collect();
+    let mut f = vec![0.0f32; b * n];
+    // g starts at 0, padding at no mass (as the tensor path does)
+    let mut g: Vec<f32> = padded
+        .iter()
+        .map(|&p| if p { no_mass } else { 0.0 })
+        .collect();
+    let mut shift = vec![f32::INFINITY; b * m];
+    let (max, tol) = match iterations {
+        Iterations::Fixed(k) => (k, None),
+        Iterations::Tolerance { tol, max } => (max, Some(tol as f32)),
+    };
+    // how far g moved in the last iteration (padding excluded)
+    let moved = |old: &[f32], new: &[f32]| {
+        old.iter()
+            .zip(new)
+            .zip(&padded)
+            .filter(|(_, p)| !**p)
+            .map(|((a, b), _)| (a - b).abs())
+            .fold(0.0f32, f32::max)
+    };
+    let mut kt = vec![0.0f32; if max > 1 { x.len() } else { 0 }];
+    let (mut u, mut v) = (vec![1.0f32; b * n], vec![1.0f32; b * m]);
+    let mut it = 0;
+    'outer: while it < max {
+        let g_old = g.clone();
+        log_iteration(x, sh, (log_a, log_b), tau, &mut f, &mut g, &mut shift);
+        it += 1;
+        if it >= max || tol.is_some_and(|t| moved(&g_old, &g) < t) {
+            break;
+        }
+        // absorb: K̃ = exp(X + f + g), then scale
+        kt.par_chunks_mut(m)
+            .zip(x.par_chunks(m))
+            .enumerate()
+            .for_each(|(r, (kr, xr))| {
+                let (k, fi) = (r / n, f[r]);
+                let gk = &g[k * m..(k + 1) * m];
+                for ((o, &xv), &gj) in kr.iter_mut().zip(xr).zip(gk) {
+                    // below e⁻⁸⁰ an entry is no mass; a true 0 also keeps
+                    // the products below out of denormal arithmetic
+                    let e = xv + fi + gj;
+                    *o = if e < TINY { 0.0 } else { fast_exp(e) };
+                }
+            });
+        u.iter_mut().for_each(|x| *x = 1.0);
+        v.iter_mut().for_each(|x| *x = 1.0);
+        // with f and g absorbed in K̃, the update f + log u = τ(log a −
+        // LSE(X + g + log v)) reads u = (a / K̃v)^τ · e^{−(1−τ) f}; the
+        // second factor folds into the masses
+        let a_mass: Vec<f32> = log_a
+            .iter()
+            .zip(&f)
+            .map(|(&l, &fi)| (l - (1.0 - tau) / tau * fi).exp())
+            .collect();
+        let b_mass: Vec<f32> = log_b
+            .iter()
+            .zip(&g)
+            .map(|(&l, &gj)| (l - (1.0 - tau) / tau * gj).exp())
+            .collect();
+        let mut since = 0;
+        loop {
+            // rows: u_i = (a_i / Σ_j K̃_ij v_j)^τ; then, on the same visit,
+            // the row's share of K̃ᵀu with the new u_i
+            let (kt_ro, v_ro): (&[f32], &[f32]) = (&kt, &v);
+            let (new_u, parts) = sh.pass(
+                || vec![0.0f32; m],
+                |acc, k, r| {
+                    let row = &kt_ro[r * m..(r + 1) * m];
+                    let s = dot(row, &v_ro[k * m..(k + 1) * m]);
+                    // an empty row (all its mass below e⁻⁸⁰) marks itself with
+                    // u = ∞, and the log domain takes over
+                    let ui = if s > 0.0 {
+                        (a_mass[r] / s).powf(tau)
+                    } else {
+                        f32::INFINITY
+                    };
+                    acc.iter_mut().zip(row).for_each(|(a, &kv)| *a += ui * kv);
+                    ui
+                },
+            );
+            let mut new_v = v.clone();
+            let mut step = 0.0f32;
+            for (k, parts) in parts.into_iter().enumerate() {
+                for j in 0..m {
+                    let idx = k * m + j;
+                    if padded[idx] {
+                        continue;
+                    }
+                    let s: f32 = parts.iter().map(|p| p[j]).sum();
+                    new_v[idx] = if s > 0.0 {
+                        (b_mass[idx] / s).powf(tau)
+                    } else {
+                        f32::INFINITY
+                    };
+                    step = step.max((new_v[idx].ln() - v[idx].ln()).abs());
+                }
+            }
+            let in_range = |x: &f32| x.ln().abs() <= ABSORB_AT;
+            if !(new_u.iter().all(in_range) && new_v.iter().all(in_range)) {
+                // this step would leave f32's comfortable range (or found an
+                // empty row or column): drop it, fold the last good u, v
+                // into the potentials, and go back to the log domain
+                f.iter_mut().zip(&u).for_each(|(f, u)| *f += u.ln());
+                g.iter_mut()
+                    .zip(&v)
+                    .zip(&padded)
+                    .for_each(|((g, v), p)| *g = if *p { no_mass } else { *g + v.ln() });
+                continue 'outer;
+            }
+            u.copy_from_slice(&new_u);
+            v = new_v;
+            it += 1;
+            since += 1;
+            let done = it >= max || tol.is_some_and(|t| step < t);
+            if done || since >= ABSORB_EVERY {
+                // fold u, v back into the potentials
+                f.iter_mut().zip(&u).for_each(|(f, u)| *f += u.ln());
+                g.iter_mut()
+                    .zip(&v)
+                    .zip(&padded)
+                    .for_each(|((g, v), p)| *g = if *p { no_mass } else { *g + v.ln() });
+                if done {
+                    // the plan is K̃ scaled by u and v
+                    x.par_chunks_mut(m)
+                        .zip(kt.par_chunks(m))
+                        .enumerate()
+                        .for_each(|(r, (xr, kr))| {
+                            let (k, ui) = (r / n, u[r]);
+                            let vk = &v[k * m..(k + 1) * m];
+                            for ((o, &kv), (&vj, &p)) in xr
+                                .iter_mut()
+                                .zip(kr)
+                                .zip(vk.iter().zip(&padded[k * m..(k + 1) * m]))
+                            {
+                                let z = kv * ui * vj;
+                                *o = if p || z < TINY.exp() { 0.0 } else { z };
+                            }
+                        });
+                    return it;
+                }
+                continue 'outer;
+            }
+        }
+    }
+    // ended on a log-domain iteration: Z_ij = exp(X_ij + f_i + g_j)
+    x.par_chunks_mut(m).enumerate().for_each(|(r, row)| {
+        let (k, fi) = (r / n, f[r]);
+        let gk = &g[k * m..(k + 1) * m];
+        row.iter_mut()
+            .zip(gk)
+            .for_each(|(v, &gj)| *v = fast_exp(*v + fi + gj));
+    });
+    it
+}

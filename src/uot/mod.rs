@@ -1,0 +1,347 @@
+//! Entropic unbalanced optimal transport, batched, in the log domain, on
+//! burn tensors.
+//!
+//! The problem (NFC, after LCDNet):
+//!
+//! `argmin_{Z ≥ 0} Σ K∘Z + λ Σ Z(log Z − 1) + ρ (KL(Z1 | a) + KL(Zᵀ1 | b))`
+//!
+//! solved by Sinkhorn–Knopp scaling, written on the dual potentials
+//! f = λ log u and g = λ log v so that small λ does not underflow:
+//!
+//! `f ← τ (λ log a − λ LSE_j((g_j − K_ij) / λ))`,
+//! `g ← τ (λ log b − λ LSE_i((f_i − K_ij) / λ))`, τ = ρ / (ρ + λ),
+//! and `Z = exp((f_i + g_j − K_ij) / λ)`.
+//!
+//! One call solves B problems at once ([B, N, M] tensors): the candidates of
+//! one query, and the queries batched by the server. Problems of unequal
+//! size are padded, and the padding is masked out by giving it zero mass.
+//! Two engines run the same iteration ([`Engine`]): burn tensors, on any
+//! device chosen at run time (burn's pure-Rust CPU backend, flex, or a GPU
+//! through the `wgpu` feature), and a fused CPU kernel ([`fused`]) that
+//! does in one pass what burn does in ten, the default on a CPU.
+
+mod fused;
+
+use burn::tensor::{DType, Device, Tensor, TensorData};
+
+use crate::error::{Error, Result};
+
+/// Where the plans are computed.
+#[derive(Debug, Clone)]
+pub enum Engine {
+    /// The fused kernel on this machine's threads, in f32.
+    Cpu,
+    /// burn tensors on a device, in a dtype (f32 or f64).
+    Tensor(Device, DType),
+}
+
+impl Engine {
+    /// By name: `cpu` (the fused kernel), `flex` (burn's CPU backend, f32),
+    /// `flex-f64`, and `wgpu` where the feature is built.
+    pub fn named(name: &str) -> Result<Engine> {
+        match name {
+            "cpu" => Ok(Engine::Cpu),
+            "flex" => Ok(Engine::Tensor(cpu_device(), DType::F32)),
+            "flex-f64" => Ok(Engine::Tensor(cpu_device(), DType::F64)),
+            #[cfg(feature = "wgpu")]
+            "wgpu" | "gpu" => Ok(Engine::Tensor(Device::wgpu(Default::default()), DType::F32)),
+            other => Err(Error::InvalidArgument(format!(
+                "engine {other:?}: this build knows cpu, flex, flex-f64{}",
+                if cfg!(feature = "wgpu") {
+                    ", wgpu"
+                } else {
+                    " (build with --features wgpu for a GPU)"
+                }
+            ))),
+        }
+    }
+}
+
+/// How long to iterate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Iterations {
+    /// A fixed count, as LCDNet trains and runs (5).
+    Fixed(usize),
+    /// Until the potentials move less than `tol` (in units of λ), at most `max`.
+    Tolerance { tol: f64, max: usize },
+}
+
+/// The solver's parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct UnbalancedSinkhorn {
+    /// Entropic regularisation λ (LCDNet: 0.03 + e^θ).
+    pub lambda: f64,
+    /// Marginal relaxation ρ.
+    pub rho: f64,
+    pub iterations: Iterations,
+}
+
+/// One transport problem, row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Problem {
+    pub n: usize,
+    pub m: usize,
+    /// n × m costs.
+    pub cost: Vec<f64>,
+    /// Source masses (n); `None` for uniform 1/n.
+    pub a: Option<Vec<f64>>,
+    /// Target masses (m); `None` for uniform 1/m.
+    pub b: Option<Vec<f64>>,
+}
+
+/// Log-mass of padding: zero mass without infinities (which would make NaN).
+pub const NO_MASS: f64 = -1e20;
+
+/// The CPU device (burn's flex backend).
+pub fn cpu_device() -> Device {
+    Device::flex()
+}
+
+/// log-sum-exp over `dim`, keeping it (max + exp + sum + log: burn has no
+/// public logsumexp).
+fn lse(x: Tensor<3>, dim: usize) -> Tensor<3> {
+    let m = x.clone().max_dim(dim);
+    m.clone() + (x - m).exp().sum_dim(dim).log()
+}
+
+impl Default for UnbalancedSinkhorn {
+    fn default() -> Self {
+        UnbalancedSinkhorn {
+            lambda: 0.03 + (-2.0f64).exp(),
+            rho: 1.0,
+            iterations: Iterations::Fixed(5),
+        }
+    }
+}
+
+impl UnbalancedSinkhorn {
+    /// Solves a batch given as tensors: `cost` [B, N, M], `log_a` [B, N, 1],
+    /// `log_b` [B, 1, M] (padding at `NO_MASS`). Returns the plans [B, N, M]
+    /// and the iterations run.
+    pub fn solve_tensors(
+        &self,
+        cost: Tensor<3>,
+        log_a: Tensor<3>,
+        log_b: Tensor<3>,
+    ) -> (Tensor<3>, usize) {
+        let (lam, tau) = (self.lambda, self.rho / (self.rho + self.lambda));
+        let [bsz, _, m] = cost.dims();
+        let neg_k = cost.neg().div_scalar(lam);
+        let la = log_a.mul_scalar(lam);
+        // g starts at 0, but padding starts (and stays) at no mass, so that a
+        // padded problem runs exactly as it would alone
+        let padding = log_b.clone().lower_elem(NO_MASS / 2.0);
+        let lb = log_b.mul_scalar(lam);
+        let mut g = Tensor::<3>::zeros([bsz, 1, m], (&neg_k.device(), neg_k.dtype()))
+            .mask_fill(padding, NO_MASS * lam);
+        let mut f;
+        let (max, tol) = match self.iterations {
+            Iterations::Fixed(k) => (k, None),
+            Iterations::Tolerance { tol, max } => (max, Some(tol)),
+        };
+        let mut it = 0;
+        loop {
+            it += 1;
+            f = (la.clone() - lse(neg_k.clone() + g.clone().div_scalar(lam), 2).mul_scalar(lam))
+                .mul_scalar(tau);
+            let g_new = (lb.clone()
+                - lse(neg_k.clone() + f.clone().div_scalar(lam), 1).mul_scalar(lam))
+            .mul_scalar(tau);
+            let check = tol.is_some() && (it % 10 == 0 || it == max);
+            let moved = if check {
+                let d = (g_new.clone() - g.clone())
+                    .abs()
+                    .max()
+                    .try_into_scalar::<f64>()
+                    .unwrap_or(f64::INFINITY);
+                Some(d / lam)
+            } else {
+                None
+            };
+            g = g_new;
+            if it >= max || moved.zip(tol).is_some_and(|(d, t)| d < t) {
+                break;
+            }
+        }
+        let plan = (neg_k + f.div_scalar(lam) + g.div_scalar(lam)).exp();
+        (plan, it)
+    }
+
+    /// Solves problems of any sizes in one batched call, padding to the
+    /// largest; returns each plan (row-major n × m) and the iterations run.
+    pub fn solve(&self, problems: &[Problem], engine: &Engine) -> Result<(Vec<Vec<f64>>, usize)> {
+        if problems.is_empty() {
+            return Ok((Vec::new(), 0));
+        }
+        self.check()?;
+        let (cost, la, lb, (bsz, nmax, mmax)) = pad(problems)?;
+        let (data, it) = match engine {
+            Engine::Cpu => {
+                let mut x: Vec<f32> = cost.iter().map(|&v| v as f32).collect();
+                let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+                let it = self.solve_cpu(&mut x, (bsz, nmax, mmax), &f32s(&la), &f32s(&lb))?;
+                (x.into_iter().map(f64::from).collect::<Vec<f64>>(), it)
+            }
+            Engine::Tensor(device, dtype) => {
+                let t = |v: Vec<f64>, shape: [usize; 3]| {
+                    Tensor::<3>::from_data(TensorData::new(v, shape), (device, *dtype))
+                };
+                let (plan, it) = self.solve_tensors(
+                    t(cost, [bsz, nmax, mmax]),
+                    t(la, [bsz, nmax, 1]),
+                    t(lb, [bsz, 1, mmax]),
+                );
+                let data = plan
+                    .try_into_data()
+                    .map_err(|e| Error::InvalidArgument(format!("reading the plan back: {e:?}")))?
+                    .try_into_vec_as::<f64>()
+                    .map_err(|e| Error::InvalidArgument(format!("reading the plan back: {e:?}")))?;
+                (data, it)
+            }
+        };
+        let plans = problems
+            .iter()
+            .enumerate()
+            .map(|(k, p)| {
+                (0..p.n)
+                    .flat_map(|i| {
+                        let row = (k * nmax + i) * mmax;
+                        data[row..row + p.m].iter().copied()
+                    })
+                    .collect()
+            })
+            .collect();
+        Ok((plans, it))
+    }
+
+    /// The fused CPU kernel on a dense batch, in place: `cost` holds K,
+    /// row-major [B, N, M], and ends as the plans; `log_a` is [B, N] and
+    /// `log_b` [B, M] (padding at [`NO_MASS`]). Returns the iterations run.
+    pub fn solve_cpu(
+        &self,
+        cost: &mut [f32],
+        (b, n, m): (usize, usize, usize),
+        log_a: &[f32],
+        log_b: &[f32],
+    ) -> Result<usize> {
+        self.check()?;
+        if cost.len() != b * n * m || log_a.len() != b * n || log_b.len() != b * m {
+            return Err(Error::InvalidArgument(format!(
+                "UOT batch [{b}, {n}, {m}]: {} costs, {} + {} log-masses",
+                cost.len(),
+                log_a.len(),
+                log_b.len()
+            )));
+        }
+        let inv = -1.0 / self.lambda as f32;
+        cost.iter_mut().for_each(|v| *v *= inv);
+        let tau = (self.rho / (self.rho + self.lambda)) as f32;
+        Ok(fused::solve(
+            cost,
+            (b, n, m),
+            log_a,
+            log_b,
+            tau,
+            self.iterations,
+        ))
+    }
+
+    fn check(&self) -> Result<()> {
+        if self.lambda > 0.0 && self.rho > 0.0 {
+            Ok(())
+        } else {
+            Err(Error::InvalidArgument(format!(
+                "UOT needs λ > 0 and ρ > 0, got λ = {}, ρ = {}",
+                self.lambda, self.rho
+            )))
+        }
+    }
+}
+
+/// Padded batch: costs [B, N, M], log-masses [B, N] and [B, M], and the dims.
+type Padded = (Vec<f64>, Vec<f64>, Vec<f64>, (usize, usize, usize));
+
+/// Pads problems of any sizes to the largest, the padding at no mass.
+fn pad(problems: &[Problem]) -> Result<Padded> {
+    let nmax = problems.iter().map(|p| p.n).max().unwrap_or(0);
+    let mmax = problems.iter().map(|p| p.m).max().unwrap_or(0);
+    let bsz = problems.len();
+    let mut cost = vec![0.0f64; bsz * nmax * mmax];
+    let mut la = vec![NO_MASS; bsz * nmax];
+    let mut lb = vec![NO_MASS; bsz * mmax];
+    for (k, p) in problems.iter().enumerate() {
+        if p.cost.len() != p.n * p.m || p.n == 0 || p.m == 0 {
+            return Err(Error::InvalidArgument(format!(
+                "problem {k}: {} costs for {} × {}",
+                p.cost.len(),
+                p.n,
+                p.m
+            )));
+        }
+        for i in 0..p.n {
+            cost[(k * nmax + i) * mmax..(k * nmax + i) * mmax + p.m]
+                .copy_from_slice(&p.cost[i * p.m..(i + 1) * p.m]);
+            la[k * nmax + i] = p.a.as_ref().map_or(1.0 / p.n as f64, |a| a[i]).ln();
+        }
+        for j in 0..p.m {
+            lb[k * mmax + j] = p.b.as_ref().map_or(1.0 / p.m as f64, |b| b[j]).ln();
+        }
+    }
+    Ok((cost, la, lb, (bsz, nmax, mmax)))
+}
+
+/// Cosine cost between unit-normalised feature rows: K = 1 − F_a F_bᵀ,
+/// batched ([B, N, D] × [B, M, D] → [B, N, M]).
+pub fn cosine_cost(fa: Tensor<3>, fb: Tensor<3>) -> Tensor<3> {
+    let norm = |x: Tensor<3>| {
+        let n = x.clone().powi_scalar(2).sum_dim(2).sqrt().clamp_min(1e-12);
+        x / n
+    };
+    norm(fa)
+        .matmul(norm(fb).swap_dims(1, 2))
+        .neg()
+        .add_scalar(1.0)
+}
+
+/// The same cosine cost on the CPU, for the fused kernel: one query's unit
+/// feature rows `fa` (N × D) against each candidate's (`fb[k]`, M_k × D),
+/// into a dense [B, N, M] batch, M = max M_k (give the padding no
+/// mass; it costs 1). Candidate features are transposed first, so the inner loop runs
+/// along a cost row and vectorises.
+pub fn cosine_cost_batch(fa: &[f32], fb: &[&[f32]], d: usize) -> (Vec<f32>, (usize, usize, usize)) {
+    use rayon::prelude::*;
+    let n = fa.len() / d.max(1);
+    let m = fb.iter().map(|f| f.len() / d.max(1)).max().unwrap_or(0);
+    let b = fb.len();
+    let transposed: Vec<Vec<f32>> = fb
+        .iter()
+        .map(|f| {
+            let mk = f.len() / d.max(1);
+            let mut t = vec![0.0f32; d * m];
+            for j in 0..mk {
+                for q in 0..d {
+                    t[q * m + j] = f[j * d + q];
+                }
+            }
+            t
+        })
+        .collect();
+    let mut cost = vec![0.0f32; b * n * m];
+    if m == 0 {
+        return (cost, (b, n, m));
+    }
+    cost.par_chunks_mut(m).enumerate().for_each(|(r, row)| {
+        let (k, i) = (r / n, r % n);
+        let t = &transposed[k];
+        crate::math::with_avx2(|| {
+            row.iter_mut().for_each(|v| *v = 1.0);
+            for q in 0..d {
+                let a = fa[i * d + q];
+                row.iter_mut()
+                    .zip(&t[q * m..(q + 1) * m])
+                    .for_each(|(v, &x)| *v -= a * x);
+            }
+        })
+    });
+    (cost, (b, n, m))
+}
