@@ -5,11 +5,11 @@
 //! 33-d), which needs no training, on normals from a radius search (kiddo).
 //! A learned encoder will implement the same [`LocalFeatures`] trait.
 
-use std::num::NonZero;
-
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::{Matrix3, SymmetricEigen, Vector3};
 use rayon::prelude::*;
+
+use crate::math::fast_atan2;
 
 /// Local features for chosen keypoints of a cloud.
 pub trait LocalFeatures: Send + Sync {
@@ -33,9 +33,6 @@ pub fn farthest_point_sampling(points: &[[f32; 3]], n: usize) -> Vec<usize> {
         c[1] / points.len() as f64,
         c[2] / points.len() as f64,
     ];
-    let d2 = |p: &[f32; 3], q: &[f32; 3]| {
-        (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)
-    };
     let first = (0..points.len())
         .min_by(|&a, &b| {
             let da: f64 = (0..3).map(|k| (points[a][k] as f64 - c[k]).powi(2)).sum();
@@ -43,33 +40,67 @@ pub fn farthest_point_sampling(points: &[[f32; 3]], n: usize) -> Vec<usize> {
             da.total_cmp(&db)
         })
         .unwrap_or(0);
-    let mut chosen = Vec::with_capacity(n);
+    // one thread over separate x, y, z arrays: the pass vectorises, and a
+    // parallel pass per pick costs more in hand-offs than it saves
+    let xs: Vec<f32> = points.iter().map(|p| p[0]).collect();
+    let ys: Vec<f32> = points.iter().map(|p| p[1]).collect();
+    let zs: Vec<f32> = points.iter().map(|p| p[2]).collect();
     let mut dist = vec![f32::INFINITY; points.len()];
+    let mut chosen = Vec::with_capacity(n);
     let mut cur = first;
     for _ in 0..n {
         chosen.push(cur);
-        let q = points[cur];
-        let (best, _) = dist
-            .par_iter_mut()
-            .zip(points.par_iter())
-            .enumerate()
-            .map(|(i, (d, p))| {
-                *d = d.min(d2(p, &q));
-                (i, *d)
-            })
-            .reduce(
-                || (0, f32::NEG_INFINITY),
-                |a, b| {
-                    if b.1 > a.1 || (b.1 == a.1 && b.0 < a.0) {
-                        b
-                    } else {
-                        a
-                    }
-                },
-            );
-        cur = best;
+        cur = fps_step(&xs, &ys, &zs, &mut dist, points[cur]);
     }
     chosen
+}
+
+/// One pick of farthest-point sampling: lowers every distance to `q`, and
+/// returns the first of the farthest points. Eight lanes each keep their
+/// own farthest, so the update and the arg-max fuse into one vectorised
+/// pass (8 ms for 1024 picks from 12k points, against 20 ms for two loops).
+#[inline(never)]
+fn fps_step(xs: &[f32], ys: &[f32], zs: &[f32], dist: &mut [f32], q: [f32; 3]) -> usize {
+    const L: usize = 8;
+    let body = xs.len() / L * L;
+    let lower = |d: f32, x: f32, y: f32, z: f32| {
+        let (dx, dy, dz) = (x - q[0], y - q[1], z - q[2]);
+        d.min(dx * dx + dy * dy + dz * dz)
+    };
+    let mut best_d = [f32::NEG_INFINITY; L];
+    let mut best_i = [0u32; L];
+    let lanes = dist[..body]
+        .chunks_exact_mut(L)
+        .zip(xs.chunks_exact(L))
+        .zip(ys.chunks_exact(L))
+        .zip(zs.chunks_exact(L));
+    for (c, (((dd, x), y), z)) in lanes.enumerate() {
+        for l in 0..L {
+            let d = lower(dd[l], x[l], y[l], z[l]);
+            dd[l] = d;
+            let better = d > best_d[l];
+            best_d[l] = if better { d } else { best_d[l] };
+            best_i[l] = if better {
+                (c * L + l) as u32
+            } else {
+                best_i[l]
+            };
+        }
+    }
+    let mut best = (usize::MAX, f32::NEG_INFINITY);
+    for i in body..xs.len() {
+        dist[i] = lower(dist[i], xs[i], ys[i], zs[i]);
+        if dist[i] > best.1 {
+            best = (i, dist[i]);
+        }
+    }
+    for l in 0..L {
+        let (i, d) = (best_i[l] as usize, best_d[l]);
+        if d > best.1 || (d == best.1 && i < best.0) {
+            best = (i, d);
+        }
+    }
+    best.0
 }
 
 /// A k-d tree over a cloud, for radius and k-NN searches.
@@ -87,9 +118,11 @@ impl PointTree {
     /// Indices and squared distances of the points within `radius`, nearest
     /// first, at most `max`.
     pub fn within(&self, p: &[f32; 3], radius: f32, max: usize) -> Vec<(usize, f32)> {
-        let Some(m) = NonZero::new(max) else {
+        let Some(m) = std::num::NonZero::new(max) else {
             return Vec::new();
         };
+        // kiddo's bounded k-NN beats an unsorted ball plus a partial sort
+        // here (24 against 31 ms for a KITTI scan's FPFH balls)
         self.tree
             .query(p)
             .nearest_n::<SquaredEuclidean<f32>>(m)
@@ -111,26 +144,75 @@ impl PointTree {
     }
 }
 
-/// Unit normals by PCA over each point's neighbours within `radius`,
-/// oriented towards the sensor at the origin. Points with too few
-/// neighbours get (0, 0, 1).
-pub fn normals(points: &[[f32; 3]], tree: &PointTree, radius: f32, max_nn: usize) -> Vec<[f32; 3]> {
+/// Every point's neighbours within a radius, nearest first, at most `max`,
+/// from one pass over the k-d tree. Normals and FPFH both read them (the
+/// normals' smaller ball is a prefix of the list), so a scan is searched
+/// once, not three times.
+pub struct Neighbourhoods {
+    start: Vec<usize>,
+    items: Vec<(u32, f32)>,
+    radius: f32,
+    max: usize,
+}
+
+impl Neighbourhoods {
+    pub fn new(points: &[[f32; 3]], tree: &PointTree, radius: f32, max: usize) -> Neighbourhoods {
+        let lists: Vec<Vec<(usize, f32)>> = points
+            .par_iter()
+            .map(|p| tree.within(p, radius, max))
+            .collect();
+        let mut start = Vec::with_capacity(points.len() + 1);
+        let mut items = Vec::with_capacity(lists.iter().map(Vec::len).sum());
+        start.push(0);
+        for l in lists {
+            items.extend(l.into_iter().map(|(j, d2)| (j as u32, d2)));
+            start.push(items.len());
+        }
+        Neighbourhoods {
+            start,
+            items,
+            radius,
+            max,
+        }
+    }
+
+    /// Point `i`'s neighbours within `radius` (≤ the built radius), at most
+    /// `max` (≤ the built cap): a prefix of its list.
+    pub fn of(&self, i: usize, radius: f32, max: usize) -> &[(u32, f32)] {
+        debug_assert!(radius <= self.radius && max <= self.max);
+        let all = &self.items[self.start[i]..self.start[i + 1]];
+        let r2 = radius * radius;
+        let n = all.partition_point(|&(_, d2)| d2 <= r2).min(max);
+        &all[..n]
+    }
+}
+
+/// Unit normals by PCA over each point's neighbours within `radius` (at
+/// most `max_nn`), oriented towards the sensor at the origin. Points with
+/// too few neighbours get (0, 0, 1).
+pub fn normals(
+    points: &[[f32; 3]],
+    nb: &Neighbourhoods,
+    radius: f32,
+    max_nn: usize,
+) -> Vec<[f32; 3]> {
     points
         .par_iter()
-        .map(|p| {
-            let nb = tree.within(p, radius, max_nn);
+        .enumerate()
+        .map(|(pi, p)| {
+            let nb = nb.of(pi, radius, max_nn);
             if nb.len() < 3 {
                 return [0.0, 0.0, 1.0];
             }
             let mut mean = Vector3::<f64>::zeros();
-            for &(i, _) in &nb {
-                let q = points[i];
+            for &(i, _) in nb {
+                let q = points[i as usize];
                 mean += Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64);
             }
             mean /= nb.len() as f64;
             let mut cov = Matrix3::<f64>::zeros();
-            for &(i, _) in &nb {
-                let q = points[i];
+            for &(i, _) in nb {
+                let q = points[i as usize];
                 let d = Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64) - mean;
                 cov += d * d.transpose();
             }
@@ -180,7 +262,8 @@ fn pair_features(p1: &[f32; 3], n1: &[f32; 3], p2: &[f32; 3], n2: &[f32; 3]) -> 
         ]
     };
     let (a1, a2) = (dot(n1, &dp) / f4, dot(n2, &dp) / f4);
-    let (n1c, n2c, f3) = if a1.abs().acos() > a2.abs().acos() {
+    // Open3D compares acos(|a1|) > acos(|a2|); acos falls, so this is the same
+    let (n1c, n2c, f3) = if a1.abs() < a2.abs() {
         dp = [-dp[0], -dp[1], -dp[2]];
         (n2, n1, -a2)
     } else {
@@ -194,33 +277,50 @@ fn pair_features(p1: &[f32; 3], n1: &[f32; 3], p2: &[f32; 3], n2: &[f32; 3]) -> 
     v = [v[0] / vn, v[1] / vn, v[2] / vn];
     let w = cross(n1c, &v);
     let f2 = dot(&v, n2c);
-    let f1 = dot(&w, n2c).atan2(dot(n1c, n2c));
+    let f1 = fast_atan2(dot(&w, n2c), dot(n1c, n2c));
     Some([f1, f2, f3])
 }
 
+/// Neighbours a normal is fitted to, at most.
+pub const NORMAL_NN: usize = 30;
+
 impl Fpfh {
+    /// The neighbourhoods both the normals and the histograms need.
+    pub fn neighbourhoods(&self, points: &[[f32; 3]], tree: &PointTree) -> Neighbourhoods {
+        Neighbourhoods::new(
+            points,
+            tree,
+            self.feature_radius.max(self.normal_radius),
+            self.max_nn.max(NORMAL_NN),
+        )
+    }
+
     fn spfh(
         &self,
         points: &[[f32; 3]],
         normals: &[[f32; 3]],
         i: usize,
-        nb: &[(usize, f32)],
+        nb: &[(u32, f32)],
     ) -> [f32; 33] {
         let mut h = [0.0f32; 33];
-        let pairs: Vec<[f32; 3]> = nb
-            .iter()
-            .filter(|&&(j, _)| j != i)
-            .filter_map(|&(j, _)| pair_features(&points[i], &normals[i], &points[j], &normals[j]))
-            .collect();
-        if pairs.is_empty() {
-            return h;
-        }
-        let inc = 100.0 / pairs.len() as f32;
+        let mut count = 0usize;
         let bin = |x: f32| (x.floor() as isize).clamp(0, 10) as usize;
-        for f in pairs {
-            h[bin(11.0 * (f[0] + std::f32::consts::PI) / std::f32::consts::TAU)] += inc;
-            h[11 + bin(11.0 * (f[1] + 1.0) * 0.5)] += inc;
-            h[22 + bin(11.0 * (f[2] + 1.0) * 0.5)] += inc;
+        for &(j, _) in nb {
+            let j = j as usize;
+            if j == i {
+                continue;
+            }
+            let Some(f) = pair_features(&points[i], &normals[i], &points[j], &normals[j]) else {
+                continue;
+            };
+            count += 1;
+            h[bin(11.0 * (f[0] + std::f32::consts::PI) / std::f32::consts::TAU)] += 1.0;
+            h[11 + bin(11.0 * (f[1] + 1.0) * 0.5)] += 1.0;
+            h[22 + bin(11.0 * (f[2] + 1.0) * 0.5)] += 1.0;
+        }
+        if count > 0 {
+            let inc = 100.0 / count as f32;
+            h.iter_mut().for_each(|v| *v *= inc);
         }
         h
     }
@@ -230,48 +330,47 @@ impl Fpfh {
     pub fn compute_with(
         &self,
         points: &[[f32; 3]],
-        tree: &PointTree,
+        nb: &Neighbourhoods,
         normals: &[[f32; 3]],
         keypoints: &[usize],
     ) -> Vec<f32> {
+        let ball = |i: usize| nb.of(i, self.feature_radius, self.max_nn);
         // SPFH is needed for the keypoints and every neighbour of one
-        let neighbourhoods: Vec<Vec<(usize, f32)>> = keypoints
-            .par_iter()
-            .map(|&k| tree.within(&points[k], self.feature_radius, self.max_nn))
-            .collect();
-        let mut need: Vec<usize> = neighbourhoods
+        let mut need: Vec<usize> = keypoints
             .iter()
-            .flatten()
-            .map(|&(j, _)| j)
+            .flat_map(|&k| ball(k).iter().map(|&(j, _)| j as usize))
             .chain(keypoints.iter().copied())
             .collect();
         need.sort_unstable();
         need.dedup();
-        let spfh: std::collections::HashMap<usize, [f32; 33]> = need
+        // dense slots, not a hash map: the lookups below are the hot loop
+        let mut slot = vec![u32::MAX; points.len()];
+        need.iter()
+            .enumerate()
+            .for_each(|(s, &j)| slot[j] = s as u32);
+        let spfh: Vec<[f32; 33]> = need
             .par_iter()
-            .map(|&j| {
-                let nb = tree.within(&points[j], self.feature_radius, self.max_nn);
-                (j, self.spfh(points, normals, j, &nb))
-            })
+            .map(|&j| self.spfh(points, normals, j, ball(j)))
             .collect();
+        let spfh_of = |j: usize| &spfh[slot[j] as usize];
         keypoints
             .par_iter()
-            .zip(neighbourhoods.par_iter())
-            .flat_map_iter(|(&k, nb)| {
+            .flat_map_iter(|&k| {
                 let mut f = [0.0f32; 33];
                 let mut sum = [0.0f32; 3];
-                for &(j, d2) in nb {
+                for &(j, d2) in ball(k) {
+                    let j = j as usize;
                     if j == k || d2 == 0.0 {
                         continue;
                     }
-                    let s = &spfh[&j];
+                    let s = spfh_of(j);
                     for b in 0..33 {
                         let v = s[b] / d2;
                         sum[b / 11] += v;
                         f[b] += v;
                     }
                 }
-                let own = &spfh[&k];
+                let own = spfh_of(k);
                 for b in 0..33 {
                     let scale = if sum[b / 11] != 0.0 {
                         100.0 / sum[b / 11]
@@ -286,6 +385,58 @@ impl Fpfh {
     }
 }
 
+/// Bins of [`upright_context`]: neighbour heights, neighbour normal
+/// verticality, and the keypoint's own height.
+pub const CONTEXT_DIM: usize = 10 + 5 + 10;
+
+/// Gravity-aware context for keypoints, to stand beside FPFH.
+///
+/// FPFH is invariant to every rotation, so on flat walls and kerbs it is
+/// the same histogram everywhere. A ground vehicle's scans share "up", so
+/// what is invariant to yaw alone may be used: how the neighbours sit
+/// above and below the keypoint (10 bins over ±radius), how upright their
+/// normals are (5 bins of |n_z|), and the keypoint's height in the sensor
+/// frame (10 soft bins over −2.5..7.5 m). Each block sums to 100, as each
+/// FPFH block does.
+pub fn upright_context(
+    points: &[[f32; 3]],
+    normals: &[[f32; 3]],
+    nb: &Neighbourhoods,
+    keypoints: &[usize],
+    radius: f32,
+    max_nn: usize,
+) -> Vec<f32> {
+    keypoints
+        .par_iter()
+        .flat_map_iter(|&k| {
+            let mut h = [0.0f32; CONTEXT_DIM];
+            let ball = nb.of(k, radius, max_nn);
+            let z0 = points[k][2];
+            let mut count = 0.0f32;
+            for &(j, _) in ball {
+                let j = j as usize;
+                if j == k {
+                    continue;
+                }
+                count += 1.0;
+                let dz = ((points[j][2] - z0) / radius * 0.5 + 0.5).clamp(0.0, 0.9999);
+                h[(dz * 10.0) as usize] += 1.0;
+                let v = normals[j][2].abs().clamp(0.0, 0.9999);
+                h[10 + (v * 5.0) as usize] += 1.0;
+            }
+            if count > 0.0 {
+                h[..15].iter_mut().for_each(|v| *v *= 100.0 / count);
+            }
+            let t = ((z0 + 2.5) / 10.0 * 9.0).clamp(0.0, 9.0);
+            let lo = (t.floor() as usize).min(8);
+            let frac = t - lo as f32;
+            h[15 + lo] += 100.0 * (1.0 - frac);
+            h[15 + lo + 1] += 100.0 * frac;
+            h.into_iter()
+        })
+        .collect()
+}
+
 impl LocalFeatures for Fpfh {
     fn dim(&self) -> usize {
         33
@@ -295,8 +446,9 @@ impl LocalFeatures for Fpfh {
         let Some(tree) = PointTree::new(points) else {
             return vec![0.0; keypoints.len() * 33];
         };
-        let n = normals(points, &tree, self.normal_radius, 30);
-        self.compute_with(points, &tree, &n, keypoints)
+        let nb = self.neighbourhoods(points, &tree);
+        let n = normals(points, &nb, self.normal_radius, NORMAL_NN);
+        self.compute_with(points, &nb, &n, keypoints)
     }
 }
 

@@ -4,7 +4,7 @@
 use nalgebra::{Matrix3, Matrix6, Rotation3, UnitQuaternion, Vector3, Vector6};
 use rayon::prelude::*;
 
-use crate::features::{PointTree, normals};
+use crate::features::{NORMAL_NN, Neighbourhoods, PointTree, normals};
 use crate::pose::Pose;
 
 /// The rigid transform T minimising Σ w_i ‖T a_i − b_i‖² (Kabsch with the
@@ -92,6 +92,103 @@ pub fn weighted_kabsch_upright(a: &[[f32; 3]], b: &[[f32; 3]], w: &[f32]) -> Opt
     ))
 }
 
+/// Upright pose hypotheses by consensus over weighted correspondences
+/// a_k → b_k: pairs drawn by weight give (x, y, z, yaw) in closed form, and
+/// each is scored by the weight of the correspondences it brings within
+/// `inlier` m. Returns up to `keep` distinct hypotheses (2 m or 10° apart),
+/// best first, with their inlier weight as a share of the total.
+///
+/// The plan's weighted mean match blends every place a feature resembles;
+/// on a street of look-alike façades that pulls the Kabsch pose along the
+/// street. The plan's strongest entries still hold a consistent core, and
+/// consensus finds it: the seeds the EM rounds start from.
+pub fn consensus_seeds(
+    a: &[[f32; 3]],
+    b: &[[f32; 3]],
+    w: &[f32],
+    trials: usize,
+    inlier: f32,
+    keep: usize,
+    seed: u64,
+) -> Vec<(Pose, f64)> {
+    let n = a.len().min(b.len()).min(w.len());
+    let mut cdf = Vec::with_capacity(n);
+    let mut total = 0.0f64;
+    for &wi in &w[..n] {
+        total += wi.max(0.0) as f64;
+        cdf.push(total);
+    }
+    if n < 2 || total <= 0.0 {
+        return Vec::new();
+    }
+    let mut rng = crate::sim::noise::SimRng::new(seed);
+    let mut draw = || {
+        let x = rng.range(0.0, 1.0) as f64 * total;
+        cdf.partition_point(|&c| c < x).min(n - 1)
+    };
+    let in2 = inlier * inlier;
+    let score = |yaw: f32, t: [f32; 3]| -> f64 {
+        let (s, c) = yaw.sin_cos();
+        (0..n)
+            .filter(|&k| {
+                let p = a[k];
+                let q = [
+                    c * p[0] - s * p[1] + t[0],
+                    s * p[0] + c * p[1] + t[1],
+                    p[2] + t[2],
+                ];
+                (q[0] - b[k][0]).powi(2) + (q[1] - b[k][1]).powi(2) + (q[2] - b[k][2]).powi(2) < in2
+            })
+            .map(|k| w[k].max(0.0) as f64)
+            .sum()
+    };
+    let mut found: Vec<(f32, [f32; 3], f64)> = Vec::new();
+    for _ in 0..trials {
+        let (i, j) = (draw(), draw());
+        let da = [a[j][0] - a[i][0], a[j][1] - a[i][1]];
+        let db = [b[j][0] - b[i][0], b[j][1] - b[i][1]];
+        let (la, lb) = (da[0].hypot(da[1]), db[0].hypot(db[1]));
+        // a short base fixes the yaw badly; unequal lengths cannot be rigid
+        if la < 2.0 || (la - lb).abs() > inlier {
+            continue;
+        }
+        let yaw = crate::math::fast_atan2(db[1], db[0]) - crate::math::fast_atan2(da[1], da[0]);
+        let (s, c) = yaw.sin_cos();
+        let mid_a = [(a[i][0] + a[j][0]) / 2.0, (a[i][1] + a[j][1]) / 2.0];
+        let mid_b = [(b[i][0] + b[j][0]) / 2.0, (b[i][1] + b[j][1]) / 2.0];
+        let t = [
+            mid_b[0] - (c * mid_a[0] - s * mid_a[1]),
+            mid_b[1] - (s * mid_a[0] + c * mid_a[1]),
+            (b[i][2] - a[i][2] + b[j][2] - a[j][2]) / 2.0,
+        ];
+        found.push((yaw, t, score(yaw, t)));
+    }
+    found.sort_by(|x, y| y.2.total_cmp(&x.2));
+    let mut out: Vec<(f32, [f32; 3], f64)> = Vec::new();
+    for h in found {
+        let distinct = out.iter().all(|o| {
+            let dyaw = (h.0 - o.0 + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU)
+                - std::f32::consts::PI;
+            (h.1[0] - o.1[0]).hypot(h.1[1] - o.1[1]) > 2.0 || dyaw.abs() > 10f32.to_radians()
+        });
+        if distinct {
+            out.push(h);
+            if out.len() >= keep {
+                break;
+            }
+        }
+    }
+    out.into_iter()
+        .map(|(yaw, t, sc)| {
+            let pose = Pose::from_parts(
+                Vector3::new(t[0] as f64, t[1] as f64, t[2] as f64),
+                UnitQuaternion::from_euler_angles(0.0, 0.0, yaw as f64),
+            );
+            (pose, sc / total)
+        })
+        .collect()
+}
+
 /// Point-to-plane ICP settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct IcpConfig {
@@ -136,7 +233,8 @@ pub struct IcpTarget {
 impl IcpTarget {
     pub fn new(points: Vec<[f32; 3]>, normal_radius: f32) -> Option<IcpTarget> {
         let tree = PointTree::new(&points)?;
-        let normals = normals(&points, &tree, normal_radius, 30);
+        let nb = Neighbourhoods::new(&points, &tree, normal_radius, NORMAL_NN);
+        let normals = normals(&points, &nb, normal_radius, NORMAL_NN);
         Some(IcpTarget {
             points,
             normals,

@@ -15,17 +15,22 @@
 
 use std::time::Instant;
 
-use burn::tensor::{DType, Device, Tensor, TensorData};
+use burn::tensor::{DType, Tensor, TensorData};
 use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::cloud::PointCloud;
 use crate::error::{Error, Result};
-use crate::features::{Fpfh, LocalFeatures, PointTree, farthest_point_sampling, normals};
+use crate::features::{
+    CONTEXT_DIM, Fpfh, LocalFeatures, NORMAL_NN, PointTree, farthest_point_sampling, normals,
+    upright_context,
+};
 use crate::ground::{GroundConfig, GroundProbability};
 use crate::pose::Pose;
-use crate::registration::{IcpConfig, IcpTarget, weighted_kabsch, weighted_kabsch_upright};
-use crate::uot::{Iterations, UnbalancedSinkhorn, cosine_cost, cpu_device};
+use crate::registration::{
+    IcpConfig, IcpTarget, consensus_seeds, weighted_kabsch, weighted_kabsch_upright,
+};
+use crate::uot::{Engine, Iterations, NO_MASS, UnbalancedSinkhorn, cosine_cost, cosine_cost_batch};
 use crate::voxel::voxel_downsample;
 
 /// Which correspondence weights to use (the ablation of the paper).
@@ -47,14 +52,27 @@ pub struct RelocalizerConfig {
     pub voxel: f32,
     pub keypoints: usize,
     pub fpfh: Fpfh,
+    /// Append [`upright_context`] to FPFH (yaw-invariant, gravity-aware).
+    pub upright_context: bool,
     pub uot: UnbalancedSinkhorn,
     pub weighting: Weighting,
     /// EM rounds after the first pose (NFC only).
     pub em_rounds: usize,
+    /// Extra EM starts from consensus over the plan's strongest entries
+    /// (NFC only; 0 = only the Kabsch pose, as the paper), and the pairs
+    /// drawn to find them.
+    pub seeds: usize,
+    pub seed_trials: usize,
     /// σ of the first round (m), and its factor each round.
     pub sigma: f32,
     pub sigma_decay: f32,
     pub icp: IcpConfig,
+    /// ICP's source: at most this many of the query's voxels, evenly
+    /// strided through the scan. ICP's cost is linear in it, and past a few
+    /// thousand points the pose no longer moves.
+    pub icp_source: usize,
+    /// How many candidates ICP refines, best-verified first.
+    pub icp_candidates: usize,
     pub ground: GroundConfig,
     pub dtype: DType,
     /// Solve the UOT pose upright (x, y, z, yaw) and leave roll and pitch
@@ -68,6 +86,7 @@ impl Default for RelocalizerConfig {
             voxel: 0.4,
             keypoints: 1024,
             fpfh: Fpfh::default(),
+            upright_context: true,
             uot: UnbalancedSinkhorn {
                 lambda: 0.01,
                 rho: 1.0,
@@ -75,9 +94,13 @@ impl Default for RelocalizerConfig {
             },
             weighting: Weighting::Nfc,
             em_rounds: 2,
+            seeds: 3,
+            seed_trials: 5000,
             sigma: 3.0,
             sigma_decay: 0.5,
             icp: IcpConfig::default(),
+            icp_source: 3000,
+            icp_candidates: 2,
             ground: GroundConfig::default(),
             dtype: DType::F32,
             upright: true,
@@ -114,6 +137,9 @@ pub struct Relocalization {
     /// as a fraction in [0, 1].
     pub correspondences: f64,
     pub confidence: f64,
+    /// Whether ICP refined this answer (the best-verified
+    /// `icp_candidates` are; the rest keep their UOT pose).
+    pub refined: bool,
 }
 
 fn ser_pose<S: serde::Serializer>(p: &Pose, s: S) -> std::result::Result<S::Ok, S::Error> {
@@ -131,14 +157,81 @@ pub struct Timings {
 
 pub struct Relocalizer {
     pub config: RelocalizerConfig,
-    pub device: Device,
+    /// Where the plans are computed (the fused CPU kernel by default).
+    pub engine: Engine,
+}
+
+/// A plan kept sparse: each query keypoint's entries of at least
+/// [`PLAN_KEEP`] of its row's largest, at most [`PLAN_ROW_CAP`] of them.
+/// At λ = 0.01 a row's mass sits on a handful of entries, so the weighting
+/// and EM rounds read some 10 entries a row instead of M.
+struct SparsePlan {
+    start: Vec<usize>,
+    entries: Vec<(u32, f32)>,
+}
+
+const PLAN_KEEP: f32 = 1e-4;
+
+/// Inlier distance (m) for telling pose hypotheses apart.
+const VERIFY_DISTANCE: f32 = 1.0;
+
+/// A keypoint's strongest plan entries that consensus may draw.
+const SEED_MATCHES: usize = 3;
+const PLAN_ROW_CAP: usize = 64;
+
+impl SparsePlan {
+    /// From a dense plan's rows (`n` rows of stride `stride`, the first
+    /// `m` entries of each real).
+    fn from_dense(dense: &[f32], n: usize, stride: usize, m: usize) -> SparsePlan {
+        let rows: Vec<Vec<(u32, f32)>> = (0..n)
+            .into_par_iter()
+            .map(|i| {
+                let row = &dense[i * stride..i * stride + m];
+                // the maximum in lanes (vectorises), then one sparse sweep
+                let mut lanes = [0.0f32; 8];
+                for c in row.chunks_exact(8) {
+                    for l in 0..8 {
+                        lanes[l] = if c[l] > lanes[l] { c[l] } else { lanes[l] };
+                    }
+                }
+                let top = row[row.len() / 8 * 8..]
+                    .iter()
+                    .chain(&lanes)
+                    .fold(0.0f32, |a, &b| if b > a { b } else { a });
+                let keep = (top * PLAN_KEEP).max(f32::MIN_POSITIVE);
+                let mut kept: Vec<(u32, f32)> = Vec::new();
+                for (j, &v) in row.iter().enumerate() {
+                    if v >= keep {
+                        kept.push((j as u32, v));
+                    }
+                }
+                if kept.len() > PLAN_ROW_CAP {
+                    kept.select_nth_unstable_by(PLAN_ROW_CAP - 1, |a, b| b.1.total_cmp(&a.1));
+                    kept.truncate(PLAN_ROW_CAP);
+                }
+                kept
+            })
+            .collect();
+        let mut start = Vec::with_capacity(n + 1);
+        let mut entries = Vec::with_capacity(rows.iter().map(Vec::len).sum());
+        start.push(0);
+        for r in rows {
+            entries.extend(r);
+            start.push(entries.len());
+        }
+        SparsePlan { start, entries }
+    }
+
+    fn row(&self, i: usize) -> &[(u32, f32)] {
+        &self.entries[self.start[i]..self.start[i + 1]]
+    }
 }
 
 impl Relocalizer {
     pub fn new(config: RelocalizerConfig) -> Relocalizer {
         Relocalizer {
             config,
-            device: cpu_device(),
+            engine: Engine::Cpu,
         }
     }
 
@@ -167,10 +260,21 @@ impl Relocalizer {
         let pg = down.intensity.clone().unwrap_or_default();
         let tree = PointTree::new(&down.points)
             .ok_or_else(|| Error::InvalidArgument("cannot index an empty scan".into()))?;
-        let nrm = normals(&down.points, &tree, c.fpfh.normal_radius, 30);
+        let nb = c.fpfh.neighbourhoods(&down.points, &tree);
+        let nrm = normals(&down.points, &nb, c.fpfh.normal_radius, NORMAL_NN);
         let keys = farthest_point_sampling(&down.points, c.keypoints);
-        let mut features = c.fpfh.compute_with(&down.points, &tree, &nrm, &keys);
-        let dim = c.fpfh.dim();
+        let mut features = c.fpfh.compute_with(&down.points, &nb, &nrm, &keys);
+        let mut dim = c.fpfh.dim();
+        if c.upright_context {
+            let r = c.fpfh.feature_radius;
+            let ctx = upright_context(&down.points, &nrm, &nb, &keys, r, c.fpfh.max_nn);
+            features = features
+                .chunks(dim)
+                .zip(ctx.chunks(CONTEXT_DIM))
+                .flat_map(|(f, x)| f.iter().chain(x).copied())
+                .collect();
+            dim += CONTEXT_DIM;
+        }
         // FPFH histograms are non-negative, so raw cosines all sit near 1 and
         // the plan comes out nearly uniform; centring on the scan's mean
         // histogram spreads them over [−1, 1]
@@ -193,47 +297,62 @@ impl Relocalizer {
     }
 
     /// The UOT plans between the query and every candidate, in one call.
-    fn plans(&self, query: &PreparedScan, candidates: &[&PreparedScan]) -> Result<Vec<Vec<f32>>> {
+    fn plans(&self, query: &PreparedScan, candidates: &[&PreparedScan]) -> Result<Vec<SparsePlan>> {
         let c = &self.config;
         let (n, d) = (query.keypoints.len(), query.dim);
+        if let Some(bad) = candidates.iter().find(|s| s.dim != d) {
+            return Err(Error::InvalidArgument(format!(
+                "a candidate has {}-d features, the query {d}-d",
+                bad.dim
+            )));
+        }
+        let fb: Vec<&[f32]> = candidates.iter().map(|s| s.features.as_slice()).collect();
         let m = candidates
             .iter()
             .map(|s| s.keypoints.len())
             .max()
             .unwrap_or(0);
         let b = candidates.len();
-        let mut fa = Vec::with_capacity(b * n * d);
-        let mut fb = vec![0.0f32; b * m * d];
-        let mut la = Vec::with_capacity(b * n);
-        let mut lb = vec![-1e20f32; b * m];
+        let la = vec![-(n as f32).ln(); b * n];
+        let mut lb = vec![NO_MASS as f32; b * m];
         for (k, s) in candidates.iter().enumerate() {
-            fa.extend_from_slice(&query.features);
-            la.extend(std::iter::repeat_n(-(n as f32).ln(), n));
-            fb[k * m * d..k * m * d + s.features.len()].copy_from_slice(&s.features);
             let mk = s.keypoints.len();
             lb[k * m..k * m + mk]
                 .iter_mut()
                 .for_each(|v| *v = -(mk as f32).ln());
         }
-        let opts = (&self.device, c.dtype);
-        let t = |v: Vec<f32>, shape: [usize; 3]| {
-            Tensor::<3>::from_data(TensorData::new(v, shape), opts)
+        let dense: Vec<f32> = match &self.engine {
+            Engine::Cpu => {
+                let (mut x, dims) = cosine_cost_batch(&query.features, &fb, d);
+                c.uot.solve_cpu(&mut x, dims, &la, &lb)?;
+                x
+            }
+            Engine::Tensor(device, dtype) => {
+                let opts = (device, *dtype);
+                let t = |v: Vec<f32>, shape: [usize; 3]| {
+                    Tensor::<3>::from_data(TensorData::new(v, shape), opts)
+                };
+                let mut fbd = vec![0.0f32; b * m * d];
+                for (k, f) in fb.iter().enumerate() {
+                    fbd[k * m * d..k * m * d + f.len()].copy_from_slice(f);
+                }
+                let fa: Vec<f32> = (0..b)
+                    .flat_map(|_| query.features.iter().copied())
+                    .collect();
+                let cost = cosine_cost(t(fa, [b, n, d]), t(fbd, [b, m, d]));
+                let (plan, _) = c
+                    .uot
+                    .solve_tensors(cost, t(la, [b, n, 1]), t(lb, [b, 1, m]));
+                plan.try_into_data()
+                    .map_err(|e| Error::InvalidArgument(format!("reading the plan back: {e:?}")))?
+                    .try_into_vec_as::<f32>()
+                    .map_err(|e| Error::InvalidArgument(format!("reading the plan back: {e:?}")))?
+            }
         };
-        let cost = cosine_cost(t(fa, [b, n, d]), t(fb, [b, m, d]));
-        let (plan, _) = c
-            .uot
-            .solve_tensors(cost, t(la, [b, n, 1]), t(lb, [b, 1, m]));
-        let data = plan
-            .try_into_data()
-            .map_err(|e| Error::InvalidArgument(format!("reading the plan back: {e:?}")))?
-            .try_into_vec_as::<f32>()
-            .map_err(|e| Error::InvalidArgument(format!("reading the plan back: {e:?}")))?;
         Ok((0..b)
             .map(|k| {
                 let mk = candidates[k].keypoints.len();
-                (0..n)
-                    .flat_map(|i| data[(k * n + i) * m..(k * n + i) * m + mk].iter().copied())
-                    .collect()
+                SparsePlan::from_dense(&dense[k * n * m..(k + 1) * n * m], n, m, mk)
             })
             .collect())
     }
@@ -243,11 +362,12 @@ impl Relocalizer {
         &self,
         query: &PreparedScan,
         cand: &PreparedScan,
-        plan: &[f32],
+        plan: &SparsePlan,
         yaw_hint: Option<f32>,
-    ) -> (Pose, f64) {
+        source: &[[f32; 3]],
+    ) -> (Pose, f64, f64) {
         let c = &self.config;
-        let (n, m) = (query.keypoints.len(), cand.keypoints.len());
+        let n = query.keypoints.len();
         let ground_w = |i: usize, j: usize| match c.weighting {
             Weighting::Uniform => 1.0,
             _ => (1.0 - query.ground_prob[i]) * (1.0 - cand.ground_prob[j]),
@@ -259,8 +379,9 @@ impl Relocalizer {
                 .map(|i| {
                     let ta = geo.map(|(t, _)| t.transform_point(query.keypoints[i]));
                     let (mut w, mut acc) = (0.0f32, [0.0f32; 3]);
-                    for j in 0..m {
-                        let mut cij = plan[i * m + j] * ground_w(i, j);
+                    for &(j, cij) in plan.row(i) {
+                        let j = j as usize;
+                        let mut cij = cij * ground_w(i, j);
                         if let (Some(p), Some((_, sigma))) = (ta, geo) {
                             let q = cand.keypoints[j];
                             let d2 = (p[0] - q[0]).powi(2)
@@ -294,11 +415,33 @@ impl Relocalizer {
             pose.map(|t| (t, weights, matches))
         };
         let Some(first) = solve(None) else {
-            return (Pose::identity(), 0.0);
+            return (Pose::identity(), 0.0, 0.0);
         };
         // hypotheses for EM: the plan's own pose, and, with a yaw hint (Scan
         // Context's), the same centroids turned by the hint
         let mut starts = vec![first.0];
+        if c.weighting == Weighting::Nfc && c.seeds > 0 {
+            // each keypoint's strongest entries, ground-weighted
+            let (mut sa, mut sb, mut sw) = (Vec::new(), Vec::new(), Vec::new());
+            let mut row: Vec<(usize, f32)> = Vec::new();
+            for i in 0..n {
+                row.clear();
+                row.extend(
+                    plan.row(i)
+                        .iter()
+                        .map(|&(j, v)| (j as usize, v * ground_w(i, j as usize)))
+                        .filter(|e| e.1 > 0.0),
+                );
+                row.sort_by(|x, y| y.1.total_cmp(&x.1));
+                for &(j, v) in row.iter().take(SEED_MATCHES) {
+                    sa.push(query.keypoints[i]);
+                    sb.push(cand.keypoints[j]);
+                    sw.push(v);
+                }
+            }
+            let seeds = consensus_seeds(&sa, &sb, &sw, c.seed_trials, 1.0, c.seeds, n as u64);
+            starts.extend(seeds.into_iter().map(|(p, _)| p));
+        }
         if let Some(yaw) = yaw_hint {
             let total: f32 = first.1.iter().sum::<f32>().max(1e-12);
             let centroid = |pts: &[[f32; 3]]| {
@@ -326,7 +469,10 @@ impl Relocalizer {
                 .sum::<f64>()
                 / total
         };
-        let mut best: Option<(Pose, f64)> = None;
+        // hypotheses are told apart by the clouds themselves: the share of
+        // ICP's source that lands within 1 m of the candidate's (the EM
+        // support cannot judge, since EM pulls the matches to its own pose)
+        let mut best: Option<(Pose, f64, f64)> = None;
         for start in starts {
             let (mut pose, mut weights, mut matches) = (start, first.1.clone(), first.2.clone());
             if c.weighting == Weighting::Nfc {
@@ -340,11 +486,12 @@ impl Relocalizer {
                 }
             }
             let support = support_of(&pose, &weights, &matches);
-            if best.is_none_or(|b| support > b.1) {
-                best = Some((pose, support));
+            let verified = cand.icp.score(source, &pose, VERIFY_DISTANCE).0;
+            if best.is_none_or(|b| verified > b.2) {
+                best = Some((pose, support, verified));
             }
         }
-        best.unwrap_or((first.0, 0.0))
+        best.unwrap_or((first.0, 0.0, 0.0))
     }
 
     /// Registers a prepared query against prepared candidates: the answers,
@@ -373,30 +520,49 @@ impl Relocalizer {
         let t = Instant::now();
         let plans = self.plans(query, candidates)?;
         timings.uot_ms = t.elapsed().as_secs_f64() * 1e3;
+        let all = query.icp.points.as_slice();
+        let stride = all.len().div_ceil(self.config.icp_source.max(1)).max(1);
+        let source: Vec<[f32; 3]> = all.iter().step_by(stride).copied().collect();
+        let t = Instant::now();
+        let hypotheses: Vec<(Pose, f64, f64)> = candidates
+            .iter()
+            .enumerate()
+            .map(|(k, cand)| {
+                let hint = yaw_hints.get(k).copied().flatten();
+                self.uot_pose(query, cand, &plans[k], hint, &source)
+            })
+            .collect();
+        timings.pose_ms = t.elapsed().as_secs_f64() * 1e3;
+        // ICP refines the candidates whose UOT pose the clouds agree with
+        // most; the rest keep their UOT pose, scored the same way
+        let mut order: Vec<usize> = (0..candidates.len()).collect();
+        order.sort_by(|&a, &b| hypotheses[b].2.total_cmp(&hypotheses[a].2));
+        let t = Instant::now();
+        let inlier = self.config.icp.inlier_distance;
         let mut out = Vec::with_capacity(candidates.len());
-        for (k, cand) in candidates.iter().enumerate() {
-            let t = Instant::now();
-            let hint = yaw_hints.get(k).copied().flatten();
-            let (uot_pose, support) = self.uot_pose(query, cand, &plans[k], hint);
-            timings.pose_ms += t.elapsed().as_secs_f64() * 1e3;
-            let t = Instant::now();
-            let source = query.icp.points.as_slice();
-            let icp = cand.icp.align(source, uot_pose, &self.config.icp);
-            timings.icp_ms += t.elapsed().as_secs_f64() * 1e3;
+        for (rank, &k) in order.iter().enumerate() {
+            let (uot_pose, support, _) = hypotheses[k];
+            let cand = candidates[k];
+            let refined = rank < self.config.icp_candidates;
+            let (pose, fitness, rmse) = if refined {
+                let icp = cand.icp.align(&source, uot_pose, &self.config.icp);
+                (icp.pose, icp.fitness, icp.rmse)
+            } else {
+                let (f, r) = cand.icp.score(&source, &uot_pose, inlier);
+                (uot_pose, f, r)
+            };
             out.push(Relocalization {
                 candidate: k,
-                pose: icp.pose,
+                pose,
                 uot_pose,
-                fitness: icp.fitness,
-                rmse: icp.rmse,
+                fitness,
+                rmse,
                 correspondences: support,
-                confidence: confidence(
-                    icp.fitness,
-                    icp.rmse,
-                    self.config.icp.inlier_distance as f64,
-                ),
+                confidence: confidence(fitness, rmse, inlier as f64),
+                refined,
             });
         }
+        timings.icp_ms = t.elapsed().as_secs_f64() * 1e3;
         out.sort_by(|a, b| b.confidence.total_cmp(&a.confidence));
         Ok((out, timings))
     }
