@@ -244,9 +244,42 @@ pub enum BenchCommand {
         /// Skip shapes whose working set would pass this many GiB.
         #[arg(long, default_value_t = 6.0)]
         max_gib: f64,
-        /// `cpu` (flex) or, when built with `--features wgpu`, `wgpu`.
+        /// Engines to time, side by side: `cpu` (the fused kernel), `flex`
+        /// (burn's CPU backend) and, when built with `--features wgpu`, `wgpu`.
+        #[arg(
+            long,
+            alias = "device",
+            value_delimiter = ',',
+            default_value = "cpu,flex"
+        )]
+        engine: Vec<String>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The relocalizer end to end: one real query against precomputed
+    /// candidates (ground, keypoints and features of the query; UOT for all
+    /// candidates in one batch; weights, EM and SVD; ICP), ms a stage.
+    Relocalize {
+        /// A folder of scans.
+        #[arg(long, default_value = "../shared/data/kitti/00/velodyne")]
+        scans: PathBuf,
+        /// The query's file stem.
+        #[arg(long, default_value = "000095")]
+        query: String,
+        /// The candidates' file stems.
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "000094,000199,000198,000010,000000"
+        )]
+        candidates: Vec<String>,
+        #[arg(long, default_value_t = 1024)]
+        keypoints: usize,
+        #[arg(long, default_value_t = 15)]
+        repeat: usize,
+        /// `cpu` (the fused kernel), `flex`, or `wgpu`.
         #[arg(long, default_value = "cpu")]
-        device: String,
+        engine: String,
         #[arg(long)]
         json: bool,
     },
@@ -423,9 +456,26 @@ pub fn run(cli: Cli) -> Result<()> {
                 iterations,
                 repeat,
                 max_gib,
-                device,
+                engine,
                 json,
-            } => bench_uot(&batch, &size, iterations, repeat, max_gib, &device, json),
+            } => bench_uot(&batch, &size, iterations, repeat, max_gib, &engine, json),
+            BenchCommand::Relocalize {
+                scans,
+                query,
+                candidates,
+                keypoints,
+                repeat,
+                engine,
+                json,
+            } => bench_relocalize(
+                &scans,
+                &query,
+                &candidates,
+                keypoints,
+                repeat,
+                &engine,
+                json,
+            ),
             BenchCommand::ScanContext {
                 scans,
                 sizes,
@@ -1135,21 +1185,31 @@ fn eval_registration(a: RegistrationArgs, progress: bool) -> Result<()> {
     Ok(())
 }
 
-/// The device a `--device` name asks for.
-pub fn device_named(name: &str) -> Result<burn::tensor::Device> {
-    match name {
-        "cpu" | "flex" => Ok(crate::uot::cpu_device()),
-        #[cfg(feature = "wgpu")]
-        "wgpu" | "gpu" => Ok(burn::tensor::Device::wgpu(Default::default())),
-        other => Err(Error::InvalidArgument(format!(
-            "device {other:?}: this build knows cpu{}",
-            if cfg!(feature = "wgpu") {
-                " and wgpu"
-            } else {
-                " (build with --features wgpu for a GPU)"
-            }
-        ))),
+/// Memory read bandwidth (GB/s), best of three streams over 256 MiB on
+/// every thread, summed in lanes so the adds are not the limit: the floor
+/// the UOT table compares against.
+fn read_bandwidth_gbps() -> f64 {
+    use rayon::prelude::*;
+    let buf = vec![1.0f32; 64 << 20];
+    let mut best = 0.0f64;
+    for _ in 0..3 {
+        let t = std::time::Instant::now();
+        let s: f32 = buf
+            .par_chunks(1 << 16)
+            .map(|c| {
+                let mut l = [0.0f32; 8];
+                for x in c.chunks_exact(8) {
+                    for k in 0..8 {
+                        l[k] += x[k];
+                    }
+                }
+                l.iter().sum::<f32>()
+            })
+            .sum();
+        std::hint::black_box(s);
+        best = best.max(buf.len() as f64 * 4.0 / t.elapsed().as_secs_f64() / 1e9);
     }
+    best
 }
 
 fn bench_uot(
@@ -1158,21 +1218,16 @@ fn bench_uot(
     iterations: usize,
     repeat: usize,
     max_gib: f64,
-    device: &str,
+    engines: &[String],
     as_json: bool,
 ) -> Result<()> {
-    use crate::uot::{Iterations, UnbalancedSinkhorn};
-    use burn::tensor::{DType, Tensor, TensorData};
-    let dev = device_named(device)?;
-    // memory bandwidth, from streaming a 256 MiB buffer (the floor below)
-    let buf = vec![1.0f32; 64 << 20];
-    let t = std::time::Instant::now();
-    let mut s = 0.0f32;
-    for _ in 0..4 {
-        s += buf.iter().sum::<f32>();
-    }
-    std::hint::black_box(s);
-    let bw = 4.0 * buf.len() as f64 * 4.0 / t.elapsed().as_secs_f64() / 1e9;
+    use crate::uot::{Engine, Iterations, UnbalancedSinkhorn};
+    use burn::tensor::{Tensor, TensorData};
+    let engines: Vec<(String, Engine)> = engines
+        .iter()
+        .map(|n| Engine::named(n).map(|e| (n.clone(), e)))
+        .collect::<Result<_>>()?;
+    let bw = read_bandwidth_gbps();
     let solver = UnbalancedSinkhorn {
         lambda: 0.05,
         rho: 1.0,
@@ -1182,55 +1237,83 @@ fn bench_uot(
     for &b in batch {
         for &n in size {
             let elems = (b * n * n) as f64;
-            // cost, its negation and about three temporaries live at once
-            let gib = elems * 4.0 * 5.0 / (1u64 << 30) as f64;
-            if gib > max_gib {
-                rows.push(json!({"batch": b, "n": n, "skipped": format!("working set {gib:.1} GiB > {max_gib} GiB")}));
-                continue;
+            // burn: cost, its negation and about three temporaries live at
+            // once; the fused kernel: the cost alone
+            for (name, engine) in &engines {
+                let copies = if matches!(engine, Engine::Cpu) {
+                    2.0
+                } else {
+                    5.0
+                };
+                let gib = elems * 4.0 * copies / (1u64 << 30) as f64;
+                if gib > max_gib {
+                    rows.push(json!({"engine": name, "batch": b, "n": n, "skipped": format!("working set {gib:.1} GiB > {max_gib} GiB")}));
+                    continue;
+                }
+                let mut rng = crate::sim::noise::SimRng::new(7);
+                let cost: Vec<f32> = (0..b * n * n).map(|_| rng.range(0.0, 2.0)).collect();
+                let la = vec![-(n as f32).ln(); b * n];
+                let mut times = Vec::new();
+                for _ in 0..repeat.max(1) {
+                    let sec = match engine {
+                        Engine::Cpu => {
+                            let mut x = cost.clone();
+                            let t = std::time::Instant::now();
+                            solver.solve_cpu(&mut x, (b, n, n), &la, &la)?;
+                            std::hint::black_box(x.iter().step_by(4096).sum::<f32>());
+                            t.elapsed().as_secs_f64()
+                        }
+                        Engine::Tensor(dev, dtype) => {
+                            let opts = (dev, *dtype);
+                            let k = Tensor::<3>::from_data(
+                                TensorData::new(cost.clone(), [b, n, n]),
+                                opts,
+                            );
+                            let a = Tensor::<3>::from_data(
+                                TensorData::new(la.clone(), [b, n, 1]),
+                                opts,
+                            );
+                            let bb = Tensor::<3>::from_data(
+                                TensorData::new(la.clone(), [b, 1, n]),
+                                opts,
+                            );
+                            let t = std::time::Instant::now();
+                            let (plan, _) = solver.solve_tensors(k, a, bb);
+                            std::hint::black_box(
+                                plan.sum().try_into_scalar::<f64>().unwrap_or(0.0),
+                            );
+                            t.elapsed().as_secs_f64()
+                        }
+                    };
+                    times.push(sec);
+                }
+                times.sort_by(f64::total_cmp);
+                let sec = times[times.len() / 2];
+                // per element and iteration: two log-sum-exps of ~5 flops and an exp each
+                let flops = elems * iterations as f64 * 12.0 + elems * 3.0;
+                // the least traffic: K read twice an iteration, the plan written once
+                let floor_bytes = elems * 4.0 * (2.0 * iterations as f64 + 1.0);
+                rows.push(json!({
+                    "engine": name, "batch": b, "n": n, "ms": sec * 1e3,
+                    "gflops": flops / sec / 1e9,
+                    "gbps_at_floor_traffic": floor_bytes / sec / 1e9,
+                    "floor_ms": floor_bytes / (bw * 1e9) * 1e3,
+                }));
             }
-            let mut rng = crate::sim::noise::SimRng::new(7);
-            let cost: Vec<f32> = (0..b * n * n).map(|_| rng.range(0.0, 2.0)).collect();
-            let la = vec![-(n as f32).ln(); b * n];
-            let opts = (&dev, DType::F32);
-            let mut times = Vec::new();
-            for _ in 0..repeat.max(1) {
-                let k = Tensor::<3>::from_data(TensorData::new(cost.clone(), [b, n, n]), opts);
-                let a = Tensor::<3>::from_data(TensorData::new(la.clone(), [b, n, 1]), opts);
-                let bb = Tensor::<3>::from_data(TensorData::new(la.clone(), [b, 1, n]), opts);
-                let t = std::time::Instant::now();
-                let (plan, _) = solver.solve_tensors(k, a, bb);
-                std::hint::black_box(plan.sum().try_into_scalar::<f64>().unwrap_or(0.0));
-                times.push(t.elapsed().as_secs_f64());
-            }
-            times.sort_by(f64::total_cmp);
-            let sec = times[times.len() / 2];
-            // per element and iteration: two log-sum-exps of ~5 flops and an exp each
-            let flops = elems * iterations as f64 * 12.0 + elems * 3.0;
-            // the least traffic: K read twice an iteration, the plan written once
-            let floor_bytes = elems * 4.0 * (2.0 * iterations as f64 + 1.0);
-            rows.push(json!({
-                "batch": b, "n": n, "ms": sec * 1e3,
-                "gflops": flops / sec / 1e9,
-                "gbps_at_floor_traffic": floor_bytes / sec / 1e9,
-                "floor_ms": floor_bytes / (bw * 1e9) * 1e3,
-            }));
         }
     }
     if as_json {
-        print_json(
-            &json!({"device": device, "iterations": iterations, "bandwidth_gbps": bw, "rows": rows}),
-        );
+        print_json(&json!({"iterations": iterations, "bandwidth_gbps": bw, "rows": rows}));
         return Ok(());
     }
-    println!(
-        "UOT, {iterations} iterations, f32, device {device}; streaming bandwidth {bw:.1} GB/s"
-    );
-    println!("| B | N = M | ms | GFLOP/s | GB/s (floor traffic) | floor ms | × floor |");
-    println!("|---|---|---|---|---|---|---|");
+    println!("UOT, {iterations} iterations, f32; streaming bandwidth {bw:.1} GB/s");
+    println!("| engine | B | N = M | ms | GFLOP/s | GB/s (floor traffic) | floor ms | × floor |");
+    println!("|---|---|---|---|---|---|---|---|");
     for r in &rows {
+        let name = r["engine"].as_str().unwrap_or_default();
         if let Some(s) = r.get("skipped") {
             println!(
-                "| {} | {} | skipped: {} | | | | |",
+                "| {name} | {} | {} | skipped: {} | | | | |",
                 r["batch"],
                 r["n"],
                 s.as_str().unwrap_or_default()
@@ -1242,7 +1325,7 @@ fn bench_uot(
             r["floor_ms"].as_f64().unwrap_or(1.0),
         );
         println!(
-            "| {} | {} | {:.1} | {:.2} | {:.2} | {:.1} | {:.1} |",
+            "| {name} | {} | {} | {:.1} | {:.2} | {:.2} | {:.1} | {:.1} |",
             r["batch"],
             r["n"],
             ms,
@@ -1252,5 +1335,89 @@ fn bench_uot(
             ms / floor
         );
     }
+    Ok(())
+}
+
+fn bench_relocalize(
+    scans: &Path,
+    query: &str,
+    candidates: &[String],
+    keypoints: usize,
+    repeat: usize,
+    engine: &str,
+    as_json: bool,
+) -> Result<()> {
+    let cfg = RelocalizerConfig {
+        keypoints,
+        ..Default::default()
+    };
+    let mut reloc = Relocalizer::new(cfg.clone());
+    reloc.engine = crate::uot::Engine::named(engine)?;
+    let read = |stem: &str| read_cloud(&scans.join(format!("{stem}.bin")));
+    let mut g = GroundProbability::new(cfg.ground.clone())?;
+    // the map's side, done once: what a keyframe stores
+    let prepared: Vec<_> = candidates
+        .iter()
+        .map(|c| read(c).and_then(|cloud| reloc.prepare(&cloud, &mut g)))
+        .collect::<Result<_>>()?;
+    let refs: Vec<&_> = prepared.iter().collect();
+    let q = read(query)?;
+    let mut rows: Vec<[f64; 5]> = Vec::new();
+    let mut best = None;
+    for _ in 0..repeat.max(1) + 1 {
+        let t = std::time::Instant::now();
+        let prep = reloc.prepare(&q, &mut g)?;
+        let prepare_ms = t.elapsed().as_secs_f64() * 1e3;
+        let (answers, tm) = reloc.relocalize(&prep, &refs)?;
+        let total = t.elapsed().as_secs_f64() * 1e3;
+        rows.push([prepare_ms, tm.uot_ms, tm.pose_ms, tm.icp_ms, total]);
+        best = answers.into_iter().next();
+    }
+    rows.remove(0); // the first warms caches and the thread pool
+    let col = |k: usize| -> Vec<f64> {
+        let mut v: Vec<f64> = rows.iter().map(|r| r[k]).collect();
+        v.sort_by(f64::total_cmp);
+        v
+    };
+    let names = [
+        "prepare (query)",
+        "UOT (all candidates)",
+        "weights + EM + SVD",
+        "ICP",
+        "end to end",
+    ];
+    let stats: Vec<(&str, f64, f64)> = names
+        .iter()
+        .enumerate()
+        .map(|(k, n)| (*n, percentile(&col(k), 0.5), percentile(&col(k), 0.9)))
+        .collect();
+    let best = best.ok_or_else(|| Error::InvalidArgument("no answer".into()))?;
+    let cand_name = &candidates[best.candidate];
+    if as_json {
+        print_json(&json!({
+            "query": query, "candidates": candidates, "keypoints": keypoints, "engine": engine,
+            "threads": rayon::current_num_threads(), "repeat": rows.len(),
+            "stages": stats.iter().map(|(n, p50, p90)| json!({"stage": n, "p50_ms": p50, "p90_ms": p90})).collect::<Vec<_>>(),
+            "best": {"candidate": cand_name, "confidence": best.confidence, "transform": best.pose.to_kitti()},
+        }));
+        return Ok(());
+    }
+    println!(
+        "relocalize {query} against {} candidates, N = {keypoints}, engine {engine}, {} threads, {} runs",
+        candidates.len(),
+        rayon::current_num_threads(),
+        rows.len()
+    );
+    println!("| stage | p50 ms | p90 ms |");
+    println!("|---|---|---|");
+    for (n, p50, p90) in &stats {
+        println!("| {n} | {p50:.1} | {p90:.1} |");
+    }
+    println!(
+        "best: {cand_name}, confidence {:.3}, yaw {:.2}°, |t| {:.2} m",
+        best.confidence,
+        best.pose.yaw().to_degrees(),
+        best.pose.translation().norm()
+    );
     Ok(())
 }
