@@ -172,6 +172,17 @@ pub struct RegistrationArgs {
     /// Use Scan Context's yaw as a second starting pose.
     #[arg(long)]
     pub yaw_hint: bool,
+    /// Consensus seeds for NFC's EM rounds, one or more (comma-separated)
+    /// for the ablation; 0 starts EM from the Kabsch pose alone, as the paper.
+    #[arg(long, value_delimiter = ',', default_value = "3")]
+    pub seeds: Vec<usize>,
+    /// FPFH alone, without the gravity-aware context beside it.
+    #[arg(long)]
+    pub no_context: bool,
+    /// Draw the reliability diagram (success share against confidence) of
+    /// every variant to this PNG.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
     /// At most this many revisit pairs, evenly spread.
     #[arg(long)]
     pub max_pairs: Option<usize>,
@@ -1135,11 +1146,22 @@ fn eval_registration(a: RegistrationArgs, progress: bool) -> Result<()> {
     use crate::eval::registration::{RegistrationConfig, evaluate};
     let ds = Dataset::open(&a.dataset, a.seq.as_deref())?;
     let mut reports = Vec::new();
-    for &w in &a.weighting {
+    // seeds only mean something to NFC: the other weightings run once
+    let runs: Vec<(Weighting, usize)> = a
+        .weighting
+        .iter()
+        .flat_map(|&w| {
+            let seeds = if w == Weighting::Nfc { a.seeds.clone() } else { vec![0] };
+            seeds.into_iter().map(move |s| (w, s))
+        })
+        .collect();
+    for (w, seeds) in runs {
         let cfg = RegistrationConfig {
             relocalizer: RelocalizerConfig {
                 weighting: w,
                 keypoints: a.keypoints,
+                seeds,
+                upright_context: !a.no_context,
                 ground: GroundConfig::preset(a.sensor),
                 ..Default::default()
             },
@@ -1155,6 +1177,22 @@ fn eval_registration(a: RegistrationArgs, progress: bool) -> Result<()> {
         }
         reports.push(r);
     }
+    if let Some(path) = &a.plot {
+        let names: Vec<String> = reports
+            .iter()
+            .map(|r| match (r.weighting, r.seeds) {
+                (Weighting::Nfc, 0) => "nfc, Kabsch start only".to_string(),
+                (w, _) => format!("{w:?}").to_lowercase(),
+            })
+            .collect();
+        let variants: Vec<(&str, &[(usize, usize)])> = names
+            .iter()
+            .zip(&reports)
+            .map(|(n, r)| (n.as_str(), r.reliability.as_slice()))
+            .collect();
+        let title = format!("Reliability, {}", ds.dir.display());
+        crate::render::render_reliability(path, &title, &variants)?;
+    }
     if a.json {
         if reports.len() == 1 {
             print_json(&json!(reports[0]));
@@ -1164,14 +1202,16 @@ fn eval_registration(a: RegistrationArgs, progress: bool) -> Result<()> {
         return Ok(());
     }
     println!(
-        "| dataset | weighting | pairs | success | RME ° (geodesic / yaw) | TME m | RME ° all | TME m all | ms a pair |"
+        "| dataset | weighting | seeds | features | pairs | success | RME ° (geodesic / yaw) | TME m | RME ° all | TME m all | ms a pair |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
     for r in &reports {
         println!(
-            "| {} | {:?} | {} | {:.1} % | {:.2} / {:.2} | {:.3} | {:.2} | {:.3} | {:.0} |",
+            "| {} | {:?} | {} | {} | {} | {:.1} % | {:.2} / {:.2} | {:.3} | {:.2} | {:.3} | {:.0} |",
             ds.dir.display(),
             r.weighting,
+            r.seeds,
+            if r.upright_context { "FPFH + context" } else { "FPFH" },
             r.pairs,
             100.0 * r.success_rate,
             r.rme_deg,

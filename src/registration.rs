@@ -393,6 +393,37 @@ mod tests {
     }
 
     #[test]
+    fn consensus_finds_the_motion_among_mostly_wrong_matches() {
+        let truth = Pose::from_parts(
+            Vector3::new(2.0, -1.0, 0.1),
+            UnitQuaternion::from_euler_angles(0.0, 0.0, 3.0),
+        );
+        let a = cloud();
+        let mut rng = crate::sim::noise::SimRng::new(3);
+        // one match in ten is right; the rest point at random places
+        let b: Vec<[f32; 3]> = a
+            .iter()
+            .enumerate()
+            .map(|(k, p)| {
+                if k % 10 == 0 {
+                    truth.transform_point(*p)
+                } else {
+                    a[(rng.range(0.0, 1.0) * a.len() as f32) as usize % a.len()]
+                }
+            })
+            .collect();
+        let w = vec![1.0f32; a.len()];
+        let seeds = consensus_seeds(&a, &b, &w, 3000, 0.5, 3, 1);
+        assert!(!seeds.is_empty() && seeds.len() <= 3);
+        let (best, share) = seeds[0];
+        assert!((best.translation() - truth.translation()).norm() < 0.3, "{best:?}");
+        assert!(best.0.rotation.angle_to(&truth.0.rotation) < 0.02);
+        assert!(share > 0.08 && share < 0.2, "{share}");
+        // nothing to draw from: no seeds
+        assert!(consensus_seeds(&a, &b, &vec![0.0; a.len()], 100, 0.5, 3, 1).is_empty());
+    }
+
+    #[test]
     fn icp_refines_a_rough_guess() {
         let truth = Pose::from_parts(
             Vector3::new(0.8, 0.4, 0.05),

@@ -575,7 +575,9 @@ pub fn confidence(fitness: f64, rmse: f64, inlier: f64) -> f64 {
     if !rmse.is_finite() {
         return 0.0;
     }
-    let tight = 1.0 - (rmse / inlier).clamp(0.0, 1.0);
+    // squared: a right answer's residual is the voxel noise (about 0.4 of
+    // the inlier distance on KITTI), which should cost it little
+    let tight = 1.0 - (rmse / inlier).clamp(0.0, 1.0).powi(2);
     let f = ((fitness - 0.2) / 0.5).clamp(0.0, 1.0);
     (f * tight).clamp(0.0, 1.0)
 }

@@ -103,6 +103,42 @@ fn font_available() -> bool {
 
 /// Plots precision (y) against recall (x) for named curves.
 pub fn render_pr_curves(path: &Path, title: &str, curves: &[(&str, &[(f64, f64)])]) -> Result<()> {
+    let legend = SeriesLabelPosition::LowerLeft;
+    render_curves(path, title, ("recall", "precision"), curves, (false, legend))
+}
+
+/// A reliability diagram: per variant, the share of successes among the
+/// answers in each confidence bin, against the bin's confidence, with the
+/// diagonal a calibrated confidence would follow. `bins` are the (count,
+/// successes) of ten equal bins over [0, 1]; empty bins are left out.
+pub fn render_reliability(path: &Path, title: &str, variants: &[(&str, &[(usize, usize)])]) -> Result<()> {
+    let curves: Vec<(String, Vec<(f64, f64)>)> = variants
+        .iter()
+        .map(|(name, bins)| {
+            let pts = bins
+                .iter()
+                .enumerate()
+                .filter(|(_, b)| b.0 > 0)
+                .map(|(k, b)| ((k as f64 + 0.5) / bins.len() as f64, b.1 as f64 / b.0 as f64))
+                .collect();
+            (name.to_string(), pts)
+        })
+        .collect();
+    let diagonal = [(0.0, 0.0), (1.0, 1.0)];
+    let mut refs: Vec<(&str, &[(f64, f64)])> = vec![("calibrated", &diagonal)];
+    refs.extend(curves.iter().map(|(n, p)| (n.as_str(), p.as_slice())));
+    let legend = SeriesLabelPosition::UpperLeft;
+    render_curves(path, title, ("confidence", "share of successes"), &refs, (true, legend))
+}
+
+/// Line plots over the unit square (markers on each point if `points`).
+fn render_curves(
+    path: &Path,
+    title: &str,
+    (x_desc, y_desc): (&str, &str),
+    curves: &[(&str, &[(f64, f64)])],
+    (points, legend): (bool, SeriesLabelPosition),
+) -> Result<()> {
     let fail = |e: String| Error::Io {
         path: path.to_path_buf(),
         source: std::io::Error::other(e),
@@ -124,8 +160,8 @@ pub fn render_pr_curves(path: &Path, title: &str, curves: &[(&str, &[(f64, f64)]
     if text {
         chart
             .configure_mesh()
-            .x_desc("recall")
-            .y_desc("precision")
+            .x_desc(x_desc)
+            .y_desc(y_desc)
             .draw()
             .map_err(|e| fail(e.to_string()))?;
     }
@@ -134,6 +170,7 @@ pub fn render_pr_curves(path: &Path, title: &str, curves: &[(&str, &[(f64, f64)]
         RGBColor(255, 127, 14),
         RGBColor(44, 160, 44),
         RGBColor(214, 39, 40),
+        RGBColor(148, 103, 189),
     ];
     for (k, (name, pts)) in curves.iter().enumerate() {
         let colour = palette[k % palette.len()];
@@ -145,13 +182,18 @@ pub fn render_pr_curves(path: &Path, title: &str, curves: &[(&str, &[(f64, f64)]
                 PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
             });
         }
+        if points {
+            chart
+                .draw_series(pts.iter().map(|&p| Circle::new(p, 4, colour.filled())))
+                .map_err(|e| fail(e.to_string()))?;
+        }
     }
     if text {
         chart
             .configure_series_labels()
             .background_style(WHITE.mix(0.8))
             .border_style(BLACK)
-            .position(SeriesLabelPosition::LowerLeft)
+            .position(legend)
             .draw()
             .map_err(|e| fail(e.to_string()))?;
     }

@@ -99,3 +99,53 @@ fn register_and_eval_registration_cli() {
     }
     assert_eq!(v["success_rate"], 1.0);
 }
+
+#[test]
+fn reverse_revisits_on_simulated_08_register_and_the_kabsch_start_alone_does_not_always() {
+    let Some(data) = common::shared_data() else {
+        return;
+    };
+    use placemap::sim::{LidarModel, SensorPreset, Simulator};
+    let t = common::kitti_lidar_poses(&data, "08");
+    let sim = Simulator::new(&t, LidarModel::preset(SensorPreset::Hdl64), 0, true);
+    // 08 drives its loops the other way round: these revisits face ~180°
+    // apart, 1–4 m apart, along façades that look alike
+    let pairs = [(1411usize, 799usize), (1466, 740), (1659, 226)];
+    let scan = |i: usize| {
+        let pose = sim.render_pose(&t.poses[i]);
+        (pose, sim.scan(&pose, t.time(i), i as u64).cloud)
+    };
+    let mut kabsch_only_failed = 0;
+    for (i, j) in pairs {
+        let ((pi, a), (pj, b)) = (scan(i), scan(j));
+        let gt = pj.inverse() * pi;
+        assert!(gt.yaw().abs() > 2.0, "{i}→{j} is not a reverse revisit");
+        for seeds in [3, 0] {
+            let reloc = Relocalizer::new(RelocalizerConfig {
+                seeds,
+                ..Default::default()
+            });
+            let mut g = GroundProbability::new(GroundConfig::default()).unwrap();
+            let (qa, tb) = (
+                reloc.prepare(&a, &mut g).unwrap(),
+                reloc.prepare(&b, &mut g).unwrap(),
+            );
+            let (answers, _) = reloc.relocalize(&qa, &[&tb]).unwrap();
+            let err = gt.inverse() * answers[0].pose;
+            let ok = err.rotation_angle_deg() < 1.0 && err.translation().norm() < 0.3;
+            if seeds > 0 {
+                assert!(
+                    ok,
+                    "{i}→{j}: {:.2}°, {:.2} m",
+                    err.rotation_angle_deg(),
+                    err.translation().norm()
+                );
+                assert!(answers[0].confidence > 0.4, "{:?}", answers[0]);
+            } else if !ok {
+                kabsch_only_failed += 1;
+            }
+        }
+    }
+    // the seeds are what makes these work: without them most fail
+    assert!(kabsch_only_failed >= 2, "{kabsch_only_failed} of 3 failed unseeded");
+}

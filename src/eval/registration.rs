@@ -78,6 +78,10 @@ pub struct PairResult {
 pub struct RegistrationReport {
     pub dataset: String,
     pub weighting: Weighting,
+    /// Consensus seeds for EM (0: the paper's single Kabsch start).
+    pub seeds: usize,
+    /// Whether the gravity-aware context stood beside FPFH.
+    pub upright_context: bool,
     pub pairs: usize,
     pub success_rate: f64,
     /// Mean geodesic rotation error over successful pairs (degrees).
@@ -249,10 +253,10 @@ pub fn evaluate(
         bar.inc(1);
     }
     bar.finish_and_clear();
-    Ok(summarise(ds, cfg.relocalizer.weighting, results))
+    Ok(summarise(ds, &cfg.relocalizer, results))
 }
 
-fn summarise(ds: &Dataset, weighting: Weighting, results: Vec<PairResult>) -> RegistrationReport {
+fn summarise(ds: &Dataset, rc: &RelocalizerConfig, results: Vec<PairResult>) -> RegistrationReport {
     let n = results.len().max(1) as f64;
     let ok: Vec<&PairResult> = results.iter().filter(|r| r.success).collect();
     let mean = |v: &[&PairResult], f: &dyn Fn(&PairResult) -> f64| {
@@ -271,7 +275,9 @@ fn summarise(ds: &Dataset, weighting: Weighting, results: Vec<PairResult>) -> Re
     }
     RegistrationReport {
         dataset: ds.dir.display().to_string(),
-        weighting,
+        weighting: rc.weighting,
+        seeds: if rc.weighting == Weighting::Nfc { rc.seeds } else { 0 },
+        upright_context: rc.upright_context,
         pairs: results.len(),
         success_rate: ok.len() as f64 / n,
         rme_deg: mean(&ok, &|r| r.rotation_error_deg),
