@@ -1151,7 +1151,11 @@ fn eval_registration(a: RegistrationArgs, progress: bool) -> Result<()> {
         .weighting
         .iter()
         .flat_map(|&w| {
-            let seeds = if w == Weighting::Nfc { a.seeds.clone() } else { vec![0] };
+            let seeds = if w == Weighting::Nfc {
+                a.seeds.clone()
+            } else {
+                vec![0]
+            };
             seeds.into_iter().map(move |s| (w, s))
         })
         .collect();
@@ -1211,7 +1215,11 @@ fn eval_registration(a: RegistrationArgs, progress: bool) -> Result<()> {
             ds.dir.display(),
             r.weighting,
             r.seeds,
-            if r.upright_context { "FPFH + context" } else { "FPFH" },
+            if r.upright_context {
+                "FPFH + context"
+            } else {
+                "FPFH"
+            },
             r.pairs,
             100.0 * r.success_rate,
             r.rme_deg,

@@ -92,6 +92,11 @@ pub fn weighted_kabsch_upright(a: &[[f32; 3]], b: &[[f32; 3]], w: &[f32]) -> Opt
     ))
 }
 
+/// Consensus scores every trial on one match in this many...
+const PREEMPT: usize = 8;
+/// ...and the best this many on all.
+const RESCORE: usize = 64;
+
 /// Upright pose hypotheses by consensus over weighted correspondences
 /// a_k → b_k: pairs drawn by weight give (x, y, z, yaw) in closed form, and
 /// each is scored by the weight of the correspondences it brings within
@@ -127,9 +132,10 @@ pub fn consensus_seeds(
         cdf.partition_point(|&c| c < x).min(n - 1)
     };
     let in2 = inlier * inlier;
-    let score = |yaw: f32, t: [f32; 3]| -> f64 {
+    let score = |yaw: f32, t: [f32; 3], step: usize| -> f64 {
         let (s, c) = yaw.sin_cos();
         (0..n)
+            .step_by(step)
             .filter(|&k| {
                 let p = a[k];
                 let q = [
@@ -161,7 +167,14 @@ pub fn consensus_seeds(
             mid_b[1] - (s * mid_a[0] + c * mid_a[1]),
             (b[i][2] - a[i][2] + b[j][2] - a[j][2]) / 2.0,
         ];
-        found.push((yaw, t, score(yaw, t)));
+        found.push((yaw, t, score(yaw, t, PREEMPT)));
+    }
+    // preemptive scoring: every trial against one match in PREEMPT, then
+    // the best few against all
+    found.sort_by(|x, y| y.2.total_cmp(&x.2));
+    found.truncate(RESCORE);
+    for h in &mut found {
+        h.2 = score(h.0, h.1, 1);
     }
     found.sort_by(|x, y| y.2.total_cmp(&x.2));
     let mut out: Vec<(f32, [f32; 3], f64)> = Vec::new();
@@ -205,7 +218,7 @@ impl Default for IcpConfig {
     fn default() -> Self {
         IcpConfig {
             max_distance: 1.5,
-            max_iterations: 30,
+            max_iterations: 20,
             epsilon: 1e-5,
             inlier_distance: 0.5,
         }
@@ -416,7 +429,10 @@ mod tests {
         let seeds = consensus_seeds(&a, &b, &w, 3000, 0.5, 3, 1);
         assert!(!seeds.is_empty() && seeds.len() <= 3);
         let (best, share) = seeds[0];
-        assert!((best.translation() - truth.translation()).norm() < 0.3, "{best:?}");
+        assert!(
+            (best.translation() - truth.translation()).norm() < 0.3,
+            "{best:?}"
+        );
         assert!(best.0.rotation.angle_to(&truth.0.rotation) < 0.02);
         assert!(share > 0.08 && share < 0.2, "{share}");
         // nothing to draw from: no seeds

@@ -99,7 +99,7 @@ impl Default for RelocalizerConfig {
             sigma: 3.0,
             sigma_decay: 0.5,
             icp: IcpConfig::default(),
-            icp_source: 3000,
+            icp_source: 2000,
             icp_candidates: 2,
             ground: GroundConfig::default(),
             dtype: DType::F32,
@@ -172,8 +172,10 @@ struct SparsePlan {
 
 const PLAN_KEEP: f32 = 1e-4;
 
-/// Inlier distance (m) for telling pose hypotheses apart.
+/// Inlier distance (m) for telling pose hypotheses apart, and how many of
+/// ICP's source points judge them.
 const VERIFY_DISTANCE: f32 = 1.0;
+const VERIFY_POINTS: usize = 1000;
 
 /// A keypoint's strongest plan entries that consensus may draw.
 const SEED_MATCHES: usize = 3;
@@ -524,12 +526,18 @@ impl Relocalizer {
         let stride = all.len().div_ceil(self.config.icp_source.max(1)).max(1);
         let source: Vec<[f32; 3]> = all.iter().step_by(stride).copied().collect();
         let t = Instant::now();
-        let hypotheses: Vec<(Pose, f64, f64)> = candidates
+        // candidates in parallel: consensus is sequential within one
+        let verify: Vec<[f32; 3]> = source
             .iter()
+            .step_by(source.len().div_ceil(VERIFY_POINTS).max(1))
+            .copied()
+            .collect();
+        let hypotheses: Vec<(Pose, f64, f64)> = candidates
+            .par_iter()
             .enumerate()
             .map(|(k, cand)| {
                 let hint = yaw_hints.get(k).copied().flatten();
-                self.uot_pose(query, cand, &plans[k], hint, &source)
+                self.uot_pose(query, cand, &plans[k], hint, &verify)
             })
             .collect();
         timings.pose_ms = t.elapsed().as_secs_f64() * 1e3;

@@ -104,14 +104,24 @@ fn font_available() -> bool {
 /// Plots precision (y) against recall (x) for named curves.
 pub fn render_pr_curves(path: &Path, title: &str, curves: &[(&str, &[(f64, f64)])]) -> Result<()> {
     let legend = SeriesLabelPosition::LowerLeft;
-    render_curves(path, title, ("recall", "precision"), curves, (false, legend))
+    render_curves(
+        path,
+        title,
+        ("recall", "precision"),
+        curves,
+        (false, legend),
+    )
 }
 
 /// A reliability diagram: per variant, the share of successes among the
 /// answers in each confidence bin, against the bin's confidence, with the
 /// diagonal a calibrated confidence would follow. `bins` are the (count,
 /// successes) of ten equal bins over [0, 1]; empty bins are left out.
-pub fn render_reliability(path: &Path, title: &str, variants: &[(&str, &[(usize, usize)])]) -> Result<()> {
+pub fn render_reliability(
+    path: &Path,
+    title: &str,
+    variants: &[(&str, &[(usize, usize)])],
+) -> Result<()> {
     let curves: Vec<(String, Vec<(f64, f64)>)> = variants
         .iter()
         .map(|(name, bins)| {
@@ -119,7 +129,12 @@ pub fn render_reliability(path: &Path, title: &str, variants: &[(&str, &[(usize,
                 .iter()
                 .enumerate()
                 .filter(|(_, b)| b.0 > 0)
-                .map(|(k, b)| ((k as f64 + 0.5) / bins.len() as f64, b.1 as f64 / b.0 as f64))
+                .map(|(k, b)| {
+                    (
+                        (k as f64 + 0.5) / bins.len() as f64,
+                        b.1 as f64 / b.0 as f64,
+                    )
+                })
                 .collect();
             (name.to_string(), pts)
         })
@@ -128,7 +143,13 @@ pub fn render_reliability(path: &Path, title: &str, variants: &[(&str, &[(usize,
     let mut refs: Vec<(&str, &[(f64, f64)])> = vec![("calibrated", &diagonal)];
     refs.extend(curves.iter().map(|(n, p)| (n.as_str(), p.as_slice())));
     let legend = SeriesLabelPosition::UpperLeft;
-    render_curves(path, title, ("confidence", "share of successes"), &refs, (true, legend))
+    render_curves(
+        path,
+        title,
+        ("confidence", "share of successes"),
+        &refs,
+        (true, legend),
+    )
 }
 
 /// Line plots over the unit square (markers on each point if `points`).

@@ -147,5 +147,8 @@ fn reverse_revisits_on_simulated_08_register_and_the_kabsch_start_alone_does_not
         }
     }
     // the seeds are what makes these work: without them most fail
-    assert!(kabsch_only_failed >= 2, "{kabsch_only_failed} of 3 failed unseeded");
+    assert!(
+        kabsch_only_failed >= 2,
+        "{kabsch_only_failed} of 3 failed unseeded"
+    );
 }

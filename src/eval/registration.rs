@@ -276,7 +276,11 @@ fn summarise(ds: &Dataset, rc: &RelocalizerConfig, results: Vec<PairResult>) -> 
     RegistrationReport {
         dataset: ds.dir.display().to_string(),
         weighting: rc.weighting,
-        seeds: if rc.weighting == Weighting::Nfc { rc.seeds } else { 0 },
+        seeds: if rc.weighting == Weighting::Nfc {
+            rc.seeds
+        } else {
+            0
+        },
         upright_context: rc.upright_context,
         pairs: results.len(),
         success_rate: ok.len() as f64 / n,

@@ -259,6 +259,14 @@ pub(super) fn solve(
             .map(|((a, b), _)| (a - b).abs())
             .fold(0.0f32, f32::max)
     };
+    // folds scalings u, v back into the potentials f, g
+    let fold = |f: &mut [f32], g: &mut [f32], u: &[f32], v: &[f32]| {
+        f.iter_mut().zip(u).for_each(|(f, u)| *f += u.ln());
+        g.iter_mut()
+            .zip(v)
+            .zip(&padded)
+            .for_each(|((g, v), p)| *g = if *p { no_mass } else { *g + v.ln() });
+    };
     let mut kt = vec![0.0f32; if max > 1 { x.len() } else { 0 }];
     let (mut u, mut v) = (vec![1.0f32; b * n], vec![1.0f32; b * m]);
     let mut it = 0;
@@ -341,11 +349,7 @@ pub(super) fn solve(
                 // this step would leave f32's comfortable range (or found an
                 // empty row or column): drop it, fold the last good u, v
                 // into the potentials, and go back to the log domain
-                f.iter_mut().zip(&u).for_each(|(f, u)| *f += u.ln());
-                g.iter_mut()
-                    .zip(&v)
-                    .zip(&padded)
-                    .for_each(|((g, v), p)| *g = if *p { no_mass } else { *g + v.ln() });
+                fold(&mut f, &mut g, &u, &v);
                 continue 'outer;
             }
             u.copy_from_slice(&new_u);
@@ -355,11 +359,7 @@ pub(super) fn solve(
             let done = it >= max || tol.is_some_and(|t| step < t);
             if done || since >= ABSORB_EVERY {
                 // fold u, v back into the potentials
-                f.iter_mut().zip(&u).for_each(|(f, u)| *f += u.ln());
-                g.iter_mut()
-                    .zip(&v)
-                    .zip(&padded)
-                    .for_each(|((g, v), p)| *g = if *p { no_mass } else { *g + v.ln() });
+                fold(&mut f, &mut g, &u, &v);
                 if done {
                     // the plan is K̃ scaled by u and v
                     x.par_chunks_mut(m)
