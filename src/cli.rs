@@ -1434,10 +1434,13 @@ fn bench_relocalize(
         "ICP",
         "end to end",
     ];
-    let stats: Vec<(&str, f64, f64)> = names
+    let stats: Vec<(&str, f64, f64, f64)> = names
         .iter()
         .enumerate()
-        .map(|(k, n)| (*n, percentile(&col(k), 0.5), percentile(&col(k), 0.9)))
+        .map(|(k, n)| {
+            let c = col(k);
+            (*n, c[0], percentile(&c, 0.5), percentile(&c, 0.9))
+        })
         .collect();
     let best = best.ok_or_else(|| Error::InvalidArgument("no answer".into()))?;
     let cand_name = &candidates[best.candidate];
@@ -1445,7 +1448,7 @@ fn bench_relocalize(
         print_json(&json!({
             "query": query, "candidates": candidates, "keypoints": keypoints, "engine": engine,
             "threads": rayon::current_num_threads(), "repeat": rows.len(),
-            "stages": stats.iter().map(|(n, p50, p90)| json!({"stage": n, "p50_ms": p50, "p90_ms": p90})).collect::<Vec<_>>(),
+            "stages": stats.iter().map(|(n, min, p50, p90)| json!({"stage": n, "min_ms": min, "p50_ms": p50, "p90_ms": p90})).collect::<Vec<_>>(),
             "best": {"candidate": cand_name, "confidence": best.confidence, "transform": best.pose.to_kitti()},
         }));
         return Ok(());
@@ -1456,10 +1459,11 @@ fn bench_relocalize(
         rayon::current_num_threads(),
         rows.len()
     );
-    println!("| stage | p50 ms | p90 ms |");
-    println!("|---|---|---|");
-    for (n, p50, p90) in &stats {
-        println!("| {n} | {p50:.1} | {p90:.1} |");
+    // the minimum is what the code can do; p50 and p90 add the machine's noise
+    println!("| stage | min ms | p50 ms | p90 ms |");
+    println!("|---|---|---|---|");
+    for (n, min, p50, p90) in &stats {
+        println!("| {n} | {min:.1} | {p50:.1} | {p90:.1} |");
     }
     println!(
         "best: {cand_name}, confidence {:.3}, yaw {:.2}°, |t| {:.2} m",

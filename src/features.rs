@@ -247,6 +247,7 @@ impl Default for Fpfh {
 }
 
 /// The pair features (θ, α, φ) of Open3D's `ComputePairFeatures`.
+#[inline(always)]
 fn pair_features(p1: &[f32; 3], n1: &[f32; 3], p2: &[f32; 3], n2: &[f32; 3]) -> Option<[f32; 3]> {
     let mut dp = [p2[0] - p1[0], p2[1] - p1[1], p2[2] - p1[2]];
     let f4 = (dp[0] * dp[0] + dp[1] * dp[1] + dp[2] * dp[2]).sqrt();
@@ -295,6 +296,7 @@ impl Fpfh {
         )
     }
 
+    #[inline(always)]
     fn spfh(
         &self,
         points: &[[f32; 3]],
@@ -350,7 +352,7 @@ impl Fpfh {
             .for_each(|(s, &j)| slot[j] = s as u32);
         let spfh: Vec<[f32; 33]> = need
             .par_iter()
-            .map(|&j| self.spfh(points, normals, j, ball(j)))
+            .map(|&j| crate::math::with_avx2(|| self.spfh(points, normals, j, ball(j))))
             .collect();
         let spfh_of = |j: usize| &spfh[slot[j] as usize];
         keypoints

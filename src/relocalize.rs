@@ -30,7 +30,7 @@ use crate::pose::Pose;
 use crate::registration::{
     IcpConfig, IcpTarget, consensus_seeds, weighted_kabsch, weighted_kabsch_upright,
 };
-use crate::uot::{Engine, Iterations, NO_MASS, UnbalancedSinkhorn, cosine_cost, cosine_cost_batch};
+use crate::uot::{Engine, Iterations, NO_MASS, UnbalancedSinkhorn, cosine_cost};
 use crate::voxel::voxel_downsample;
 
 /// Which correspondence weights to use (the ablation of the paper).
@@ -83,7 +83,7 @@ pub struct RelocalizerConfig {
 impl Default for RelocalizerConfig {
     fn default() -> Self {
         RelocalizerConfig {
-            voxel: 0.4,
+            voxel: 0.5,
             keypoints: 1024,
             fpfh: Fpfh::default(),
             upright_context: true,
@@ -100,7 +100,7 @@ impl Default for RelocalizerConfig {
             sigma_decay: 0.5,
             icp: IcpConfig::default(),
             icp_source: 2000,
-            icp_candidates: 2,
+            icp_candidates: 1,
             ground: GroundConfig::default(),
             dtype: DType::F32,
             upright: true,
@@ -171,6 +171,7 @@ struct SparsePlan {
 }
 
 const PLAN_KEEP: f32 = 1e-4;
+const PLAN_ROW_CAP: usize = 64;
 
 /// Inlier distance (m) for telling pose hypotheses apart, and how many of
 /// ICP's source points judge them.
@@ -179,44 +180,39 @@ const VERIFY_POINTS: usize = 1000;
 
 /// A keypoint's strongest plan entries that consensus may draw.
 const SEED_MATCHES: usize = 3;
-const PLAN_ROW_CAP: usize = 64;
 
 impl SparsePlan {
-    /// From a dense plan's rows (`n` rows of stride `stride`, the first
-    /// `m` entries of each real).
-    fn from_dense(dense: &[f32], n: usize, stride: usize, m: usize) -> SparsePlan {
-        let rows: Vec<Vec<(u32, f32)>> = (0..n)
-            .into_par_iter()
-            .map(|i| {
-                let row = &dense[i * stride..i * stride + m];
-                // the maximum in lanes (vectorises), then one sparse sweep
-                let mut lanes = [0.0f32; 8];
-                for c in row.chunks_exact(8) {
-                    for l in 0..8 {
-                        lanes[l] = if c[l] > lanes[l] { c[l] } else { lanes[l] };
-                    }
-                }
-                let top = row[row.len() / 8 * 8..]
-                    .iter()
-                    .chain(&lanes)
-                    .fold(0.0f32, |a, &b| if b > a { b } else { a });
-                let keep = (top * PLAN_KEEP).max(f32::MIN_POSITIVE);
-                let mut kept: Vec<(u32, f32)> = Vec::new();
-                for (j, &v) in row.iter().enumerate() {
-                    if v >= keep {
-                        kept.push((j as u32, v));
-                    }
-                }
-                if kept.len() > PLAN_ROW_CAP {
-                    kept.select_nth_unstable_by(PLAN_ROW_CAP - 1, |a, b| b.1.total_cmp(&a.1));
-                    kept.truncate(PLAN_ROW_CAP);
-                }
-                kept
-            })
-            .collect();
-        let mut start = Vec::with_capacity(n + 1);
-        let mut entries = Vec::with_capacity(rows.iter().map(Vec::len).sum());
-        start.push(0);
+    /// One plan row's kept entries (of its first `m`, the real ones).
+    fn keep(row: &[f32], m: usize) -> Vec<(u32, f32)> {
+        let row = &row[..m];
+        // the maximum in lanes (vectorises), then one sparse sweep
+        let mut lanes = [0.0f32; 8];
+        for c in row.chunks_exact(8) {
+            for l in 0..8 {
+                lanes[l] = if c[l] > lanes[l] { c[l] } else { lanes[l] };
+            }
+        }
+        let top = row[row.len() / 8 * 8..]
+            .iter()
+            .chain(&lanes)
+            .fold(0.0f32, |a, &b| if b > a { b } else { a });
+        let keep = (top * PLAN_KEEP).max(f32::MIN_POSITIVE);
+        let mut kept: Vec<(u32, f32)> = Vec::new();
+        for (j, &v) in row.iter().enumerate() {
+            if v >= keep {
+                kept.push((j as u32, v));
+            }
+        }
+        if kept.len() > PLAN_ROW_CAP {
+            kept.select_nth_unstable_by(PLAN_ROW_CAP - 1, |a, b| b.1.total_cmp(&a.1));
+            kept.truncate(PLAN_ROW_CAP);
+        }
+        kept
+    }
+
+    fn from_rows(rows: impl Iterator<Item = Vec<(u32, f32)>>) -> SparsePlan {
+        let mut start = vec![0];
+        let mut entries = Vec::new();
         for r in rows {
             entries.extend(r);
             start.push(entries.len());
@@ -323,11 +319,13 @@ impl Relocalizer {
                 .iter_mut()
                 .for_each(|v| *v = -(mk as f32).ln());
         }
-        let dense: Vec<f32> = match &self.engine {
+        let size = |r: usize| candidates[r / n].keypoints.len();
+        let mut rows: Vec<Vec<(u32, f32)>> = match &self.engine {
             Engine::Cpu => {
-                let (mut x, dims) = cosine_cost_batch(&query.features, &fb, d);
-                c.uot.solve_cpu(&mut x, dims, &la, &lb)?;
-                x
+                let marg = (la.as_slice(), lb.as_slice());
+                let keep = |r: usize, row: &[f32]| SparsePlan::keep(row, size(r));
+                c.uot
+                    .solve_cpu_cosine(&query.features, &fb, d, marg, keep)?
             }
             Engine::Tensor(device, dtype) => {
                 let opts = (device, *dtype);
@@ -345,18 +343,25 @@ impl Relocalizer {
                 let (plan, _) = c
                     .uot
                     .solve_tensors(cost, t(la, [b, n, 1]), t(lb, [b, 1, m]));
-                plan.try_into_data()
+                let dense = plan
+                    .try_into_data()
                     .map_err(|e| Error::InvalidArgument(format!("reading the plan back: {e:?}")))?
                     .try_into_vec_as::<f32>()
-                    .map_err(|e| Error::InvalidArgument(format!("reading the plan back: {e:?}")))?
+                    .map_err(|e| Error::InvalidArgument(format!("reading the plan back: {e:?}")))?;
+                dense
+                    .par_chunks(m.max(1))
+                    .enumerate()
+                    .map(|(r, row)| SparsePlan::keep(row, size(r)))
+                    .collect()
             }
         };
-        Ok((0..b)
-            .map(|k| {
-                let mk = candidates[k].keypoints.len();
-                SparsePlan::from_dense(&dense[k * n * m..(k + 1) * n * m], n, m, mk)
-            })
-            .collect())
+        let mut plans = Vec::with_capacity(b);
+        for _ in 0..b {
+            let rest = rows.split_off(n.min(rows.len()));
+            plans.push(SparsePlan::from_rows(rows.into_iter()));
+            rows = rest;
+        }
+        Ok(plans)
     }
 
     /// Steps 3–5 for one candidate: weights, matches, Kabsch, EM rounds.

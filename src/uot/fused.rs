@@ -216,18 +216,21 @@ fn log_iteration(
 
 /// Solves `b` problems of `n` × `m` in place: `x` holds −K/λ, row-major
 /// [b, n, m], and ends as the plans. `log_a` is [b, n] and `log_b` [b, m]
-/// (padding at `NO_MASS`); `tau` = ρ / (ρ + λ). Returns the iterations run.
-pub(super) fn solve(
+/// (padding at `NO_MASS`); `tau` = ρ / (ρ + λ). `emit(r, row)` sees each
+/// finished plan row while it is still in cache (the relocalizer keeps a
+/// sparse copy there, sparing a pass). Returns the iterations run, and what
+/// `emit` returned for each row.
+pub(super) fn solve<T: Send>(
     x: &mut [f32],
     (b, n, m): (usize, usize, usize),
-    log_a: &[f32],
-    log_b: &[f32],
+    (log_a, log_b): (&[f32], &[f32]),
     tau: f32,
     iterations: Iterations,
-) -> usize {
+    emit: impl Fn(usize, &[f32]) -> T + Sync,
+) -> (usize, Vec<T>) {
     debug_assert_eq!(x.len(), b * n * m);
     if b * n * m == 0 {
-        return 0;
+        return (0, Vec::new());
     }
     let blocks = (rayon::current_num_threads() * 2).clamp(1, n);
     let sh = Shape {
@@ -284,12 +287,14 @@ pub(super) fn solve(
             .for_each(|(r, (kr, xr))| {
                 let (k, fi) = (r / n, f[r]);
                 let gk = &g[k * m..(k + 1) * m];
-                for ((o, &xv), &gj) in kr.iter_mut().zip(xr).zip(gk) {
-                    // below e⁻⁸⁰ an entry is no mass; a true 0 also keeps
-                    // the products below out of denormal arithmetic
-                    let e = xv + fi + gj;
-                    *o = if e < TINY { 0.0 } else { fast_exp(e) };
-                }
+                with_avx2(|| {
+                    for ((o, &xv), &gj) in kr.iter_mut().zip(xr).zip(gk) {
+                        // below e⁻⁸⁰ an entry is no mass; a true 0 also keeps
+                        // the products below out of denormal arithmetic
+                        let e = xv + fi + gj;
+                        *o = if e < TINY { 0.0 } else { fast_exp(e) };
+                    }
+                })
             });
         u.iter_mut().for_each(|x| *x = 1.0);
         v.iter_mut().for_each(|x| *x = 1.0);
@@ -362,34 +367,46 @@ pub(super) fn solve(
                 fold(&mut f, &mut g, &u, &v);
                 if done {
                     // the plan is K̃ scaled by u and v
-                    x.par_chunks_mut(m)
+                    let out = x
+                        .par_chunks_mut(m)
                         .zip(kt.par_chunks(m))
                         .enumerate()
-                        .for_each(|(r, (xr, kr))| {
+                        .map(|(r, (xr, kr))| {
                             let (k, ui) = (r / n, u[r]);
                             let vk = &v[k * m..(k + 1) * m];
-                            for ((o, &kv), (&vj, &p)) in xr
-                                .iter_mut()
-                                .zip(kr)
-                                .zip(vk.iter().zip(&padded[k * m..(k + 1) * m]))
-                            {
-                                let z = kv * ui * vj;
-                                *o = if p || z < TINY.exp() { 0.0 } else { z };
-                            }
-                        });
-                    return it;
+                            let pk = &padded[k * m..(k + 1) * m];
+                            let tiny = TINY.exp();
+                            with_avx2(|| {
+                                for ((o, &kv), (&vj, &p)) in
+                                    xr.iter_mut().zip(kr).zip(vk.iter().zip(pk))
+                                {
+                                    let z = kv * ui * vj;
+                                    *o = if p || z < tiny { 0.0 } else { z };
+                                }
+                            });
+                            emit(r, xr)
+                        })
+                        .collect();
+                    return (it, out);
                 }
                 continue 'outer;
             }
         }
     }
     // ended on a log-domain iteration: Z_ij = exp(X_ij + f_i + g_j)
-    x.par_chunks_mut(m).enumerate().for_each(|(r, row)| {
-        let (k, fi) = (r / n, f[r]);
-        let gk = &g[k * m..(k + 1) * m];
-        row.iter_mut()
-            .zip(gk)
-            .for_each(|(v, &gj)| *v = fast_exp(*v + fi + gj));
-    });
-    it
+    let out = x
+        .par_chunks_mut(m)
+        .enumerate()
+        .map(|(r, row)| {
+            let (k, fi) = (r / n, f[r]);
+            let gk = &g[k * m..(k + 1) * m];
+            with_avx2(|| {
+                row.iter_mut()
+                    .zip(gk)
+                    .for_each(|(v, &gj)| *v = fast_exp(*v + fi + gj))
+            });
+            emit(r, row)
+        })
+        .collect();
+    (it, out)
 }

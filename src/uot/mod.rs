@@ -236,14 +236,35 @@ impl UnbalancedSinkhorn {
         let inv = -1.0 / self.lambda as f32;
         cost.iter_mut().for_each(|v| *v *= inv);
         let tau = (self.rho / (self.rho + self.lambda)) as f32;
-        Ok(fused::solve(
-            cost,
-            (b, n, m),
-            log_a,
-            log_b,
-            tau,
-            self.iterations,
-        ))
+        let marg = (log_a, log_b);
+        Ok(fused::solve(cost, (b, n, m), marg, tau, self.iterations, |_, _| ()).0)
+    }
+
+    /// The fused kernel on cosine costs between one query's unit feature
+    /// rows and each candidate's (as [`cosine_cost_batch`] lays them out),
+    /// the costs written already scaled by −1/λ. `emit(r, row)` sees each
+    /// finished plan row r (of [B·N], M wide, padding included) and its
+    /// results are returned in row order.
+    pub fn solve_cpu_cosine<T: Send>(
+        &self,
+        fa: &[f32],
+        fb: &[&[f32]],
+        d: usize,
+        (log_a, log_b): (&[f32], &[f32]),
+        emit: impl Fn(usize, &[f32]) -> T + Sync,
+    ) -> Result<Vec<T>> {
+        self.check()?;
+        let (mut x, (b, n, m)) = scaled_cosine_cost_batch(fa, fb, d, -1.0 / self.lambda as f32);
+        if log_a.len() != b * n || log_b.len() != b * m {
+            return Err(Error::InvalidArgument(format!(
+                "UOT batch [{b}, {n}, {m}]: {} + {} log-masses",
+                log_a.len(),
+                log_b.len()
+            )));
+        }
+        let tau = (self.rho / (self.rho + self.lambda)) as f32;
+        let marg = (log_a, log_b);
+        Ok(fused::solve(&mut x, (b, n, m), marg, tau, self.iterations, emit).1)
     }
 
     fn check(&self) -> Result<()> {
@@ -309,6 +330,16 @@ pub fn cosine_cost(fa: Tensor<3>, fb: Tensor<3>) -> Tensor<3> {
 /// mass; it costs 1). Candidate features are transposed first, so the inner loop runs
 /// along a cost row and vectorises.
 pub fn cosine_cost_batch(fa: &[f32], fb: &[&[f32]], d: usize) -> (Vec<f32>, (usize, usize, usize)) {
+    scaled_cosine_cost_batch(fa, fb, d, 1.0)
+}
+
+/// [`cosine_cost_batch`] times `scale`, in the same pass.
+fn scaled_cosine_cost_batch(
+    fa: &[f32],
+    fb: &[&[f32]],
+    d: usize,
+    scale: f32,
+) -> (Vec<f32>, (usize, usize, usize)) {
     use rayon::prelude::*;
     let n = fa.len() / d.max(1);
     let m = fb.iter().map(|f| f.len() / d.max(1)).max().unwrap_or(0);
@@ -334,9 +365,9 @@ pub fn cosine_cost_batch(fa: &[f32], fb: &[&[f32]], d: usize) -> (Vec<f32>, (usi
         let (k, i) = (r / n, r % n);
         let t = &transposed[k];
         crate::math::with_avx2(|| {
-            row.iter_mut().for_each(|v| *v = 1.0);
+            row.iter_mut().for_each(|v| *v = scale);
             for q in 0..d {
-                let a = fa[i * d + q];
+                let a = fa[i * d + q] * scale;
                 row.iter_mut()
                     .zip(&t[q * m..(q + 1) * m])
                     .for_each(|(v, &x)| *v -= a * x);
