@@ -176,3 +176,50 @@ fn bad_problems_are_refused() {
     assert!(bad.solve(std::slice::from_ref(&p), &engine).is_err());
     assert!(bad.solve(&[p], &Engine::Cpu).is_err());
 }
+
+#[test]
+fn the_fused_kernel_falls_back_to_the_log_domain_and_still_agrees() {
+    // masses far from balanced (a sums to 1, b to 1e-12) and a small λ:
+    // the scaling factors must move by e^±30 and more, so the fused kernel
+    // drops those steps and iterates in the log domain instead
+    let (n, m) = (40, 30);
+    let mut seed = 99u64;
+    let mut rnd = move || {
+        seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (seed >> 40) as f64 / (1u64 << 24) as f64
+    };
+    let p = Problem {
+        n,
+        m,
+        cost: (0..n * m).map(|_| rnd()).collect(),
+        a: None,
+        b: Some(vec![1e-12 / m as f64; m]),
+    };
+    for iterations in [
+        Iterations::Fixed(8),
+        Iterations::Tolerance {
+            tol: 1e-6,
+            max: 5000,
+        },
+    ] {
+        let solver = UnbalancedSinkhorn {
+            lambda: 0.02,
+            rho: 0.5,
+            iterations,
+        };
+        let (want, _) = solver
+            .solve(
+                std::slice::from_ref(&p),
+                &Engine::Tensor(cpu_device(), DType::F64),
+            )
+            .unwrap();
+        let (got, _) = solver
+            .solve(std::slice::from_ref(&p), &Engine::Cpu)
+            .unwrap();
+        let e = rel_frobenius(&got[0], &want[0]);
+        assert!(e < 1e-3, "{iterations:?}: fused off by {e:e}");
+        assert!(got[0].iter().all(|v| v.is_finite() && *v >= 0.0));
+    }
+}
