@@ -9,8 +9,13 @@
 //! 4. each query keypoint's match â_i = Σ_j C′_ij b_j / Σ_j C′_ij, weight
 //!    w_i = Σ_j C′_ij, and a weighted Kabsch pose;
 //! 5. (NFC, EM style) P_ij = exp(−‖T a_i − b_j‖² / σ²) from that pose, σ
-//!    shrinking, and back to 4, for a few rounds;
-//! 6. point-to-plane ICP on the downsampled clouds;
+//!    shrinking, and back to 4, for a few rounds; started from the Kabsch
+//!    pose and from consensus seeds over the plan's strongest entries, the
+//!    clouds themselves picking the result (our step beyond the paper: on
+//!    look-alike façades the blended matches slide the Kabsch pose along
+//!    the street);
+//! 6. point-to-plane ICP on the downsampled clouds, for the candidate the
+//!    clouds agree with most;
 //! 7. a confidence from ICP's fitness and residual.
 
 use std::time::Instant;
@@ -424,8 +429,9 @@ impl Relocalizer {
         let Some(first) = solve(None) else {
             return (Pose::identity(), 0.0, 0.0);
         };
-        // hypotheses for EM: the plan's own pose, and, with a yaw hint (Scan
-        // Context's), the same centroids turned by the hint
+        // starts for EM: the plan's own pose (the paper's), consensus seeds
+        // from the plan's strongest entries (NFC), and, with a yaw hint
+        // (Scan Context's), the plan's centroids turned by the hint
         let mut starts = vec![first.0];
         if c.weighting == Weighting::Nfc && c.seeds > 0 {
             // each keypoint's strongest entries, ground-weighted
