@@ -29,6 +29,28 @@ pub enum Error {
     /// A caller passed a value that cannot be used.
     #[error("invalid argument: {0}")]
     InvalidArgument(String),
+    /// A map, session or keyframe that does not exist.
+    #[error("not found: {0}")]
+    NotFound(String),
+    /// A name that is already taken.
+    #[error("already exists: {0}")]
+    AlreadyExists(String),
+    /// The embedded store failed, or holds a record this build cannot read.
+    #[error("store: {0}")]
+    Store(String),
+    /// The store was written by a newer placemap; opening it could corrupt it.
+    #[error("the store at {} has schema version {found}, newer than this build's {supported}: upgrade placemap", path.display())]
+    SchemaTooNew {
+        path: PathBuf,
+        found: u32,
+        supported: u32,
+    },
+}
+
+impl From<sled::Error> for Error {
+    fn from(e: sled::Error) -> Self {
+        Error::Store(e.to_string())
+    }
 }
 
 /// Result alias used across the crate.

@@ -35,6 +35,7 @@ pub mod relocalize;
 pub mod render;
 pub mod sim;
 pub mod stats;
+pub mod store;
 pub mod uot;
 pub mod voxel;
 

@@ -1,0 +1,19 @@
+//! The store's schema steps, numbered, applied at start-up in order, each
+//! once (`src/store/migrate.rs` runs them and records the version reached).
+//!
+//! A step must be safe to run again: a crash between a step and the version
+//! it records re-runs that step at the next start.
+
+#[path = "0001_initial.rs"]
+mod initial;
+#[path = "0002_session_keyframes.rs"]
+mod session_keyframes;
+
+/// A step: the version it brings the store to, a name, and the work.
+pub type Step = (u32, &'static str, fn(&sled::Db) -> sled::Result<()>);
+
+/// Every step, oldest first.
+pub const STEPS: &[Step] = &[
+    (1, "initial trees", initial::up),
+    (2, "keyframes indexed by session", session_keyframes::up),
+];

@@ -1,0 +1,356 @@
+//! The map store: maps, sessions, keyframes and a bounded query log, in an
+//! embedded sled database.
+//!
+//! Keys are big-endian ids so that a map's sessions and keyframes sit
+//! together and iterate in id order: `maps` is keyed by name, `sessions`
+//! and `keyframes` by map ‖ id, `session_keyframes` by map ‖ session ‖
+//! keyframe. A write returns only after `flush` (sled is durable only
+//! then), so an acknowledged keyframe survives a crash.
+
+pub mod records;
+
+use std::path::{Path, PathBuf};
+
+use sled::Transactional;
+use sled::transaction::{ConflictableTransactionError, TransactionError};
+
+pub use records::{KeyframeRecord, MapRecord, QueryLogEntry, Record, SessionRecord};
+
+use crate::error::{Error, Result};
+
+#[path = "../../migrations/mod.rs"]
+mod migrations;
+
+/// The schema this build writes: the last migration step's version.
+pub fn schema_version() -> u32 {
+    migrations::STEPS.last().map_or(0, |s| s.0)
+}
+
+const SCHEMA_KEY: &[u8] = b"schema_version";
+
+/// The open store.
+pub struct Store {
+    path: PathBuf,
+    db: sled::Db,
+    meta: sled::Tree,
+    maps: sled::Tree,
+    sessions: sled::Tree,
+    keyframes: sled::Tree,
+    session_keyframes: sled::Tree,
+    query_log: sled::Tree,
+    /// Entries the query log keeps; older ones are dropped.
+    pub query_log_cap: usize,
+    /// Entries in the query log (sled's `len` walks the tree).
+    query_log_len: std::sync::atomic::AtomicUsize,
+    /// The schema this handle writes (older only for test fixtures).
+    version: u32,
+}
+
+fn key2(a: u64, b: u64) -> [u8; 16] {
+    let mut k = [0u8; 16];
+    k[..8].copy_from_slice(&a.to_be_bytes());
+    k[8..].copy_from_slice(&b.to_be_bytes());
+    k
+}
+
+fn key3(a: u64, b: u64, c: u64) -> [u8; 24] {
+    let mut k = [0u8; 24];
+    k[..16].copy_from_slice(&key2(a, b));
+    k[16..].copy_from_slice(&c.to_be_bytes());
+    k
+}
+
+fn now() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
+}
+
+fn tx_error(e: TransactionError<Error>) -> Error {
+    match e {
+        TransactionError::Abort(e) => e,
+        TransactionError::Storage(e) => e.into(),
+    }
+}
+
+impl Store {
+    /// Opens (or creates) the store at `path`, bringing its schema up to
+    /// this build's. A store from a newer build is refused, untouched.
+    pub fn open(path: &Path) -> Result<Store> {
+        Store::open_at_version(path, schema_version())
+    }
+
+    /// Opens the store migrating only as far as `version`: how the test
+    /// fixtures of older schemas are made.
+    pub fn open_at_version(path: &Path, version: u32) -> Result<Store> {
+        let db = sled::Config::new()
+            .path(path)
+            .open()
+            .map_err(|e| Error::Store(format!("{}: {e}", path.display())))?;
+        let meta = db.open_tree("meta")?;
+        let found = meta
+            .get(SCHEMA_KEY)?
+            .map(|v| {
+                let b: [u8; 4] = v.as_ref().try_into().unwrap_or([0; 4]);
+                u32::from_be_bytes(b)
+            })
+            .unwrap_or(0);
+        if found > schema_version() {
+            return Err(Error::SchemaTooNew {
+                path: path.to_path_buf(),
+                found,
+                supported: schema_version(),
+            });
+        }
+        for &(step, name, up) in migrations::STEPS {
+            if step <= found || step > version {
+                continue;
+            }
+            tracing::info!(step, name, "migrating the store");
+            up(&db).map_err(|e| Error::Store(format!("migration {step} ({name}): {e}")))?;
+            meta.insert(SCHEMA_KEY, &step.to_be_bytes())?;
+            db.flush()?;
+        }
+        let query_log = db.open_tree("query_log")?;
+        Ok(Store {
+            query_log_len: query_log.len().into(),
+            version: version.max(found),
+            path: path.to_path_buf(),
+            maps: db.open_tree("maps")?,
+            sessions: db.open_tree("sessions")?,
+            keyframes: db.open_tree("keyframes")?,
+            session_keyframes: db.open_tree("session_keyframes")?,
+            query_log,
+            meta,
+            db,
+            query_log_cap: 10_000,
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The schema version recorded in the store.
+    pub fn version(&self) -> Result<u32> {
+        Ok(self
+            .meta
+            .get(SCHEMA_KEY)?
+            .and_then(|v| <[u8; 4]>::try_from(v.as_ref()).ok())
+            .map_or(0, u32::from_be_bytes))
+    }
+
+    fn flush(&self) -> Result<()> {
+        self.db.flush()?;
+        Ok(())
+    }
+
+    pub fn create_map(&self, name: &str, sensor: &str, params: &str) -> Result<MapRecord> {
+        if name.is_empty() || name.len() > 128 || name.contains('/') {
+            return Err(Error::InvalidArgument(format!(
+                "map name {name:?}: 1–128 characters, no '/'"
+            )));
+        }
+        let rec = MapRecord {
+            id: self.db.generate_id()?,
+            name: name.to_string(),
+            sensor: sensor.to_string(),
+            params: params.to_string(),
+            created: now(),
+        };
+        let swapped = self.maps.compare_and_swap(
+            name.as_bytes(),
+            None as Option<&[u8]>,
+            Some(rec.encode()?),
+        )?;
+        if swapped.is_err() {
+            return Err(Error::AlreadyExists(format!("map {name:?}")));
+        }
+        self.flush()?;
+        Ok(rec)
+    }
+
+    pub fn map(&self, name: &str) -> Result<MapRecord> {
+        let v = self
+            .maps
+            .get(name.as_bytes())?
+            .ok_or_else(|| Error::NotFound(format!("map {name:?}")))?;
+        MapRecord::decode(&v)
+    }
+
+    /// Every map, by name.
+    pub fn maps(&self) -> Result<Vec<MapRecord>> {
+        self.maps
+            .iter()
+            .map(|kv| MapRecord::decode(&kv?.1))
+            .collect()
+    }
+
+    /// Deletes a map with its sessions and keyframes.
+    pub fn delete_map(&self, name: &str) -> Result<MapRecord> {
+        let map = self.map(name)?;
+        // the name first: from here on the map is gone for every reader
+        self.maps.remove(name.as_bytes())?;
+        let prefix = map.id.to_be_bytes();
+        for tree in [&self.sessions, &self.keyframes, &self.session_keyframes] {
+            let mut batch = sled::Batch::default();
+            for k in tree.scan_prefix(prefix).keys() {
+                batch.remove(k?);
+            }
+            tree.apply_batch(batch)?;
+        }
+        self.flush()?;
+        Ok(map)
+    }
+
+    pub fn create_session(&self, map: u64, source: &str) -> Result<SessionRecord> {
+        let rec = SessionRecord {
+            id: self.db.generate_id()?,
+            map,
+            source: source.to_string(),
+            created: now(),
+            keyframes: 0,
+            complete: false,
+        };
+        self.sessions.insert(key2(map, rec.id), rec.encode()?)?;
+        self.flush()?;
+        Ok(rec)
+    }
+
+    pub fn session(&self, map: u64, id: u64) -> Result<SessionRecord> {
+        let v = self
+            .sessions
+            .get(key2(map, id))?
+            .ok_or_else(|| Error::NotFound(format!("session {id}")))?;
+        SessionRecord::decode(&v)
+    }
+
+    /// A map's sessions, oldest first.
+    pub fn sessions(&self, map: u64) -> Result<Vec<SessionRecord>> {
+        self.sessions
+            .scan_prefix(map.to_be_bytes())
+            .map(|kv| SessionRecord::decode(&kv?.1))
+            .collect()
+    }
+
+    /// A fresh keyframe id.
+    pub fn next_id(&self) -> Result<u64> {
+        Ok(self.db.generate_id()?)
+    }
+
+    /// Stores a keyframe of an open session, its session index entry and
+    /// the session's count in one transaction, and returns once durable.
+    pub fn add_keyframe(&self, kf: &KeyframeRecord) -> Result<SessionRecord> {
+        let mut value = kf.session.to_be_bytes().to_vec();
+        value.extend(kf.encode()?);
+        let skey = key2(kf.map, kf.session);
+        let session = (&self.sessions, &self.keyframes, &self.session_keyframes)
+            .transaction(|(sessions, keyframes, index)| {
+                let raw = sessions.get(skey)?.ok_or_else(|| {
+                    ConflictableTransactionError::Abort(Error::NotFound(format!(
+                        "session {}",
+                        kf.session
+                    )))
+                })?;
+                let mut s =
+                    SessionRecord::decode(&raw).map_err(ConflictableTransactionError::Abort)?;
+                if s.complete {
+                    return Err(ConflictableTransactionError::Abort(Error::InvalidArgument(
+                        format!("session {} is complete: start a new one", s.id),
+                    )));
+                }
+                s.keyframes += 1;
+                let enc = s.encode().map_err(ConflictableTransactionError::Abort)?;
+                sessions.insert(&skey, enc)?;
+                keyframes.insert(&key2(kf.map, kf.id), value.as_slice())?;
+                if self.version >= 2 {
+                    index.insert(&key3(kf.map, kf.session, kf.id), &[])?;
+                }
+                Ok(s)
+            })
+            .map_err(tx_error)?;
+        self.flush()?;
+        Ok(session)
+    }
+
+    /// Marks a session complete (its keyframes may then be indexed).
+    pub fn complete_session(&self, map: u64, id: u64) -> Result<SessionRecord> {
+        let mut s = self.session(map, id)?;
+        s.complete = true;
+        self.sessions.insert(key2(map, id), s.encode()?)?;
+        self.flush()?;
+        Ok(s)
+    }
+
+    fn decode_keyframe(value: &[u8]) -> Result<KeyframeRecord> {
+        if value.len() < 8 {
+            return Err(Error::Store(
+                "a keyframe value shorter than its prefix".into(),
+            ));
+        }
+        KeyframeRecord::decode(&value[8..])
+    }
+
+    pub fn keyframe(&self, map: u64, id: u64) -> Result<KeyframeRecord> {
+        let v = self
+            .keyframes
+            .get(key2(map, id))?
+            .ok_or_else(|| Error::NotFound(format!("keyframe {id}")))?;
+        Store::decode_keyframe(&v)
+    }
+
+    /// A map's keyframes in id order, decoded as the iterator advances.
+    pub fn keyframes(&self, map: u64) -> impl Iterator<Item = Result<KeyframeRecord>> + '_ {
+        self.keyframes
+            .scan_prefix(map.to_be_bytes())
+            .map(|kv| Store::decode_keyframe(&kv?.1))
+    }
+
+    /// The ids of a session's keyframes, in order.
+    pub fn session_keyframes(&self, map: u64, session: u64) -> Result<Vec<u64>> {
+        self.session_keyframes
+            .scan_prefix(key2(map, session))
+            .keys()
+            .map(|k| {
+                let k = k?;
+                let id: [u8; 8] = k[16..24]
+                    .try_into()
+                    .map_err(|_| Error::Store("a short session index key".into()))?;
+                Ok(u64::from_be_bytes(id))
+            })
+            .collect()
+    }
+
+    /// Appends to the query log, dropping the oldest past the cap. Not
+    /// flushed on its own: history may lose its last entries in a crash.
+    pub fn log_query(&self, mut entry: QueryLogEntry) -> Result<u64> {
+        use std::sync::atomic::Ordering;
+        entry.seq = self.db.generate_id()?;
+        if self
+            .query_log
+            .insert(entry.seq.to_be_bytes(), entry.encode()?)?
+            .is_none()
+        {
+            self.query_log_len.fetch_add(1, Ordering::Relaxed);
+        }
+        while self.query_log_len.load(Ordering::Relaxed) > self.query_log_cap {
+            if self.query_log.pop_min()?.is_none() {
+                break;
+            }
+            self.query_log_len.fetch_sub(1, Ordering::Relaxed);
+        }
+        Ok(entry.seq)
+    }
+
+    /// The newest `limit` queries before `before` (a cursor: the oldest
+    /// `seq` of the previous page), newest first.
+    pub fn queries(&self, before: Option<u64>, limit: usize) -> Result<Vec<QueryLogEntry>> {
+        let end = before.unwrap_or(u64::MAX).to_be_bytes();
+        self.query_log
+            .range(..end)
+            .rev()
+            .take(limit)
+            .map(|kv| QueryLogEntry::decode(&kv?.1))
+            .collect()
+    }
+}

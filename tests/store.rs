@@ -1,0 +1,294 @@
+//! The sled store: records round-trip, survive a reopen, are durable when
+//! acknowledged, and old schemas migrate while newer ones are refused.
+
+use std::path::{Path, PathBuf};
+
+use placemap::cloud::PointCloud;
+use placemap::descriptor::{GlobalDescriptor, ScanContext};
+use placemap::error::Error;
+use placemap::store::{KeyframeRecord, QueryLogEntry, Store, schema_version};
+
+/// A small keyframe made by the project's own code.
+fn keyframe(store: &Store, map: u64, session: u64, k: u64) -> KeyframeRecord {
+    let points: Vec<[f32; 3]> = (0..400)
+        .map(|i| {
+            let a = i as f32 * 0.05 + k as f32;
+            [
+                a.cos() * (5.0 + i as f32 * 0.1),
+                a.sin() * 8.0,
+                (i % 7) as f32 * 0.3,
+            ]
+        })
+        .collect();
+    let cloud = PointCloud {
+        points: points.clone(),
+        intensity: None,
+        ring: None,
+    };
+    KeyframeRecord {
+        id: store.next_id().unwrap(),
+        map,
+        session,
+        pose: [
+            1.0, 0.0, 0.0, k as f64, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0,
+        ],
+        time: k as f64 * 0.1,
+        descriptor: ScanContext::default().describe(&cloud, None),
+        keypoints: points[..8].to_vec(),
+        features: (0..8 * 4).map(|v| v as f32).collect(),
+        dim: 4,
+        ground_prob: vec![0.25; 8],
+        cloud: points[..50].to_vec(),
+        normals: vec![[0.0, 0.0, 1.0]; 50],
+    }
+}
+
+fn fixture_v1() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/store_v1")
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let dest = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &dest);
+        } else {
+            std::fs::copy(e.path(), dest).unwrap();
+        }
+    }
+}
+
+#[test]
+fn maps_sessions_and_keyframes_survive_a_reopen() {
+    let dir = tempfile::tempdir().unwrap();
+    let (map_id, session_id, ids) = {
+        let store = Store::open(dir.path()).unwrap();
+        assert_eq!(store.version().unwrap(), schema_version());
+        let map = store.create_map("kitti-00", "hdl64", "").unwrap();
+        assert!(matches!(
+            store.create_map("kitti-00", "hdl64", ""),
+            Err(Error::AlreadyExists(_))
+        ));
+        assert!(matches!(
+            store.create_map("a/b", "hdl64", ""),
+            Err(Error::InvalidArgument(_))
+        ));
+        let s = store.create_session(map.id, "test").unwrap();
+        let mut ids = Vec::new();
+        for k in 0..3 {
+            let kf = keyframe(&store, map.id, s.id, k);
+            ids.push(kf.id);
+            let after = store.add_keyframe(&kf).unwrap();
+            assert_eq!(after.keyframes, k + 1);
+        }
+        assert!(!store.session(map.id, s.id).unwrap().complete);
+        store.complete_session(map.id, s.id).unwrap();
+        // a complete session takes no more keyframes
+        let late = keyframe(&store, map.id, s.id, 9);
+        assert!(matches!(
+            store.add_keyframe(&late),
+            Err(Error::InvalidArgument(_))
+        ));
+        // nor does a session that does not exist
+        let stray = keyframe(&store, map.id, 12345, 9);
+        assert!(matches!(
+            store.add_keyframe(&stray),
+            Err(Error::NotFound(_))
+        ));
+        (map.id, s.id, ids)
+    };
+    // a fresh handle: everything acknowledged is there
+    let store = Store::open(dir.path()).unwrap();
+    let maps = store.maps().unwrap();
+    assert_eq!(maps.len(), 1);
+    assert_eq!(maps[0].name, "kitti-00");
+    let s = store.session(map_id, session_id).unwrap();
+    assert!(s.complete);
+    assert_eq!(s.keyframes, 3);
+    assert_eq!(store.session_keyframes(map_id, session_id).unwrap(), ids);
+    let kfs: Vec<KeyframeRecord> = store.keyframes(map_id).map(|k| k.unwrap()).collect();
+    assert_eq!(kfs.iter().map(|k| k.id).collect::<Vec<_>>(), ids);
+    assert_eq!(kfs[1], store.keyframe(map_id, ids[1]).unwrap());
+    assert_eq!(kfs[2].pose[3], 2.0);
+    // deleting the map takes its sessions and keyframes with it
+    store.delete_map("kitti-00").unwrap();
+    assert!(matches!(store.map("kitti-00"), Err(Error::NotFound(_))));
+    assert!(store.sessions(map_id).unwrap().is_empty());
+    assert_eq!(store.keyframes(map_id).count(), 0);
+    assert!(matches!(
+        store.delete_map("kitti-00"),
+        Err(Error::NotFound(_))
+    ));
+}
+
+#[test]
+fn the_query_log_is_bounded_and_pages_newest_first() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut store = Store::open(dir.path()).unwrap();
+    store.query_log_cap = 5;
+    for i in 0..8 {
+        store
+            .log_query(QueryLogEntry {
+                seq: 0,
+                time: i as f64,
+                map: "m".into(),
+                kind: "query".into(),
+                k: 5,
+                best: Some((i, 0.1)),
+                ms: 1.0,
+            })
+            .unwrap();
+    }
+    let page = store.queries(None, 3).unwrap();
+    assert_eq!(
+        page.iter().map(|q| q.time).collect::<Vec<_>>(),
+        [7.0, 6.0, 5.0]
+    );
+    let next = store.queries(Some(page[2].seq), 10).unwrap();
+    // only the newest 5 are kept
+    assert_eq!(next.iter().map(|q| q.time).collect::<Vec<_>>(), [4.0, 3.0]);
+}
+
+#[test]
+fn a_store_from_a_newer_build_is_refused_untouched() {
+    let dir = tempfile::tempdir().unwrap();
+    {
+        let db = sled::open(dir.path()).unwrap();
+        db.open_tree("meta")
+            .unwrap()
+            .insert(b"schema_version", &99u32.to_be_bytes())
+            .unwrap();
+        db.flush().unwrap();
+    }
+    match Store::open(dir.path()) {
+        Err(Error::SchemaTooNew {
+            found, supported, ..
+        }) => {
+            assert_eq!((found, supported), (99, schema_version()));
+        }
+        Err(e) => panic!("wrong error: {e}"),
+        Ok(_) => panic!("a newer store was opened"),
+    }
+    let db = sled::open(dir.path()).unwrap();
+    let v = db
+        .open_tree("meta")
+        .unwrap()
+        .get(b"schema_version")
+        .unwrap();
+    assert_eq!(v.as_deref(), Some(&99u32.to_be_bytes()[..]));
+}
+
+#[test]
+fn a_schema_1_store_migrates_and_keeps_its_data() {
+    // the committed fixture was written by this code at schema 1 (see
+    // `make_the_schema_1_fixture`); work on a copy, so it stays as it was
+    let dir = tempfile::tempdir().unwrap();
+    copy_dir(&fixture_v1(), dir.path());
+    let store = Store::open(dir.path()).unwrap();
+    assert_eq!(store.version().unwrap(), schema_version());
+    let map = store.map("fixture").unwrap();
+    let sessions = store.sessions(map.id).unwrap();
+    assert_eq!(sessions.len(), 1);
+    assert!(sessions[0].complete);
+    let kfs: Vec<u64> = store.keyframes(map.id).map(|k| k.unwrap().id).collect();
+    assert_eq!(kfs.len(), 3);
+    // migration 2 built the session index from the stored keyframes
+    assert_eq!(
+        store.session_keyframes(map.id, sessions[0].id).unwrap(),
+        kfs
+    );
+    // and new keyframes go into it too
+    let s = store.create_session(map.id, "after the migration").unwrap();
+    let kf = keyframe(&store, map.id, s.id, 7);
+    store.add_keyframe(&kf).unwrap();
+    assert_eq!(store.session_keyframes(map.id, s.id).unwrap(), [kf.id]);
+}
+
+/// Writes `tests/fixtures/store_v1` afresh: `cargo test --test store --
+/// --ignored make_the_schema_1_fixture`. Run it only when schema 1's code
+/// changes (it should not).
+#[test]
+#[ignore]
+fn make_the_schema_1_fixture() {
+    let path = fixture_v1();
+    let _ = std::fs::remove_dir_all(&path);
+    let store = Store::open_at_version(&path, 1).unwrap();
+    assert_eq!(store.version().unwrap(), 1);
+    let map = store.create_map("fixture", "hdl64", "").unwrap();
+    let s = store.create_session(map.id, "fixture").unwrap();
+    for k in 0..3 {
+        store
+            .add_keyframe(&keyframe(&store, map.id, s.id, k))
+            .unwrap();
+    }
+    store.complete_session(map.id, s.id).unwrap();
+    assert!(store.session_keyframes(map.id, s.id).unwrap().is_empty());
+}
+
+/// The writer side of `acknowledged_keyframes_survive_a_kill`: run only as
+/// that test's child (it needs PLACEMAP_STORE_CHILD).
+#[test]
+#[ignore]
+fn child_writes_keyframes_until_killed() {
+    let Some(dir) = std::env::var_os("PLACEMAP_STORE_CHILD") else {
+        return;
+    };
+    use std::io::Write;
+    let store = Store::open(Path::new(&dir)).unwrap();
+    let map = store.create_map("crash", "hdl64", "").unwrap();
+    let s = store.create_session(map.id, "child").unwrap();
+    let mut out = std::io::stdout().lock();
+    for k in 0.. {
+        let kf = keyframe(&store, map.id, s.id, k);
+        store.add_keyframe(&kf).unwrap();
+        // acknowledged: add_keyframe has returned, so it is flushed
+        writeln!(out, "ack {}", kf.id).unwrap();
+        out.flush().unwrap();
+    }
+}
+
+#[test]
+fn acknowledged_keyframes_survive_a_kill() {
+    use std::io::{BufRead, BufReader};
+    let dir = tempfile::tempdir().unwrap();
+    let mut child = std::process::Command::new(std::env::current_exe().unwrap())
+        .args([
+            "--exact",
+            "child_writes_keyframes_until_killed",
+            "--ignored",
+            "--nocapture",
+        ])
+        .env("PLACEMAP_STORE_CHILD", dir.path())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut acked = Vec::new();
+    let lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    for line in lines {
+        let line = line.unwrap();
+        if let Some(id) = line.strip_prefix("ack ") {
+            acked.push(id.parse::<u64>().unwrap());
+            if acked.len() == 25 {
+                break;
+            }
+        }
+    }
+    // SIGKILL: no destructors, no final flush
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert_eq!(acked.len(), 25, "the child stopped early");
+    let store = Store::open(dir.path()).unwrap();
+    let map = store.map("crash").unwrap();
+    let stored: std::collections::HashSet<u64> =
+        store.keyframes(map.id).map(|k| k.unwrap().id).collect();
+    for id in &acked {
+        assert!(stored.contains(id), "acknowledged keyframe {id} was lost");
+    }
+    // the session is there and says it did not finish
+    let s = &store.sessions(map.id).unwrap()[0];
+    assert!(!s.complete);
+    assert!(s.keyframes >= 25);
+}
