@@ -292,3 +292,52 @@ fn acknowledged_keyframes_survive_a_kill() {
     assert!(!s.complete);
     assert!(s.keyframes >= 25);
 }
+
+mod common;
+
+#[test]
+fn a_stored_keyframe_relocalizes_as_the_scan_it_came_from() {
+    use placemap::ground::{GroundConfig, GroundProbability};
+    use placemap::io::read_kitti_bin;
+    use placemap::pose::Pose;
+    use placemap::relocalize::{Relocalizer, RelocalizerConfig};
+    use placemap::store::records::KeyframeMeta;
+    let Some(data) = common::shared_data() else {
+        return;
+    };
+    let reloc = Relocalizer::new(RelocalizerConfig::default());
+    let mut g = GroundProbability::new(GroundConfig::default()).unwrap();
+    let target = read_kitti_bin(&data.join("kitti/00/velodyne/000094.bin")).unwrap();
+    let query = read_kitti_bin(&data.join("kitti/00/velodyne/000095.bin")).unwrap();
+    let tb = reloc.prepare(&target, &mut g).unwrap();
+    let qa = reloc.prepare(&query, &mut g).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let (map, kf_id) = {
+        let store = Store::open(dir.path()).unwrap();
+        let map = store.create_map("real", "hdl64", "").unwrap();
+        let s = store.create_session(map.id, "kitti 00").unwrap();
+        let meta = KeyframeMeta {
+            id: store.next_id().unwrap(),
+            map: map.id,
+            session: s.id,
+            pose: Pose::identity(),
+            time: 9.4,
+        };
+        let sc = ScanContext::default();
+        let kf = KeyframeRecord::new(meta, sc.describe(&target, None), &tb);
+        store.add_keyframe(&kf).unwrap();
+        (map.id, kf.id)
+    };
+    let store = Store::open(dir.path()).unwrap();
+    let back = store.keyframe(map, kf_id).unwrap().prepared().unwrap();
+    let (direct, _) = reloc.relocalize(&qa, &[&tb]).unwrap();
+    let (stored, _) = reloc.relocalize(&qa, &[&back]).unwrap();
+    // the same answer, but for the order rayon sums ICP's normal equations in
+    let (a, b) = (direct[0].pose.to_kitti(), stored[0].pose.to_kitti());
+    assert!(
+        a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-5),
+        "{a:?} vs {b:?}"
+    );
+    assert!((direct[0].confidence - stored[0].confidence).abs() < 1e-4);
+    assert!(stored[0].confidence > 0.5);
+}

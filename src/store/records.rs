@@ -10,6 +10,10 @@ use serde::{Deserialize, Serialize, de::DeserializeOwned};
 
 use crate::descriptor::ScanContextDescriptor;
 use crate::error::{Error, Result};
+use crate::features::PointTree;
+use crate::pose::Pose;
+use crate::registration::IcpTarget;
+use crate::relocalize::PreparedScan;
 
 /// A record with an explicit encoding version.
 pub trait Record: Serialize + DeserializeOwned {
@@ -102,6 +106,70 @@ pub struct KeyframeRecord {
 impl Record for KeyframeRecord {
     const VERSION: u16 = 1;
     const KIND: &'static str = "keyframe";
+}
+
+/// Where a keyframe sits, and what it is.
+pub struct KeyframeMeta {
+    pub id: u64,
+    pub map: u64,
+    pub session: u64,
+    pub pose: Pose,
+    pub time: f64,
+}
+
+impl KeyframeRecord {
+    /// A keyframe from a prepared scan and its descriptor.
+    pub fn new(meta: KeyframeMeta, descriptor: ScanContextDescriptor, scan: &PreparedScan) -> Self {
+        KeyframeRecord {
+            id: meta.id,
+            map: meta.map,
+            session: meta.session,
+            pose: meta.pose.to_kitti(),
+            time: meta.time,
+            descriptor,
+            keypoints: scan.keypoints.clone(),
+            features: scan.features.clone(),
+            dim: scan.dim as u32,
+            ground_prob: scan.ground_prob.clone(),
+            cloud: scan.icp.points.clone(),
+            normals: scan.icp.normals.clone(),
+        }
+    }
+
+    /// The pose in the map frame.
+    pub fn map_pose(&self) -> Pose {
+        Pose::from_kitti(&self.pose)
+    }
+
+    /// Back to what the relocalizer matches against (the k-d tree is
+    /// rebuilt; it is not stored).
+    pub fn prepared(&self) -> Result<PreparedScan> {
+        let n = self.keypoints.len();
+        let dim = self.dim as usize;
+        if self.features.len() != n * dim
+            || self.ground_prob.len() != n
+            || self.normals.len() != self.cloud.len()
+        {
+            return Err(Error::Store(format!(
+                "keyframe {}: {} keypoints, {} features of {dim}, {} P_G, {} points, {} normals",
+                self.id,
+                n,
+                self.features.len(),
+                self.ground_prob.len(),
+                self.cloud.len(),
+                self.normals.len()
+            )));
+        }
+        let tree = PointTree::new(&self.cloud)
+            .ok_or_else(|| Error::Store(format!("keyframe {}: an empty cloud", self.id)))?;
+        Ok(PreparedScan {
+            keypoints: self.keypoints.clone(),
+            features: self.features.clone(),
+            dim,
+            ground_prob: self.ground_prob.clone(),
+            icp: IcpTarget::from_parts(self.cloud.clone(), self.normals.clone(), tree),
+        })
+    }
 }
 
 /// One query, for the dashboard's history.
