@@ -33,6 +33,7 @@ pub mod pose;
 pub mod registration;
 pub mod relocalize;
 pub mod render;
+pub mod service;
 pub mod sim;
 pub mod stats;
 pub mod store;
