@@ -111,6 +111,91 @@ pub enum Command {
         #[command(subcommand)]
         which: BenchCommand,
     },
+    /// Run the map server: gRPC and REST over the embedded store. Settings
+    /// come from `--config`, then `PLACEMAP_*` variables, then these flags.
+    Serve(ServeArgs),
+    /// Stream a dataset to a running server as one session (gRPC).
+    Ingest {
+        /// A sequence folder, or a KITTI root with `--seq`.
+        dataset: PathBuf,
+        #[arg(long)]
+        map: String,
+        #[arg(long)]
+        seq: Option<String>,
+        /// Every K-th scan.
+        #[arg(long, default_value_t = 1)]
+        stride: usize,
+        /// The map's sensor, if the map is created.
+        #[arg(long, default_value = "hdl64")]
+        sensor: String,
+        #[command(flatten)]
+        server: ServerAddr,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The top-k places for a scan, from a running server.
+    Query {
+        scan: PathBuf,
+        #[arg(long)]
+        map: String,
+        #[arg(long, default_value_t = 5)]
+        k: u32,
+        #[command(flatten)]
+        server: ServerAddr,
+        #[arg(long)]
+        json: bool,
+    },
+    /// A scan's pose in a map, from a running server.
+    Relocalize {
+        scan: PathBuf,
+        #[arg(long)]
+        map: String,
+        #[arg(long, default_value_t = 5)]
+        k: u32,
+        /// A prior LiDAR pose in the map frame: 12 comma-separated numbers.
+        #[arg(long)]
+        prior: Option<String>,
+        /// The prior's radius (m).
+        #[arg(long, default_value_t = crate::service::PRIOR_RADIUS)]
+        radius: f64,
+        #[command(flatten)]
+        server: ServerAddr,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// Where the clients find the server.
+#[derive(Debug, clap::Args)]
+pub struct ServerAddr {
+    #[arg(long, env = "PLACEMAP_GRPC_ADDR", default_value = "127.0.0.1:50051")]
+    pub grpc_addr: String,
+    /// Largest message sent or received (bytes).
+    #[arg(long, default_value_t = 64 << 20)]
+    pub max_message_bytes: usize,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ServeArgs {
+    /// The embedded store's folder [default: ./placemap-data].
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// [default: 127.0.0.1:50051]
+    #[arg(long)]
+    pub grpc_addr: Option<std::net::SocketAddr>,
+    /// [default: 127.0.0.1:8080]
+    #[arg(long)]
+    pub rest_addr: Option<std::net::SocketAddr>,
+    /// A TOML file of settings (see `--print-config`).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Ingest a simulated demo map first (once per store) and print
+    /// commands to try.
+    #[arg(long)]
+    pub demo: bool,
+    /// Print the effective settings as TOML and exit.
+    #[arg(long)]
+    pub print_config: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -351,19 +436,48 @@ fn parse_range(s: &str) -> std::result::Result<(usize, Option<usize>), String> {
 
 /// Entry point: logs to stderr through `tracing`, errors exit non-zero.
 pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    // a server reports what it does; a one-shot command only its troubles
+    let level = if matches!(cli.command, Command::Serve(_)) {
+        "info"
+    } else {
+        "warn"
+    };
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(level));
     tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
         .init();
-    match run(Cli::parse()) {
+    match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e}");
             ExitCode::FAILURE
         }
     }
+}
+
+/// `placemap serve`: file, then environment, then flags.
+fn serve(a: ServeArgs) -> Result<()> {
+    let mut config =
+        crate::server::ServerConfig::load(a.config.as_deref(), |k| std::env::var(k).ok())?;
+    if let Some(d) = a.data {
+        config.data = d;
+    }
+    if let Some(g) = a.grpc_addr {
+        config.grpc_addr = g;
+    }
+    if let Some(r) = a.rest_addr {
+        config.rest_addr = r;
+    }
+    if a.print_config {
+        let text = toml::to_string_pretty(&config)
+            .map_err(|e| Error::InvalidArgument(format!("printing the config: {e}")))?;
+        print!("{text}");
+        return Ok(());
+    }
+    crate::server::serve(config, a.demo)
 }
 
 /// Runs one parsed command.
@@ -456,6 +570,76 @@ pub fn run(cli: Cli) -> Result<()> {
             keypoints,
             json,
         } => register(&source, &target, weighting, sensor, keypoints, json),
+        Command::Serve(a) => serve(a),
+        Command::Ingest {
+            dataset,
+            map,
+            seq,
+            stride,
+            sensor,
+            server,
+            json,
+        } => crate::client::ingest(crate::client::IngestArgs {
+            dataset: &dataset,
+            map: &map,
+            seq: seq.as_deref(),
+            stride,
+            sensor: &sensor,
+            addr: &server.grpc_addr,
+            max_message_bytes: server.max_message_bytes,
+            progress: tty && !json,
+            json,
+        }),
+        Command::Query {
+            scan,
+            map,
+            k,
+            server,
+            json,
+        } => crate::client::query(
+            &scan,
+            &map,
+            k,
+            &server.grpc_addr,
+            server.max_message_bytes,
+            json,
+        ),
+        Command::Relocalize {
+            scan,
+            map,
+            k,
+            prior,
+            radius,
+            server,
+            json,
+        } => {
+            let prior = match prior {
+                None => None,
+                Some(p) => {
+                    let m = p
+                        .split(',')
+                        .map(|v| v.trim().parse::<f64>())
+                        .collect::<std::result::Result<Vec<f64>, _>>()
+                        .ok()
+                        .filter(|m| m.len() == 12)
+                        .ok_or_else(|| {
+                            Error::InvalidArgument(format!(
+                                "--prior {p:?}: 12 comma-separated numbers"
+                            ))
+                        })?;
+                    Some((crate::server::grpc::pb::Pose { m }, radius))
+                }
+            };
+            crate::client::relocalize(
+                &scan,
+                &map,
+                k,
+                prior,
+                &server.grpc_addr,
+                server.max_message_bytes,
+                json,
+            )
+        }
         Command::Eval { which } => match which {
             EvalCommand::PlaceRecognition(a) => eval_place_recognition(a, tty),
             EvalCommand::Registration(a) => eval_registration(a, tty),

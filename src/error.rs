@@ -35,6 +35,15 @@ pub enum Error {
     /// A name that is already taken.
     #[error("already exists: {0}")]
     AlreadyExists(String),
+    /// A limit was hit: a queue, a quota or the disk.
+    #[error("resource exhausted: {0}")]
+    Exhausted(String),
+    /// The server cannot take the request now (shutting down, or a worker gone).
+    #[error("unavailable: {0}")]
+    Unavailable(String),
+    /// The request's deadline passed before the work finished.
+    #[error("deadline exceeded: {0}")]
+    DeadlineExceeded(String),
     /// The embedded store failed, or holds a record this build cannot read.
     #[error("store: {0}")]
     Store(String),

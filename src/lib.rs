@@ -19,6 +19,7 @@
 //! scans, and [`cli`] for the `placemap` command.
 
 pub mod cli;
+pub mod client;
 pub mod cloud;
 pub mod dataset;
 pub mod descriptor;
@@ -33,6 +34,7 @@ pub mod pose;
 pub mod registration;
 pub mod relocalize;
 pub mod render;
+pub mod server;
 pub mod service;
 pub mod sim;
 pub mod stats;

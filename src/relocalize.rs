@@ -299,52 +299,55 @@ impl Relocalizer {
         })
     }
 
-    /// The UOT plans between the query and every candidate, in one call.
-    fn plans(&self, query: &PreparedScan, candidates: &[&PreparedScan]) -> Result<Vec<SparsePlan>> {
+    /// The UOT plans between each job's query and each of its candidates,
+    /// all in one solver call: a request's k candidates, and the batcher's
+    /// concurrent requests, share one batch.
+    fn plans(&self, jobs: &[(&PreparedScan, &[&PreparedScan])]) -> Result<Vec<Vec<SparsePlan>>> {
         let c = &self.config;
-        let (n, d) = (query.keypoints.len(), query.dim);
-        if let Some(bad) = candidates.iter().find(|s| s.dim != d) {
+        let d = jobs.first().map_or(0, |j| j.0.dim);
+        let pairs: Vec<(&PreparedScan, &PreparedScan)> = jobs
+            .iter()
+            .flat_map(|&(q, cands)| cands.iter().map(move |&c| (q, c)))
+            .collect();
+        if let Some((q, s)) = pairs.iter().find(|(q, s)| q.dim != d || s.dim != d) {
             return Err(Error::InvalidArgument(format!(
-                "a candidate has {}-d features, the query {d}-d",
-                bad.dim
+                "features of {}-d and {}-d in one batch of {d}-d",
+                q.dim, s.dim
             )));
         }
-        let fb: Vec<&[f32]> = candidates.iter().map(|s| s.features.as_slice()).collect();
-        let m = candidates
-            .iter()
-            .map(|s| s.keypoints.len())
-            .max()
-            .unwrap_or(0);
-        let b = candidates.len();
-        let la = vec![-(n as f32).ln(); b * n];
+        let rows_of = |s: &PreparedScan| s.keypoints.len();
+        let n = pairs.iter().map(|p| rows_of(p.0)).max().unwrap_or(0);
+        let m = pairs.iter().map(|p| rows_of(p.1)).max().unwrap_or(0);
+        let b = pairs.len();
+        let mut la = vec![NO_MASS as f32; b * n];
         let mut lb = vec![NO_MASS as f32; b * m];
-        for (k, s) in candidates.iter().enumerate() {
-            let mk = s.keypoints.len();
-            lb[k * m..k * m + mk]
-                .iter_mut()
-                .for_each(|v| *v = -(mk as f32).ln());
+        for (k, (q, s)) in pairs.iter().enumerate() {
+            let (nk, mk) = (rows_of(q), rows_of(s));
+            la[k * n..k * n + nk].fill(-(nk as f32).ln());
+            lb[k * m..k * m + mk].fill(-(mk as f32).ln());
         }
-        let size = |r: usize| candidates[r / n].keypoints.len();
+        let fa: Vec<&[f32]> = pairs.iter().map(|p| p.0.features.as_slice()).collect();
+        let fb: Vec<&[f32]> = pairs.iter().map(|p| p.1.features.as_slice()).collect();
+        let size = |r: usize| rows_of(pairs[r / n].1);
         let mut rows: Vec<Vec<(u32, f32)>> = match &self.engine {
             Engine::Cpu => {
                 let marg = (la.as_slice(), lb.as_slice());
                 let keep = |r: usize, row: &[f32]| SparsePlan::keep(row, size(r));
-                c.uot
-                    .solve_cpu_cosine(&query.features, &fb, d, marg, keep)?
+                c.uot.solve_cpu_cosine(&fa, &fb, d, marg, keep)?
             }
             Engine::Tensor(device, dtype) => {
                 let opts = (device, *dtype);
                 let t = |v: Vec<f32>, shape: [usize; 3]| {
                     Tensor::<3>::from_data(TensorData::new(v, shape), opts)
                 };
-                let mut fbd = vec![0.0f32; b * m * d];
-                for (k, f) in fb.iter().enumerate() {
-                    fbd[k * m * d..k * m * d + f.len()].copy_from_slice(f);
-                }
-                let fa: Vec<f32> = (0..b)
-                    .flat_map(|_| query.features.iter().copied())
-                    .collect();
-                let cost = cosine_cost(t(fa, [b, n, d]), t(fbd, [b, m, d]));
+                let pack = |f: &[&[f32]], rows: usize| {
+                    let mut out = vec![0.0f32; b * rows * d];
+                    for (k, f) in f.iter().enumerate() {
+                        out[k * rows * d..k * rows * d + f.len()].copy_from_slice(f);
+                    }
+                    out
+                };
+                let cost = cosine_cost(t(pack(&fa, n), [b, n, d]), t(pack(&fb, m), [b, m, d]));
                 let (plan, _) = c
                     .uot
                     .solve_tensors(cost, t(la, [b, n, 1]), t(lb, [b, 1, m]));
@@ -360,11 +363,18 @@ impl Relocalizer {
                     .collect()
             }
         };
-        let mut plans = Vec::with_capacity(b);
-        for _ in 0..b {
-            let rest = rows.split_off(n.min(rows.len()));
-            plans.push(SparsePlan::from_rows(rows.into_iter()));
-            rows = rest;
+        let mut plans = Vec::with_capacity(jobs.len());
+        let mut k = 0;
+        for &(_, cands) in jobs {
+            let mut job = Vec::with_capacity(cands.len());
+            for _ in cands {
+                let rest = rows.split_off(n.min(rows.len()));
+                let real = rows_of(pairs[k].0);
+                job.push(SparsePlan::from_rows(rows.into_iter().take(real)));
+                rows = rest;
+                k += 1;
+            }
+            plans.push(job);
         }
         Ok(plans)
     }
@@ -526,13 +536,54 @@ impl Relocalizer {
         candidates: &[&PreparedScan],
         yaw_hints: &[Option<f32>],
     ) -> Result<(Vec<Relocalization>, Timings)> {
+        let job = RelocalizeJob {
+            query,
+            candidates,
+            yaw_hints,
+        };
+        let mut out = self.relocalize_many(&[job])?;
+        Ok(out.pop().unwrap_or_default())
+    }
+
+    /// Several queries at once (the server's batcher): every query's
+    /// candidates go through one UOT call, then each query's poses and ICP
+    /// run in parallel. Answers come back in job order; the UOT time is
+    /// the shared call's.
+    pub fn relocalize_many(
+        &self,
+        jobs: &[RelocalizeJob<'_>],
+    ) -> Result<Vec<(Vec<Relocalization>, Timings)>> {
+        let t = Instant::now();
+        let pairs: Vec<(&PreparedScan, &[&PreparedScan])> =
+            jobs.iter().map(|j| (j.query, j.candidates)).collect();
+        let plans = self.plans(&pairs)?;
+        let uot_ms = t.elapsed().as_secs_f64() * 1e3;
+        Ok(jobs
+            .par_iter()
+            .zip(plans)
+            .map(|(job, plans)| {
+                let (out, mut timings) = self.finish(job, &plans);
+                timings.uot_ms = uot_ms;
+                (out, timings)
+            })
+            .collect())
+    }
+
+    /// Steps 3–6 for one query whose plans are solved: poses, then ICP.
+    fn finish(
+        &self,
+        job: &RelocalizeJob<'_>,
+        plans: &[SparsePlan],
+    ) -> (Vec<Relocalization>, Timings) {
+        let RelocalizeJob {
+            query,
+            candidates,
+            yaw_hints,
+        } = *job;
         let mut timings = Timings::default();
         if candidates.is_empty() {
-            return Ok((Vec::new(), timings));
+            return (Vec::new(), timings);
         }
-        let t = Instant::now();
-        let plans = self.plans(query, candidates)?;
-        timings.uot_ms = t.elapsed().as_secs_f64() * 1e3;
         let all = query.icp.points.as_slice();
         let stride = all.len().div_ceil(self.config.icp_source.max(1)).max(1);
         let source: Vec<[f32; 3]> = all.iter().step_by(stride).copied().collect();
@@ -583,8 +634,17 @@ impl Relocalizer {
         }
         timings.icp_ms = t.elapsed().as_secs_f64() * 1e3;
         out.sort_by(|a, b| b.confidence.total_cmp(&a.confidence));
-        Ok((out, timings))
+        (out, timings)
     }
+}
+
+/// One query of a [`Relocalizer::relocalize_many`] batch.
+#[derive(Clone, Copy)]
+pub struct RelocalizeJob<'a> {
+    pub query: &'a PreparedScan,
+    pub candidates: &'a [&'a PreparedScan],
+    /// Per candidate, as [`Relocalizer::relocalize_hinted`] takes them.
+    pub yaw_hints: &'a [Option<f32>],
 }
 
 /// Confidence in [0, 1]: ICP's inlier fraction, discounted by how tight the

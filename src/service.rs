@@ -19,13 +19,19 @@ use crate::error::{Error, Result};
 use crate::ground::{GroundConfig, GroundProbability};
 use crate::index::{PlaceIndex, QueryOptions};
 use crate::pose::Pose;
-use crate::relocalize::{Relocalizer, RelocalizerConfig, Timings};
+use crate::relocalize::{PreparedScan, RelocalizeJob, Relocalizer, RelocalizerConfig, Timings};
 use crate::sim::SensorPreset;
-use crate::store::records::KeyframeMeta;
+use crate::store::records::{KeyframeMeta, QueryLogEntry};
 use crate::store::{KeyframeRecord, MapRecord, SessionRecord, Store};
 
 /// Largest k a query may ask for.
 pub const MAX_K: usize = 100;
+
+/// Largest page a listing returns.
+pub const MAX_PAGE: usize = 1000;
+
+/// Default prior radius (m) when a relocalization prior gives none.
+pub const PRIOR_RADIUS: f64 = 25.0;
 
 /// Scan Context's ring key length: the index's key dimension.
 const RING_KEY: usize = 20;
@@ -39,7 +45,7 @@ struct MapState {
 }
 
 /// A retrieval answer.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct Candidate {
     pub keyframe: u64,
     pub session: u64,
@@ -47,10 +53,13 @@ pub struct Candidate {
     pub score: f64,
     /// The keyframe's LiDAR pose in the map frame (KITTI's 12 numbers).
     pub pose: [f64; 12],
+    /// Scan Context's yaw, query frame → keyframe frame (radians).
+    #[serde(skip)]
+    pub yaw: Option<f32>,
 }
 
 /// A relocalization answer: the query scan's pose in the map frame.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct Relocalized {
     pub pose: [f64; 12],
     pub confidence: f64,
@@ -60,14 +69,14 @@ pub struct Relocalized {
     pub timings_ms: TimingsMs,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct Alternative {
     pub keyframe: u64,
     pub pose: [f64; 12],
     pub confidence: f64,
 }
 
-#[derive(Debug, Clone, Serialize, Default)]
+#[derive(Debug, Clone, Serialize, Default, utoipa::ToSchema)]
 pub struct TimingsMs {
     /// P_G, Scan Context and the index search.
     pub retrieval_ms: f64,
@@ -77,11 +86,81 @@ pub struct TimingsMs {
     pub uot_ms: f64,
     pub pose_ms: f64,
     pub icp_ms: f64,
+    /// Time spent waiting in the batcher before the batch ran.
+    pub queue_ms: f64,
+    /// Requests that shared this one's batched UOT call (1 alone).
+    pub batch_size: usize,
     pub total_ms: f64,
 }
 
-/// A map and its size.
+/// Where a vehicle thinks it is: narrows the candidates to keyframes
+/// within `radius` and seeds the heading.
+#[derive(Debug, Clone, Copy)]
+pub struct Prior {
+    /// The LiDAR pose in the map frame.
+    pub pose: Pose,
+    pub radius: f64,
+}
+
+/// One relocalization request, as the batcher queues it.
+pub struct RelocalizeRequest {
+    pub map: String,
+    pub cloud: PointCloud,
+    pub k: usize,
+    pub prior: Option<Prior>,
+}
+
+/// A keyframe as listings and `GetKeyframe` show it (no bulk arrays).
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct KeyframeSummary {
+    pub id: u64,
+    pub session: u64,
+    pub pose: [f64; 12],
+    pub time: f64,
+    pub keypoints: usize,
+    pub cloud_points: usize,
+    pub feature_dim: u32,
+    pub ring_key: Vec<f32>,
+    pub mean_ground_probability: f64,
+}
+
+/// A page of a listing and the cursor of the next (none at the end).
 #[derive(Debug, Clone, Serialize)]
+pub struct Page<T> {
+    pub items: Vec<T>,
+    pub next_cursor: Option<String>,
+}
+
+/// Cuts a listing sorted by `key` into the page after `cursor`.
+fn page<T>(
+    items: Vec<T>,
+    key: impl Fn(&T) -> String,
+    limit: usize,
+    cursor: Option<&str>,
+) -> Result<Page<T>> {
+    if limit == 0 || limit > MAX_PAGE {
+        return Err(Error::InvalidArgument(format!(
+            "limit = {limit}: 1 to {MAX_PAGE}"
+        )));
+    }
+    let mut rest: Vec<T> = items
+        .into_iter()
+        .filter(|t| cursor.is_none_or(|c| key(t).as_str() > c))
+        .collect();
+    let next_cursor = if rest.len() > limit {
+        rest.truncate(limit);
+        rest.last().map(&key)
+    } else {
+        None
+    };
+    Ok(Page {
+        items: rest,
+        next_cursor,
+    })
+}
+
+/// A map and its size.
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct MapSummary {
     pub name: String,
     pub sensor: String,
@@ -89,11 +168,28 @@ pub struct MapSummary {
     pub indexed_keyframes: usize,
 }
 
+/// The service's own limits (the transports add theirs).
+#[derive(Debug, Clone, serde::Deserialize, serde::Serialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ServiceConfig {
+    /// Points a scan may have.
+    pub max_points: usize,
+}
+
+impl Default for ServiceConfig {
+    fn default() -> Self {
+        ServiceConfig {
+            max_points: 2_000_000,
+        }
+    }
+}
+
 pub struct MapService {
     store: Store,
     maps: RwLock<HashMap<String, MapState>>,
     reloc_config: RelocalizerConfig,
     descriptor: ScanContextConfig,
+    max_points: usize,
     /// How long the index rebuild at open took (ms), and over how many.
     pub opened: (f64, usize),
 }
@@ -112,6 +208,11 @@ impl MapService {
     /// Opens the store at `path` and rebuilds every map's index from the
     /// keyframes of its complete sessions.
     pub fn open(path: &Path) -> Result<MapService> {
+        Self::open_with(path, &ServiceConfig::default())
+    }
+
+    /// As [`MapService::open`], with limits.
+    pub fn open_with(path: &Path, config: &ServiceConfig) -> Result<MapService> {
         let t = Instant::now();
         let store = Store::open(path)?;
         let descriptor = ScanContextConfig {
@@ -132,6 +233,7 @@ impl MapService {
             maps: RwLock::new(maps),
             reloc_config: RelocalizerConfig::default(),
             descriptor,
+            max_points: config.max_points,
             opened: (ms, total),
         })
     }
@@ -214,6 +316,67 @@ impl MapService {
         Ok(())
     }
 
+    /// A page of maps by name, after `cursor` (a name).
+    pub fn maps_page(&self, limit: usize, cursor: Option<&str>) -> Result<Page<MapSummary>> {
+        page(self.maps(), |m| m.name.clone(), limit, cursor)
+    }
+
+    /// A page of a map's sessions by id, after `cursor` (an id). Ids are
+    /// zero-padded in the cursor so that they sort as numbers.
+    pub fn sessions_page(
+        &self,
+        map: &str,
+        limit: usize,
+        cursor: Option<&str>,
+    ) -> Result<Page<SessionRecord>> {
+        let cursor = cursor
+            .map(|c| {
+                c.parse::<u64>()
+                    .map(|v| format!("{v:020}"))
+                    .map_err(|_| Error::InvalidArgument(format!("cursor {c:?}")))
+            })
+            .transpose()?;
+        let mut p = page(
+            self.sessions(map)?,
+            |s| format!("{:020}", s.id),
+            limit,
+            cursor.as_deref(),
+        )?;
+        p.next_cursor = p.next_cursor.map(|c| c.trim_start_matches('0').to_string());
+        Ok(p)
+    }
+
+    /// One keyframe, without its bulk arrays.
+    pub fn keyframe(&self, map: &str, id: u64) -> Result<KeyframeSummary> {
+        let kf = self.store.keyframe(self.map_id(map)?, id)?;
+        let pg = &kf.ground_prob;
+        Ok(KeyframeSummary {
+            id: kf.id,
+            session: kf.session,
+            pose: kf.pose,
+            time: kf.time,
+            keypoints: kf.keypoints.len(),
+            cloud_points: kf.cloud.len(),
+            feature_dim: kf.dim,
+            ring_key: ScanContext::new(self.descriptor.clone())
+                .key(&kf.descriptor)
+                .to_vec(),
+            mean_ground_probability: pg.iter().map(|&v| v as f64).sum::<f64>()
+                / pg.len().max(1) as f64,
+        })
+    }
+
+    /// Makes everything written so far durable (shutdown; the query log).
+    pub fn flush(&self) -> Result<()> {
+        self.store.flush()
+    }
+
+    /// Indexed keyframes over all maps, and maps.
+    pub fn sizes(&self) -> (usize, usize) {
+        let maps = self.read();
+        (maps.values().map(|m| m.index.len()).sum(), maps.len())
+    }
+
     pub fn start_session(&self, map: &str, source: &str) -> Result<SessionRecord> {
         self.store.create_session(self.map_id(map)?, source)
     }
@@ -239,7 +402,7 @@ impl MapService {
                 .ok_or_else(|| Error::NotFound(format!("map {map:?}")))?;
             (m.record.id, m.record.sensor.clone())
         };
-        cloud.validate()?;
+        self.check_cloud(cloud)?;
         let reloc = self.relocalizer(&sensor)?;
         let mut g = GroundProbability::new(reloc.config.ground.clone())?;
         let pg = g.estimate(cloud);
@@ -289,8 +452,30 @@ impl MapService {
 
     /// The top-k keyframes for a scan, by Scan Context.
     pub fn query(&self, map: &str, cloud: &PointCloud, k: usize) -> Result<Vec<Candidate>> {
+        let t = Instant::now();
+        let found = self.candidates(map, cloud, k, None)?;
+        self.log(
+            map,
+            "query",
+            k,
+            found.first().map(|c| (c.keyframe, c.score)),
+            t,
+        );
+        Ok(found)
+    }
+
+    /// Retrieval: the top-k by Scan Context, among the keyframes within
+    /// the prior's radius when there is one (searched exhaustively then,
+    /// since a radius leaves few).
+    fn candidates(
+        &self,
+        map: &str,
+        cloud: &PointCloud,
+        k: usize,
+        prior: Option<&Prior>,
+    ) -> Result<Vec<Candidate>> {
         Self::check_k(k)?;
-        cloud.validate()?;
+        self.check_cloud(cloud)?;
         let sensor = self.map(map)?.sensor;
         let ground = GroundConfig::preset(sensor_named(&sensor)?);
         let pg = GroundProbability::new(ground)?.estimate(cloud);
@@ -299,14 +484,32 @@ impl MapService {
             .get(map)
             .ok_or_else(|| Error::NotFound(format!("map {map:?}")))?;
         let d = state.index.descriptor.describe(cloud, Some(&pg));
-        let opts = QueryOptions {
-            k,
-            candidates: (k * 2).max(10),
-            exclude: None,
+        let found = match prior {
+            None => state.index.query(
+                &d,
+                QueryOptions {
+                    k,
+                    candidates: (k * 2).max(10),
+                    exclude: None,
+                },
+            ),
+            Some(p) => {
+                let at = p.pose.0.translation.vector;
+                let far = |id: u64| {
+                    state
+                        .placed
+                        .get(&id)
+                        .is_none_or(|(_, q)| (q.0.translation.vector - at).norm() > p.radius)
+                };
+                let opts = QueryOptions {
+                    k,
+                    candidates: k,
+                    exclude: Some(&far),
+                };
+                state.index.query_brute_force(&d, opts)
+            }
         };
-        Ok(state
-            .index
-            .query(&d, opts)
+        Ok(found
             .into_iter()
             .filter_map(|c| {
                 let &(session, pose) = state.placed.get(&c.id)?;
@@ -315,28 +518,140 @@ impl MapService {
                     session,
                     score: c.distance as f64,
                     pose: pose.to_kitti(),
+                    yaw: c.yaw,
                 })
             })
             .collect())
     }
 
+    fn check_cloud(&self, cloud: &PointCloud) -> Result<()> {
+        if cloud.len() > self.max_points {
+            return Err(Error::InvalidArgument(format!(
+                "a scan of {} points: at most {}",
+                cloud.len(),
+                self.max_points
+            )));
+        }
+        cloud.validate()
+    }
+
+    /// Appends to the query log; a failure there never fails the request.
+    fn log(&self, map: &str, kind: &str, k: usize, best: Option<(u64, f64)>, t: Instant) {
+        let entry = QueryLogEntry {
+            seq: 0,
+            time: crate::store::now(),
+            map: map.to_string(),
+            kind: kind.to_string(),
+            k: k as u32,
+            best,
+            ms: t.elapsed().as_secs_f64() * 1e3,
+        };
+        if let Err(e) = self.store.log_query(entry) {
+            tracing::warn!(error = %e, "query log");
+        }
+    }
+
+    /// The dashboard's query history, newest first, before cursor `before`.
+    pub fn queries(&self, limit: usize, before: Option<u64>) -> Result<Page<QueryLogEntry>> {
+        if limit == 0 || limit > MAX_PAGE {
+            return Err(Error::InvalidArgument(format!(
+                "limit = {limit}: 1 to {MAX_PAGE}"
+            )));
+        }
+        let mut items = self.store.queries(before, limit + 1)?;
+        let next_cursor = if items.len() > limit {
+            items.truncate(limit);
+            items.last().map(|q| q.seq.to_string())
+        } else {
+            None
+        };
+        Ok(Page { items, next_cursor })
+    }
+
     /// The scan's pose in the map frame: the top-k candidates registered
     /// in one batch, the most confident first.
     pub fn relocalize(&self, map: &str, cloud: &PointCloud, k: usize) -> Result<Relocalized> {
+        let req = RelocalizeRequest {
+            map: map.to_string(),
+            cloud: cloud.clone(),
+            k,
+            prior: None,
+        };
+        self.relocalize_batch(vec![req])
+            .pop()
+            .unwrap_or_else(|| Err(Error::Unavailable("empty batch".into())))
+    }
+
+    /// Several relocalizations at once, answers in request order. Each
+    /// request's retrieval and preparation run in parallel; then all their
+    /// candidates share one UOT call.
+    pub fn relocalize_batch(&self, requests: Vec<RelocalizeRequest>) -> Vec<Result<Relocalized>> {
+        use rayon::prelude::*;
+        let batch = requests.len();
+        let staged: Vec<Result<Staged>> = requests.par_iter().map(|r| self.stage(r)).collect();
+        let ok: Vec<&Staged> = staged.iter().filter_map(|s| s.as_ref().ok()).collect();
+        let refs: Vec<Vec<&PreparedScan>> =
+            ok.iter().map(|s| s.prepared.iter().collect()).collect();
+        let jobs: Vec<RelocalizeJob<'_>> = ok
+            .iter()
+            .zip(&refs)
+            .map(|(s, cands)| RelocalizeJob {
+                query: &s.query,
+                candidates: cands,
+                yaw_hints: &s.hints,
+            })
+            .collect();
+        // one solver call for the whole batch; the relocalizer's sensor only
+        // shapes `prepare`, done above, so any request's will do
+        let solved = match ok.first() {
+            None => Ok(Vec::new()),
+            Some(s) => s.reloc.relocalize_many(&jobs),
+        };
+        let mut solved = match solved {
+            Ok(v) => v.into_iter(),
+            Err(e) => {
+                let msg = e.to_string();
+                return staged
+                    .into_iter()
+                    .map(|s| s.and(Err(Error::InvalidArgument(msg.clone()))))
+                    .collect();
+            }
+        };
+        staged
+            .into_iter()
+            .zip(&requests)
+            .map(|(s, req)| {
+                let s = s?;
+                let (answers, timings) = solved.next().unwrap_or_default();
+                let t0 = s.t0;
+                let out = s.answer(answers, timings, batch);
+                let best = out.as_ref().ok().map(|r| (r.keyframe, r.confidence));
+                self.log(&req.map, "relocalize", req.k, best, t0);
+                out
+            })
+            .collect()
+    }
+
+    /// Retrieval, loading and preparation for one request of a batch.
+    fn stage(&self, r: &RelocalizeRequest) -> Result<Staged> {
         let t0 = Instant::now();
         let mut tm = TimingsMs::default();
-        let candidates = self.query(map, cloud, k)?;
+        let candidates = self.candidates(&r.map, &r.cloud, r.k, r.prior.as_ref())?;
         tm.retrieval_ms = t0.elapsed().as_secs_f64() * 1e3;
         if candidates.is_empty() {
-            return Err(Error::NotFound(format!(
-                "map {map:?} has no indexed keyframes"
-            )));
+            return Err(Error::NotFound(match r.prior {
+                None => format!("map {:?} has no indexed keyframes", r.map),
+                Some(p) => format!(
+                    "map {:?} has no indexed keyframes within {} m of the prior",
+                    r.map, p.radius
+                ),
+            }));
         }
         let (map_id, sensor) = {
             let maps = self.read();
             let m = maps
-                .get(map)
-                .ok_or_else(|| Error::NotFound(format!("map {map:?}")))?;
+                .get(&r.map)
+                .ok_or_else(|| Error::NotFound(format!("map {:?}", r.map)))?;
             (m.record.id, m.record.sensor.clone())
         };
         let t = Instant::now();
@@ -348,19 +663,62 @@ impl MapService {
         let reloc = self.relocalizer(&sensor)?;
         let t = Instant::now();
         let mut g = GroundProbability::new(reloc.config.ground.clone())?;
-        let query = reloc.prepare(cloud, &mut g)?;
+        let query = reloc.prepare(&r.cloud, &mut g)?;
         tm.prepare_ms = t.elapsed().as_secs_f64() * 1e3;
-        let refs: Vec<_> = prepared.iter().collect();
-        let (
-            answers,
-            Timings {
-                uot_ms,
-                pose_ms,
-                icp_ms,
-                ..
-            },
-        ) = reloc.relocalize(&query, &refs)?;
+        // a prior's heading, seen from each candidate, seeds its search
+        let hints = candidates
+            .iter()
+            .map(|c| {
+                let p = r.prior.as_ref()?;
+                let rel = Pose::from_kitti(&c.pose).inverse() * p.pose;
+                let (_, _, yaw) = rel.0.rotation.euler_angles();
+                Some(yaw as f32)
+            })
+            .collect();
+        Ok(Staged {
+            t0,
+            tm,
+            candidates,
+            prepared,
+            query,
+            hints,
+            reloc,
+        })
+    }
+}
+
+/// A request of a batch, retrieved and prepared, waiting for its plans.
+struct Staged {
+    t0: Instant,
+    tm: TimingsMs,
+    candidates: Vec<Candidate>,
+    prepared: Vec<PreparedScan>,
+    query: PreparedScan,
+    hints: Vec<Option<f32>>,
+    reloc: Relocalizer,
+}
+
+impl Staged {
+    fn answer(
+        self,
+        answers: Vec<crate::relocalize::Relocalization>,
+        timings: Timings,
+        batch: usize,
+    ) -> Result<Relocalized> {
+        let Staged {
+            t0,
+            mut tm,
+            candidates,
+            ..
+        } = self;
+        let Timings {
+            uot_ms,
+            pose_ms,
+            icp_ms,
+            ..
+        } = timings;
         (tm.uot_ms, tm.pose_ms, tm.icp_ms) = (uot_ms, pose_ms, icp_ms);
+        tm.batch_size = batch;
         // query → keyframe, then keyframe → map
         let in_map = |a: &crate::relocalize::Relocalization| {
             let kf_pose = Pose::from_kitti(&candidates[a.candidate].pose);

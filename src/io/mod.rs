@@ -13,8 +13,8 @@ use std::path::Path;
 
 pub use kitti_bin::{read_kitti_bin, read_kitti_bin_bytes, write_kitti_bin};
 pub use las::read_las;
-pub use pcd::{PcdData, read_pcd, write_pcd};
-pub use ply::{PlyEncoding, read_ply, write_ply};
+pub use pcd::{PcdData, read_pcd, read_pcd_bytes, write_pcd};
+pub use ply::{PlyEncoding, read_ply, read_ply_bytes, write_ply};
 
 use crate::cloud::PointCloud;
 use crate::error::{Error, Result};
@@ -49,6 +49,60 @@ impl Format {
             }),
         }
     }
+}
+
+impl Format {
+    /// The format a request names: a MIME type (REST's `Content-Type`) or a
+    /// short name (gRPC's `Scan.format`); empty means KITTI `.bin`.
+    pub fn from_media(kind: &str) -> Result<Format> {
+        let kind = kind
+            .split(';')
+            .next()
+            .unwrap_or("")
+            .trim()
+            .to_ascii_lowercase();
+        match kind.as_str() {
+            // curl's --data-binary sends form-urlencoded unless told: a scan
+            // body is never a form, so take it for the default format
+            ""
+            | "application/octet-stream"
+            | "application/x-kitti-bin"
+            | "kitti-bin"
+            | "bin"
+            | "application/x-www-form-urlencoded" => Ok(Format::KittiBin),
+            "application/x-pcd" | "application/vnd.pcd" | "pcd" => Ok(Format::Pcd),
+            "application/x-ply" | "model/ply" | "ply" => Ok(Format::Ply),
+            other => Err(Error::Unsupported {
+                path: "request".into(),
+                detail: format!(
+                    "scan format {other:?}: application/octet-stream (KITTI .bin), \
+                     application/x-pcd or application/x-ply"
+                ),
+            }),
+        }
+    }
+}
+
+/// Reads a scan sent over the wire. LAS is for files only: its readers
+/// want to seek. An empty scan is refused here, once for both transports.
+pub fn read_cloud_bytes(format: Format, bytes: &[u8]) -> Result<PointCloud> {
+    let name = Path::new("request body");
+    let cloud = match format {
+        Format::KittiBin => read_kitti_bin_bytes(name, bytes)?,
+        Format::Pcd => read_pcd_bytes(name, bytes)?,
+        Format::Ply => read_ply_bytes(name, bytes)?,
+        Format::Las => {
+            return Err(Error::Unsupported {
+                path: name.into(),
+                detail: "LAS scans are read from files, not request bodies".into(),
+            });
+        }
+    };
+    if cloud.is_empty() {
+        return Err(Error::InvalidArgument("the scan has no points".into()));
+    }
+    cloud.validate()?;
+    Ok(cloud)
 }
 
 /// Options for writers that have several encodings.

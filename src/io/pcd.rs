@@ -40,8 +40,21 @@ fn first_scalar(f: &Field) -> Option<f64> {
 
 /// Reads a PCD file of any of the three encodings.
 pub fn read_pcd(path: &Path) -> Result<PointCloud> {
+    let reader = DynReader::open(path);
+    read_pcd_from(path, reader)
+}
+
+/// Reads PCD bytes (a request body); `name` stands in for the path in errors.
+pub fn read_pcd_bytes(name: &Path, bytes: &[u8]) -> Result<PointCloud> {
+    read_pcd_from(name, DynReader::from_bytes(bytes))
+}
+
+fn read_pcd_from<R: std::io::BufRead>(
+    path: &Path,
+    reader: pcd_rs::Result<DynReader<R>>,
+) -> Result<PointCloud> {
     let bad = |detail: String| Error::malformed(path, FORMAT, detail);
-    let reader = DynReader::open(path).map_err(|e| match e {
+    let reader = reader.map_err(|e| match e {
         pcd_rs::Error::IoError(io) => Error::io(path, io),
         other => bad(format!("header: {other}")),
     })?;

@@ -43,10 +43,19 @@ fn scalar(p: &Property) -> Option<f64> {
 
 /// Reads the vertices of a PLY file.
 pub fn read_ply(path: &Path) -> Result<PointCloud> {
-    let bad = |detail: String| Error::malformed(path, FORMAT, detail);
     let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    read_ply_from(path, &mut BufReader::new(file))
+}
+
+/// Reads PLY bytes (a request body); `name` stands in for the path in errors.
+pub fn read_ply_bytes(name: &Path, bytes: &[u8]) -> Result<PointCloud> {
+    read_ply_from(name, &mut std::io::Cursor::new(bytes))
+}
+
+fn read_ply_from(path: &Path, reader: &mut impl std::io::BufRead) -> Result<PointCloud> {
+    let bad = |detail: String| Error::malformed(path, FORMAT, detail);
     let ply = Parser::<DefaultElement>::new()
-        .read_ply(&mut BufReader::new(file))
+        .read_ply(reader)
         .map_err(|e| bad(e.to_string()))?;
     let Some(def) = ply.header.elements.get("vertex") else {
         return Err(bad("no `vertex` element in the header".into()));

@@ -60,7 +60,8 @@ fn key3(a: u64, b: u64, c: u64) -> [u8; 24] {
     k
 }
 
-fn now() -> f64 {
+/// Unix seconds.
+pub fn now() -> f64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0.0, |d| d.as_secs_f64())
@@ -140,7 +141,7 @@ impl Store {
             .map_or(0, u32::from_be_bytes))
     }
 
-    fn flush(&self) -> Result<()> {
+    pub fn flush(&self) -> Result<()> {
         self.db.flush()?;
         Ok(())
     }

@@ -60,7 +60,7 @@ impl Record for MapRecord {
 }
 
 /// One upload into a map.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct SessionRecord {
     pub id: u64,
     pub map: u64,
@@ -173,7 +173,7 @@ impl KeyframeRecord {
 }
 
 /// One query, for the dashboard's history.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct QueryLogEntry {
     pub seq: u64,
     /// Unix seconds.

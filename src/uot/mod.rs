@@ -240,20 +240,28 @@ impl UnbalancedSinkhorn {
         Ok(fused::solve(cost, (b, n, m), marg, tau, self.iterations, |_, _| ()).0)
     }
 
-    /// The fused kernel on cosine costs between one query's unit feature
-    /// rows and each candidate's (as [`cosine_cost_batch`] lays them out),
+    /// The fused kernel on cosine costs between unit feature rows: one
+    /// query for every candidate (`fa.len() == 1`) or one a candidate, so
+    /// several requests share a call (as [`cosine_cost_batch`] lays them out),
     /// the costs written already scaled by −1/λ. `emit(r, row)` sees each
     /// finished plan row r (of [B·N], M wide, padding included) and its
     /// results are returned in row order.
     pub fn solve_cpu_cosine<T: Send>(
         &self,
-        fa: &[f32],
+        fa: &[&[f32]],
         fb: &[&[f32]],
         d: usize,
         (log_a, log_b): (&[f32], &[f32]),
         emit: impl Fn(usize, &[f32]) -> T + Sync,
     ) -> Result<Vec<T>> {
         self.check()?;
+        if fa.len() != 1 && fa.len() != fb.len() {
+            return Err(Error::InvalidArgument(format!(
+                "{} queries for {} candidates",
+                fa.len(),
+                fb.len()
+            )));
+        }
         let (mut x, (b, n, m)) = scaled_cosine_cost_batch(fa, fb, d, -1.0 / self.lambda as f32);
         if log_a.len() != b * n || log_b.len() != b * m {
             return Err(Error::InvalidArgument(format!(
@@ -330,24 +338,27 @@ pub fn cosine_cost(fa: Tensor<3>, fb: Tensor<3>) -> Tensor<3> {
 /// mass; it costs 1). Candidate features are transposed first, so the inner loop runs
 /// along a cost row and vectorises.
 pub fn cosine_cost_batch(fa: &[f32], fb: &[&[f32]], d: usize) -> (Vec<f32>, (usize, usize, usize)) {
-    scaled_cosine_cost_batch(fa, fb, d, 1.0)
+    scaled_cosine_cost_batch(&[fa], fb, d, 1.0)
 }
 
-/// [`cosine_cost_batch`] times `scale`, in the same pass.
+/// [`cosine_cost_batch`] times `scale`, in the same pass, with one query
+/// per problem (`fa[k]` against `fb[k]`) or one for all (`fa.len() == 1`).
+/// N = max N_k as M = max M_k; padded rows cost 1 like padded columns.
 fn scaled_cosine_cost_batch(
-    fa: &[f32],
+    fa: &[&[f32]],
     fb: &[&[f32]],
     d: usize,
     scale: f32,
 ) -> (Vec<f32>, (usize, usize, usize)) {
     use rayon::prelude::*;
-    let n = fa.len() / d.max(1);
-    let m = fb.iter().map(|f| f.len() / d.max(1)).max().unwrap_or(0);
+    let rows = |f: &[f32]| f.len() / d.max(1);
+    let n = fa.iter().map(|f| rows(f)).max().unwrap_or(0);
+    let m = fb.iter().map(|f| rows(f)).max().unwrap_or(0);
     let b = fb.len();
     let transposed: Vec<Vec<f32>> = fb
         .iter()
         .map(|f| {
-            let mk = f.len() / d.max(1);
+            let mk = rows(f);
             let mut t = vec![0.0f32; d * m];
             for j in 0..mk {
                 for q in 0..d {
@@ -358,16 +369,20 @@ fn scaled_cosine_cost_batch(
         })
         .collect();
     let mut cost = vec![0.0f32; b * n * m];
-    if m == 0 {
+    if m == 0 || fa.is_empty() {
         return (cost, (b, n, m));
     }
     cost.par_chunks_mut(m).enumerate().for_each(|(r, row)| {
         let (k, i) = (r / n, r % n);
         let t = &transposed[k];
+        let a = fa[if fa.len() == 1 { 0 } else { k }];
         crate::math::with_avx2(|| {
             row.iter_mut().for_each(|v| *v = scale);
+            if i >= rows(a) {
+                return;
+            }
             for q in 0..d {
-                let a = fa[i * d + q] * scale;
+                let a = a[i * d + q] * scale;
                 row.iter_mut()
                     .zip(&t[q * m..(q + 1) * m])
                     .for_each(|(v, &x)| *v -= a * x);

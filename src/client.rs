@@ -1,0 +1,331 @@
+//! The command-line clients of a running server, over gRPC: `ingest`
+//! streams a dataset as one session, `query` and `relocalize` send a scan.
+//! They use the same generated client any other program would.
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use serde_json::json;
+use tonic::transport::{Channel, Endpoint};
+
+use crate::dataset::Dataset;
+use crate::error::{Error, Result};
+use crate::io::Format;
+use crate::server::grpc::pb;
+use pb::placemap_client::PlacemapClient;
+
+/// A client with the server's message limit.
+pub async fn connect(addr: &str, max_message_bytes: usize) -> Result<PlacemapClient<Channel>> {
+    let url = if addr.contains("://") {
+        addr.to_string()
+    } else {
+        format!("http://{addr}")
+    };
+    let channel = Endpoint::from_shared(url.clone())
+        .map_err(|e| Error::InvalidArgument(format!("address {addr:?}: {e}")))?
+        .connect_timeout(Duration::from_secs(5))
+        .connect()
+        .await
+        .map_err(|e| Error::Unavailable(format!("connecting to {url}: {e}")))?;
+    Ok(PlacemapClient::new(channel)
+        .max_decoding_message_size(max_message_bytes)
+        .max_encoding_message_size(max_message_bytes))
+}
+
+/// A status as a typed error, so the CLI prints it like any other.
+pub fn error_of(s: tonic::Status) -> Error {
+    use tonic::Code;
+    let m = s.message().to_string();
+    match s.code() {
+        Code::InvalidArgument | Code::OutOfRange => Error::InvalidArgument(m),
+        Code::NotFound => Error::NotFound(m),
+        Code::AlreadyExists => Error::AlreadyExists(m),
+        Code::ResourceExhausted => Error::Exhausted(m),
+        Code::DeadlineExceeded => Error::DeadlineExceeded(m),
+        _ => Error::Unavailable(format!("{:?}: {m}", s.code())),
+    }
+}
+
+/// A scan file as the wire carries it: its bytes and format, unparsed.
+pub fn scan_file(path: &Path) -> Result<pb::Scan> {
+    let format = match Format::from_path(path)? {
+        Format::KittiBin => "kitti-bin",
+        Format::Pcd => "pcd",
+        Format::Ply => "ply",
+        Format::Las => {
+            // LAS travels as KITTI .bin: the server reads no LAS bodies
+            let cloud = crate::io::read_las(path)?;
+            let mut data = Vec::with_capacity(cloud.len() * 16);
+            for (i, p) in cloud.points.iter().enumerate() {
+                let it = cloud.intensity.as_ref().map_or(0.0, |v| v[i]);
+                for v in [p[0], p[1], p[2], it] {
+                    data.extend_from_slice(&v.to_le_bytes());
+                }
+            }
+            return Ok(pb::Scan {
+                data,
+                format: "kitti-bin".into(),
+            });
+        }
+    };
+    Ok(pb::Scan {
+        data: std::fs::read(path).map_err(|e| Error::io(path, e))?,
+        format: format.into(),
+    })
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .map_err(|e| Error::Unavailable(format!("runtime: {e}")))
+}
+
+/// What `ingest` was asked to do.
+pub struct IngestArgs<'a> {
+    pub dataset: &'a Path,
+    pub map: &'a str,
+    pub seq: Option<&'a str>,
+    pub stride: usize,
+    pub sensor: &'a str,
+    pub addr: &'a str,
+    pub max_message_bytes: usize,
+    pub progress: bool,
+    pub json: bool,
+}
+
+/// Streams every `stride`-th scan of a dataset, with its pose, as one
+/// session; creates the map when it does not exist.
+pub fn ingest(a: IngestArgs<'_>) -> Result<()> {
+    let ds = Dataset::open(a.dataset, a.seq)?;
+    if ds.trajectory.is_none() {
+        return Err(Error::InvalidArgument(format!(
+            "{}: no poses; ingest needs every scan's pose",
+            ds.dir.display()
+        )));
+    }
+    let picked: Vec<(usize, std::path::PathBuf)> =
+        ds.scans.iter().step_by(a.stride.max(1)).cloned().collect();
+    let rt = runtime()?;
+    rt.block_on(async {
+        let mut client = connect(a.addr, a.max_message_bytes).await?;
+        match client
+            .create_map(pb::CreateMapRequest {
+                name: a.map.to_string(),
+                sensor: a.sensor.to_string(),
+            })
+            .await
+        {
+            Ok(_) => {}
+            Err(s) if s.code() == tonic::Code::AlreadyExists => {}
+            Err(s) => return Err(error_of(s)),
+        }
+        let bar = crate::sim::progress_bar(picked.len() as u64, a.progress);
+        bar.set_message(format!("→ {}", a.map));
+        let (tx, rx) = tokio::sync::mpsc::channel::<pb::UploadSessionRequest>(8);
+        let start = pb::UploadSessionRequest {
+            item: Some(pb::upload_session_request::Item::Start(pb::SessionStart {
+                map: a.map.to_string(),
+                source: format!("placemap ingest {}", ds.dir.display()),
+            })),
+        };
+        let ds2 = ds.clone();
+        let bar2 = bar.clone();
+        // files are read off the runtime while earlier ones are in flight
+        let reader = tokio::task::spawn_blocking(move || -> Result<usize> {
+            let _ = tx.blocking_send(start);
+            let mut sent = 0;
+            for (frame, path) in picked {
+                let pose = ds2
+                    .pose(frame)
+                    .ok_or_else(|| Error::InvalidArgument(format!("frame {frame} has no pose")))?;
+                let kf = pb::KeyframeUpload {
+                    scan: Some(scan_file(&path)?),
+                    pose: Some(pb::Pose {
+                        m: pose.to_kitti().to_vec(),
+                    }),
+                    time: ds2.trajectory.as_ref().map_or(0.0, |t| t.time(frame)),
+                };
+                let msg = pb::UploadSessionRequest {
+                    item: Some(pb::upload_session_request::Item::Keyframe(kf)),
+                };
+                if tx.blocking_send(msg).is_err() {
+                    break; // the call failed; its status says why
+                }
+                sent += 1;
+                bar2.inc(1);
+            }
+            Ok(sent)
+        });
+        let t = Instant::now();
+        let stream = tokio_stream::wrappers::ReceiverStream::new(rx);
+        let summary = client.upload_session(stream).await;
+        let sent = reader
+            .await
+            .map_err(|e| Error::Unavailable(format!("reader: {e}")))??;
+        bar.finish_and_clear();
+        let summary = summary.map_err(error_of)?.into_inner();
+        let secs = t.elapsed().as_secs_f64();
+        let session = summary.session.unwrap_or_default();
+        let rate = summary.keyframes.len() as f64 / secs.max(1e-9);
+        if a.json {
+            println!(
+                "{}",
+                json!({
+                    "map": a.map,
+                    "session": session.id,
+                    "keyframes": summary.keyframes.len(),
+                    "sent": sent,
+                    "complete": session.complete,
+                    "seconds": secs,
+                    "keyframes_per_second": rate,
+                })
+            );
+        } else {
+            println!(
+                "session {} of map {:?}: {} keyframes in {secs:.1} s ({rate:.1}/s), complete: {}",
+                session.id,
+                a.map,
+                summary.keyframes.len(),
+                session.complete
+            );
+        }
+        Ok(())
+    })
+}
+
+fn pose_line(p: Option<&pb::Pose>) -> String {
+    p.map(|p| {
+        p.m.iter()
+            .map(|v| format!("{v:.6}"))
+            .collect::<Vec<_>>()
+            .join(" ")
+    })
+    .unwrap_or_default()
+}
+
+/// `placemap query`: the top-k candidates for a scan.
+pub fn query(
+    scan: &Path,
+    map: &str,
+    k: u32,
+    addr: &str,
+    max_bytes: usize,
+    json_out: bool,
+) -> Result<()> {
+    let scan = scan_file(scan)?;
+    let rt = runtime()?;
+    rt.block_on(async {
+        let mut client = connect(addr, max_bytes).await?;
+        let t = Instant::now();
+        let r = client
+            .query(pb::QueryRequest {
+                map: map.to_string(),
+                scan: Some(scan),
+                k,
+            })
+            .await
+            .map_err(error_of)?
+            .into_inner();
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        if json_out {
+            let c: Vec<_> = r
+                .candidates
+                .iter()
+                .map(|c| {
+                    json!({"keyframe": c.keyframe, "session": c.session, "score": c.score,
+                           "pose": c.pose.as_ref().map(|p| p.m.clone())})
+                })
+                .collect();
+            println!("{}", json!({ "candidates": c, "ms": ms }));
+        } else {
+            println!(
+                "{:>10} {:>8} {:>7}  pose (KITTI 12)",
+                "keyframe", "session", "score"
+            );
+            for c in &r.candidates {
+                println!(
+                    "{:>10} {:>8} {:>7.4}  {}",
+                    c.keyframe,
+                    c.session,
+                    c.score,
+                    pose_line(c.pose.as_ref())
+                );
+            }
+            println!("({ms:.1} ms)");
+        }
+        Ok(())
+    })
+}
+
+/// `placemap relocalize`: the scan's pose in the map frame.
+pub fn relocalize(
+    scan: &Path,
+    map: &str,
+    k: u32,
+    prior: Option<(pb::Pose, f64)>,
+    addr: &str,
+    max_bytes: usize,
+    json_out: bool,
+) -> Result<()> {
+    let scan = scan_file(scan)?;
+    let rt = runtime()?;
+    rt.block_on(async {
+        let mut client = connect(addr, max_bytes).await?;
+        let t = Instant::now();
+        let r = client
+            .relocalize(pb::RelocalizeRequest {
+                map: map.to_string(),
+                scan: Some(scan),
+                k,
+                prior: prior.map(|(pose, radius)| pb::Prior {
+                    pose: Some(pose),
+                    radius,
+                }),
+            })
+            .await
+            .map_err(error_of)?
+            .into_inner();
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        let tm = r.timings.unwrap_or_default();
+        if json_out {
+            let alts: Vec<_> = r
+                .alternatives
+                .iter()
+                .map(|a| {
+                    json!({"keyframe": a.keyframe, "confidence": a.confidence,
+                           "pose": a.pose.as_ref().map(|p| p.m.clone())})
+                })
+                .collect();
+            println!(
+                "{}",
+                json!({
+                    "pose": r.pose.as_ref().map(|p| p.m.clone()),
+                    "confidence": r.confidence,
+                    "keyframe": r.keyframe,
+                    "alternatives": alts,
+                    "timings_ms": {
+                        "retrieval_ms": tm.retrieval_ms, "load_ms": tm.load_ms,
+                        "prepare_ms": tm.prepare_ms, "uot_ms": tm.uot_ms, "pose_ms": tm.pose_ms,
+                        "icp_ms": tm.icp_ms, "queue_ms": tm.queue_ms, "total_ms": tm.total_ms,
+                        "batch_size": tm.batch_size,
+                    },
+                    "ms": ms,
+                })
+            );
+        } else {
+            println!("pose        {}", pose_line(r.pose.as_ref()));
+            println!("confidence  {:.3}", r.confidence);
+            println!("keyframe    {}", r.keyframe);
+            for a in &r.alternatives {
+                println!("  also      keyframe {} confidence {:.3}", a.keyframe, a.confidence);
+            }
+            println!(
+                "server {:.1} ms (retrieval {:.1}, prepare {:.1}, UOT {:.1}, pose {:.1}, ICP {:.1}, queued {:.1}); round trip {ms:.1} ms",
+                tm.total_ms, tm.retrieval_ms, tm.prepare_ms, tm.uot_ms, tm.pose_ms, tm.icp_ms, tm.queue_ms
+            );
+        }
+        Ok(())
+    })
+}

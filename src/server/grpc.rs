@@ -1,0 +1,472 @@
+//! gRPC (tonic, `proto/placemap.proto`), with `grpc.health.v1` and server
+//! reflection beside it. Like REST, it only translates to the service.
+
+use std::future::Future;
+use std::sync::Arc;
+use std::time::Instant;
+
+use tokio::task::JoinSet;
+use tonic::{Code, Request, Response, Status, Streaming};
+
+use super::App;
+use crate::error::{Error, Result};
+use crate::io::{Format, read_cloud_bytes};
+use crate::pose::Pose;
+use crate::service::{self, PRIOR_RADIUS, Prior, RelocalizeRequest};
+
+/// The generated messages, server and client.
+pub mod pb {
+    tonic::include_proto!("placemap.v1");
+    /// For server reflection.
+    pub const FILE_DESCRIPTOR_SET: &[u8] =
+        tonic::include_file_descriptor_set!("placemap_descriptor");
+}
+
+use pb::placemap_server::{Placemap, PlacemapServer};
+use pb::upload_session_request::Item;
+
+/// The status an error means on the wire, once for gRPC.
+pub fn status_of(e: &Error) -> Status {
+    let code = match e {
+        Error::InvalidArgument(_) | Error::Malformed { .. } | Error::Unsupported { .. } => {
+            Code::InvalidArgument
+        }
+        Error::NotFound(_) => Code::NotFound,
+        Error::AlreadyExists(_) => Code::AlreadyExists,
+        Error::Exhausted(_) => Code::ResourceExhausted,
+        Error::Unavailable(_) => Code::Unavailable,
+        Error::DeadlineExceeded(_) => Code::DeadlineExceeded,
+        Error::Io { .. } | Error::Store(_) | Error::SchemaTooNew { .. } => Code::Internal,
+    };
+    Status::new(code, e.to_string())
+}
+
+/// tonic reports a message over the size limit as OUT_OF_RANGE; gRPC's
+/// own convention, and our contract, is RESOURCE_EXHAUSTED.
+fn size_status(s: Status) -> Status {
+    if s.code() == Code::OutOfRange {
+        Status::resource_exhausted(s.message().to_string())
+    } else {
+        s
+    }
+}
+
+fn pose_of(p: Option<&pb::Pose>, what: &str) -> Result<Pose> {
+    let p = p.ok_or_else(|| Error::InvalidArgument(format!("{what}: a pose is required")))?;
+    let m: [f64; 12] =
+        p.m.as_slice().try_into().map_err(|_| {
+            Error::InvalidArgument(format!("{what}: 12 numbers, got {}", p.m.len()))
+        })?;
+    if m.iter().any(|v| !v.is_finite()) {
+        return Err(Error::InvalidArgument(format!("{what}: non-finite")));
+    }
+    Ok(Pose::from_kitti(&m))
+}
+
+fn pb_pose(m: [f64; 12]) -> pb::Pose {
+    pb::Pose { m: m.to_vec() }
+}
+
+fn scan_of(s: Option<&pb::Scan>) -> Result<crate::cloud::PointCloud> {
+    let s = s.ok_or_else(|| Error::InvalidArgument("a scan is required".into()))?;
+    read_cloud_bytes(Format::from_media(&s.format)?, &s.data)
+}
+
+fn k_of(k: u32) -> usize {
+    if k == 0 { 5 } else { k as usize }
+}
+
+fn pb_map(m: service::MapSummary) -> pb::Map {
+    pb::Map {
+        name: m.name,
+        sensor: m.sensor,
+        created: m.created,
+        indexed_keyframes: m.indexed_keyframes as u64,
+    }
+}
+
+fn pb_session(map: &str, s: crate::store::SessionRecord) -> pb::Session {
+    pb::Session {
+        id: s.id,
+        map: map.to_string(),
+        source: s.source,
+        created: s.created,
+        keyframes: s.keyframes,
+        complete: s.complete,
+    }
+}
+
+fn opt_cursor(c: &str) -> Option<&str> {
+    (!c.is_empty()).then_some(c)
+}
+
+fn limit_of(l: u32) -> usize {
+    if l == 0 { 100 } else { l as usize }
+}
+
+pub struct GrpcService {
+    app: Arc<App>,
+}
+
+impl GrpcService {
+    /// Runs service work on the blocking pool within the server's deadline
+    /// (a client's own `grpc-timeout` is enforced by tonic around it).
+    async fn blocking<T: Send + 'static>(
+        &self,
+        f: impl FnOnce() -> Result<T> + Send + 'static,
+    ) -> std::result::Result<T, Status> {
+        let work = tokio::task::spawn_blocking(f);
+        tokio::time::timeout(self.app.config.request_timeout(), work)
+            .await
+            .map_err(|_| Status::deadline_exceeded("the request ran past the server's deadline"))?
+            .map_err(|e| Status::internal(format!("worker: {e}")))?
+            .map_err(|e| status_of(&e))
+    }
+
+    /// Counts and times one call.
+    async fn observed<T>(
+        &self,
+        op: &str,
+        f: impl Future<Output = std::result::Result<T, Status>>,
+    ) -> std::result::Result<Response<T>, Status> {
+        let t = Instant::now();
+        let out = f.await;
+        let code = match &out {
+            Ok(_) => "OK".to_string(),
+            Err(s) => format!("{:?}", s.code()),
+        };
+        self.app
+            .metrics
+            .observe("grpc", op, &code, t.elapsed().as_secs_f64());
+        out.map(Response::new)
+    }
+}
+
+#[tonic::async_trait]
+impl Placemap for GrpcService {
+    async fn create_map(
+        &self,
+        r: Request<pb::CreateMapRequest>,
+    ) -> std::result::Result<Response<pb::Map>, Status> {
+        let r = r.into_inner();
+        self.observed("CreateMap", async {
+            let s = self.app.service.clone();
+            let sensor = if r.sensor.is_empty() {
+                "hdl64".to_string()
+            } else {
+                r.sensor
+            };
+            Ok(pb_map(
+                self.blocking(move || s.create_map(&r.name, &sensor))
+                    .await?,
+            ))
+        })
+        .await
+    }
+
+    async fn list_maps(
+        &self,
+        r: Request<pb::ListMapsRequest>,
+    ) -> std::result::Result<Response<pb::ListMapsResponse>, Status> {
+        let r = r.into_inner();
+        self.observed("ListMaps", async {
+            let page = self
+                .app
+                .service
+                .maps_page(limit_of(r.limit), opt_cursor(&r.cursor))
+                .map_err(|e| status_of(&e))?;
+            Ok(pb::ListMapsResponse {
+                maps: page.items.into_iter().map(pb_map).collect(),
+                next_cursor: page.next_cursor.unwrap_or_default(),
+            })
+        })
+        .await
+    }
+
+    async fn get_map(
+        &self,
+        r: Request<pb::GetMapRequest>,
+    ) -> std::result::Result<Response<pb::Map>, Status> {
+        let r = r.into_inner();
+        self.observed("GetMap", async {
+            Ok(pb_map(
+                self.app.service.map(&r.name).map_err(|e| status_of(&e))?,
+            ))
+        })
+        .await
+    }
+
+    async fn delete_map(
+        &self,
+        r: Request<pb::DeleteMapRequest>,
+    ) -> std::result::Result<Response<pb::DeleteMapResponse>, Status> {
+        let r = r.into_inner();
+        self.observed("DeleteMap", async {
+            let s = self.app.service.clone();
+            self.blocking(move || s.delete_map(&r.name)).await?;
+            Ok(pb::DeleteMapResponse {})
+        })
+        .await
+    }
+
+    async fn upload_session(
+        &self,
+        r: Request<Streaming<pb::UploadSessionRequest>>,
+    ) -> std::result::Result<Response<pb::UploadSummary>, Status> {
+        let stream = r.into_inner();
+        self.observed("UploadSession", self.upload(stream)).await
+    }
+
+    async fn list_sessions(
+        &self,
+        r: Request<pb::ListSessionsRequest>,
+    ) -> std::result::Result<Response<pb::ListSessionsResponse>, Status> {
+        let r = r.into_inner();
+        self.observed("ListSessions", async {
+            let s = self.app.service.clone();
+            let map = r.map.clone();
+            let page = self
+                .blocking(move || s.sessions_page(&map, limit_of(r.limit), opt_cursor(&r.cursor)))
+                .await?;
+            Ok(pb::ListSessionsResponse {
+                sessions: page
+                    .items
+                    .into_iter()
+                    .map(|s| pb_session(&r.map, s))
+                    .collect(),
+                next_cursor: page.next_cursor.unwrap_or_default(),
+            })
+        })
+        .await
+    }
+
+    async fn get_keyframe(
+        &self,
+        r: Request<pb::GetKeyframeRequest>,
+    ) -> std::result::Result<Response<pb::Keyframe>, Status> {
+        let r = r.into_inner();
+        self.observed("GetKeyframe", async {
+            let s = self.app.service.clone();
+            let k = self.blocking(move || s.keyframe(&r.map, r.id)).await?;
+            Ok(pb::Keyframe {
+                id: k.id,
+                session: k.session,
+                pose: Some(pb_pose(k.pose)),
+                time: k.time,
+                keypoints: k.keypoints as u64,
+                cloud_points: k.cloud_points as u64,
+                feature_dim: k.feature_dim,
+                ring_key: k.ring_key,
+                mean_ground_probability: k.mean_ground_probability,
+            })
+        })
+        .await
+    }
+
+    async fn query(
+        &self,
+        r: Request<pb::QueryRequest>,
+    ) -> std::result::Result<Response<pb::QueryResponse>, Status> {
+        let r = r.into_inner();
+        self.observed("Query", async {
+            let cloud = scan_of(r.scan.as_ref()).map_err(|e| status_of(&e))?;
+            let s = self.app.service.clone();
+            let found = self
+                .blocking(move || s.query(&r.map, &cloud, k_of(r.k)))
+                .await?;
+            Ok(pb::QueryResponse {
+                candidates: found
+                    .into_iter()
+                    .map(|c| pb::Candidate {
+                        keyframe: c.keyframe,
+                        session: c.session,
+                        score: c.score,
+                        pose: Some(pb_pose(c.pose)),
+                    })
+                    .collect(),
+            })
+        })
+        .await
+    }
+
+    async fn relocalize(
+        &self,
+        r: Request<pb::RelocalizeRequest>,
+    ) -> std::result::Result<Response<pb::RelocalizeResponse>, Status> {
+        let r = r.into_inner();
+        self.observed("Relocalize", async {
+            let cloud = scan_of(r.scan.as_ref()).map_err(|e| status_of(&e))?;
+            let prior = match &r.prior {
+                None => None,
+                Some(p) => Some(Prior {
+                    pose: pose_of(p.pose.as_ref(), "prior").map_err(|e| status_of(&e))?,
+                    radius: match p.radius {
+                        0.0 => PRIOR_RADIUS,
+                        r if r.is_finite() && r > 0.0 => r,
+                        r => return Err(Status::invalid_argument(format!("prior radius {r}"))),
+                    },
+                }),
+            };
+            let request = RelocalizeRequest {
+                map: r.map,
+                cloud,
+                k: k_of(r.k),
+                prior,
+            };
+            let a = tokio::time::timeout(
+                self.app.config.request_timeout(),
+                self.app.batcher.relocalize(request),
+            )
+            .await
+            .map_err(|_| Status::deadline_exceeded("the request ran past the server's deadline"))?
+            .map_err(|e| status_of(&e))?;
+            let t = &a.timings_ms;
+            Ok(pb::RelocalizeResponse {
+                pose: Some(pb_pose(a.pose)),
+                confidence: a.confidence,
+                keyframe: a.keyframe,
+                alternatives: a
+                    .alternatives
+                    .iter()
+                    .map(|x| pb::Alternative {
+                        keyframe: x.keyframe,
+                        pose: Some(pb_pose(x.pose)),
+                        confidence: x.confidence,
+                    })
+                    .collect(),
+                timings: Some(pb::Timings {
+                    retrieval_ms: t.retrieval_ms,
+                    load_ms: t.load_ms,
+                    prepare_ms: t.prepare_ms,
+                    uot_ms: t.uot_ms,
+                    pose_ms: t.pose_ms,
+                    icp_ms: t.icp_ms,
+                    total_ms: t.total_ms,
+                    queue_ms: t.queue_ms,
+                    batch_size: t.batch_size as u32,
+                }),
+            })
+        })
+        .await
+    }
+}
+
+impl GrpcService {
+    /// One upload stream: the start, then keyframes prepared a few at a
+    /// time and each acknowledged durable; a clean end completes the
+    /// session. Any error leaves the session incomplete (never indexed).
+    async fn upload(
+        &self,
+        mut stream: Streaming<pb::UploadSessionRequest>,
+    ) -> std::result::Result<pb::UploadSummary, Status> {
+        let t = Instant::now();
+        let first = stream
+            .message()
+            .await
+            .map_err(size_status)?
+            .ok_or_else(|| {
+                Status::invalid_argument("an empty upload: send a start message first")
+            })?;
+        let Some(Item::Start(start)) = first.item else {
+            return Err(Status::invalid_argument(
+                "the first message of an upload must be `start`",
+            ));
+        };
+        let s = self.app.service.clone();
+        let (map, source) = (start.map.clone(), start.source.clone());
+        let session = self
+            .blocking(move || s.start_session(&map, &source))
+            .await?;
+        let limit = self.app.config.upload_concurrency.max(1);
+        let mut running: JoinSet<Result<(usize, u64)>> = JoinSet::new();
+        let mut ids: Vec<(usize, u64)> = Vec::new();
+        let mut n = 0usize;
+        let fail = |e: Error| status_of(&e);
+        while let Some(msg) = stream.message().await.map_err(size_status)? {
+            let Some(Item::Keyframe(kf)) = msg.item else {
+                return Err(Status::invalid_argument(format!(
+                    "message {}: only keyframes may follow the start",
+                    n + 1
+                )));
+            };
+            let cloud = scan_of(kf.scan.as_ref())
+                .map_err(|e| fail(Error::InvalidArgument(format!("keyframe {n}: {e}"))))?;
+            let pose = pose_of(kf.pose.as_ref(), &format!("keyframe {n}")).map_err(fail)?;
+            while running.len() >= limit {
+                if let Some(done) = running.join_next().await {
+                    ids.push(
+                        done.map_err(|e| Status::internal(format!("worker: {e}")))?
+                            .map_err(fail)?,
+                    );
+                }
+            }
+            let (s, map, id, time, seq) = (
+                self.app.service.clone(),
+                start.map.clone(),
+                session.id,
+                kf.time,
+                n,
+            );
+            running
+                .spawn_blocking(move || Ok((seq, s.add_keyframe(&map, id, &cloud, pose, time)?)));
+            self.app.metrics.keyframe_ingested();
+            n += 1;
+        }
+        while let Some(done) = running.join_next().await {
+            ids.push(
+                done.map_err(|e| Status::internal(format!("worker: {e}")))?
+                    .map_err(fail)?,
+            );
+        }
+        ids.sort();
+        let s = self.app.service.clone();
+        let (map, id) = (start.map.clone(), session.id);
+        let done = self.blocking(move || s.complete_session(&map, id)).await?;
+        Ok(pb::UploadSummary {
+            session: Some(pb_session(&start.map, done)),
+            keyframes: ids.into_iter().map(|(_, id)| id).collect(),
+            seconds: t.elapsed().as_secs_f64(),
+        })
+    }
+}
+
+/// Serves gRPC on `listener` until `stop` resolves.
+pub async fn serve(
+    app: Arc<App>,
+    listener: tokio::net::TcpListener,
+    stop: impl Future<Output = ()> + Send + 'static,
+) -> Result<()> {
+    let limit = app.config.max_message_bytes;
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_serving::<PlacemapServer<GrpcService>>().await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .map_err(|e| Error::Unavailable(format!("reflection: {e}")))?;
+    let placemap = PlacemapServer::new(GrpcService { app })
+        .max_decoding_message_size(limit)
+        .max_encoding_message_size(limit);
+    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+    tonic::transport::Server::builder()
+        .layer(tower::util::MapResponseLayer::new(
+            resource_exhausted_for_size,
+        ))
+        .add_service(health_service)
+        .add_service(reflection)
+        .add_service(placemap)
+        .serve_with_incoming_shutdown(incoming, stop)
+        .await
+        .map_err(|e| Error::Unavailable(format!("gRPC: {e}")))
+}
+
+/// tonic answers a unary request over the size limit with OUT_OF_RANGE in
+/// the headers before any handler runs; say RESOURCE_EXHAUSTED (8) instead.
+/// Nothing of ours returns OUT_OF_RANGE (11), so the rewrite is exact.
+fn resource_exhausted_for_size<B>(mut res: http::Response<B>) -> http::Response<B> {
+    if res.headers().get("grpc-status").is_some_and(|v| v == "11") {
+        res.headers_mut()
+            .insert("grpc-status", http::HeaderValue::from_static("8"));
+    }
+    res
+}

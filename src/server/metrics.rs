@@ -1,0 +1,162 @@
+//! Prometheus metrics, in the text exposition format, without a client
+//! crate: a few counters and fixed-bucket histograms are all `/metrics`
+//! needs, and writing them is shorter than wiring a registry.
+
+use std::collections::BTreeMap;
+use std::fmt::Write;
+use std::sync::Mutex;
+
+use crate::service::MapService;
+
+/// Latency buckets (seconds): from a health check to a slow batch.
+const LATENCY: [f64; 14] = [
+    0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0,
+];
+const BATCH: [f64; 8] = [1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0];
+
+#[derive(Clone)]
+struct Histogram {
+    bounds: &'static [f64],
+    counts: Vec<u64>,
+    sum: f64,
+    count: u64,
+}
+
+impl Histogram {
+    fn new(bounds: &'static [f64]) -> Histogram {
+        Histogram {
+            bounds,
+            counts: vec![0; bounds.len()],
+            sum: 0.0,
+            count: 0,
+        }
+    }
+
+    fn observe(&mut self, v: f64) {
+        for (b, c) in self.bounds.iter().zip(&mut self.counts) {
+            if v <= *b {
+                *c += 1;
+            }
+        }
+        self.sum += v;
+        self.count += 1;
+    }
+
+    fn write(&self, out: &mut String, name: &str, labels: &str) {
+        let sep = if labels.is_empty() { "" } else { "," };
+        for (b, c) in self.bounds.iter().zip(&self.counts) {
+            let _ = writeln!(out, "{name}_bucket{{{labels}{sep}le=\"{b}\"}} {c}");
+        }
+        let _ = writeln!(
+            out,
+            "{name}_bucket{{{labels}{sep}le=\"+Inf\"}} {}",
+            self.count
+        );
+        let braces = if labels.is_empty() {
+            String::new()
+        } else {
+            format!("{{{labels}}}")
+        };
+        let _ = writeln!(out, "{name}_sum{braces} {}", self.sum);
+        let _ = writeln!(out, "{name}_count{braces} {}", self.count);
+    }
+}
+
+#[derive(Default)]
+struct Inner {
+    /// (transport, operation, status) → requests.
+    requests: BTreeMap<(&'static str, String, String), u64>,
+    /// (transport, operation) → latency.
+    latency: BTreeMap<(&'static str, String), Histogram>,
+    batches: Option<Histogram>,
+    keyframes_ingested: u64,
+}
+
+/// The server's counters, shared by both transports and the batcher.
+#[derive(Default)]
+pub struct Metrics {
+    inner: Mutex<Inner>,
+}
+
+impl Metrics {
+    fn lock(&self) -> std::sync::MutexGuard<'_, Inner> {
+        self.inner.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// One finished request.
+    pub fn observe(&self, transport: &'static str, op: &str, status: &str, seconds: f64) {
+        let mut m = self.lock();
+        *m.requests
+            .entry((transport, op.to_string(), status.to_string()))
+            .or_default() += 1;
+        m.latency
+            .entry((transport, op.to_string()))
+            .or_insert_with(|| Histogram::new(&LATENCY))
+            .observe(seconds);
+    }
+
+    pub fn observe_batch(&self, size: usize) {
+        self.lock()
+            .batches
+            .get_or_insert_with(|| Histogram::new(&BATCH))
+            .observe(size as f64);
+    }
+
+    pub fn keyframe_ingested(&self) {
+        self.lock().keyframes_ingested += 1;
+    }
+
+    /// The exposition text, with the service's sizes read now.
+    pub fn render(&self, service: &MapService) -> String {
+        let m = self.lock();
+        let mut out = String::new();
+        out.push_str(
+            "# HELP placemap_requests_total Requests by transport, operation and status.\n",
+        );
+        out.push_str("# TYPE placemap_requests_total counter\n");
+        for ((t, op, status), n) in &m.requests {
+            let _ = writeln!(
+                out,
+                "placemap_requests_total{{transport=\"{t}\",op=\"{op}\",status=\"{status}\"}} {n}"
+            );
+        }
+        out.push_str("# HELP placemap_request_duration_seconds Request latency.\n");
+        out.push_str("# TYPE placemap_request_duration_seconds histogram\n");
+        for ((t, op), h) in &m.latency {
+            h.write(
+                &mut out,
+                "placemap_request_duration_seconds",
+                &format!("transport=\"{t}\",op=\"{op}\""),
+            );
+        }
+        out.push_str(
+            "# HELP placemap_relocalize_batch_size Requests a relocalization batch held.\n",
+        );
+        out.push_str("# TYPE placemap_relocalize_batch_size histogram\n");
+        m.batches
+            .clone()
+            .unwrap_or_else(|| Histogram::new(&BATCH))
+            .write(&mut out, "placemap_relocalize_batch_size", "");
+        let (indexed, maps) = service.sizes();
+        out.push_str("# HELP placemap_index_keyframes Keyframes in the place indexes.\n");
+        out.push_str("# TYPE placemap_index_keyframes gauge\n");
+        let _ = writeln!(out, "placemap_index_keyframes {indexed}");
+        out.push_str("# HELP placemap_maps Maps served.\n# TYPE placemap_maps gauge\n");
+        let _ = writeln!(out, "placemap_maps {maps}");
+        out.push_str(
+            "# HELP placemap_keyframes_ingested_total Keyframes acknowledged since start.\n",
+        );
+        out.push_str("# TYPE placemap_keyframes_ingested_total counter\n");
+        let _ = writeln!(
+            out,
+            "placemap_keyframes_ingested_total {}",
+            m.keyframes_ingested
+        );
+        let _ = writeln!(
+            out,
+            "placemap_index_rebuild_seconds {}",
+            service.opened.0 / 1e3
+        );
+        out
+    }
+}

@@ -1,0 +1,226 @@
+//! The server: two thin transports, gRPC ([`grpc`]) and REST ([`rest`]),
+//! over one [`MapService`], with the relocalization [`batcher`] between
+//! them and the CPU. CPU-heavy calls (ground, features, UOT) run off the
+//! async runtime, so slow queries never hold up health checks.
+
+pub mod batcher;
+pub mod demo;
+pub mod grpc;
+pub mod metrics;
+pub mod rest;
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::service::{MapService, ServiceConfig};
+use batcher::{BatchConfig, Batcher};
+use metrics::Metrics;
+
+/// Everything `placemap serve` can be told: a TOML file (`--config`),
+/// then `PLACEMAP_*` environment variables, then flags, each overriding
+/// the one before.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ServerConfig {
+    /// The embedded store's folder.
+    pub data: PathBuf,
+    pub grpc_addr: SocketAddr,
+    pub rest_addr: SocketAddr,
+    /// Largest gRPC message and REST body (bytes).
+    pub max_message_bytes: usize,
+    /// Longest a request may compute (ms); gRPC clients may ask for less
+    /// with a deadline.
+    pub request_timeout_ms: u64,
+    /// Keyframes of one upload stream prepared at once.
+    pub upload_concurrency: usize,
+    pub service: ServiceConfig,
+    pub batch: BatchConfig,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        ServerConfig {
+            data: PathBuf::from("./placemap-data"),
+            grpc_addr: SocketAddr::from(([127, 0, 0, 1], 50051)),
+            rest_addr: SocketAddr::from(([127, 0, 0, 1], 8080)),
+            max_message_bytes: 64 << 20,
+            request_timeout_ms: 30_000,
+            upload_concurrency: 2,
+            service: ServiceConfig::default(),
+            batch: BatchConfig::default(),
+        }
+    }
+}
+
+/// The environment variables [`ServerConfig::load`] reads.
+pub const ENV_KEYS: [&str; 11] = [
+    "PLACEMAP_DATA",
+    "PLACEMAP_GRPC_ADDR",
+    "PLACEMAP_REST_ADDR",
+    "PLACEMAP_MAX_MESSAGE_BYTES",
+    "PLACEMAP_REQUEST_TIMEOUT_MS",
+    "PLACEMAP_UPLOAD_CONCURRENCY",
+    "PLACEMAP_MAX_POINTS",
+    "PLACEMAP_BATCH_WINDOW_MS",
+    "PLACEMAP_BATCH_MAX",
+    "PLACEMAP_BATCH_WORKERS",
+    "PLACEMAP_THREADS",
+];
+
+fn parsed<T: std::str::FromStr>(key: &str, v: &str) -> Result<T> {
+    v.parse()
+        .map_err(|_| Error::InvalidArgument(format!("{key}={v:?} cannot be parsed")))
+}
+
+impl ServerConfig {
+    /// Defaults, then the file, then the environment (`env` looks a key up).
+    pub fn load(file: Option<&Path>, env: impl Fn(&str) -> Option<String>) -> Result<ServerConfig> {
+        let mut c = match file {
+            None => ServerConfig::default(),
+            Some(f) => {
+                let text = std::fs::read_to_string(f).map_err(|e| Error::io(f, e))?;
+                toml::from_str(&text)
+                    .map_err(|e| Error::malformed(f, "TOML config", e.to_string()))?
+            }
+        };
+        for key in ENV_KEYS {
+            let Some(v) = env(key) else { continue };
+            match key {
+                "PLACEMAP_DATA" => c.data = PathBuf::from(v),
+                "PLACEMAP_GRPC_ADDR" => c.grpc_addr = parsed(key, &v)?,
+                "PLACEMAP_REST_ADDR" => c.rest_addr = parsed(key, &v)?,
+                "PLACEMAP_MAX_MESSAGE_BYTES" => c.max_message_bytes = parsed(key, &v)?,
+                "PLACEMAP_REQUEST_TIMEOUT_MS" => c.request_timeout_ms = parsed(key, &v)?,
+                "PLACEMAP_UPLOAD_CONCURRENCY" => c.upload_concurrency = parsed(key, &v)?,
+                "PLACEMAP_MAX_POINTS" => c.service.max_points = parsed(key, &v)?,
+                "PLACEMAP_BATCH_WINDOW_MS" => c.batch.window_ms = parsed(key, &v)?,
+                "PLACEMAP_BATCH_MAX" => c.batch.max_batch = parsed(key, &v)?,
+                "PLACEMAP_BATCH_WORKERS" => c.batch.workers = parsed(key, &v)?,
+                "PLACEMAP_THREADS" => c.batch.threads = parsed(key, &v)?,
+                _ => {}
+            }
+        }
+        Ok(c)
+    }
+
+    pub fn request_timeout(&self) -> Duration {
+        Duration::from_millis(self.request_timeout_ms.max(1))
+    }
+}
+
+/// What both transports share.
+pub struct App {
+    pub service: Arc<MapService>,
+    pub batcher: Batcher,
+    pub metrics: Arc<Metrics>,
+    pub config: ServerConfig,
+}
+
+impl App {
+    /// Opens the store (rebuilding the indexes) and starts the batcher.
+    pub fn open(config: ServerConfig) -> Result<App> {
+        let service = Arc::new(MapService::open_with(&config.data, &config.service)?);
+        tracing::info!(
+            data = %config.data.display(),
+            keyframes = service.opened.1,
+            rebuild_ms = service.opened.0,
+            "store open"
+        );
+        let metrics = Arc::new(Metrics::default());
+        let batcher = Batcher::start(service.clone(), &config.batch, metrics.clone())?;
+        Ok(App {
+            service,
+            batcher,
+            metrics,
+            config,
+        })
+    }
+}
+
+fn bind_error(addr: SocketAddr, e: std::io::Error) -> Error {
+    Error::Unavailable(format!("binding {addr}: {e}"))
+}
+
+/// Serves both transports until Ctrl-C or SIGTERM, then drains in-flight
+/// requests and flushes the store. With `demo`, a demo map is ingested
+/// first (once per store) and example commands are printed.
+pub fn serve(config: ServerConfig, demo: bool) -> Result<()> {
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .thread_name("placemap-io")
+        .build()
+        .map_err(|e| Error::Unavailable(format!("starting the runtime: {e}")))?;
+    let app = Arc::new(App::open(config)?);
+    let demo_info = if demo {
+        Some(demo::ensure_demo_map(&app.service, &app.config.data)?)
+    } else {
+        None
+    };
+    runtime.block_on(async move {
+        let rest = tokio::net::TcpListener::bind(app.config.rest_addr)
+            .await
+            .map_err(|e| bind_error(app.config.rest_addr, e))?;
+        let grpc = tokio::net::TcpListener::bind(app.config.grpc_addr)
+            .await
+            .map_err(|e| bind_error(app.config.grpc_addr, e))?;
+        let rest_addr = rest
+            .local_addr()
+            .map_err(|e| bind_error(app.config.rest_addr, e))?;
+        let grpc_addr = grpc
+            .local_addr()
+            .map_err(|e| bind_error(app.config.grpc_addr, e))?;
+        tracing::info!(%rest_addr, %grpc_addr, "listening");
+        // scripts and tests that asked for port 0 read the ports here
+        println!("placemap REST on http://{rest_addr}");
+        println!("placemap gRPC on {grpc_addr}");
+        if let Some(d) = &demo_info {
+            println!("{}", d.instructions(rest_addr, grpc_addr));
+        }
+        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+        let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
+            let _ = rx.wait_for(|s| *s).await;
+        };
+        let rest_task = tokio::spawn({
+            let app = app.clone();
+            let rx = stop_rx.clone();
+            async move {
+                axum::serve(rest, rest::router(app))
+                    .with_graceful_shutdown(stopped(rx))
+                    .await
+            }
+        });
+        let grpc_task = tokio::spawn(grpc::serve(app.clone(), grpc, stopped(stop_rx)));
+        shutdown_signal().await;
+        tracing::info!("shutting down: draining requests");
+        let _ = stop_tx.send(true);
+        let (r, g) = (rest_task.await, grpc_task.await);
+        if let Err(e) = app.service.flush() {
+            tracing::error!(error = %e, "final flush");
+        }
+        r.map_err(|e| Error::Unavailable(format!("REST task: {e}")))?
+            .map_err(|e| Error::Unavailable(format!("REST: {e}")))?;
+        g.map_err(|e| Error::Unavailable(format!("gRPC task: {e}")))??;
+        tracing::info!("stopped");
+        Ok(())
+    })
+}
+
+async fn shutdown_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        if let Ok(mut term) = signal(SignalKind::terminate()) {
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
+            return;
+        }
+    }
+    let _ = tokio::signal::ctrl_c().await;
+}

@@ -1,0 +1,568 @@
+//! REST under `/v1`: JSON in and out except scan bodies, errors as RFC 9457
+//! problem documents, listings by cursor. Handlers only translate; the
+//! work is the service's. The OpenAPI document comes from these handlers'
+//! annotations ([`ApiDoc`]) and is served at `/openapi.json`.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::time::Instant;
+
+use axum::Json;
+use axum::Router;
+use axum::body::Bytes;
+use axum::extract::{
+    DefaultBodyLimit, FromRequest, Multipart, Path as UrlPath, Query, Request, State,
+};
+use axum::http::{StatusCode, header};
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use serde::{Deserialize, Serialize};
+use utoipa::{OpenApi, ToSchema};
+
+use super::App;
+use crate::cloud::PointCloud;
+use crate::error::Error;
+use crate::io::{Format, read_cloud_bytes};
+use crate::pose::Pose;
+use crate::service::{
+    Candidate, KeyframeSummary, MapSummary, PRIOR_RADIUS, Prior, RelocalizeRequest, Relocalized,
+};
+use crate::store::SessionRecord;
+use crate::store::records::QueryLogEntry;
+
+type AppState = Arc<App>;
+
+/// A failed request, as `application/problem+json`.
+#[derive(Debug)]
+pub struct Problem(StatusCode, String);
+
+/// RFC 9457's fields, as sent.
+#[derive(Serialize, ToSchema)]
+pub struct ProblemDoc {
+    #[serde(rename = "type")]
+    kind: String,
+    title: String,
+    status: u16,
+    detail: String,
+}
+
+/// The status an error means on the wire, once for REST.
+pub fn status_of(e: &Error) -> StatusCode {
+    match e {
+        Error::InvalidArgument(_) | Error::Malformed { .. } => StatusCode::BAD_REQUEST,
+        Error::Unsupported { .. } => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+        Error::NotFound(_) => StatusCode::NOT_FOUND,
+        Error::AlreadyExists(_) => StatusCode::CONFLICT,
+        Error::Exhausted(_) => StatusCode::TOO_MANY_REQUESTS,
+        Error::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
+        Error::DeadlineExceeded(_) => StatusCode::GATEWAY_TIMEOUT,
+        Error::Io { .. } | Error::Store(_) | Error::SchemaTooNew { .. } => {
+            StatusCode::INTERNAL_SERVER_ERROR
+        }
+    }
+}
+
+impl From<Error> for Problem {
+    fn from(e: Error) -> Self {
+        Problem(status_of(&e), e.to_string())
+    }
+}
+
+fn bad(detail: impl Into<String>) -> Problem {
+    Problem(StatusCode::BAD_REQUEST, detail.into())
+}
+
+impl IntoResponse for Problem {
+    fn into_response(self) -> Response {
+        let doc = ProblemDoc {
+            kind: "about:blank".into(),
+            title: self.0.canonical_reason().unwrap_or("error").into(),
+            status: self.0.as_u16(),
+            detail: self.1,
+        };
+        let body = serde_json::to_string(&doc).unwrap_or_default();
+        (
+            self.0,
+            [(header::CONTENT_TYPE, "application/problem+json")],
+            body,
+        )
+            .into_response()
+    }
+}
+
+type Reply = Result<Response, Problem>;
+
+/// Runs CPU-heavy service work on the blocking pool, within the deadline.
+async fn blocking<T: Send + 'static>(
+    app: &App,
+    f: impl FnOnce() -> crate::error::Result<T> + Send + 'static,
+) -> Result<T, Problem> {
+    let work = tokio::task::spawn_blocking(f);
+    let done = tokio::time::timeout(app.config.request_timeout(), work)
+        .await
+        .map_err(|_| {
+            Problem::from(Error::DeadlineExceeded(
+                "the request ran past its deadline".into(),
+            ))
+        })?;
+    done.map_err(|e| Problem(StatusCode::INTERNAL_SERVER_ERROR, format!("worker: {e}")))?
+        .map_err(Problem::from)
+}
+
+/// A scan from a request: a raw body in the format its `Content-Type`
+/// names, or a `multipart/form-data` part named `scan` (its own content
+/// type or file name says the format). Other text parts come back as
+/// fields, so a form may carry `pose` and `time` too.
+async fn scan_of(req: Request) -> Result<(PointCloud, HashMap<String, String>), Problem> {
+    let kind = req
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .to_string();
+    if kind.starts_with("multipart/form-data") {
+        let mut form = Multipart::from_request(req, &())
+            .await
+            .map_err(|e| bad(format!("multipart: {e}")))?;
+        let (mut cloud, mut fields) = (None, HashMap::new());
+        while let Some(part) = form
+            .next_field()
+            .await
+            .map_err(|e| bad(format!("multipart: {e}")))?
+        {
+            let name = part.name().unwrap_or("").to_string();
+            if name == "scan" {
+                let format = match part.file_name().map(std::path::Path::new) {
+                    Some(f) if f.extension().is_some() => Format::from_path(f)?,
+                    _ => Format::from_media(part.content_type().unwrap_or(""))?,
+                };
+                let bytes = part
+                    .bytes()
+                    .await
+                    .map_err(|e| bad(format!("multipart: {e}")))?;
+                cloud = Some(read_cloud_bytes(format, &bytes)?);
+            } else {
+                let text = part
+                    .text()
+                    .await
+                    .map_err(|e| bad(format!("multipart: {e}")))?;
+                fields.insert(name, text);
+            }
+        }
+        let cloud = cloud.ok_or_else(|| bad("the form has no part named \"scan\""))?;
+        return Ok((cloud, fields));
+    }
+    let format = Format::from_media(&kind)?;
+    let body = Bytes::from_request(req, &())
+        .await
+        .map_err(|e| Problem(e.status(), format!("body: {e}")))?;
+    Ok((read_cloud_bytes(format, &body)?, HashMap::new()))
+}
+
+fn count_of(q: &HashMap<String, String>, key: &str, default: usize) -> Result<usize, Problem> {
+    match q.get(key) {
+        None => Ok(default),
+        Some(v) => v
+            .parse()
+            .map_err(|_| bad(format!("{key} = {v:?} is not a count"))),
+    }
+}
+
+/// KITTI's 12 numbers, from `r11,r12,...,t3`.
+fn pose_of(raw: &str) -> Result<Pose, Problem> {
+    let v: Vec<f64> = raw
+        .split(',')
+        .map(|x| x.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| bad(format!("pose {raw:?}: 12 comma-separated numbers")))?;
+    let m: [f64; 12] = v
+        .try_into()
+        .map_err(|_| bad(format!("pose {raw:?}: 12 comma-separated numbers")))?;
+    if m.iter().any(|x| !x.is_finite()) {
+        return Err(bad("pose: non-finite"));
+    }
+    Ok(Pose::from_kitti(&m))
+}
+
+#[derive(Deserialize, ToSchema)]
+pub struct NewMap {
+    name: String,
+    /// `hdl64` (default) or `os1-128`.
+    #[serde(default = "default_sensor")]
+    sensor: String,
+}
+
+fn default_sensor() -> String {
+    "hdl64".into()
+}
+
+#[derive(Deserialize, Default, ToSchema)]
+pub struct NewSession {
+    #[serde(default)]
+    source: String,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct MapsPage {
+    maps: Vec<MapSummary>,
+    next_cursor: Option<String>,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct SessionsPage {
+    sessions: Vec<SessionRecord>,
+    next_cursor: Option<String>,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct QueriesPage {
+    queries: Vec<QueryLogEntry>,
+    next_cursor: Option<String>,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct SessionCreated {
+    session: u64,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct KeyframeCreated {
+    keyframe: u64,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct QueryAnswer {
+    candidates: Vec<Candidate>,
+}
+
+/// Paging parameters of every listing.
+#[derive(Deserialize, utoipa::IntoParams)]
+pub struct Paging {
+    /// Items a page (1 to 1000, default 100).
+    limit: Option<usize>,
+    /// The previous page's `next_cursor`.
+    cursor: Option<String>,
+}
+
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "placemap",
+        description = "LiDAR place recognition and relocalization map server"
+    ),
+    paths(
+        healthz,
+        readyz,
+        metrics,
+        create_map,
+        list_maps,
+        get_map,
+        delete_map,
+        create_session,
+        list_sessions,
+        add_keyframe,
+        complete_session,
+        get_keyframe,
+        query,
+        relocalize,
+        queries
+    ),
+    components(schemas(ProblemDoc))
+)]
+pub struct ApiDoc;
+
+/// The OpenAPI document, as served and as committed in `openapi.json`.
+pub fn openapi_json() -> String {
+    ApiDoc::openapi().to_pretty_json().unwrap_or_default()
+}
+
+pub fn router(app: AppState) -> Router {
+    Router::new()
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics))
+        .route(
+            "/openapi.json",
+            get(|| async { ([(header::CONTENT_TYPE, "application/json")], openapi_json()) }),
+        )
+        .route("/v1/maps", post(create_map).get(list_maps))
+        .route("/v1/maps/{map}", get(get_map).delete(delete_map))
+        .route(
+            "/v1/maps/{map}/sessions",
+            post(create_session).get(list_sessions),
+        )
+        .route(
+            "/v1/maps/{map}/sessions/{session}/keyframes",
+            post(add_keyframe),
+        )
+        .route(
+            "/v1/maps/{map}/sessions/{session}/complete",
+            post(complete_session),
+        )
+        .route("/v1/maps/{map}/keyframes/{id}", get(get_keyframe))
+        .route("/v1/maps/{map}/query", post(query))
+        .route("/v1/maps/{map}/relocalize", post(relocalize))
+        .route("/v1/queries", get(queries))
+        .layer(middleware::from_fn_with_state(app.clone(), observe))
+        .layer(DefaultBodyLimit::max(app.config.max_message_bytes))
+        .with_state(app)
+}
+
+/// Counts and times every request, by its route template.
+async fn observe(State(app): State<AppState>, req: Request, next: Next) -> Response {
+    let t = Instant::now();
+    let op = req
+        .extensions()
+        .get::<axum::extract::MatchedPath>()
+        .map_or_else(
+            || "unmatched".to_string(),
+            |p| format!("{} {}", req.method(), p.as_str()),
+        );
+    let res = next.run(req).await;
+    let status = res.status().as_u16().to_string();
+    app.metrics
+        .observe("rest", &op, &status, t.elapsed().as_secs_f64());
+    res
+}
+
+/// Liveness: the process answers.
+#[utoipa::path(get, path = "/healthz", responses((status = 200, body = String)))]
+async fn healthz() -> &'static str {
+    "ok"
+}
+
+/// Readiness: the store is open and the indexes rebuilt (true once
+/// listening, since both happen before the bind).
+#[utoipa::path(get, path = "/readyz", responses((status = 200, body = String)))]
+async fn readyz(State(app): State<AppState>) -> String {
+    let (keyframes, maps) = app.service.sizes();
+    format!("ready: {maps} maps, {keyframes} indexed keyframes")
+}
+
+/// Prometheus metrics.
+#[utoipa::path(get, path = "/metrics", responses((status = 200, body = String, content_type = "text/plain")))]
+async fn metrics(State(app): State<AppState>) -> Response {
+    (
+        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+        app.metrics.render(&app.service),
+    )
+        .into_response()
+}
+
+/// Creates a map.
+#[utoipa::path(post, path = "/v1/maps", request_body = NewMap,
+    responses((status = 201, body = MapSummary), (status = 409, body = ProblemDoc), (status = 400, body = ProblemDoc)))]
+async fn create_map(State(app): State<AppState>, body: Bytes) -> Reply {
+    let m: NewMap = serde_json::from_slice(&body).map_err(|e| bad(format!("map body: {e}")))?;
+    let s = app.service.clone();
+    let made = blocking(&app, move || s.create_map(&m.name, &m.sensor)).await?;
+    Ok((StatusCode::CREATED, Json(made)).into_response())
+}
+
+/// Lists maps by name.
+#[utoipa::path(get, path = "/v1/maps", params(Paging), responses((status = 200, body = MapsPage)))]
+async fn list_maps(State(app): State<AppState>, Query(p): Query<Paging>) -> Reply {
+    let page = app
+        .service
+        .maps_page(p.limit.unwrap_or(100), p.cursor.as_deref())?;
+    Ok(Json(MapsPage {
+        maps: page.items,
+        next_cursor: page.next_cursor,
+    })
+    .into_response())
+}
+
+#[utoipa::path(get, path = "/v1/maps/{map}", responses((status = 200, body = MapSummary), (status = 404, body = ProblemDoc)))]
+async fn get_map(State(app): State<AppState>, UrlPath(map): UrlPath<String>) -> Reply {
+    Ok(Json(app.service.map(&map)?).into_response())
+}
+
+/// Deletes a map with its sessions and keyframes.
+#[utoipa::path(delete, path = "/v1/maps/{map}", responses((status = 204), (status = 404, body = ProblemDoc)))]
+async fn delete_map(State(app): State<AppState>, UrlPath(map): UrlPath<String>) -> Reply {
+    let s = app.service.clone();
+    blocking(&app, move || s.delete_map(&map)).await?;
+    Ok(StatusCode::NO_CONTENT.into_response())
+}
+
+/// Opens an upload session; its keyframes are indexed when it completes.
+#[utoipa::path(post, path = "/v1/maps/{map}/sessions", request_body(content = Option<NewSession>),
+    responses((status = 201, body = SessionCreated), (status = 404, body = ProblemDoc)))]
+async fn create_session(
+    State(app): State<AppState>,
+    UrlPath(map): UrlPath<String>,
+    body: Bytes,
+) -> Reply {
+    let new: NewSession = if body.is_empty() {
+        NewSession::default()
+    } else {
+        serde_json::from_slice(&body).map_err(|e| bad(format!("session body: {e}")))?
+    };
+    let s = app.service.clone();
+    let session = blocking(&app, move || s.start_session(&map, &new.source)).await?;
+    Ok((
+        StatusCode::CREATED,
+        Json(SessionCreated {
+            session: session.id,
+        }),
+    )
+        .into_response())
+}
+
+#[utoipa::path(get, path = "/v1/maps/{map}/sessions", params(Paging),
+    responses((status = 200, body = SessionsPage), (status = 404, body = ProblemDoc)))]
+async fn list_sessions(
+    State(app): State<AppState>,
+    UrlPath(map): UrlPath<String>,
+    Query(p): Query<Paging>,
+) -> Reply {
+    let page = app
+        .service
+        .sessions_page(&map, p.limit.unwrap_or(100), p.cursor.as_deref())?;
+    Ok(Json(SessionsPage {
+        sessions: page.items,
+        next_cursor: page.next_cursor,
+    })
+    .into_response())
+}
+
+/// Adds a keyframe: the body is the scan, `pose` the LiDAR pose in the map
+/// frame (KITTI's 12 numbers). Answered once the keyframe is durable.
+#[utoipa::path(post, path = "/v1/maps/{map}/sessions/{session}/keyframes",
+    params(("pose" = String, Query, description = "r11,r12,r13,t1,r21,r22,r23,t2,r31,r32,r33,t3"),
+           ("time" = Option<f64>, Query, description = "timestamp (s)")),
+    request_body(content = Vec<u8>, content_type = "application/octet-stream"),
+    responses((status = 201, body = KeyframeCreated), (status = 400, body = ProblemDoc),
+              (status = 404, body = ProblemDoc), (status = 415, body = ProblemDoc)))]
+async fn add_keyframe(
+    State(app): State<AppState>,
+    UrlPath((map, session)): UrlPath<(String, u64)>,
+    Query(mut q): Query<HashMap<String, String>>,
+    req: Request,
+) -> Reply {
+    let (cloud, form) = scan_of(req).await?;
+    q.extend(form);
+    let pose =
+        pose_of(q.get("pose").ok_or_else(|| {
+            bad("pose=r11,r12,r13,t1,r21,r22,r23,t2,r31,r32,r33,t3 is required")
+        })?)?;
+    let time: f64 = match q.get("time") {
+        None => 0.0,
+        Some(t) => t.parse().map_err(|_| bad(format!("time = {t:?}")))?,
+    };
+    let s = app.service.clone();
+    let id = blocking(&app, move || {
+        s.add_keyframe(&map, session, &cloud, pose, time)
+    })
+    .await?;
+    app.metrics.keyframe_ingested();
+    Ok((StatusCode::CREATED, Json(KeyframeCreated { keyframe: id })).into_response())
+}
+
+/// Completes a session: its keyframes enter the index.
+#[utoipa::path(post, path = "/v1/maps/{map}/sessions/{session}/complete",
+    responses((status = 200, body = SessionRecord), (status = 404, body = ProblemDoc)))]
+async fn complete_session(
+    State(app): State<AppState>,
+    UrlPath((map, session)): UrlPath<(String, u64)>,
+) -> Reply {
+    let s = app.service.clone();
+    let done = blocking(&app, move || s.complete_session(&map, session)).await?;
+    Ok(Json(done).into_response())
+}
+
+#[utoipa::path(get, path = "/v1/maps/{map}/keyframes/{id}",
+    responses((status = 200, body = KeyframeSummary), (status = 404, body = ProblemDoc)))]
+async fn get_keyframe(
+    State(app): State<AppState>,
+    UrlPath((map, id)): UrlPath<(String, u64)>,
+) -> Reply {
+    let s = app.service.clone();
+    Ok(Json(blocking(&app, move || s.keyframe(&map, id)).await?).into_response())
+}
+
+/// The top-k places for a scan.
+#[utoipa::path(post, path = "/v1/maps/{map}/query", params(("k" = Option<usize>, Query, description = "1 to 100, default 5")),
+    request_body(content = Vec<u8>, content_type = "application/octet-stream"),
+    responses((status = 200, body = QueryAnswer), (status = 400, body = ProblemDoc), (status = 404, body = ProblemDoc)))]
+async fn query(
+    State(app): State<AppState>,
+    UrlPath(map): UrlPath<String>,
+    Query(q): Query<HashMap<String, String>>,
+    req: Request,
+) -> Reply {
+    let k = count_of(&q, "k", 5)?;
+    let (cloud, _) = scan_of(req).await?;
+    let s = app.service.clone();
+    let found = blocking(&app, move || s.query(&map, &cloud, k)).await?;
+    Ok(Json(QueryAnswer { candidates: found }).into_response())
+}
+
+/// The scan's 6-DoF pose in the map frame, with a confidence. An optional
+/// `prior` (12 numbers) and `radius` (m) narrow the search.
+#[utoipa::path(post, path = "/v1/maps/{map}/relocalize",
+    params(("k" = Option<usize>, Query, description = "1 to 100, default 5"),
+           ("prior" = Option<String>, Query, description = "prior LiDAR pose in the map frame, 12 numbers"),
+           ("radius" = Option<f64>, Query, description = "prior radius (m), default 25")),
+    request_body(content = Vec<u8>, content_type = "application/octet-stream"),
+    responses((status = 200, body = Relocalized), (status = 400, body = ProblemDoc),
+              (status = 404, body = ProblemDoc), (status = 429, body = ProblemDoc)))]
+async fn relocalize(
+    State(app): State<AppState>,
+    UrlPath(map): UrlPath<String>,
+    Query(q): Query<HashMap<String, String>>,
+    req: Request,
+) -> Reply {
+    let k = count_of(&q, "k", 5)?;
+    let prior = match q.get("prior") {
+        None => None,
+        Some(p) => Some(Prior {
+            pose: pose_of(p)?,
+            radius: match q.get("radius") {
+                None => PRIOR_RADIUS,
+                Some(r) => r
+                    .parse::<f64>()
+                    .ok()
+                    .filter(|r| r.is_finite() && *r > 0.0)
+                    .ok_or_else(|| bad(format!("radius = {r:?}")))?,
+            },
+        }),
+    };
+    let (cloud, _) = scan_of(req).await?;
+    let request = RelocalizeRequest {
+        map,
+        cloud,
+        k,
+        prior,
+    };
+    let answer: Relocalized = tokio::time::timeout(
+        app.config.request_timeout(),
+        app.batcher.relocalize(request),
+    )
+    .await
+    .map_err(|_| {
+        Problem::from(Error::DeadlineExceeded(
+            "the request ran past its deadline".into(),
+        ))
+    })??;
+    Ok(Json(answer).into_response())
+}
+
+/// Recent queries and relocalizations, newest first.
+#[utoipa::path(get, path = "/v1/queries", params(Paging), responses((status = 200, body = QueriesPage)))]
+async fn queries(State(app): State<AppState>, Query(p): Query<Paging>) -> Reply {
+    let before = p
+        .cursor
+        .as_deref()
+        .map(|c| c.parse::<u64>().map_err(|_| bad(format!("cursor {c:?}"))))
+        .transpose()?;
+    let s = app.service.clone();
+    let limit = p.limit.unwrap_or(100);
+    let page = blocking(&app, move || s.queries(limit, before)).await?;
+    Ok(Json(QueriesPage {
+        queries: page.items,
+        next_cursor: page.next_cursor,
+    })
+    .into_response())
+}
