@@ -54,14 +54,7 @@ pub fn scan_file(path: &Path) -> Result<pb::Scan> {
         Format::Ply => "ply",
         Format::Las => {
             // LAS travels as KITTI .bin: the server reads no LAS bodies
-            let cloud = crate::io::read_las(path)?;
-            let mut data = Vec::with_capacity(cloud.len() * 16);
-            for (i, p) in cloud.points.iter().enumerate() {
-                let it = cloud.intensity.as_ref().map_or(0.0, |v| v[i]);
-                for v in [p[0], p[1], p[2], it] {
-                    data.extend_from_slice(&v.to_le_bytes());
-                }
-            }
+            let data = crate::io::kitti_bin_bytes(&crate::io::read_las(path)?);
             return Ok(pb::Scan {
                 data,
                 format: "kitti-bin".into(),

@@ -78,6 +78,14 @@ pub fn read_kitti_bin_bytes(path: &Path, bytes: &[u8]) -> Result<PointCloud> {
 /// bytes go to a temporary file renamed into place, so a reader (or a crash)
 /// never sees half a scan.
 pub fn write_kitti_bin(path: &Path, cloud: &PointCloud) -> Result<()> {
+    let out = kitti_bin_bytes(cloud);
+    let tmp = path.with_extension("bin.partial");
+    std::fs::write(&tmp, out).map_err(|e| Error::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
+
+/// A cloud as KITTI `.bin` bytes (what a client sends as a scan body).
+pub fn kitti_bin_bytes(cloud: &PointCloud) -> Vec<u8> {
     let mut out = Vec::with_capacity(cloud.len() * RECORD);
     for (i, p) in cloud.points.iter().enumerate() {
         let r = cloud.intensity.as_ref().map_or(0.0, |v| v[i]);
@@ -85,7 +93,5 @@ pub fn write_kitti_bin(path: &Path, cloud: &PointCloud) -> Result<()> {
             out.extend_from_slice(&v.to_le_bytes());
         }
     }
-    let tmp = path.with_extension("bin.partial");
-    std::fs::write(&tmp, out).map_err(|e| Error::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+    out
 }

@@ -11,7 +11,7 @@ mod ply;
 
 use std::path::Path;
 
-pub use kitti_bin::{read_kitti_bin, read_kitti_bin_bytes, write_kitti_bin};
+pub use kitti_bin::{kitti_bin_bytes, read_kitti_bin, read_kitti_bin_bytes, write_kitti_bin};
 pub use las::read_las;
 pub use pcd::{PcdData, read_pcd, read_pcd_bytes, write_pcd};
 pub use ply::{PlyEncoding, read_ply, read_ply_bytes, write_ply};

@@ -236,8 +236,25 @@ pub struct QueryAnswer {
     candidates: Vec<Candidate>,
 }
 
+/// A scan file's bytes, as the request body.
+#[derive(ToSchema)]
+#[schema(value_type = String, format = Binary)]
+pub struct ScanBody(Vec<u8>);
+
+/// A scan as a form: the file in a part named `scan` (its content type or
+/// file name gives the format); keyframe uploads may put `pose` and `time` here too.
+#[derive(ToSchema)]
+#[allow(dead_code)]
+pub struct ScanForm {
+    #[schema(value_type = String, format = Binary)]
+    scan: Vec<u8>,
+    pose: Option<String>,
+    time: Option<f64>,
+}
+
 /// Paging parameters of every listing.
 #[derive(Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 pub struct Paging {
     /// Items a page (1 to 1000, default 100).
     limit: Option<usize>,
@@ -352,7 +369,7 @@ async fn metrics(State(app): State<AppState>) -> Response {
 
 /// Creates a map.
 #[utoipa::path(post, path = "/v1/maps", request_body = NewMap,
-    responses((status = 201, body = MapSummary), (status = 409, body = ProblemDoc), (status = 400, body = ProblemDoc)))]
+    responses((status = 201, body = MapSummary), (status = 409, body = ProblemDoc, content_type = "application/problem+json"), (status = 400, body = ProblemDoc, content_type = "application/problem+json")))]
 async fn create_map(State(app): State<AppState>, body: Bytes) -> Reply {
     let m: NewMap = serde_json::from_slice(&body).map_err(|e| bad(format!("map body: {e}")))?;
     let s = app.service.clone();
@@ -373,13 +390,13 @@ async fn list_maps(State(app): State<AppState>, Query(p): Query<Paging>) -> Repl
     .into_response())
 }
 
-#[utoipa::path(get, path = "/v1/maps/{map}", responses((status = 200, body = MapSummary), (status = 404, body = ProblemDoc)))]
+#[utoipa::path(get, path = "/v1/maps/{map}", params(("map" = String, Path, description = "map name")), responses((status = 200, body = MapSummary), (status = 404, body = ProblemDoc, content_type = "application/problem+json")))]
 async fn get_map(State(app): State<AppState>, UrlPath(map): UrlPath<String>) -> Reply {
     Ok(Json(app.service.map(&map)?).into_response())
 }
 
 /// Deletes a map with its sessions and keyframes.
-#[utoipa::path(delete, path = "/v1/maps/{map}", responses((status = 204), (status = 404, body = ProblemDoc)))]
+#[utoipa::path(delete, path = "/v1/maps/{map}", params(("map" = String, Path, description = "map name")), responses((status = 204), (status = 404, body = ProblemDoc, content_type = "application/problem+json")))]
 async fn delete_map(State(app): State<AppState>, UrlPath(map): UrlPath<String>) -> Reply {
     let s = app.service.clone();
     blocking(&app, move || s.delete_map(&map)).await?;
@@ -387,8 +404,8 @@ async fn delete_map(State(app): State<AppState>, UrlPath(map): UrlPath<String>) 
 }
 
 /// Opens an upload session; its keyframes are indexed when it completes.
-#[utoipa::path(post, path = "/v1/maps/{map}/sessions", request_body(content = Option<NewSession>),
-    responses((status = 201, body = SessionCreated), (status = 404, body = ProblemDoc)))]
+#[utoipa::path(post, path = "/v1/maps/{map}/sessions", params(("map" = String, Path, description = "map name")), request_body(content = Option<NewSession>),
+    responses((status = 201, body = SessionCreated), (status = 404, body = ProblemDoc, content_type = "application/problem+json")))]
 async fn create_session(
     State(app): State<AppState>,
     UrlPath(map): UrlPath<String>,
@@ -410,8 +427,8 @@ async fn create_session(
         .into_response())
 }
 
-#[utoipa::path(get, path = "/v1/maps/{map}/sessions", params(Paging),
-    responses((status = 200, body = SessionsPage), (status = 404, body = ProblemDoc)))]
+#[utoipa::path(get, path = "/v1/maps/{map}/sessions", params(("map" = String, Path, description = "map name"), Paging),
+    responses((status = 200, body = SessionsPage), (status = 404, body = ProblemDoc, content_type = "application/problem+json")))]
 async fn list_sessions(
     State(app): State<AppState>,
     UrlPath(map): UrlPath<String>,
@@ -430,11 +447,13 @@ async fn list_sessions(
 /// Adds a keyframe: the body is the scan, `pose` the LiDAR pose in the map
 /// frame (KITTI's 12 numbers). Answered once the keyframe is durable.
 #[utoipa::path(post, path = "/v1/maps/{map}/sessions/{session}/keyframes",
-    params(("pose" = String, Query, description = "r11,r12,r13,t1,r21,r22,r23,t2,r31,r32,r33,t3"),
+    params(("map" = String, Path, description = "map name"), ("session" = u64, Path, description = "session id"), ("pose" = String, Query, description = "r11,r12,r13,t1,r21,r22,r23,t2,r31,r32,r33,t3"),
            ("time" = Option<f64>, Query, description = "timestamp (s)")),
-    request_body(content = Vec<u8>, content_type = "application/octet-stream"),
-    responses((status = 201, body = KeyframeCreated), (status = 400, body = ProblemDoc),
-              (status = 404, body = ProblemDoc), (status = 415, body = ProblemDoc)))]
+    request_body(description = "The scan: a KITTI .bin, PCD or PLY file's bytes, or a form with a `scan` part", content(
+        (ScanBody = "application/octet-stream"), (ScanBody = "application/x-pcd"),
+        (ScanBody = "application/x-ply"), (ScanForm = "multipart/form-data"))),
+    responses((status = 201, body = KeyframeCreated), (status = 400, body = ProblemDoc, content_type = "application/problem+json"),
+              (status = 404, body = ProblemDoc, content_type = "application/problem+json"), (status = 415, body = ProblemDoc, content_type = "application/problem+json")))]
 async fn add_keyframe(
     State(app): State<AppState>,
     UrlPath((map, session)): UrlPath<(String, u64)>,
@@ -461,8 +480,8 @@ async fn add_keyframe(
 }
 
 /// Completes a session: its keyframes enter the index.
-#[utoipa::path(post, path = "/v1/maps/{map}/sessions/{session}/complete",
-    responses((status = 200, body = SessionRecord), (status = 404, body = ProblemDoc)))]
+#[utoipa::path(post, path = "/v1/maps/{map}/sessions/{session}/complete", params(("map" = String, Path, description = "map name"), ("session" = u64, Path, description = "session id")),
+    responses((status = 200, body = SessionRecord), (status = 404, body = ProblemDoc, content_type = "application/problem+json")))]
 async fn complete_session(
     State(app): State<AppState>,
     UrlPath((map, session)): UrlPath<(String, u64)>,
@@ -472,8 +491,8 @@ async fn complete_session(
     Ok(Json(done).into_response())
 }
 
-#[utoipa::path(get, path = "/v1/maps/{map}/keyframes/{id}",
-    responses((status = 200, body = KeyframeSummary), (status = 404, body = ProblemDoc)))]
+#[utoipa::path(get, path = "/v1/maps/{map}/keyframes/{id}", params(("map" = String, Path, description = "map name"), ("id" = u64, Path, description = "keyframe id")),
+    responses((status = 200, body = KeyframeSummary), (status = 404, body = ProblemDoc, content_type = "application/problem+json")))]
 async fn get_keyframe(
     State(app): State<AppState>,
     UrlPath((map, id)): UrlPath<(String, u64)>,
@@ -483,9 +502,11 @@ async fn get_keyframe(
 }
 
 /// The top-k places for a scan.
-#[utoipa::path(post, path = "/v1/maps/{map}/query", params(("k" = Option<usize>, Query, description = "1 to 100, default 5")),
-    request_body(content = Vec<u8>, content_type = "application/octet-stream"),
-    responses((status = 200, body = QueryAnswer), (status = 400, body = ProblemDoc), (status = 404, body = ProblemDoc)))]
+#[utoipa::path(post, path = "/v1/maps/{map}/query", params(("map" = String, Path, description = "map name"), ("k" = Option<usize>, Query, description = "1 to 100, default 5")),
+    request_body(description = "The scan: a KITTI .bin, PCD or PLY file's bytes, or a form with a `scan` part", content(
+        (ScanBody = "application/octet-stream"), (ScanBody = "application/x-pcd"),
+        (ScanBody = "application/x-ply"), (ScanForm = "multipart/form-data"))),
+    responses((status = 200, body = QueryAnswer), (status = 400, body = ProblemDoc, content_type = "application/problem+json"), (status = 404, body = ProblemDoc, content_type = "application/problem+json")))]
 async fn query(
     State(app): State<AppState>,
     UrlPath(map): UrlPath<String>,
@@ -502,12 +523,14 @@ async fn query(
 /// The scan's 6-DoF pose in the map frame, with a confidence. An optional
 /// `prior` (12 numbers) and `radius` (m) narrow the search.
 #[utoipa::path(post, path = "/v1/maps/{map}/relocalize",
-    params(("k" = Option<usize>, Query, description = "1 to 100, default 5"),
+    params(("map" = String, Path, description = "map name"), ("k" = Option<usize>, Query, description = "1 to 100, default 5"),
            ("prior" = Option<String>, Query, description = "prior LiDAR pose in the map frame, 12 numbers"),
            ("radius" = Option<f64>, Query, description = "prior radius (m), default 25")),
-    request_body(content = Vec<u8>, content_type = "application/octet-stream"),
-    responses((status = 200, body = Relocalized), (status = 400, body = ProblemDoc),
-              (status = 404, body = ProblemDoc), (status = 429, body = ProblemDoc)))]
+    request_body(description = "The scan: a KITTI .bin, PCD or PLY file's bytes, or a form with a `scan` part", content(
+        (ScanBody = "application/octet-stream"), (ScanBody = "application/x-pcd"),
+        (ScanBody = "application/x-ply"), (ScanForm = "multipart/form-data"))),
+    responses((status = 200, body = Relocalized), (status = 400, body = ProblemDoc, content_type = "application/problem+json"),
+              (status = 404, body = ProblemDoc, content_type = "application/problem+json"), (status = 429, body = ProblemDoc, content_type = "application/problem+json")))]
 async fn relocalize(
     State(app): State<AppState>,
     UrlPath(map): UrlPath<String>,

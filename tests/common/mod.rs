@@ -3,6 +3,8 @@
 
 use std::path::PathBuf;
 
+pub mod server;
+
 /// The shared real-data folder (`../shared/data` from the project root).
 /// Returns `None` when it is absent on a developer's machine, so those tests
 /// skip; under CI (`CI=true`) its absence fails loudly instead.

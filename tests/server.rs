@@ -1,0 +1,680 @@
+//! The real server binary over its real transports, on ephemeral loopback
+//! ports with a temp store: a simulated KITTI 00 session uploaded over
+//! gRPC, queried over REST and gRPC with the same answer, a scan from the
+//! loop's revisit relocalized against the ground truth, a restart; then
+//! every kind of bad input, each with its status while the server keeps
+//! serving; and the batcher merging concurrent requests.
+
+mod common;
+
+use common::server::{Server, http, kitti_bytes, pose, pose_param, scan};
+use placemap::PointCloud;
+use placemap::pose::Pose;
+use placemap::server::grpc::pb;
+use placemap::sim::{LidarModel, SensorPreset, Simulator};
+use tonic::Code;
+
+/// KITTI 00's start (mapped) and its revisit 4 400 frames later.
+struct Drive {
+    traj: placemap::Trajectory,
+    sim: Simulator,
+}
+
+impl Drive {
+    fn new() -> Option<Drive> {
+        let data = common::shared_data()?;
+        let traj = common::kitti_lidar_poses(&data, "00");
+        let sim = Simulator::new(&traj, LidarModel::preset(SensorPreset::Hdl64), 0, false);
+        Some(Drive { traj, sim })
+    }
+
+    fn scan(&self, i: usize) -> (Pose, PointCloud) {
+        let pose = self.sim.render_pose(&self.traj.poses[i]);
+        (
+            pose,
+            self.sim.scan(&pose, self.traj.time(i), i as u64).cloud,
+        )
+    }
+}
+
+fn pose_error(a: &[f64], b: &Pose) -> (f64, f64) {
+    let m: [f64; 12] = a.try_into().unwrap();
+    let e = b.inverse() * Pose::from_kitti(&m);
+    (e.rotation_angle_deg(), e.translation().norm())
+}
+
+fn upload_messages(drive: &Drive, map: &str, frames: &[usize]) -> Vec<pb::UploadSessionRequest> {
+    use pb::upload_session_request::Item;
+    let mut msgs = vec![pb::UploadSessionRequest {
+        item: Some(Item::Start(pb::SessionStart {
+            map: map.into(),
+            source: "tests/server.rs".into(),
+        })),
+    }];
+    for &i in frames {
+        let (p, cloud) = drive.scan(i);
+        msgs.push(pb::UploadSessionRequest {
+            item: Some(Item::Keyframe(pb::KeyframeUpload {
+                scan: scan(kitti_bytes(&cloud)),
+                pose: pose(&p),
+                time: drive.traj.time(i),
+            })),
+        });
+    }
+    msgs
+}
+
+/// The revisit scan: frame 4491 passes frame 44 again (0.3 m apart).
+const REVISIT: usize = 4491;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn upload_query_relocalize_restart() {
+    let Some(drive) = Drive::new() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let frames: Vec<usize> = (0..=150).step_by(10).collect();
+    let (truth, query) = drive.scan(REVISIT);
+    let body = kitti_bytes(&query);
+
+    let server = Server::start(dir.path(), &[]);
+    let mut g = server.grpc().await;
+    g.create_map(pb::CreateMapRequest {
+        name: "kitti-00".into(),
+        sensor: "hdl64".into(),
+    })
+    .await
+    .unwrap();
+    let msgs = upload_messages(&drive, "kitti-00", &frames);
+    let summary = g
+        .upload_session(tokio_stream::iter(msgs))
+        .await
+        .unwrap()
+        .into_inner();
+    let session = summary.session.unwrap();
+    assert!(session.complete);
+    assert_eq!(summary.keyframes.len(), frames.len());
+    assert_eq!(session.keyframes, frames.len() as u64);
+
+    // the map, its session and a keyframe, over both transports
+    let maps = server.http("GET", "/v1/maps", None, b"").json();
+    assert_eq!(maps["maps"][0]["name"], "kitti-00");
+    assert_eq!(maps["maps"][0]["indexed_keyframes"], frames.len());
+    let sessions = server
+        .http("GET", "/v1/maps/kitti-00/sessions", None, b"")
+        .json();
+    assert_eq!(sessions["sessions"][0]["complete"], true);
+    let kf = g
+        .get_keyframe(pb::GetKeyframeRequest {
+            map: "kitti-00".into(),
+            id: summary.keyframes[3],
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(kf.session, session.id);
+    let (rot, te) = pose_error(&kf.pose.unwrap().m, &drive.scan(frames[3]).0);
+    assert!(rot < 1e-6 && te < 1e-6, "stored pose off by {rot}°, {te} m");
+    assert_eq!(kf.ring_key.len(), 20);
+    let rest_kf = server
+        .http(
+            "GET",
+            &format!("/v1/maps/kitti-00/keyframes/{}", summary.keyframes[3]),
+            None,
+            b"",
+        )
+        .json();
+    assert_eq!(rest_kf["keypoints"], kf.keypoints);
+
+    // query: REST and gRPC agree, and find the revisited place
+    let rest = server.http(
+        "POST",
+        "/v1/maps/kitti-00/query?k=3",
+        Some("application/octet-stream"),
+        &body,
+    );
+    assert_eq!(rest.status, 200, "{}", String::from_utf8_lossy(&rest.body));
+    let rest = rest.json();
+    let grpc = g
+        .query(pb::QueryRequest {
+            map: "kitti-00".into(),
+            scan: scan(body.clone()),
+            k: 3,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(grpc.candidates.len(), 3);
+    for (r, c) in rest["candidates"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(&grpc.candidates)
+    {
+        assert_eq!(r["keyframe"], c.keyframe);
+        assert!((r["score"].as_f64().unwrap() - c.score).abs() < 1e-9);
+    }
+    let near: Vec<u64> = frames
+        .iter()
+        .zip(&summary.keyframes)
+        .filter(|(f, _)| (30..=60).contains(*f))
+        .map(|(_, id)| *id)
+        .collect();
+    assert!(near.contains(&grpc.candidates[0].keyframe), "{grpc:?}");
+
+    // relocalize the revisit: the pose in the map frame, against the truth
+    let r = g
+        .relocalize(pb::RelocalizeRequest {
+            map: "kitti-00".into(),
+            scan: scan(body.clone()),
+            k: 5,
+            prior: None,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let (rot, te) = pose_error(&r.pose.clone().unwrap().m, &truth);
+    assert!(
+        rot < 1.0 && te < 0.3,
+        "gRPC relocalization off by {rot:.3}°, {te:.3} m"
+    );
+    assert!(r.confidence > 0.5, "confidence {}", r.confidence);
+    assert!(r.timings.unwrap().total_ms > 0.0);
+    let rr = server.http(
+        "POST",
+        "/v1/maps/kitti-00/relocalize?k=5",
+        Some("application/octet-stream"),
+        &body,
+    );
+    assert_eq!(rr.status, 200, "{}", String::from_utf8_lossy(&rr.body));
+    let rr = rr.json();
+    let m: Vec<f64> = serde_json::from_value(rr["pose"].clone()).unwrap();
+    let (rot, te) = pose_error(&m, &truth);
+    assert!(
+        rot < 1.0 && te < 0.3,
+        "REST relocalization off by {rot:.3}°, {te:.3} m"
+    );
+    assert_eq!(rr["keyframe"], r.keyframe);
+    for key in ["confidence", "alternatives", "timings_ms"] {
+        assert!(rr.get(key).is_some(), "REST relocalize lacks {key}: {rr}");
+    }
+    // a prior far from the place leaves no candidate; one on it works
+    let far = Pose::from_kitti(&[
+        1.0, 0.0, 0.0, 5000.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0,
+    ]);
+    let path = format!(
+        "/v1/maps/kitti-00/relocalize?k=3&prior={}",
+        pose_param(&far)
+    );
+    let none = server.http("POST", &path, Some("application/octet-stream"), &body);
+    assert_eq!(none.status, 404);
+    let with_prior = g
+        .relocalize(pb::RelocalizeRequest {
+            map: "kitti-00".into(),
+            scan: scan(body.clone()),
+            k: 3,
+            prior: Some(pb::Prior {
+                pose: pose(&truth),
+                radius: 20.0,
+            }),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let (rot, te) = pose_error(&with_prior.pose.unwrap().m, &truth);
+    assert!(rot < 1.0 && te < 0.3, "with a prior: {rot:.3}°, {te:.3} m");
+
+    // health, reflection, metrics, query history
+    let mut health = tonic_health::pb::health_client::HealthClient::new(
+        tonic::transport::Channel::from_shared(format!("http://{}", server.grpc))
+            .unwrap()
+            .connect()
+            .await
+            .unwrap(),
+    );
+    let h = health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: "placemap.v1.Placemap".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        h.status(),
+        tonic_health::pb::health_check_response::ServingStatus::Serving
+    );
+    let metrics = server.http("GET", "/metrics", None, b"");
+    let text = String::from_utf8_lossy(&metrics.body);
+    assert!(text.contains("placemap_index_keyframes 16"), "{text}");
+    assert!(
+        text.contains("placemap_relocalize_batch_size_count"),
+        "{text}"
+    );
+    assert!(
+        text.contains("transport=\"grpc\",op=\"Relocalize\",status=\"OK\""),
+        "{text}"
+    );
+    assert!(
+        text.contains("op=\"POST /v1/maps/{map}/query\",status=\"200\""),
+        "{text}"
+    );
+    let history = server.http("GET", "/v1/queries?limit=2", None, b"").json();
+    assert_eq!(history["queries"].as_array().unwrap().len(), 2);
+    assert_eq!(history["queries"][0]["kind"], "relocalize");
+    assert!(history["next_cursor"].is_string());
+
+    // restart: SIGTERM drains and flushes; everything is back
+    server.stop();
+    let server = Server::start(dir.path(), &[]);
+    let mut g = server.grpc().await;
+    let maps = g
+        .list_maps(pb::ListMapsRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(maps.maps.len(), 1);
+    assert_eq!(maps.maps[0].indexed_keyframes, frames.len() as u64);
+    let again = g
+        .query(pb::QueryRequest {
+            map: "kitti-00".into(),
+            scan: scan(body.clone()),
+            k: 3,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(again, grpc, "the answer changed across a restart");
+    server.stop();
+}
+
+/// A map with a few keyframes, over REST alone.
+fn small_map(server: &Server, drive: &Drive, name: &str) -> (Vec<u8>, Pose) {
+    let made = server.http(
+        "POST",
+        "/v1/maps",
+        Some("application/json"),
+        format!(r#"{{"name": "{name}", "sensor": "hdl64"}}"#).as_bytes(),
+    );
+    assert_eq!(made.status, 201, "{}", String::from_utf8_lossy(&made.body));
+    let s = server
+        .http("POST", &format!("/v1/maps/{name}/sessions"), None, b"")
+        .json()["session"]
+        .as_u64()
+        .unwrap();
+    for i in [0, 10, 20] {
+        let (p, cloud) = drive.scan(i);
+        let path = format!(
+            "/v1/maps/{name}/sessions/{s}/keyframes?pose={}&time={}",
+            pose_param(&p),
+            drive.traj.time(i)
+        );
+        let r = server.http(
+            "POST",
+            &path,
+            Some("application/octet-stream"),
+            &kitti_bytes(&cloud),
+        );
+        assert_eq!(r.status, 201, "{}", String::from_utf8_lossy(&r.body));
+    }
+    let done = server.http(
+        "POST",
+        &format!("/v1/maps/{name}/sessions/{s}/complete"),
+        None,
+        b"",
+    );
+    assert_eq!(done.status, 200);
+    let (p, q) = drive.scan(12);
+    (kitti_bytes(&q), p)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_input_gets_its_status_and_the_server_keeps_serving() {
+    let Some(drive) = Drive::new() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    // a 4 MiB limit, so that an oversized message is cheap to make
+    let server = Server::start(dir.path(), &[("PLACEMAP_MAX_MESSAGE_BYTES", "4194304")]);
+    let (good, _) = small_map(&server, &drive, "m");
+    let mut g = server.grpc().await;
+    let query =
+        |body: &[u8], ct: Option<&str>, path: &str| http(server.rest, "POST", path, ct, body);
+    let bin = Some("application/octet-stream");
+    let problem = |r: &common::server::Http, status: u16, what: &str| {
+        assert_eq!(
+            r.status,
+            status,
+            "{what}: {}",
+            String::from_utf8_lossy(&r.body)
+        );
+        assert_eq!(r.content_type, "application/problem+json", "{what}");
+        let doc = r.json();
+        assert_eq!(doc["status"], status, "{what}");
+        assert!(!doc["detail"].as_str().unwrap().is_empty(), "{what}");
+    };
+    let mut nan = good.clone();
+    nan[..4].copy_from_slice(&f32::NAN.to_le_bytes());
+    let truncated = &good[..good.len() - 7];
+    let big = vec![0u8; 5 << 20];
+    // REST
+    problem(&query(b"", bin, "/v1/maps/m/query"), 400, "empty scan");
+    problem(&query(&nan, bin, "/v1/maps/m/query"), 400, "NaN point");
+    problem(
+        &query(truncated, bin, "/v1/maps/m/query"),
+        400,
+        "truncated body",
+    );
+    problem(
+        &query(&good, Some("text/plain"), "/v1/maps/m/query"),
+        415,
+        "content type",
+    );
+    problem(
+        &query(&good, bin, "/v1/maps/nope/query"),
+        404,
+        "unknown map",
+    );
+    problem(&query(&good, bin, "/v1/maps/m/query?k=0"), 400, "k = 0");
+    problem(
+        &query(&good, bin, "/v1/maps/m/query?k=10000"),
+        400,
+        "k = 10000",
+    );
+    problem(
+        &query(&good, bin, "/v1/maps/m/query?k=lots"),
+        400,
+        "k = lots",
+    );
+    problem(
+        &query(&good, bin, "/v1/maps/m/relocalize?k=0"),
+        400,
+        "relocalize k = 0",
+    );
+    problem(
+        &query(&good, bin, "/v1/maps/nope/relocalize"),
+        404,
+        "relocalize unknown map",
+    );
+    let oversized = query(&big, bin, "/v1/maps/m/query");
+    assert_eq!(oversized.status, 413, "oversized body");
+    let dup = server.http(
+        "POST",
+        "/v1/maps",
+        Some("application/json"),
+        br#"{"name": "m"}"#,
+    );
+    problem(&dup, 409, "duplicate map");
+    let junk = server.http("POST", "/v1/maps", Some("application/json"), b"{");
+    problem(&junk, 400, "bad JSON");
+    let no_pose = server.http("POST", "/v1/maps/m/sessions/1/keyframes", bin, &good);
+    problem(&no_pose, 400, "keyframe without a pose");
+    let bad_page = server.http("GET", "/v1/maps?limit=0", None, b"");
+    problem(&bad_page, 400, "limit = 0");
+
+    // gRPC
+    let code = |r: Result<tonic::Response<pb::QueryResponse>, tonic::Status>| {
+        r.map(|_| ()).unwrap_err().code()
+    };
+    let q = |data: Vec<u8>, format: &str, map: &str, k: u32| pb::QueryRequest {
+        map: map.into(),
+        scan: Some(pb::Scan {
+            data,
+            format: format.into(),
+        }),
+        k,
+    };
+    assert_eq!(
+        code(g.query(q(vec![], "", "m", 3)).await),
+        Code::InvalidArgument
+    );
+    assert_eq!(
+        code(g.query(q(nan.clone(), "", "m", 3)).await),
+        Code::InvalidArgument
+    );
+    assert_eq!(
+        code(g.query(q(truncated.to_vec(), "", "m", 3)).await),
+        Code::InvalidArgument
+    );
+    assert_eq!(
+        code(g.query(q(good.clone(), "xyz", "m", 3)).await),
+        Code::InvalidArgument
+    );
+    assert_eq!(
+        code(g.query(q(good.clone(), "", "nope", 3)).await),
+        Code::NotFound
+    );
+    assert_eq!(
+        code(g.query(q(good.clone(), "", "m", 10_000)).await),
+        Code::InvalidArgument
+    );
+    assert_eq!(
+        code(g.query(q(big.clone(), "", "m", 3)).await),
+        Code::ResourceExhausted
+    );
+    let dup = g
+        .create_map(pb::CreateMapRequest {
+            name: "m".into(),
+            sensor: String::new(),
+        })
+        .await;
+    assert_eq!(dup.unwrap_err().code(), Code::AlreadyExists);
+    let no_map = g
+        .relocalize(pb::RelocalizeRequest {
+            map: "nope".into(),
+            scan: scan(good.clone()),
+            k: 3,
+            prior: None,
+        })
+        .await;
+    assert_eq!(no_map.unwrap_err().code(), Code::NotFound);
+    // a client deadline shorter than the work is honoured
+    let mut req = tonic::Request::new(pb::RelocalizeRequest {
+        map: "m".into(),
+        scan: scan(good.clone()),
+        k: 3,
+        prior: None,
+    });
+    req.set_timeout(std::time::Duration::from_millis(1));
+    let late = g.relocalize(req).await.unwrap_err();
+    assert!(
+        matches!(late.code(), Code::DeadlineExceeded | Code::Cancelled),
+        "{late:?}"
+    );
+
+    // a broken upload: the bad keyframe fails the stream and the session
+    // stays incomplete, its good keyframes stored but never indexed
+    let mut msgs = upload_messages(&drive, "m", &[30, 40]);
+    msgs.push(pb::UploadSessionRequest {
+        item: Some(pb::upload_session_request::Item::Keyframe(
+            pb::KeyframeUpload {
+                scan: scan(nan.clone()),
+                pose: pose(&Pose::identity()),
+                time: 0.0,
+            },
+        )),
+    });
+    let broken = g.upload_session(tokio_stream::iter(msgs)).await;
+    assert_eq!(broken.unwrap_err().code(), Code::InvalidArgument);
+    let sessions = g
+        .list_sessions(pb::ListSessionsRequest {
+            map: "m".into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(sessions.sessions.len(), 2);
+    assert!(sessions.sessions[0].complete);
+    assert!(!sessions.sessions[1].complete);
+    let map = g
+        .get_map(pb::GetMapRequest { name: "m".into() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(map.indexed_keyframes, 3);
+    let first_not_start = g
+        .upload_session(tokio_stream::iter(
+            upload_messages(&drive, "m", &[50]).split_off(1),
+        ))
+        .await;
+    assert_eq!(first_not_start.unwrap_err().code(), Code::InvalidArgument);
+
+    // pages: maps by name, sessions by id
+    for name in ["a", "b", "c"] {
+        g.create_map(pb::CreateMapRequest {
+            name: name.into(),
+            sensor: String::new(),
+        })
+        .await
+        .unwrap();
+    }
+    let mut names = Vec::new();
+    let mut cursor = String::new();
+    loop {
+        let page = g
+            .list_maps(pb::ListMapsRequest {
+                limit: 2,
+                cursor: cursor.clone(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert!(page.maps.len() <= 2);
+        names.extend(page.maps.into_iter().map(|m| m.name));
+        if page.next_cursor.is_empty() {
+            break;
+        }
+        cursor = page.next_cursor;
+    }
+    assert_eq!(names, ["a", "b", "c", "m"]);
+    let p1 = server
+        .http("GET", "/v1/maps/m/sessions?limit=1", None, b"")
+        .json();
+    assert_eq!(p1["sessions"].as_array().unwrap().len(), 1);
+    let c = p1["next_cursor"].as_str().unwrap().to_string();
+    let p2 = server
+        .http(
+            "GET",
+            &format!("/v1/maps/m/sessions?limit=1&cursor={c}"),
+            None,
+            b"",
+        )
+        .json();
+    assert_eq!(p2["sessions"][0]["complete"], false);
+    assert!(p2["next_cursor"].is_null());
+
+    // the same scan as PCD by content type, and as PLY in a form
+    let tmp = tempfile::tempdir().unwrap();
+    let cloud = placemap::io::read_kitti_bin_bytes(std::path::Path::new("q"), &good).unwrap();
+    let pcd = tmp.path().join("q.pcd");
+    placemap::io::write_pcd(&pcd, &cloud, &[], placemap::io::PcdData::Binary).unwrap();
+    let pcd = std::fs::read(pcd).unwrap();
+    let by_pcd = query(&pcd, Some("application/x-pcd"), "/v1/maps/m/query?k=2");
+    assert_eq!(
+        by_pcd.status,
+        200,
+        "{}",
+        String::from_utf8_lossy(&by_pcd.body)
+    );
+    let ply = tmp.path().join("q.ply");
+    placemap::io::write_ply(&ply, &cloud, placemap::io::PlyEncoding::BinaryLittleEndian).unwrap();
+    let ply = std::fs::read(ply).unwrap();
+    let mut form =
+        b"--XyZ\r\nContent-Disposition: form-data; name=\"scan\"; filename=\"q.ply\"\r\n\
+                     Content-Type: application/octet-stream\r\n\r\n"
+            .to_vec();
+    form.extend_from_slice(&ply);
+    form.extend_from_slice(b"\r\n--XyZ--\r\n");
+    let by_form = query(
+        &form,
+        Some("multipart/form-data; boundary=XyZ"),
+        "/v1/maps/m/query?k=2",
+    );
+    assert_eq!(
+        by_form.status,
+        200,
+        "{}",
+        String::from_utf8_lossy(&by_form.body)
+    );
+    let ids = |r: &common::server::Http| r.json()["candidates"].clone();
+    let by_bin = query(&good, bin, "/v1/maps/m/query?k=2");
+    assert_eq!(ids(&by_pcd), ids(&by_bin));
+    assert_eq!(ids(&by_form), ids(&by_bin));
+    let no_part = query(
+        b"--XyZ--\r\n",
+        Some("multipart/form-data; boundary=XyZ"),
+        "/v1/maps/m/query",
+    );
+    problem(&no_part, 400, "a form without a scan");
+
+    // still serving, health first
+    assert_eq!(server.http("GET", "/healthz", None, b"").status, 200);
+    let ok = query(&good, bin, "/v1/maps/m/query?k=2");
+    assert_eq!(ok.status, 200);
+    assert_eq!(ok.json()["candidates"].as_array().unwrap().len(), 2);
+    let del = server.http("DELETE", "/v1/maps/a", None, b"");
+    assert_eq!(del.status, 204);
+    problem(
+        &server.http("GET", "/v1/maps/a", None, b""),
+        404,
+        "deleted map",
+    );
+    server.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn concurrent_relocalizations_share_a_batch() {
+    let Some(drive) = Drive::new() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    // a long window, so that the requests surely meet in one batch
+    let server = Server::start(
+        dir.path(),
+        &[
+            ("PLACEMAP_BATCH_WINDOW_MS", "300"),
+            ("PLACEMAP_BATCH_WORKERS", "1"),
+        ],
+    );
+    let (good, truth) = small_map(&server, &drive, "m");
+    let g = server.grpc().await;
+    let calls = (0..6).map(|_| {
+        let mut g = g.clone();
+        let body = good.clone();
+        tokio::spawn(async move {
+            g.relocalize(pb::RelocalizeRequest {
+                map: "m".into(),
+                scan: scan(body),
+                k: 3,
+                prior: None,
+            })
+            .await
+            .unwrap()
+            .into_inner()
+        })
+    });
+    let mut answers = Vec::new();
+    for c in calls.collect::<Vec<_>>() {
+        answers.push(c.await.unwrap());
+    }
+    let sizes: Vec<u32> = answers
+        .iter()
+        .map(|a| a.timings.as_ref().unwrap().batch_size)
+        .collect();
+    assert!(
+        sizes.iter().any(|&s| s > 1),
+        "no request shared a batch: {sizes:?}"
+    );
+    for a in &answers {
+        // batched or not, each answer is the request's own
+        let (rot, te) = pose_error(&a.pose.as_ref().unwrap().m, &truth);
+        assert!(
+            rot < 1.0 && te < 0.3,
+            "{rot:.3}°, {te:.3} m in a batch of {sizes:?}"
+        );
+    }
+    let metrics = server.http("GET", "/metrics", None, b"");
+    let text = String::from_utf8_lossy(&metrics.body).to_string();
+    let count: u64 = text
+        .lines()
+        .find_map(|l| l.strip_prefix("placemap_relocalize_batch_size_count "))
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!(count < 6, "6 requests ran as {count} batches");
+    server.stop();
+}
