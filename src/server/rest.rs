@@ -239,12 +239,13 @@ pub struct QueryAnswer {
 /// A scan file's bytes, as the request body.
 #[derive(ToSchema)]
 #[schema(value_type = String, format = Binary)]
+#[allow(dead_code)] // a schema, never built
 pub struct ScanBody(Vec<u8>);
 
 /// A scan as a form: the file in a part named `scan` (its content type or
 /// file name gives the format); keyframe uploads may put `pose` and `time` here too.
 #[derive(ToSchema)]
-#[allow(dead_code)]
+#[allow(dead_code)] // a schema, never built
 pub struct ScanForm {
     #[schema(value_type = String, format = Binary)]
     scan: Vec<u8>,
