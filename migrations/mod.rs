@@ -6,6 +6,8 @@
 
 #[path = "0001_initial.rs"]
 mod initial;
+#[path = "0003_placed.rs"]
+mod placed;
 #[path = "0002_session_keyframes.rs"]
 mod session_keyframes;
 
@@ -16,4 +18,5 @@ pub type Step = (u32, &'static str, fn(&sled::Db) -> sled::Result<()>);
 pub const STEPS: &[Step] = &[
     (1, "initial trees", initial::up),
     (2, "keyframes indexed by session", session_keyframes::up),
+    (3, "placed keyframes for a fast index rebuild", placed::up),
 ];

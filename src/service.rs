@@ -250,7 +250,7 @@ impl MapService {
             placed: HashMap::new(),
             record,
         };
-        for kf in store.keyframes(state.record.id) {
+        for kf in store.placed(state.record.id) {
             let kf = kf?;
             if complete.contains(&kf.session) {
                 state.placed.insert(kf.id, (kf.session, kf.map_pose()));

@@ -199,11 +199,19 @@ fn a_schema_1_store_migrates_and_keeps_its_data() {
         store.session_keyframes(map.id, sessions[0].id).unwrap(),
         kfs
     );
-    // and new keyframes go into it too
+    // migration 3 placed every stored keyframe for the index rebuild
+    let placed: Vec<_> = store.placed(map.id).map(|p| p.unwrap()).collect();
+    let full: Vec<_> = store
+        .keyframes(map.id)
+        .map(|k| k.unwrap().placed())
+        .collect();
+    assert_eq!(placed, full);
+    // and new keyframes go into both
     let s = store.create_session(map.id, "after the migration").unwrap();
     let kf = keyframe(&store, map.id, s.id, 7);
     store.add_keyframe(&kf).unwrap();
     assert_eq!(store.session_keyframes(map.id, s.id).unwrap(), [kf.id]);
+    assert_eq!(store.placed(map.id).last().unwrap().unwrap(), kf.placed());
 }
 
 /// Writes `tests/fixtures/store_v1` afresh: `cargo test --test store --

@@ -4,7 +4,8 @@
 //! Keys are big-endian ids so that a map's sessions and keyframes sit
 //! together and iterate in id order: `maps` is keyed by name, `sessions`
 //! and `keyframes` by map ‖ id, `session_keyframes` by map ‖ session ‖
-//! keyframe. A write returns only after `flush` (sled is durable only
+//! keyframe, and `placed` (a keyframe's pose and descriptor alone, what
+//! the index rebuild reads) by map ‖ keyframe. A write returns only after `flush` (sled is durable only
 //! then), so an acknowledged keyframe survives a crash.
 
 pub mod records;
@@ -14,7 +15,7 @@ use std::path::{Path, PathBuf};
 use sled::Transactional;
 use sled::transaction::{ConflictableTransactionError, TransactionError};
 
-pub use records::{KeyframeRecord, MapRecord, QueryLogEntry, Record, SessionRecord};
+pub use records::{KeyframeRecord, MapRecord, PlacedRecord, QueryLogEntry, Record, SessionRecord};
 
 use crate::error::{Error, Result};
 
@@ -37,6 +38,8 @@ pub struct Store {
     sessions: sled::Tree,
     keyframes: sled::Tree,
     session_keyframes: sled::Tree,
+    /// Keyframe id, session, pose and descriptor: what a rebuild reads.
+    placed: sled::Tree,
     query_log: sled::Tree,
     /// Entries the query log keeps; older ones are dropped.
     pub query_log_cap: usize,
@@ -121,6 +124,7 @@ impl Store {
             sessions: db.open_tree("sessions")?,
             keyframes: db.open_tree("keyframes")?,
             session_keyframes: db.open_tree("session_keyframes")?,
+            placed: db.open_tree("placed")?,
             query_log,
             meta,
             db,
@@ -193,7 +197,12 @@ impl Store {
         // the name first: from here on the map is gone for every reader
         self.maps.remove(name.as_bytes())?;
         let prefix = map.id.to_be_bytes();
-        for tree in [&self.sessions, &self.keyframes, &self.session_keyframes] {
+        for tree in [
+            &self.sessions,
+            &self.keyframes,
+            &self.session_keyframes,
+            &self.placed,
+        ] {
             let mut batch = sled::Batch::default();
             for k in tree.scan_prefix(prefix).keys() {
                 batch.remove(k?);
@@ -244,9 +253,16 @@ impl Store {
     pub fn add_keyframe(&self, kf: &KeyframeRecord) -> Result<SessionRecord> {
         let mut value = kf.session.to_be_bytes().to_vec();
         value.extend(kf.encode()?);
+        let placed_value = kf.placed().encode()?;
         let skey = key2(kf.map, kf.session);
-        let session = (&self.sessions, &self.keyframes, &self.session_keyframes)
-            .transaction(|(sessions, keyframes, index)| {
+        let trees = (
+            &self.sessions,
+            &self.keyframes,
+            &self.session_keyframes,
+            &self.placed,
+        );
+        let session = trees
+            .transaction(|(sessions, keyframes, index, placed)| {
                 let raw = sessions.get(skey)?.ok_or_else(|| {
                     ConflictableTransactionError::Abort(Error::NotFound(format!(
                         "session {}",
@@ -266,6 +282,9 @@ impl Store {
                 keyframes.insert(&key2(kf.map, kf.id), value.as_slice())?;
                 if self.version >= 2 {
                     index.insert(&key3(kf.map, kf.session, kf.id), &[])?;
+                }
+                if self.version >= 3 {
+                    placed.insert(&key2(kf.map, kf.id), placed_value.as_slice())?;
                 }
                 Ok(s)
             })
@@ -305,6 +324,13 @@ impl Store {
         self.keyframes
             .scan_prefix(map.to_be_bytes())
             .map(|kv| Store::decode_keyframe(&kv?.1))
+    }
+
+    /// A map's placed keyframes (what the index needs), in id order.
+    pub fn placed(&self, map: u64) -> impl Iterator<Item = Result<PlacedRecord>> + '_ {
+        self.placed
+            .scan_prefix(map.to_be_bytes())
+            .map(|kv| PlacedRecord::decode(&kv?.1))
     }
 
     /// The ids of a session's keyframes, in order.

@@ -108,6 +108,27 @@ impl Record for KeyframeRecord {
     const KIND: &'static str = "keyframe";
 }
 
+/// What the place index needs of a keyframe, stored apart from the bulk
+/// so that a start-up rebuild reads little.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlacedRecord {
+    pub id: u64,
+    pub session: u64,
+    pub pose: [f64; 12],
+    pub descriptor: ScanContextDescriptor,
+}
+
+impl Record for PlacedRecord {
+    const VERSION: u16 = 1;
+    const KIND: &'static str = "placed keyframe";
+}
+
+impl PlacedRecord {
+    pub fn map_pose(&self) -> Pose {
+        Pose::from_kitti(&self.pose)
+    }
+}
+
 /// Where a keyframe sits, and what it is.
 pub struct KeyframeMeta {
     pub id: u64,
@@ -133,6 +154,16 @@ impl KeyframeRecord {
             ground_prob: scan.ground_prob.clone(),
             cloud: scan.icp.points.clone(),
             normals: scan.icp.normals.clone(),
+        }
+    }
+
+    /// Its entry in the `placed` tree.
+    pub fn placed(&self) -> PlacedRecord {
+        PlacedRecord {
+            id: self.id,
+            session: self.session,
+            pose: self.pose,
+            descriptor: self.descriptor.clone(),
         }
     }
 
