@@ -326,6 +326,47 @@ pub struct PlaceRecognitionArgs {
 
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
+    /// The server end to end over loopback: a simulated map streamed in
+    /// (keyframes/s), Query p50/p99, and Relocalize under concurrent
+    /// clients (p50/p99, req/s, batch sizes, success against the truth).
+    Serve {
+        #[arg(long, default_value = "../shared/data/kitti/poses/00.txt")]
+        trajectory: PathBuf,
+        #[arg(long, default_value = "../shared/data/kitti/poses/Tr_00-02.txt")]
+        calib: PathBuf,
+        /// Every K-th frame is a keyframe (KITTI 00 at 3: about 1500).
+        #[arg(long, default_value_t = 3)]
+        stride: usize,
+        #[arg(long, default_value_t = 40)]
+        queries: usize,
+        /// Concurrent clients, in turn.
+        #[arg(long, value_delimiter = ',', default_value = "1,8,32")]
+        clients: Vec<usize>,
+        /// Relocalizations at each concurrency, shared by its clients (each
+        /// sends at least 2).
+        #[arg(long, default_value_t = 64)]
+        requests: usize,
+        #[arg(long, default_value_t = 5)]
+        k: u32,
+        /// Relocalizations a batch may hold (1: no batching), for comparison.
+        #[arg(long)]
+        max_batch: Option<usize>,
+        /// Where the simulated scans are kept between runs.
+        #[arg(long, default_value = "placemap-bench")]
+        work: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The start-up index rebuild over a store of N full-size keyframes.
+    Rebuild {
+        #[arg(long, default_value_t = 10_000)]
+        keyframes: usize,
+        /// Where the store is made (kept, so reruns only time the open).
+        #[arg(long, default_value = "placemap-bench/rebuild-store")]
+        store: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
     /// The batched UOT kernel alone: ms a solve, GFLOP/s, GB/s, and the
     /// memory-bandwidth floor.
     Uot {
@@ -455,6 +496,88 @@ pub fn main() -> ExitCode {
             eprintln!("error: {e}");
             ExitCode::FAILURE
         }
+    }
+}
+
+/// `bench rebuild`: a store of `n` keyframes cloned from a real KITTI scan
+/// (full size: features, P_G and the ICP cloud), each with its own
+/// descriptor, then `MapService::open` timed three times.
+fn bench_rebuild(n: usize, store: &Path, json_out: bool) -> Result<()> {
+    use crate::store::records::KeyframeMeta;
+    use crate::store::{KeyframeRecord, Store};
+    let marker = store.join("placemap-bench-complete");
+    if !marker.is_file() {
+        let _ = std::fs::remove_dir_all(store);
+        let cloud = read_cloud(Path::new("../shared/data/kitti/00/velodyne/000000.bin"))?;
+        let reloc = Relocalizer::new(RelocalizerConfig::default());
+        let mut g = GroundProbability::new(reloc.config.ground.clone())?;
+        let pg = g.estimate(&cloud);
+        let prepared = reloc.prepare(&cloud, &mut g)?;
+        let sc = ScanContext::new(ScanContextConfig {
+            ground: GroundMode::Weight,
+            ..Default::default()
+        });
+        let base = sc.describe(&cloud, Some(&pg));
+        let s = Store::open(store)?;
+        let map = s.create_map("bench", "hdl64", "")?;
+        let session = s.create_session(map.id, "bench rebuild")?;
+        let t = std::time::Instant::now();
+        let bar = crate::sim::progress_bar(n as u64, true);
+        let mut rng = crate::sim::noise::SimRng::new(3);
+        for i in 0..n {
+            let mut d = base.clone();
+            // each keyframe its own place: the rings shuffled a little
+            d.ring_key
+                .iter_mut()
+                .for_each(|v| *v *= rng.range(0.8, 1.2));
+            let meta = KeyframeMeta {
+                id: s.next_id()?,
+                map: map.id,
+                session: session.id,
+                pose: crate::pose::Pose::identity(),
+                time: i as f64 * 0.1,
+            };
+            s.add_keyframe(&KeyframeRecord::new(meta, d, &prepared))?;
+            bar.inc(1);
+        }
+        bar.finish_and_clear();
+        s.complete_session(map.id, session.id)?;
+        eprintln!("wrote {n} keyframes in {:.0} s", t.elapsed().as_secs_f64());
+        drop(s);
+        std::fs::write(&marker, b"").map_err(|e| Error::io(&marker, e))?;
+    }
+    let bytes: u64 = walk_size(store);
+    let mut times = Vec::new();
+    let mut count = 0;
+    for _ in 0..3 {
+        let svc = crate::service::MapService::open(store)?;
+        times.push(svc.opened.0);
+        count = svc.opened.1;
+    }
+    times.sort_by(f64::total_cmp);
+    if json_out {
+        println!(
+            "{}",
+            json!({"keyframes": count, "store_bytes": bytes, "rebuild_ms": times})
+        );
+    } else {
+        println!(
+            "index rebuild over {count} keyframes ({:.1} GB store): {:.0} ms (best of 3; all {:?})",
+            bytes as f64 / 1e9,
+            times[0],
+            times.iter().map(|t| t.round()).collect::<Vec<_>>()
+        );
+    }
+    Ok(())
+}
+
+fn walk_size(p: &Path) -> u64 {
+    match std::fs::metadata(p) {
+        Ok(m) if m.is_dir() => std::fs::read_dir(p)
+            .map(|d| d.flatten().map(|e| walk_size(&e.path())).sum())
+            .unwrap_or(0),
+        Ok(m) => m.len(),
+        Err(_) => 0,
     }
 }
 
@@ -645,6 +768,44 @@ pub fn run(cli: Cli) -> Result<()> {
             EvalCommand::Registration(a) => eval_registration(a, tty),
         },
         Command::Bench { which } => match which {
+            BenchCommand::Serve {
+                trajectory,
+                calib,
+                stride,
+                queries,
+                clients,
+                requests,
+                k,
+                max_batch,
+                work,
+                json,
+            } => {
+                let config = crate::server::loadtest::LoadConfig {
+                    trajectory,
+                    calib: Some(calib),
+                    stride,
+                    queries,
+                    clients,
+                    requests,
+                    k,
+                    server_env: max_batch
+                        .map(|b| vec![("PLACEMAP_BATCH_MAX".to_string(), b.to_string())])
+                        .unwrap_or_default(),
+                    work,
+                };
+                let r = crate::server::loadtest::run(&config)?;
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&r).unwrap_or_default());
+                } else {
+                    crate::server::loadtest::print(&r);
+                }
+                Ok(())
+            }
+            BenchCommand::Rebuild {
+                keyframes,
+                store,
+                json,
+            } => bench_rebuild(keyframes, &store, json),
             BenchCommand::Uot {
                 batch,
                 size,

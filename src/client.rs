@@ -88,9 +88,35 @@ pub struct IngestArgs<'a> {
     pub json: bool,
 }
 
+/// What an upload did.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct IngestReport {
+    pub map: String,
+    pub session: u64,
+    pub keyframes: usize,
+    pub complete: bool,
+    pub seconds: f64,
+    pub keyframes_per_second: f64,
+}
+
+/// `placemap ingest`: [`upload_dataset`], printed.
+pub fn ingest(a: IngestArgs<'_>) -> Result<()> {
+    let json_out = a.json;
+    let r = runtime()?.block_on(upload_dataset(a))?;
+    if json_out {
+        println!("{}", serde_json::to_string(&r).unwrap_or_default());
+    } else {
+        println!(
+            "session {} of map {:?}: {} keyframes in {:.1} s ({:.1}/s), complete: {}",
+            r.session, r.map, r.keyframes, r.seconds, r.keyframes_per_second, r.complete
+        );
+    }
+    Ok(())
+}
+
 /// Streams every `stride`-th scan of a dataset, with its pose, as one
 /// session; creates the map when it does not exist.
-pub fn ingest(a: IngestArgs<'_>) -> Result<()> {
+pub async fn upload_dataset(a: IngestArgs<'_>) -> Result<IngestReport> {
     let ds = Dataset::open(a.dataset, a.seq)?;
     if ds.trajectory.is_none() {
         return Err(Error::InvalidArgument(format!(
@@ -100,8 +126,7 @@ pub fn ingest(a: IngestArgs<'_>) -> Result<()> {
     }
     let picked: Vec<(usize, std::path::PathBuf)> =
         ds.scans.iter().step_by(a.stride.max(1)).cloned().collect();
-    let rt = runtime()?;
-    rt.block_on(async {
+    {
         let mut client = connect(a.addr, a.max_message_bytes).await?;
         match client
             .create_map(pb::CreateMapRequest {
@@ -161,31 +186,21 @@ pub fn ingest(a: IngestArgs<'_>) -> Result<()> {
         let summary = summary.map_err(error_of)?.into_inner();
         let secs = t.elapsed().as_secs_f64();
         let session = summary.session.unwrap_or_default();
-        let rate = summary.keyframes.len() as f64 / secs.max(1e-9);
-        if a.json {
-            println!(
-                "{}",
-                json!({
-                    "map": a.map,
-                    "session": session.id,
-                    "keyframes": summary.keyframes.len(),
-                    "sent": sent,
-                    "complete": session.complete,
-                    "seconds": secs,
-                    "keyframes_per_second": rate,
-                })
-            );
-        } else {
-            println!(
-                "session {} of map {:?}: {} keyframes in {secs:.1} s ({rate:.1}/s), complete: {}",
-                session.id,
-                a.map,
-                summary.keyframes.len(),
-                session.complete
-            );
+        if sent != summary.keyframes.len() {
+            return Err(Error::Unavailable(format!(
+                "sent {sent} keyframes, {} acknowledged",
+                summary.keyframes.len()
+            )));
         }
-        Ok(())
-    })
+        Ok(IngestReport {
+            map: a.map.to_string(),
+            session: session.id,
+            keyframes: summary.keyframes.len(),
+            complete: session.complete,
+            seconds: secs,
+            keyframes_per_second: summary.keyframes.len() as f64 / secs.max(1e-9),
+        })
+    }
 }
 
 fn pose_line(p: Option<&pb::Pose>) -> String {

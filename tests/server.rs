@@ -678,3 +678,102 @@ async fn concurrent_relocalizations_share_a_batch() {
     assert!(count < 6, "6 requests ran as {count} batches");
     server.stop();
 }
+
+#[test]
+fn the_cli_clients_ingest_query_and_relocalize() {
+    let Some(data) = common::shared_data() else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("sim");
+    let poses = data.join("kitti/poses");
+    let run = |args: &[&str]| {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_placemap"))
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8(out.stdout).unwrap()
+    };
+    run(&[
+        "simulate",
+        "--trajectory",
+        poses.join("00.txt").to_str().unwrap(),
+        "--calib",
+        poses.join("Tr_00-02.txt").to_str().unwrap(),
+        "--out",
+        ds.to_str().unwrap(),
+        "--frames",
+        "0..41",
+        "--stride",
+        "5",
+    ]);
+    let server = Server::start(&dir.path().join("store"), &[]);
+    let addr = server.grpc.to_string();
+    let ingest: serde_json::Value = serde_json::from_str(&run(&[
+        "ingest",
+        ds.to_str().unwrap(),
+        "--map",
+        "cli",
+        "--stride",
+        "2",
+        "--grpc-addr",
+        &addr,
+        "--json",
+    ]))
+    .unwrap();
+    assert_eq!(ingest["keyframes"], 5, "{ingest}");
+    assert_eq!(ingest["complete"], true);
+    // scan 5 (trajectory frame 25) was skipped by the stride
+    let held_out = ds.join("velodyne/000005.bin");
+    let q: serde_json::Value = serde_json::from_str(&run(&[
+        "query",
+        held_out.to_str().unwrap(),
+        "--map",
+        "cli",
+        "--k",
+        "2",
+        "--grpc-addr",
+        &addr,
+        "--json",
+    ]))
+    .unwrap();
+    assert_eq!(q["candidates"].as_array().unwrap().len(), 2, "{q}");
+    let r: serde_json::Value = serde_json::from_str(&run(&[
+        "relocalize",
+        held_out.to_str().unwrap(),
+        "--map",
+        "cli",
+        "--grpc-addr",
+        &addr,
+        "--json",
+    ]))
+    .unwrap();
+    let truth = placemap::Trajectory::read(&ds.join("poses.txt"), None)
+        .unwrap()
+        .poses[5];
+    let m: Vec<f64> = serde_json::from_value(r["pose"].clone()).unwrap();
+    let (rot, te) = pose_error(&m, &truth);
+    assert!(
+        rot < 1.0 && te < 0.3,
+        "CLI relocalization off by {rot:.3}°, {te:.3} m: {r}"
+    );
+    // and a human reads a table
+    let text = run(&[
+        "query",
+        held_out.to_str().unwrap(),
+        "--map",
+        "cli",
+        "--grpc-addr",
+        &addr,
+    ]);
+    assert!(
+        text.contains("keyframe") && text.contains("score"),
+        "{text}"
+    );
+    server.stop();
+}

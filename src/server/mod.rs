@@ -6,6 +6,7 @@
 pub mod batcher;
 pub mod demo;
 pub mod grpc;
+pub mod loadtest;
 pub mod metrics;
 pub mod rest;
 
@@ -223,4 +224,42 @@ async fn shutdown_signal() {
         }
     }
     let _ = tokio::signal::ctrl_c().await;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn file_then_environment_override_the_defaults() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("placemap.toml");
+        std::fs::write(
+            &file,
+            "rest_addr = \"0.0.0.0:9000\"\n[batch]\nmax_batch = 3\nwindow_ms = 5.0\n",
+        )
+        .unwrap();
+        let env = |k: &str| match k {
+            "PLACEMAP_BATCH_MAX" => Some("16".to_string()),
+            "PLACEMAP_DATA" => Some("/srv/maps".to_string()),
+            _ => None,
+        };
+        let c = ServerConfig::load(Some(&file), env).unwrap();
+        assert_eq!(c.rest_addr, "0.0.0.0:9000".parse().unwrap());
+        assert_eq!(c.batch.window_ms, 5.0);
+        assert_eq!(c.batch.max_batch, 16, "the environment wins over the file");
+        assert_eq!(c.data, PathBuf::from("/srv/maps"));
+        assert_eq!(c.grpc_addr, ServerConfig::default().grpc_addr);
+        // unknown keys and unparsable values are errors, not silence
+        std::fs::write(&file, "rest_adr = \"0.0.0.0:9000\"\n").unwrap();
+        assert!(ServerConfig::load(Some(&file), |_| None).is_err());
+        let bad = |k: &str| (k == "PLACEMAP_GRPC_ADDR").then(|| "nowhere".to_string());
+        assert!(ServerConfig::load(None, bad).is_err());
+        // the printed defaults read back as the defaults
+        let text = toml::to_string_pretty(&ServerConfig::default()).unwrap();
+        std::fs::write(&file, text).unwrap();
+        let back = ServerConfig::load(Some(&file), |_| None).unwrap();
+        assert_eq!(back.grpc_addr, ServerConfig::default().grpc_addr);
+        assert_eq!(back.batch.queue, ServerConfig::default().batch.queue);
+    }
 }

@@ -1,0 +1,414 @@
+//! `placemap bench serve`: the server end to end over loopback. A map is
+//! simulated along a real trajectory and streamed in with `ingest`'s own
+//! upload; then `Query` is timed alone and `Relocalize` under 1, 8, 32 …
+//! concurrent clients, each answer checked against the ground truth. The
+//! server is this binary, started as `serve` on ephemeral ports with a
+//! temp store, so the figures include both transports' real work.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::Instant;
+
+use serde::Serialize;
+
+use super::grpc::pb;
+use crate::client::{IngestArgs, connect, error_of, upload_dataset};
+use crate::dataset::Dataset;
+use crate::error::{Error, Result};
+use crate::pose::Pose;
+use crate::sim::{LidarModel, SensorPreset, SimulateJob, simulate_dataset};
+use crate::stats::percentile;
+
+/// What to load the server with.
+pub struct LoadConfig {
+    pub trajectory: PathBuf,
+    pub calib: Option<PathBuf>,
+    /// Every `stride`-th frame is a keyframe.
+    pub stride: usize,
+    /// Query scans: frames between keyframes, this many.
+    pub queries: usize,
+    pub clients: Vec<usize>,
+    /// Relocalizations at each concurrency, shared by its clients.
+    pub requests: usize,
+    pub k: u32,
+    /// Extra `PLACEMAP_*` settings for the server (e.g. batch size 1).
+    pub server_env: Vec<(String, String)>,
+    /// Where the simulated datasets go (kept, so reruns skip simulating).
+    pub work: PathBuf,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Latency {
+    pub requests: usize,
+    pub p50_ms: f64,
+    pub p99_ms: f64,
+    pub mean_ms: f64,
+    pub per_second: f64,
+}
+
+fn latency(ms: &mut [f64], wall_s: f64) -> Latency {
+    let n = ms.len();
+    ms.sort_by(f64::total_cmp);
+    Latency {
+        requests: n,
+        p50_ms: percentile(ms, 0.5),
+        p99_ms: percentile(ms, 0.99),
+        mean_ms: ms.iter().sum::<f64>() / n.max(1) as f64,
+        per_second: n as f64 / wall_s.max(1e-9),
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RelocalizeLoad {
+    pub clients: usize,
+    #[serde(flatten)]
+    pub latency: Latency,
+    /// Answers within 5° and 2 m of the truth.
+    pub success_rate: f64,
+    pub mean_batch: f64,
+    pub max_batch: u32,
+    /// The server's own time a request (queue included), p50.
+    pub server_p50_ms: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct LoadReport {
+    pub keyframes: usize,
+    pub ingest_keyframes_per_second: f64,
+    pub ingest_seconds: f64,
+    /// The index rebuild at the restart, as the server measured it.
+    pub restart_rebuild_ms: Option<f64>,
+    /// From the restart to listening.
+    pub restart_s: f64,
+    pub query: Latency,
+    pub relocalize: Vec<RelocalizeLoad>,
+}
+
+/// The server binary, running on ephemeral loopback ports.
+struct Spawned {
+    child: Child,
+    grpc: String,
+    rest: String,
+    /// From start to both transports listening (s).
+    startup_s: f64,
+}
+
+impl Drop for Spawned {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn spawn(data: &Path, env: &[(String, String)]) -> Result<Spawned> {
+    let exe =
+        std::env::current_exe().map_err(|e| Error::Unavailable(format!("this binary: {e}")))?;
+    let mut cmd = Command::new(exe);
+    cmd.args([
+        "serve",
+        "--rest-addr",
+        "127.0.0.1:0",
+        "--grpc-addr",
+        "127.0.0.1:0",
+    ])
+    .arg("--data")
+    .arg(data)
+    .env("RUST_LOG", "warn")
+    .stdout(Stdio::piped());
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    let t = Instant::now();
+    let mut child = cmd
+        .spawn()
+        .map_err(|e| Error::Unavailable(format!("starting the server: {e}")))?;
+    let out = child
+        .stdout
+        .take()
+        .ok_or_else(|| Error::Unavailable("no server stdout".into()))?;
+    let mut lines = BufReader::new(out).lines();
+    let (mut grpc, mut rest) = (None, None);
+    while grpc.is_none() || rest.is_none() {
+        let Some(Ok(line)) = lines.next() else {
+            let _ = child.kill();
+            return Err(Error::Unavailable(
+                "the server exited before listening".into(),
+            ));
+        };
+        if let Some(a) = line.strip_prefix("placemap gRPC on ") {
+            grpc = Some(a.trim().to_string());
+        }
+        if let Some(a) = line.strip_prefix("placemap REST on http://") {
+            rest = Some(a.trim().to_string());
+        }
+    }
+    std::thread::spawn(move || for _ in lines {});
+    Ok(Spawned {
+        child,
+        grpc: grpc.unwrap_or_default(),
+        rest: rest.unwrap_or_default(),
+        startup_s: t.elapsed().as_secs_f64(),
+    })
+}
+
+/// Simulates frames `start..` every `stride` into `out`, unless done already.
+fn simulated(c: &LoadConfig, out: &Path, start: usize, stride: usize) -> Result<Dataset> {
+    if !out.join("poses.txt").is_file() {
+        let job = SimulateJob {
+            trajectory: c.trajectory.clone(),
+            calib: c.calib.clone(),
+            out: out.to_path_buf(),
+            sensor: LidarModel::preset(SensorPreset::Hdl64),
+            seed: 0,
+            stride,
+            frames: (start, None),
+            moving_cars: true,
+            overview: None,
+        };
+        let r = simulate_dataset(&job, false)?;
+        eprintln!(
+            "simulated {} scans into {} ({:.0} s)",
+            r.frames,
+            out.display(),
+            r.world_s + r.scans_s
+        );
+    }
+    Dataset::open(out, None)
+}
+
+fn pose_error(m: &[f64], truth: &Pose) -> (f64, f64) {
+    let Ok(m) = <[f64; 12]>::try_from(m) else {
+        return (f64::INFINITY, f64::INFINITY);
+    };
+    let e = truth.inverse() * Pose::from_kitti(&m);
+    (e.rotation_angle_deg(), e.translation().norm())
+}
+
+/// Runs the whole benchmark.
+pub fn run(c: &LoadConfig) -> Result<LoadReport> {
+    std::fs::create_dir_all(&c.work).map_err(|e| Error::io(&c.work, e))?;
+    let map_ds = simulated(
+        c,
+        &c.work.join(format!("map-stride{}", c.stride)),
+        0,
+        c.stride,
+    )?;
+    // queries sit between keyframes: odd offsets from the map's frames
+    let qstride = (map_ds.len() * c.stride / c.queries.max(1)).max(1);
+    let query_ds = simulated(c, &c.work.join(format!("queries-{qstride}")), 1, qstride)?;
+    let queries: Vec<(Vec<u8>, Pose)> = query_ds
+        .scans
+        .iter()
+        .take(c.queries)
+        .map(|(frame, path)| {
+            let pose = query_ds
+                .pose(*frame)
+                .ok_or_else(|| Error::InvalidArgument(format!("query {frame}: no pose")))?;
+            Ok((std::fs::read(path).map_err(|e| Error::io(path, e))?, pose))
+        })
+        .collect::<Result<_>>()?;
+    let store = tempfile_dir(&c.work)?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .map_err(|e| Error::Unavailable(format!("runtime: {e}")))?;
+    let server = spawn(&store, &c.server_env)?;
+    let ingest = rt.block_on(upload_dataset(IngestArgs {
+        dataset: &map_ds.dir,
+        map: "bench",
+        seq: None,
+        stride: 1,
+        sensor: "hdl64",
+        addr: &server.grpc,
+        max_message_bytes: 64 << 20,
+        progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+        json: false,
+    }))?;
+    eprintln!(
+        "ingested {} keyframes at {:.1}/s",
+        ingest.keyframes, ingest.keyframes_per_second
+    );
+    // restart: the rebuild the next start pays, read off the metrics
+    drop(server);
+    let server = spawn(&store, &c.server_env)?;
+    let rebuild = rebuild_ms(&server.rest);
+    let report = rt.block_on(async {
+        let mut client = connect(&server.grpc, 64 << 20).await?;
+        // warm-up, then Query alone
+        for (scan, _) in queries.iter().take(2) {
+            client
+                .query(query_request(scan, c.k))
+                .await
+                .map_err(error_of)?;
+        }
+        let t = Instant::now();
+        let mut ms = Vec::new();
+        for (scan, _) in &queries {
+            let t = Instant::now();
+            client
+                .query(query_request(scan, c.k))
+                .await
+                .map_err(error_of)?;
+            ms.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        let query = latency(&mut ms, t.elapsed().as_secs_f64());
+        let mut relocalize = Vec::new();
+        for &n in &c.clients {
+            relocalize.push(
+                relocalize_load(&client, &queries, n, c.requests.div_ceil(n).max(2), c.k).await?,
+            );
+        }
+        Ok::<_, Error>((query, relocalize))
+    })?;
+    let restart_s = server.startup_s;
+    drop(server);
+    let _ = std::fs::remove_dir_all(&store);
+    Ok(LoadReport {
+        keyframes: ingest.keyframes,
+        ingest_keyframes_per_second: ingest.keyframes_per_second,
+        ingest_seconds: ingest.seconds,
+        restart_rebuild_ms: rebuild,
+        restart_s,
+        query: report.0,
+        relocalize: report.1,
+    })
+}
+
+fn tempfile_dir(work: &Path) -> Result<PathBuf> {
+    let d = work.join(format!("store-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    Ok(d)
+}
+
+/// The index rebuild time (ms) the server measured at start, read off
+/// its `/metrics` over a bare HTTP/1.1 GET.
+fn rebuild_ms(rest: &str) -> Option<f64> {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(rest).ok()?;
+    write!(
+        s,
+        "GET /metrics HTTP/1.1\r\nHost: {rest}\r\nConnection: close\r\n\r\n"
+    )
+    .ok()?;
+    let mut text = String::new();
+    s.read_to_string(&mut text).ok()?;
+    text.lines()
+        .find_map(|l| l.strip_prefix("placemap_index_rebuild_seconds "))?
+        .trim()
+        .parse::<f64>()
+        .ok()
+        .map(|s| s * 1e3)
+}
+
+fn query_request(scan: &[u8], k: u32) -> pb::QueryRequest {
+    pb::QueryRequest {
+        map: "bench".into(),
+        scan: Some(pb::Scan {
+            data: scan.to_vec(),
+            format: String::new(),
+        }),
+        k,
+    }
+}
+
+/// `clients` tasks, each sending `rounds` relocalizations back to back.
+async fn relocalize_load(
+    client: &pb::placemap_client::PlacemapClient<tonic::transport::Channel>,
+    queries: &[(Vec<u8>, Pose)],
+    clients: usize,
+    rounds: usize,
+    k: u32,
+) -> Result<RelocalizeLoad> {
+    let t = Instant::now();
+    let mut tasks = Vec::new();
+    for w in 0..clients {
+        let mut client = client.clone();
+        let mine: Vec<(Vec<u8>, Pose)> = (0..rounds)
+            .map(|r| queries[(w * rounds + r) % queries.len()].clone())
+            .collect();
+        tasks.push(tokio::spawn(async move {
+            let mut out = Vec::new();
+            for (scan, truth) in mine {
+                let t = Instant::now();
+                let r = client
+                    .relocalize(pb::RelocalizeRequest {
+                        map: "bench".into(),
+                        scan: Some(pb::Scan {
+                            data: scan,
+                            format: String::new(),
+                        }),
+                        k,
+                        prior: None,
+                    })
+                    .await
+                    .map_err(error_of)?
+                    .into_inner();
+                let ms = t.elapsed().as_secs_f64() * 1e3;
+                let (rot, te) = pose_error(r.pose.as_ref().map_or(&[][..], |p| &p.m), &truth);
+                let tm = r.timings.unwrap_or_default();
+                out.push((ms, rot <= 5.0 && te <= 2.0, tm.batch_size, tm.total_ms));
+            }
+            Ok::<_, Error>(out)
+        }));
+    }
+    let mut all = Vec::new();
+    for task in tasks {
+        all.extend(
+            task.await
+                .map_err(|e| Error::Unavailable(format!("client: {e}")))??,
+        );
+    }
+    let wall = t.elapsed().as_secs_f64();
+    let mut ms: Vec<f64> = all.iter().map(|a| a.0).collect();
+    let mut server: Vec<f64> = all.iter().map(|a| a.3).collect();
+    let n = all.len().max(1) as f64;
+    Ok(RelocalizeLoad {
+        clients,
+        latency: latency(&mut ms, wall),
+        success_rate: all.iter().filter(|a| a.1).count() as f64 / n,
+        mean_batch: all.iter().map(|a| a.2 as f64).sum::<f64>() / n,
+        max_batch: all.iter().map(|a| a.2).max().unwrap_or(0),
+        server_p50_ms: {
+            server.sort_by(f64::total_cmp);
+            percentile(&server, 0.5)
+        },
+    })
+}
+
+/// The table `bench serve` prints.
+pub fn print(r: &LoadReport) {
+    println!(
+        "map: {} keyframes, ingested at {:.1} keyframes/s ({:.0} s); restart: index rebuilt in {:.0} ms, listening after {:.2} s",
+        r.keyframes,
+        r.ingest_keyframes_per_second,
+        r.ingest_seconds,
+        r.restart_rebuild_ms.unwrap_or(f64::NAN),
+        r.restart_s
+    );
+    println!(
+        "{:<22} {:>8} {:>8} {:>8} {:>8} {:>8} {:>9} {:>7} {:>6}",
+        "call", "requests", "p50 ms", "p99 ms", "mean ms", "req/s", "success", "batch", "max"
+    );
+    let q = &r.query;
+    println!(
+        "{:<22} {:>8} {:>8.1} {:>8.1} {:>8.1} {:>8.2} {:>9} {:>7} {:>6}",
+        "Query (1 client)", q.requests, q.p50_ms, q.p99_ms, q.mean_ms, q.per_second, "-", "-", "-"
+    );
+    for l in &r.relocalize {
+        let x = &l.latency;
+        println!(
+            "{:<22} {:>8} {:>8.1} {:>8.1} {:>8.1} {:>8.2} {:>8.1}% {:>7.2} {:>6}",
+            format!("Relocalize ({} clients)", l.clients),
+            x.requests,
+            x.p50_ms,
+            x.p99_ms,
+            x.mean_ms,
+            x.per_second,
+            l.success_rate * 100.0,
+            l.mean_batch,
+            l.max_batch
+        );
+    }
+}
