@@ -687,18 +687,8 @@ fn the_cli_clients_ingest_query_and_relocalize() {
     let dir = tempfile::tempdir().unwrap();
     let ds = dir.path().join("sim");
     let poses = data.join("kitti/poses");
-    let run = |args: &[&str]| {
-        let out = std::process::Command::new(env!("CARGO_BIN_EXE_placemap"))
-            .args(args)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{args:?}: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        String::from_utf8(out.stdout).unwrap()
-    };
+    let run = |args: &[&str]| common::placemap_stdout(args);
+    let run_json = |args: &[&str]| common::placemap_json(args);
     run(&[
         "simulate",
         "--trajectory",
@@ -714,7 +704,7 @@ fn the_cli_clients_ingest_query_and_relocalize() {
     ]);
     let server = Server::start(&dir.path().join("store"), &[]);
     let addr = server.grpc.to_string();
-    let ingest: serde_json::Value = serde_json::from_str(&run(&[
+    let ingest = run_json(&[
         "ingest",
         ds.to_str().unwrap(),
         "--map",
@@ -724,13 +714,12 @@ fn the_cli_clients_ingest_query_and_relocalize() {
         "--grpc-addr",
         &addr,
         "--json",
-    ]))
-    .unwrap();
+    ]);
     assert_eq!(ingest["keyframes"], 5, "{ingest}");
     assert_eq!(ingest["complete"], true);
     // scan 5 (trajectory frame 25) was skipped by the stride
     let held_out = ds.join("velodyne/000005.bin");
-    let q: serde_json::Value = serde_json::from_str(&run(&[
+    let q = run_json(&[
         "query",
         held_out.to_str().unwrap(),
         "--map",
@@ -740,10 +729,9 @@ fn the_cli_clients_ingest_query_and_relocalize() {
         "--grpc-addr",
         &addr,
         "--json",
-    ]))
-    .unwrap();
+    ]);
     assert_eq!(q["candidates"].as_array().unwrap().len(), 2, "{q}");
-    let r: serde_json::Value = serde_json::from_str(&run(&[
+    let r = run_json(&[
         "relocalize",
         held_out.to_str().unwrap(),
         "--map",
@@ -751,8 +739,7 @@ fn the_cli_clients_ingest_query_and_relocalize() {
         "--grpc-addr",
         &addr,
         "--json",
-    ]))
-    .unwrap();
+    ]);
     let truth = placemap::Trajectory::read(&ds.join("poses.txt"), None)
         .unwrap()
         .poses[5];

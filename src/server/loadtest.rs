@@ -85,13 +85,14 @@ pub struct LoadReport {
     pub relocalize: Vec<RelocalizeLoad>,
 }
 
-/// The server binary, running on ephemeral loopback ports.
-struct Spawned {
-    child: Child,
-    grpc: String,
-    rest: String,
+/// The server binary, running on ephemeral loopback ports; killed on drop.
+pub struct Spawned {
+    pub child: Child,
+    /// `HOST:PORT` of each transport.
+    pub grpc: String,
+    pub rest: String,
     /// From start to both transports listening (s).
-    startup_s: f64,
+    pub startup_s: f64,
 }
 
 impl Drop for Spawned {
@@ -101,9 +102,10 @@ impl Drop for Spawned {
     }
 }
 
-fn spawn(data: &Path, env: &[(String, String)]) -> Result<Spawned> {
-    let exe =
-        std::env::current_exe().map_err(|e| Error::Unavailable(format!("this binary: {e}")))?;
+/// Starts `exe serve` on `data` with extra `PLACEMAP_*` settings and
+/// returns once both transports listen (it prints their addresses); its
+/// stdout keeps being drained so that it never blocks on a full pipe.
+pub fn spawn(exe: &Path, data: &Path, env: &[(String, String)]) -> Result<Spawned> {
     let mut cmd = Command::new(exe);
     cmd.args([
         "serve",
@@ -214,7 +216,9 @@ pub fn run(c: &LoadConfig) -> Result<LoadReport> {
         .enable_all()
         .build()
         .map_err(|e| Error::Unavailable(format!("runtime: {e}")))?;
-    let server = spawn(&store, &c.server_env)?;
+    let exe =
+        std::env::current_exe().map_err(|e| Error::Unavailable(format!("this binary: {e}")))?;
+    let server = spawn(&exe, &store, &c.server_env)?;
     let ingest = rt.block_on(upload_dataset(IngestArgs {
         dataset: &map_ds.dir,
         map: "bench",
@@ -232,7 +236,7 @@ pub fn run(c: &LoadConfig) -> Result<LoadReport> {
     );
     // restart: the rebuild the next start pays, read off the metrics
     drop(server);
-    let server = spawn(&store, &c.server_env)?;
+    let server = spawn(&exe, &store, &c.server_env)?;
     let rebuild = rebuild_ms(&server.rest);
     let report = rt.block_on(async {
         let mut client = connect(&server.grpc, 64 << 20).await?;

@@ -45,20 +45,30 @@ pub fn kitti_lidar_poses(data: &std::path::Path, seq: &str) -> placemap::Traject
         .unwrap()
 }
 
+/// Runs the `placemap` binary, requires success, and returns its stdout.
+pub fn placemap_stdout<I, S>(args: I) -> String
+where
+    I: IntoIterator<Item = S>,
+    S: AsRef<std::ffi::OsStr>,
+{
+    let args: Vec<std::ffi::OsString> = args.into_iter().map(|a| a.as_ref().into()).collect();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_placemap"))
+        .args(&args)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "placemap {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
 /// Runs the `placemap` binary, requires success, and parses its stdout as JSON.
 pub fn placemap_json<I, S>(args: I) -> serde_json::Value
 where
     I: IntoIterator<Item = S>,
     S: AsRef<std::ffi::OsStr>,
 {
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_placemap"))
-        .args(args)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap()
+    serde_json::from_str(&placemap_stdout(args)).unwrap()
 }

@@ -1,18 +1,17 @@
 //! A real `placemap serve` on ephemeral loopback ports, and a minimal
 //! HTTP/1.1 client, for the transport tests.
 
-use std::io::{BufRead, BufReader, Read, Write};
+use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream};
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
 use placemap::server::grpc::pb;
 use placemap::server::grpc::pb::placemap_client::PlacemapClient;
 
-/// The server binary, running; SIGTERM and wait on drop.
+/// The server binary, running; killed on drop, unless stopped by SIGTERM.
 pub struct Server {
-    pub child: Child,
+    inner: placemap::server::loadtest::Spawned,
     pub rest: SocketAddr,
     pub grpc: SocketAddr,
 }
@@ -21,43 +20,17 @@ impl Server {
     /// Starts on `data` with extra `PLACEMAP_*` settings; returns once both
     /// transports listen (the binary prints their addresses).
     pub fn start(data: &Path, env: &[(&str, &str)]) -> Server {
-        let mut cmd = Command::new(env!("CARGO_BIN_EXE_placemap"));
-        cmd.args([
-            "serve",
-            "--rest-addr",
-            "127.0.0.1:0",
-            "--grpc-addr",
-            "127.0.0.1:0",
-        ])
-        .arg("--data")
-        .arg(data)
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit());
-        for (k, v) in env {
-            cmd.env(k, v);
-        }
-        let mut child = cmd.spawn().unwrap();
-        let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
-        let (mut rest, mut grpc) = (None, None);
-        while rest.is_none() || grpc.is_none() {
-            let line = lines
-                .next()
-                .expect("the server exited before listening")
-                .unwrap();
-            if let Some(a) = line.strip_prefix("placemap REST on http://") {
-                rest = Some(a.trim().parse().unwrap());
-            }
-            if let Some(a) = line.strip_prefix("placemap gRPC on ") {
-                grpc = Some(a.trim().parse().unwrap());
-            }
-        }
-        // keep draining stdout so the server never blocks on a full pipe
-        std::thread::spawn(move || for _ in lines {});
+        let mut env: Vec<(String, String)> = env
+            .iter()
+            .map(|(k, v)| (k.to_string(), v.to_string()))
+            .collect();
+        env.push(("RUST_LOG".into(), "warn".into()));
+        let exe = Path::new(env!("CARGO_BIN_EXE_placemap"));
+        let s = placemap::server::loadtest::spawn(exe, data, &env).unwrap();
         Server {
-            child,
-            rest: rest.unwrap(),
-            grpc: grpc.unwrap(),
+            rest: s.rest.parse().unwrap(),
+            grpc: s.grpc.parse().unwrap(),
+            inner: s,
         }
     }
 
@@ -77,28 +50,19 @@ impl Server {
     }
 
     fn terminate(&mut self) {
+        let child = &mut self.inner.child;
         // SAFETY: signalling our own child by its pid
         unsafe {
-            libc::kill(self.child.id() as i32, libc::SIGTERM);
+            libc::kill(child.id() as i32, libc::SIGTERM);
         }
         for _ in 0..200 {
-            if let Ok(Some(status)) = self.child.try_wait() {
+            if let Ok(Some(status)) = child.try_wait() {
                 assert!(status.success(), "the server exited with {status}");
                 return;
             }
             std::thread::sleep(Duration::from_millis(50));
         }
-        let _ = self.child.kill();
         panic!("the server did not stop within 10 s of SIGTERM");
-    }
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        if let Ok(None) = self.child.try_wait() {
-            let _ = self.child.kill();
-            let _ = self.child.wait();
-        }
     }
 }
 
