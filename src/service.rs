@@ -36,9 +36,57 @@ pub const PRIOR_RADIUS: f64 = 25.0;
 /// Scan Context's ring key length: the index's key dimension.
 const RING_KEY: usize = 20;
 
+/// What a map's keyframes were made with, stored with the map (as TOML in
+/// its record), so that a later build with other defaults still describes
+/// and prepares the map's queries as it did its keyframes.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MapParams {
+    pub descriptor: ScanContextConfig,
+    /// Voxel for keypoints, features and ICP (m).
+    pub voxel: f32,
+    pub keypoints: usize,
+    pub upright_context: bool,
+}
+
+impl Default for MapParams {
+    fn default() -> Self {
+        let r = RelocalizerConfig::default();
+        MapParams {
+            descriptor: ScanContextConfig {
+                ground: GroundMode::Weight,
+                ..Default::default()
+            },
+            voxel: r.voxel,
+            keypoints: r.keypoints,
+            upright_context: r.upright_context,
+        }
+    }
+}
+
+impl MapParams {
+    /// A map's stored parameters; maps made before they were stored get
+    /// this build's, which are what made them.
+    fn of(record: &MapRecord) -> Result<MapParams> {
+        if record.params.trim().is_empty() {
+            return Ok(MapParams::default());
+        }
+        let p: MapParams = toml::from_str(&record.params)
+            .map_err(|e| Error::Store(format!("map {:?}: parameters: {e}", record.name)))?;
+        if p.descriptor.rings != RING_KEY {
+            return Err(Error::Store(format!(
+                "map {:?}: {} rings; the index is built for {RING_KEY}",
+                record.name, p.descriptor.rings
+            )));
+        }
+        Ok(p)
+    }
+}
+
 /// One map's in-memory state.
 struct MapState {
     record: MapRecord,
+    params: MapParams,
     index: PlaceIndex<ScanContext, RING_KEY>,
     /// Keyframe id → (session, map pose), for indexed keyframes.
     placed: HashMap<u64, (u64, Pose)>,
@@ -166,6 +214,9 @@ pub struct MapSummary {
     pub sensor: String,
     pub created: f64,
     pub indexed_keyframes: usize,
+    /// What its keyframes are made with.
+    #[schema(value_type = Object)]
+    pub params: MapParams,
 }
 
 /// The service's own limits (the transports add theirs).
@@ -188,7 +239,6 @@ pub struct MapService {
     store: Store,
     maps: RwLock<HashMap<String, MapState>>,
     reloc_config: RelocalizerConfig,
-    descriptor: ScanContextConfig,
     max_points: usize,
     /// How long the index rebuild at open took (ms), and over how many.
     pub opened: (f64, usize),
@@ -215,14 +265,10 @@ impl MapService {
     pub fn open_with(path: &Path, config: &ServiceConfig) -> Result<MapService> {
         let t = Instant::now();
         let store = Store::open(path)?;
-        let descriptor = ScanContextConfig {
-            ground: GroundMode::Weight,
-            ..Default::default()
-        };
         let mut maps = HashMap::new();
         let mut total = 0;
         for record in store.maps()? {
-            let state = MapService::rebuild(&store, &descriptor, record)?;
+            let state = MapService::rebuild(&store, record)?;
             total += state.index.len();
             maps.insert(state.record.name.clone(), state);
         }
@@ -232,22 +278,23 @@ impl MapService {
             store,
             maps: RwLock::new(maps),
             reloc_config: RelocalizerConfig::default(),
-            descriptor,
             max_points: config.max_points,
             opened: (ms, total),
         })
     }
 
-    fn rebuild(store: &Store, sc: &ScanContextConfig, record: MapRecord) -> Result<MapState> {
+    fn rebuild(store: &Store, record: MapRecord) -> Result<MapState> {
         let complete: std::collections::HashSet<u64> = store
             .sessions(record.id)?
             .into_iter()
             .filter(|s| s.complete)
             .map(|s| s.id)
             .collect();
+        let params = MapParams::of(&record)?;
         let mut state = MapState {
-            index: PlaceIndex::new(ScanContext::new(sc.clone())),
+            index: PlaceIndex::new(ScanContext::new(params.descriptor.clone())),
             placed: HashMap::new(),
+            params,
             record,
         };
         for kf in store.placed(state.record.id) {
@@ -277,19 +324,35 @@ impl MapService {
             .ok_or_else(|| Error::NotFound(format!("map {name:?}")))
     }
 
-    fn relocalizer(&self, sensor: &str) -> Result<Relocalizer> {
-        Ok(Relocalizer::new(RelocalizerConfig {
-            ground: GroundConfig::preset(sensor_named(sensor)?),
+    /// A map's sensor, parameters and relocalizer.
+    fn setup(&self, map: &str) -> Result<(u64, MapParams, Relocalizer)> {
+        let (id, sensor, params) = {
+            let maps = self.read();
+            let m = maps
+                .get(map)
+                .ok_or_else(|| Error::NotFound(format!("map {map:?}")))?;
+            (m.record.id, m.record.sensor.clone(), m.params.clone())
+        };
+        let reloc = Relocalizer::new(RelocalizerConfig {
+            ground: GroundConfig::preset(sensor_named(&sensor)?),
+            voxel: params.voxel,
+            keypoints: params.keypoints,
+            upright_context: params.upright_context,
             ..self.reloc_config.clone()
-        }))
+        });
+        Ok((id, params, reloc))
     }
 
     pub fn create_map(&self, name: &str, sensor: &str) -> Result<MapSummary> {
         sensor_named(sensor)?;
-        let record = self.store.create_map(name, sensor, "")?;
+        let params = MapParams::default();
+        let text = toml::to_string(&params)
+            .map_err(|e| Error::InvalidArgument(format!("map parameters: {e}")))?;
+        let record = self.store.create_map(name, sensor, &text)?;
         let state = MapState {
-            index: PlaceIndex::new(ScanContext::new(self.descriptor.clone())),
+            index: PlaceIndex::new(ScanContext::new(params.descriptor.clone())),
             placed: HashMap::new(),
+            params,
             record,
         };
         let summary = summary(&state);
@@ -348,7 +411,8 @@ impl MapService {
 
     /// One keyframe, without its bulk arrays.
     pub fn keyframe(&self, map: &str, id: u64) -> Result<KeyframeSummary> {
-        let kf = self.store.keyframe(self.map_id(map)?, id)?;
+        let (map_id, params, _) = self.setup(map)?;
+        let kf = self.store.keyframe(map_id, id)?;
         let pg = &kf.ground_prob;
         Ok(KeyframeSummary {
             id: kf.id,
@@ -358,7 +422,7 @@ impl MapService {
             keypoints: kf.keypoints.len(),
             cloud_points: kf.cloud.len(),
             feature_dim: kf.dim,
-            ring_key: ScanContext::new(self.descriptor.clone())
+            ring_key: ScanContext::new(params.descriptor)
                 .key(&kf.descriptor)
                 .to_vec(),
             mean_ground_probability: pg.iter().map(|&v| v as f64).sum::<f64>()
@@ -395,18 +459,11 @@ impl MapService {
         pose: Pose,
         time: f64,
     ) -> Result<u64> {
-        let (map_id, sensor) = {
-            let maps = self.read();
-            let m = maps
-                .get(map)
-                .ok_or_else(|| Error::NotFound(format!("map {map:?}")))?;
-            (m.record.id, m.record.sensor.clone())
-        };
+        let (map_id, params, reloc) = self.setup(map)?;
         self.check_cloud(cloud)?;
-        let reloc = self.relocalizer(&sensor)?;
         let mut g = GroundProbability::new(reloc.config.ground.clone())?;
         let pg = g.estimate(cloud);
-        let descriptor = ScanContext::new(self.descriptor.clone()).describe(cloud, Some(&pg));
+        let descriptor = ScanContext::new(params.descriptor).describe(cloud, Some(&pg));
         let prepared = reloc.prepare(cloud, &mut g)?;
         let meta = KeyframeMeta {
             id: self.store.next_id()?,
@@ -647,20 +704,13 @@ impl MapService {
                 ),
             }));
         }
-        let (map_id, sensor) = {
-            let maps = self.read();
-            let m = maps
-                .get(&r.map)
-                .ok_or_else(|| Error::NotFound(format!("map {:?}", r.map)))?;
-            (m.record.id, m.record.sensor.clone())
-        };
+        let (map_id, _, reloc) = self.setup(&r.map)?;
         let t = Instant::now();
         let prepared = candidates
             .iter()
             .map(|c| self.store.keyframe(map_id, c.keyframe)?.prepared())
             .collect::<Result<Vec<_>>>()?;
         tm.load_ms = t.elapsed().as_secs_f64() * 1e3;
-        let reloc = self.relocalizer(&sensor)?;
         let t = Instant::now();
         let mut g = GroundProbability::new(reloc.config.ground.clone())?;
         let query = reloc.prepare(&r.cloud, &mut g)?;
@@ -751,5 +801,6 @@ fn summary(m: &MapState) -> MapSummary {
         sensor: m.record.sensor.clone(),
         created: m.record.created,
         indexed_keyframes: m.index.len(),
+        params: m.params.clone(),
     }
 }

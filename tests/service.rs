@@ -99,3 +99,35 @@ fn ingest_query_relocalize_and_restart() {
     assert!(svc.maps().is_empty());
     assert!(matches!(svc.map("sim-00"), Err(Error::NotFound(_))));
 }
+
+#[test]
+fn a_map_keeps_the_parameters_it_was_made_with() {
+    let Some(data) = common::shared_data() else {
+        return;
+    };
+    let cloud = placemap::io::read_cloud(&data.join("kitti/00/velodyne/000000.bin")).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    {
+        // a map from a build whose voxel was 1 m: written as that build would
+        let store = placemap::store::Store::open(dir.path()).unwrap();
+        let mut params = placemap::service::MapParams::default();
+        params.voxel = 1.0;
+        store
+            .create_map("coarse", "hdl64", &toml::to_string(&params).unwrap())
+            .unwrap();
+    }
+    let svc = MapService::open(dir.path()).unwrap();
+    svc.create_map("fine", "hdl64").unwrap();
+    assert_eq!(svc.map("coarse").unwrap().params.voxel, 1.0);
+    assert_eq!(svc.map("fine").unwrap().params.voxel, 0.5);
+    let mut points = Vec::new();
+    for map in ["coarse", "fine"] {
+        let s = svc.start_session(map, "test").unwrap();
+        let id = svc
+            .add_keyframe(map, s.id, &cloud, Pose::identity(), 0.0)
+            .unwrap();
+        points.push(svc.keyframe(map, id).unwrap().cloud_points);
+    }
+    // a 1 m grid keeps far fewer voxels than a 0.5 m one
+    assert!(points[0] * 2 < points[1], "{points:?}");
+}
