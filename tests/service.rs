@@ -110,8 +110,10 @@ fn a_map_keeps_the_parameters_it_was_made_with() {
     {
         // a map from a build whose voxel was 1 m: written as that build would
         let store = placemap::store::Store::open(dir.path()).unwrap();
-        let mut params = placemap::service::MapParams::default();
-        params.voxel = 1.0;
+        let params = placemap::service::MapParams {
+            voxel: 1.0,
+            ..Default::default()
+        };
         store
             .create_map("coarse", "hdl64", &toml::to_string(&params).unwrap())
             .unwrap();
