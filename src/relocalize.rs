@@ -245,6 +245,20 @@ impl Relocalizer {
         cloud: &PointCloud,
         ground: &mut GroundProbability,
     ) -> Result<PreparedScan> {
+        let pg = ground.estimate(cloud);
+        self.prepare_with_ground(cloud, pg)
+    }
+
+    /// As [`Relocalizer::prepare`], with the scan's P_G already estimated
+    /// (the server computes it once for retrieval and for the keypoints).
+    pub fn prepare_with_ground(&self, cloud: &PointCloud, pg: Vec<f32>) -> Result<PreparedScan> {
+        if pg.len() != cloud.len() {
+            return Err(Error::InvalidArgument(format!(
+                "{} P_G for {} points",
+                pg.len(),
+                cloud.len()
+            )));
+        }
         if cloud.len() < 100 {
             return Err(Error::InvalidArgument(format!(
                 "a scan of {} points is too small to match",
@@ -256,7 +270,7 @@ impl Relocalizer {
         // each voxel's P_G is the mean of its points'
         let carrier = PointCloud {
             points: cloud.points.clone(),
-            intensity: Some(ground.estimate(cloud)),
+            intensity: Some(pg),
             ring: None,
         };
         let down = voxel_downsample(&carrier, c.voxel)?;

@@ -464,7 +464,7 @@ impl MapService {
         let mut g = GroundProbability::new(reloc.config.ground.clone())?;
         let pg = g.estimate(cloud);
         let descriptor = ScanContext::new(params.descriptor).describe(cloud, Some(&pg));
-        let prepared = reloc.prepare(cloud, &mut g)?;
+        let prepared = reloc.prepare_with_ground(cloud, pg)?;
         let meta = KeyframeMeta {
             id: self.store.next_id()?,
             map: map_id,
@@ -510,7 +510,7 @@ impl MapService {
     /// The top-k keyframes for a scan, by Scan Context.
     pub fn query(&self, map: &str, cloud: &PointCloud, k: usize) -> Result<Vec<Candidate>> {
         let t = Instant::now();
-        let found = self.candidates(map, cloud, k, None)?;
+        let found = self.candidates(map, cloud, None, k, None)?;
         self.log(
             map,
             "query",
@@ -524,23 +524,31 @@ impl MapService {
     /// Retrieval: the top-k by Scan Context, among the keyframes within
     /// the prior's radius when there is one (searched exhaustively then,
     /// since a radius leaves few).
+    /// `pg` is the scan's P_G when the caller has it already.
     fn candidates(
         &self,
         map: &str,
         cloud: &PointCloud,
+        pg: Option<&[f32]>,
         k: usize,
         prior: Option<&Prior>,
     ) -> Result<Vec<Candidate>> {
         Self::check_k(k)?;
         self.check_cloud(cloud)?;
-        let sensor = self.map(map)?.sensor;
-        let ground = GroundConfig::preset(sensor_named(&sensor)?);
-        let pg = GroundProbability::new(ground)?.estimate(cloud);
+        let estimated;
+        let pg = match pg {
+            Some(pg) => pg,
+            None => {
+                let (_, _, reloc) = self.setup(map)?;
+                estimated = GroundProbability::new(reloc.config.ground)?.estimate(cloud);
+                &estimated
+            }
+        };
         let maps = self.read();
         let state = maps
             .get(map)
             .ok_or_else(|| Error::NotFound(format!("map {map:?}")))?;
-        let d = state.index.descriptor.describe(cloud, Some(&pg));
+        let d = state.index.descriptor.describe(cloud, Some(pg));
         let found = match prior {
             None => state.index.query(
                 &d,
@@ -693,7 +701,13 @@ impl MapService {
     fn stage(&self, r: &RelocalizeRequest) -> Result<Staged> {
         let t0 = Instant::now();
         let mut tm = TimingsMs::default();
-        let candidates = self.candidates(&r.map, &r.cloud, r.k, r.prior.as_ref())?;
+        Self::check_k(r.k)?;
+        self.check_cloud(&r.cloud)?;
+        let (map_id, _, reloc) = self.setup(&r.map)?;
+        // P_G once, for the descriptor and for the keypoints
+        let mut g = GroundProbability::new(reloc.config.ground.clone())?;
+        let pg = g.estimate(&r.cloud);
+        let candidates = self.candidates(&r.map, &r.cloud, Some(&pg), r.k, r.prior.as_ref())?;
         tm.retrieval_ms = t0.elapsed().as_secs_f64() * 1e3;
         if candidates.is_empty() {
             return Err(Error::NotFound(match r.prior {
@@ -704,7 +718,6 @@ impl MapService {
                 ),
             }));
         }
-        let (map_id, _, reloc) = self.setup(&r.map)?;
         let t = Instant::now();
         let prepared = candidates
             .iter()
@@ -712,8 +725,7 @@ impl MapService {
             .collect::<Result<Vec<_>>>()?;
         tm.load_ms = t.elapsed().as_secs_f64() * 1e3;
         let t = Instant::now();
-        let mut g = GroundProbability::new(reloc.config.ground.clone())?;
-        let query = reloc.prepare(&r.cloud, &mut g)?;
+        let query = reloc.prepare_with_ground(&r.cloud, pg)?;
         tm.prepare_ms = t.elapsed().as_secs_f64() * 1e3;
         // a prior's heading, seen from each candidate, seeds its search
         let hints = candidates

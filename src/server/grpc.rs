@@ -447,7 +447,8 @@ pub async fn serve(
     let placemap = PlacemapServer::new(GrpcService { app })
         .max_decoding_message_size(limit)
         .max_encoding_message_size(limit);
-    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+    // small answers must not wait out Nagle against a delayed ACK (40 ms)
+    let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
     tonic::transport::Server::builder()
         .layer(tower::util::MapResponseLayer::new(
             resource_exhausted_for_size,

@@ -70,6 +70,10 @@ pub struct RelocalizeLoad {
     pub max_batch: u32,
     /// The server's own time a request (queue included), p50.
     pub server_p50_ms: f64,
+    /// `/healthz`, probed every 50 ms meanwhile: p50, worst, failures.
+    pub health_p50_ms: f64,
+    pub health_max_ms: f64,
+    pub health_failed: usize,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -261,7 +265,15 @@ pub fn run(c: &LoadConfig) -> Result<LoadReport> {
         let mut relocalize = Vec::new();
         for &n in &c.clients {
             relocalize.push(
-                relocalize_load(&client, &queries, n, c.requests.div_ceil(n).max(2), c.k).await?,
+                relocalize_load(
+                    &client,
+                    &server.rest,
+                    &queries,
+                    n,
+                    c.requests.div_ceil(n).max(2),
+                    c.k,
+                )
+                .await?,
             );
         }
         Ok::<_, Error>((query, relocalize))
@@ -289,21 +301,46 @@ fn tempfile_dir(work: &Path) -> Result<PathBuf> {
 /// The index rebuild time (ms) the server measured at start, read off
 /// its `/metrics` over a bare HTTP/1.1 GET.
 fn rebuild_ms(rest: &str) -> Option<f64> {
-    use std::io::{Read, Write};
-    let mut s = std::net::TcpStream::connect(rest).ok()?;
-    write!(
-        s,
-        "GET /metrics HTTP/1.1\r\nHost: {rest}\r\nConnection: close\r\n\r\n"
-    )
-    .ok()?;
-    let mut text = String::new();
-    s.read_to_string(&mut text).ok()?;
-    text.lines()
+    http_get(rest, "/metrics")?
+        .lines()
         .find_map(|l| l.strip_prefix("placemap_index_rebuild_seconds "))?
         .trim()
         .parse::<f64>()
         .ok()
         .map(|s| s * 1e3)
+}
+
+/// A bare HTTP/1.1 GET: the response, head and body, as text.
+fn http_get(rest: &str, path: &str) -> Option<String> {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(rest).ok()?;
+    write!(
+        s,
+        "GET {path} HTTP/1.1\r\nHost: {rest}\r\nConnection: close\r\n\r\n"
+    )
+    .ok()?;
+    let mut text = String::new();
+    s.read_to_string(&mut text).ok()?;
+    Some(text)
+}
+
+/// `/healthz` every 50 ms until `stop`: each answer's latency (ms), and
+/// how many failed.
+fn probe_health(
+    rest: String,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> (Vec<f64>, usize) {
+    use std::sync::atomic::Ordering;
+    let (mut ms, mut failed) = (Vec::new(), 0);
+    while !stop.load(Ordering::Relaxed) {
+        let t = Instant::now();
+        match http_get(&rest, "/healthz") {
+            Some(r) if r.starts_with("HTTP/1.1 200") => ms.push(t.elapsed().as_secs_f64() * 1e3),
+            _ => failed += 1,
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    (ms, failed)
 }
 
 fn query_request(scan: &[u8], k: u32) -> pb::QueryRequest {
@@ -320,11 +357,17 @@ fn query_request(scan: &[u8], k: u32) -> pb::QueryRequest {
 /// `clients` tasks, each sending `rounds` relocalizations back to back.
 async fn relocalize_load(
     client: &pb::placemap_client::PlacemapClient<tonic::transport::Channel>,
+    rest: &str,
     queries: &[(Vec<u8>, Pose)],
     clients: usize,
     rounds: usize,
     k: u32,
 ) -> Result<RelocalizeLoad> {
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let probe = {
+        let (rest, stop) = (rest.to_string(), stop.clone());
+        std::thread::spawn(move || probe_health(rest, stop))
+    };
     let t = Instant::now();
     let mut tasks = Vec::new();
     for w in 0..clients {
@@ -365,6 +408,9 @@ async fn relocalize_load(
         );
     }
     let wall = t.elapsed().as_secs_f64();
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let (mut health, health_failed) = probe.join().unwrap_or_default();
+    health.sort_by(f64::total_cmp);
     let mut ms: Vec<f64> = all.iter().map(|a| a.0).collect();
     let mut server: Vec<f64> = all.iter().map(|a| a.3).collect();
     let n = all.len().max(1) as f64;
@@ -374,6 +420,9 @@ async fn relocalize_load(
         success_rate: all.iter().filter(|a| a.1).count() as f64 / n,
         mean_batch: all.iter().map(|a| a.2 as f64).sum::<f64>() / n,
         max_batch: all.iter().map(|a| a.2).max().unwrap_or(0),
+        health_p50_ms: percentile(&health, 0.5),
+        health_max_ms: health.last().copied().unwrap_or(0.0),
+        health_failed,
         server_p50_ms: {
             server.sort_by(f64::total_cmp);
             percentile(&server, 0.5)
@@ -392,8 +441,17 @@ pub fn print(r: &LoadReport) {
         r.restart_s
     );
     println!(
-        "{:<22} {:>8} {:>8} {:>8} {:>8} {:>8} {:>9} {:>7} {:>6}",
-        "call", "requests", "p50 ms", "p99 ms", "mean ms", "req/s", "success", "batch", "max"
+        "{:<22} {:>8} {:>8} {:>8} {:>8} {:>8} {:>9} {:>7} {:>6} {:>14}",
+        "call",
+        "requests",
+        "p50 ms",
+        "p99 ms",
+        "mean ms",
+        "req/s",
+        "success",
+        "batch",
+        "max",
+        "/healthz ms"
     );
     let q = &r.query;
     println!(
@@ -403,7 +461,7 @@ pub fn print(r: &LoadReport) {
     for l in &r.relocalize {
         let x = &l.latency;
         println!(
-            "{:<22} {:>8} {:>8.1} {:>8.1} {:>8.1} {:>8.2} {:>8.1}% {:>7.2} {:>6}",
+            "{:<22} {:>8} {:>8.1} {:>8.1} {:>8.1} {:>8.2} {:>8.1}% {:>7.2} {:>6} {:>14}",
             format!("Relocalize ({} clients)", l.clients),
             x.requests,
             x.p50_ms,
@@ -412,7 +470,17 @@ pub fn print(r: &LoadReport) {
             x.per_second,
             l.success_rate * 100.0,
             l.mean_batch,
-            l.max_batch
+            l.max_batch,
+            format!(
+                "{:.1} / {:.1}{}",
+                l.health_p50_ms,
+                l.health_max_ms,
+                if l.health_failed > 0 {
+                    format!(" ({} failed)", l.health_failed)
+                } else {
+                    String::new()
+                }
+            )
         );
     }
 }

@@ -190,6 +190,11 @@ pub fn serve(config: ServerConfig, demo: bool) -> Result<()> {
             let app = app.clone();
             let rx = stop_rx.clone();
             async move {
+                use axum::serve::ListenerExt;
+                // as for gRPC: no Nagle stall on small answers
+                let rest = rest.tap_io(|tcp| {
+                    let _ = tcp.set_nodelay(true);
+                });
                 axum::serve(rest, rest::router(app))
                     .with_graceful_shutdown(stopped(rx))
                     .await
