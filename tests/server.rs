@@ -241,6 +241,35 @@ async fn upload_query_relocalize_restart() {
         h.status(),
         tonic_health::pb::health_check_response::ServingStatus::Serving
     );
+    {
+        use tonic_reflection::pb::v1::ServerReflectionRequest;
+        use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+        use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
+        use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+        let channel = tonic::transport::Channel::from_shared(format!("http://{}", server.grpc))
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+        let mut reflection = ServerReflectionClient::new(channel);
+        let ask = ServerReflectionRequest {
+            host: String::new(),
+            message_request: Some(MessageRequest::ListServices(String::new())),
+        };
+        let mut answers = reflection
+            .server_reflection_info(tokio_stream::iter([ask]))
+            .await
+            .unwrap()
+            .into_inner();
+        let first = answers.message().await.unwrap().unwrap();
+        let Some(MessageResponse::ListServicesResponse(list)) = first.message_response else {
+            panic!("reflection answered {first:?}");
+        };
+        let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+        for want in ["placemap.v1.Placemap", "grpc.health.v1.Health"] {
+            assert!(names.iter().any(|n| n == want), "{names:?}");
+        }
+    }
     let metrics = server.http("GET", "/metrics", None, b"");
     let text = String::from_utf8_lossy(&metrics.body);
     assert!(text.contains("placemap_index_keyframes 16"), "{text}");
