@@ -516,6 +516,7 @@ impl MapService {
             "query",
             k,
             found.first().map(|c| (c.keyframe, c.score)),
+            None,
             t,
         );
         Ok(found)
@@ -601,8 +602,17 @@ impl MapService {
     }
 
     /// Appends to the query log; a failure there never fails the request.
-    fn log(&self, map: &str, kind: &str, k: usize, best: Option<(u64, f64)>, t: Instant) {
+    fn log(
+        &self,
+        map: &str,
+        kind: &str,
+        k: usize,
+        best: Option<(u64, f64)>,
+        pose: Option<[f64; 12]>,
+        t: Instant,
+    ) {
         let entry = QueryLogEntry {
+            pose,
             seq: 0,
             time: crate::store::now(),
             map: map.to_string(),
@@ -691,7 +701,8 @@ impl MapService {
                 let t0 = s.t0;
                 let out = s.answer(answers, timings, batch);
                 let best = out.as_ref().ok().map(|r| (r.keyframe, r.confidence));
-                self.log(&req.map, "relocalize", req.k, best, t0);
+                let pose = out.as_ref().ok().map(|r| r.pose);
+                self.log(&req.map, "relocalize", req.k, best, pose, t0);
                 out
             })
             .collect()

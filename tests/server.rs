@@ -288,6 +288,12 @@ async fn upload_query_relocalize_restart() {
     let history = server.http("GET", "/v1/queries?limit=2", None, b"").json();
     assert_eq!(history["queries"].as_array().unwrap().len(), 2);
     assert_eq!(history["queries"][0]["kind"], "relocalize");
+    let logged: Vec<f64> = serde_json::from_value(history["queries"][0]["pose"].clone()).unwrap();
+    let (rot, te) = pose_error(&logged, &truth);
+    assert!(
+        rot < 1.0 && te < 0.3,
+        "the logged pose is off by {rot:.3}°, {te:.3} m"
+    );
     assert!(history["next_cursor"].is_string());
 
     // restart: SIGTERM drains and flushes; everything is back

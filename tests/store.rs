@@ -138,6 +138,7 @@ fn the_query_log_is_bounded_and_pages_newest_first() {
                 k: 5,
                 best: Some((i, 0.1)),
                 ms: 1.0,
+                pose: None,
             })
             .unwrap();
     }
@@ -348,4 +349,43 @@ fn a_stored_keyframe_relocalizes_as_the_scan_it_came_from() {
     );
     assert!((direct[0].confidence - stored[0].confidence).abs() < 1e-4);
     assert!(stored[0].confidence > 0.5);
+}
+
+#[test]
+fn query_log_entries_of_version_1_still_read() {
+    use placemap::store::Record;
+    // what a version-1 build wrote: the same fields, no pose
+    #[derive(serde::Serialize)]
+    struct V1 {
+        seq: u64,
+        time: f64,
+        map: String,
+        kind: String,
+        k: u32,
+        best: Option<(u64, f64)>,
+        ms: f64,
+    }
+    let v1 = V1 {
+        seq: 3,
+        time: 1.5,
+        map: "m".into(),
+        kind: "relocalize".into(),
+        k: 5,
+        best: Some((9, 0.8)),
+        ms: 120.0,
+    };
+    let bytes = postcard::to_stdvec(&(1u16, &v1)).unwrap();
+    let e = QueryLogEntry::decode(&bytes).unwrap();
+    assert_eq!((e.seq, e.k, e.best, e.pose), (3, 5, Some((9, 0.8)), None));
+    // and version 2 round-trips with its pose
+    let with_pose = QueryLogEntry {
+        pose: Some([1.0, 0.0, 0.0, 2.0, 0.0, 1.0, 0.0, 3.0, 0.0, 0.0, 1.0, 4.0]),
+        ..e
+    };
+    assert_eq!(
+        QueryLogEntry::decode(&with_pose.encode().unwrap()).unwrap(),
+        with_pose
+    );
+    let bytes = postcard::to_stdvec(&(7u16, &v1)).unwrap();
+    assert!(QueryLogEntry::decode(&bytes).is_err());
 }

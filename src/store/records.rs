@@ -216,9 +216,50 @@ pub struct QueryLogEntry {
     /// The best keyframe and its score or confidence, if any.
     pub best: Option<(u64, f64)>,
     pub ms: f64,
+    /// A relocalization's answer: the scan's pose in the map frame (KITTI's
+    /// 12 numbers), for the dashboard to draw. None before version 2.
+    pub pose: Option<[f64; 12]>,
+}
+
+/// Version 1 of [`QueryLogEntry`], as older stores hold it.
+#[derive(Deserialize)]
+struct QueryLogEntryV1 {
+    seq: u64,
+    time: f64,
+    map: String,
+    kind: String,
+    k: u32,
+    best: Option<(u64, f64)>,
+    ms: f64,
 }
 
 impl Record for QueryLogEntry {
-    const VERSION: u16 = 1;
+    const VERSION: u16 = 2;
     const KIND: &'static str = "query log entry";
+
+    /// Reads version 2, and version 1 (no pose) from older stores.
+    fn decode(bytes: &[u8]) -> Result<Self> {
+        let bad = |e: postcard::Error| Error::Store(format!("a damaged {}: {e}", Self::KIND));
+        let (version, rest): (u16, &[u8]) = postcard::take_from_bytes(bytes).map_err(bad)?;
+        match version {
+            1 => {
+                let v: QueryLogEntryV1 = postcard::from_bytes(rest).map_err(bad)?;
+                Ok(QueryLogEntry {
+                    seq: v.seq,
+                    time: v.time,
+                    map: v.map,
+                    kind: v.kind,
+                    k: v.k,
+                    best: v.best,
+                    ms: v.ms,
+                    pose: None,
+                })
+            }
+            2 => postcard::from_bytes(rest).map_err(bad),
+            other => Err(Error::Store(format!(
+                "a {} of encoding version {other}; this build reads 1 and 2",
+                Self::KIND
+            ))),
+        }
+    }
 }
