@@ -173,6 +173,19 @@ pub struct ServerAddr {
     /// Largest message sent or received (bytes).
     #[arg(long, default_value_t = 64 << 20)]
     pub max_message_bytes: usize,
+    /// The server's API key, when it has keys.
+    #[arg(long, env = "PLACEMAP_API_KEY", hide_env_values = true)]
+    pub api_key: Option<String>,
+}
+
+impl ServerAddr {
+    fn remote(&self) -> crate::client::Remote {
+        crate::client::Remote {
+            addr: self.grpc_addr.clone(),
+            max_message_bytes: self.max_message_bytes,
+            api_key: self.api_key.clone(),
+        }
+    }
 }
 
 #[derive(Debug, clap::Args)]
@@ -193,6 +206,9 @@ pub struct ServeArgs {
     /// commands to try.
     #[arg(long)]
     pub demo: bool,
+    /// Listen beyond loopback without API keys (a trusted network only).
+    #[arg(long)]
+    pub insecure: bool,
     /// Print the effective settings as TOML and exit.
     #[arg(long)]
     pub print_config: bool,
@@ -594,6 +610,7 @@ fn serve(a: ServeArgs) -> Result<()> {
     if let Some(r) = a.rest_addr {
         config.rest_addr = r;
     }
+    config.insecure |= a.insecure;
     if a.print_config {
         let text = toml::to_string_pretty(&config)
             .map_err(|e| Error::InvalidArgument(format!("printing the config: {e}")))?;
@@ -708,8 +725,7 @@ pub fn run(cli: Cli) -> Result<()> {
             seq: seq.as_deref(),
             stride,
             sensor: &sensor,
-            addr: &server.grpc_addr,
-            max_message_bytes: server.max_message_bytes,
+            remote: &server.remote(),
             progress: tty && !json,
             json,
         }),
@@ -719,14 +735,7 @@ pub fn run(cli: Cli) -> Result<()> {
             k,
             server,
             json,
-        } => crate::client::query(
-            &scan,
-            &map,
-            k,
-            &server.grpc_addr,
-            server.max_message_bytes,
-            json,
-        ),
+        } => crate::client::query(&scan, &map, k, &server.remote(), json),
         Command::Relocalize {
             scan,
             map,
@@ -753,15 +762,7 @@ pub fn run(cli: Cli) -> Result<()> {
                     Some((crate::server::grpc::pb::Pose { m }, radius))
                 }
             };
-            crate::client::relocalize(
-                &scan,
-                &map,
-                k,
-                prior,
-                &server.grpc_addr,
-                server.max_message_bytes,
-                json,
-            )
+            crate::client::relocalize(&scan, &map, k, prior, &server.remote(), json)
         }
         Command::Eval { which } => match which {
             EvalCommand::PlaceRecognition(a) => eval_place_recognition(a, tty),

@@ -6,6 +6,7 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use serde_json::json;
+use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Channel, Endpoint};
 
 use crate::dataset::Dataset;
@@ -14,22 +15,69 @@ use crate::io::Format;
 use crate::server::grpc::pb;
 use pb::placemap_client::PlacemapClient;
 
-/// A client with the server's message limit.
-pub async fn connect(addr: &str, max_message_bytes: usize) -> Result<PlacemapClient<Channel>> {
+/// Where a server is, and how to talk to it.
+#[derive(Debug, Clone)]
+pub struct Remote {
+    /// `HOST:PORT` or a URL.
+    pub addr: String,
+    pub max_message_bytes: usize,
+    /// Sent as `authorization: Bearer KEY` on every call.
+    pub api_key: Option<String>,
+}
+
+impl Remote {
+    pub fn new(addr: impl Into<String>) -> Remote {
+        Remote {
+            addr: addr.into(),
+            max_message_bytes: 64 << 20,
+            api_key: None,
+        }
+    }
+}
+
+/// Adds the API key to every call.
+#[derive(Clone)]
+pub struct Bearer(Option<tonic::metadata::AsciiMetadataValue>);
+
+impl tonic::service::Interceptor for Bearer {
+    fn call(
+        &mut self,
+        mut r: tonic::Request<()>,
+    ) -> std::result::Result<tonic::Request<()>, tonic::Status> {
+        if let Some(v) = &self.0 {
+            r.metadata_mut().insert("authorization", v.clone());
+        }
+        Ok(r)
+    }
+}
+
+/// The generated client, with the key and the message limit.
+pub type Client = PlacemapClient<InterceptedService<Channel, Bearer>>;
+
+/// Connects to a server.
+pub async fn connect(remote: &Remote) -> Result<Client> {
+    let addr = &remote.addr;
     let url = if addr.contains("://") {
         addr.to_string()
     } else {
         format!("http://{addr}")
     };
+    let bearer =
+        match &remote.api_key {
+            None => None,
+            Some(k) => Some(format!("Bearer {k}").parse().map_err(|_| {
+                Error::InvalidArgument("the API key is not printable ASCII".into())
+            })?),
+        };
     let channel = Endpoint::from_shared(url.clone())
         .map_err(|e| Error::InvalidArgument(format!("address {addr:?}: {e}")))?
         .connect_timeout(Duration::from_secs(5))
         .connect()
         .await
         .map_err(|e| Error::Unavailable(format!("connecting to {url}: {e}")))?;
-    Ok(PlacemapClient::new(channel)
-        .max_decoding_message_size(max_message_bytes)
-        .max_encoding_message_size(max_message_bytes))
+    Ok(PlacemapClient::with_interceptor(channel, Bearer(bearer))
+        .max_decoding_message_size(remote.max_message_bytes)
+        .max_encoding_message_size(remote.max_message_bytes))
 }
 
 /// A status as a typed error, so the CLI prints it like any other.
@@ -42,6 +90,9 @@ pub fn error_of(s: tonic::Status) -> Error {
         Code::AlreadyExists => Error::AlreadyExists(m),
         Code::ResourceExhausted => Error::Exhausted(m),
         Code::DeadlineExceeded => Error::DeadlineExceeded(m),
+        Code::Unauthenticated | Code::PermissionDenied => {
+            Error::InvalidArgument(format!("{:?}: {m}", s.code()))
+        }
         _ => Error::Unavailable(format!("{:?}: {m}", s.code())),
     }
 }
@@ -82,8 +133,7 @@ pub struct IngestArgs<'a> {
     pub seq: Option<&'a str>,
     pub stride: usize,
     pub sensor: &'a str,
-    pub addr: &'a str,
-    pub max_message_bytes: usize,
+    pub remote: &'a Remote,
     pub progress: bool,
     pub json: bool,
 }
@@ -127,7 +177,7 @@ pub async fn upload_dataset(a: IngestArgs<'_>) -> Result<IngestReport> {
     let picked: Vec<(usize, std::path::PathBuf)> =
         ds.scans.iter().step_by(a.stride.max(1)).cloned().collect();
     {
-        let mut client = connect(a.addr, a.max_message_bytes).await?;
+        let mut client = connect(a.remote).await?;
         match client
             .create_map(pb::CreateMapRequest {
                 name: a.map.to_string(),
@@ -214,18 +264,11 @@ fn pose_line(p: Option<&pb::Pose>) -> String {
 }
 
 /// `placemap query`: the top-k candidates for a scan.
-pub fn query(
-    scan: &Path,
-    map: &str,
-    k: u32,
-    addr: &str,
-    max_bytes: usize,
-    json_out: bool,
-) -> Result<()> {
+pub fn query(scan: &Path, map: &str, k: u32, remote: &Remote, json_out: bool) -> Result<()> {
     let scan = scan_file(scan)?;
     let rt = runtime()?;
     rt.block_on(async {
-        let mut client = connect(addr, max_bytes).await?;
+        let mut client = connect(remote).await?;
         let t = Instant::now();
         let r = client
             .query(pb::QueryRequest {
@@ -273,14 +316,13 @@ pub fn relocalize(
     map: &str,
     k: u32,
     prior: Option<(pb::Pose, f64)>,
-    addr: &str,
-    max_bytes: usize,
+    remote: &Remote,
     json_out: bool,
 ) -> Result<()> {
     let scan = scan_file(scan)?;
     let rt = runtime()?;
     rt.block_on(async {
-        let mut client = connect(addr, max_bytes).await?;
+        let mut client = connect(remote).await?;
         let t = Instant::now();
         let r = client
             .relocalize(pb::RelocalizeRequest {

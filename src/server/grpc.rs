@@ -9,6 +9,7 @@ use tokio::task::JoinSet;
 use tonic::{Code, Request, Response, Status, Streaming};
 
 use super::App;
+use super::auth::{AuthConfig, Denied, grpc_access};
 use crate::error::{Error, Result};
 use crate::io::{Format, read_cloud_bytes};
 use crate::pose::Pose;
@@ -437,6 +438,7 @@ pub async fn serve(
     stop: impl Future<Output = ()> + Send + 'static,
 ) -> Result<()> {
     let limit = app.config.max_message_bytes;
+    let app_auth = app.config.auth.clone();
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<PlacemapServer<GrpcService>>().await;
     let reflection = tonic_reflection::server::Builder::configure()
@@ -449,10 +451,15 @@ pub async fn serve(
         .max_encoding_message_size(limit);
     // small answers must not wait out Nagle against a delayed ACK (40 ms)
     let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
+    let auth = Arc::new(app_auth);
     tonic::transport::Server::builder()
         .layer(tower::util::MapResponseLayer::new(
             resource_exhausted_for_size,
         ))
+        .layer(tower::layer::layer_fn(move |inner| GrpcAuth {
+            inner,
+            auth: auth.clone(),
+        }))
         .add_service(health_service)
         .add_service(reflection)
         .add_service(placemap)
@@ -470,4 +477,54 @@ fn resource_exhausted_for_size<B>(mut res: http::Response<B>) -> http::Response<
             .insert("grpc-status", http::HeaderValue::from_static("8"));
     }
     res
+}
+
+/// API keys on gRPC: a method's path says what it needs (health and
+/// reflection are open); a missing or unknown key is UNAUTHENTICATED, a
+/// read key on a write PERMISSION_DENIED, answered before any decoding.
+#[derive(Clone)]
+struct GrpcAuth<S> {
+    inner: S,
+    auth: Arc<AuthConfig>,
+}
+
+impl<S, B, R> tower::Service<http::Request<B>> for GrpcAuth<S>
+where
+    S: tower::Service<http::Request<B>, Response = http::Response<R>> + Send,
+    S::Future: Send + 'static,
+    R: Default + Send + 'static,
+    S::Error: Send + 'static,
+{
+    type Response = http::Response<R>;
+    type Error = S::Error;
+    type Future = std::pin::Pin<
+        Box<dyn Future<Output = std::result::Result<Self::Response, Self::Error>> + Send>,
+    >;
+
+    fn poll_ready(
+        &mut self,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<std::result::Result<(), Self::Error>> {
+        self.inner.poll_ready(cx)
+    }
+
+    fn call(&mut self, req: http::Request<B>) -> Self::Future {
+        let need = grpc_access(req.uri().path());
+        let header = req
+            .headers()
+            .get("authorization")
+            .and_then(|v| v.to_str().ok());
+        match self.auth.check(header, need) {
+            Ok(()) => Box::pin(self.inner.call(req)),
+            Err(denied) => {
+                let status = match denied {
+                    Denied::Unauthenticated => {
+                        Status::unauthenticated("an API key is required: authorization: Bearer KEY")
+                    }
+                    Denied::Forbidden => Status::permission_denied("this key may only read"),
+                };
+                Box::pin(async move { Ok(status.into_http()) })
+            }
+        }
+    }
 }

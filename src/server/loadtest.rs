@@ -13,7 +13,7 @@ use std::time::Instant;
 use serde::Serialize;
 
 use super::grpc::pb;
-use crate::client::{IngestArgs, connect, error_of, upload_dataset};
+use crate::client::{Client, IngestArgs, Remote, connect, error_of, upload_dataset};
 use crate::dataset::Dataset;
 use crate::error::{Error, Result};
 use crate::pose::Pose;
@@ -229,8 +229,7 @@ pub fn run(c: &LoadConfig) -> Result<LoadReport> {
         seq: None,
         stride: 1,
         sensor: "hdl64",
-        addr: &server.grpc,
-        max_message_bytes: 64 << 20,
+        remote: &Remote::new(server.grpc.clone()),
         progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
         json: false,
     }))?;
@@ -243,7 +242,7 @@ pub fn run(c: &LoadConfig) -> Result<LoadReport> {
     let server = spawn(&exe, &store, &c.server_env)?;
     let rebuild = rebuild_ms(&server.rest);
     let report = rt.block_on(async {
-        let mut client = connect(&server.grpc, 64 << 20).await?;
+        let mut client = connect(&Remote::new(server.grpc.clone())).await?;
         // warm-up, then Query alone
         for (scan, _) in queries.iter().take(2) {
             client
@@ -356,7 +355,7 @@ fn query_request(scan: &[u8], k: u32) -> pb::QueryRequest {
 
 /// `clients` tasks, each sending `rounds` relocalizations back to back.
 async fn relocalize_load(
-    client: &pb::placemap_client::PlacemapClient<tonic::transport::Channel>,
+    client: &Client,
     rest: &str,
     queries: &[(Vec<u8>, Pose)],
     clients: usize,

@@ -3,6 +3,7 @@
 //! them and the CPU. CPU-heavy calls (ground, features, UOT) run off the
 //! async runtime, so slow queries never hold up health checks.
 
+pub mod auth;
 pub mod batcher;
 pub mod demo;
 pub mod grpc;
@@ -39,8 +40,11 @@ pub struct ServerConfig {
     pub request_timeout_ms: u64,
     /// Keyframes of one upload stream prepared at once.
     pub upload_concurrency: usize,
+    /// Bind beyond loopback without API keys (a trusted network only).
+    pub insecure: bool,
     pub service: ServiceConfig,
     pub batch: BatchConfig,
+    pub auth: auth::AuthConfig,
 }
 
 impl Default for ServerConfig {
@@ -52,14 +56,16 @@ impl Default for ServerConfig {
             max_message_bytes: 64 << 20,
             request_timeout_ms: 30_000,
             upload_concurrency: 2,
+            insecure: false,
             service: ServiceConfig::default(),
             batch: BatchConfig::default(),
+            auth: auth::AuthConfig::default(),
         }
     }
 }
 
 /// The environment variables [`ServerConfig::load`] reads.
-pub const ENV_KEYS: [&str; 11] = [
+pub const ENV_KEYS: [&str; 13] = [
     "PLACEMAP_DATA",
     "PLACEMAP_GRPC_ADDR",
     "PLACEMAP_REST_ADDR",
@@ -71,7 +77,18 @@ pub const ENV_KEYS: [&str; 11] = [
     "PLACEMAP_BATCH_MAX",
     "PLACEMAP_BATCH_WORKERS",
     "PLACEMAP_THREADS",
+    "PLACEMAP_ADMIN_KEYS",
+    "PLACEMAP_READ_KEYS",
 ];
+
+/// A comma-separated key list.
+fn keys(v: &str) -> Vec<String> {
+    v.split(',')
+        .map(str::trim)
+        .filter(|k| !k.is_empty())
+        .map(String::from)
+        .collect()
+}
 
 fn parsed<T: std::str::FromStr>(key: &str, v: &str) -> Result<T> {
     v.parse()
@@ -103,10 +120,30 @@ impl ServerConfig {
                 "PLACEMAP_BATCH_MAX" => c.batch.max_batch = parsed(key, &v)?,
                 "PLACEMAP_BATCH_WORKERS" => c.batch.workers = parsed(key, &v)?,
                 "PLACEMAP_THREADS" => c.batch.threads = parsed(key, &v)?,
+                "PLACEMAP_ADMIN_KEYS" => c.auth.admin_keys = keys(&v),
+                "PLACEMAP_READ_KEYS" => c.auth.read_keys = keys(&v),
                 _ => {}
             }
         }
         Ok(c)
+    }
+
+    /// Without API keys, only loopback may listen unless `insecure` says
+    /// the network is trusted: an anonymous client must not reach a map's
+    /// DELETE from elsewhere by accident.
+    pub fn check_exposure(&self) -> Result<()> {
+        let open = [self.rest_addr, self.grpc_addr]
+            .into_iter()
+            .find(|a| !a.ip().is_loopback());
+        match open {
+            Some(a) if !self.auth.enabled() && !self.insecure => {
+                Err(Error::InvalidArgument(format!(
+                    "refusing to listen on {a} without API keys: set [auth] admin_keys \
+                 (or PLACEMAP_ADMIN_KEYS), or pass --insecure on a trusted network"
+                )))
+            }
+            _ => Ok(()),
+        }
     }
 
     pub fn request_timeout(&self) -> Duration {
@@ -156,6 +193,10 @@ pub fn serve(config: ServerConfig, demo: bool) -> Result<()> {
         .thread_name("placemap-io")
         .build()
         .map_err(|e| Error::Unavailable(format!("starting the runtime: {e}")))?;
+    config.check_exposure()?;
+    if config.insecure && !config.auth.enabled() {
+        tracing::warn!("--insecure: serving without API keys");
+    }
     let app = Arc::new(App::open(config)?);
     let demo_info = if demo {
         Some(demo::ensure_demo_map(&app.service, &app.config.data)?)
@@ -266,5 +307,15 @@ mod tests {
         let back = ServerConfig::load(Some(&file), |_| None).unwrap();
         assert_eq!(back.grpc_addr, ServerConfig::default().grpc_addr);
         assert_eq!(back.batch.queue, ServerConfig::default().batch.queue);
+        // keys from the environment; exposure needs them, or --insecure
+        let env = |k: &str| (k == "PLACEMAP_ADMIN_KEYS").then(|| " a1 , a2,".to_string());
+        let mut c = ServerConfig::load(None, env).unwrap();
+        assert_eq!(c.auth.admin_keys, ["a1", "a2"]);
+        c.rest_addr = "0.0.0.0:8080".parse().unwrap();
+        assert!(c.check_exposure().is_ok());
+        c.auth = Default::default();
+        assert!(c.check_exposure().is_err());
+        c.insecure = true;
+        assert!(c.check_exposure().is_ok());
     }
 }

@@ -322,9 +322,40 @@ pub fn router(app: AppState) -> Router {
         .route("/v1/maps/{map}/query", post(query))
         .route("/v1/maps/{map}/relocalize", post(relocalize))
         .route("/v1/queries", get(queries))
+        .layer(middleware::from_fn_with_state(app.clone(), authorize))
         .layer(middleware::from_fn_with_state(app.clone(), observe))
         .layer(DefaultBodyLimit::max(app.config.max_message_bytes))
         .with_state(app)
+}
+
+/// API keys: a route says what it needs (health, readiness, metrics and
+/// the API description are open); 401 without a known key, 403 for a read
+/// key on a write.
+async fn authorize(State(app): State<AppState>, req: Request, next: Next) -> Response {
+    use super::auth::{Denied, rest_access};
+    let need = rest_access(req.method(), req.uri().path());
+    let header = req
+        .headers()
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok());
+    match app.config.auth.check(header, need) {
+        Ok(()) => next.run(req).await,
+        Err(Denied::Unauthenticated) => {
+            let mut r = Problem(
+                StatusCode::UNAUTHORIZED,
+                "an API key is required: Authorization: Bearer KEY".into(),
+            )
+            .into_response();
+            r.headers_mut().insert(
+                header::WWW_AUTHENTICATE,
+                axum::http::HeaderValue::from_static("Bearer"),
+            );
+            r
+        }
+        Err(Denied::Forbidden) => {
+            Problem(StatusCode::FORBIDDEN, "this key may only read".into()).into_response()
+        }
+    }
 }
 
 /// Counts and times every request, by its route template.

@@ -7,7 +7,6 @@ use std::path::Path;
 use std::time::Duration;
 
 use placemap::server::grpc::pb;
-use placemap::server::grpc::pb::placemap_client::PlacemapClient;
 
 /// The server binary, running; killed on drop, unless stopped by SIGTERM.
 pub struct Server {
@@ -34,10 +33,14 @@ impl Server {
         }
     }
 
-    pub async fn grpc(&self) -> PlacemapClient<tonic::transport::Channel> {
-        placemap::client::connect(&self.grpc.to_string(), 64 << 20)
-            .await
-            .unwrap()
+    pub async fn grpc(&self) -> placemap::client::Client {
+        self.grpc_with_key(None).await
+    }
+
+    pub async fn grpc_with_key(&self, key: Option<&str>) -> placemap::client::Client {
+        let mut remote = placemap::client::Remote::new(self.grpc.to_string());
+        remote.api_key = key.map(String::from);
+        placemap::client::connect(&remote).await.unwrap()
     }
 
     pub fn http(&self, method: &str, path: &str, content_type: Option<&str>, body: &[u8]) -> Http {
@@ -71,6 +74,8 @@ impl Server {
 pub struct Http {
     pub status: u16,
     pub content_type: String,
+    /// The whole head, for other headers.
+    pub head: String,
     pub body: Vec<u8>,
 }
 
@@ -89,6 +94,18 @@ pub fn http(
     content_type: Option<&str>,
     body: &[u8],
 ) -> Http {
+    http_with_key(addr, method, path, None, content_type, body)
+}
+
+/// As [`http`], with `Authorization: Bearer KEY`.
+pub fn http_with_key(
+    addr: SocketAddr,
+    method: &str,
+    path: &str,
+    key: Option<&str>,
+    content_type: Option<&str>,
+    body: &[u8],
+) -> Http {
     let mut s = TcpStream::connect(addr).unwrap();
     s.set_read_timeout(Some(Duration::from_secs(120))).unwrap();
     let mut head = format!(
@@ -97,6 +114,9 @@ pub fn http(
     );
     if let Some(ct) = content_type {
         head.push_str(&format!("Content-Type: {ct}\r\n"));
+    }
+    if let Some(k) = key {
+        head.push_str(&format!("Authorization: Bearer {k}\r\n"));
     }
     head.push_str("\r\n");
     s.write_all(head.as_bytes()).unwrap();
@@ -125,6 +145,7 @@ pub fn http(
     Http {
         status,
         content_type: header("content-type"),
+        head,
         body: rest,
     }
 }
