@@ -95,12 +95,13 @@ async fn upload_query_relocalize_restart() {
     assert_eq!(session.keyframes, frames.len() as u64);
 
     // the map, its session and a keyframe, over both transports
-    let maps = server.http("GET", "/v1/maps", None, b"").json();
+    let maps = server.http("GET", "/v1/maps", None, b"").json().unwrap();
     assert_eq!(maps["maps"][0]["name"], "kitti-00");
     assert_eq!(maps["maps"][0]["indexed_keyframes"], frames.len());
     let sessions = server
         .http("GET", "/v1/maps/kitti-00/sessions", None, b"")
-        .json();
+        .json()
+        .unwrap();
     assert_eq!(sessions["sessions"][0]["complete"], true);
     let kf = g
         .get_keyframe(pb::GetKeyframeRequest {
@@ -121,7 +122,8 @@ async fn upload_query_relocalize_restart() {
             None,
             b"",
         )
-        .json();
+        .json()
+        .unwrap();
     assert_eq!(rest_kf["keypoints"], kf.keypoints);
 
     // query: REST and gRPC agree, and find the revisited place
@@ -132,7 +134,7 @@ async fn upload_query_relocalize_restart() {
         &body,
     );
     assert_eq!(rest.status, 200, "{}", String::from_utf8_lossy(&rest.body));
-    let rest = rest.json();
+    let rest = rest.json().unwrap();
     let grpc = g
         .query(pb::QueryRequest {
             map: "kitti-00".into(),
@@ -185,7 +187,7 @@ async fn upload_query_relocalize_restart() {
         &body,
     );
     assert_eq!(rr.status, 200, "{}", String::from_utf8_lossy(&rr.body));
-    let rr = rr.json();
+    let rr = rr.json().unwrap();
     let m: Vec<f64> = serde_json::from_value(rr["pose"].clone()).unwrap();
     let (rot, te) = pose_error(&m, &truth);
     assert!(
@@ -285,7 +287,10 @@ async fn upload_query_relocalize_restart() {
         text.contains("op=\"POST /v1/maps/{map}/query\",status=\"200\""),
         "{text}"
     );
-    let history = server.http("GET", "/v1/queries?limit=2", None, b"").json();
+    let history = server
+        .http("GET", "/v1/queries?limit=2", None, b"")
+        .json()
+        .unwrap();
     assert_eq!(history["queries"].as_array().unwrap().len(), 2);
     assert_eq!(history["queries"][0]["kind"], "relocalize");
     let logged: Vec<f64> = serde_json::from_value(history["queries"][0]["pose"].clone()).unwrap();
@@ -331,7 +336,8 @@ fn small_map(server: &Server, drive: &Drive, name: &str) -> (Vec<u8>, Pose) {
     assert_eq!(made.status, 201, "{}", String::from_utf8_lossy(&made.body));
     let s = server
         .http("POST", &format!("/v1/maps/{name}/sessions"), None, b"")
-        .json()["session"]
+        .json()
+        .unwrap()["session"]
         .as_u64()
         .unwrap();
     for i in [0, 10, 20] {
@@ -379,7 +385,7 @@ async fn bad_input_gets_its_status_and_the_server_keeps_serving() {
             String::from_utf8_lossy(&r.body)
         );
         assert_eq!(r.content_type, "application/problem+json", "{what}");
-        let doc = r.json();
+        let doc = r.json().unwrap();
         assert_eq!(doc["status"], status, "{what}");
         assert!(!doc["detail"].as_str().unwrap().is_empty(), "{what}");
     };
@@ -580,7 +586,8 @@ async fn bad_input_gets_its_status_and_the_server_keeps_serving() {
     assert_eq!(names, ["a", "b", "c", "m"]);
     let p1 = server
         .http("GET", "/v1/maps/m/sessions?limit=1", None, b"")
-        .json();
+        .json()
+        .unwrap();
     assert_eq!(p1["sessions"].as_array().unwrap().len(), 1);
     let c = p1["next_cursor"].as_str().unwrap().to_string();
     let p2 = server
@@ -590,7 +597,8 @@ async fn bad_input_gets_its_status_and_the_server_keeps_serving() {
             None,
             b"",
         )
-        .json();
+        .json()
+        .unwrap();
     assert_eq!(p2["sessions"][0]["complete"], false);
     assert!(p2["next_cursor"].is_null());
 
@@ -627,7 +635,7 @@ async fn bad_input_gets_its_status_and_the_server_keeps_serving() {
         "{}",
         String::from_utf8_lossy(&by_form.body)
     );
-    let ids = |r: &common::server::Http| r.json()["candidates"].clone();
+    let ids = |r: &common::server::Http| r.json().unwrap()["candidates"].clone();
     let by_bin = query(&good, bin, "/v1/maps/m/query?k=2");
     assert_eq!(ids(&by_pcd), ids(&by_bin));
     assert_eq!(ids(&by_form), ids(&by_bin));
@@ -642,7 +650,10 @@ async fn bad_input_gets_its_status_and_the_server_keeps_serving() {
     assert_eq!(server.http("GET", "/healthz", None, b"").status, 200);
     let ok = query(&good, bin, "/v1/maps/m/query?k=2");
     assert_eq!(ok.status, 200);
-    assert_eq!(ok.json()["candidates"].as_array().unwrap().len(), 2);
+    assert_eq!(
+        ok.json().unwrap()["candidates"].as_array().unwrap().len(),
+        2
+    );
     let del = server.http("DELETE", "/v1/maps/a", None, b"");
     assert_eq!(del.status, 204);
     problem(

@@ -301,6 +301,7 @@ fn tempfile_dir(work: &Path) -> Result<PathBuf> {
 /// its `/metrics` over a bare HTTP/1.1 GET.
 fn rebuild_ms(rest: &str) -> Option<f64> {
     http_get(rest, "/metrics")?
+        .1
         .lines()
         .find_map(|l| l.strip_prefix("placemap_index_rebuild_seconds "))?
         .trim()
@@ -309,18 +310,10 @@ fn rebuild_ms(rest: &str) -> Option<f64> {
         .map(|s| s * 1e3)
 }
 
-/// A bare HTTP/1.1 GET: the response, head and body, as text.
-fn http_get(rest: &str, path: &str) -> Option<String> {
-    use std::io::{Read, Write};
-    let mut s = std::net::TcpStream::connect(rest).ok()?;
-    write!(
-        s,
-        "GET {path} HTTP/1.1\r\nHost: {rest}\r\nConnection: close\r\n\r\n"
-    )
-    .ok()?;
-    let mut text = String::new();
-    s.read_to_string(&mut text).ok()?;
-    Some(text)
+/// A bare GET: the status and the body as text.
+fn http_get(rest: &str, path: &str) -> Option<(u16, String)> {
+    let r = super::http1::request(rest.parse().ok()?, "GET", path, Default::default()).ok()?;
+    Some((r.status, String::from_utf8_lossy(&r.body).into_owned()))
 }
 
 /// `/healthz` every 50 ms until `stop`: each answer's latency (ms), and
@@ -334,7 +327,7 @@ fn probe_health(
     while !stop.load(Ordering::Relaxed) {
         let t = Instant::now();
         match http_get(&rest, "/healthz") {
-            Some(r) if r.starts_with("HTTP/1.1 200") => ms.push(t.elapsed().as_secs_f64() * 1e3),
+            Some((200, _)) => ms.push(t.elapsed().as_secs_f64() * 1e3),
             _ => failed += 1,
         }
         std::thread::sleep(std::time::Duration::from_millis(50));

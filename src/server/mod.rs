@@ -7,6 +7,7 @@ pub mod auth;
 pub mod batcher;
 pub mod demo;
 pub mod grpc;
+pub mod http1;
 pub mod loadtest;
 pub mod metrics;
 pub mod rest;

@@ -1,8 +1,7 @@
 //! A real `placemap serve` on ephemeral loopback ports, and a minimal
 //! HTTP/1.1 client, for the transport tests.
 
-use std::io::{Read, Write};
-use std::net::{SocketAddr, TcpStream};
+use std::net::SocketAddr;
 use std::path::Path;
 use std::time::Duration;
 
@@ -69,24 +68,9 @@ impl Server {
     }
 }
 
-/// An HTTP response.
-#[derive(Debug)]
-pub struct Http {
-    pub status: u16,
-    pub content_type: String,
-    /// The whole head, for other headers.
-    pub head: String,
-    pub body: Vec<u8>,
-}
+pub use placemap::server::http1::Http;
 
-impl Http {
-    pub fn json(&self) -> serde_json::Value {
-        serde_json::from_slice(&self.body)
-            .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&self.body)))
-    }
-}
-
-/// One request on its own connection (`Connection: close`), read to EOF.
+/// One request on its own connection; panics if the server is not there.
 pub fn http(
     addr: SocketAddr,
     method: &str,
@@ -106,63 +90,12 @@ pub fn http_with_key(
     content_type: Option<&str>,
     body: &[u8],
 ) -> Http {
-    let mut s = TcpStream::connect(addr).unwrap();
-    s.set_read_timeout(Some(Duration::from_secs(120))).unwrap();
-    let mut head = format!(
-        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nContent-Length: {}\r\n",
-        body.len()
-    );
-    if let Some(ct) = content_type {
-        head.push_str(&format!("Content-Type: {ct}\r\n"));
-    }
-    if let Some(k) = key {
-        head.push_str(&format!("Authorization: Bearer {k}\r\n"));
-    }
-    head.push_str("\r\n");
-    s.write_all(head.as_bytes()).unwrap();
-    // a server may answer (413) and close before reading a big body
-    let _ = s.write_all(body);
-    let mut raw = Vec::new();
-    let _ = s.read_to_end(&mut raw);
-    let split = raw
-        .windows(4)
-        .position(|w| w == b"\r\n\r\n")
-        .unwrap_or_else(|| panic!("no HTTP head in {:?}", String::from_utf8_lossy(&raw)));
-    let head = String::from_utf8_lossy(&raw[..split]).to_string();
-    let mut rest = raw[split + 4..].to_vec();
-    let status: u16 = head.split_whitespace().nth(1).unwrap().parse().unwrap();
-    let header = |name: &str| {
-        head.lines()
-            .find_map(|l| {
-                let (k, v) = l.split_once(':')?;
-                k.eq_ignore_ascii_case(name).then(|| v.trim().to_string())
-            })
-            .unwrap_or_default()
+    let send = placemap::server::http1::Send {
+        content_type,
+        key,
+        body,
     };
-    if header("transfer-encoding").eq_ignore_ascii_case("chunked") {
-        rest = dechunk(&rest);
-    }
-    Http {
-        status,
-        content_type: header("content-type"),
-        head,
-        body: rest,
-    }
-}
-
-fn dechunk(mut b: &[u8]) -> Vec<u8> {
-    let mut out = Vec::new();
-    loop {
-        let Some(eol) = b.windows(2).position(|w| w == b"\r\n") else {
-            return out;
-        };
-        let n = usize::from_str_radix(String::from_utf8_lossy(&b[..eol]).trim(), 16).unwrap_or(0);
-        if n == 0 {
-            return out;
-        }
-        out.extend_from_slice(&b[eol + 2..eol + 2 + n]);
-        b = &b[eol + 4 + n..];
-    }
+    placemap::server::http1::request(addr, method, path, send).unwrap()
 }
 
 /// A cloud as KITTI `.bin` bytes, as a client would send a file.
