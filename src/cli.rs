@@ -114,6 +114,28 @@ pub enum Command {
     /// Run the map server: gRPC and REST over the embedded store. Settings
     /// come from `--config`, then `PLACEMAP_*` variables, then these flags.
     Serve(ServeArgs),
+    /// Kill the server (SIGKILL) at random moments while clients stream
+    /// keyframes, restart it, and check the store against what the clients
+    /// were told. Exits non-zero on any violation.
+    Crashtest {
+        #[arg(long, default_value_t = 20)]
+        kills: usize,
+        #[arg(long, default_value_t = 3)]
+        clients: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Scans the clients send (the first 4 `.bin`, every 4th point).
+        #[arg(long, default_value = "../shared/data/kitti/00/velodyne")]
+        scans: PathBuf,
+        /// Start from a copy of this store (e.g. an older schema's).
+        #[arg(long)]
+        from: Option<PathBuf>,
+        /// The store the server uses (made afresh).
+        #[arg(long, default_value = "placemap-crashtest")]
+        data: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
     /// Stream a dataset to a running server as one session (gRPC).
     Ingest {
         /// A sequence folder, or a KITTI root with `--seq`.
@@ -597,6 +619,26 @@ fn walk_size(p: &Path) -> u64 {
     }
 }
 
+/// The crash harness's scans: the first four of a folder, every 4th point
+/// (light enough that a debug build ingests several a second).
+pub fn crashtest_scans(dir: &Path) -> Result<Vec<Vec<u8>>> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| Error::io(dir, e))?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "bin"))
+        .collect();
+    files.sort();
+    files
+        .iter()
+        .take(4)
+        .map(|f| {
+            let c = read_cloud(f)?;
+            Ok(crate::io::kitti_bin_bytes(&c.select(|i| i % 4 == 0)))
+        })
+        .collect()
+}
+
 /// `placemap serve`: file, then environment, then flags.
 fn serve(a: ServeArgs) -> Result<()> {
     let mut config =
@@ -711,6 +753,54 @@ pub fn run(cli: Cli) -> Result<()> {
             json,
         } => register(&source, &target, weighting, sensor, keypoints, json),
         Command::Serve(a) => serve(a),
+        Command::Crashtest {
+            kills,
+            clients,
+            seed,
+            scans,
+            from,
+            data,
+            json,
+        } => {
+            let exe = std::env::current_exe().map_err(|e| Error::io(Path::new("placemap"), e))?;
+            let config = crate::server::crashtest::CrashConfig {
+                exe,
+                data,
+                from,
+                kills,
+                clients,
+                seed,
+                scans: crashtest_scans(&scans)?,
+            };
+            let r = crate::server::crashtest::run(&config)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r).unwrap_or_default());
+            } else {
+                println!(
+                    "{} kills ({} at start-up), {} checks: {} keyframes acknowledged, {} more durable unacknowledged, {} sessions ({} completed); longest restart {:.0} ms; {:.0} s",
+                    r.kills,
+                    r.kills_at_startup,
+                    r.checks,
+                    r.acknowledged_keyframes,
+                    r.durable_unacknowledged,
+                    r.sessions,
+                    r.sessions_completed,
+                    r.restart_ms_max,
+                    r.seconds
+                );
+                for v in &r.violations {
+                    println!("VIOLATION: {v}");
+                }
+            }
+            if r.violations.is_empty() {
+                Ok(())
+            } else {
+                Err(Error::Store(format!(
+                    "{} invariant violations",
+                    r.violations.len()
+                )))
+            }
+        }
         Command::Ingest {
             dataset,
             map,

@@ -170,6 +170,19 @@ pub struct KeyframeSummary {
     pub feature_dim: u32,
     pub ring_key: Vec<f32>,
     pub mean_ground_probability: f64,
+    /// A fingerprint of the stored record (see [`Store::keyframe_digest`]).
+    pub digest: String,
+    /// In the place index (its session is complete).
+    pub indexed: bool,
+}
+
+/// A keyframe in a session listing.
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct KeyframeEntry {
+    pub id: u64,
+    pub time: f64,
+    pub digest: String,
+    pub indexed: bool,
 }
 
 /// A page of a listing and the cursor of the next (none at the end).
@@ -427,7 +440,61 @@ impl MapService {
                 .to_vec(),
             mean_ground_probability: pg.iter().map(|&v| v as f64).sum::<f64>()
                 / pg.len().max(1) as f64,
+            digest: self.store.keyframe_digest(map_id, id)?,
+            indexed: self.is_indexed(map, id),
         })
+    }
+
+    fn is_indexed(&self, map: &str, id: u64) -> bool {
+        self.read().get(map).is_some_and(|m| m.index.contains(id))
+    }
+
+    /// The fingerprint of a stored keyframe (cheap: no decoding).
+    pub fn keyframe_digest(&self, map: &str, id: u64) -> Result<String> {
+        self.store.keyframe_digest(self.map_id(map)?, id)
+    }
+
+    /// A page of a session's keyframes by id, after `cursor` (an id).
+    pub fn session_keyframes(
+        &self,
+        map: &str,
+        session: u64,
+        limit: usize,
+        cursor: Option<&str>,
+    ) -> Result<Page<KeyframeEntry>> {
+        if limit == 0 || limit > MAX_PAGE {
+            return Err(Error::InvalidArgument(format!(
+                "limit = {limit}: 1 to {MAX_PAGE}"
+            )));
+        }
+        let map_id = self.map_id(map)?;
+        self.store.session(map_id, session)?;
+        let after = cursor
+            .map(|c| {
+                c.parse::<u64>()
+                    .map_err(|_| Error::InvalidArgument(format!("cursor {c:?}")))
+            })
+            .transpose()?;
+        let ids: Vec<u64> = self
+            .store
+            .session_keyframes(map_id, session)?
+            .into_iter()
+            .filter(|&id| after.is_none_or(|a| id > a))
+            .collect();
+        let mut items = Vec::new();
+        for &id in ids.iter().take(limit) {
+            let kf = self.store.keyframe(map_id, id)?;
+            items.push(KeyframeEntry {
+                id,
+                time: kf.time,
+                digest: self.store.keyframe_digest(map_id, id)?,
+                indexed: self.is_indexed(map, id),
+            });
+        }
+        let next_cursor = (ids.len() > limit)
+            .then(|| items.last().map(|k| k.id.to_string()))
+            .flatten();
+        Ok(Page { items, next_cursor })
     }
 
     /// Makes everything written so far durable (shutdown; the query log).

@@ -34,6 +34,7 @@ fn every_route_is_documented() {
         ("/v1/maps/{map}/sessions", "post"),
         ("/v1/maps/{map}/sessions", "get"),
         ("/v1/maps/{map}/sessions/{session}/keyframes", "post"),
+        ("/v1/maps/{map}/sessions/{session}/keyframes", "get"),
         ("/v1/maps/{map}/sessions/{session}/complete", "post"),
         ("/v1/maps/{map}/keyframes/{id}", "get"),
         ("/v1/maps/{map}/query", "post"),

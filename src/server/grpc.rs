@@ -259,6 +259,8 @@ impl Placemap for GrpcService {
                 feature_dim: k.feature_dim,
                 ring_key: k.ring_key,
                 mean_ground_probability: k.mean_ground_probability,
+                digest: k.digest,
+                indexed: k.indexed,
             })
         })
         .await

@@ -5,6 +5,7 @@
 
 pub mod auth;
 pub mod batcher;
+pub mod crashtest;
 pub mod demo;
 pub mod grpc;
 pub mod http1;

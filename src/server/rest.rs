@@ -229,6 +229,14 @@ pub struct SessionCreated {
 #[derive(Serialize, ToSchema)]
 pub struct KeyframeCreated {
     keyframe: u64,
+    /// The stored record's fingerprint, to check it later byte for byte.
+    digest: String,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct KeyframesPage {
+    keyframes: Vec<crate::service::KeyframeEntry>,
+    next_cursor: Option<String>,
 }
 
 #[derive(Serialize, ToSchema)]
@@ -280,6 +288,7 @@ pub struct Paging {
         create_session,
         list_sessions,
         add_keyframe,
+        list_keyframes,
         complete_session,
         get_keyframe,
         query,
@@ -312,7 +321,7 @@ pub fn router(app: AppState) -> Router {
         )
         .route(
             "/v1/maps/{map}/sessions/{session}/keyframes",
-            post(add_keyframe),
+            post(add_keyframe).get(list_keyframes),
         )
         .route(
             "/v1/maps/{map}/sessions/{session}/complete",
@@ -503,12 +512,42 @@ async fn add_keyframe(
         Some(t) => t.parse().map_err(|_| bad(format!("time = {t:?}")))?,
     };
     let s = app.service.clone();
-    let id = blocking(&app, move || {
-        s.add_keyframe(&map, session, &cloud, pose, time)
+    let (id, digest) = blocking(&app, move || {
+        let id = s.add_keyframe(&map, session, &cloud, pose, time)?;
+        Ok((id, s.keyframe_digest(&map, id)?))
     })
     .await?;
     app.metrics.keyframe_ingested();
-    Ok((StatusCode::CREATED, Json(KeyframeCreated { keyframe: id })).into_response())
+    Ok((
+        StatusCode::CREATED,
+        Json(KeyframeCreated {
+            keyframe: id,
+            digest,
+        }),
+    )
+        .into_response())
+}
+
+/// A session's keyframes, by id: time, fingerprint, and whether indexed.
+#[utoipa::path(get, path = "/v1/maps/{map}/sessions/{session}/keyframes",
+    params(("map" = String, Path, description = "map name"), ("session" = u64, Path, description = "session id"), Paging),
+    responses((status = 200, body = KeyframesPage), (status = 404, body = ProblemDoc, content_type = "application/problem+json")))]
+async fn list_keyframes(
+    State(app): State<AppState>,
+    UrlPath((map, session)): UrlPath<(String, u64)>,
+    Query(p): Query<Paging>,
+) -> Reply {
+    let s = app.service.clone();
+    let limit = p.limit.unwrap_or(100);
+    let page = blocking(&app, move || {
+        s.session_keyframes(&map, session, limit, p.cursor.as_deref())
+    })
+    .await?;
+    Ok(Json(KeyframesPage {
+        keyframes: page.items,
+        next_cursor: page.next_cursor,
+    })
+    .into_response())
 }
 
 /// Completes a session: its keyframes enter the index.

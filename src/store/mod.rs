@@ -63,6 +63,14 @@ fn key3(a: u64, b: u64, c: u64) -> [u8; 24] {
     k
 }
 
+/// FNV-1a over bytes, as 16 hex digits.
+pub fn digest(bytes: &[u8]) -> String {
+    let h = bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| {
+        (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3)
+    });
+    format!("{h:016x}")
+}
+
 /// Unix seconds.
 pub fn now() -> f64 {
     std::time::SystemTime::now()
@@ -317,6 +325,17 @@ impl Store {
             .get(key2(map, id))?
             .ok_or_else(|| Error::NotFound(format!("keyframe {id}")))?;
         Store::decode_keyframe(&v)
+    }
+
+    /// A fingerprint of a keyframe's stored bytes (FNV-1a, 64 bits, hex):
+    /// what a client compares to tell that a keyframe is byte-identical to
+    /// the one it was acknowledged as.
+    pub fn keyframe_digest(&self, map: u64, id: u64) -> Result<String> {
+        let v = self
+            .keyframes
+            .get(key2(map, id))?
+            .ok_or_else(|| Error::NotFound(format!("keyframe {id}")))?;
+        Ok(digest(&v))
     }
 
     /// A map's keyframes in id order, decoded as the iterator advances.

@@ -1,0 +1,493 @@
+//! `placemap crashtest`: the server binary is killed with SIGKILL at random
+//! moments while several clients stream keyframes into it, and at start-up
+//! (index rebuild, migrations); after every kill it is restarted and the
+//! store checked against what the clients were told (qdrant's crasher,
+//! sled's crash tests). The invariants:
+//!
+//! - every acknowledged keyframe is there, byte-identical (its digest);
+//! - no phantom keyframes (each stored one was sent) and no duplicates;
+//! - a session acknowledged complete is complete; one never asked to
+//!   complete is not;
+//! - the index equals the store: a keyframe is indexed exactly when its
+//!   session is complete, and the map's index holds all of those;
+//! - everything present at the first start (a fixture) stays as it was.
+
+use std::collections::{BTreeMap, HashMap, HashSet};
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+
+use super::http1::{Send, request};
+use super::loadtest::{Spawned, spawn};
+use crate::error::{Error, Result};
+use crate::sim::noise::SimRng;
+
+/// What to crash, and how often.
+pub struct CrashConfig {
+    /// The `placemap` binary to run as the server.
+    pub exe: PathBuf,
+    /// The store (made fresh, or a copy of `from`).
+    pub data: PathBuf,
+    pub from: Option<PathBuf>,
+    pub kills: usize,
+    pub clients: usize,
+    pub seed: u64,
+    /// Scans the clients send (KITTI `.bin` bytes), round robin.
+    pub scans: Vec<Vec<u8>>,
+}
+
+#[derive(Debug, Default, Clone, Serialize)]
+pub struct CrashReport {
+    pub kills: usize,
+    /// Of those, while starting (rebuild or migration).
+    pub kills_at_startup: usize,
+    pub acknowledged_keyframes: usize,
+    /// Stored though the kill came before the answer: allowed, counted.
+    pub durable_unacknowledged: usize,
+    pub sessions: usize,
+    pub sessions_completed: usize,
+    pub checks: usize,
+    pub violations: Vec<String>,
+    pub restart_ms_max: f64,
+    pub seconds: f64,
+}
+
+/// What the clients were told, and what they sent.
+#[derive(Default)]
+struct Ledger {
+    /// (session, id) → digest, once acknowledged.
+    acked: HashMap<u64, (u64, String)>,
+    /// Times sent (each keyframe's time is unique: it names it).
+    sent_times: HashSet<u64>,
+    /// Sessions the server said it created; and which it said completed,
+    /// and which a client asked to complete (answer or not).
+    sessions: HashSet<u64>,
+    completed: HashSet<u64>,
+    asked_complete: HashSet<u64>,
+    /// Keyframe id → digest at the first start (the fixture's).
+    baseline: BTreeMap<u64, String>,
+}
+
+const MAP: &str = "crash";
+
+fn http(
+    addr: SocketAddr,
+    method: &str,
+    path: &str,
+    ct: Option<&str>,
+    body: &[u8],
+) -> Result<super::http1::Http> {
+    request(
+        addr,
+        method,
+        path,
+        Send {
+            content_type: ct,
+            key: None,
+            body,
+        },
+    )
+}
+
+/// Every keyframe of every session of every map: (map, session, id, time,
+/// digest, indexed), with each session's completeness and each map's
+/// indexed count.
+struct Snapshot {
+    keyframes: Vec<(String, u64, u64, f64, String, bool)>,
+    sessions: Vec<(String, u64, bool, u64)>,
+    indexed: HashMap<String, u64>,
+}
+
+fn pages(addr: SocketAddr, path: &str, field: &str) -> Result<Vec<serde_json::Value>> {
+    let mut out = Vec::new();
+    let mut cursor: Option<String> = None;
+    loop {
+        let sep = if path.contains('?') { '&' } else { '?' };
+        let url = match &cursor {
+            None => format!("{path}{sep}limit=1000"),
+            Some(c) => format!("{path}{sep}limit=1000&cursor={c}"),
+        };
+        let r = http(addr, "GET", &url, None, b"")?;
+        if r.status != 200 {
+            return Err(Error::Unavailable(format!("GET {url}: {}", r.status)));
+        }
+        let v = r.json()?;
+        out.extend(v[field].as_array().cloned().unwrap_or_default());
+        match v["next_cursor"].as_str() {
+            Some(c) => cursor = Some(c.to_string()),
+            None => return Ok(out),
+        }
+    }
+}
+
+fn snapshot(addr: SocketAddr) -> Result<Snapshot> {
+    let mut snap = Snapshot {
+        keyframes: Vec::new(),
+        sessions: Vec::new(),
+        indexed: HashMap::new(),
+    };
+    for m in pages(addr, "/v1/maps", "maps")? {
+        let name = m["name"].as_str().unwrap_or_default().to_string();
+        snap.indexed
+            .insert(name.clone(), m["indexed_keyframes"].as_u64().unwrap_or(0));
+        for s in pages(addr, &format!("/v1/maps/{name}/sessions"), "sessions")? {
+            let id = s["id"].as_u64().unwrap_or(0);
+            let complete = s["complete"].as_bool().unwrap_or(false);
+            snap.sessions.push((
+                name.clone(),
+                id,
+                complete,
+                s["keyframes"].as_u64().unwrap_or(0),
+            ));
+            let path = format!("/v1/maps/{name}/sessions/{id}/keyframes");
+            for k in pages(addr, &path, "keyframes")? {
+                snap.keyframes.push((
+                    name.clone(),
+                    id,
+                    k["id"].as_u64().unwrap_or(0),
+                    k["time"].as_f64().unwrap_or(-1.0),
+                    k["digest"].as_str().unwrap_or_default().to_string(),
+                    k["indexed"].as_bool().unwrap_or(false),
+                ));
+            }
+        }
+    }
+    Ok(snap)
+}
+
+/// The invariants, against the ledger; violations are described.
+fn check(snap: &Snapshot, ledger: &Ledger, report: &mut CrashReport) {
+    report.checks += 1;
+    let mut bad = |m: String| {
+        if report.violations.len() < 50 {
+            report.violations.push(m);
+        }
+    };
+    let stored: HashMap<u64, &(String, u64, u64, f64, String, bool)> =
+        snap.keyframes.iter().map(|k| (k.2, k)).collect();
+    for (id, (session, digest)) in &ledger.acked {
+        match stored.get(id) {
+            None => bad(format!(
+                "acknowledged keyframe {id} (session {session}) is gone"
+            )),
+            Some(k) if &k.4 != digest => {
+                bad(format!("keyframe {id} changed: {} → {}", digest, k.4))
+            }
+            Some(k) if k.1 != *session => bad(format!("keyframe {id} moved to session {}", k.1)),
+            _ => {}
+        }
+    }
+    for (id, digest) in &ledger.baseline {
+        match stored.get(id) {
+            Some(k) if &k.4 == digest => {}
+            _ => bad(format!(
+                "keyframe {id} of the first start is gone or changed"
+            )),
+        }
+    }
+    let mut times = HashSet::new();
+    let complete: HashMap<u64, bool> = snap.sessions.iter().map(|s| (s.1, s.2)).collect();
+    let mut per_session: HashMap<u64, u64> = HashMap::new();
+    for (map, session, id, time, _, indexed) in &snap.keyframes {
+        *per_session.entry(*session).or_default() += 1;
+        if map == MAP {
+            let t = *time as u64;
+            if !ledger.sent_times.contains(&t) {
+                bad(format!("phantom keyframe {id}: time {time} was never sent"));
+            }
+            if !times.insert(t) {
+                bad(format!("duplicate keyframe {id}: time {time} stored twice"));
+            }
+        }
+        let want = complete.get(session).copied().unwrap_or(false);
+        if *indexed != want {
+            bad(format!(
+                "keyframe {id}: indexed {indexed} but its session {session} complete {want}"
+            ));
+        }
+    }
+    for (map, id, is_complete, count) in &snap.sessions {
+        if ledger.completed.contains(id) && !is_complete {
+            bad(format!(
+                "session {id} was acknowledged complete, and is not"
+            ));
+        }
+        if map == MAP && *is_complete && !ledger.asked_complete.contains(id) {
+            bad(format!("session {id} is complete, and no client asked"));
+        }
+        let listed = per_session.get(id).copied().unwrap_or(0);
+        if listed != *count {
+            bad(format!(
+                "session {id} counts {count} keyframes and lists {listed}"
+            ));
+        }
+    }
+    for (map, n) in &snap.indexed {
+        let want = snap
+            .keyframes
+            .iter()
+            .filter(|k| &k.0 == map && complete.get(&k.1).copied().unwrap_or(false))
+            .count() as u64;
+        if *n != want {
+            bad(format!(
+                "map {map} indexes {n} keyframes; its complete sessions hold {want}"
+            ));
+        }
+    }
+}
+
+fn kill(s: &mut Spawned) {
+    let _ = s.child.kill(); // SIGKILL on Unix
+    let _ = s.child.wait();
+}
+
+fn lock(l: &Mutex<Ledger>) -> std::sync::MutexGuard<'_, Ledger> {
+    l.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// One client: sessions of a few keyframes each, completed or abandoned.
+fn client(
+    addr: SocketAddr,
+    ledger: Arc<Mutex<Ledger>>,
+    scans: Arc<Vec<Vec<u8>>>,
+    mut rng: SimRng,
+    next_time: Arc<std::sync::atomic::AtomicU64>,
+    stop: Arc<AtomicBool>,
+) {
+    while !stop.load(Ordering::Relaxed) {
+        let Ok(r) = http(addr, "POST", &format!("/v1/maps/{MAP}/sessions"), None, b"") else {
+            return;
+        };
+        let Some(session) = r.json().ok().and_then(|v| v["session"].as_u64()) else {
+            return;
+        };
+        lock(&ledger).sessions.insert(session);
+        let n = 1 + (rng.range(0.0, 4.0) as usize);
+        for _ in 0..n {
+            let t = next_time.fetch_add(1, Ordering::Relaxed);
+            let scan = &scans[(t as usize) % scans.len()];
+            let pose = format!("1,0,0,{t},0,1,0,0,0,0,1,0");
+            let path = format!("/v1/maps/{MAP}/sessions/{session}/keyframes?pose={pose}&time={t}");
+            lock(&ledger).sent_times.insert(t);
+            let Ok(r) = http(addr, "POST", &path, Some("application/octet-stream"), scan) else {
+                return;
+            };
+            let Ok(v) = r.json() else { return };
+            if r.status != 201 {
+                return;
+            }
+            let (Some(id), Some(d)) = (v["keyframe"].as_u64(), v["digest"].as_str()) else {
+                return;
+            };
+            lock(&ledger).acked.insert(id, (session, d.to_string()));
+        }
+        // most sessions complete; some are abandoned, as a dead job's are
+        if rng.range(0.0, 1.0) < 0.7 {
+            lock(&ledger).asked_complete.insert(session);
+            let path = format!("/v1/maps/{MAP}/sessions/{session}/complete");
+            match http(addr, "POST", &path, None, b"") {
+                Ok(r) if r.status == 200 => {
+                    lock(&ledger).completed.insert(session);
+                }
+                _ => return,
+            }
+        }
+    }
+}
+
+/// Runs the harness; the report lists every violation found.
+pub fn run(c: &CrashConfig) -> Result<CrashReport> {
+    let t0 = Instant::now();
+    let _ = std::fs::remove_dir_all(&c.data);
+    if let Some(from) = &c.from {
+        copy_dir(from, &c.data)?;
+    }
+    let mut rng = SimRng::new(c.seed);
+    let mut report = CrashReport::default();
+    let ledger = Arc::new(Mutex::new(Ledger::default()));
+    let scans = Arc::new(c.scans.clone());
+    let next_time = Arc::new(std::sync::atomic::AtomicU64::new(1));
+    let env: Vec<(String, String)> = vec![("RUST_LOG".into(), "error".into())];
+    let mut first = true;
+    while report.kills < c.kills {
+        // a kill during start-up (migrations at the first, index rebuilds
+        // later) one time in four, and always first
+        if first || rng.range(0.0, 1.0) < 0.25 {
+            let mut child = Command::new(&c.exe)
+                .args([
+                    "serve",
+                    "--rest-addr",
+                    "127.0.0.1:0",
+                    "--grpc-addr",
+                    "127.0.0.1:0",
+                ])
+                .arg("--data")
+                .arg(&c.data)
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .spawn()
+                .map_err(|e| Error::Unavailable(format!("starting the server: {e}")))?;
+            std::thread::sleep(Duration::from_millis(rng.range(0.0, 60.0) as u64));
+            let _ = child.kill();
+            let _ = child.wait();
+            report.kills += 1;
+            report.kills_at_startup += 1;
+            first = false;
+            continue;
+        }
+        let t = Instant::now();
+        let mut server = spawn(&c.exe, &c.data, &env)?;
+        report.restart_ms_max = report.restart_ms_max.max(t.elapsed().as_secs_f64() * 1e3);
+        let addr: SocketAddr = server
+            .rest
+            .parse()
+            .map_err(|_| Error::Unavailable(format!("REST address {:?}", server.rest)))?;
+        let snap = snapshot(addr)?;
+        {
+            let mut l = lock(&ledger);
+            if l.baseline.is_empty() {
+                l.baseline = snap
+                    .keyframes
+                    .iter()
+                    .filter(|k| k.0 != MAP)
+                    .map(|k| (k.2, k.4.clone()))
+                    .collect();
+            }
+            check(&snap, &l, &mut report);
+        }
+        let made = http(
+            addr,
+            "POST",
+            "/v1/maps",
+            Some("application/json"),
+            br#"{"name": "crash"}"#,
+        )?;
+        if made.status != 201 && made.status != 409 {
+            return Err(Error::Unavailable(format!(
+                "creating the map: {}",
+                made.status
+            )));
+        }
+        let stop = Arc::new(AtomicBool::new(false));
+        let workers: Vec<_> = (0..c.clients)
+            .map(|w| {
+                let (l, s, n, st) = (
+                    ledger.clone(),
+                    scans.clone(),
+                    next_time.clone(),
+                    stop.clone(),
+                );
+                let r = SimRng::new(c.seed ^ ((report.kills as u64) << 8) ^ w as u64);
+                std::thread::spawn(move || client(addr, l, s, r, n, st))
+            })
+            .collect();
+        std::thread::sleep(Duration::from_millis(rng.range(150.0, 1500.0) as u64));
+        kill(&mut server);
+        stop.store(true, Ordering::Relaxed);
+        for w in workers {
+            let _ = w.join();
+        }
+        report.kills += 1;
+    }
+    // the last word: a clean start, the invariants, a clean stop
+    let mut server = spawn(&c.exe, &c.data, &env)?;
+    let addr: SocketAddr = server
+        .rest
+        .parse()
+        .map_err(|_| Error::Unavailable("REST address".into()))?;
+    let snap = snapshot(addr)?;
+    let l = lock(&ledger);
+    check(&snap, &l, &mut report);
+    kill(&mut server);
+    let acked: HashSet<u64> = l.acked.keys().copied().collect();
+    report.acknowledged_keyframes = acked.len();
+    report.durable_unacknowledged = snap
+        .keyframes
+        .iter()
+        .filter(|k| k.0 == MAP && !acked.contains(&k.2))
+        .count();
+    report.sessions = l.sessions.len();
+    report.sessions_completed = l.completed.len();
+    report.seconds = t0.elapsed().as_secs_f64();
+    Ok(report)
+}
+
+fn copy_dir(from: &Path, to: &Path) -> Result<()> {
+    std::fs::create_dir_all(to).map_err(|e| Error::io(to, e))?;
+    for e in std::fs::read_dir(from).map_err(|e| Error::io(from, e))? {
+        let e = e.map_err(|e| Error::io(from, e))?;
+        let dest = to.join(e.file_name());
+        if e.path().is_dir() {
+            copy_dir(&e.path(), &dest)?;
+        } else {
+            std::fs::copy(e.path(), &dest).map_err(|err| Error::io(&dest, err))?;
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The checker itself: a clean snapshot passes, and each kind of
+    /// damage is named.
+    #[test]
+    fn the_invariants_catch_each_kind_of_damage() {
+        let kf = |session, id, time: f64, digest: &str, indexed| {
+            (
+                MAP.to_string(),
+                session,
+                id,
+                time,
+                digest.to_string(),
+                indexed,
+            )
+        };
+        let good = Snapshot {
+            keyframes: vec![kf(1, 10, 1.0, "a", true), kf(2, 11, 2.0, "b", false)],
+            sessions: vec![(MAP.into(), 1, true, 1), (MAP.into(), 2, false, 1)],
+            indexed: HashMap::from([(MAP.to_string(), 1)]),
+        };
+        let mut ledger = Ledger::default();
+        ledger.acked.insert(10, (1, "a".into()));
+        ledger.acked.insert(11, (2, "b".into()));
+        ledger.sent_times.extend([1, 2, 3]);
+        ledger.completed.insert(1);
+        ledger.asked_complete.insert(1);
+        let run = |snap: &Snapshot, ledger: &Ledger| {
+            let mut r = CrashReport::default();
+            check(snap, ledger, &mut r);
+            r.violations
+        };
+        assert!(run(&good, &ledger).is_empty(), "{:?}", run(&good, &ledger));
+        let damaged = |f: &dyn Fn(&mut Snapshot)| {
+            let mut s = Snapshot {
+                keyframes: good.keyframes.clone(),
+                sessions: good.sessions.clone(),
+                indexed: good.indexed.clone(),
+            };
+            f(&mut s);
+            run(&s, &ledger).join("; ")
+        };
+        assert!(damaged(&|s| s.keyframes.truncate(1)).contains("is gone"));
+        assert!(damaged(&|s| s.keyframes[0].4 = "x".into()).contains("changed"));
+        assert!(damaged(&|s| s.keyframes.push(kf(2, 12, 9.0, "c", false))).contains("phantom"));
+        assert!(damaged(&|s| s.keyframes.push(kf(2, 12, 2.0, "c", false))).contains("duplicate"));
+        assert!(damaged(&|s| s.sessions[0].2 = false).contains("acknowledged complete"));
+        assert!(damaged(&|s| s.sessions[1].2 = true).contains("no client asked"));
+        assert!(damaged(&|s| s.keyframes[1].5 = true).contains("indexed true"));
+        assert!(damaged(&|s| s.sessions[0].3 = 5).contains("counts 5"));
+        assert!(
+            damaged(&|s| {
+                s.indexed.insert(MAP.into(), 2);
+            })
+            .contains("indexes 2")
+        );
+    }
+}
