@@ -238,12 +238,15 @@ pub struct MapSummary {
 pub struct ServiceConfig {
     /// Points a scan may have.
     pub max_points: usize,
+    /// Sessions a map may have.
+    pub max_sessions: usize,
 }
 
 impl Default for ServiceConfig {
     fn default() -> Self {
         ServiceConfig {
             max_points: 2_000_000,
+            max_sessions: 100_000,
         }
     }
 }
@@ -253,6 +256,7 @@ pub struct MapService {
     maps: RwLock<HashMap<String, MapState>>,
     reloc_config: RelocalizerConfig,
     max_points: usize,
+    max_sessions: usize,
     /// How long the index rebuild at open took (ms), and over how many.
     pub opened: (f64, usize),
 }
@@ -292,6 +296,7 @@ impl MapService {
             maps: RwLock::new(maps),
             reloc_config: RelocalizerConfig::default(),
             max_points: config.max_points,
+            max_sessions: config.max_sessions,
             opened: (ms, total),
         })
     }
@@ -509,7 +514,14 @@ impl MapService {
     }
 
     pub fn start_session(&self, map: &str, source: &str) -> Result<SessionRecord> {
-        self.store.create_session(self.map_id(map)?, source)
+        let id = self.map_id(map)?;
+        let n = self.store.sessions(id)?.len();
+        if n >= self.max_sessions {
+            return Err(Error::Exhausted(format!(
+                "map {map:?} has {n} sessions, the most allowed (service.max_sessions)"
+            )));
+        }
+        self.store.create_session(id, source)
     }
 
     pub fn sessions(&self, map: &str) -> Result<Vec<SessionRecord>> {

@@ -810,3 +810,131 @@ fn the_cli_clients_ingest_query_and_relocalize() {
     );
     server.stop();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn limits_answer_with_their_status() {
+    let Some(drive) = Drive::new() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    // points a scan, sessions a map, and the request deadline
+    let server = Server::start(
+        &dir.path().join("a"),
+        &[
+            ("PLACEMAP_MAX_POINTS", "50000"),
+            ("PLACEMAP_MAX_SESSIONS", "2"),
+        ],
+    );
+    let (_, full) = drive.scan(3);
+    assert!(full.len() > 50_000);
+    let big = kitti_bytes(&full);
+    let small = kitti_bytes(&full.select(|i| i % 4 == 0));
+    let made = server.http(
+        "POST",
+        "/v1/maps",
+        Some("application/json"),
+        br#"{"name": "m"}"#,
+    );
+    assert_eq!(made.status, 201);
+    let q = |body: &[u8]| {
+        server.http(
+            "POST",
+            "/v1/maps/m/query",
+            Some("application/octet-stream"),
+            body,
+        )
+    };
+    let r = q(&big);
+    assert_eq!(r.status, 400);
+    assert!(String::from_utf8_lossy(&r.body).contains("at most 50000"));
+    assert_eq!(q(&small).status, 200);
+    for _ in 0..2 {
+        assert_eq!(
+            server.http("POST", "/v1/maps/m/sessions", None, b"").status,
+            201
+        );
+    }
+    let third = server.http("POST", "/v1/maps/m/sessions", None, b"");
+    assert_eq!(
+        third.status,
+        429,
+        "{}",
+        String::from_utf8_lossy(&third.body)
+    );
+    let mut g = server.grpc().await;
+    let start = pb::UploadSessionRequest {
+        item: Some(pb::upload_session_request::Item::Start(pb::SessionStart {
+            map: "m".into(),
+            source: String::new(),
+        })),
+    };
+    let refused = g
+        .upload_session(tokio_stream::iter([start]))
+        .await
+        .unwrap_err();
+    assert_eq!(refused.code(), Code::ResourceExhausted);
+    server.stop();
+
+    // a full relocalization queue: one computing, one waiting, the rest refused
+    let server = Server::start(
+        &dir.path().join("b"),
+        &[
+            ("PLACEMAP_BATCH_QUEUE", "1"),
+            ("PLACEMAP_BATCH_WORKERS", "1"),
+            ("PLACEMAP_BATCH_MAX", "1"),
+        ],
+    );
+    let (good, _) = small_map(&server, &drive, "m");
+    let g = server.grpc().await;
+    let calls: Vec<_> = (0..6)
+        .map(|_| {
+            let mut g = g.clone();
+            let body = good.clone();
+            tokio::spawn(async move {
+                g.relocalize(pb::RelocalizeRequest {
+                    map: "m".into(),
+                    scan: scan(body),
+                    k: 3,
+                    prior: None,
+                })
+                .await
+            })
+        })
+        .collect();
+    let mut codes = Vec::new();
+    for c in calls {
+        codes.push(match c.await.unwrap() {
+            Ok(_) => Code::Ok,
+            Err(s) => s.code(),
+        });
+    }
+    assert!(codes.contains(&Code::Ok), "{codes:?}");
+    assert!(codes.contains(&Code::ResourceExhausted), "{codes:?}");
+    assert!(
+        codes
+            .iter()
+            .all(|c| matches!(c, Code::Ok | Code::ResourceExhausted)),
+        "{codes:?}"
+    );
+    server.stop();
+
+    // a server deadline shorter than any relocalization
+    let server = Server::start(
+        &dir.path().join("c"),
+        &[("PLACEMAP_REQUEST_TIMEOUT_MS", "1")],
+    );
+    let made = server.http(
+        "POST",
+        "/v1/maps",
+        Some("application/json"),
+        br#"{"name": "m"}"#,
+    );
+    assert_eq!(made.status, 201);
+    let late = server.http(
+        "POST",
+        "/v1/maps/m/query",
+        Some("application/octet-stream"),
+        &big,
+    );
+    assert_eq!(late.status, 504, "{}", String::from_utf8_lossy(&late.body));
+    assert_eq!(server.http("GET", "/healthz", None, b"").status, 200);
+    server.stop();
+}

@@ -110,18 +110,13 @@ pub struct GrpcService {
 }
 
 impl GrpcService {
-    /// Runs service work on the blocking pool within the server's deadline
-    /// (a client's own `grpc-timeout` is enforced by tonic around it).
+    /// Runs service work through [`App::run`] (a client's own
+    /// `grpc-timeout` is enforced by tonic around it).
     async fn blocking<T: Send + 'static>(
         &self,
         f: impl FnOnce() -> Result<T> + Send + 'static,
     ) -> std::result::Result<T, Status> {
-        let work = tokio::task::spawn_blocking(f);
-        tokio::time::timeout(self.app.config.request_timeout(), work)
-            .await
-            .map_err(|_| Status::deadline_exceeded("the request ran past the server's deadline"))?
-            .map_err(|e| Status::internal(format!("worker: {e}")))?
-            .map_err(|e| status_of(&e))
+        self.app.run(f).await.map_err(|e| status_of(&e))
     }
 
     /// Counts and times one call.

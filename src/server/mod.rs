@@ -42,6 +42,10 @@ pub struct ServerConfig {
     pub request_timeout_ms: u64,
     /// Keyframes of one upload stream prepared at once.
     pub upload_concurrency: usize,
+    /// CPU-heavy requests (queries, keyframes, listings) computing at once;
+    /// more are refused with 429 / RESOURCE_EXHAUSTED. Relocalizations
+    /// queue in the batcher instead (`batch.queue`).
+    pub max_inflight: usize,
     /// Bind beyond loopback without API keys (a trusted network only).
     pub insecure: bool,
     pub service: ServiceConfig,
@@ -58,6 +62,7 @@ impl Default for ServerConfig {
             max_message_bytes: 64 << 20,
             request_timeout_ms: 30_000,
             upload_concurrency: 2,
+            max_inflight: 64,
             insecure: false,
             service: ServiceConfig::default(),
             batch: BatchConfig::default(),
@@ -67,7 +72,7 @@ impl Default for ServerConfig {
 }
 
 /// The environment variables [`ServerConfig::load`] reads.
-pub const ENV_KEYS: [&str; 13] = [
+pub const ENV_KEYS: [&str; 16] = [
     "PLACEMAP_DATA",
     "PLACEMAP_GRPC_ADDR",
     "PLACEMAP_REST_ADDR",
@@ -81,6 +86,9 @@ pub const ENV_KEYS: [&str; 13] = [
     "PLACEMAP_THREADS",
     "PLACEMAP_ADMIN_KEYS",
     "PLACEMAP_READ_KEYS",
+    "PLACEMAP_MAX_INFLIGHT",
+    "PLACEMAP_BATCH_QUEUE",
+    "PLACEMAP_MAX_SESSIONS",
 ];
 
 /// A comma-separated key list.
@@ -123,6 +131,9 @@ impl ServerConfig {
                 "PLACEMAP_BATCH_WORKERS" => c.batch.workers = parsed(key, &v)?,
                 "PLACEMAP_THREADS" => c.batch.threads = parsed(key, &v)?,
                 "PLACEMAP_ADMIN_KEYS" => c.auth.admin_keys = keys(&v),
+                "PLACEMAP_MAX_INFLIGHT" => c.max_inflight = parsed(key, &v)?,
+                "PLACEMAP_BATCH_QUEUE" => c.batch.queue = parsed(key, &v)?,
+                "PLACEMAP_MAX_SESSIONS" => c.service.max_sessions = parsed(key, &v)?,
                 "PLACEMAP_READ_KEYS" => c.auth.read_keys = keys(&v),
                 _ => {}
             }
@@ -159,6 +170,8 @@ pub struct App {
     pub batcher: Batcher,
     pub metrics: Arc<Metrics>,
     pub config: ServerConfig,
+    /// Permits for CPU-heavy work, `max_inflight` of them.
+    inflight: Arc<tokio::sync::Semaphore>,
 }
 
 impl App {
@@ -177,8 +190,33 @@ impl App {
             service,
             batcher,
             metrics,
+            inflight: Arc::new(tokio::sync::Semaphore::new(config.max_inflight.max(1))),
             config,
         })
+    }
+
+    /// Runs service work off the async runtime, within the request
+    /// deadline, if a permit is free. The permit goes with the work, so a
+    /// request that timed out still counts until its work ends.
+    pub async fn run<T: Send + 'static>(
+        &self,
+        f: impl FnOnce() -> Result<T> + Send + 'static,
+    ) -> Result<T> {
+        let permit = self.inflight.clone().try_acquire_owned().map_err(|_| {
+            Error::Exhausted(format!(
+                "{} requests are computing: retry with backoff",
+                self.config.max_inflight
+            ))
+        })?;
+        let work = tokio::task::spawn_blocking(move || {
+            let out = f();
+            drop(permit);
+            out
+        });
+        tokio::time::timeout(self.config.request_timeout(), work)
+            .await
+            .map_err(|_| Error::DeadlineExceeded("the request ran past its deadline".into()))?
+            .map_err(|e| Error::Unavailable(format!("worker: {e}")))?
     }
 }
 
@@ -220,6 +258,7 @@ pub fn serve(config: ServerConfig, demo: bool) -> Result<()> {
             .map_err(|e| bind_error(app.config.grpc_addr, e))?;
         tracing::info!(%rest_addr, %grpc_addr, "listening");
         // scripts and tests that asked for port 0 read the ports here
+        let signalled = shutdown_signal();
         println!("placemap REST on http://{rest_addr}");
         println!("placemap gRPC on {grpc_addr}");
         if let Some(d) = &demo_info {
@@ -244,7 +283,7 @@ pub fn serve(config: ServerConfig, demo: bool) -> Result<()> {
             }
         });
         let grpc_task = tokio::spawn(grpc::serve(app.clone(), grpc, stopped(stop_rx)));
-        shutdown_signal().await;
+        signalled.await;
         tracing::info!("shutting down: draining requests");
         let _ = stop_tx.send(true);
         let (r, g) = (rest_task.await, grpc_task.await);
@@ -259,19 +298,25 @@ pub fn serve(config: ServerConfig, demo: bool) -> Result<()> {
     })
 }
 
-async fn shutdown_signal() {
+/// SIGTERM or Ctrl-C. The handlers are installed when this is called, not
+/// when it is first awaited, so call it before announcing the ports: a
+/// supervisor that signals as soon as it reads them must not kill us with
+/// the default action.
+fn shutdown_signal() -> impl std::future::Future<Output = ()> {
     #[cfg(unix)]
-    {
-        use tokio::signal::unix::{SignalKind, signal};
-        if let Ok(mut term) = signal(SignalKind::terminate()) {
+    let term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+    let ctrl_c = tokio::signal::ctrl_c();
+    async move {
+        #[cfg(unix)]
+        if let Some(mut term) = term {
             tokio::select! {
-                _ = tokio::signal::ctrl_c() => {}
+                _ = ctrl_c => {}
                 _ = term.recv() => {}
             }
             return;
         }
+        let _ = ctrl_c.await;
     }
-    let _ = tokio::signal::ctrl_c().await;
 }
 
 #[cfg(test)]
@@ -319,5 +364,44 @@ mod tests {
         assert!(c.check_exposure().is_err());
         c.insecure = true;
         assert!(c.check_exposure().is_ok());
+    }
+}
+
+#[cfg(test)]
+mod limit_tests {
+    use super::*;
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn work_beyond_max_inflight_is_refused_and_deadlines_hold() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = ServerConfig {
+            data: dir.path().to_path_buf(),
+            max_inflight: 1,
+            request_timeout_ms: 200,
+            ..Default::default()
+        };
+        let app = Arc::new(App::open(config).unwrap());
+        let (started_tx, started) = std::sync::mpsc::channel();
+        let slow = {
+            let app = app.clone();
+            tokio::spawn(async move {
+                app.run(move || {
+                    let _ = started_tx.send(());
+                    std::thread::sleep(Duration::from_millis(400));
+                    Ok(1)
+                })
+                .await
+            })
+        };
+        started.recv().unwrap();
+        // the permit is taken: a second request is refused at once
+        let refused = app.run(|| Ok(2)).await;
+        assert!(matches!(refused, Err(Error::Exhausted(_))), "{refused:?}");
+        // the first ran past its 200 ms deadline
+        let late = slow.await.unwrap();
+        assert!(matches!(late, Err(Error::DeadlineExceeded(_))), "{late:?}");
+        // its permit came back when its work ended
+        std::thread::sleep(Duration::from_millis(300));
+        assert_eq!(app.run(|| Ok(3)).await.unwrap(), 3);
     }
 }

@@ -93,21 +93,12 @@ impl IntoResponse for Problem {
 
 type Reply = Result<Response, Problem>;
 
-/// Runs CPU-heavy service work on the blocking pool, within the deadline.
+/// Runs CPU-heavy service work through [`App::run`].
 async fn blocking<T: Send + 'static>(
     app: &App,
     f: impl FnOnce() -> crate::error::Result<T> + Send + 'static,
 ) -> Result<T, Problem> {
-    let work = tokio::task::spawn_blocking(f);
-    let done = tokio::time::timeout(app.config.request_timeout(), work)
-        .await
-        .map_err(|_| {
-            Problem::from(Error::DeadlineExceeded(
-                "the request ran past its deadline".into(),
-            ))
-        })?;
-    done.map_err(|e| Problem(StatusCode::INTERNAL_SERVER_ERROR, format!("worker: {e}")))?
-        .map_err(Problem::from)
+    app.run(f).await.map_err(Problem::from)
 }
 
 /// A scan from a request: a raw body in the format its `Content-Type`
