@@ -114,6 +114,12 @@ pub enum Command {
     /// Run the map server: gRPC and REST over the embedded store. Settings
     /// come from `--config`, then `PLACEMAP_*` variables, then these flags.
     Serve(ServeArgs),
+    /// Exit 0 when a server's `/healthz` answers 200 (for container
+    /// health checks, which have no curl).
+    Healthcheck {
+        #[arg(long, env = "PLACEMAP_REST_ADDR", default_value = "127.0.0.1:8080")]
+        rest_addr: std::net::SocketAddr,
+    },
     /// Kill the server (SIGKILL) at random moments while clients stream
     /// keyframes, restart it, and check the store against what the clients
     /// were told. Exits non-zero on any violation.
@@ -753,6 +759,23 @@ pub fn run(cli: Cli) -> Result<()> {
             json,
         } => register(&source, &target, weighting, sensor, keypoints, json),
         Command::Serve(a) => serve(a),
+        Command::Healthcheck { rest_addr } => {
+            // a server bound to all interfaces answers on loopback
+            let addr = if rest_addr.ip().is_unspecified() {
+                std::net::SocketAddr::from(([127, 0, 0, 1], rest_addr.port()))
+            } else {
+                rest_addr
+            };
+            let r = crate::server::http1::request(addr, "GET", "/healthz", Default::default())?;
+            if r.status == 200 {
+                Ok(())
+            } else {
+                Err(Error::Unavailable(format!(
+                    "{addr}/healthz answered {}",
+                    r.status
+                )))
+            }
+        }
         Command::Crashtest {
             kills,
             clients,

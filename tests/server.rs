@@ -795,6 +795,14 @@ fn the_cli_clients_ingest_query_and_relocalize() {
         rot < 1.0 && te < 0.3,
         "CLI relocalization off by {rot:.3}°, {te:.3} m: {r}"
     );
+    // the container health check
+    let rest = server.rest.to_string();
+    run(&["healthcheck", "--rest-addr", &rest]);
+    let closed = std::process::Command::new(env!("CARGO_BIN_EXE_placemap"))
+        .args(["healthcheck", "--rest-addr", "127.0.0.1:1"])
+        .output()
+        .unwrap();
+    assert!(!closed.status.success());
     // and a human reads a table
     let text = run(&[
         "query",
