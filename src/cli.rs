@@ -401,6 +401,25 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// A mixed load over loopback (Query, Relocalize and uploads from many
+    /// clients at once, for a while): errors, p50/p99, throughput, and the
+    /// server's resident memory sampled each second.
+    Load {
+        #[arg(long, default_value_t = 64)]
+        clients: usize,
+        #[arg(long, default_value_t = 60.0)]
+        seconds: f64,
+        #[arg(long, default_value = "../shared/data/kitti/poses/00.txt")]
+        trajectory: PathBuf,
+        #[arg(long, default_value = "../shared/data/kitti/poses/Tr_00-02.txt")]
+        calib: PathBuf,
+        #[arg(long, default_value_t = 3)]
+        stride: usize,
+        #[arg(long, default_value = "placemap-bench")]
+        work: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
     /// The start-up index rebuild over a store of N full-size keyframes.
     Rebuild {
         #[arg(long, default_value_t = 10_000)]
@@ -920,6 +939,37 @@ pub fn run(cli: Cli) -> Result<()> {
                 store,
                 json,
             } => bench_rebuild(keyframes, &store, json),
+            BenchCommand::Load {
+                clients,
+                seconds,
+                trajectory,
+                calib,
+                stride,
+                work,
+                json,
+            } => {
+                let config = crate::server::loadtest::LoadConfig {
+                    trajectory,
+                    calib: Some(calib),
+                    stride,
+                    queries: 40,
+                    clients: vec![clients],
+                    requests: 0,
+                    k: 5,
+                    server_env: Vec::new(),
+                    work,
+                };
+                let r = crate::server::loadtest::run_mixed(&config, clients, seconds)?;
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&r).unwrap_or_default());
+                } else {
+                    crate::server::loadtest::print_mixed(&r);
+                }
+                if r.errors > 0 {
+                    return Err(Error::Unavailable(format!("{} requests failed", r.errors)));
+                }
+                Ok(())
+            }
             BenchCommand::Uot {
                 batch,
                 size,

@@ -946,3 +946,43 @@ async fn limits_answer_with_their_status() {
     assert_eq!(server.http("GET", "/healthz", None, b"").status, 200);
     server.stop();
 }
+
+/// The load test, short: 16 clients mixing Query, Relocalize and uploads
+/// for 5 s, with no errors and the server's memory sampled (the full one
+/// is `placemap bench load --clients 64 --seconds 60`).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_short_mixed_load_has_no_errors() {
+    let Some(drive) = Drive::new() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path(), &[]);
+    small_map(&server, &drive, "m");
+    let scans: Vec<(Vec<u8>, Pose)> = [5, 12, 17]
+        .into_iter()
+        .map(|i| {
+            let (p, c) = drive.scan(i);
+            (kitti_bytes(&c), p)
+        })
+        .collect();
+    let config = placemap::server::loadtest::MixedConfig {
+        clients: 16,
+        seconds: 5.0,
+        map: "m".into(),
+        scans,
+        k: 3,
+    };
+    let remote = placemap::client::Remote::new(server.grpc.to_string());
+    let r = placemap::server::loadtest::mixed(&remote, server.pid(), &config)
+        .await
+        .unwrap();
+    eprintln!("{r:?}");
+    assert_eq!(r.errors, 0, "{:?}", r.error_samples);
+    assert!(
+        r.query.requests > 0 && r.relocalize.requests > 0 && r.upload.requests > 0,
+        "{r:?}"
+    );
+    assert!(r.rss_mib_max > 0.0, "no memory sample");
+    // the uploads completed sessions, and everything is indexed
+    let map = server.http("GET", "/v1/maps/m", None, b"").json().unwrap();
+    assert_eq!(map["indexed_keyframes"], 3 + 2 * r.upload.requests, "{map}");
+    server.stop();
+}

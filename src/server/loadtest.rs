@@ -191,8 +191,18 @@ fn pose_error(m: &[f64], truth: &Pose) -> (f64, f64) {
     (e.rotation_angle_deg(), e.translation().norm())
 }
 
-/// Runs the whole benchmark.
-pub fn run(c: &LoadConfig) -> Result<LoadReport> {
+/// The common start of both benches: the simulated map and query scans
+/// (kept in `work`), a runtime, a server on a fresh store, the map ingested.
+struct Setup {
+    queries: Vec<(Vec<u8>, Pose)>,
+    store: PathBuf,
+    rt: tokio::runtime::Runtime,
+    exe: PathBuf,
+    server: Spawned,
+    ingest: crate::client::IngestReport,
+}
+
+fn setup(c: &LoadConfig) -> Result<Setup> {
     std::fs::create_dir_all(&c.work).map_err(|e| Error::io(&c.work, e))?;
     let map_ds = simulated(
         c,
@@ -237,6 +247,43 @@ pub fn run(c: &LoadConfig) -> Result<LoadReport> {
         "ingested {} keyframes at {:.1}/s",
         ingest.keyframes, ingest.keyframes_per_second
     );
+    Ok(Setup {
+        queries,
+        store,
+        rt,
+        exe,
+        server,
+        ingest,
+    })
+}
+
+/// `bench load`: the map, then `clients` mixed clients for `seconds`.
+pub fn run_mixed(c: &LoadConfig, clients: usize, seconds: f64) -> Result<MixedReport> {
+    let s = setup(c)?;
+    let remote = Remote::new(s.server.grpc.clone());
+    let config = MixedConfig {
+        clients,
+        seconds,
+        map: "bench".into(),
+        scans: s.queries.clone(),
+        k: c.k,
+    };
+    let r = s.rt.block_on(mixed(&remote, s.server.child.id(), &config));
+    drop(s.server);
+    let _ = std::fs::remove_dir_all(&s.store);
+    r
+}
+
+/// Runs the whole benchmark.
+pub fn run(c: &LoadConfig) -> Result<LoadReport> {
+    let Setup {
+        queries,
+        store,
+        rt,
+        exe,
+        server,
+        ingest,
+    } = setup(c)?;
     // restart: the rebuild the next start pays, read off the metrics
     drop(server);
     let server = spawn(&exe, &store, &c.server_env)?;
@@ -474,5 +521,213 @@ pub fn print(r: &LoadReport) {
                 }
             )
         );
+    }
+}
+
+/// A mixed load: what each client does, and for how long.
+pub struct MixedConfig {
+    pub clients: usize,
+    pub seconds: f64,
+    pub map: String,
+    /// Scans to query and relocalize with, and to upload.
+    pub scans: Vec<(Vec<u8>, Pose)>,
+    pub k: u32,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct MixedReport {
+    pub clients: usize,
+    pub seconds: f64,
+    pub query: Latency,
+    pub relocalize: Latency,
+    /// One `UploadSession` of 2 keyframes.
+    pub upload: Latency,
+    pub errors: usize,
+    /// The first few errors, as the clients saw them.
+    pub error_samples: Vec<String>,
+    /// The server's resident memory (MiB), sampled each second.
+    pub rss_mib_start: f64,
+    pub rss_mib_end: f64,
+    pub rss_mib_max: f64,
+    pub requests_per_second: f64,
+}
+
+/// A process's resident set (MiB), from `/proc`.
+pub fn rss_mib(pid: u32) -> Option<f64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let kb: f64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()?;
+    Some(kb / 1024.0)
+}
+
+/// `clients` clients for `seconds`, each cycling Query, Relocalize, Query,
+/// Relocalize, … with an upload every tenth call, over one channel each.
+pub async fn mixed(remote: &Remote, pid: u32, c: &MixedConfig) -> Result<MixedReport> {
+    use pb::upload_session_request::Item;
+    let stop_at = Instant::now() + std::time::Duration::from_secs_f64(c.seconds);
+    let rss = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let sampling = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(true));
+    let sampler = {
+        let (rss, sampling) = (rss.clone(), sampling.clone());
+        std::thread::spawn(move || {
+            while sampling.load(std::sync::atomic::Ordering::Relaxed) {
+                if let Some(m) = rss_mib(pid) {
+                    rss.lock().unwrap_or_else(|e| e.into_inner()).push(m);
+                }
+                std::thread::sleep(std::time::Duration::from_millis(1000));
+            }
+        })
+    };
+    let t = Instant::now();
+    let mut tasks = Vec::new();
+    for w in 0..c.clients {
+        let mut client = connect(remote).await?;
+        let scans = c.scans.clone();
+        let (map, k) = (c.map.clone(), c.k);
+        tasks.push(tokio::spawn(async move {
+            // (op, ms, error)
+            let mut out: Vec<(u8, f64, Option<String>)> = Vec::new();
+            let mut i = w;
+            while Instant::now() < stop_at {
+                let (scan, _) = &scans[i % scans.len()];
+                let t = Instant::now();
+                let op = if i % 10 == 9 { 2 } else { (i % 2) as u8 };
+                let result = match op {
+                    0 => client
+                        .query(pb::QueryRequest {
+                            map: map.clone(),
+                            scan: Some(pb::Scan {
+                                data: scan.clone(),
+                                format: String::new(),
+                            }),
+                            k,
+                        })
+                        .await
+                        .map(|_| ()),
+                    1 => client
+                        .relocalize(pb::RelocalizeRequest {
+                            map: map.clone(),
+                            scan: Some(pb::Scan {
+                                data: scan.clone(),
+                                format: String::new(),
+                            }),
+                            k,
+                            prior: None,
+                        })
+                        .await
+                        .map(|_| ()),
+                    _ => {
+                        let mut msgs = vec![pb::UploadSessionRequest {
+                            item: Some(Item::Start(pb::SessionStart {
+                                map: map.clone(),
+                                source: format!("load client {w}"),
+                            })),
+                        }];
+                        for j in 0..2 {
+                            let (bytes, pose) = &scans[(i + j) % scans.len()];
+                            msgs.push(pb::UploadSessionRequest {
+                                item: Some(Item::Keyframe(pb::KeyframeUpload {
+                                    scan: Some(pb::Scan {
+                                        data: bytes.clone(),
+                                        format: String::new(),
+                                    }),
+                                    pose: Some(pb::Pose {
+                                        m: pose.to_kitti().to_vec(),
+                                    }),
+                                    time: 0.0,
+                                })),
+                            });
+                        }
+                        client
+                            .upload_session(tokio_stream::iter(msgs))
+                            .await
+                            .map(|_| ())
+                    }
+                };
+                let ms = t.elapsed().as_secs_f64() * 1e3;
+                out.push((
+                    op,
+                    ms,
+                    result
+                        .err()
+                        .map(|s| format!("{:?}: {}", s.code(), s.message())),
+                ));
+                i += STEP;
+            }
+            out
+        }));
+    }
+    let mut all = Vec::new();
+    for task in tasks {
+        all.extend(
+            task.await
+                .map_err(|e| Error::Unavailable(format!("client: {e}")))?,
+        );
+    }
+    let wall = t.elapsed().as_secs_f64();
+    sampling.store(false, std::sync::atomic::Ordering::Relaxed);
+    let _ = sampler.join();
+    let rss = rss.lock().unwrap_or_else(|e| e.into_inner()).clone();
+    let pick = |op: u8| {
+        let mut ms: Vec<f64> = all
+            .iter()
+            .filter(|a| a.0 == op && a.2.is_none())
+            .map(|a| a.1)
+            .collect();
+        latency(&mut ms, wall)
+    };
+    let errors: Vec<String> = all.iter().filter_map(|a| a.2.clone()).collect();
+    Ok(MixedReport {
+        clients: c.clients,
+        seconds: wall,
+        query: pick(0),
+        relocalize: pick(1),
+        upload: pick(2),
+        errors: errors.len(),
+        error_samples: errors.into_iter().take(5).collect(),
+        rss_mib_start: rss.first().copied().unwrap_or(0.0),
+        rss_mib_end: rss.last().copied().unwrap_or(0.0),
+        rss_mib_max: rss.iter().copied().fold(0.0, f64::max),
+        requests_per_second: all.len() as f64 / wall.max(1e-9),
+    })
+}
+
+/// Clients step through the scans by an odd prime, so that they spread
+/// and alternate Query and Relocalize.
+const STEP: usize = 7;
+
+/// The table `bench load` prints.
+pub fn print_mixed(r: &MixedReport) {
+    println!(
+        "{} clients for {:.0} s: {:.1} requests/s, {} errors; server RSS {:.0} → {:.0} MiB (max {:.0})",
+        r.clients,
+        r.seconds,
+        r.requests_per_second,
+        r.errors,
+        r.rss_mib_start,
+        r.rss_mib_end,
+        r.rss_mib_max
+    );
+    println!(
+        "{:<26} {:>8} {:>9} {:>9} {:>8}",
+        "call", "requests", "p50 ms", "p99 ms", "req/s"
+    );
+    for (name, l) in [
+        ("Query", &r.query),
+        ("Relocalize", &r.relocalize),
+        ("UploadSession (2 scans)", &r.upload),
+    ] {
+        println!(
+            "{:<26} {:>8} {:>9.1} {:>9.1} {:>8.2}",
+            name, l.requests, l.p50_ms, l.p99_ms, l.per_second
+        );
+    }
+    for e in &r.error_samples {
+        println!("error: {e}");
     }
 }

@@ -46,6 +46,10 @@ impl Server {
         http(self.rest, method, path, content_type, body)
     }
 
+    pub fn pid(&self) -> u32 {
+        self.inner.child.id()
+    }
+
     /// SIGTERM, then waits: the graceful path a deployment takes.
     pub fn stop(mut self) {
         self.terminate();
