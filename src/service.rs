@@ -240,6 +240,8 @@ pub struct ServiceConfig {
     pub max_points: usize,
     /// Sessions a map may have.
     pub max_sessions: usize,
+    /// The store's page cache (MiB).
+    pub cache_mib: u64,
 }
 
 impl Default for ServiceConfig {
@@ -247,6 +249,7 @@ impl Default for ServiceConfig {
         ServiceConfig {
             max_points: 2_000_000,
             max_sessions: 100_000,
+            cache_mib: crate::store::DEFAULT_CACHE >> 20,
         }
     }
 }
@@ -281,7 +284,7 @@ impl MapService {
     /// As [`MapService::open`], with limits.
     pub fn open_with(path: &Path, config: &ServiceConfig) -> Result<MapService> {
         let t = Instant::now();
-        let store = Store::open(path)?;
+        let store = Store::open_with_cache(path, config.cache_mib << 20)?;
         let mut maps = HashMap::new();
         let mut total = 0;
         for record in store.maps()? {

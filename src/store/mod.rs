@@ -29,6 +29,10 @@ pub fn schema_version() -> u32 {
 
 const SCHEMA_KEY: &[u8] = b"schema_version";
 
+/// sled's page cache unless told: its own default is 1 GiB, which a server
+/// reading a few candidates a request fills and keeps.
+pub const DEFAULT_CACHE: u64 = 256 << 20;
+
 /// The open store.
 pub struct Store {
     path: PathBuf,
@@ -95,8 +99,18 @@ impl Store {
     /// Opens the store migrating only as far as `version`: how the test
     /// fixtures of older schemas are made.
     pub fn open_at_version(path: &Path, version: u32) -> Result<Store> {
+        Store::open_with(path, version, DEFAULT_CACHE)
+    }
+
+    /// As [`Store::open`], with sled's page cache at `cache_bytes`.
+    pub fn open_with_cache(path: &Path, cache_bytes: u64) -> Result<Store> {
+        Store::open_with(path, schema_version(), cache_bytes)
+    }
+
+    fn open_with(path: &Path, version: u32, cache_bytes: u64) -> Result<Store> {
         let db = sled::Config::new()
             .path(path)
+            .cache_capacity(cache_bytes)
             .open()
             .map_err(|e| Error::Store(format!("{}: {e}", path.display())))?;
         let meta = db.open_tree("meta")?;
