@@ -15,7 +15,7 @@
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::process::Stdio;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -23,7 +23,7 @@ use std::time::{Duration, Instant};
 use serde::Serialize;
 
 use super::http1::{Send, request};
-use super::loadtest::{Spawned, spawn};
+use super::loadtest::{Spawned, serve_command, spawn};
 use crate::error::{Error, Result};
 use crate::sim::noise::SimRng;
 
@@ -318,16 +318,7 @@ pub fn run(c: &CrashConfig) -> Result<CrashReport> {
         // a kill during start-up (migrations at the first, index rebuilds
         // later) one time in four, and always first
         if first || rng.range(0.0, 1.0) < 0.25 {
-            let mut child = Command::new(&c.exe)
-                .args([
-                    "serve",
-                    "--rest-addr",
-                    "127.0.0.1:0",
-                    "--grpc-addr",
-                    "127.0.0.1:0",
-                ])
-                .arg("--data")
-                .arg(&c.data)
+            let mut child = serve_command(&c.exe, &c.data)
                 .stdout(Stdio::null())
                 .stderr(Stdio::null())
                 .spawn()

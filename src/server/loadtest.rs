@@ -106,22 +106,21 @@ impl Drop for Spawned {
     }
 }
 
+/// `exe serve` on `data`, both transports on ephemeral loopback ports.
+pub fn serve_command(exe: &Path, data: &Path) -> Command {
+    let mut cmd = Command::new(exe);
+    cmd.args(["serve", "--rest-addr", "127.0.0.1:0"])
+        .args(["--grpc-addr", "127.0.0.1:0", "--data"])
+        .arg(data);
+    cmd
+}
+
 /// Starts `exe serve` on `data` with extra `PLACEMAP_*` settings and
 /// returns once both transports listen (it prints their addresses); its
 /// stdout keeps being drained so that it never blocks on a full pipe.
 pub fn spawn(exe: &Path, data: &Path, env: &[(String, String)]) -> Result<Spawned> {
-    let mut cmd = Command::new(exe);
-    cmd.args([
-        "serve",
-        "--rest-addr",
-        "127.0.0.1:0",
-        "--grpc-addr",
-        "127.0.0.1:0",
-    ])
-    .arg("--data")
-    .arg(data)
-    .env("RUST_LOG", "warn")
-    .stdout(Stdio::piped());
+    let mut cmd = serve_command(exe, data);
+    cmd.env("RUST_LOG", "warn").stdout(Stdio::piped());
     for (k, v) in env {
         cmd.env(k, v);
     }
