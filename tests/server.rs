@@ -924,23 +924,20 @@ async fn limits_answer_with_their_status() {
     );
     server.stop();
 
-    // a server deadline shorter than any relocalization
+    // a server deadline shorter than the batch window: the request waits
+    // in the window past its deadline, whatever the machine's speed
     let server = Server::start(
         &dir.path().join("c"),
-        &[("PLACEMAP_REQUEST_TIMEOUT_MS", "1")],
+        &[
+            ("PLACEMAP_REQUEST_TIMEOUT_MS", "1500"),
+            ("PLACEMAP_BATCH_WINDOW_MS", "5000"),
+        ],
     );
-    let made = server.http(
-        "POST",
-        "/v1/maps",
-        Some("application/json"),
-        br#"{"name": "m"}"#,
-    );
-    assert_eq!(made.status, 201);
     let late = server.http(
         "POST",
-        "/v1/maps/m/query",
+        "/v1/maps/m/relocalize",
         Some("application/octet-stream"),
-        &big,
+        &small,
     );
     assert_eq!(late.status, 504, "{}", String::from_utf8_lossy(&late.body));
     assert_eq!(server.http("GET", "/healthz", None, b"").status, 200);

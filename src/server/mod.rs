@@ -400,8 +400,8 @@ mod limit_tests {
         // the first ran past its 200 ms deadline
         let late = slow.await.unwrap();
         assert!(matches!(late, Err(Error::DeadlineExceeded(_))), "{late:?}");
-        // its permit came back when its work ended
-        std::thread::sleep(Duration::from_millis(300));
+        // its permit comes back when its work ends (400 ms in)
+        std::thread::sleep(Duration::from_millis(1000));
         assert_eq!(app.run(|| Ok(3)).await.unwrap(), 3);
     }
 }
