@@ -491,7 +491,8 @@ impl MapService {
             .collect();
         let mut items = Vec::new();
         for &id in ids.iter().take(limit) {
-            let kf = self.store.keyframe(map_id, id)?;
+            // the small record for the time; the digest from the stored bytes
+            let kf = self.store.placed_one(map_id, id)?;
             items.push(KeyframeEntry {
                 id,
                 time: kf.time,

@@ -366,6 +366,15 @@ impl Store {
             .map(|kv| PlacedRecord::decode(&kv?.1))
     }
 
+    /// One placed keyframe (pose, time, descriptor: no bulk).
+    pub fn placed_one(&self, map: u64, id: u64) -> Result<PlacedRecord> {
+        let v = self
+            .placed
+            .get(key2(map, id))?
+            .ok_or_else(|| Error::NotFound(format!("keyframe {id}")))?;
+        PlacedRecord::decode(&v)
+    }
+
     /// The ids of a session's keyframes, in order.
     pub fn session_keyframes(&self, map: u64, session: u64) -> Result<Vec<u64>> {
         self.session_keyframes

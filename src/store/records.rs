@@ -115,6 +115,8 @@ pub struct PlacedRecord {
     pub id: u64,
     pub session: u64,
     pub pose: [f64; 12],
+    /// The scan's timestamp (s), for listings.
+    pub time: f64,
     pub descriptor: ScanContextDescriptor,
 }
 
@@ -163,6 +165,7 @@ impl KeyframeRecord {
             id: self.id,
             session: self.session,
             pose: self.pose,
+            time: self.time,
             descriptor: self.descriptor.clone(),
         }
     }
