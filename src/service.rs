@@ -593,6 +593,8 @@ impl MapService {
     /// The top-k keyframes for a scan, by Scan Context.
     pub fn query(&self, map: &str, cloud: &PointCloud, k: usize) -> Result<Vec<Candidate>> {
         let t = Instant::now();
+        Self::check_k(k)?;
+        self.check_cloud(cloud)?;
         let found = self.candidates(map, cloud, None, k, None)?;
         self.log(
             map,
@@ -608,7 +610,8 @@ impl MapService {
     /// Retrieval: the top-k by Scan Context, among the keyframes within
     /// the prior's radius when there is one (searched exhaustively then,
     /// since a radius leaves few).
-    /// `pg` is the scan's P_G when the caller has it already.
+    /// `pg` is the scan's P_G when the caller has it already. The caller
+    /// has checked `k` and the cloud (once per request).
     fn candidates(
         &self,
         map: &str,
@@ -617,8 +620,6 @@ impl MapService {
         k: usize,
         prior: Option<&Prior>,
     ) -> Result<Vec<Candidate>> {
-        Self::check_k(k)?;
-        self.check_cloud(cloud)?;
         let estimated;
         let pg = match pg {
             Some(pg) => pg,
