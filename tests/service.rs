@@ -133,3 +133,69 @@ fn a_map_keeps_the_parameters_it_was_made_with() {
     // a 1 m grid keeps far fewer voxels than a 0.5 m one
     assert!(points[0] * 2 < points[1], "{points:?}");
 }
+
+#[test]
+fn tracks_place_every_keyframe_and_thin_evenly() {
+    let Some(data) = common::shared_data() else {
+        return;
+    };
+    let cloud = placemap::io::read_cloud(&data.join("kitti/00/velodyne/000000.bin")).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let svc = MapService::open(dir.path()).unwrap();
+    svc.create_map("m", "hdl64").unwrap();
+    let at = |x: f64, y: f64, yaw: f64| {
+        let c = yaw.cos();
+        let s = yaw.sin();
+        Pose::from_kitti(&[c, -s, 0.0, x, s, c, 0.0, y, 0.0, 0.0, 1.0, 0.0])
+    };
+    // one complete session of 8 along x, one open session of 3 along y
+    let a = svc.start_session("m", "a").unwrap();
+    for i in 0..8 {
+        svc.add_keyframe("m", a.id, &cloud, at(i as f64 * 2.0, 0.0, 0.1), 0.0)
+            .unwrap();
+    }
+    svc.complete_session("m", a.id).unwrap();
+    let b = svc.start_session("m", "b").unwrap();
+    for i in 0..3 {
+        svc.add_keyframe("m", b.id, &cloud, at(-1.0, 5.0 + i as f64, -1.5), 0.0)
+            .unwrap();
+    }
+    let all = svc.tracks("m", 1000).unwrap();
+    assert_eq!(all.bounds, Some([-1.0, 0.0, 14.0, 7.0]));
+    assert_eq!(all.tracks.len(), 2);
+    let (ta, tb) = (&all.tracks[0], &all.tracks[1]);
+    assert_eq!((ta.session, ta.complete, ta.keyframes), (a.id, true, 8));
+    assert_eq!((tb.session, tb.complete, tb.keyframes), (b.id, false, 3));
+    for (i, p) in ta.points.iter().enumerate() {
+        assert!(
+            (p[1] - i as f64 * 2.0).abs() < 1e-9 && p[2].abs() < 1e-9,
+            "{p:?}"
+        );
+        assert!((p[3] - 0.1).abs() < 1e-9, "{p:?}");
+    }
+    assert!(tb.points.iter().all(|p| (p[3] + 1.5).abs() < 1e-9));
+    // ids rise along each track
+    assert!(ta.points.windows(2).all(|w| w[0][0] < w[1][0]));
+    // thinned to 6 of 11: a stride of 3 (2 gives 7), and each track keeps its end
+    let thin = svc.tracks("m", 6).unwrap();
+    assert_eq!((thin.stride, thin.truncated), (3, false));
+    let xs: Vec<f64> = thin.tracks[0].points.iter().map(|p| p[1]).collect();
+    assert_eq!(xs, [0.0, 6.0, 12.0, 14.0]);
+    let ys: Vec<f64> = thin.tracks[1].points.iter().map(|p| p[2]).collect();
+    assert_eq!(ys, [5.0, 7.0]);
+    // never more than asked: with room for 3, only the first session fits
+    let tight = svc.tracks("m", 3).unwrap();
+    assert!(tight.truncated);
+    assert_eq!(tight.tracks.len(), 1);
+    assert_eq!(tight.tracks[0].points.len(), 2);
+    assert_eq!(all.stride, 1);
+    assert_eq!(thin.bounds, all.bounds);
+    assert_eq!(thin.tracks[0].keyframes, 8);
+    for bad in [0, placemap::service::MAX_TRACK_POINTS + 1] {
+        assert!(matches!(
+            svc.tracks("m", bad),
+            Err(Error::InvalidArgument(_))
+        ));
+    }
+    assert!(matches!(svc.tracks("none", 10), Err(Error::NotFound(_))));
+}

@@ -70,7 +70,9 @@ impl AuthConfig {
 
 /// What a REST route needs: reads are GETs and the two scan lookups.
 pub fn rest_access(method: &axum::http::Method, path: &str) -> Access {
-    if matches!(path, "/healthz" | "/readyz" | "/metrics" | "/openapi.json") {
+    if matches!(path, "/healthz" | "/readyz" | "/metrics" | "/openapi.json")
+        || super::dashboard::PATHS.contains(&path)
+    {
         return Access::Open;
     }
     let lookup = path.ends_with("/query") || path.ends_with("/relocalize");

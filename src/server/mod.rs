@@ -6,6 +6,7 @@
 pub mod auth;
 pub mod batcher;
 pub mod crashtest;
+pub mod dashboard;
 pub mod demo;
 pub mod grpc;
 pub mod http1;
@@ -261,6 +262,7 @@ pub fn serve(config: ServerConfig, demo: bool) -> Result<()> {
         let signalled = shutdown_signal();
         println!("placemap REST on http://{rest_addr}");
         println!("placemap gRPC on {grpc_addr}");
+        println!("placemap dashboard on http://{rest_addr}/");
         if let Some(d) = &demo_info {
             println!("{}", d.instructions(rest_addr, grpc_addr));
         }

@@ -26,7 +26,8 @@ use crate::error::Error;
 use crate::io::{Format, read_cloud_bytes};
 use crate::pose::Pose;
 use crate::service::{
-    Candidate, KeyframeSummary, MapSummary, PRIOR_RADIUS, Prior, RelocalizeRequest, Relocalized,
+    Candidate, KeyframeSummary, MapSummary, MapTracks, PRIOR_RADIUS, Prior, RelocalizeRequest,
+    Relocalized, TRACK_POINTS,
 };
 use crate::store::SessionRecord;
 use crate::store::records::QueryLogEntry;
@@ -284,6 +285,7 @@ pub struct Paging {
         get_keyframe,
         query,
         relocalize,
+        tracks,
         queries
     ),
     components(schemas(ProblemDoc))
@@ -321,7 +323,9 @@ pub fn router(app: AppState) -> Router {
         .route("/v1/maps/{map}/keyframes/{id}", get(get_keyframe))
         .route("/v1/maps/{map}/query", post(query))
         .route("/v1/maps/{map}/relocalize", post(relocalize))
+        .route("/v1/maps/{map}/tracks", get(tracks))
         .route("/v1/queries", get(queries))
+        .merge(super::dashboard::routes())
         .layer(middleware::from_fn_with_state(app.clone(), authorize))
         .layer(middleware::from_fn_with_state(app.clone(), observe))
         .layer(DefaultBodyLimit::max(app.config.max_message_bytes))
@@ -632,6 +636,21 @@ async fn relocalize(
         ))
     })??;
     Ok(Json(answer).into_response())
+}
+
+/// Every session's keyframe positions in the map frame, for a bird's-eye
+/// plot; thinned evenly to at most `max_points`.
+#[utoipa::path(get, path = "/v1/maps/{map}/tracks",
+    params(("map" = String, Path, description = "map name"), ("max_points" = Option<usize>, Query, description = "1 to 100000, default 5000")),
+    responses((status = 200, body = MapTracks), (status = 400, body = ProblemDoc, content_type = "application/problem+json"), (status = 404, body = ProblemDoc, content_type = "application/problem+json")))]
+async fn tracks(
+    State(app): State<AppState>,
+    UrlPath(map): UrlPath<String>,
+    Query(q): Query<HashMap<String, String>>,
+) -> Reply {
+    let max_points = count_of(&q, "max_points", TRACK_POINTS)?;
+    let s = app.service.clone();
+    Ok(Json(blocking(&app, move || s.tracks(&map, max_points)).await?).into_response())
 }
 
 /// Recent queries and relocalizations, newest first.
