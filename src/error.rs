@@ -38,6 +38,10 @@ pub enum Error {
     /// A limit was hit: a queue, a quota or the disk.
     #[error("resource exhausted: {0}")]
     Exhausted(String),
+    /// The store's disk is full (or within its reserve): writes are
+    /// refused, reads go on.
+    #[error("storage full: {0}")]
+    StorageFull(String),
     /// The server cannot take the request now (shutting down, or a worker gone).
     #[error("unavailable: {0}")]
     Unavailable(String),
@@ -58,7 +62,12 @@ pub enum Error {
 
 impl From<sled::Error> for Error {
     fn from(e: sled::Error) -> Self {
-        Error::Store(e.to_string())
+        match e {
+            sled::Error::Io(io) if crate::store::space::is_full(&io) => {
+                Error::StorageFull(io.to_string())
+            }
+            e => Error::Store(e.to_string()),
+        }
     }
 }
 

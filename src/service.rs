@@ -293,6 +293,10 @@ pub struct ServiceConfig {
     pub max_sessions: usize,
     /// The store's page cache (MiB).
     pub cache_mib: u64,
+    /// Free disk (MiB) below which writes are refused (507 /
+    /// RESOURCE_EXHAUSTED) so that the store never meets a full disk; 0
+    /// turns the check off.
+    pub min_free_mib: u64,
 }
 
 impl Default for ServiceConfig {
@@ -301,6 +305,7 @@ impl Default for ServiceConfig {
             max_points: 2_000_000,
             max_sessions: 100_000,
             cache_mib: crate::store::DEFAULT_CACHE >> 20,
+            min_free_mib: 512,
         }
     }
 }
@@ -336,6 +341,7 @@ impl MapService {
     pub fn open_with(path: &Path, config: &ServiceConfig) -> Result<MapService> {
         let t = Instant::now();
         let store = Store::open_with_cache(path, config.cache_mib << 20)?;
+        store.space.set_min_free(config.min_free_mib << 20);
         let mut maps = HashMap::new();
         let mut total = 0;
         for record in store.maps()? {
@@ -634,6 +640,11 @@ impl MapService {
         self.store.flush()
     }
 
+    /// The store's disk: free bytes, the reserve, and whether writes go.
+    pub fn space(&self) -> crate::store::space::SpaceState {
+        self.store.space.state()
+    }
+
     /// Indexed keyframes over all maps, and maps.
     pub fn sizes(&self) -> (usize, usize) {
         let maps = self.read();
@@ -828,8 +839,11 @@ impl MapService {
             best,
             ms: t.elapsed().as_secs_f64() * 1e3,
         };
-        if let Err(e) = self.store.log_query(entry) {
-            tracing::warn!(error = %e, "query log");
+        match self.store.log_query(entry) {
+            Ok(_) => {}
+            // the disk is within its reserve: history pauses, lookups go on
+            Err(e @ Error::StorageFull(_)) => tracing::debug!(error = %e, "query log"),
+            Err(e) => tracing::warn!(error = %e, "query log"),
         }
     }
 

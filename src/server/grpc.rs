@@ -34,7 +34,7 @@ pub fn status_of(e: &Error) -> Status {
         }
         Error::NotFound(_) => Code::NotFound,
         Error::AlreadyExists(_) => Code::AlreadyExists,
-        Error::Exhausted(_) => Code::ResourceExhausted,
+        Error::Exhausted(_) | Error::StorageFull(_) => Code::ResourceExhausted,
         Error::Unavailable(_) => Code::Unavailable,
         Error::DeadlineExceeded(_) => Code::DeadlineExceeded,
         Error::Io { .. } | Error::Store(_) | Error::SchemaTooNew { .. } => Code::Internal,

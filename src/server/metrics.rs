@@ -157,6 +157,22 @@ impl Metrics {
             "placemap_index_rebuild_seconds {}",
             service.opened.0 / 1e3
         );
+        let space = service.space();
+        out.push_str("# HELP placemap_store_free_bytes Free bytes on the store's disk.\n");
+        out.push_str("# TYPE placemap_store_free_bytes gauge\n");
+        let _ = writeln!(out, "placemap_store_free_bytes {}", space.free_bytes);
+        out.push_str(
+            "# HELP placemap_store_min_free_bytes The reserve below which writes are refused.\n",
+        );
+        out.push_str("# TYPE placemap_store_min_free_bytes gauge\n");
+        let _ = writeln!(
+            out,
+            "placemap_store_min_free_bytes {}",
+            space.min_free_bytes
+        );
+        out.push_str("# HELP placemap_store_writable 1 while writes are taken.\n");
+        out.push_str("# TYPE placemap_store_writable gauge\n");
+        let _ = writeln!(out, "placemap_store_writable {}", u8::from(space.writable));
         out
     }
 }

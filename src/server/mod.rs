@@ -73,7 +73,7 @@ impl Default for ServerConfig {
 }
 
 /// The environment variables [`ServerConfig::load`] reads.
-pub const ENV_KEYS: [&str; 16] = [
+pub const ENV_KEYS: [&str; 17] = [
     "PLACEMAP_DATA",
     "PLACEMAP_GRPC_ADDR",
     "PLACEMAP_REST_ADDR",
@@ -90,6 +90,7 @@ pub const ENV_KEYS: [&str; 16] = [
     "PLACEMAP_MAX_INFLIGHT",
     "PLACEMAP_BATCH_QUEUE",
     "PLACEMAP_MAX_SESSIONS",
+    "PLACEMAP_MIN_FREE_MIB",
 ];
 
 /// A comma-separated key list.
@@ -135,6 +136,7 @@ impl ServerConfig {
                 "PLACEMAP_MAX_INFLIGHT" => c.max_inflight = parsed(key, &v)?,
                 "PLACEMAP_BATCH_QUEUE" => c.batch.queue = parsed(key, &v)?,
                 "PLACEMAP_MAX_SESSIONS" => c.service.max_sessions = parsed(key, &v)?,
+                "PLACEMAP_MIN_FREE_MIB" => c.service.min_free_mib = parsed(key, &v)?,
                 "PLACEMAP_READ_KEYS" => c.auth.read_keys = keys(&v),
                 _ => {}
             }
@@ -244,7 +246,7 @@ pub fn serve(config: ServerConfig, demo: bool) -> Result<()> {
     } else {
         None
     };
-    runtime.block_on(async move {
+    let outcome = runtime.block_on(async move {
         let rest = tokio::net::TcpListener::bind(app.config.rest_addr)
             .await
             .map_err(|e| bind_error(app.config.rest_addr, e))?;
@@ -297,7 +299,11 @@ pub fn serve(config: ServerConfig, demo: bool) -> Result<()> {
         g.map_err(|e| Error::Unavailable(format!("gRPC task: {e}")))??;
         tracing::info!("stopped");
         Ok(())
-    })
+    });
+    // a blocking task stuck in the store (a disk that filled under it)
+    // must not keep the process from exiting once everything is drained
+    runtime.shutdown_timeout(std::time::Duration::from_secs(5));
+    outcome
 }
 
 /// SIGTERM or Ctrl-C. The handlers are installed when this is called, not

@@ -56,6 +56,7 @@ pub fn status_of(e: &Error) -> StatusCode {
         Error::NotFound(_) => StatusCode::NOT_FOUND,
         Error::AlreadyExists(_) => StatusCode::CONFLICT,
         Error::Exhausted(_) => StatusCode::TOO_MANY_REQUESTS,
+        Error::StorageFull(_) => StatusCode::INSUFFICIENT_STORAGE,
         Error::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
         Error::DeadlineExceeded(_) => StatusCode::GATEWAY_TIMEOUT,
         Error::Io { .. } | Error::Store(_) | Error::SchemaTooNew { .. } => {
@@ -390,7 +391,13 @@ async fn healthz() -> &'static str {
 #[utoipa::path(get, path = "/readyz", responses((status = 200, body = String)))]
 async fn readyz(State(app): State<AppState>) -> String {
     let (keyframes, maps) = app.service.sizes();
-    format!("ready: {maps} maps, {keyframes} indexed keyframes")
+    // reads are still served on a full disk, so the server stays ready
+    let writes = if app.service.space().writable {
+        ""
+    } else {
+        "; writes refused: the store's disk is full"
+    };
+    format!("ready: {maps} maps, {keyframes} indexed keyframes{writes}")
 }
 
 /// Prometheus metrics.

@@ -9,6 +9,7 @@
 //! then), so an acknowledged keyframe survives a crash.
 
 pub mod records;
+pub mod space;
 
 use std::path::{Path, PathBuf};
 
@@ -51,6 +52,8 @@ pub struct Store {
     query_log_len: std::sync::atomic::AtomicUsize,
     /// The schema this handle writes (older only for test fixtures).
     version: u32,
+    /// Every write asks it first (see [`space`]).
+    pub space: space::Space,
 }
 
 fn key2(a: u64, b: u64) -> [u8; 16] {
@@ -112,7 +115,13 @@ impl Store {
             .path(path)
             .cache_capacity(cache_bytes)
             .open()
-            .map_err(|e| Error::Store(format!("{}: {e}", path.display())))?;
+            .map_err(|e| match Error::from(e) {
+                Error::StorageFull(why) => Error::StorageFull(format!(
+                    "opening {}: {why}; sled writes as it opens: free some space or grow the disk",
+                    path.display()
+                )),
+                e => Error::Store(format!("{}: {e}", path.display())),
+            })?;
         let meta = db.open_tree("meta")?;
         let found = meta
             .get(SCHEMA_KEY)?
@@ -151,6 +160,7 @@ impl Store {
             meta,
             db,
             query_log_cap: 10_000,
+            space: space::Space::new(path, 0),
         })
     }
 
@@ -167,34 +177,39 @@ impl Store {
             .map_or(0, u32::from_be_bytes))
     }
 
+    /// Makes every write so far durable; refused (rather than left to
+    /// block) once a write met a full disk.
     pub fn flush(&self) -> Result<()> {
-        self.db.flush()?;
-        Ok(())
+        self.space.check_open()?;
+        self.space
+            .note(self.db.flush().map(|_| ()).map_err(Error::from))
     }
 
     pub fn create_map(&self, name: &str, sensor: &str, params: &str) -> Result<MapRecord> {
-        if name.is_empty() || name.len() > 128 || name.contains('/') {
-            return Err(Error::InvalidArgument(format!(
-                "map name {name:?}: 1–128 characters, no '/'"
-            )));
-        }
-        let rec = MapRecord {
-            id: self.db.generate_id()?,
-            name: name.to_string(),
-            sensor: sensor.to_string(),
-            params: params.to_string(),
-            created: now(),
-        };
-        let swapped = self.maps.compare_and_swap(
-            name.as_bytes(),
-            None as Option<&[u8]>,
-            Some(rec.encode()?),
-        )?;
-        if swapped.is_err() {
-            return Err(Error::AlreadyExists(format!("map {name:?}")));
-        }
-        self.flush()?;
-        Ok(rec)
+        self.space.write(|| {
+            if name.is_empty() || name.len() > 128 || name.contains('/') {
+                return Err(Error::InvalidArgument(format!(
+                    "map name {name:?}: 1–128 characters, no '/'"
+                )));
+            }
+            let rec = MapRecord {
+                id: self.db.generate_id()?,
+                name: name.to_string(),
+                sensor: sensor.to_string(),
+                params: params.to_string(),
+                created: now(),
+            };
+            let swapped = self.maps.compare_and_swap(
+                name.as_bytes(),
+                None as Option<&[u8]>,
+                Some(rec.encode()?),
+            )?;
+            if swapped.is_err() {
+                return Err(Error::AlreadyExists(format!("map {name:?}")));
+            }
+            self.flush()?;
+            Ok(rec)
+        })
     }
 
     pub fn map(&self, name: &str) -> Result<MapRecord> {
@@ -214,39 +229,46 @@ impl Store {
     }
 
     /// Deletes a map with its sessions and keyframes.
+    /// Allowed below the reserve: deleting is how an operator makes room.
     pub fn delete_map(&self, name: &str) -> Result<MapRecord> {
-        let map = self.map(name)?;
-        // the name first: from here on the map is gone for every reader
-        self.maps.remove(name.as_bytes())?;
-        let prefix = map.id.to_be_bytes();
-        for tree in [
-            &self.sessions,
-            &self.keyframes,
-            &self.session_keyframes,
-            &self.placed,
-        ] {
-            let mut batch = sled::Batch::default();
-            for k in tree.scan_prefix(prefix).keys() {
-                batch.remove(k?);
+        self.space.check_open()?;
+        let delete = || {
+            let map = self.map(name)?;
+            // the name first: from here on the map is gone for every reader
+            self.maps.remove(name.as_bytes())?;
+            let prefix = map.id.to_be_bytes();
+            for tree in [
+                &self.sessions,
+                &self.keyframes,
+                &self.session_keyframes,
+                &self.placed,
+            ] {
+                let mut batch = sled::Batch::default();
+                for k in tree.scan_prefix(prefix).keys() {
+                    batch.remove(k?);
+                }
+                tree.apply_batch(batch)?;
             }
-            tree.apply_batch(batch)?;
-        }
-        self.flush()?;
-        Ok(map)
+            self.flush()?;
+            Ok(map)
+        };
+        self.space.note(delete())
     }
 
     pub fn create_session(&self, map: u64, source: &str) -> Result<SessionRecord> {
-        let rec = SessionRecord {
-            id: self.db.generate_id()?,
-            map,
-            source: source.to_string(),
-            created: now(),
-            keyframes: 0,
-            complete: false,
-        };
-        self.sessions.insert(key2(map, rec.id), rec.encode()?)?;
-        self.flush()?;
-        Ok(rec)
+        self.space.write(|| {
+            let rec = SessionRecord {
+                id: self.db.generate_id()?,
+                map,
+                source: source.to_string(),
+                created: now(),
+                keyframes: 0,
+                complete: false,
+            };
+            self.sessions.insert(key2(map, rec.id), rec.encode()?)?;
+            self.flush()?;
+            Ok(rec)
+        })
     }
 
     pub fn session(&self, map: u64, id: u64) -> Result<SessionRecord> {
@@ -273,55 +295,59 @@ impl Store {
     /// Stores a keyframe of an open session, its session index entry and
     /// the session's count in one transaction, and returns once durable.
     pub fn add_keyframe(&self, kf: &KeyframeRecord) -> Result<SessionRecord> {
-        let mut value = kf.session.to_be_bytes().to_vec();
-        value.extend(kf.encode()?);
-        let placed_value = kf.placed().encode()?;
-        let skey = key2(kf.map, kf.session);
-        let trees = (
-            &self.sessions,
-            &self.keyframes,
-            &self.session_keyframes,
-            &self.placed,
-        );
-        let session = trees
-            .transaction(|(sessions, keyframes, index, placed)| {
-                let raw = sessions.get(skey)?.ok_or_else(|| {
-                    ConflictableTransactionError::Abort(Error::NotFound(format!(
-                        "session {}",
-                        kf.session
-                    )))
-                })?;
-                let mut s =
-                    SessionRecord::decode(&raw).map_err(ConflictableTransactionError::Abort)?;
-                if s.complete {
-                    return Err(ConflictableTransactionError::Abort(Error::InvalidArgument(
-                        format!("session {} is complete: start a new one", s.id),
-                    )));
-                }
-                s.keyframes += 1;
-                let enc = s.encode().map_err(ConflictableTransactionError::Abort)?;
-                sessions.insert(&skey, enc)?;
-                keyframes.insert(&key2(kf.map, kf.id), value.as_slice())?;
-                if self.version >= 2 {
-                    index.insert(&key3(kf.map, kf.session, kf.id), &[])?;
-                }
-                if self.version >= 3 {
-                    placed.insert(&key2(kf.map, kf.id), placed_value.as_slice())?;
-                }
-                Ok(s)
-            })
-            .map_err(tx_error)?;
-        self.flush()?;
-        Ok(session)
+        self.space.write(|| {
+            let mut value = kf.session.to_be_bytes().to_vec();
+            value.extend(kf.encode()?);
+            let placed_value = kf.placed().encode()?;
+            let skey = key2(kf.map, kf.session);
+            let trees = (
+                &self.sessions,
+                &self.keyframes,
+                &self.session_keyframes,
+                &self.placed,
+            );
+            let session = trees
+                .transaction(|(sessions, keyframes, index, placed)| {
+                    let raw = sessions.get(skey)?.ok_or_else(|| {
+                        ConflictableTransactionError::Abort(Error::NotFound(format!(
+                            "session {}",
+                            kf.session
+                        )))
+                    })?;
+                    let mut s =
+                        SessionRecord::decode(&raw).map_err(ConflictableTransactionError::Abort)?;
+                    if s.complete {
+                        return Err(ConflictableTransactionError::Abort(Error::InvalidArgument(
+                            format!("session {} is complete: start a new one", s.id),
+                        )));
+                    }
+                    s.keyframes += 1;
+                    let enc = s.encode().map_err(ConflictableTransactionError::Abort)?;
+                    sessions.insert(&skey, enc)?;
+                    keyframes.insert(&key2(kf.map, kf.id), value.as_slice())?;
+                    if self.version >= 2 {
+                        index.insert(&key3(kf.map, kf.session, kf.id), &[])?;
+                    }
+                    if self.version >= 3 {
+                        placed.insert(&key2(kf.map, kf.id), placed_value.as_slice())?;
+                    }
+                    Ok(s)
+                })
+                .map_err(tx_error)?;
+            self.flush()?;
+            Ok(session)
+        })
     }
 
     /// Marks a session complete (its keyframes may then be indexed).
     pub fn complete_session(&self, map: u64, id: u64) -> Result<SessionRecord> {
-        let mut s = self.session(map, id)?;
-        s.complete = true;
-        self.sessions.insert(key2(map, id), s.encode()?)?;
-        self.flush()?;
-        Ok(s)
+        self.space.write(|| {
+            let mut s = self.session(map, id)?;
+            s.complete = true;
+            self.sessions.insert(key2(map, id), s.encode()?)?;
+            self.flush()?;
+            Ok(s)
+        })
     }
 
     fn decode_keyframe(value: &[u8]) -> Result<KeyframeRecord> {
@@ -393,22 +419,24 @@ impl Store {
     /// Appends to the query log, dropping the oldest past the cap. Not
     /// flushed on its own: history may lose its last entries in a crash.
     pub fn log_query(&self, mut entry: QueryLogEntry) -> Result<u64> {
-        use std::sync::atomic::Ordering;
-        entry.seq = self.db.generate_id()?;
-        if self
-            .query_log
-            .insert(entry.seq.to_be_bytes(), entry.encode()?)?
-            .is_none()
-        {
-            self.query_log_len.fetch_add(1, Ordering::Relaxed);
-        }
-        while self.query_log_len.load(Ordering::Relaxed) > self.query_log_cap {
-            if self.query_log.pop_min()?.is_none() {
-                break;
+        self.space.write(|| {
+            use std::sync::atomic::Ordering;
+            entry.seq = self.db.generate_id()?;
+            if self
+                .query_log
+                .insert(entry.seq.to_be_bytes(), entry.encode()?)?
+                .is_none()
+            {
+                self.query_log_len.fetch_add(1, Ordering::Relaxed);
             }
-            self.query_log_len.fetch_sub(1, Ordering::Relaxed);
-        }
-        Ok(entry.seq)
+            while self.query_log_len.load(Ordering::Relaxed) > self.query_log_cap {
+                if self.query_log.pop_min()?.is_none() {
+                    break;
+                }
+                self.query_log_len.fetch_sub(1, Ordering::Relaxed);
+            }
+            Ok(entry.seq)
+        })
     }
 
     /// The newest `limit` queries before `before` (a cursor: the oldest
