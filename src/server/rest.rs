@@ -412,7 +412,7 @@ async fn metrics(State(app): State<AppState>) -> Response {
 
 /// Creates a map.
 #[utoipa::path(post, path = "/v1/maps", request_body = NewMap,
-    responses((status = 201, body = MapSummary), (status = 409, body = ProblemDoc, content_type = "application/problem+json"), (status = 400, body = ProblemDoc, content_type = "application/problem+json")))]
+    responses((status = 201, body = MapSummary), (status = 409, body = ProblemDoc, content_type = "application/problem+json"), (status = 400, body = ProblemDoc, content_type = "application/problem+json"), (status = 507, body = ProblemDoc, content_type = "application/problem+json", description = "the disk is within its reserve")))]
 async fn create_map(State(app): State<AppState>, body: Bytes) -> Reply {
     let m: NewMap = serde_json::from_slice(&body).map_err(|e| bad(format!("map body: {e}")))?;
     let s = app.service.clone();
@@ -448,7 +448,7 @@ async fn delete_map(State(app): State<AppState>, UrlPath(map): UrlPath<String>) 
 
 /// Opens an upload session; its keyframes are indexed when it completes.
 #[utoipa::path(post, path = "/v1/maps/{map}/sessions", params(("map" = String, Path, description = "map name")), request_body(content = Option<NewSession>),
-    responses((status = 201, body = SessionCreated), (status = 404, body = ProblemDoc, content_type = "application/problem+json")))]
+    responses((status = 201, body = SessionCreated), (status = 404, body = ProblemDoc, content_type = "application/problem+json"), (status = 507, body = ProblemDoc, content_type = "application/problem+json", description = "the disk is within its reserve")))]
 async fn create_session(
     State(app): State<AppState>,
     UrlPath(map): UrlPath<String>,
@@ -496,7 +496,7 @@ async fn list_sessions(
         (ScanBody = "application/octet-stream"), (ScanBody = "application/x-pcd"),
         (ScanBody = "application/x-ply"), (ScanForm = "multipart/form-data"))),
     responses((status = 201, body = KeyframeCreated), (status = 400, body = ProblemDoc, content_type = "application/problem+json"),
-              (status = 404, body = ProblemDoc, content_type = "application/problem+json"), (status = 415, body = ProblemDoc, content_type = "application/problem+json")))]
+              (status = 404, body = ProblemDoc, content_type = "application/problem+json"), (status = 415, body = ProblemDoc, content_type = "application/problem+json"), (status = 507, body = ProblemDoc, content_type = "application/problem+json", description = "the disk is within its reserve")))]
 async fn add_keyframe(
     State(app): State<AppState>,
     UrlPath((map, session)): UrlPath<(String, u64)>,
@@ -554,7 +554,7 @@ async fn list_keyframes(
 
 /// Completes a session: its keyframes enter the index.
 #[utoipa::path(post, path = "/v1/maps/{map}/sessions/{session}/complete", params(("map" = String, Path, description = "map name"), ("session" = u64, Path, description = "session id")),
-    responses((status = 200, body = SessionRecord), (status = 404, body = ProblemDoc, content_type = "application/problem+json")))]
+    responses((status = 200, body = SessionRecord), (status = 404, body = ProblemDoc, content_type = "application/problem+json"), (status = 507, body = ProblemDoc, content_type = "application/problem+json", description = "the disk is within its reserve")))]
 async fn complete_session(
     State(app): State<AppState>,
     UrlPath((map, session)): UrlPath<(String, u64)>,
