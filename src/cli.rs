@@ -119,6 +119,11 @@ pub enum Command {
     Healthcheck {
         #[arg(long, env = "PLACEMAP_REST_ADDR", default_value = "127.0.0.1:8080")]
         rest_addr: std::net::SocketAddr,
+        /// The server speaks TLS (set, as in its container, when it has a
+        /// certificate): ask over HTTPS. The certificate is not checked:
+        /// this asks the local process whether it answers, nothing more.
+        #[arg(long, env = "PLACEMAP_TLS_CERT")]
+        tls_cert: Option<PathBuf>,
     },
     /// Kill the server (SIGKILL) at random moments while clients stream
     /// keyframes, restart it, and check the store against what the clients
@@ -204,6 +209,14 @@ pub struct ServerAddr {
     /// The server's API key, when it has keys.
     #[arg(long, env = "PLACEMAP_API_KEY", hide_env_values = true)]
     pub api_key: Option<String>,
+    /// Speak TLS, trusting the CA (or self-signed certificate) in this PEM
+    /// file; an `https://` address with no CA trusts the system's roots.
+    #[arg(long, env = "PLACEMAP_TLS_CA")]
+    pub tls_ca: Option<PathBuf>,
+    /// The name the server's certificate must carry, when the address is
+    /// not it (an IP, a tunnel).
+    #[arg(long, env = "PLACEMAP_TLS_NAME")]
+    pub tls_name: Option<String>,
 }
 
 impl ServerAddr {
@@ -212,6 +225,8 @@ impl ServerAddr {
             addr: self.grpc_addr.clone(),
             max_message_bytes: self.max_message_bytes,
             api_key: self.api_key.clone(),
+            tls_ca: self.tls_ca.clone(),
+            tls_name: self.tls_name.clone(),
         }
     }
 }
@@ -778,14 +793,22 @@ pub fn run(cli: Cli) -> Result<()> {
             json,
         } => register(&source, &target, weighting, sensor, keypoints, json),
         Command::Serve(a) => serve(a),
-        Command::Healthcheck { rest_addr } => {
+        Command::Healthcheck {
+            rest_addr,
+            tls_cert,
+        } => {
             // a server bound to all interfaces answers on loopback
             let addr = if rest_addr.ip().is_unspecified() {
                 std::net::SocketAddr::from(([127, 0, 0, 1], rest_addr.port()))
             } else {
                 rest_addr
             };
-            let r = crate::server::http1::request(addr, "GET", "/healthz", Default::default())?;
+            let tls = tls_cert.map(|_| crate::server::http1::TlsClient::unverified());
+            let send = crate::server::http1::Send {
+                tls: tls.as_ref(),
+                ..Default::default()
+            };
+            let r = crate::server::http1::request(addr, "GET", "/healthz", send)?;
             if r.status == 200 {
                 Ok(())
             } else {

@@ -23,6 +23,10 @@ pub struct Remote {
     pub max_message_bytes: usize,
     /// Sent as `authorization: Bearer KEY` on every call.
     pub api_key: Option<String>,
+    /// TLS, trusting this PEM file's certificates (see [`connect`]).
+    pub tls_ca: Option<std::path::PathBuf>,
+    /// The name the certificate must carry, if not the address's host.
+    pub tls_name: Option<String>,
 }
 
 impl Remote {
@@ -31,6 +35,8 @@ impl Remote {
             addr: addr.into(),
             max_message_bytes: 64 << 20,
             api_key: None,
+            tls_ca: None,
+            tls_name: None,
         }
     }
 }
@@ -57,11 +63,13 @@ pub type Client = PlacemapClient<InterceptedService<Channel, Bearer>>;
 /// Connects to a server.
 pub async fn connect(remote: &Remote) -> Result<Client> {
     let addr = &remote.addr;
-    let url = if addr.contains("://") {
-        addr.to_string()
-    } else {
-        format!("http://{addr}")
-    };
+    // a CA file means TLS, whatever the address says
+    let tls = remote.tls_ca.is_some() || addr.starts_with("https://");
+    let bare = addr
+        .strip_prefix("https://")
+        .or_else(|| addr.strip_prefix("http://"))
+        .unwrap_or(addr);
+    let url = format!("{}://{bare}", if tls { "https" } else { "http" });
     let bearer =
         match &remote.api_key {
             None => None,
@@ -69,8 +77,25 @@ pub async fn connect(remote: &Remote) -> Result<Client> {
                 Error::InvalidArgument("the API key is not printable ASCII".into())
             })?),
         };
-    let channel = Endpoint::from_shared(url.clone())
-        .map_err(|e| Error::InvalidArgument(format!("address {addr:?}: {e}")))?
+    let mut endpoint = Endpoint::from_shared(url.clone())
+        .map_err(|e| Error::InvalidArgument(format!("address {addr:?}: {e}")))?;
+    if tls {
+        crate::server::tls::install_provider();
+        let mut config = tonic::transport::ClientTlsConfig::new();
+        config = match &remote.tls_ca {
+            Some(ca) => config.ca_certificate(tonic::transport::Certificate::from_pem(
+                std::fs::read(ca).map_err(|e| Error::io(ca, e))?,
+            )),
+            None => config.with_native_roots(),
+        };
+        if let Some(name) = &remote.tls_name {
+            config = config.domain_name(name);
+        }
+        endpoint = endpoint
+            .tls_config(config)
+            .map_err(|e| Error::InvalidArgument(format!("TLS to {addr:?}: {e}")))?;
+    }
+    let channel = endpoint
         .connect_timeout(Duration::from_secs(5))
         .connect()
         .await

@@ -88,8 +88,8 @@ fn http(
         path,
         Send {
             content_type: ct,
-            key: None,
             body,
+            ..Default::default()
         },
     )
 }

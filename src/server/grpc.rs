@@ -73,6 +73,45 @@ fn scan_of(s: Option<&pb::Scan>) -> Result<crate::cloud::PointCloud> {
     read_cloud_bytes(Format::from_media(&s.format)?, &s.data)
 }
 
+/// A relocalization request as the service takes it: every check of the
+/// wire message in one place (public for the protobuf fuzz target).
+pub fn relocalize_request(r: pb::RelocalizeRequest) -> Result<RelocalizeRequest> {
+    let cloud = scan_of(r.scan.as_ref())?;
+    let prior = match &r.prior {
+        None => None,
+        Some(p) => Some(Prior {
+            pose: pose_of(p.pose.as_ref(), "prior")?,
+            radius: match p.radius {
+                0.0 => PRIOR_RADIUS,
+                r if r.is_finite() && r > 0.0 => r,
+                r => return Err(Error::InvalidArgument(format!("prior radius {r}"))),
+            },
+        }),
+    };
+    Ok(RelocalizeRequest {
+        map: r.map,
+        cloud,
+        k: k_of(r.k),
+        prior,
+    })
+}
+
+/// The `n`th keyframe of an upload stream, checked: its cloud and pose.
+pub fn keyframe_upload(
+    kf: &pb::KeyframeUpload,
+    n: usize,
+) -> Result<(crate::cloud::PointCloud, Pose)> {
+    let cloud = scan_of(kf.scan.as_ref())
+        .map_err(|e| Error::InvalidArgument(format!("keyframe {n}: {e}")))?;
+    let pose = pose_of(kf.pose.as_ref(), &format!("keyframe {n}"))?;
+    Ok((cloud, pose))
+}
+
+/// A query's scan and k, checked.
+pub fn query_request(r: &pb::QueryRequest) -> Result<(crate::cloud::PointCloud, usize)> {
+    Ok((scan_of(r.scan.as_ref())?, k_of(r.k)))
+}
+
 fn k_of(k: u32) -> usize {
     if k == 0 { 5 } else { k as usize }
 }
@@ -267,11 +306,9 @@ impl Placemap for GrpcService {
     ) -> std::result::Result<Response<pb::QueryResponse>, Status> {
         let r = r.into_inner();
         self.observed("Query", async {
-            let cloud = scan_of(r.scan.as_ref()).map_err(|e| status_of(&e))?;
+            let (cloud, k) = query_request(&r).map_err(|e| status_of(&e))?;
             let s = self.app.service.clone();
-            let found = self
-                .blocking(move || s.query(&r.map, &cloud, k_of(r.k)))
-                .await?;
+            let found = self.blocking(move || s.query(&r.map, &cloud, k)).await?;
             Ok(pb::QueryResponse {
                 candidates: found
                     .into_iter()
@@ -293,24 +330,7 @@ impl Placemap for GrpcService {
     ) -> std::result::Result<Response<pb::RelocalizeResponse>, Status> {
         let r = r.into_inner();
         self.observed("Relocalize", async {
-            let cloud = scan_of(r.scan.as_ref()).map_err(|e| status_of(&e))?;
-            let prior = match &r.prior {
-                None => None,
-                Some(p) => Some(Prior {
-                    pose: pose_of(p.pose.as_ref(), "prior").map_err(|e| status_of(&e))?,
-                    radius: match p.radius {
-                        0.0 => PRIOR_RADIUS,
-                        r if r.is_finite() && r > 0.0 => r,
-                        r => return Err(Status::invalid_argument(format!("prior radius {r}"))),
-                    },
-                }),
-            };
-            let request = RelocalizeRequest {
-                map: r.map,
-                cloud,
-                k: k_of(r.k),
-                prior,
-            };
+            let request = relocalize_request(r).map_err(|e| status_of(&e))?;
             let a = tokio::time::timeout(
                 self.app.config.request_timeout(),
                 self.app.batcher.relocalize(request),
@@ -387,9 +407,7 @@ impl GrpcService {
                     n + 1
                 )));
             };
-            let cloud = scan_of(kf.scan.as_ref())
-                .map_err(|e| fail(Error::InvalidArgument(format!("keyframe {n}: {e}"))))?;
-            let pose = pose_of(kf.pose.as_ref(), &format!("keyframe {n}")).map_err(fail)?;
+            let (cloud, pose) = keyframe_upload(&kf, n).map_err(fail)?;
             while running.len() >= limit {
                 if let Some(done) = running.join_next().await {
                     ids.push(
@@ -432,6 +450,7 @@ impl GrpcService {
 pub async fn serve(
     app: Arc<App>,
     listener: tokio::net::TcpListener,
+    tls: Option<tonic::transport::ServerTlsConfig>,
     stop: impl Future<Output = ()> + Send + 'static,
 ) -> Result<()> {
     let limit = app.config.max_message_bytes;
@@ -449,7 +468,13 @@ pub async fn serve(
     // small answers must not wait out Nagle against a delayed ACK (40 ms)
     let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
     let auth = Arc::new(app_auth);
-    tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = tls {
+        builder = builder
+            .tls_config(tls)
+            .map_err(|e| Error::InvalidArgument(format!("gRPC TLS: {e}")))?;
+    }
+    builder
         .layer(tower::util::MapResponseLayer::new(
             resource_exhausted_for_size,
         ))

@@ -144,7 +144,10 @@ pub fn spawn(exe: &Path, data: &Path, env: &[(String, String)]) -> Result<Spawne
         if let Some(a) = line.strip_prefix("placemap gRPC on ") {
             grpc = Some(a.trim().to_string());
         }
-        if let Some(a) = line.strip_prefix("placemap REST on http://") {
+        if let Some(a) = line
+            .strip_prefix("placemap REST on http://")
+            .or_else(|| line.strip_prefix("placemap REST on https://"))
+        {
             rest = Some(a.trim().to_string());
         }
     }

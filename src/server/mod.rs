@@ -13,6 +13,7 @@ pub mod http1;
 pub mod loadtest;
 pub mod metrics;
 pub mod rest;
+pub mod tls;
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -52,6 +53,8 @@ pub struct ServerConfig {
     pub service: ServiceConfig,
     pub batch: BatchConfig,
     pub auth: auth::AuthConfig,
+    /// A certificate and key turn TLS on for both transports.
+    pub tls: tls::TlsConfig,
 }
 
 impl Default for ServerConfig {
@@ -68,12 +71,13 @@ impl Default for ServerConfig {
             service: ServiceConfig::default(),
             batch: BatchConfig::default(),
             auth: auth::AuthConfig::default(),
+            tls: tls::TlsConfig::default(),
         }
     }
 }
 
 /// The environment variables [`ServerConfig::load`] reads.
-pub const ENV_KEYS: [&str; 17] = [
+pub const ENV_KEYS: [&str; 19] = [
     "PLACEMAP_DATA",
     "PLACEMAP_GRPC_ADDR",
     "PLACEMAP_REST_ADDR",
@@ -91,6 +95,8 @@ pub const ENV_KEYS: [&str; 17] = [
     "PLACEMAP_BATCH_QUEUE",
     "PLACEMAP_MAX_SESSIONS",
     "PLACEMAP_MIN_FREE_MIB",
+    "PLACEMAP_TLS_CERT",
+    "PLACEMAP_TLS_KEY",
 ];
 
 /// A comma-separated key list.
@@ -137,6 +143,8 @@ impl ServerConfig {
                 "PLACEMAP_BATCH_QUEUE" => c.batch.queue = parsed(key, &v)?,
                 "PLACEMAP_MAX_SESSIONS" => c.service.max_sessions = parsed(key, &v)?,
                 "PLACEMAP_MIN_FREE_MIB" => c.service.min_free_mib = parsed(key, &v)?,
+                "PLACEMAP_TLS_CERT" => c.tls.cert = Some(PathBuf::from(v)),
+                "PLACEMAP_TLS_KEY" => c.tls.key = Some(PathBuf::from(v)),
                 "PLACEMAP_READ_KEYS" => c.auth.read_keys = keys(&v),
                 _ => {}
             }
@@ -231,6 +239,15 @@ fn bind_error(addr: SocketAddr, e: std::io::Error) -> Error {
 /// requests and flushes the store. With `demo`, a demo map is ingested
 /// first (once per store) and example commands are printed.
 pub fn serve(config: ServerConfig, demo: bool) -> Result<()> {
+    // `main` restores SIGPIPE's default for the CLI's sake (`| head`), but a
+    // server must never die of a client that hung up: writev on a socket,
+    // which hyper and rustls use, raises SIGPIPE (send has MSG_NOSIGNAL,
+    // writev does not). A TLS client that aborts its handshake did it.
+    #[cfg(unix)]
+    // SAFETY: setting one signal's disposition, before the runtime's threads.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_IGN);
+    }
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .thread_name("placemap-io")
@@ -239,6 +256,11 @@ pub fn serve(config: ServerConfig, demo: bool) -> Result<()> {
     config.check_exposure()?;
     if config.insecure && !config.auth.enabled() {
         tracing::warn!("--insecure: serving without API keys");
+    }
+    // a bad certificate fails here, before the store opens
+    let identity = config.tls.load()?;
+    if identity.is_some() {
+        tls::install_provider();
     }
     let app = Arc::new(App::open(config)?);
     let demo_info = if demo {
@@ -262,9 +284,13 @@ pub fn serve(config: ServerConfig, demo: bool) -> Result<()> {
         tracing::info!(%rest_addr, %grpc_addr, "listening");
         // scripts and tests that asked for port 0 read the ports here
         let signalled = shutdown_signal();
-        println!("placemap REST on http://{rest_addr}");
+        let scheme = if identity.is_some() { "https" } else { "http" };
+        println!("placemap REST on {scheme}://{rest_addr}");
         println!("placemap gRPC on {grpc_addr}");
-        println!("placemap dashboard on http://{rest_addr}/");
+        println!("placemap dashboard on {scheme}://{rest_addr}/");
+        if identity.is_some() {
+            println!("placemap TLS on both transports");
+        }
         if let Some(d) = &demo_info {
             println!("{}", d.instructions(rest_addr, grpc_addr));
         }
@@ -275,18 +301,34 @@ pub fn serve(config: ServerConfig, demo: bool) -> Result<()> {
         let rest_task = tokio::spawn({
             let app = app.clone();
             let rx = stop_rx.clone();
+            let listener = match &identity {
+                Some(id) => RestListener::Tls(tls::TlsListener::new(rest, id)),
+                None => RestListener::Plain(rest),
+            };
             async move {
                 use axum::serve::ListenerExt;
-                // as for gRPC: no Nagle stall on small answers
-                let rest = rest.tap_io(|tcp| {
-                    let _ = tcp.set_nodelay(true);
-                });
-                axum::serve(rest, rest::router(app))
-                    .with_graceful_shutdown(stopped(rx))
-                    .await
+                let router = rest::router(app);
+                match listener {
+                    RestListener::Tls(listener) => {
+                        axum::serve(listener?, router)
+                            .with_graceful_shutdown(stopped(rx))
+                            .await
+                    }
+                    RestListener::Plain(rest) => {
+                        // as for gRPC: no Nagle stall on small answers
+                        let rest = rest.tap_io(|tcp| {
+                            let _ = tcp.set_nodelay(true);
+                        });
+                        axum::serve(rest, router)
+                            .with_graceful_shutdown(stopped(rx))
+                            .await
+                    }
+                }
+                .map_err(|e| Error::Unavailable(format!("REST: {e}")))
             }
         });
-        let grpc_task = tokio::spawn(grpc::serve(app.clone(), grpc, stopped(stop_rx)));
+        let grpc_tls = identity.as_ref().map(tls::Identity::grpc_config);
+        let grpc_task = tokio::spawn(grpc::serve(app.clone(), grpc, grpc_tls, stopped(stop_rx)));
         signalled.await;
         tracing::info!("shutting down: draining requests");
         let _ = stop_tx.send(true);
@@ -294,8 +336,7 @@ pub fn serve(config: ServerConfig, demo: bool) -> Result<()> {
         if let Err(e) = app.service.flush() {
             tracing::error!(error = %e, "final flush");
         }
-        r.map_err(|e| Error::Unavailable(format!("REST task: {e}")))?
-            .map_err(|e| Error::Unavailable(format!("REST: {e}")))?;
+        r.map_err(|e| Error::Unavailable(format!("REST task: {e}")))??;
         g.map_err(|e| Error::Unavailable(format!("gRPC task: {e}")))??;
         tracing::info!("stopped");
         Ok(())
@@ -304,6 +345,12 @@ pub fn serve(config: ServerConfig, demo: bool) -> Result<()> {
     // must not keep the process from exiting once everything is drained
     runtime.shutdown_timeout(std::time::Duration::from_secs(5));
     outcome
+}
+
+/// REST's listener, as configured.
+enum RestListener {
+    Plain(tokio::net::TcpListener),
+    Tls(Result<tls::TlsListener>),
 }
 
 /// SIGTERM or Ctrl-C. The handlers are installed when this is called, not

@@ -98,6 +98,7 @@ pub fn http_with_key(
         content_type,
         key,
         body,
+        tls: None,
     };
     placemap::server::http1::request(addr, method, path, send).unwrap()
 }
