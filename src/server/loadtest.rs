@@ -551,6 +551,11 @@ pub struct MixedReport {
     pub rss_mib_start: f64,
     pub rss_mib_end: f64,
     pub rss_mib_max: f64,
+    /// After a quarter of the run: the pools and caches have filled, so
+    /// growth from here on is what "flat" is judged by.
+    pub rss_mib_warm: f64,
+    /// Every sample, one a second.
+    pub rss_mib: Vec<f64>,
     pub requests_per_second: f64,
 }
 
@@ -695,6 +700,8 @@ pub async fn mixed(remote: &Remote, pid: u32, c: &MixedConfig) -> Result<MixedRe
         rss_mib_start: rss.first().copied().unwrap_or(0.0),
         rss_mib_end: rss.last().copied().unwrap_or(0.0),
         rss_mib_max: rss.iter().copied().fold(0.0, f64::max),
+        rss_mib_warm: rss.get(rss.len() / 4).copied().unwrap_or(0.0),
+        rss_mib: rss,
         requests_per_second: all.len() as f64 / wall.max(1e-9),
     })
 }
@@ -706,12 +713,13 @@ const STEP: usize = 7;
 /// The table `bench load` prints.
 pub fn print_mixed(r: &MixedReport) {
     println!(
-        "{} clients for {:.0} s: {:.1} requests/s, {} errors; server RSS {:.0} → {:.0} MiB (max {:.0})",
+        "{} clients for {:.0} s: {:.1} requests/s, {} errors; server RSS {:.0} → {:.0} after a quarter → {:.0} MiB at the end (max {:.0})",
         r.clients,
         r.seconds,
         r.requests_per_second,
         r.errors,
         r.rss_mib_start,
+        r.rss_mib_warm,
         r.rss_mib_end,
         r.rss_mib_max
     );
