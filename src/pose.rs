@@ -12,6 +12,39 @@ use nalgebra::{Isometry3, Matrix3, Matrix4, Rotation3, Translation3, UnitQuatern
 
 use crate::error::{Error, Result};
 
+/// How far a 3×3 block may be from a rotation and still be taken as one
+/// (KITTI's printed poses are within 1e-6).
+const MAX_ROTATION_ERROR: f64 = 1e-3;
+
+/// max |RᵀR − I| over the entries, or ∞ when det R ≤ 0.
+fn rotation_error(r: &Matrix3<f64>) -> f64 {
+    if !(r.determinant() > 0.0) {
+        return f64::INFINITY;
+    }
+    (r.transpose() * r - Matrix3::identity()).amax()
+}
+
+/// Orthonormal columns from R's by Gram–Schmidt, right-handed; the
+/// identity when R is degenerate. Closed form: it cannot loop.
+fn gram_schmidt(r: &Matrix3<f64>) -> Rotation3<f64> {
+    // scaled first, so that squaring huge entries cannot overflow
+    let big = r.amax();
+    if !(big.is_finite() && big > 0.0) {
+        return Rotation3::identity();
+    }
+    let r = r / big;
+    let x = r.column(0).into_owned();
+    let y = r.column(1).into_owned();
+    let Some(x) = x.try_normalize(1e-12) else {
+        return Rotation3::identity();
+    };
+    let Some(y) = (y - x * x.dot(&y)).try_normalize(1e-12) else {
+        return Rotation3::identity();
+    };
+    let z = x.cross(&y);
+    Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z]))
+}
+
 /// A rigid transform, mapping points of a local frame into a parent frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Pose(pub Isometry3<f64>);
@@ -36,9 +69,17 @@ impl Pose {
 
     /// From a (nearly) rigid 4×4 matrix. The rotation block is projected onto
     /// SO(3), because KITTI's printed matrices are orthonormal only to 1e-6.
+    /// A block far from a rotation is orthonormalised by Gram–Schmidt
+    /// instead: nalgebra's projection loops forever on some (a zero block,
+    /// huge entries; found by the `grpc_requests` fuzz target). Request
+    /// paths refuse such blocks first ([`Pose::try_from_kitti`]).
     pub fn from_matrix(m: &Matrix4<f64>) -> Pose {
         let r: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
-        let rot = Rotation3::from_matrix_eps(&r, 1e-12, 100, Rotation3::identity());
+        let rot = if rotation_error(&r) <= MAX_ROTATION_ERROR {
+            Rotation3::from_matrix_eps(&r, 1e-12, 100, Rotation3::identity())
+        } else {
+            gram_schmidt(&r)
+        };
         let t = Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]);
         Pose(Isometry3::from_parts(
             Translation3::from(t),
@@ -49,6 +90,31 @@ impl Pose {
     /// From KITTI's 12 numbers: row-major 3×4 `[R | t]`.
     pub fn from_kitti(v: &[f64; 12]) -> Pose {
         Pose::from_matrix(&kitti_matrix(v))
+    }
+
+    /// As [`Pose::from_kitti`], for numbers from outside (a request, a
+    /// file): finite, a rotation block within 1e-3 of a rotation, and a
+    /// translation under 10 000 km.
+    pub fn try_from_kitti(v: &[f64; 12]) -> Result<Pose> {
+        if v.iter().any(|x| !x.is_finite()) {
+            return Err(Error::InvalidArgument("pose: non-finite numbers".into()));
+        }
+        let m = kitti_matrix(v);
+        let r: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
+        let e = rotation_error(&r);
+        if e > MAX_ROTATION_ERROR {
+            return Err(Error::InvalidArgument(format!(
+                "pose: the 3×3 block is not a rotation (|RᵀR − I| = {e:.3e}, det = {:.3}); \
+                 send r11,r12,r13,t1,r21,r22,r23,t2,r31,r32,r33,t3",
+                r.determinant()
+            )));
+        }
+        if [v[3], v[7], v[11]].iter().any(|t| t.abs() > 1e10) {
+            return Err(Error::InvalidArgument(
+                "pose: a translation beyond 10 000 km".into(),
+            ));
+        }
+        Ok(Pose::from_matrix(&m))
     }
 
     /// KITTI's 12 numbers, row-major 3×4 `[R | t]`.
@@ -345,6 +411,43 @@ pub fn write_identity_calib(path: &Path) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Blocks that once hung nalgebra's projection (the `grpc_requests`
+    /// fuzz target found it): a zero block, huge entries, a reflection. The
+    /// request path refuses them; `from_kitti` still returns, at once.
+    #[test]
+    fn blocks_far_from_a_rotation_are_refused_and_never_hang() {
+        let with = |r: [f64; 9]| {
+            [
+                r[0], r[1], r[2], 1.0, r[3], r[4], r[5], 2.0, r[6], r[7], r[8], 3.0,
+            ]
+        };
+        let bad = [
+            with([0.0; 9]),
+            with([1e300, 0.0, 0.0, 0.0, 1e300, 0.0, 0.0, 0.0, 1e300]),
+            with([-1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]),
+            with([2.0, 0.0, 0.0, 0.0, 2.0, 0.0, 0.0, 0.0, 2.0]),
+            with([1.0, 1.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0]),
+        ];
+        for v in bad {
+            assert!(Pose::try_from_kitti(&v).is_err(), "{v:?}");
+            let p = Pose::from_kitti(&v);
+            let r = p.0.rotation.to_rotation_matrix().into_inner();
+            assert!(rotation_error(&r) < 1e-9, "{v:?}");
+        }
+        let mut far = with([1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]);
+        far[3] = 1e12;
+        assert!(Pose::try_from_kitti(&far).is_err());
+        let mut nan = with([1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]);
+        nan[5] = f64::NAN;
+        assert!(Pose::try_from_kitti(&nan).is_err());
+        // KITTI's own precision passes, and comes back the same
+        let q = UnitQuaternion::from_euler_angles(0.1, -0.2, 1.3);
+        let mut v = Pose::from_parts(Vector3::new(4.0, 5.0, 6.0), q).to_kitti();
+        v[0] += 1e-6;
+        let p = Pose::try_from_kitti(&v).unwrap();
+        assert!((p.to_kitti()[0] - v[0]).abs() < 2e-6);
+    }
 
     #[test]
     fn kitti_round_trip() {

@@ -381,3 +381,73 @@ fn pose_files_round_trip_and_malformed() {
             .contains("3 values")
     );
 }
+
+/// Inputs the fuzzers (`fuzz/`) found, and the header lies they pointed
+/// at: each must be a Malformed error, never a panic or a huge allocation.
+#[test]
+fn fuzz_found_pcd_inputs_are_errors() {
+    use placemap::io::{Format, read_cloud_bytes};
+    let fixture =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/fuzz/pcd-count-zero.pcd");
+    let bytes = std::fs::read(&fixture).unwrap();
+    let e = read_cloud_bytes(Format::Pcd, &bytes).unwrap_err();
+    assert!(err_text(e).contains("COUNT"));
+
+    let head = |points: u64, data: &str| {
+        format!(
+            "VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH {points}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {points}\nDATA {data}\n"
+        )
+        .into_bytes()
+    };
+    // a compressed body that claims 4 GiB uncompressed in 20 bytes
+    let mut lie = head(357_913_941, "binary_compressed");
+    lie.extend(12u32.to_le_bytes());
+    lie.extend(u32::MAX.to_le_bytes());
+    lie.extend([0u8; 12]);
+    let e = err_text(read_cloud_bytes(Format::Pcd, &lie).unwrap_err());
+    assert!(
+        e.contains("uncompressed") || e.contains("cannot hold"),
+        "{e}"
+    );
+    // sizes that agree with POINTS but not with the compressed length
+    let mut lie = head(1_000_000, "binary_compressed");
+    lie.extend(12u32.to_le_bytes());
+    lie.extend(12_000_000u32.to_le_bytes());
+    lie.extend([0u8; 12]);
+    let e = err_text(read_cloud_bytes(Format::Pcd, &lie).unwrap_err());
+    assert!(e.contains("cannot hold"), "{e}");
+    // binary data shorter than POINTS records
+    let mut lie = head(1_000_000_000, "binary");
+    lie.extend([0u8; 24]);
+    let e = err_text(read_cloud_bytes(Format::Pcd, &lie).unwrap_err());
+    assert!(e.contains("need"), "{e}");
+    // text that cannot hold its points
+    let mut lie = head(1_000_000_000, "ascii");
+    lie.extend(b"1 2 3\n");
+    let e = err_text(read_cloud_bytes(Format::Pcd, &lie).unwrap_err());
+    assert!(e.contains("cannot fit"), "{e}");
+    // WIDTH × HEIGHT against POINTS
+    let mut lie = head(10, "binary");
+    lie = String::from_utf8(lie)
+        .unwrap()
+        .replace("POINTS 10", "POINTS 11")
+        .into_bytes();
+    lie.extend([0u8; 132]);
+    let e = err_text(read_cloud_bytes(Format::Pcd, &lie).unwrap_err());
+    assert!(e.contains("WIDTH"), "{e}");
+    // and a good compressed file still reads
+    let dir = tempfile::tempdir().unwrap();
+    let cloud = sample(100);
+    let path = dir.path().join("ok.pcd");
+    placemap::io::write_cloud(
+        &path,
+        &cloud,
+        placemap::io::WriteOptions {
+            pcd: placemap::io::PcdData::BinaryCompressed,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let back = read_cloud_bytes(Format::Pcd, &std::fs::read(&path).unwrap()).unwrap();
+    assert_same_xyz(&cloud, &back);
+}

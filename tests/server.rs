@@ -447,6 +447,17 @@ async fn bad_input_gets_its_status_and_the_server_keeps_serving() {
     problem(&no_pose, 400, "keyframe without a pose");
     let bad_page = server.http("GET", "/v1/maps?limit=0", None, b"");
     problem(&bad_page, 400, "limit = 0");
+    // a rotation block of zeros once hung a thread in nalgebra's projection
+    let zeros = "0,0,0,0,0,0,0,0,0,0,0,0";
+    let zero_prior = query(&good, bin, &format!("/v1/maps/m/relocalize?prior={zeros}"));
+    problem(&zero_prior, 400, "a prior that is no rotation");
+    let zero_pose = server.http(
+        "POST",
+        &format!("/v1/maps/m/sessions/1/keyframes?pose={zeros}"),
+        bin,
+        &good,
+    );
+    problem(&zero_pose, 400, "a keyframe pose that is no rotation");
 
     // gRPC
     let code = |r: Result<tonic::Response<pb::QueryResponse>, tonic::Status>| {
@@ -532,6 +543,20 @@ async fn bad_input_gets_its_status_and_the_server_keeps_serving() {
     });
     let broken = g.upload_session(tokio_stream::iter(msgs)).await;
     assert_eq!(broken.unwrap_err().code(), Code::InvalidArgument);
+    let zero_prior = g
+        .relocalize(pb::RelocalizeRequest {
+            map: "m".into(),
+            scan: scan(good.clone()),
+            k: 3,
+            prior: Some(pb::Prior {
+                pose: Some(pb::Pose { m: vec![0.0; 12] }),
+                radius: 0.0,
+            }),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(zero_prior.code(), Code::InvalidArgument, "{zero_prior:?}");
+    assert!(zero_prior.message().contains("not a rotation"));
     let sessions = g
         .list_sessions(pb::ListSessionsRequest {
             map: "m".into(),

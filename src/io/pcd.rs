@@ -40,13 +40,136 @@ fn first_scalar(f: &Field) -> Option<f64> {
 
 /// Reads a PCD file of any of the three encodings.
 pub fn read_pcd(path: &Path) -> Result<PointCloud> {
-    let reader = DynReader::open(path);
-    read_pcd_from(path, reader)
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    read_pcd_bytes(path, &bytes)
 }
 
 /// Reads PCD bytes (a request body); `name` stands in for the path in errors.
+///
+/// The header is checked here first, since `pcd-rs` trusts it: a COUNT of
+/// 0 made it slice out of bounds (found by `fuzz/` target `pcd`), and a
+/// binary_compressed header's sizes are allocated as given, so 30 bytes
+/// could ask for 4 GiB. Its parser runs behind `catch_unwind` all the same.
 pub fn read_pcd_bytes(name: &Path, bytes: &[u8]) -> Result<PointCloud> {
-    read_pcd_from(name, DynReader::from_bytes(bytes))
+    check_header(name, bytes)?;
+    let run = std::panic::AssertUnwindSafe(|| read_pcd_from(name, DynReader::from_bytes(bytes)));
+    std::panic::catch_unwind(run).unwrap_or_else(|_| {
+        Err(Error::malformed(
+            name,
+            FORMAT,
+            "the PCD parser failed on this file (an inconsistent header or data)",
+        ))
+    })
+}
+
+/// LZF expands at most about 100 times; a header claiming more is lying.
+const MAX_LZF_RATIO: usize = 110;
+
+/// What `pcd-rs` would otherwise take on trust: every COUNT and SIZE is
+/// positive, WIDTH × HEIGHT = POINTS, and the data can hold POINTS records
+/// (binary), or its sizes agree with them and with each other (compressed).
+fn check_header(name: &Path, bytes: &[u8]) -> Result<()> {
+    let bad = |detail: String| Error::malformed(name, FORMAT, detail);
+    let mut at = 0usize;
+    let value = |key: &str, line: &str| -> Option<Vec<String>> {
+        let mut words = line.split_ascii_whitespace();
+        (words.next()? == key).then(|| words.map(String::from).collect())
+    };
+    let (mut sizes, mut counts) = (Vec::new(), Vec::new());
+    let (mut width, mut height, mut points) = (None, None, None);
+    let mut data = None;
+    while at < bytes.len() {
+        let end = bytes[at..]
+            .iter()
+            .position(|&b| b == b'\n')
+            .map_or(bytes.len(), |e| at + e);
+        let line = String::from_utf8_lossy(&bytes[at..end]).to_string();
+        at = end + 1;
+        let line = line.trim();
+        let num = |v: Vec<String>, key: &str| -> Result<Vec<usize>> {
+            v.iter()
+                .map(|w| w.parse::<usize>())
+                .collect::<std::result::Result<_, _>>()
+                .map_err(|_| bad(format!("{key}: {v:?} are not counts")))
+        };
+        if let Some(v) = value("SIZE", line) {
+            sizes = num(v, "SIZE")?;
+        } else if let Some(v) = value("COUNT", line) {
+            counts = num(v, "COUNT")?;
+        } else if let Some(v) = value("WIDTH", line) {
+            width = num(v, "WIDTH")?.first().copied();
+        } else if let Some(v) = value("HEIGHT", line) {
+            height = num(v, "HEIGHT")?.first().copied();
+        } else if let Some(v) = value("POINTS", line) {
+            points = num(v, "POINTS")?.first().copied();
+        } else if let Some(v) = value("DATA", line) {
+            data = v.first().cloned();
+            break;
+        }
+    }
+    let Some(data) = data else {
+        // pcd-rs says what is missing better than a guess here
+        return Ok(());
+    };
+    if sizes.contains(&0) || counts.contains(&0) {
+        return Err(bad(format!(
+            "SIZE {sizes:?} and COUNT {counts:?} must be positive"
+        )));
+    }
+    if counts.is_empty() {
+        counts = vec![1; sizes.len()];
+    }
+    let record: usize = sizes.iter().zip(&counts).map(|(s, c)| s * c).sum();
+    let n = match (width, height, points) {
+        (Some(w), Some(h), Some(p)) if w.checked_mul(h) == Some(p) => p,
+        (Some(w), Some(h), None) => w.saturating_mul(h),
+        _ => {
+            return Err(bad(format!(
+                "WIDTH {width:?} × HEIGHT {height:?} must equal POINTS {points:?}"
+            )));
+        }
+    };
+    let body = &bytes[at.min(bytes.len())..];
+    let want = n
+        .checked_mul(record)
+        .ok_or_else(|| bad(format!("{n} points of {record} bytes overflow")))?;
+    match data.as_str() {
+        "binary" if body.len() < want => Err(bad(format!(
+            "{n} points of {record} bytes need {want} bytes of data, the file has {}",
+            body.len()
+        ))),
+        "binary_compressed" => {
+            let word = |i: usize| -> Option<usize> {
+                let b: [u8; 4] = body.get(i..i + 4)?.try_into().ok()?;
+                Some(u32::from_le_bytes(b) as usize)
+            };
+            let (Some(packed), Some(unpacked)) = (word(0), word(4)) else {
+                return Err(bad("binary_compressed data without its two sizes".into()));
+            };
+            if packed > body.len() - 8 {
+                Err(bad(format!(
+                    "{packed} compressed bytes said, {} there",
+                    body.len() - 8
+                )))
+            } else if unpacked != want {
+                Err(bad(format!(
+                    "{unpacked} bytes uncompressed said, {n} points of {record} bytes are {want}"
+                )))
+            } else if unpacked > packed.saturating_mul(MAX_LZF_RATIO) + 4096 {
+                Err(bad(format!(
+                    "{packed} compressed bytes cannot hold {unpacked}"
+                )))
+            } else {
+                Ok(())
+            }
+        }
+        // ascii: each point takes at least a byte a field
+        "ascii" if n > body.len() => Err(bad(format!(
+            "{n} points cannot fit in {} bytes of text",
+            body.len()
+        ))),
+        _ => Ok(()),
+    }
 }
 
 fn read_pcd_from<R: std::io::BufRead>(

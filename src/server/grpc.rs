@@ -58,10 +58,10 @@ fn pose_of(p: Option<&pb::Pose>, what: &str) -> Result<Pose> {
         p.m.as_slice().try_into().map_err(|_| {
             Error::InvalidArgument(format!("{what}: 12 numbers, got {}", p.m.len()))
         })?;
-    if m.iter().any(|v| !v.is_finite()) {
-        return Err(Error::InvalidArgument(format!("{what}: non-finite")));
-    }
-    Ok(Pose::from_kitti(&m))
+    Pose::try_from_kitti(&m).map_err(|e| match e {
+        Error::InvalidArgument(why) => Error::InvalidArgument(format!("{what}: {why}")),
+        e => e,
+    })
 }
 
 fn pb_pose(m: [f64; 12]) -> pb::Pose {

@@ -172,10 +172,7 @@ fn pose_of(raw: &str) -> Result<Pose, Problem> {
     let m: [f64; 12] = v
         .try_into()
         .map_err(|_| bad(format!("pose {raw:?}: 12 comma-separated numbers")))?;
-    if m.iter().any(|x| !x.is_finite()) {
-        return Err(bad("pose: non-finite"));
-    }
-    Ok(Pose::from_kitti(&m))
+    Ok(Pose::try_from_kitti(&m)?)
 }
 
 #[derive(Deserialize, ToSchema)]
