@@ -18,7 +18,8 @@ const MAX_ROTATION_ERROR: f64 = 1e-3;
 
 /// max |RᵀR − I| over the entries, or ∞ when det R ≤ 0.
 fn rotation_error(r: &Matrix3<f64>) -> f64 {
-    if !(r.determinant() > 0.0) {
+    // NaN and ≤ 0 alike
+    if r.determinant().partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
         return f64::INFINITY;
     }
     (r.transpose() * r - Matrix3::identity()).amax()
@@ -29,7 +30,7 @@ fn rotation_error(r: &Matrix3<f64>) -> f64 {
 fn gram_schmidt(r: &Matrix3<f64>) -> Rotation3<f64> {
     // scaled first, so that squaring huge entries cannot overflow
     let big = r.amax();
-    if !(big.is_finite() && big > 0.0) {
+    if !big.is_finite() || big <= 0.0 {
         return Rotation3::identity();
     }
     let r = r / big;
