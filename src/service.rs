@@ -22,7 +22,7 @@ use crate::pose::Pose;
 use crate::relocalize::{PreparedScan, RelocalizeJob, Relocalizer, RelocalizerConfig, Timings};
 use crate::sim::SensorPreset;
 use crate::store::records::{KeyframeMeta, QueryLogEntry};
-use crate::store::{KeyframeRecord, MapRecord, SessionRecord, Store};
+use crate::store::{KeyframeRecord, MapRecord, PlacedRecord, SessionRecord, Store};
 
 /// Largest k a query may ask for.
 pub const MAX_K: usize = 100;
@@ -699,15 +699,18 @@ impl MapService {
         let map_id = self.map_id(map)?;
         let s = self.store.complete_session(map_id, session)?;
         let ids = self.store.session_keyframes(map_id, session)?;
-        let kfs: Vec<KeyframeRecord> = ids
+        // the small placed records (pose, descriptor), never the full
+        // keyframes: a 1514-keyframe session once decoded 820 MB here at
+        // once, and the process kept it
+        let placed: Vec<PlacedRecord> = ids
             .iter()
-            .map(|&id| self.store.keyframe(map_id, id))
+            .map(|&id| self.store.placed_one(map_id, id))
             .collect::<Result<_>>()?;
         let mut maps = self.write();
         let state = maps
             .get_mut(map)
             .ok_or_else(|| Error::NotFound(format!("map {map:?}")))?;
-        for kf in kfs {
+        for kf in placed {
             if !state.index.contains(kf.id) {
                 state.placed.insert(kf.id, (kf.session, kf.map_pose()));
                 state.index.insert(kf.id, kf.descriptor)?;
