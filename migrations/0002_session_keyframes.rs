@@ -4,7 +4,7 @@
 //! stored; keyframe keys are map ‖ keyframe, and the session id is read from
 //! the record's fixed-width prefix (see `src/store/records.rs`).
 
-pub fn up(db: &sled::Db) -> sled::Result<()> {
+pub fn up(db: &sled::Db, _store: &std::path::Path) -> sled::Result<()> {
     let keyframes = db.open_tree("keyframes")?;
     let index = db.open_tree("session_keyframes")?;
     for item in keyframes.iter() {

@@ -5,7 +5,7 @@
 
 use crate::store::records::{KeyframeRecord, Record};
 
-pub fn up(db: &sled::Db) -> sled::Result<()> {
+pub fn up(db: &sled::Db, _store: &std::path::Path) -> sled::Result<()> {
     let keyframes = db.open_tree("keyframes")?;
     let placed = db.open_tree("placed")?;
     for item in keyframes.iter() {

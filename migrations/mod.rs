@@ -6,17 +6,25 @@
 
 #[path = "0001_initial.rs"]
 mod initial;
+#[path = "0004_payload_files.rs"]
+mod payload_files;
 #[path = "0003_placed.rs"]
 mod placed;
 #[path = "0002_session_keyframes.rs"]
 mod session_keyframes;
 
-/// A step: the version it brings the store to, a name, and the work.
-pub type Step = (u32, &'static str, fn(&sled::Db) -> sled::Result<()>);
+/// A step: the version it brings the store to, a name, and the work (on
+/// the database, and the store's folder for what lives beside it).
+pub type Step = (
+    u32,
+    &'static str,
+    fn(&sled::Db, &std::path::Path) -> sled::Result<()>,
+);
 
 /// Every step, oldest first.
 pub const STEPS: &[Step] = &[
     (1, "initial trees", initial::up),
     (2, "keyframes indexed by session", session_keyframes::up),
     (3, "placed keyframes for a fast index rebuild", placed::up),
+    (4, "keyframe payloads to files", payload_files::up),
 ];

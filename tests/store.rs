@@ -187,6 +187,15 @@ fn a_schema_1_store_migrates_and_keeps_its_data() {
     // `make_the_schema_1_fixture`); work on a copy, so it stays as it was
     let dir = tempfile::tempdir().unwrap();
     copy_dir(&fixture_v1(), dir.path());
+    // the digests as schema 1 stored them, before any migration
+    let before: Vec<String> = {
+        let old = Store::open_at_version(dir.path(), 1).unwrap();
+        let m = old.map("fixture").unwrap();
+        let ids: Vec<u64> = old.keyframes(m.id).map(|k| k.unwrap().id).collect();
+        ids.iter()
+            .map(|&id| old.keyframe_digest(m.id, id).unwrap())
+            .collect()
+    };
     let store = Store::open(dir.path()).unwrap();
     assert_eq!(store.version().unwrap(), schema_version());
     let map = store.map("fixture").unwrap();
@@ -207,6 +216,18 @@ fn a_schema_1_store_migrates_and_keeps_its_data() {
         .map(|k| k.unwrap().placed())
         .collect();
     assert_eq!(placed, full);
+    // migration 4 moved each payload to a file, byte for byte
+    let after: Vec<String> = kfs
+        .iter()
+        .map(|&id| store.keyframe_digest(map.id, id).unwrap())
+        .collect();
+    assert_eq!(before, after);
+    for &id in &kfs {
+        let file = placemap::store::payloads_dir(dir.path())
+            .join(format!("{:016x}", map.id))
+            .join(format!("{id:016x}"));
+        assert!(file.metadata().unwrap().len() > 1000, "{}", file.display());
+    }
     // and new keyframes go into both
     let s = store.create_session(map.id, "after the migration").unwrap();
     let kf = keyframe(&store, map.id, s.id, 7);
@@ -388,4 +409,42 @@ fn query_log_entries_of_version_1_still_read() {
     );
     let bytes = postcard::to_stdvec(&(7u16, &v1)).unwrap();
     assert!(QueryLogEntry::decode(&bytes).is_err());
+}
+
+/// Schema 4 keeps payloads in files: a missing one is an error that names
+/// it, and a payload no record names (a crash between the file and the
+/// record) is swept at the next open.
+#[test]
+fn payload_files_are_named_by_records_and_orphans_are_swept() {
+    let dir = tempfile::tempdir().unwrap();
+    let (map, ids) = {
+        let store = Store::open(dir.path()).unwrap();
+        let m = store.create_map("m", "hdl64", "").unwrap();
+        let s = store.create_session(m.id, "t").unwrap();
+        let mut ids = Vec::new();
+        for k in 0..3 {
+            let kf = keyframe(&store, m.id, s.id, k);
+            store.add_keyframe(&kf).unwrap();
+            assert_eq!(store.keyframe(m.id, kf.id).unwrap(), kf);
+            ids.push(kf.id);
+        }
+        // a completed session cannot take more, and leaves no file behind
+        store.complete_session(m.id, s.id).unwrap();
+        let late = keyframe(&store, m.id, s.id, 9);
+        assert!(store.add_keyframe(&late).is_err());
+        (m.id, ids)
+    };
+    let files = placemap::store::payloads_dir(dir.path()).join(format!("{map:016x}"));
+    assert_eq!(std::fs::read_dir(&files).unwrap().count(), 3);
+    std::fs::write(files.join(format!("{:016x}", 999_999)), b"orphan").unwrap();
+    std::fs::write(files.join("00000000000003e7.tmp"), b"half").unwrap();
+    std::fs::remove_file(files.join(format!("{:016x}", ids[2]))).unwrap();
+    let store = Store::open(dir.path()).unwrap();
+    assert_eq!(std::fs::read_dir(&files).unwrap().count(), 2);
+    assert!(store.keyframe(map, ids[0]).is_ok());
+    let e = store.keyframe(map, ids[2]).unwrap_err().to_string();
+    assert!(e.contains("payload file is missing"), "{e}");
+    // deleting the map takes its files
+    store.delete_map("m").unwrap();
+    assert!(!files.exists());
 }

@@ -8,6 +8,7 @@
 //! the index rebuild reads) by map ‖ keyframe. A write returns only after `flush` (sled is durable only
 //! then), so an acknowledged keyframe survives a crash.
 
+pub mod blobs;
 pub mod records;
 pub mod space;
 
@@ -54,7 +55,18 @@ pub struct Store {
     version: u32,
     /// Every write asks it first (see [`space`]).
     pub space: space::Space,
+    /// Keyframe payloads, from schema 4 (see [`blobs`]).
+    blobs: blobs::Blobs,
 }
+
+/// The folder of keyframe payloads inside a store.
+pub fn payloads_dir(path: &Path) -> PathBuf {
+    path.join("payloads")
+}
+
+/// A keyframe's value in sled from schema 4: its session alone (the
+/// payload is a file). Longer values are whole records, as before.
+const POINTER_LEN: usize = 8;
 
 fn key2(a: u64, b: u64) -> [u8; 16] {
     let mut k = [0u8; 16];
@@ -142,18 +154,35 @@ impl Store {
                 continue;
             }
             tracing::info!(step, name, "migrating the store");
-            up(&db).map_err(|e| Error::Store(format!("migration {step} ({name}): {e}")))?;
+            up(&db, path).map_err(|e| Error::Store(format!("migration {step} ({name}): {e}")))?;
             meta.insert(SCHEMA_KEY, &step.to_be_bytes())?;
             db.flush()?;
         }
         let query_log = db.open_tree("query_log")?;
+        let blobs = blobs::Blobs::open(&payloads_dir(path))?;
+        let keyframes = db.open_tree("keyframes")?;
+        if version >= 4 {
+            // payloads no record names: a crash between the two writes
+            let mut live = std::collections::HashSet::new();
+            for k in keyframes.iter().keys() {
+                let k = k?;
+                if let (Ok(m), Ok(i)) = (k[..8].try_into(), k[8..16].try_into()) {
+                    live.insert((u64::from_be_bytes(m), u64::from_be_bytes(i)));
+                }
+            }
+            let swept = blobs.sweep(&live)?;
+            if swept > 0 {
+                tracing::info!(swept, "removed keyframe payloads that no record names");
+            }
+        }
         Ok(Store {
+            blobs,
             query_log_len: query_log.len().into(),
             version: version.max(found),
             path: path.to_path_buf(),
             maps: db.open_tree("maps")?,
             sessions: db.open_tree("sessions")?,
-            keyframes: db.open_tree("keyframes")?,
+            keyframes,
             session_keyframes: db.open_tree("session_keyframes")?,
             placed: db.open_tree("placed")?,
             query_log,
@@ -250,6 +279,8 @@ impl Store {
                 tree.apply_batch(batch)?;
             }
             self.flush()?;
+            // the records are gone, so the files are orphans already
+            self.blobs.remove_map(map.id)?;
             Ok(map)
         };
         self.space.note(delete())
@@ -298,6 +329,12 @@ impl Store {
         self.space.write(|| {
             let mut value = kf.session.to_be_bytes().to_vec();
             value.extend(kf.encode()?);
+            // the payload is durable before the record that names it
+            let payload = self.version >= 4;
+            if payload {
+                self.blobs.put(kf.map, kf.id, &value)?;
+                value.truncate(POINTER_LEN);
+            }
             let placed_value = kf.placed().encode()?;
             let skey = key2(kf.map, kf.session);
             let trees = (
@@ -333,7 +370,16 @@ impl Store {
                     }
                     Ok(s)
                 })
-                .map_err(tx_error)?;
+                .map_err(tx_error);
+            let session = match session {
+                Ok(s) => s,
+                Err(e) => {
+                    if payload {
+                        self.blobs.remove(kf.map, kf.id);
+                    }
+                    return Err(e);
+                }
+            };
             self.flush()?;
             Ok(session)
         })
@@ -359,30 +405,44 @@ impl Store {
         KeyframeRecord::decode(&value[8..])
     }
 
-    pub fn keyframe(&self, map: u64, id: u64) -> Result<KeyframeRecord> {
+    /// A keyframe's stored bytes: its session ‖ its encoded record, from
+    /// its payload file (schema 4) or inline (before).
+    fn keyframe_bytes(&self, map: u64, id: u64) -> Result<Vec<u8>> {
         let v = self
             .keyframes
             .get(key2(map, id))?
             .ok_or_else(|| Error::NotFound(format!("keyframe {id}")))?;
-        Store::decode_keyframe(&v)
+        if v.len() != POINTER_LEN {
+            return Ok(v.to_vec());
+        }
+        self.blobs
+            .get(map, id)?
+            .ok_or_else(|| Error::Store(format!("keyframe {id}: its payload file is missing")))
+    }
+
+    pub fn keyframe(&self, map: u64, id: u64) -> Result<KeyframeRecord> {
+        Store::decode_keyframe(&self.keyframe_bytes(map, id)?)
     }
 
     /// A fingerprint of a keyframe's stored bytes (FNV-1a, 64 bits, hex):
     /// what a client compares to tell that a keyframe is byte-identical to
     /// the one it was acknowledged as.
     pub fn keyframe_digest(&self, map: u64, id: u64) -> Result<String> {
-        let v = self
-            .keyframes
-            .get(key2(map, id))?
-            .ok_or_else(|| Error::NotFound(format!("keyframe {id}")))?;
-        Ok(digest(&v))
+        Ok(digest(&self.keyframe_bytes(map, id)?))
     }
 
     /// A map's keyframes in id order, decoded as the iterator advances.
     pub fn keyframes(&self, map: u64) -> impl Iterator<Item = Result<KeyframeRecord>> + '_ {
         self.keyframes
             .scan_prefix(map.to_be_bytes())
-            .map(|kv| Store::decode_keyframe(&kv?.1))
+            .keys()
+            .map(move |k| {
+                let k = k?;
+                let id: [u8; 8] = k[8..16]
+                    .try_into()
+                    .map_err(|_| Error::Store("a short keyframe key".into()))?;
+                self.keyframe(map, u64::from_be_bytes(id))
+            })
     }
 
     /// A map's placed keyframes (what the index needs), in id order.
