@@ -24,7 +24,7 @@ pub fn up(db: &sled::Db, store: &std::path::Path) -> sled::Result<()> {
             .map_err(unsupported)?;
         keyframes.insert(&key, &value[..8])?;
         moved += 1;
-        if moved % 256 == 0 {
+        if moved.is_multiple_of(256) {
             db.flush()?;
         }
     }
