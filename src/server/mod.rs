@@ -248,6 +248,7 @@ pub fn serve(config: ServerConfig, demo: bool) -> Result<()> {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_IGN);
     }
+    tune_malloc();
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .thread_name("placemap-io")
@@ -345,6 +346,29 @@ pub fn serve(config: ServerConfig, demo: bool) -> Result<()> {
     // must not keep the process from exiting once everything is drained
     runtime.shutdown_timeout(std::time::Duration::from_secs(5));
     outcome
+}
+
+/// glibc's allocator, for a server: each request allocates a few large
+/// buffers (a 2 MB scan, UOT plans of 4 MB a candidate) on whichever of
+/// 64 blocking threads runs it. By default glibc gives threads up to 8
+/// arenas a core and raises its mmap threshold after each large free, so
+/// those buffers end up in arenas it seldom returns. A fixed 1 MiB mmap
+/// threshold sends them straight back to the kernel, and arenas are
+/// capped at one a core (`bench load`, 64 clients, 2 cores: peak RSS 1106
+/// → 937 MiB, the floor between bursts 460 → 300 MiB, throughput the
+/// same). `GLIBC_TUNABLES`, when set, is left to decide.
+fn tune_malloc() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    if std::env::var_os("GLIBC_TUNABLES").is_none() {
+        let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+        // SAFETY: mallopt only sets allocator parameters; called once, at
+        // start-up, before the runtime's threads exist.
+        unsafe {
+            libc::mallopt(libc::M_ARENA_MAX, cores.max(2) as i32);
+            libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 20);
+            libc::mallopt(libc::M_TRIM_THRESHOLD, 4 << 20);
+        }
+    }
 }
 
 /// REST's listener, as configured.
