@@ -5,8 +5,11 @@
 //! together and iterate in id order: `maps` is keyed by name, `sessions`
 //! and `keyframes` by map ‖ id, `session_keyframes` by map ‖ session ‖
 //! keyframe, and `placed` (a keyframe's pose and descriptor alone, what
-//! the index rebuild reads) by map ‖ keyframe. A write returns only after `flush` (sled is durable only
-//! then), so an acknowledged keyframe survives a crash.
+//! the index rebuild reads) by map ‖ keyframe. A keyframe's payload (its
+//! features and ICP cloud) is a file in `payloads/` ([`blobs`]), since
+//! sled keeps every value it touches in memory. A write returns only after
+//! `flush` (sled is durable only then), so an acknowledged keyframe
+//! survives a crash.
 
 pub mod blobs;
 pub mod records;
