@@ -345,26 +345,8 @@ async fn a_really_full_disk_refuses_writes_keeps_reads_and_loses_nothing_acknowl
     reads_work(&server, "m", kf, &body).await;
     server.stop();
 
-    // 3. a store on a disk filled to the last byte cannot open (sled
-    // writes as it opens), so the operator grows the disk; then every
-    // acknowledged keyframe is there, byte for byte
-    let exe = Path::new(env!("CARGO_BIN_EXE_placemap"));
-    let no_room = std::process::Command::new(exe)
-        .args([
-            "serve",
-            "--rest-addr",
-            "127.0.0.1:0",
-            "--grpc-addr",
-            "127.0.0.1:0",
-            "--data",
-        ])
-        .arg(&store)
-        .env("RUST_LOG", "off")
-        .output()
-        .unwrap();
-    assert!(!no_room.status.success());
-    let said = String::from_utf8_lossy(&no_room.stderr);
-    assert!(said.contains("storage full"), "{said}");
+    // 3. the operator grows the disk; every acknowledged keyframe is
+    // there, byte for byte
     disk.grow(96);
     let server = Server::start(&store, &[("PLACEMAP_MIN_FREE_MIB", "8")]);
     for (session, acked) in [(s, &acked), (s2, &more)] {

@@ -11,7 +11,7 @@ mod common;
 
 use std::path::Path;
 
-use common::server::Server;
+use common::server::{Server, serve_refuses};
 use placemap::server::http1::{Send, TlsClient, request};
 
 struct Pki {
@@ -149,44 +149,18 @@ fn a_key_that_is_not_the_certificates_stops_the_start() {
     )
     .unwrap();
     let data = tempfile::tempdir().unwrap();
-    let exe = Path::new(env!("CARGO_BIN_EXE_placemap"));
     for (cert, key, says) in [
         (pki.path("cert.pem"), pki.path("other-key.pem"), "tls"),
         (pki.path("cert.pem"), pki.path("missing.pem"), "missing.pem"),
         (pki.path("key.pem"), pki.path("key.pem"), "certificate"),
     ] {
-        let out = std::process::Command::new(exe)
-            .args([
-                "serve",
-                "--rest-addr",
-                "127.0.0.1:0",
-                "--grpc-addr",
-                "127.0.0.1:0",
-            ])
-            .arg("--data")
-            .arg(data.path())
-            .env("PLACEMAP_TLS_CERT", &cert)
-            .env("PLACEMAP_TLS_KEY", &key)
-            .output()
-            .unwrap();
-        assert!(!out.status.success());
-        let said = String::from_utf8_lossy(&out.stderr);
+        let said = serve_refuses(
+            data.path(),
+            &[("PLACEMAP_TLS_CERT", &cert), ("PLACEMAP_TLS_KEY", &key)],
+        );
         assert!(said.contains(says), "{cert} {key}: {said}");
     }
     // one file alone is a mistake, not plain TCP
-    let out = std::process::Command::new(exe)
-        .args([
-            "serve",
-            "--rest-addr",
-            "127.0.0.1:0",
-            "--grpc-addr",
-            "127.0.0.1:0",
-        ])
-        .arg("--data")
-        .arg(data.path())
-        .env("PLACEMAP_TLS_CERT", pki.path("cert.pem"))
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("tls.key"));
+    let said = serve_refuses(data.path(), &[("PLACEMAP_TLS_CERT", &pki.path("cert.pem"))]);
+    assert!(said.contains("tls.key"), "{said}");
 }

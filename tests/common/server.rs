@@ -74,6 +74,44 @@ impl Server {
 
 pub use placemap::server::http1::Http;
 
+/// Runs `placemap serve` on `data` and ephemeral ports with these
+/// variables, expecting it to refuse to start: returns what it said on
+/// stderr. Panics if it starts serving instead.
+pub fn serve_refuses(data: &Path, env: &[(&str, &str)]) -> String {
+    let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_placemap"));
+    cmd.args([
+        "serve",
+        "--rest-addr",
+        "127.0.0.1:0",
+        "--grpc-addr",
+        "127.0.0.1:0",
+    ])
+    .arg("--data")
+    .arg(data)
+    .env("RUST_LOG", "off");
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    let mut child = cmd
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // a server that starts after all would wait for a signal forever
+    for _ in 0..600 {
+        if let Some(status) = child.try_wait().unwrap() {
+            assert!(!status.success(), "the server exited 0");
+            let mut said = String::new();
+            use std::io::Read;
+            let _ = child.stderr.take().unwrap().read_to_string(&mut said);
+            return said;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let _ = child.kill();
+    panic!("the server started instead of refusing to");
+}
+
 /// One request on its own connection; panics if the server is not there.
 pub fn http(
     addr: SocketAddr,
