@@ -11,7 +11,11 @@ pub fn up(db: &sled::Db, store: &std::path::Path) -> sled::Result<()> {
     let unsupported = |e: crate::error::Error| sled::Error::Unsupported(e.to_string());
     let blobs = Blobs::open(&payloads_dir(store)).map_err(unsupported)?;
     let keyframes = db.open_tree("keyframes")?;
-    let mut moved = 0usize;
+    // records shrink a batch at a time: each change to a tree node that
+    // still holds whole records rewrites it, and sled keeps the old
+    // versions until it cleans their segments
+    let mut batch = sled::Batch::default();
+    let mut pending = 0usize;
     for item in keyframes.iter() {
         let (key, value) = item?;
         if value.len() <= 8 || key.len() < 16 {
@@ -22,11 +26,17 @@ pub fn up(db: &sled::Db, store: &std::path::Path) -> sled::Result<()> {
         blobs
             .put(id(0..8), id(8..16), &value)
             .map_err(unsupported)?;
-        keyframes.insert(&key, &value[..8])?;
-        moved += 1;
-        if moved.is_multiple_of(256) {
+        batch.insert(&key, &value[..8]);
+        pending += 1;
+        if pending == BATCH {
+            keyframes.apply_batch(std::mem::take(&mut batch))?;
             db.flush()?;
+            pending = 0;
         }
     }
+    keyframes.apply_batch(batch)?;
     Ok(())
 }
+
+/// Records shrunk in one batch (some 140 MB of payloads).
+const BATCH: usize = 256;
