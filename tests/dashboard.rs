@@ -222,6 +222,10 @@ fn the_dashboard_shows_maps_tracks_queries_and_metrics_in_chromium() {
             .unwrap()
             >= 1.0
     );
+    // the disk, from the same metrics
+    assert_eq!(metrics["writable"], "taken");
+    let disk = metrics["disk_free"].as_str().unwrap();
+    assert!(disk.ends_with("(reserve 512 MiB)"), "{disk}");
     let png = std::fs::read(&shot).unwrap();
     assert!(
         png.starts_with(b"\x89PNG") && png.len() > 20_000,

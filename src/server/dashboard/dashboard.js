@@ -259,6 +259,7 @@ function quantile(samples, kind, q) {
   return null;
 }
 
+const gib = (b) => (b >= 1 << 30 ? (b / (1 << 30)).toFixed(1) + " GiB" : (b / (1 << 20)).toFixed(0) + " MiB");
 const fmtMs = (s) => (s === null ? "–" : (s * 1000 < 10 ? (s * 1000).toFixed(1) : (s * 1000).toFixed(0)) + " ms");
 
 async function refreshMetrics() {
@@ -290,7 +291,10 @@ async function refreshMetrics() {
     relocalize_p50: fmtMs(quantile(samples, "relocalize", 0.5)),
     query_p50: fmtMs(quantile(samples, "query", 0.5)),
     batch_mean: batchCount ? (batchSum / batchCount).toFixed(2) : "–",
+    disk_free: gib(one("placemap_store_free_bytes")) + " (reserve " + gib(one("placemap_store_min_free_bytes")) + ")",
+    writable: one("placemap_store_writable") ? "taken" : "refused: disk full",
   };
+  document.querySelector('dd[data-metric="writable"]').classList.toggle("conf-bad", !one("placemap_store_writable"));
   for (const [k, v] of Object.entries(shown)) document.querySelector('dd[data-metric="' + k + '"]').textContent = v;
   const top = Math.max(1, ...state.rates);
   const pts = state.rates.map((r, i) => (i * 240 / (RATE_SAMPLES - 1)).toFixed(1) + "," + (46 - r / top * 44).toFixed(1)).join(" ");
