@@ -126,6 +126,56 @@ async fn upload_query_relocalize_restart() {
         .unwrap();
     assert_eq!(rest_kf["keypoints"], kf.keypoints);
 
+    // tracks: the same positions over both transports, thinned alike
+    for max in [0u32, 3] {
+        let path = if max == 0 {
+            "/v1/maps/kitti-00/tracks".to_string()
+        } else {
+            format!("/v1/maps/kitti-00/tracks?max_points={max}")
+        };
+        let rest = server.http("GET", &path, None, b"").json().unwrap();
+        let grpc = g
+            .get_tracks(pb::GetTracksRequest {
+                map: "kitti-00".into(),
+                max_points: max,
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(rest["stride"], grpc.stride);
+        assert_eq!(rest["truncated"], grpc.truncated);
+        let rest_bounds: Vec<f64> = serde_json::from_value(rest["bounds"].clone()).unwrap();
+        assert_eq!(rest_bounds.len(), grpc.bounds.len());
+        assert!(
+            rest_bounds
+                .iter()
+                .zip(&grpc.bounds)
+                .all(|(a, b)| (a - b).abs() < 1e-9)
+        );
+        let rest_tracks = rest["tracks"].as_array().unwrap();
+        assert_eq!(rest_tracks.len(), grpc.tracks.len());
+        for (r, t) in rest_tracks.iter().zip(&grpc.tracks) {
+            assert_eq!(r["session"], t.session);
+            assert_eq!(r["keyframes"], t.keyframes);
+            let pts: Vec<[f64; 4]> = serde_json::from_value(r["points"].clone()).unwrap();
+            let g: Vec<[f64; 4]> = t
+                .points
+                .iter()
+                .map(|p| [p.keyframe as f64, p.x, p.y, p.yaw])
+                .collect();
+            // JSON's decimal parse may differ in the last bit
+            assert_eq!(pts.len(), g.len());
+            for (a, b) in pts.iter().zip(&g) {
+                assert!(
+                    a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-9),
+                    "{a:?} {b:?}"
+                );
+            }
+        }
+        let drawn: usize = grpc.tracks.iter().map(|t| t.points.len()).sum();
+        assert!(max == 0 || drawn <= max as usize, "{drawn}");
+    }
+
     // query: REST and gRPC agree, and find the revisited place
     let rest = server.http(
         "POST",

@@ -17,3 +17,14 @@ data:
     window_ms = 2.0
     max_batch = 8
     queue = 256
+
+    [service]
+    # writes stop (507) while less than this is free on the volume, so
+    # that the store never meets a full disk; reads go on
+    min_free_mib = 1024
+
+    # TLS for both transports: mount a kubernetes.io/tls Secret at
+    # /etc/placemap/tls and uncomment
+    # [tls]
+    # cert = "/etc/placemap/tls/tls.crt"
+    # key = "/etc/placemap/tls/tls.key"

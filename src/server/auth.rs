@@ -90,9 +90,8 @@ pub fn grpc_access(path: &str) -> Access {
         return Access::Open;
     };
     match rest {
-        "ListMaps" | "GetMap" | "ListSessions" | "GetKeyframe" | "Query" | "Relocalize" => {
-            Access::Read
-        }
+        "ListMaps" | "GetMap" | "ListSessions" | "GetKeyframe" | "GetTracks" | "Query"
+        | "Relocalize" => Access::Read,
         _ => Access::Write,
     }
 }

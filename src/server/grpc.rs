@@ -300,6 +300,48 @@ impl Placemap for GrpcService {
         .await
     }
 
+    async fn get_tracks(
+        &self,
+        r: Request<pb::GetTracksRequest>,
+    ) -> std::result::Result<Response<pb::Tracks>, Status> {
+        let r = r.into_inner();
+        self.observed("GetTracks", async {
+            let s = self.app.service.clone();
+            let max = if r.max_points == 0 {
+                service::TRACK_POINTS
+            } else {
+                r.max_points as usize
+            };
+            let t = self.blocking(move || s.tracks(&r.map, max)).await?;
+            Ok(pb::Tracks {
+                map: t.map,
+                tracks: t
+                    .tracks
+                    .into_iter()
+                    .map(|tr| pb::Track {
+                        session: tr.session,
+                        complete: tr.complete,
+                        keyframes: tr.keyframes as u64,
+                        points: tr
+                            .points
+                            .into_iter()
+                            .map(|[id, x, y, yaw]| pb::TrackPoint {
+                                keyframe: id as u64,
+                                x,
+                                y,
+                                yaw,
+                            })
+                            .collect(),
+                    })
+                    .collect(),
+                bounds: t.bounds.map(|b| b.to_vec()).unwrap_or_default(),
+                stride: t.stride as u64,
+                truncated: t.truncated,
+            })
+        })
+        .await
+    }
+
     async fn query(
         &self,
         r: Request<pb::QueryRequest>,
