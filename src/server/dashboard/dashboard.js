@@ -69,9 +69,21 @@ const deg = (r) => (r * 180 / Math.PI).toFixed(0);
 
 // --- maps and sessions ----------------------------------------------------
 
+// Every page of a listing, following `next_cursor` (at most `pages`).
+async function listAll(path, key, pages = 20) {
+  let items = [], cursor = null;
+  for (let i = 0; i < pages; i++) {
+    const sep = path.includes("?") ? "&" : "?";
+    const page = await api(path + sep + "limit=1000" + (cursor ? "&cursor=" + encodeURIComponent(cursor) : ""));
+    items = items.concat(page[key]);
+    cursor = page.next_cursor;
+    if (!cursor) break;
+  }
+  return items;
+}
+
 async function refreshMaps() {
-  const page = await api("/v1/maps?limit=1000");
-  state.maps = page.maps;
+  state.maps = await listAll("/v1/maps", "maps");
   if (!state.map || !state.maps.some((m) => m.name === state.map)) {
     state.map = state.maps.length ? state.maps[0].name : null;
   }
@@ -89,8 +101,7 @@ async function refreshSessions() {
   const body = document.querySelector("#sessions tbody");
   document.getElementById("sessions-map").textContent = state.map ? "of " + state.map : "";
   if (!state.map) { body.replaceChildren(); state.sessions = []; return; }
-  const page = await api("/v1/maps/" + encodeURIComponent(state.map) + "/sessions?limit=1000");
-  state.sessions = page.sessions;
+  state.sessions = await listAll("/v1/maps/" + encodeURIComponent(state.map) + "/sessions", "sessions");
   body.replaceChildren();
   state.sessions.forEach((s, i) => {
     const sw = el("span", { class: "swatch track" });
