@@ -176,6 +176,14 @@ pub struct KeyframeSummary {
     pub indexed: bool,
 }
 
+/// A keyframe just stored: its id, and its stored bytes' digest (what the
+/// keyframe listings and `GetKeyframe` will say of it).
+#[derive(Debug, Clone)]
+pub struct KeyframeAdded {
+    pub id: u64,
+    pub digest: String,
+}
+
 /// A keyframe in a session listing.
 #[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct KeyframeEntry {
@@ -514,11 +522,6 @@ impl MapService {
         self.read().get(map).is_some_and(|m| m.index.contains(id))
     }
 
-    /// The fingerprint of a stored keyframe (cheap: no decoding).
-    pub fn keyframe_digest(&self, map: &str, id: u64) -> Result<String> {
-        self.store.keyframe_digest(self.map_id(map)?, id)
-    }
-
     /// Every session's keyframe positions, at most `max_points` in all:
     /// one pass over the small placed records, never the scans.
     pub fn tracks(&self, map: &str, max_points: usize) -> Result<MapTracks> {
@@ -675,7 +678,7 @@ impl MapService {
         cloud: &PointCloud,
         pose: Pose,
         time: f64,
-    ) -> Result<u64> {
+    ) -> Result<KeyframeAdded> {
         let (map_id, params, reloc) = self.setup(map)?;
         self.check_cloud(cloud)?;
         let mut g = GroundProbability::new(reloc.config.ground.clone())?;
@@ -690,8 +693,8 @@ impl MapService {
             time,
         };
         let kf = KeyframeRecord::new(meta, descriptor, &prepared);
-        self.store.add_keyframe(&kf)?;
-        Ok(kf.id)
+        let (_, digest) = self.store.add_keyframe(&kf)?;
+        Ok(KeyframeAdded { id: kf.id, digest })
     }
 
     /// Completes a session: its keyframes enter the map's index.

@@ -45,7 +45,8 @@ fn ingest_query_relocalize_and_restart() {
             let (pose, cloud) = scan(i);
             ids.push(
                 svc.add_keyframe("sim-00", s.id, &cloud, pose, t.time(i))
-                    .unwrap(),
+                    .unwrap()
+                    .id,
             );
         }
         // nothing is indexed until the session completes
@@ -127,7 +128,8 @@ fn a_map_keeps_the_parameters_it_was_made_with() {
         let s = svc.start_session(map, "test").unwrap();
         let id = svc
             .add_keyframe(map, s.id, &cloud, Pose::identity(), 0.0)
-            .unwrap();
+            .unwrap()
+            .id;
         points.push(svc.keyframe(map, id).unwrap().cloud_points);
     }
     // a 1 m grid keeps far fewer voxels than a 0.5 m one

@@ -80,8 +80,10 @@ fn maps_sessions_and_keyframes_survive_a_reopen() {
         for k in 0..3 {
             let kf = keyframe(&store, map.id, s.id, k);
             ids.push(kf.id);
-            let after = store.add_keyframe(&kf).unwrap();
+            let (after, digest) = store.add_keyframe(&kf).unwrap();
             assert_eq!(after.keyframes, k + 1);
+            // the digest it answers is the stored bytes' own
+            assert_eq!(digest, store.keyframe_digest(map.id, kf.id).unwrap());
         }
         assert!(!store.session(map.id, s.id).unwrap().complete);
         store.complete_session(map.id, s.id).unwrap();

@@ -135,7 +135,9 @@ pub fn ensure_demo_map(service: &MapService, data: &Path) -> Result<DemoInfo> {
         .map(|&i| {
             let pose = sim.render_pose(&traj.poses[i]);
             let cloud = sim.scan(&pose, time(i), i as u64).cloud;
-            service.add_keyframe(DEMO_MAP, session.id, &cloud, pose, time(i))
+            service
+                .add_keyframe(DEMO_MAP, session.id, &cloud, pose, time(i))
+                .map(|added| added.id)
         })
         .collect::<Result<_>>()?;
     service.complete_session(DEMO_MAP, session.id)?;

@@ -465,8 +465,9 @@ impl GrpcService {
                 kf.time,
                 n,
             );
-            running
-                .spawn_blocking(move || Ok((seq, s.add_keyframe(&map, id, &cloud, pose, time)?)));
+            running.spawn_blocking(move || {
+                Ok((seq, s.add_keyframe(&map, id, &cloud, pose, time)?.id))
+            });
             self.app.metrics.keyframe_ingested();
             n += 1;
         }

@@ -512,8 +512,8 @@ async fn add_keyframe(
     };
     let s = app.service.clone();
     let (id, digest) = blocking(&app, move || {
-        let id = s.add_keyframe(&map, session, &cloud, pose, time)?;
-        Ok((id, s.keyframe_digest(&map, id)?))
+        let added = s.add_keyframe(&map, session, &cloud, pose, time)?;
+        Ok((added.id, added.digest))
     })
     .await?;
     app.metrics.keyframe_ingested();

@@ -327,11 +327,14 @@ impl Store {
     }
 
     /// Stores a keyframe of an open session, its session index entry and
-    /// the session's count in one transaction, and returns once durable.
-    pub fn add_keyframe(&self, kf: &KeyframeRecord) -> Result<SessionRecord> {
+    /// the session's count in one transaction, and returns once durable,
+    /// with the session as it now stands and the stored bytes' digest
+    /// (hashed here, from the bytes in hand, rather than read back).
+    pub fn add_keyframe(&self, kf: &KeyframeRecord) -> Result<(SessionRecord, String)> {
         self.space.write(|| {
             let mut value = kf.session.to_be_bytes().to_vec();
             value.extend(kf.encode()?);
+            let stored = digest(&value);
             // the payload is durable before the record that names it
             let payload = self.version >= 4;
             if payload {
@@ -384,7 +387,7 @@ impl Store {
                 }
             };
             self.flush()?;
-            Ok(session)
+            Ok((session, stored))
         })
     }
 
