@@ -1,8 +1,6 @@
 //! `placemap eval place-recognition` end to end on a small simulated loop
 //! driven twice, once each way round, through the real binary.
 
-mod common;
-
 use std::process::Command;
 
 use placemap::pose::{Pose, Trajectory};

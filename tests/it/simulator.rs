@@ -2,7 +2,7 @@
 //! a dataset that reads back with the same revisits as the real trajectory,
 //! looks like a KITTI scan, and shows the same world on a revisit.
 
-mod common;
+use crate::common;
 
 use std::collections::HashSet;
 use std::path::Path;

@@ -1,6 +1,6 @@
 //! The relocalization core on real KITTI pairs: no prior pose, any heading.
 
-mod common;
+use crate::common;
 
 use placemap::ground::{GroundConfig, GroundProbability};
 use placemap::io::read_kitti_bin;

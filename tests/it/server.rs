@@ -5,7 +5,7 @@
 //! every kind of bad input, each with its status while the server keeps
 //! serving; and the batcher merging concurrent requests.
 
-mod common;
+use crate::common;
 
 use common::server::{Server, http, kitti_bytes, pose, pose_param, scan};
 use placemap::PointCloud;
@@ -48,7 +48,7 @@ fn upload_messages(drive: &Drive, map: &str, frames: &[usize]) -> Vec<pb::Upload
     let mut msgs = vec![pb::UploadSessionRequest {
         item: Some(Item::Start(pb::SessionStart {
             map: map.into(),
-            source: "tests/server.rs".into(),
+            source: "tests/it/server.rs".into(),
         })),
     }];
     for &i in frames {

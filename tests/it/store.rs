@@ -238,7 +238,7 @@ fn a_schema_1_store_migrates_and_keeps_its_data() {
     assert_eq!(store.placed(map.id).last().unwrap().unwrap(), kf.placed());
 }
 
-/// Writes `tests/fixtures/store_v1` afresh: `cargo test --test store --
+/// Writes `tests/fixtures/store_v1` afresh: `cargo test --test it store:: --
 /// --ignored make_the_schema_1_fixture`. Run it only when schema 1's code
 /// changes (it should not).
 #[test]
@@ -288,7 +288,7 @@ fn acknowledged_keyframes_survive_a_kill() {
     let mut child = std::process::Command::new(std::env::current_exe().unwrap())
         .args([
             "--exact",
-            "child_writes_keyframes_until_killed",
+            "store::child_writes_keyframes_until_killed",
             "--ignored",
             "--nocapture",
         ])
@@ -325,7 +325,7 @@ fn acknowledged_keyframes_survive_a_kill() {
     assert!(s.keyframes >= 25);
 }
 
-mod common;
+use crate::common;
 
 #[test]
 fn a_stored_keyframe_relocalizes_as_the_scan_it_came_from() {

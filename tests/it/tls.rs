@@ -7,7 +7,7 @@
 //! with writev, which has no MSG_NOSIGNAL); the test's final graceful stop
 //! checks that it lived through them.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 

@@ -6,7 +6,7 @@
 //! real 48 MiB tmpfs, first down to the reserve and then, with the reserve
 //! off, into ENOSPC itself; it needs root and `mount` (it skips without).
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -133,7 +133,7 @@ async fn upload_one(
         pb::UploadSessionRequest {
             item: Some(Item::Start(pb::SessionStart {
                 map: map.into(),
-                source: "tests/disk.rs".into(),
+                source: "tests/it/disk.rs".into(),
             })),
         },
         pb::UploadSessionRequest {

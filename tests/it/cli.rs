@@ -1,6 +1,6 @@
 //! The `placemap` binary end to end: its interface contract and its errors.
 
-mod common;
+use crate::common;
 
 use std::process::Command;
 

@@ -1,6 +1,6 @@
 //! The UOT solver reproduces POT's plans (`../shared/fixtures`).
 
-mod common;
+use crate::common;
 
 use burn::tensor::DType;
 use placemap::uot::{Engine, Iterations, Problem, UnbalancedSinkhorn, cpu_device};

@@ -2,7 +2,7 @@
 //! along KITTI 00 goes in, a held-out scan is found and relocalized against
 //! the ground truth, and everything is still there after a restart.
 
-mod common;
+use crate::common;
 
 use placemap::error::Error;
 use placemap::pose::Pose;

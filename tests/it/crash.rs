@@ -3,7 +3,7 @@
 //! migrates a schema-1 store), restarted, and checked each time. The full
 //! run is `placemap crashtest --kills 100` (see the README).
 
-mod common;
+use crate::common;
 
 use std::path::PathBuf;
 

@@ -1,6 +1,6 @@
 //! P_G on real KITTI scans and on simulated scans whose true ground is known.
 
-mod common;
+use crate::common;
 
 use placemap::ground::{GroundConfig, GroundProbability};
 use placemap::io::read_kitti_bin;

@@ -1,6 +1,6 @@
 //! The REST contract: `proto/openapi.json` is what the code generates.
 //! After changing a handler's annotations, regenerate it with
-//! `UPDATE_OPENAPI=1 cargo test --test openapi` and commit the diff.
+//! `UPDATE_OPENAPI=1 cargo test --test it openapi` and commit the diff.
 
 use std::path::PathBuf;
 
@@ -14,7 +14,7 @@ fn committed_openapi_matches_the_code() {
     let committed = std::fs::read_to_string(&path).unwrap_or_default();
     assert!(
         committed == generated,
-        "proto/openapi.json is stale: run UPDATE_OPENAPI=1 cargo test --test openapi"
+        "proto/openapi.json is stale: run UPDATE_OPENAPI=1 cargo test --test it openapi"
     );
 }
 

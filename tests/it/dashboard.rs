@@ -5,7 +5,7 @@
 //! an arrow coloured by its confidence, the query log and live metrics.
 //! The screenshot lands in `target/tmp/dashboard.png`.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -91,7 +91,7 @@ fn the_dashboard_shows_maps_tracks_queries_and_metrics_in_chromium() {
             "/v1/maps/kitti00/sessions",
             Some(ADMIN),
             Some("application/json"),
-            br#"{"source": "tests/dashboard.rs"}"#,
+            br#"{"source": "tests/it/dashboard.rs"}"#,
         );
         let s = made.json().unwrap()["session"].as_u64().unwrap();
         for &i in frames {

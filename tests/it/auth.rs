@@ -2,7 +2,7 @@
 //! write, and the admin key; open health and metrics; and a server with no
 //! keys refusing to listen beyond loopback unless told `--insecure`.
 
-mod common;
+use crate::common;
 
 use common::server::{Server, http_with_key};
 use placemap::server::grpc::pb;

@@ -1,7 +1,7 @@
 //! Real KITTI and Ouster data from `../shared/data`: every scan reads, and
 //! the pose chain (camera → LiDAR) gives KITTI's known relative motions.
 
-mod common;
+use crate::common;
 
 use placemap::dataset::Dataset;
 use placemap::io::read_kitti_bin;

@@ -1,0 +1,28 @@
+//! The integration tests, as one test binary.
+//!
+//! Each file below was its own binary once. Every one of those linked the
+//! whole crate and its dependencies again, so a clean `cargo test` wrote
+//! gigabytes and spent most of its time linking; one binary links once.
+//! Run one group with `cargo test --test it server::`, one test by its
+//! full name, e.g. `cargo test --test it store::migrates`.
+
+mod common;
+
+mod auth;
+mod cli;
+mod crash;
+mod dashboard;
+mod deploy;
+mod disk;
+mod formats;
+mod ground;
+mod openapi;
+mod place_recognition;
+mod real_data;
+mod relocalize;
+mod server;
+mod service;
+mod simulator;
+mod store;
+mod tls;
+mod uot;
