@@ -9,6 +9,8 @@ COPY Cargo.toml Cargo.lock build.rs ./
 COPY proto ./proto
 COPY migrations ./migrations
 COPY src ./src
+# the shipped default model is compiled in (`serve --model default`)
+COPY models ./models
 RUN cargo build --release --locked --bin placemap \
     && strip target/release/placemap
 

@@ -101,6 +101,10 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Train the learned local features and global descriptor with the
+    /// NFC losses; writes OUT.bpk (weights), OUT.json (metadata), OUT.png
+    /// (loss curve) and OUT.optim.bpk (to resume).
+    Train(TrainArgs),
     /// Evaluations under the paper's protocols.
     Eval {
         #[command(subcommand)]
@@ -255,6 +259,11 @@ pub struct ServeArgs {
     /// Print the effective settings as TOML and exit.
     #[arg(long)]
     pub print_config: bool,
+    /// A trained model (`placemap train`'s OUT, or `default`, the one in
+    /// `models/`): maps created from now on use its features and NetVLAD
+    /// descriptor in place of FPFH and Scan Context.
+    #[arg(long)]
+    pub model: Option<String>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -323,6 +332,11 @@ pub struct RegistrationArgs {
     /// FPFH alone, without the gravity-aware context beside it.
     #[arg(long)]
     pub no_context: bool,
+    /// A trained model (`placemap train`'s OUT, or `default`): its local
+    /// features in place of FPFH, with the keypoints and transport
+    /// parameters it was trained for.
+    #[arg(long)]
+    pub model: Option<String>,
     /// Draw the reliability diagram (success share against confidence) of
     /// every variant to this PNG.
     #[arg(long)]
@@ -337,6 +351,65 @@ pub struct RegistrationArgs {
     /// Write every pair's result too.
     #[arg(long)]
     pub details: bool,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct TrainArgs {
+    /// KITTI-layout sequence folders (as `simulate` writes), comma-separated
+    /// or repeated.
+    #[arg(long, value_delimiter = ',', required = true)]
+    pub dataset: Vec<PathBuf>,
+    /// Where the model goes: OUT.bpk, OUT.json, OUT.png.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// How the plan is weighted in the losses: uniform (LCDNet), ground, nfc.
+    #[arg(long, value_enum, default_value = "nfc")]
+    pub weighting: Weighting,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 3000)]
+    pub steps: usize,
+    /// Pairs a step.
+    #[arg(long, default_value_t = 8)]
+    pub batch: usize,
+    /// Keypoints a training scan gets.
+    #[arg(long, default_value_t = 256)]
+    pub keypoints: usize,
+    /// Use every K-th scan of each sequence.
+    #[arg(long, default_value_t = 1)]
+    pub stride: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    /// The cosine schedule's last learning rate, as a fraction of --lr.
+    #[arg(long, default_value_t = 0.1)]
+    pub lr_final: f64,
+    #[arg(long, default_value_t = 250)]
+    pub checkpoint_every: usize,
+    /// Stop with a checkpoint after this many minutes.
+    #[arg(long)]
+    pub minutes: Option<f64>,
+    /// Stop with a checkpoint at this step (the schedule still spans
+    /// --steps; --resume goes on from there).
+    #[arg(long)]
+    pub stop_at: Option<usize>,
+    /// Go on from the checkpoint at OUT.
+    #[arg(long)]
+    pub resume: bool,
+    /// Neighbours per keypoint.
+    #[arg(long, default_value_t = 24)]
+    pub k: usize,
+    /// Local feature length D.
+    #[arg(long, default_value_t = 64)]
+    pub local_dim: usize,
+    /// NetVLAD clusters.
+    #[arg(long, default_value_t = 32)]
+    pub clusters: usize,
+    /// Where it trains: cpu (burn's flex). GPU backends need a build with
+    /// their cargo feature.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
     #[arg(long)]
     pub json: bool,
 }
@@ -373,6 +446,10 @@ pub struct PlaceRecognitionArgs {
     /// Skip Protocol 2 (all pairs).
     #[arg(long)]
     pub skip_protocol2: bool,
+    /// A trained model (`placemap train`'s OUT, or `default`): its NetVLAD
+    /// descriptor in place of Scan Context.
+    #[arg(long)]
+    pub model: Option<String>,
     /// A TOML file of ground parameters.
     #[arg(long)]
     pub ground_config: Option<PathBuf>,
@@ -615,7 +692,7 @@ fn bench_rebuild(n: usize, store: &Path, json_out: bool) -> Result<()> {
                 pose: crate::pose::Pose::identity(),
                 time: i as f64 * 0.1,
             };
-            s.add_keyframe(&KeyframeRecord::new(meta, d, &prepared))?;
+            s.add_keyframe(&KeyframeRecord::new(meta, d, Vec::new(), &prepared))?;
             bar.inc(1);
         }
         bar.finish_and_clear();
@@ -693,6 +770,9 @@ fn serve(a: ServeArgs) -> Result<()> {
         config.rest_addr = r;
     }
     config.insecure |= a.insecure;
+    if let Some(m) = a.model {
+        config.service.model = Some(m);
+    }
     if a.print_config {
         let text = toml::to_string_pretty(&config)
             .map_err(|e| Error::InvalidArgument(format!("printing the config: {e}")))?;
@@ -919,6 +999,7 @@ pub fn run(cli: Cli) -> Result<()> {
             };
             crate::client::relocalize(&scan, &map, k, prior, &server.remote(), json)
         }
+        Command::Train(a) => train(a, tty),
         Command::Eval { which } => match which {
             EvalCommand::PlaceRecognition(a) => eval_place_recognition(a, tty),
             EvalCommand::Registration(a) => eval_registration(a, tty),
@@ -1474,7 +1555,13 @@ fn eval_place_recognition(a: PlaceRecognitionArgs, progress: bool) -> Result<()>
         skip_protocol2: a.skip_protocol2,
         ..Default::default()
     };
-    let r = evaluate(&ds, &cfg, progress)?;
+    let r = match &a.model {
+        Some(m) => {
+            let model = crate::learned::LearnedModel::load(m)?;
+            crate::eval::place_recognition::evaluate_learned(&ds, &cfg, model, progress)?
+        }
+        None => evaluate(&ds, &cfg, progress)?,
+    };
     if let Some(png) = &a.plot {
         let c1: Vec<(f64, f64)> = r
             .protocol1_curve
@@ -1486,11 +1573,14 @@ fn eval_place_recognition(a: PlaceRecognitionArgs, progress: bool) -> Result<()>
             .iter()
             .map(|p| (p.recall, p.precision))
             .collect();
-        let title = format!(
-            "Scan Context ({:?} ground) on {}",
-            r.ground,
-            ds.dir.display()
-        );
+        let title = match &a.model {
+            Some(_) => format!("{} on {}", r.descriptor, ds.dir.display()),
+            None => format!(
+                "Scan Context ({:?} ground) on {}",
+                r.ground,
+                ds.dir.display()
+            ),
+        };
         render_pr_curves(png, &title, &[("protocol 1", &c1), ("protocol 2", &c2)])?;
     }
     if a.json {
@@ -1674,6 +1764,63 @@ fn register(
     Ok(())
 }
 
+fn train(a: TrainArgs, progress: bool) -> Result<()> {
+    use crate::learned::train::{TrainConfig, train};
+    if a.device != "cpu" {
+        return Err(Error::InvalidArgument(format!(
+            "--device {}: this build trains on the CPU only",
+            a.device
+        )));
+    }
+    let d = TrainConfig::default();
+    let cfg = TrainConfig {
+        datasets: a.dataset,
+        weighting: a.weighting,
+        seed: a.seed,
+        steps: a.steps,
+        batch: a.batch,
+        keypoints: a.keypoints,
+        stride: a.stride,
+        lr: a.lr,
+        lr_final: a.lr_final,
+        checkpoint_every: a.checkpoint_every,
+        minutes: a.minutes,
+        stop_at: a.stop_at,
+        model: crate::learned::ModelConfig {
+            k: a.k,
+            local_dim: a.local_dim,
+            clusters: a.clusters,
+            ..d.model.clone()
+        },
+        ..d
+    };
+    let r = train(&cfg, &a.out, a.resume, progress)?;
+    if a.json {
+        print_json(&json!(r));
+    } else {
+        println!(
+            "{} steps on {} scans in {:.1} min ({:.2} steps/s; preparing {:.1} min){}",
+            r.steps,
+            r.scans,
+            r.train_s / 60.0,
+            r.steps_per_s,
+            r.prepare_s / 60.0,
+            if r.stopped_early {
+                ", stopped early (--minutes, --stop-at)"
+            } else {
+                ""
+            }
+        );
+        println!(
+            "last losses: pose {:.3}, aux {:.3}, triplet {:.3}, total {:.3}",
+            r.last.pose, r.last.aux, r.last.triplet, r.last.total
+        );
+        let (w, m) = crate::learned::model_files(&r.out);
+        println!("wrote {} and {}", w.display(), m.display());
+    }
+    Ok(())
+}
+
 fn eval_registration(a: RegistrationArgs, progress: bool) -> Result<()> {
     use crate::eval::registration::{RegistrationConfig, evaluate};
     let ds = Dataset::open(&a.dataset, a.seq.as_deref())?;
@@ -1691,16 +1838,25 @@ fn eval_registration(a: RegistrationArgs, progress: bool) -> Result<()> {
             seeds.into_iter().map(move |s| (w, s))
         })
         .collect();
+    let model = a
+        .model
+        .as_deref()
+        .map(crate::learned::LearnedModel::load)
+        .transpose()?;
     for (w, seeds) in runs {
+        let mut relocalizer = RelocalizerConfig {
+            weighting: w,
+            keypoints: a.keypoints,
+            seeds,
+            upright_context: !a.no_context,
+            ground: GroundConfig::preset(a.sensor),
+            ..Default::default()
+        };
+        if let Some(m) = &model {
+            relocalizer = relocalizer.with_model(m.clone());
+        }
         let cfg = RegistrationConfig {
-            relocalizer: RelocalizerConfig {
-                weighting: w,
-                keypoints: a.keypoints,
-                seeds,
-                upright_context: !a.no_context,
-                ground: GroundConfig::preset(a.sensor),
-                ..Default::default()
-            },
+            relocalizer,
             pairs: a.pairs.clone(),
             max_pairs: a.max_pairs,
             perturb: a.perturb,

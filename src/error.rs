@@ -51,6 +51,9 @@ pub enum Error {
     /// The embedded store failed, or holds a record this build cannot read.
     #[error("store: {0}")]
     Store(String),
+    /// A learned model that cannot be read, does not fit, or failed to train.
+    #[error("model: {0}")]
+    Model(String),
     /// The store was written by a newer placemap; opening it could corrupt it.
     #[error("the store at {} has schema version {found}, newer than this build's {supported}: upgrade placemap", path.display())]
     SchemaTooNew {

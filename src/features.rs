@@ -3,7 +3,8 @@
 //! Keypoints: voxel-downsample, then farthest-point sampling to N, so they
 //! cover the scan evenly whatever its density. Features: FPFH (Rusu et al.,
 //! 33-d), which needs no training, on normals from a radius search (kiddo).
-//! A learned encoder will implement the same [`LocalFeatures`] trait.
+//! The learned encoder ([`crate::learned`]) implements the same
+//! [`LocalFeatures`] trait.
 
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::{Matrix3, SymmetricEigen, Vector3};
@@ -15,8 +16,14 @@ use crate::math::fast_atan2;
 pub trait LocalFeatures: Send + Sync {
     /// Feature length D.
     fn dim(&self) -> usize;
-    /// Features of `keypoints` (indices into `points`), row-major N × D.
-    fn compute(&self, points: &[[f32; 3]], keypoints: &[usize]) -> Vec<f32>;
+    /// Features of `keypoints` (indices into `points`), row-major N × D;
+    /// `ground_prob` is each point's P_G, for features that use it.
+    fn compute(
+        &self,
+        points: &[[f32; 3]],
+        ground_prob: Option<&[f32]>,
+        keypoints: &[usize],
+    ) -> Vec<f32>;
 }
 
 /// Farthest-point sampling: `n` indices spread as evenly as the points
@@ -444,7 +451,7 @@ impl LocalFeatures for Fpfh {
         33
     }
 
-    fn compute(&self, points: &[[f32; 3]], keypoints: &[usize]) -> Vec<f32> {
+    fn compute(&self, points: &[[f32; 3]], _: Option<&[f32]>, keypoints: &[usize]) -> Vec<f32> {
         let Some(tree) = PointTree::new(points) else {
             return vec![0.0; keypoints.len() * 33];
         };
@@ -513,7 +520,7 @@ mod tests {
         // rotate about the sensor only, so that normal orientation is kept
         let b = scene(1.1, [0.0, 0.0, 0.0]);
         let keys = [100usize, 2000, 3700, 3800, 4100];
-        let (fa, fb) = (f.compute(&a, &keys), f.compute(&b, &keys));
+        let (fa, fb) = (f.compute(&a, None, &keys), f.compute(&b, None, &keys));
         for k in 0..keys.len() {
             let (x, y) = (&fa[k * 33..(k + 1) * 33], &fb[k * 33..(k + 1) * 33]);
             let d: f32 =

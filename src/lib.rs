@@ -11,6 +11,9 @@
 //! 7. [`relocalize`]: NFC weights, weighted Kabsch ([`registration`]), ICP,
 //!    confidence.
 //!
+//! [`learned`] replaces steps 3 and 5 with an encoder and a NetVLAD head
+//! trained with the NFC losses (`placemap train`).
+//!
 //! [`eval`] runs the paper's protocols over whole sequences.
 //!
 //! Around it: [`pose`] and [`dataset`] for trajectories and KITTI-layout
@@ -29,6 +32,7 @@ pub mod features;
 pub mod ground;
 pub mod index;
 pub mod io;
+pub mod learned;
 pub mod math;
 pub mod pose;
 pub mod registration;

@@ -18,6 +18,7 @@
 //!    clouds agree with most;
 //! 7. a confidence from ICP's fitness and residual.
 
+use std::sync::Arc;
 use std::time::Instant;
 
 use burn::tensor::{DType, Tensor, TensorData};
@@ -27,19 +28,20 @@ use serde::Serialize;
 use crate::cloud::PointCloud;
 use crate::error::{Error, Result};
 use crate::features::{
-    CONTEXT_DIM, Fpfh, LocalFeatures, NORMAL_NN, PointTree, farthest_point_sampling, normals,
-    upright_context,
+    CONTEXT_DIM, Fpfh, LocalFeatures, NORMAL_NN, Neighbourhoods, PointTree,
+    farthest_point_sampling, normals, upright_context,
 };
 use crate::ground::{GroundConfig, GroundProbability};
+use crate::learned::LearnedModel;
 use crate::pose::Pose;
 use crate::registration::{
     IcpConfig, IcpTarget, consensus_seeds, weighted_kabsch, weighted_kabsch_upright,
 };
 use crate::uot::{Engine, Iterations, NO_MASS, UnbalancedSinkhorn, cosine_cost};
-use crate::voxel::voxel_downsample;
+use crate::voxel::voxel_downsample_carrying;
 
 /// Which correspondence weights to use (the ablation of the paper).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Weighting {
     /// LCDNet: the plan as it is.
@@ -83,6 +85,26 @@ pub struct RelocalizerConfig {
     /// Solve the UOT pose upright (x, y, z, yaw) and leave roll and pitch
     /// to ICP: a ground vehicle's relative pose is nearly upright.
     pub upright: bool,
+    /// Learned local features in place of FPFH (`--model`).
+    pub learned: Option<Arc<LearnedModel>>,
+}
+
+impl RelocalizerConfig {
+    /// This configuration with `model`'s features, its keypoint count and
+    /// the transport parameters it was trained under.
+    pub fn with_model(self, model: Arc<LearnedModel>) -> RelocalizerConfig {
+        let m = model.config();
+        RelocalizerConfig {
+            keypoints: m.keypoints,
+            uot: UnbalancedSinkhorn {
+                lambda: m.lambda,
+                rho: m.rho,
+                iterations: Iterations::Fixed(m.sinkhorn_iterations),
+            },
+            learned: Some(model),
+            ..self
+        }
+    }
 }
 
 impl Default for RelocalizerConfig {
@@ -109,6 +131,7 @@ impl Default for RelocalizerConfig {
             ground: GroundConfig::default(),
             dtype: DType::F32,
             upright: true,
+            learned: None,
         }
     }
 }
@@ -266,25 +289,43 @@ impl Relocalizer {
             )));
         }
         let c = &self.config;
-        // P_G rides through the voxel grid in the intensity channel, so
         // each voxel's P_G is the mean of its points'
-        let carrier = PointCloud {
-            points: cloud.points.clone(),
-            intensity: Some(pg),
-            ring: None,
-        };
-        let down = voxel_downsample(&carrier, c.voxel)?;
-        let pg = down.intensity.clone().unwrap_or_default();
+        let (down, pg) = voxel_downsample_carrying(cloud, pg, c.voxel)?;
         let tree = PointTree::new(&down.points)
             .ok_or_else(|| Error::InvalidArgument("cannot index an empty scan".into()))?;
         let nb = c.fpfh.neighbourhoods(&down.points, &tree);
         let nrm = normals(&down.points, &nb, c.fpfh.normal_radius, NORMAL_NN);
         let keys = farthest_point_sampling(&down.points, c.keypoints);
-        let mut features = c.fpfh.compute_with(&down.points, &nb, &nrm, &keys);
+        let (features, dim) = match &c.learned {
+            Some(m) => (
+                m.local_features(&down.points, &pg, &keys, &tree)?,
+                m.config().local_dim,
+            ),
+            None => self.handcrafted(&down.points, &nb, &nrm, &keys),
+        };
+        Ok(PreparedScan {
+            keypoints: keys.iter().map(|&k| down.points[k]).collect(),
+            ground_prob: keys.iter().map(|&k| pg[k]).collect(),
+            features,
+            dim,
+            icp: IcpTarget::from_parts(down.points, nrm, tree),
+        })
+    }
+
+    /// FPFH (and the upright context), centred and unit rows.
+    fn handcrafted(
+        &self,
+        points: &[[f32; 3]],
+        nb: &Neighbourhoods,
+        nrm: &[[f32; 3]],
+        keys: &[usize],
+    ) -> (Vec<f32>, usize) {
+        let c = &self.config;
+        let mut features = c.fpfh.compute_with(points, nb, nrm, keys);
         let mut dim = c.fpfh.dim();
         if c.upright_context {
             let r = c.fpfh.feature_radius;
-            let ctx = upright_context(&down.points, &nrm, &nb, &keys, r, c.fpfh.max_nn);
+            let ctx = upright_context(points, nrm, nb, keys, r, c.fpfh.max_nn);
             features = features
                 .chunks(dim)
                 .zip(ctx.chunks(CONTEXT_DIM))
@@ -304,13 +345,7 @@ impl Relocalizer {
             let n = row.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
             row.iter_mut().for_each(|v| *v /= n);
         }
-        Ok(PreparedScan {
-            keypoints: keys.iter().map(|&k| down.points[k]).collect(),
-            ground_prob: keys.iter().map(|&k| pg[k]).collect(),
-            features,
-            dim,
-            icp: IcpTarget::from_parts(down.points, nrm, tree),
-        })
+        (features, dim)
     }
 
     /// The UOT plans between each job's query and each of its candidates,

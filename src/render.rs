@@ -160,6 +160,42 @@ fn render_curves(
     curves: &[(&str, &[(f64, f64)])],
     (points, legend): (bool, SeriesLabelPosition),
 ) -> Result<()> {
+    let axes = (0f64..1f64, 0f64..1.02f64);
+    render_plot(
+        path,
+        title,
+        (x_desc, y_desc),
+        curves,
+        (points, legend),
+        axes,
+    )
+}
+
+/// Training losses against steps, each series on the same axes.
+pub fn render_loss_curves(
+    path: &Path,
+    title: &str,
+    curves: &[(&str, &[(f64, f64)])],
+) -> Result<()> {
+    let all = || curves.iter().flat_map(|c| c.1.iter());
+    let x_max = all().map(|p| p.0).fold(1.0, f64::max);
+    let y_max = all()
+        .map(|p| p.1)
+        .filter(|v| v.is_finite())
+        .fold(1e-6, f64::max);
+    let legend = SeriesLabelPosition::UpperRight;
+    let axes = (0f64..x_max, 0f64..y_max * 1.05);
+    render_plot(path, title, ("step", "loss"), curves, (false, legend), axes)
+}
+
+fn render_plot(
+    path: &Path,
+    title: &str,
+    (x_desc, y_desc): (&str, &str),
+    curves: &[(&str, &[(f64, f64)])],
+    (points, legend): (bool, SeriesLabelPosition),
+    (x_range, y_range): (std::ops::Range<f64>, std::ops::Range<f64>),
+) -> Result<()> {
     let fail = |e: String| Error::Io {
         path: path.to_path_buf(),
         source: std::io::Error::other(e),
@@ -176,7 +212,7 @@ fn render_curves(
             .y_label_area_size(50);
     }
     let mut chart = builder
-        .build_cartesian_2d(0f64..1f64, 0f64..1.02f64)
+        .build_cartesian_2d(x_range, y_range)
         .map_err(|e| fail(e.to_string()))?;
     if text {
         chart

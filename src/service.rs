@@ -8,7 +8,7 @@
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
-use std::sync::RwLock;
+use std::sync::{Arc, RwLock};
 use std::time::Instant;
 
 use serde::Serialize;
@@ -18,6 +18,7 @@ use crate::descriptor::{GlobalDescriptor, GroundMode, ScanContext, ScanContextCo
 use crate::error::{Error, Result};
 use crate::ground::{GroundConfig, GroundProbability};
 use crate::index::{PlaceIndex, QueryOptions};
+use crate::learned::LearnedModel;
 use crate::pose::Pose;
 use crate::relocalize::{PreparedScan, RelocalizeJob, Relocalizer, RelocalizerConfig, Timings};
 use crate::sim::SensorPreset;
@@ -35,6 +36,19 @@ pub const PRIOR_RADIUS: f64 = 25.0;
 
 /// Scan Context's ring key length: the index's key dimension.
 const RING_KEY: usize = 20;
+/// The learned global descriptor's length.
+const LEARNED_KEY: usize = 256;
+
+/// The learned model a map's keyframes were made with: they can only be
+/// matched with the same weights.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelRef {
+    /// Where the server loaded it from (`default`, a path).
+    pub source: String,
+    /// The digest of its weights.
+    pub digest: String,
+}
 
 /// What a map's keyframes were made with, stored with the map (as TOML in
 /// its record), so that a later build with other defaults still describes
@@ -47,6 +61,10 @@ pub struct MapParams {
     pub voxel: f32,
     pub keypoints: usize,
     pub upright_context: bool,
+    /// Set when the keyframes carry a learned model's features and
+    /// descriptor (FPFH and Scan Context otherwise).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub model: Option<ModelRef>,
 }
 
 impl Default for MapParams {
@@ -60,6 +78,7 @@ impl Default for MapParams {
             voxel: r.voxel,
             keypoints: r.keypoints,
             upright_context: r.upright_context,
+            model: None,
         }
     }
 }
@@ -83,11 +102,131 @@ impl MapParams {
     }
 }
 
+/// A map's place index: Scan Context's ring keys, or a learned model's
+/// NetVLAD descriptors (ranked exhaustively: no tree pays at 256-d).
+enum Places {
+    ScanContext(Box<PlaceIndex<ScanContext, RING_KEY>>),
+    Learned(Vec<(u64, Vec<f32>)>, HashMap<u64, usize>),
+}
+
+/// What a query is looked up by in [`Places`].
+enum QueryKey<'a> {
+    ScanContext(&'a PointCloud, &'a [f32]),
+    Learned(Vec<f32>),
+}
+
+impl Places {
+    fn new(params: &MapParams) -> Places {
+        match params.model {
+            None => Places::ScanContext(Box::new(PlaceIndex::new(ScanContext::new(
+                params.descriptor.clone(),
+            )))),
+            Some(_) => Places::Learned(Vec::new(), HashMap::new()),
+        }
+    }
+
+    fn len(&self) -> usize {
+        match self {
+            Places::ScanContext(i) => i.len(),
+            Places::Learned(v, _) => v.len(),
+        }
+    }
+
+    fn contains(&self, id: u64) -> bool {
+        match self {
+            Places::ScanContext(i) => i.contains(id),
+            Places::Learned(_, by_id) => by_id.contains_key(&id),
+        }
+    }
+
+    fn insert(&mut self, kf: PlacedRecord) -> Result<()> {
+        match self {
+            Places::ScanContext(i) => i.insert(kf.id, kf.descriptor),
+            Places::Learned(v, by_id) => {
+                if kf.global.len() != LEARNED_KEY || kf.global.iter().any(|x| !x.is_finite()) {
+                    return Err(Error::Store(format!(
+                        "keyframe {}: a learned descriptor of {} values, not {LEARNED_KEY}",
+                        kf.id,
+                        kf.global.len()
+                    )));
+                }
+                if by_id.insert(kf.id, v.len()).is_some() {
+                    return Err(Error::InvalidArgument(format!(
+                        "keyframe {} is already indexed",
+                        kf.id
+                    )));
+                }
+                v.push((kf.id, kf.global));
+                Ok(())
+            }
+        }
+    }
+
+    fn rebuild(&mut self) {
+        if let Places::ScanContext(i) = self {
+            i.rebuild();
+        }
+    }
+
+    /// The `k` nearest, among those `exclude` lets through (exhaustive
+    /// when it is set: a prior's radius leaves few).
+    fn query(
+        &self,
+        key: QueryKey<'_>,
+        k: usize,
+        exclude: Option<&(dyn Fn(u64) -> bool + Sync)>,
+    ) -> Result<Vec<crate::index::Candidate>> {
+        match (self, key) {
+            (Places::ScanContext(i), QueryKey::ScanContext(cloud, pg)) => {
+                let d = i.descriptor.describe(cloud, Some(pg));
+                Ok(match exclude {
+                    None => i.query(
+                        &d,
+                        QueryOptions {
+                            k,
+                            candidates: (k * 2).max(10),
+                            exclude: None,
+                        },
+                    ),
+                    Some(f) => i.query_brute_force(
+                        &d,
+                        QueryOptions {
+                            k,
+                            candidates: k,
+                            exclude: Some(f),
+                        },
+                    ),
+                })
+            }
+            (Places::Learned(v, _), QueryKey::Learned(q)) => {
+                let mut out: Vec<crate::index::Candidate> = v
+                    .iter()
+                    .filter(|(id, _)| exclude.is_none_or(|f| !f(*id)))
+                    .map(|(id, g)| {
+                        let dot: f32 = q.iter().zip(g).map(|(a, b)| a * b).sum();
+                        crate::index::Candidate {
+                            id: *id,
+                            distance: ((1.0 - dot) / 2.0).clamp(0.0, 1.0),
+                            yaw: None,
+                        }
+                    })
+                    .collect();
+                out.sort_by(|a, b| a.distance.total_cmp(&b.distance).then(a.id.cmp(&b.id)));
+                out.truncate(k);
+                Ok(out)
+            }
+            _ => Err(Error::InvalidArgument(
+                "a query described for the other kind of index".into(),
+            )),
+        }
+    }
+}
+
 /// One map's in-memory state.
 struct MapState {
     record: MapRecord,
     params: MapParams,
-    index: PlaceIndex<ScanContext, RING_KEY>,
+    index: Places,
     /// Keyframe id → (session, map pose), for indexed keyframes.
     placed: HashMap<u64, (u64, Pose)>,
 }
@@ -126,7 +265,7 @@ pub struct Alternative {
 
 #[derive(Debug, Clone, Serialize, Default, utoipa::ToSchema)]
 pub struct TimingsMs {
-    /// P_G, Scan Context and the index search.
+    /// P_G, the global descriptor and the index search.
     pub retrieval_ms: f64,
     /// Reading the candidates' keyframes from the store.
     pub load_ms: f64,
@@ -305,6 +444,10 @@ pub struct ServiceConfig {
     /// RESOURCE_EXHAUSTED) so that the store never meets a full disk; 0
     /// turns the check off.
     pub min_free_mib: u64,
+    /// A trained model (`placemap train`'s OUT, or `default`): maps
+    /// created from now on use its features and descriptor. Maps made
+    /// without one, or with another, keep what they were made with.
+    pub model: Option<String>,
 }
 
 impl Default for ServiceConfig {
@@ -314,6 +457,7 @@ impl Default for ServiceConfig {
             max_sessions: 100_000,
             cache_mib: crate::store::DEFAULT_CACHE >> 20,
             min_free_mib: 512,
+            model: None,
         }
     }
 }
@@ -322,6 +466,8 @@ pub struct MapService {
     store: Store,
     maps: RwLock<HashMap<String, MapState>>,
     reloc_config: RelocalizerConfig,
+    /// The model new maps are made with (`service.model`).
+    model: Option<Arc<LearnedModel>>,
     max_points: usize,
     max_sessions: usize,
     /// How long the index rebuild at open took (ms), and over how many.
@@ -348,6 +494,14 @@ impl MapService {
     /// As [`MapService::open`], with limits.
     pub fn open_with(path: &Path, config: &ServiceConfig) -> Result<MapService> {
         let t = Instant::now();
+        let model = config
+            .model
+            .as_deref()
+            .map(LearnedModel::load)
+            .transpose()?;
+        if let Some(m) = &model {
+            tracing::info!(model = %m.source, digest = %m.digest, "learned model loaded");
+        }
         let store = Store::open_with_cache(path, config.cache_mib << 20)?;
         store.space.set_min_free(config.min_free_mib << 20);
         let mut maps = HashMap::new();
@@ -363,6 +517,7 @@ impl MapService {
             store,
             maps: RwLock::new(maps),
             reloc_config: RelocalizerConfig::default(),
+            model,
             max_points: config.max_points,
             max_sessions: config.max_sessions,
             opened: (ms, total),
@@ -378,7 +533,7 @@ impl MapService {
             .collect();
         let params = MapParams::of(&record)?;
         let mut state = MapState {
-            index: PlaceIndex::new(ScanContext::new(params.descriptor.clone())),
+            index: Places::new(&params),
             placed: HashMap::new(),
             params,
             record,
@@ -387,7 +542,7 @@ impl MapService {
             let kf = kf?;
             if complete.contains(&kf.session) {
                 state.placed.insert(kf.id, (kf.session, kf.map_pose()));
-                state.index.insert(kf.id, kf.descriptor)?;
+                state.index.insert(kf)?;
             }
         }
         state.index.rebuild();
@@ -419,24 +574,53 @@ impl MapService {
                 .ok_or_else(|| Error::NotFound(format!("map {map:?}")))?;
             (m.record.id, m.record.sensor.clone(), m.params.clone())
         };
-        let reloc = Relocalizer::new(RelocalizerConfig {
+        let mut config = RelocalizerConfig {
             ground: GroundConfig::preset(sensor_named(&sensor)?),
             voxel: params.voxel,
             keypoints: params.keypoints,
             upright_context: params.upright_context,
             ..self.reloc_config.clone()
-        });
-        Ok((id, params, reloc))
+        };
+        if let Some(want) = &params.model {
+            let model = self
+                .model
+                .as_ref()
+                .filter(|m| m.digest == want.digest)
+                .ok_or_else(|| {
+                    Error::Unavailable(format!(
+                        "map {map:?} was built with the model {} ({}); this server runs {}",
+                        want.source,
+                        want.digest,
+                        self.model.as_ref().map_or("none".to_string(), |m| format!(
+                            "{} ({})",
+                            m.source, m.digest
+                        ))
+                    ))
+                })?;
+            config = RelocalizerConfig {
+                keypoints: params.keypoints,
+                ..config.with_model(model.clone())
+            };
+        }
+        Ok((id, params, Relocalizer::new(config)))
     }
 
     pub fn create_map(&self, name: &str, sensor: &str) -> Result<MapSummary> {
         sensor_named(sensor)?;
-        let params = MapParams::default();
+        let mut params = MapParams::default();
+        if let Some(m) = &self.model {
+            params.keypoints = m.config().keypoints;
+            params.voxel = m.config().voxel;
+            params.model = Some(ModelRef {
+                source: m.source.clone(),
+                digest: m.digest.clone(),
+            });
+        }
         let text = toml::to_string(&params)
             .map_err(|e| Error::InvalidArgument(format!("map parameters: {e}")))?;
         let record = self.store.create_map(name, sensor, &text)?;
         let state = MapState {
-            index: PlaceIndex::new(ScanContext::new(params.descriptor.clone())),
+            index: Places::new(&params),
             placed: HashMap::new(),
             params,
             record,
@@ -685,6 +869,10 @@ impl MapService {
         let pg = g.estimate(cloud);
         let descriptor = ScanContext::new(params.descriptor).describe(cloud, Some(&pg));
         let prepared = reloc.prepare_with_ground(cloud, pg)?;
+        let global = match &reloc.config.learned {
+            Some(m) => m.global_from_features(&prepared.features)?,
+            None => Vec::new(),
+        };
         let meta = KeyframeMeta {
             id: self.store.next_id()?,
             map: map_id,
@@ -692,7 +880,7 @@ impl MapService {
             pose,
             time,
         };
-        let kf = KeyframeRecord::new(meta, descriptor, &prepared);
+        let kf = KeyframeRecord::new(meta, descriptor, global, &prepared);
         let (_, digest) = self.store.add_keyframe(&kf)?;
         Ok(KeyframeAdded { id: kf.id, digest })
     }
@@ -716,7 +904,7 @@ impl MapService {
         for kf in placed {
             if !state.index.contains(kf.id) {
                 state.placed.insert(kf.id, (kf.session, kf.map_pose()));
-                state.index.insert(kf.id, kf.descriptor)?;
+                state.index.insert(kf)?;
             }
         }
         Ok(s)
@@ -735,7 +923,7 @@ impl MapService {
         let t = Instant::now();
         Self::check_k(k)?;
         self.check_cloud(cloud)?;
-        let found = self.candidates(map, cloud, None, k, None)?;
+        let found = self.candidates(map, cloud, None, k, None, None)?;
         self.log(
             map,
             "query",
@@ -747,11 +935,12 @@ impl MapService {
         Ok(found)
     }
 
-    /// Retrieval: the top-k by Scan Context, among the keyframes within
-    /// the prior's radius when there is one (searched exhaustively then,
-    /// since a radius leaves few).
-    /// `pg` is the scan's P_G when the caller has it already. The caller
-    /// has checked `k` and the cloud (once per request).
+    /// Retrieval: the top-k by Scan Context (or the map's learned
+    /// descriptor), among the keyframes within the prior's radius when
+    /// there is one (searched exhaustively then, since a radius leaves
+    /// few). `pg` is the scan's P_G and `query` the prepared scan when the
+    /// caller has them already. The caller has checked `k` and the cloud
+    /// (once per request).
     fn candidates(
         &self,
         map: &str,
@@ -759,46 +948,46 @@ impl MapService {
         pg: Option<&[f32]>,
         k: usize,
         prior: Option<&Prior>,
+        query: Option<&PreparedScan>,
     ) -> Result<Vec<Candidate>> {
+        let (_, _, reloc) = self.setup(map)?;
         let estimated;
         let pg = match pg {
             Some(pg) => pg,
             None => {
-                let (_, _, reloc) = self.setup(map)?;
-                estimated = GroundProbability::new(reloc.config.ground)?.estimate(cloud);
+                estimated = GroundProbability::new(reloc.config.ground.clone())?.estimate(cloud);
                 &estimated
+            }
+        };
+        let key = match &reloc.config.learned {
+            None => QueryKey::ScanContext(cloud, pg),
+            Some(m) => {
+                let prepared_here;
+                let q = match query {
+                    Some(q) => q,
+                    None => {
+                        prepared_here = reloc.prepare_with_ground(cloud, pg.to_vec())?;
+                        &prepared_here
+                    }
+                };
+                QueryKey::Learned(m.global_from_features(&q.features)?)
             }
         };
         let maps = self.read();
         let state = maps
             .get(map)
             .ok_or_else(|| Error::NotFound(format!("map {map:?}")))?;
-        let d = state.index.descriptor.describe(cloud, Some(pg));
-        let found = match prior {
-            None => state.index.query(
-                &d,
-                QueryOptions {
-                    k,
-                    candidates: (k * 2).max(10),
-                    exclude: None,
-                },
-            ),
-            Some(p) => {
-                let at = p.pose.0.translation.vector;
-                let far = |id: u64| {
-                    state
-                        .placed
-                        .get(&id)
-                        .is_none_or(|(_, q)| (q.0.translation.vector - at).norm() > p.radius)
-                };
-                let opts = QueryOptions {
-                    k,
-                    candidates: k,
-                    exclude: Some(&far),
-                };
-                state.index.query_brute_force(&d, opts)
+        let far = prior.map(|p| {
+            let at = p.pose.0.translation.vector;
+            move |id: u64| {
+                state
+                    .placed
+                    .get(&id)
+                    .is_none_or(|(_, q)| (q.0.translation.vector - at).norm() > p.radius)
             }
-        };
+        });
+        let exclude = far.as_ref().map(|f| f as &(dyn Fn(u64) -> bool + Sync));
+        let found = state.index.query(key, k, exclude)?;
         Ok(found
             .into_iter()
             .filter_map(|c| {
@@ -943,10 +1132,25 @@ impl MapService {
         self.check_cloud(&r.cloud)?;
         let (map_id, _, reloc) = self.setup(&r.map)?;
         // P_G once, for the descriptor and for the keypoints
+        let t = Instant::now();
         let mut g = GroundProbability::new(reloc.config.ground.clone())?;
         let pg = g.estimate(&r.cloud);
-        let candidates = self.candidates(&r.map, &r.cloud, Some(&pg), r.k, r.prior.as_ref())?;
-        tm.retrieval_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let ground_ms = t.elapsed().as_secs_f64() * 1e3;
+        // the query's keypoints and features first: a learned map's
+        // descriptor is made from them
+        let t = Instant::now();
+        let query = reloc.prepare_with_ground(&r.cloud, pg.clone())?;
+        tm.prepare_ms = t.elapsed().as_secs_f64() * 1e3;
+        let t = Instant::now();
+        let candidates = self.candidates(
+            &r.map,
+            &r.cloud,
+            Some(&pg),
+            r.k,
+            r.prior.as_ref(),
+            Some(&query),
+        )?;
+        tm.retrieval_ms = ground_ms + t.elapsed().as_secs_f64() * 1e3;
         if candidates.is_empty() {
             return Err(Error::NotFound(match r.prior {
                 None => format!("map {:?} has no indexed keyframes", r.map),
@@ -962,9 +1166,6 @@ impl MapService {
             .map(|c| self.store.keyframe(map_id, c.keyframe)?.prepared())
             .collect::<Result<Vec<_>>>()?;
         tm.load_ms = t.elapsed().as_secs_f64() * 1e3;
-        let t = Instant::now();
-        let query = reloc.prepare_with_ground(&r.cloud, pg)?;
-        tm.prepare_ms = t.elapsed().as_secs_f64() * 1e3;
         // a prior's heading, seen from each candidate, seeds its search
         let hints = candidates
             .iter()

@@ -9,6 +9,31 @@ use std::collections::HashMap;
 use crate::cloud::PointCloud;
 use crate::error::{Error, Result};
 
+/// Downsamples `cloud` carrying one value per point (P_G, say) through the
+/// grid in the intensity channel, so that each voxel's value is the mean of
+/// its points'. Returns the voxel cloud (no intensity) and the values.
+pub fn voxel_downsample_carrying(
+    cloud: &PointCloud,
+    values: Vec<f32>,
+    voxel_size: f32,
+) -> Result<(PointCloud, Vec<f32>)> {
+    if values.len() != cloud.len() {
+        return Err(Error::InvalidArgument(format!(
+            "{} values for {} points",
+            values.len(),
+            cloud.len()
+        )));
+    }
+    let carrier = PointCloud {
+        points: cloud.points.clone(),
+        intensity: Some(values),
+        ring: None,
+    };
+    let mut down = voxel_downsample(&carrier, voxel_size)?;
+    let values = down.intensity.take().unwrap_or_default();
+    Ok((down, values))
+}
+
 /// Replaces the points of each occupied voxel of edge `voxel_size` by their
 /// centroid (intensity averaged too; ring taken from the first point).
 /// The output order is the order in which voxels were first seen, so the

@@ -15,12 +15,13 @@ use super::metrics::{
     PrPoint, Query1, average_precision, curve_ap, max_f1, protocol1_curve, thin_curve,
 };
 use crate::dataset::Dataset;
-use crate::descriptor::{
-    GlobalDescriptor, GroundMode, ScanContext, ScanContextConfig, ScanContextDescriptor,
-};
+use std::sync::Arc;
+
+use crate::descriptor::{GlobalDescriptor, GroundMode, ScanContext, ScanContextConfig};
 use crate::error::{Error, Result};
 use crate::ground::{GroundConfig, GroundProbability};
 use crate::index::{PlaceIndex, QueryOptions};
+use crate::learned::{LearnedModel, NetVlad};
 use crate::pose::revisit_frames;
 use crate::sim::progress_bar;
 use crate::stats::percentile;
@@ -61,6 +62,8 @@ impl Default for PlaceRecognitionConfig {
 #[derive(Debug, Clone, Serialize)]
 pub struct PlaceRecognitionReport {
     pub dataset: String,
+    /// `scan-context`, or `learned (MODEL)`.
+    pub descriptor: String,
     pub ground: GroundMode,
     pub frames: usize,
     pub queries: usize,
@@ -80,10 +83,51 @@ pub struct PlaceRecognitionReport {
     pub protocol2_curve: Vec<PrPoint>,
 }
 
-/// Runs both protocols on `ds`.
+/// Runs both protocols on `ds` with Scan Context.
 pub fn evaluate(
     ds: &Dataset,
     cfg: &PlaceRecognitionConfig,
+    progress: bool,
+) -> Result<PlaceRecognitionReport> {
+    let sc = ScanContext::new(cfg.scan_context.clone());
+    let need_ground = cfg.scan_context.ground != GroundMode::Keep;
+    evaluate_with::<_, RING_KEY>(ds, cfg, sc, need_ground, "scan-context", progress)
+}
+
+/// Runs both protocols on `ds` with a learned model's NetVLAD descriptor.
+/// Its keys are the descriptors themselves, so every query ranks the
+/// whole database (a k-d tree does not pay at 256 dimensions).
+pub fn evaluate_learned(
+    ds: &Dataset,
+    cfg: &PlaceRecognitionConfig,
+    model: Arc<LearnedModel>,
+    progress: bool,
+) -> Result<PlaceRecognitionReport> {
+    if model.config().global_dim != LEARNED_KEY {
+        return Err(Error::InvalidArgument(format!(
+            "{}: a {}-d descriptor; the index takes {LEARNED_KEY}",
+            model.source,
+            model.config().global_dim
+        )));
+    }
+    let name = format!("learned ({})", model.source);
+    let cfg = PlaceRecognitionConfig {
+        brute_force: true,
+        ..cfg.clone()
+    };
+    evaluate_with::<_, LEARNED_KEY>(ds, &cfg, NetVlad(model), true, &name, progress)
+}
+
+/// Scan Context's ring key length, and the learned descriptor's.
+const RING_KEY: usize = 20;
+const LEARNED_KEY: usize = 256;
+
+fn evaluate_with<G: GlobalDescriptor + Clone, const K: usize>(
+    ds: &Dataset,
+    cfg: &PlaceRecognitionConfig,
+    sc: G,
+    need_ground: bool,
+    descriptor: &str,
     progress: bool,
 ) -> Result<PlaceRecognitionReport> {
     let traj = ds.trajectory.as_ref().ok_or_else(|| {
@@ -104,16 +148,14 @@ pub fn evaluate(
         .iter()
         .map(|(i, _)| traj.poses[*i].translation())
         .collect();
-    let sc = ScanContext::new(cfg.scan_context.clone());
     let mut ground = GroundProbability::new(cfg.ground.clone())?;
-    let need_ground = cfg.scan_context.ground != GroundMode::Keep;
 
     // 1. Describe every frame (P_G first when the descriptor uses it; P_G is
     //    sequential because its thresholds adapt along the sequence).
     let bar = progress_bar(n as u64, progress);
     bar.set_message("describing");
     let (mut ground_s, mut desc_s) = (0.0, 0.0);
-    let mut descs: Vec<ScanContextDescriptor> = Vec::with_capacity(n);
+    let mut descs: Vec<G::Descriptor> = Vec::with_capacity(n);
     for k in 0..n {
         let frame = ds.load(k)?;
         let t = Instant::now();
@@ -134,7 +176,7 @@ pub fn evaluate(
     let near = |i: usize, j: usize| (positions[i] - positions[j]).norm() <= cfg.revisit_radius;
 
     // 3. Protocol 1 and recall@k, with the database growing as frames play.
-    let mut index: PlaceIndex<ScanContext, 20> = PlaceIndex::new(sc.clone());
+    let mut index: PlaceIndex<G, K> = PlaceIndex::new(sc.clone());
     let mut queries = Vec::new();
     let (mut hit1, mut hit5, mut with_loop) = (0usize, 0usize, 0usize);
     let mut query_ms = Vec::new();
@@ -199,6 +241,7 @@ pub fn evaluate(
     let frac = |a: usize, b: usize| if b == 0 { 0.0 } else { a as f64 / b as f64 };
     Ok(PlaceRecognitionReport {
         dataset: ds.dir.display().to_string(),
+        descriptor: descriptor.to_string(),
         ground: cfg.scan_context.ground,
         frames: n,
         queries: queries.len(),

@@ -37,7 +37,9 @@ pub fn status_of(e: &Error) -> Status {
         Error::Exhausted(_) | Error::StorageFull(_) => Code::ResourceExhausted,
         Error::Unavailable(_) => Code::Unavailable,
         Error::DeadlineExceeded(_) => Code::DeadlineExceeded,
-        Error::Io { .. } | Error::Store(_) | Error::SchemaTooNew { .. } => Code::Internal,
+        Error::Io { .. } | Error::Store(_) | Error::Model(_) | Error::SchemaTooNew { .. } => {
+            Code::Internal
+        }
     };
     Status::new(code, e.to_string())
 }

@@ -77,7 +77,7 @@ impl Default for ServerConfig {
 }
 
 /// The environment variables [`ServerConfig::load`] reads.
-pub const ENV_KEYS: [&str; 19] = [
+pub const ENV_KEYS: [&str; 20] = [
     "PLACEMAP_DATA",
     "PLACEMAP_GRPC_ADDR",
     "PLACEMAP_REST_ADDR",
@@ -97,6 +97,7 @@ pub const ENV_KEYS: [&str; 19] = [
     "PLACEMAP_MIN_FREE_MIB",
     "PLACEMAP_TLS_CERT",
     "PLACEMAP_TLS_KEY",
+    "PLACEMAP_MODEL",
 ];
 
 /// A comma-separated key list.
@@ -145,6 +146,7 @@ impl ServerConfig {
                 "PLACEMAP_MIN_FREE_MIB" => c.service.min_free_mib = parsed(key, &v)?,
                 "PLACEMAP_TLS_CERT" => c.tls.cert = Some(PathBuf::from(v)),
                 "PLACEMAP_TLS_KEY" => c.tls.key = Some(PathBuf::from(v)),
+                "PLACEMAP_MODEL" => c.service.model = Some(v),
                 "PLACEMAP_READ_KEYS" => c.auth.read_keys = keys(&v),
                 _ => {}
             }

@@ -59,7 +59,7 @@ pub fn status_of(e: &Error) -> StatusCode {
         Error::StorageFull(_) => StatusCode::INSUFFICIENT_STORAGE,
         Error::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
         Error::DeadlineExceeded(_) => StatusCode::GATEWAY_TIMEOUT,
-        Error::Io { .. } | Error::Store(_) | Error::SchemaTooNew { .. } => {
+        Error::Io { .. } | Error::Store(_) | Error::Model(_) | Error::SchemaTooNew { .. } => {
             StatusCode::INTERNAL_SERVER_ERROR
         }
     }

@@ -25,9 +25,19 @@ pub trait Record: Serialize + DeserializeOwned {
             .map_err(|e| Error::Store(format!("encoding a {}: {e}", Self::KIND)))
     }
 
+    /// Reads an older encoding, if this record knows it.
+    fn decode_older(_version: u16, _rest: &[u8]) -> Option<Result<Self>> {
+        None
+    }
+
     fn decode(bytes: &[u8]) -> Result<Self> {
         let (version, rest): (u16, &[u8]) = postcard::take_from_bytes(bytes)
             .map_err(|e| Error::Store(format!("a {} without a version: {e}", Self::KIND)))?;
+        if version != Self::VERSION
+            && let Some(older) = Self::decode_older(version, rest)
+        {
+            return older;
+        }
         if version != Self::VERSION {
             return Err(Error::Store(format!(
                 "a {} of encoding version {version}; this build reads {}",
@@ -101,11 +111,30 @@ pub struct KeyframeRecord {
     /// The downsampled cloud and its normals, ICP's target.
     pub cloud: Vec<[f32; 3]>,
     pub normals: Vec<[f32; 3]>,
+    /// The learned global descriptor, for maps built with a model (empty
+    /// otherwise). New in version 2.
+    pub global: Vec<f32>,
+}
+
+/// Version 1 of a record that version 2 extended by one trailing `Vec`:
+/// postcard writes a struct as its fields in order and an empty `Vec` as a
+/// single zero, so the old bytes plus that zero are the new encoding.
+fn decode_with_empty_tail<T: Record>(version: u16, rest: &[u8]) -> Option<Result<T>> {
+    (version == 1).then(|| {
+        let mut bytes = rest.to_vec();
+        bytes.push(0);
+        postcard::from_bytes(&bytes)
+            .map_err(|e| Error::Store(format!("a damaged {} (version 1): {e}", T::KIND)))
+    })
 }
 
 impl Record for KeyframeRecord {
-    const VERSION: u16 = 1;
+    const VERSION: u16 = 2;
     const KIND: &'static str = "keyframe";
+
+    fn decode_older(version: u16, rest: &[u8]) -> Option<Result<Self>> {
+        decode_with_empty_tail(version, rest)
+    }
 }
 
 /// What the place index needs of a keyframe, stored apart from the bulk
@@ -118,11 +147,18 @@ pub struct PlacedRecord {
     /// The scan's timestamp (s), for listings.
     pub time: f64,
     pub descriptor: ScanContextDescriptor,
+    /// The learned global descriptor (empty unless the map has a model).
+    /// New in version 2.
+    pub global: Vec<f32>,
 }
 
 impl Record for PlacedRecord {
-    const VERSION: u16 = 1;
+    const VERSION: u16 = 2;
     const KIND: &'static str = "placed keyframe";
+
+    fn decode_older(version: u16, rest: &[u8]) -> Option<Result<Self>> {
+        decode_with_empty_tail(version, rest)
+    }
 }
 
 impl PlacedRecord {
@@ -141,8 +177,14 @@ pub struct KeyframeMeta {
 }
 
 impl KeyframeRecord {
-    /// A keyframe from a prepared scan and its descriptor.
-    pub fn new(meta: KeyframeMeta, descriptor: ScanContextDescriptor, scan: &PreparedScan) -> Self {
+    /// A keyframe from a prepared scan and its descriptors (`global`:
+    /// the learned one, empty without a model).
+    pub fn new(
+        meta: KeyframeMeta,
+        descriptor: ScanContextDescriptor,
+        global: Vec<f32>,
+        scan: &PreparedScan,
+    ) -> Self {
         KeyframeRecord {
             id: meta.id,
             map: meta.map,
@@ -156,6 +198,7 @@ impl KeyframeRecord {
             ground_prob: scan.ground_prob.clone(),
             cloud: scan.icp.points.clone(),
             normals: scan.icp.normals.clone(),
+            global,
         }
     }
 
@@ -167,6 +210,7 @@ impl KeyframeRecord {
             pose: self.pose,
             time: self.time,
             descriptor: self.descriptor.clone(),
+            global: self.global.clone(),
         }
     }
 

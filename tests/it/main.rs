@@ -16,6 +16,7 @@ mod deploy;
 mod disk;
 mod formats;
 mod ground;
+mod learned;
 mod openapi;
 mod place_recognition;
 mod real_data;

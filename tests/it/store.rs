@@ -40,6 +40,7 @@ fn keyframe(store: &Store, map: u64, session: u64, k: u64) -> KeyframeRecord {
         ground_prob: vec![0.25; 8],
         cloud: points[..50].to_vec(),
         normals: vec![[0.0, 0.0, 1.0]; 50],
+        global: vec![0.5; 4],
     }
 }
 
@@ -356,7 +357,7 @@ fn a_stored_keyframe_relocalizes_as_the_scan_it_came_from() {
             time: 9.4,
         };
         let sc = ScanContext::default();
-        let kf = KeyframeRecord::new(meta, sc.describe(&target, None), &tb);
+        let kf = KeyframeRecord::new(meta, sc.describe(&target, None), Vec::new(), &tb);
         store.add_keyframe(&kf).unwrap();
         (map.id, kf.id)
     };

@@ -72,3 +72,36 @@ where
 {
     serde_json::from_str(&placemap_stdout(args)).unwrap()
 }
+
+/// A 60 m × 40 m block, driven clockwise then anticlockwise, 1 m a frame.
+pub fn block_loop() -> placemap::Trajectory {
+    let corners = [
+        (0.0, 0.0),
+        (60.0, 0.0),
+        (60.0, 40.0),
+        (0.0, 40.0),
+        (0.0, 0.0),
+    ];
+    let mut pts = Vec::new();
+    for w in corners.windows(2) {
+        let ((x0, y0), (x1, y1)): ((f64, f64), (f64, f64)) = (w[0], w[1]);
+        let len = (x1 - x0).hypot(y1 - y0);
+        for k in 0..len as usize {
+            let f = k as f64 / len;
+            pts.push((x0 + (x1 - x0) * f, y0 + (y1 - y0) * f));
+        }
+    }
+    let back: Vec<_> = pts.iter().rev().copied().collect();
+    pts.extend(back);
+    let poses = (0..pts.len())
+        .map(|i| {
+            let (a, b) = (pts[i], pts[(i + 1) % pts.len()]);
+            let yaw = (b.1 - a.1).atan2(b.0 - a.0);
+            placemap::Pose::from_parts(
+                nalgebra::Vector3::new(a.0, a.1, 0.0),
+                nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.0, yaw),
+            )
+        })
+        .collect();
+    placemap::Trajectory { poses, times: None }
+}
