@@ -406,8 +406,8 @@ pub struct TrainArgs {
     /// NetVLAD clusters.
     #[arg(long, default_value_t = 32)]
     pub clusters: usize,
-    /// Where it trains: cpu (burn's flex). GPU backends need a build with
-    /// their cargo feature.
+    /// Where it trains: cpu (burn's flex backend), or wgpu in a build with
+    /// `--features wgpu`.
     #[arg(long, default_value = "cpu")]
     pub device: String,
     #[arg(long)]
@@ -1766,12 +1766,6 @@ fn register(
 
 fn train(a: TrainArgs, progress: bool) -> Result<()> {
     use crate::learned::train::{TrainConfig, train};
-    if a.device != "cpu" {
-        return Err(Error::InvalidArgument(format!(
-            "--device {}: this build trains on the CPU only",
-            a.device
-        )));
-    }
     let d = TrainConfig::default();
     let cfg = TrainConfig {
         datasets: a.dataset,
@@ -1784,6 +1778,7 @@ fn train(a: TrainArgs, progress: bool) -> Result<()> {
         lr: a.lr,
         lr_final: a.lr_final,
         checkpoint_every: a.checkpoint_every,
+        device: a.device,
         minutes: a.minutes,
         stop_at: a.stop_at,
         model: crate::learned::ModelConfig {

@@ -4,11 +4,14 @@
 //! A step takes `batch` pairs. Each pair is an anchor scan and a positive
 //! within 4 m, the positive turned and moved at random (yaw ±180°, roll and
 //! pitch ±3°, x and y ±1.5 m, z ±0.25 m), so that the ground-truth pose of
-//! the pair is known exactly. Both scans are encoded, the plan between
-//! their features is solved (log-domain Sinkhorn, differentiable), weighted
-//! (`uniform`: as it is, LCDNet; `ground`: (1 − P_G)(1 − P_G); `nfc`: also
-//! exp(−D) and the overlap mask, both from the ground-truth pose), and the
-//! pose, correspondence and triplet losses are taken; negatives are the
+//! the pair is known exactly. Both scans are encoded and the plan between
+//! their features is solved (log-domain Sinkhorn, differentiable). The pose
+//! loss solves Kabsch on the plan weighted as inference can weight it
+//! (`uniform`: as it is, LCDNet; `ground` and `nfc`: (1 − P_G)(1 − P_G));
+//! the correspondence loss reads the plan weighted by W (for `nfc` also
+//! exp(−D) and the overlap mask, both from the ground-truth pose, and only
+//! over overlapping rows), so the ground truth shapes which matches are
+//! taught, never the pose being judged. Negatives for the triplet are the
 //! batch's other scans more than 10 m away (or from another sequence), the
 //! hardest one counting. Everything random is seeded; a run resumes from
 //! its last checkpoint.
@@ -66,6 +69,9 @@ pub struct TrainConfig {
     pub shift_xy: f32,
     pub shift_z: f32,
     pub checkpoint_every: usize,
+    /// Where it trains: `cpu` (burn's flex backend), or `wgpu` in a build
+    /// with that cargo feature.
+    pub device: String,
     /// Stop (with a checkpoint) after this many minutes, whatever the step.
     pub minutes: Option<f64>,
     /// Stop (with a checkpoint) at this step; the schedule still spans
@@ -94,6 +100,7 @@ impl Default for TrainConfig {
             shift_xy: 1.5,
             shift_z: 0.25,
             checkpoint_every: 250,
+            device: "cpu".into(),
             minutes: None,
             stop_at: None,
             model: ModelConfig::default(),
@@ -136,6 +143,24 @@ pub struct TrainReport {
     pub steps_per_s: f64,
     pub last: StepLosses,
     pub stopped_early: bool,
+}
+
+/// The device a training run asks for by name.
+pub fn training_device(name: &str) -> Result<Device> {
+    match name {
+        "cpu" | "flex" => Ok(Device::flex()),
+        #[cfg(feature = "wgpu")]
+        "wgpu" | "gpu" => Ok(Device::wgpu(Default::default())),
+        other => Err(Error::InvalidArgument(format!(
+            "device {other:?}: this build trains on cpu{} (burn 0.22's cuda backend \
+             cannot build offline)",
+            if cfg!(feature = "wgpu") {
+                " or wgpu"
+            } else {
+                " (build with --features wgpu for a GPU)"
+            }
+        ))),
+    }
 }
 
 /// Reads and prepares every `stride`-th scan of each sequence.
@@ -436,7 +461,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, progress: bool) -> Res
             "training needs a batch of at least 2, 8 keypoints and 1 step".into(),
         ));
     }
-    let device = Device::flex().autodiff();
+    let device = training_device(&cfg.device)?.autodiff();
     device.seed(cfg.seed);
     let t = Instant::now();
     let scans = prepare(cfg, progress)?;

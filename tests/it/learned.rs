@@ -168,6 +168,17 @@ fn training_writes_a_model_that_resumes_exactly_and_evaluates() {
     ]);
     assert_eq!(v["pairs"], 3, "{v}");
 
+    // a device this build lacks is refused before any work
+    let o = Command::new(env!("CARGO_BIN_EXE_placemap"))
+        .args(["train", "--device", "cuda", "--out"])
+        .arg(tmp.path().join("cuda"))
+        .arg("--dataset")
+        .arg(&data)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("cuda"));
+
     // a model file that is not one is a clear error
     std::fs::write(tmp.path().join("bad.bpk"), b"not a model").unwrap();
     std::fs::copy(straight.with_extension("json"), tmp.path().join("bad.json")).unwrap();
