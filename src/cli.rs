@@ -98,6 +98,10 @@ pub enum Command {
         sensor: SensorPreset,
         #[arg(long, default_value_t = 1024)]
         keypoints: usize,
+        /// A trained model (or `default`): its features in place of FPFH
+        /// (and its keypoint count in place of --keypoints).
+        #[arg(long)]
+        model: Option<String>,
         #[arg(long)]
         json: bool,
     },
@@ -870,8 +874,20 @@ pub fn run(cli: Cli) -> Result<()> {
             weighting,
             sensor,
             keypoints,
+            model,
             json,
-        } => register(&source, &target, weighting, sensor, keypoints, json),
+        } => {
+            let model = model
+                .as_deref()
+                .map(crate::learned::LearnedModel::load)
+                .transpose()?;
+            register(
+                &source,
+                &target,
+                (weighting, sensor, keypoints, model),
+                json,
+            )
+        }
         Command::Serve(a) => serve(a),
         Command::Healthcheck {
             rest_addr,
@@ -1704,20 +1720,29 @@ fn bench_scan_context(scans: &Path, sizes: &[usize], queries: usize, as_json: bo
     Ok(())
 }
 
+/// How `register` matches: weighting, sensor, keypoints and an optional model.
+type RegisterSetup = (
+    Weighting,
+    SensorPreset,
+    usize,
+    Option<std::sync::Arc<crate::learned::LearnedModel>>,
+);
+
 fn register(
     source: &Path,
     target: &Path,
-    weighting: Weighting,
-    sensor: SensorPreset,
-    keypoints: usize,
+    (weighting, sensor, keypoints, model): RegisterSetup,
     as_json: bool,
 ) -> Result<()> {
-    let cfg = RelocalizerConfig {
+    let mut cfg = RelocalizerConfig {
         weighting,
         keypoints,
         ground: GroundConfig::preset(sensor),
         ..Default::default()
     };
+    if let Some(m) = model {
+        cfg = cfg.with_model(m);
+    }
     let reloc = Relocalizer::new(cfg.clone());
     let t = std::time::Instant::now();
     let (a, b) = (read_cloud(source)?, read_cloud(target)?);

@@ -8,7 +8,8 @@
 #   bench/learned/ablation.sh [WORK]   (default: ./placemap-ablation)
 #
 # About 2 h 30 on a 2-core machine: 6 × 13 min of training, the rest
-# evaluation. Set STEPS=simulate,train,eval to run only some.
+# evaluation. Set STEPS=simulate,train,eval to run only some steps, and
+# VARIANTS="handcrafted nfc-s1 …" to run only some variants.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 work=${1:-placemap-ablation}
@@ -34,9 +35,11 @@ if [[ $steps == *simulate* ]]; then
 fi
 
 train_set="$work/sim05,$work/sim06,$work/sim07,$work/sim09"
-variants=(nfc-s1 uniform-s1 ground-s1 nfc-s2 uniform-s2 ground-s2)
+# VARIANTS picks some (handcrafted is the FPFH + Scan Context path)
+read -r -a variants <<< "${VARIANTS:-handcrafted nfc-s1 uniform-s1 ground-s1 nfc-s2 uniform-s2 ground-s2}"
 if [[ $steps == *train* ]]; then
     for v in "${variants[@]}"; do
+        [[ $v == handcrafted ]] && continue
         w=${v%-s*}
         seed=${v#*-s}
         # models/default is nfc-s1: the same command with --out models/default
@@ -70,13 +73,17 @@ evaluate() {
 }
 
 if [[ $steps == *eval* ]]; then
-    evaluate handcrafted nfc
-    evaluate handcrafted uniform
     for v in "${variants[@]}"; do
+        if [[ $v == handcrafted ]]; then
+            evaluate handcrafted nfc
+            evaluate handcrafted uniform
+            continue
+        fi
         # each model as it would be deployed (its own weighting at
-        # inference), and all under NFC's inference, to separate training
-        # from inference
-        evaluate "$v" "${v%-s*}" --model "$work/models/$v"
-        [[ $v == nfc-* ]] || evaluate "$v" nfc --model "$work/models/$v"
+        # inference), and under LCDNet's and NFC's inference both, to
+        # separate what training did from what inference does
+        for w in $(printf '%s\n' "${v%-s*}" uniform nfc | awk '!seen[$0]++'); do
+            evaluate "$v" "$w" --model "$work/models/$v"
+        done
     done
 fi

@@ -237,13 +237,8 @@ mod tests {
     fn the_default_model_is_unit_and_turns_with_the_scan() {
         let m = LearnedModel::load("default").unwrap();
         assert_eq!(m.config().global_dim, 256);
-        let mut s = 3u64;
-        let mut rnd = || {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((s >> 33) as f32 / (1u64 << 31) as f32) * 2.0 - 1.0
-        };
+        let mut rng = crate::sim::noise::SimRng::new(3);
+        let mut rnd = || rng.range(-1.0, 1.0);
         // a street: a road, two façades, some posts
         let mut pts = Vec::new();
         for _ in 0..6000 {

@@ -330,3 +330,44 @@ fn a_server_with_the_default_model_builds_and_relocalizes_a_learned_map() {
     assert!(String::from_utf8_lossy(&r.body).contains("model"));
     server.stop();
 }
+
+/// The shipped model registers a real KITTI pair turned half round.
+#[test]
+fn register_takes_the_default_model_on_real_kitti() {
+    let Some(data) = common::shared_data() else {
+        return;
+    };
+    let d = data.join("kitti/00/velodyne");
+    let target = placemap::io::read_kitti_bin(&d.join("000198.bin")).unwrap();
+    let source = placemap::io::read_kitti_bin(&d.join("000199.bin")).unwrap();
+    let turn = Pose::from_parts(
+        nalgebra::Vector3::new(2.0, -1.0, 0.0),
+        nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.0, 3.0),
+    );
+    let turned = placemap::PointCloud::from_points(
+        source
+            .points
+            .iter()
+            .map(|&p| turn.transform_point(p))
+            .collect(),
+    );
+    let tmp = tempfile::tempdir().unwrap();
+    let (s, t) = (tmp.path().join("s.bin"), tmp.path().join("t.bin"));
+    std::fs::write(&s, kitti_bytes(&turned)).unwrap();
+    std::fs::write(&t, kitti_bytes(&target)).unwrap();
+    let v = common::placemap_json([
+        "register".as_ref(),
+        s.as_os_str(),
+        t.as_os_str(),
+        "--model".as_ref(),
+        "default".as_ref(),
+        "--json".as_ref(),
+    ]);
+    let m: Vec<f64> = serde_json::from_value(v["transform"].clone()).unwrap();
+    // turned back, the answer is the step between the frames: 0.51 m and
+    // 2.8° of a bend (what the handcrafted path says of the untouched pair)
+    let step = Pose::from_kitti(&m.try_into().unwrap()) * turn;
+    assert!((step.translation().norm() - 0.51).abs() < 0.1, "{v}");
+    assert!((step.rotation_angle_deg() - 2.83).abs() < 0.5, "{v}");
+    assert!(v["confidence"].as_f64().unwrap() > 0.4, "{v}");
+}
