@@ -54,19 +54,22 @@ for v, label in variants:
               f"{cell(get('protocol2_ap'), '{:.3f}')} | {cell(get('max_f1'), '{:.3f}')} | "
               f"{cell(get('recall_at_1'), '{:.3f}')} | {cell(get('recall_at_5'), '{:.3f}')} |")
 
-print("\nTable 2: registration (success ≤ 5° and ≤ 2 m; RME, TME over successes)\n")
-print("| features | inference | data | success | RME (°) | TME (m) | ms a pair |")
-print("|---|---|---|---|---|---|---|")
+print("\nTable 2: registration success (≤ 5° and ≤ 2 m), with RME / TME over the successes\n")
+print("| features | inference | sim 00 | sim 08 (reverse) | real KITTI, turned | Ouster, turned |")
+print("|---|---|---|---|---|---|")
 for v, label in variants:
     for w in ["uniform", "ground", "nfc"]:
-        for data, dname in [("reg00", "sim 00"), ("reg08", "sim 08 (reverse)"),
-                            ("kitti", "real KITTI, turned"), ("ouster", "Ouster, turned")]:
+        cells = []
+        for data in ["reg00", "reg08", "kitti", "ouster"]:
             rs = [load(f"{r}-{w}-{data}") for r in runs(v)]
             rs = [r for r in rs if r]
             if not rs:
+                cells.append(None)
                 continue
             get = lambda k: [r.get(k) for r in rs]
             pct = [x * 100 for x in get("success_rate")]
-            print(f"| {label} | {w} | {dname} | {cell(pct, '{:.1f}')} % | "
-                  f"{cell(get('rme_deg'), '{:.2f}')} | {cell(get('tme_m'), '{:.2f}')} | "
-                  f"{cell(get('ms_per_pair'), '{:.0f}')} |")
+            cells.append(f"{cell(pct, '{:.1f}')} % ({cell(get('rme_deg'), '{:.2f}')}°, "
+                         f"{cell(get('tme_m'), '{:.2f}')} m)")
+        if all(c is None for c in cells):
+            continue
+        print(f"| {label} | {w} | " + " | ".join(c or "–" for c in cells) + " |")
