@@ -39,6 +39,19 @@ const RING_KEY: usize = 20;
 /// The learned global descriptor's length.
 const LEARNED_KEY: usize = 256;
 
+/// What a learned map retrieves candidates by.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Retrieval {
+    /// The model's NetVLAD descriptor (the model in place of both).
+    #[default]
+    Netvlad,
+    /// Scan Context's, with the model's local features for the pose: the
+    /// learned descriptor is still far behind Scan Context here (see the
+    /// README's ablation), registration is not.
+    ScanContext,
+}
+
 /// The learned model a map's keyframes were made with: they can only be
 /// matched with the same weights.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -65,6 +78,9 @@ pub struct MapParams {
     /// descriptor (FPFH and Scan Context otherwise).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub model: Option<ModelRef>,
+    /// With a model: what candidates are retrieved by.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub retrieval: Option<Retrieval>,
 }
 
 impl Default for MapParams {
@@ -79,11 +95,17 @@ impl Default for MapParams {
             keypoints: r.keypoints,
             upright_context: r.upright_context,
             model: None,
+            retrieval: None,
         }
     }
 }
 
 impl MapParams {
+    /// Whether the place index holds learned descriptors.
+    fn learned_retrieval(&self) -> bool {
+        self.model.is_some() && self.retrieval != Some(Retrieval::ScanContext)
+    }
+
     /// A map's stored parameters; maps made before they were stored get
     /// this build's, which are what made them.
     fn of(record: &MapRecord) -> Result<MapParams> {
@@ -117,11 +139,12 @@ enum QueryKey<'a> {
 
 impl Places {
     fn new(params: &MapParams) -> Places {
-        match params.model {
-            None => Places::ScanContext(Box::new(PlaceIndex::new(ScanContext::new(
+        if params.learned_retrieval() {
+            Places::Learned(Vec::new(), HashMap::new())
+        } else {
+            Places::ScanContext(Box::new(PlaceIndex::new(ScanContext::new(
                 params.descriptor.clone(),
-            )))),
-            Some(_) => Places::Learned(Vec::new(), HashMap::new()),
+            ))))
         }
     }
 
@@ -448,6 +471,10 @@ pub struct ServiceConfig {
     /// created from now on use its features and descriptor. Maps made
     /// without one, or with another, keep what they were made with.
     pub model: Option<String>,
+    /// With a model: `netvlad` (its descriptor, the default) or
+    /// `scan-context` (Scan Context's retrieval, the model's features for
+    /// the pose), for maps created from now on.
+    pub retrieval: Retrieval,
 }
 
 impl Default for ServiceConfig {
@@ -458,6 +485,7 @@ impl Default for ServiceConfig {
             cache_mib: crate::store::DEFAULT_CACHE >> 20,
             min_free_mib: 512,
             model: None,
+            retrieval: Retrieval::default(),
         }
     }
 }
@@ -466,8 +494,10 @@ pub struct MapService {
     store: Store,
     maps: RwLock<HashMap<String, MapState>>,
     reloc_config: RelocalizerConfig,
-    /// The model new maps are made with (`service.model`).
+    /// The model new maps are made with (`service.model`), and what they
+    /// retrieve by (`service.retrieval`).
     model: Option<Arc<LearnedModel>>,
+    retrieval: Retrieval,
     max_points: usize,
     max_sessions: usize,
     /// How long the index rebuild at open took (ms), and over how many.
@@ -518,6 +548,7 @@ impl MapService {
             maps: RwLock::new(maps),
             reloc_config: RelocalizerConfig::default(),
             model,
+            retrieval: config.retrieval,
             max_points: config.max_points,
             max_sessions: config.max_sessions,
             opened: (ms, total),
@@ -615,6 +646,7 @@ impl MapService {
                 source: m.source.clone(),
                 digest: m.digest.clone(),
             });
+            params.retrieval = Some(self.retrieval);
         }
         let text = toml::to_string(&params)
             .map_err(|e| Error::InvalidArgument(format!("map parameters: {e}")))?;
@@ -950,7 +982,7 @@ impl MapService {
         prior: Option<&Prior>,
         query: Option<&PreparedScan>,
     ) -> Result<Vec<Candidate>> {
-        let (_, _, reloc) = self.setup(map)?;
+        let (_, params, reloc) = self.setup(map)?;
         let estimated;
         let pg = match pg {
             Some(pg) => pg,
@@ -959,7 +991,12 @@ impl MapService {
                 &estimated
             }
         };
-        let key = match &reloc.config.learned {
+        let key = match reloc
+            .config
+            .learned
+            .as_ref()
+            .filter(|_| params.learned_retrieval())
+        {
             None => QueryKey::ScanContext(cloud, pg),
             Some(m) => {
                 let prepared_here;

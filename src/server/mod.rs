@@ -77,7 +77,7 @@ impl Default for ServerConfig {
 }
 
 /// The environment variables [`ServerConfig::load`] reads.
-pub const ENV_KEYS: [&str; 20] = [
+pub const ENV_KEYS: [&str; 21] = [
     "PLACEMAP_DATA",
     "PLACEMAP_GRPC_ADDR",
     "PLACEMAP_REST_ADDR",
@@ -98,6 +98,7 @@ pub const ENV_KEYS: [&str; 20] = [
     "PLACEMAP_TLS_CERT",
     "PLACEMAP_TLS_KEY",
     "PLACEMAP_MODEL",
+    "PLACEMAP_RETRIEVAL",
 ];
 
 /// A comma-separated key list.
@@ -147,6 +148,17 @@ impl ServerConfig {
                 "PLACEMAP_TLS_CERT" => c.tls.cert = Some(PathBuf::from(v)),
                 "PLACEMAP_TLS_KEY" => c.tls.key = Some(PathBuf::from(v)),
                 "PLACEMAP_MODEL" => c.service.model = Some(v),
+                "PLACEMAP_RETRIEVAL" => {
+                    c.service.retrieval = match v.as_str() {
+                        "netvlad" => crate::service::Retrieval::Netvlad,
+                        "scan-context" => crate::service::Retrieval::ScanContext,
+                        _ => {
+                            return Err(Error::InvalidArgument(format!(
+                                "{key}={v:?}: netvlad or scan-context"
+                            )));
+                        }
+                    }
+                }
                 "PLACEMAP_READ_KEYS" => c.auth.read_keys = keys(&v),
                 _ => {}
             }

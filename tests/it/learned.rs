@@ -329,6 +329,84 @@ fn a_server_with_the_default_model_builds_and_relocalizes_a_learned_map() {
     assert_eq!(r.status, 503, "{}", String::from_utf8_lossy(&r.body));
     assert!(String::from_utf8_lossy(&r.body).contains("model"));
     server.stop();
+
+    // the model's features with Scan Context's retrieval: a map of its own
+    let server = Server::start(
+        dir.path(),
+        &[
+            ("PLACEMAP_MODEL", "default"),
+            ("PLACEMAP_RETRIEVAL", "scan-context"),
+        ],
+    );
+    let map = ok(
+        &server.http(
+            "POST",
+            "/v1/maps",
+            Some("application/json"),
+            br#"{"name": "hybrid", "sensor": "hdl64"}"#,
+        ),
+        "create",
+    );
+    assert_eq!(map["params"]["retrieval"], "scan-context", "{map}");
+    let s = ok(
+        &server.http(
+            "POST",
+            "/v1/maps/hybrid/sessions",
+            Some("application/json"),
+            br#"{"source": "tests/it/learned.rs"}"#,
+        ),
+        "session",
+    )["session"]
+        .as_u64()
+        .unwrap();
+    for i in (0..=100).step_by(20) {
+        let (p, c) = scan(i);
+        let path = format!(
+            "/v1/maps/hybrid/sessions/{s}/keyframes?pose={}&time={}",
+            pose_param(&p),
+            traj.time(i)
+        );
+        ok(
+            &server.http(
+                "POST",
+                &path,
+                Some("application/octet-stream"),
+                &kitti_bytes(&c),
+            ),
+            "keyframe",
+        );
+    }
+    ok(
+        &server.http(
+            "POST",
+            &format!("/v1/maps/hybrid/sessions/{s}/complete"),
+            None,
+            b"",
+        ),
+        "complete",
+    );
+    let r = ok(
+        &server.http(
+            "POST",
+            "/v1/maps/hybrid/relocalize?k=2",
+            Some("application/octet-stream"),
+            &kitti_bytes(&cloud),
+        ),
+        "relocalize",
+    );
+    let got: Vec<f64> = serde_json::from_value(r["pose"].clone()).unwrap();
+    let err = truth.inverse() * Pose::from_kitti(&got.try_into().unwrap());
+    assert!(
+        err.translation().norm() < 0.5 && err.rotation_angle_deg() < 2.0,
+        "{r}"
+    );
+    // the learned map is still served beside it
+    let m = ok(&server.http("GET", "/v1/maps/learned", None, b""), "map");
+    assert!(
+        m["params"].get("retrieval").is_none_or(|v| v == "netvlad"),
+        "{m}"
+    );
+    server.stop();
 }
 
 /// The shipped model registers a real KITTI pair turned half round.
