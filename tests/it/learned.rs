@@ -204,6 +204,65 @@ fn ok(r: &common::server::Http, what: &str) -> serde_json::Value {
     r.json().unwrap_or(serde_json::Value::Null)
 }
 
+/// Makes map `name`, uploads `frames` as one session and completes it;
+/// returns the map's summary and the keyframe ids.
+fn build_map(
+    server: &Server,
+    name: &str,
+    frames: impl Iterator<Item = usize>,
+    scan: &dyn Fn(usize) -> (Pose, placemap::PointCloud, f64),
+) -> (serde_json::Value, Vec<u64>) {
+    let body = format!(r#"{{"name": "{name}", "sensor": "hdl64"}}"#);
+    let map = ok(
+        &server.http(
+            "POST",
+            "/v1/maps",
+            Some("application/json"),
+            body.as_bytes(),
+        ),
+        "create",
+    );
+    let s = ok(
+        &server.http(
+            "POST",
+            &format!("/v1/maps/{name}/sessions"),
+            Some("application/json"),
+            br#"{"source": "tests/it/learned.rs"}"#,
+        ),
+        "session",
+    )["session"]
+        .as_u64()
+        .unwrap();
+    let mut ids = Vec::new();
+    for i in frames {
+        let (p, cloud, time) = scan(i);
+        let path = format!(
+            "/v1/maps/{name}/sessions/{s}/keyframes?pose={}&time={time}",
+            pose_param(&p)
+        );
+        let kf = ok(
+            &server.http(
+                "POST",
+                &path,
+                Some("application/octet-stream"),
+                &kitti_bytes(&cloud),
+            ),
+            "keyframe",
+        );
+        ids.push(kf["keyframe"].as_u64().unwrap());
+    }
+    ok(
+        &server.http(
+            "POST",
+            &format!("/v1/maps/{name}/sessions/{s}/complete"),
+            None,
+            b"",
+        ),
+        "complete",
+    );
+    (map, ids)
+}
+
 #[test]
 fn a_server_with_the_default_model_builds_and_relocalizes_a_learned_map() {
     let Some(data) = common::shared_data() else {
@@ -217,55 +276,13 @@ fn a_server_with_the_default_model_builds_and_relocalizes_a_learned_map() {
     };
     let dir = tempfile::tempdir().unwrap();
     let server = Server::start(dir.path(), &[("PLACEMAP_MODEL", "default")]);
-    let map = ok(
-        &server.http(
-            "POST",
-            "/v1/maps",
-            Some("application/json"),
-            br#"{"name": "learned", "sensor": "hdl64"}"#,
-        ),
-        "create",
-    );
+    let timed = |i: usize| {
+        let (p, c) = scan(i);
+        (p, c, traj.time(i))
+    };
+    let (map, ids) = build_map(&server, "learned", (0..=100).step_by(10), &timed);
     assert_eq!(map["params"]["model"]["source"], "default", "{map}");
-    let s = ok(
-        &server.http(
-            "POST",
-            "/v1/maps/learned/sessions",
-            Some("application/json"),
-            br#"{"source": "tests/it/learned.rs"}"#,
-        ),
-        "session",
-    )["session"]
-        .as_u64()
-        .unwrap();
-    let mut first = None;
-    for i in (0..=100).step_by(10) {
-        let (p, cloud) = scan(i);
-        let path = format!(
-            "/v1/maps/learned/sessions/{s}/keyframes?pose={}&time={}",
-            pose_param(&p),
-            traj.time(i)
-        );
-        let kf = ok(
-            &server.http(
-                "POST",
-                &path,
-                Some("application/octet-stream"),
-                &kitti_bytes(&cloud),
-            ),
-            "keyframe",
-        );
-        first.get_or_insert(kf["keyframe"].as_u64().unwrap());
-    }
-    ok(
-        &server.http(
-            "POST",
-            &format!("/v1/maps/learned/sessions/{s}/complete"),
-            None,
-            b"",
-        ),
-        "complete",
-    );
+    let first = ids.first().copied();
     let kf = ok(
         &server.http(
             "GET",
@@ -338,53 +355,8 @@ fn a_server_with_the_default_model_builds_and_relocalizes_a_learned_map() {
             ("PLACEMAP_RETRIEVAL", "scan-context"),
         ],
     );
-    let map = ok(
-        &server.http(
-            "POST",
-            "/v1/maps",
-            Some("application/json"),
-            br#"{"name": "hybrid", "sensor": "hdl64"}"#,
-        ),
-        "create",
-    );
+    let (map, _) = build_map(&server, "hybrid", (0..=100).step_by(20), &timed);
     assert_eq!(map["params"]["retrieval"], "scan-context", "{map}");
-    let s = ok(
-        &server.http(
-            "POST",
-            "/v1/maps/hybrid/sessions",
-            Some("application/json"),
-            br#"{"source": "tests/it/learned.rs"}"#,
-        ),
-        "session",
-    )["session"]
-        .as_u64()
-        .unwrap();
-    for i in (0..=100).step_by(20) {
-        let (p, c) = scan(i);
-        let path = format!(
-            "/v1/maps/hybrid/sessions/{s}/keyframes?pose={}&time={}",
-            pose_param(&p),
-            traj.time(i)
-        );
-        ok(
-            &server.http(
-                "POST",
-                &path,
-                Some("application/octet-stream"),
-                &kitti_bytes(&c),
-            ),
-            "keyframe",
-        );
-    }
-    ok(
-        &server.http(
-            "POST",
-            &format!("/v1/maps/hybrid/sessions/{s}/complete"),
-            None,
-            b"",
-        ),
-        "complete",
-    );
     let r = ok(
         &server.http(
             "POST",
