@@ -15,6 +15,7 @@ use crate::eval::place_recognition::{PlaceRecognitionConfig, evaluate};
 use crate::ground::{GroundConfig, GroundProbability};
 use crate::index::{PlaceIndex, QueryOptions};
 use crate::io::{PcdData, PlyEncoding, WriteOptions, read_cloud, write_cloud, write_pcd};
+use crate::learned::train::TrainConfig;
 use crate::pose::{Trajectory, revisit_frames};
 use crate::relocalize::{Relocalizer, RelocalizerConfig, Weighting};
 use crate::render::{Colouring, render_bev, render_pr_curves};
@@ -371,25 +372,25 @@ pub struct TrainArgs {
     /// How the plan is weighted in the losses: uniform (LCDNet), ground, nfc.
     #[arg(long, value_enum, default_value = "nfc")]
     pub weighting: Weighting,
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = TrainConfig::default().seed)]
     pub seed: u64,
-    #[arg(long, default_value_t = 3000)]
+    #[arg(long, default_value_t = TrainConfig::default().steps)]
     pub steps: usize,
     /// Pairs a step.
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = TrainConfig::default().batch)]
     pub batch: usize,
     /// Keypoints a training scan gets.
-    #[arg(long, default_value_t = 256)]
+    #[arg(long, default_value_t = TrainConfig::default().keypoints)]
     pub keypoints: usize,
     /// Use every K-th scan of each sequence.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = TrainConfig::default().stride)]
     pub stride: usize,
-    #[arg(long, default_value_t = 1e-3)]
+    #[arg(long, default_value_t = TrainConfig::default().lr)]
     pub lr: f64,
     /// The cosine schedule's last learning rate, as a fraction of --lr.
-    #[arg(long, default_value_t = 0.1)]
+    #[arg(long, default_value_t = TrainConfig::default().lr_final)]
     pub lr_final: f64,
-    #[arg(long, default_value_t = 250)]
+    #[arg(long, default_value_t = TrainConfig::default().checkpoint_every)]
     pub checkpoint_every: usize,
     /// Stop with a checkpoint after this many minutes.
     #[arg(long)]
@@ -402,17 +403,17 @@ pub struct TrainArgs {
     #[arg(long)]
     pub resume: bool,
     /// Neighbours per keypoint.
-    #[arg(long, default_value_t = 24)]
+    #[arg(long, default_value_t = TrainConfig::default().model.k)]
     pub k: usize,
     /// Local feature length D.
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = TrainConfig::default().model.local_dim)]
     pub local_dim: usize,
     /// NetVLAD clusters.
-    #[arg(long, default_value_t = 32)]
+    #[arg(long, default_value_t = TrainConfig::default().model.clusters)]
     pub clusters: usize,
     /// Where it trains: cpu (burn's flex backend), or wgpu in a build with
     /// `--features wgpu`.
-    #[arg(long, default_value = "cpu")]
+    #[arg(long, default_value_t = TrainConfig::default().device)]
     pub device: String,
     #[arg(long)]
     pub json: bool,
@@ -1790,7 +1791,7 @@ fn register(
 }
 
 fn train(a: TrainArgs, progress: bool) -> Result<()> {
-    use crate::learned::train::{TrainConfig, train};
+    use crate::learned::train::train;
     let d = TrainConfig::default();
     let cfg = TrainConfig {
         datasets: a.dataset,

@@ -225,13 +225,10 @@ impl Places {
                 let mut out: Vec<crate::index::Candidate> = v
                     .iter()
                     .filter(|(id, _)| exclude.is_none_or(|f| !f(*id)))
-                    .map(|(id, g)| {
-                        let dot: f32 = q.iter().zip(g).map(|(a, b)| a * b).sum();
-                        crate::index::Candidate {
-                            id: *id,
-                            distance: ((1.0 - dot) / 2.0).clamp(0.0, 1.0),
-                            yaw: None,
-                        }
+                    .map(|(id, g)| crate::index::Candidate {
+                        id: *id,
+                        distance: crate::learned::descriptor_distance(&q, g),
+                        yaw: None,
                     })
                     .collect();
                 out.sort_by(|a, b| a.distance.total_cmp(&b.distance).then(a.id.cmp(&b.id)));
@@ -950,12 +947,15 @@ impl MapService {
         }
     }
 
-    /// The top-k keyframes for a scan, by Scan Context.
+    /// The top-k keyframes for a scan, by Scan Context (or the map's
+    /// learned descriptor).
     pub fn query(&self, map: &str, cloud: &PointCloud, k: usize) -> Result<Vec<Candidate>> {
         let t = Instant::now();
         Self::check_k(k)?;
         self.check_cloud(cloud)?;
-        let found = self.candidates(map, cloud, None, k, None, None)?;
+        let setup = self.setup(map)?;
+        let pg = GroundProbability::new(setup.2.config.ground.clone())?.estimate(cloud);
+        let found = self.candidates(map, &setup, cloud, &pg, k, None, None)?;
         self.log(
             map,
             "query",
@@ -970,27 +970,20 @@ impl MapService {
     /// Retrieval: the top-k by Scan Context (or the map's learned
     /// descriptor), among the keyframes within the prior's radius when
     /// there is one (searched exhaustively then, since a radius leaves
-    /// few). `pg` is the scan's P_G and `query` the prepared scan when the
-    /// caller has them already. The caller has checked `k` and the cloud
-    /// (once per request).
+    /// few). `setup` is the map's ([`MapService::setup`]), `pg` the scan's
+    /// P_G, and `query` the prepared scan when the caller has it already.
+    /// The caller has checked `k` and the cloud (once per request).
+    #[allow(clippy::too_many_arguments)]
     fn candidates(
         &self,
         map: &str,
+        (_, params, reloc): &(u64, MapParams, Relocalizer),
         cloud: &PointCloud,
-        pg: Option<&[f32]>,
+        pg: &[f32],
         k: usize,
         prior: Option<&Prior>,
         query: Option<&PreparedScan>,
     ) -> Result<Vec<Candidate>> {
-        let (_, params, reloc) = self.setup(map)?;
-        let estimated;
-        let pg = match pg {
-            Some(pg) => pg,
-            None => {
-                estimated = GroundProbability::new(reloc.config.ground.clone())?.estimate(cloud);
-                &estimated
-            }
-        };
         let key = match reloc
             .config
             .learned
@@ -1167,7 +1160,8 @@ impl MapService {
         let mut tm = TimingsMs::default();
         Self::check_k(r.k)?;
         self.check_cloud(&r.cloud)?;
-        let (map_id, _, reloc) = self.setup(&r.map)?;
+        let setup = self.setup(&r.map)?;
+        let (map_id, _, reloc) = &setup;
         // P_G once, for the descriptor and for the keypoints
         let t = Instant::now();
         let mut g = GroundProbability::new(reloc.config.ground.clone())?;
@@ -1181,8 +1175,9 @@ impl MapService {
         let t = Instant::now();
         let candidates = self.candidates(
             &r.map,
+            &setup,
             &r.cloud,
-            Some(&pg),
+            &pg,
             r.k,
             r.prior.as_ref(),
             Some(&query),
@@ -1200,7 +1195,7 @@ impl MapService {
         let t = Instant::now();
         let prepared = candidates
             .iter()
-            .map(|c| self.store.keyframe(map_id, c.keyframe)?.prepared())
+            .map(|c| self.store.keyframe(*map_id, c.keyframe)?.prepared())
             .collect::<Result<Vec<_>>>()?;
         tm.load_ms = t.elapsed().as_secs_f64() * 1e3;
         // a prior's heading, seen from each candidate, seeds its search
@@ -1220,7 +1215,7 @@ impl MapService {
             prepared,
             query,
             hints,
-            reloc,
+            reloc: setup.2,
         })
     }
 }

@@ -196,6 +196,14 @@ impl LocalFeatures for LearnedModel {
     }
 }
 
+/// The distance of two unit descriptors in [0, 1] (0: identical): half
+/// the chord's square, (1 − cos) / 2. What every index of learned
+/// descriptors ranks by.
+pub fn descriptor_distance(q: &[f32], c: &[f32]) -> f32 {
+    let dot: f32 = q.iter().zip(c).map(|(a, b)| a * b).sum();
+    ((1.0 - dot) / 2.0).clamp(0.0, 1.0)
+}
+
 /// A scan's learned global descriptor (unit length).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LearnedDescriptor(pub Vec<f32>);
@@ -219,10 +227,9 @@ impl GlobalDescriptor for NetVlad {
         &d.0
     }
 
-    /// Half the chord's square, (1 − cos) / 2, in [0, 1]; no yaw.
+    /// [`descriptor_distance`]; no yaw.
     fn distance(&self, q: &LearnedDescriptor, c: &LearnedDescriptor) -> (f32, Option<f32>) {
-        let dot: f32 = q.0.iter().zip(&c.0).map(|(a, b)| a * b).sum();
-        (((1.0 - dot) / 2.0).clamp(0.0, 1.0), None)
+        (descriptor_distance(&q.0, &c.0), None)
     }
 }
 

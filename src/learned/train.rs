@@ -516,9 +516,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, progress: bool) -> Res
         iterations: Iterations::Fixed(cfg.model.sinkhorn_iterations),
     };
     let n = cfg.keypoints;
-    let log_uniform = |b: usize, shape: [usize; 3]| {
-        Tensor::<3>::full(shape, -(n as f32).ln(), &device).slice([0..b, 0..shape[1], 0..shape[2]])
-    };
+    let log_uniform = |shape: [usize; 3]| Tensor::<3>::full(shape, -(n as f32).ln(), &device);
     let bar = progress_bar((cfg.steps - start.min(cfg.steps)) as u64, progress);
     let t = Instant::now();
     let mut ema: Option<StepLosses> = None;
@@ -545,8 +543,8 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, progress: bool) -> Res
         let gp = global.slice([b..2 * b, 0..cfg.model.global_dim]);
         let (plan, _) = solver.solve_tensors(
             cosine_cost(fa, fb),
-            log_uniform(b, [b, n, 1]),
-            log_uniform(b, [b, 1, n]),
+            log_uniform([b, n, 1]),
+            log_uniform([b, 1, n]),
         );
         let (pose, aux) = registration_losses(plan, &input.pairs)?;
         let triplet = triplet_loss(ga, gp, input.negative);

@@ -374,10 +374,7 @@ fn a_server_with_the_default_model_builds_and_relocalizes_a_learned_map() {
     );
     // the learned map is still served beside it
     let m = ok(&server.http("GET", "/v1/maps/learned", None, b""), "map");
-    assert!(
-        m["params"].get("retrieval").is_none_or(|v| v == "netvlad"),
-        "{m}"
-    );
+    assert_eq!(m["params"]["retrieval"], "netvlad", "{m}");
     server.stop();
 }
 
