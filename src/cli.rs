@@ -9,7 +9,9 @@ use serde_json::json;
 
 use crate::cloud::PointCloud;
 use crate::dataset::Dataset;
-use crate::descriptor::{GlobalDescriptor, GroundMode, ScanContext, ScanContextConfig};
+use crate::descriptor::{
+    DescriptorKind, GlobalDescriptor, GroundMode, ScanContext, ScanContextConfig,
+};
 use crate::error::{Error, Result};
 use crate::eval::place_recognition::{PlaceRecognitionConfig, evaluate};
 use crate::ground::{GroundConfig, GroundProbability};
@@ -170,6 +172,10 @@ pub enum Command {
         /// The map's sensor, if the map is created.
         #[arg(long, default_value = "hdl64")]
         sensor: String,
+        /// The map's global descriptor, if the map is created (the
+        /// server's default, ring, unless given).
+        #[arg(long, value_enum)]
+        descriptor: Option<DescriptorKind>,
         #[command(flatten)]
         server: ServerAddr,
         #[arg(long)]
@@ -274,8 +280,10 @@ pub struct ServeArgs {
 #[derive(Debug, clap::Args)]
 pub struct SimulateArgs {
     /// KITTI (12 numbers a line) or TUM (`t x y z qx qy qz qw`) poses.
-    #[arg(long)]
-    pub trajectory: PathBuf,
+    /// Repeated: sessions of one place, in one frame; one world is built
+    /// around every route and each is written to OUT/00, OUT/01, …
+    #[arg(long, required = true)]
+    pub trajectory: Vec<PathBuf>,
     #[arg(long)]
     pub out: PathBuf,
     /// KITTI calib (or a bare Tr) when the poses are in the camera frame.
@@ -436,15 +444,26 @@ pub struct PlaceRecognitionArgs {
     pub dataset: PathBuf,
     #[arg(long)]
     pub seq: Option<String>,
+    /// The handcrafted global descriptor: ring (RING: yaw- and
+    /// translation-invariant) or scan-context.
+    #[arg(long, value_enum, default_value = "scan-context")]
+    pub descriptor: DescriptorKind,
     /// How Scan Context treats the ground: keep, drop (P_G > 0.5), weight (× (1 − P_G)).
     #[arg(long, value_enum, default_value = "keep")]
     pub ground: GroundMode,
-    /// Key-space candidates re-ranked per query.
-    #[arg(long, default_value_t = 10)]
-    pub candidates: usize,
+    /// Key-space candidates re-ranked per query (Scan Context 10, RING 500
+    /// unless given: what the server uses).
+    #[arg(long)]
+    pub candidates: Option<usize>,
     /// Protocol 1 against every database frame, not the index's candidates.
     #[arg(long)]
     pub brute_force: bool,
+    /// Re-rank each query's best N by the verified distance (RING: with
+    /// its coarse translation), as the server does: RING 5 unless given;
+    /// 0 for the descriptor's distance alone. Protocol 2 scores pairs by
+    /// the distance alone.
+    #[arg(long)]
+    pub verify: Option<usize>,
     /// Search all 60 column shifts, not ±3 around the sector-key alignment.
     #[arg(long)]
     pub full_search: bool,
@@ -458,6 +477,9 @@ pub struct PlaceRecognitionArgs {
     /// A TOML file of ground parameters.
     #[arg(long)]
     pub ground_config: Option<PathBuf>,
+    /// A TOML file of RING parameters (`RingConfig`; defaults for the rest).
+    #[arg(long)]
+    pub ring_config: Option<PathBuf>,
     /// Plot both PR curves to this PNG.
     #[arg(long)]
     pub plot: Option<PathBuf>,
@@ -697,7 +719,7 @@ fn bench_rebuild(n: usize, store: &Path, json_out: bool) -> Result<()> {
                 pose: crate::pose::Pose::identity(),
                 time: i as f64 * 0.1,
             };
-            s.add_keyframe(&KeyframeRecord::new(meta, d, Vec::new(), &prepared))?;
+            s.add_keyframe(&KeyframeRecord::new(meta, (d, None), Vec::new(), &prepared))?;
             bar.inc(1);
         }
         bar.finish_and_clear();
@@ -792,8 +814,12 @@ pub fn run(cli: Cli) -> Result<()> {
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
     match cli.command {
         Command::Simulate(a) => {
+            let mut trajectories = a.trajectory.into_iter();
             let job = SimulateJob {
-                trajectory: a.trajectory,
+                trajectory: trajectories.next().ok_or_else(|| {
+                    Error::InvalidArgument("simulate needs a --trajectory".into())
+                })?,
+                sessions: trajectories.collect(),
                 calib: a.calib,
                 out: a.out.clone(),
                 sensor: LidarModel::preset(a.sensor),
@@ -969,6 +995,7 @@ pub fn run(cli: Cli) -> Result<()> {
             seq,
             stride,
             sensor,
+            descriptor,
             server,
             json,
         } => crate::client::ingest(crate::client::IngestArgs {
@@ -977,6 +1004,7 @@ pub fn run(cli: Cli) -> Result<()> {
             seq: seq.as_deref(),
             stride,
             sensor: &sensor,
+            descriptor,
             remote: &server.remote(),
             progress: tty && !json,
             json,
@@ -1561,14 +1589,30 @@ fn bench_ground(scans: &Path, repeat: usize, as_json: bool) -> Result<()> {
 fn eval_place_recognition(a: PlaceRecognitionArgs, progress: bool) -> Result<()> {
     let ds = Dataset::open(&a.dataset, a.seq.as_deref())?;
     let cfg = PlaceRecognitionConfig {
+        descriptor: a.descriptor,
         scan_context: ScanContextConfig {
             ground: a.ground,
             full_search: a.full_search,
             ..Default::default()
         },
         ground: ground_config(a.ground_config.as_deref(), SensorPreset::Hdl64)?,
-        candidates: a.candidates,
+        ring: match &a.ring_config {
+            None => Default::default(),
+            Some(p) => {
+                let text = std::fs::read_to_string(p).map_err(|e| Error::io(p, e))?;
+                toml::from_str(&text)
+                    .map_err(|e| Error::InvalidArgument(format!("{}: {e}", p.display())))?
+            }
+        },
+        candidates: a.candidates.unwrap_or(match a.descriptor {
+            DescriptorKind::ScanContext => 10,
+            DescriptorKind::Ring => crate::descriptor::ring::KEY_CANDIDATES,
+        }),
         brute_force: a.brute_force,
+        verify: a.verify.unwrap_or(match a.descriptor {
+            DescriptorKind::ScanContext => 0,
+            DescriptorKind::Ring => crate::descriptor::ring::VERIFIED,
+        }),
         skip_protocol2: a.skip_protocol2,
         ..Default::default()
     };
@@ -1590,9 +1634,11 @@ fn eval_place_recognition(a: PlaceRecognitionArgs, progress: bool) -> Result<()>
             .iter()
             .map(|p| (p.recall, p.precision))
             .collect();
-        let title = match &a.model {
-            Some(_) => format!("{} on {}", r.descriptor, ds.dir.display()),
-            None => format!(
+        let title = match (&a.model, a.descriptor) {
+            (Some(_), _) | (None, DescriptorKind::Ring) => {
+                format!("{} on {}", r.descriptor, ds.dir.display())
+            }
+            (None, DescriptorKind::ScanContext) => format!(
                 "Scan Context ({:?} ground) on {}",
                 r.ground,
                 ds.dir.display()

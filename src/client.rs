@@ -158,6 +158,8 @@ pub struct IngestArgs<'a> {
     pub seq: Option<&'a str>,
     pub stride: usize,
     pub sensor: &'a str,
+    /// The map's descriptor if it is created (the server's default if none).
+    pub descriptor: Option<crate::descriptor::DescriptorKind>,
     pub remote: &'a Remote,
     pub progress: bool,
     pub json: bool,
@@ -207,6 +209,7 @@ pub async fn upload_dataset(a: IngestArgs<'_>) -> Result<IngestReport> {
             .create_map(pb::CreateMapRequest {
                 name: a.map.to_string(),
                 sensor: a.sensor.to_string(),
+                descriptor: a.descriptor.map_or("", |d| d.name()).to_string(),
             })
             .await
         {

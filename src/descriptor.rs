@@ -6,7 +6,10 @@
 //! sensor turns, so a k-d tree over ring keys finds candidates at any
 //! heading; the full descriptor then re-ranks them by a column-wise cosine
 //! distance minimised over column shifts, and the best shift is a yaw
-//! estimate. A learned descriptor will implement the same trait.
+//! estimate. [`ring`] (RING) is the roto-translation-invariant one, whose
+//! match also gives x/y; the learned NetVLAD implements the same trait.
+
+pub mod ring;
 
 use serde::{Deserialize, Serialize};
 
@@ -14,6 +17,34 @@ use rayon::prelude::*;
 
 use crate::cloud::PointCloud;
 use crate::math::fast_atan2;
+
+pub use ring::{Ring, RingConfig, RingDescriptor};
+
+/// Where the query's scan sits in a candidate's frame, coarsely: a yaw,
+/// and, when the descriptor can tell, a translation in the plane. It seeds
+/// the relocalizer.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct CoarsePose {
+    /// Query frame → candidate frame (radians, in (−π, π]).
+    pub yaw: f32,
+    /// x, y of the query's sensor in the candidate's frame (m), when the
+    /// descriptor knows them.
+    pub x: Option<f32>,
+    pub y: Option<f32>,
+    /// How strongly the descriptor agrees with this pose (RING: the phase
+    /// correlation's peak; 0 when it cannot tell).
+    pub agreement: f32,
+}
+
+/// An angle brought into (−π, π].
+pub fn wrap_angle(a: f32) -> f32 {
+    let t = std::f32::consts::TAU;
+    let mut a = a.rem_euclid(t);
+    if a > std::f32::consts::PI {
+        a -= t;
+    }
+    a
+}
 
 /// A global place descriptor.
 pub trait GlobalDescriptor: Send + Sync {
@@ -31,6 +62,67 @@ pub trait GlobalDescriptor: Send + Sync {
         query: &Self::Descriptor,
         candidate: &Self::Descriptor,
     ) -> (f32, Option<f32>);
+    /// The coarse pose behind `distance`'s yaw. Scan Context knows only
+    /// the yaw; RING also resolves its π ambiguity and finds x/y.
+    fn coarse_pose(
+        &self,
+        _query: &Self::Descriptor,
+        _candidate: &Self::Descriptor,
+        yaw: f32,
+    ) -> CoarsePose {
+        CoarsePose {
+            yaw: wrap_angle(yaw),
+            x: None,
+            y: None,
+            agreement: 0.0,
+        }
+    }
+    /// The distance once the coarse pose is known: the descriptor's own,
+    /// unless its coarse pose says more (RING's aligned images do).
+    fn verified_distance(&self, distance: f32, _coarse: Option<&CoarsePose>) -> f32 {
+        distance
+    }
+}
+
+/// Scan Context's ring key length, and RING's key length (its offset
+/// frequencies): the place index's key dimensions.
+pub const SC_KEY: usize = 20;
+pub const RING_KEY: usize = 30;
+
+/// Which handcrafted global descriptor a map or an evaluation uses.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum, utoipa::ToSchema,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum DescriptorKind {
+    /// RING: invariant to yaw and translation, and gives both back.
+    Ring,
+    /// Scan Context: invariant to yaw, gives it back.
+    ScanContext,
+}
+
+impl DescriptorKind {
+    /// The names requests and flags take.
+    pub const NAMES: &'static str = "ring or scan-context";
+
+    pub fn name(self) -> &'static str {
+        match self {
+            DescriptorKind::Ring => "ring",
+            DescriptorKind::ScanContext => "scan-context",
+        }
+    }
+
+    /// Parses a request's name, with an error naming the allowed values.
+    pub fn parse(s: &str) -> crate::error::Result<DescriptorKind> {
+        match s {
+            "ring" => Ok(DescriptorKind::Ring),
+            "scan-context" => Ok(DescriptorKind::ScanContext),
+            other => Err(crate::error::Error::InvalidArgument(format!(
+                "descriptor {other:?}: {}",
+                Self::NAMES
+            ))),
+        }
+    }
 }
 
 /// How the ground enters the descriptor.
@@ -77,7 +169,7 @@ impl Default for ScanContextConfig {
 }
 
 /// One scan's Scan Context.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct ScanContextDescriptor {
     /// Column-major: `desc[sector * rings + ring]`.
     pub desc: Vec<f32>,

@@ -21,7 +21,7 @@ use std::num::NonZero;
 
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 
-use crate::descriptor::GlobalDescriptor;
+use crate::descriptor::{CoarsePose, GlobalDescriptor};
 use crate::error::{Error, Result};
 
 /// One retrieval result.
@@ -32,6 +32,9 @@ pub struct Candidate {
     pub distance: f32,
     /// Yaw turning the query's frame into the candidate's, when known.
     pub yaw: Option<f32>,
+    /// The descriptor's coarse pose of the query in the candidate's frame,
+    /// once [`PlaceIndex::coarse_poses`] has found it.
+    pub coarse: Option<CoarsePose>,
 }
 
 /// Query knobs.
@@ -210,6 +213,7 @@ impl<G: GlobalDescriptor, const K: usize> PlaceIndex<G, K> {
                     id: e.id,
                     distance,
                     yaw,
+                    coarse: None,
                 }
             })
             .collect();
@@ -226,6 +230,50 @@ impl<G: GlobalDescriptor, const K: usize> PlaceIndex<G, K> {
         let n = opts.candidates.max(opts.k);
         let cands = self.key_candidates(&key, n, opts.exclude);
         self.rank(query, cands.into_iter().map(|(p, _)| p), opts.k)
+    }
+
+    /// Each ranked candidate's coarse pose, from its yaw: a step of its own
+    /// because it can cost more than the ranking (RING's is a phase
+    /// correlation of two images), so only the top-k pay it.
+    pub fn coarse_poses(&self, query: &G::Descriptor, found: &mut [Candidate]) {
+        use rayon::prelude::*;
+        found.par_iter_mut().for_each(|c| {
+            if let (Some(d), Some(yaw)) = (self.get(c.id), c.yaw) {
+                c.coarse = Some(self.descriptor.coarse_pose(query, d, yaw));
+            }
+        });
+    }
+
+    /// As [`PlaceIndex::query`] or, with `brute_force`, against every
+    /// entry; then the best `verify` re-ranked by the descriptor's
+    /// verified distance ([`GlobalDescriptor::verified_distance`]), their
+    /// coarse poses found on the way.
+    pub fn query_verified(
+        &self,
+        query: &G::Descriptor,
+        opts: QueryOptions<'_>,
+        brute_force: bool,
+        verify: usize,
+    ) -> Vec<Candidate> {
+        let k = opts.k;
+        let wide = QueryOptions {
+            k: k.max(verify),
+            ..opts
+        };
+        let mut found = if brute_force {
+            self.query_brute_force(query, wide)
+        } else {
+            self.query(query, wide)
+        };
+        self.coarse_poses(query, &mut found);
+        for c in &mut found {
+            c.distance = self
+                .descriptor
+                .verified_distance(c.distance, c.coarse.as_ref());
+        }
+        found.sort_by(|a, b| a.distance.total_cmp(&b.distance).then(a.id.cmp(&b.id)));
+        found.truncate(k);
+        found
     }
 
     /// The full distance against every allowed entry: slow, exact, for

@@ -26,6 +26,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::cloud::PointCloud;
+use crate::descriptor::CoarsePose;
 use crate::error::{Error, Result};
 use crate::features::{
     CONTEXT_DIM, Fpfh, LocalFeatures, NORMAL_NN, Neighbourhoods, PointTree,
@@ -434,7 +435,7 @@ impl Relocalizer {
         query: &PreparedScan,
         cand: &PreparedScan,
         plan: &SparsePlan,
-        yaw_hint: Option<f32>,
+        hint: Option<CoarsePose>,
         source: &[[f32; 3]],
     ) -> (Pose, f64, f64) {
         let c = &self.config;
@@ -489,8 +490,9 @@ impl Relocalizer {
             return (Pose::identity(), 0.0, 0.0);
         };
         // starts for EM: the plan's own pose (the paper's), consensus seeds
-        // from the plan's strongest entries (NFC), and, with a yaw hint
-        // (Scan Context's), the plan's centroids turned by the hint
+        // from the plan's strongest entries (NFC), and, with a hint (the
+        // global descriptor's coarse pose, or a prior), the hint's yaw with
+        // its x/y, or with the plan's centroids where it has none
         let mut starts = vec![first.0];
         if c.weighting == Weighting::Nfc && c.seeds > 0 {
             // each keypoint's strongest entries, ground-weighted
@@ -514,7 +516,7 @@ impl Relocalizer {
             let seeds = consensus_seeds(&sa, &sb, &sw, c.seed_trials, 1.0, c.seeds, n as u64);
             starts.extend(seeds.into_iter().map(|(p, _)| p));
         }
-        if let Some(yaw) = yaw_hint {
+        if let Some(CoarsePose { yaw, x, y, .. }) = hint {
             let total: f32 = first.1.iter().sum::<f32>().max(1e-12);
             let centroid = |pts: &[[f32; 3]]| {
                 let mut c = [0.0f32; 3];
@@ -526,7 +528,11 @@ impl Relocalizer {
             let (ca, cb) = (centroid(&query.keypoints), centroid(&first.2));
             let rot = nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.0, yaw as f64);
             let ra = rot * nalgebra::Vector3::new(ca[0] as f64, ca[1] as f64, ca[2] as f64);
-            let t = nalgebra::Vector3::new(cb[0] as f64, cb[1] as f64, cb[2] as f64) - ra;
+            let mut t = nalgebra::Vector3::new(cb[0] as f64, cb[1] as f64, cb[2] as f64) - ra;
+            if let (Some(x), Some(y)) = (x, y) {
+                // the plane's x/y from the hint; height from the centroids
+                (t.x, t.y) = (x as f64, y as f64);
+            }
             starts.push(Pose::from_parts(t, rot));
         }
         let support_of = |pose: &Pose, weights: &[f32], matches: &[[f32; 3]]| -> f64 {
@@ -576,19 +582,20 @@ impl Relocalizer {
         self.relocalize_hinted(query, candidates, &[])
     }
 
-    /// As [`Relocalizer::relocalize`], with an optional yaw hint per
-    /// candidate (query frame → candidate frame, radians; Scan Context's
-    /// column shift gives one), tried as a second starting pose.
+    /// As [`Relocalizer::relocalize`], with an optional hint per candidate
+    /// (query frame → candidate frame: a yaw, and x/y when known; the
+    /// global descriptor's coarse pose gives one), tried as another
+    /// starting pose.
     pub fn relocalize_hinted(
         &self,
         query: &PreparedScan,
         candidates: &[&PreparedScan],
-        yaw_hints: &[Option<f32>],
+        hints: &[Option<CoarsePose>],
     ) -> Result<(Vec<Relocalization>, Timings)> {
         let job = RelocalizeJob {
             query,
             candidates,
-            yaw_hints,
+            hints,
         };
         let mut out = self.relocalize_many(&[job])?;
         Ok(out.pop().unwrap_or_default())
@@ -627,7 +634,7 @@ impl Relocalizer {
         let RelocalizeJob {
             query,
             candidates,
-            yaw_hints,
+            hints,
         } = *job;
         let mut timings = Timings::default();
         if candidates.is_empty() {
@@ -647,7 +654,7 @@ impl Relocalizer {
             .par_iter()
             .enumerate()
             .map(|(k, cand)| {
-                let hint = yaw_hints.get(k).copied().flatten();
+                let hint = hints.get(k).copied().flatten();
                 self.uot_pose(query, cand, &plans[k], hint, &verify)
             })
             .collect();
@@ -693,7 +700,7 @@ pub struct RelocalizeJob<'a> {
     pub query: &'a PreparedScan,
     pub candidates: &'a [&'a PreparedScan],
     /// Per candidate, as [`Relocalizer::relocalize_hinted`] takes them.
-    pub yaw_hints: &'a [Option<f32>],
+    pub hints: &'a [Option<CoarsePose>],
 }
 
 /// Confidence in [0, 1]: ICP's inlier fraction, discounted by how tight the

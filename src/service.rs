@@ -14,7 +14,11 @@ use std::time::Instant;
 use serde::Serialize;
 
 use crate::cloud::PointCloud;
-use crate::descriptor::{GlobalDescriptor, GroundMode, ScanContext, ScanContextConfig};
+use crate::descriptor::ring;
+use crate::descriptor::{
+    CoarsePose, DescriptorKind, GlobalDescriptor, GroundMode, RING_KEY, Ring, RingConfig, SC_KEY,
+    ScanContext, ScanContextConfig,
+};
 use crate::error::{Error, Result};
 use crate::ground::{GroundConfig, GroundProbability};
 use crate::index::{PlaceIndex, QueryOptions};
@@ -34,8 +38,10 @@ pub const MAX_PAGE: usize = 1000;
 /// Default prior radius (m) when a relocalization prior gives none.
 pub const PRIOR_RADIUS: f64 = 25.0;
 
-/// Scan Context's ring key length: the index's key dimension.
-const RING_KEY: usize = 20;
+/// The descriptor new maps get unless a request names one: RING, by the
+/// README's place-recognition tables (sim 08's reverse loops above all).
+pub const DEFAULT_DESCRIPTOR: DescriptorKind = DescriptorKind::Ring;
+
 /// The learned global descriptor's length.
 const LEARNED_KEY: usize = 256;
 
@@ -44,12 +50,84 @@ const LEARNED_KEY: usize = 256;
 #[serde(rename_all = "kebab-case")]
 pub enum Retrieval {
     /// The model's NetVLAD descriptor (the model in place of both).
-    #[default]
     Netvlad,
-    /// Scan Context's, with the model's local features for the pose: the
-    /// learned descriptor is still far behind Scan Context here (see the
-    /// README's ablation), registration is not.
+    /// Scan Context's, with the model's local features for the pose.
     ScanContext,
+    /// RING's, with the model's local features for the pose: the default,
+    /// since the learned descriptor is far behind the handcrafted ones on
+    /// the README's tables (0.06 AP on sim 08's reverse loops), while its
+    /// features register as well as FPFH.
+    #[default]
+    Ring,
+}
+
+impl Retrieval {
+    /// The handcrafted descriptor this retrieval is, if it is one.
+    pub fn handcrafted(self) -> Option<DescriptorKind> {
+        match self {
+            Retrieval::Netvlad => None,
+            Retrieval::ScanContext => Some(DescriptorKind::ScanContext),
+            Retrieval::Ring => Some(DescriptorKind::Ring),
+        }
+    }
+}
+
+/// A map's handcrafted global descriptor and its parameters, shown as
+/// `params.descriptor` with its `kind`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[serde(tag = "kind", rename_all = "kebab-case")]
+pub enum DescriptorParams {
+    ScanContext(ScanContextConfig),
+    Ring(RingConfig),
+}
+
+impl DescriptorParams {
+    /// A kind's parameters as this build makes them for new maps.
+    pub fn new(kind: DescriptorKind) -> DescriptorParams {
+        match kind {
+            DescriptorKind::ScanContext => DescriptorParams::ScanContext(ScanContextConfig {
+                ground: GroundMode::Weight,
+                ..Default::default()
+            }),
+            DescriptorKind::Ring => DescriptorParams::Ring(RingConfig::default()),
+        }
+    }
+
+    pub fn kind(&self) -> DescriptorKind {
+        match self {
+            DescriptorParams::ScanContext(_) => DescriptorKind::ScanContext,
+            DescriptorParams::Ring(_) => DescriptorKind::Ring,
+        }
+    }
+}
+
+/// Maps stored before RING have a `[descriptor]` table without a `kind`
+/// (migration 5 adds it): that is Scan Context's configuration.
+impl<'de> serde::Deserialize<'de> for DescriptorParams {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        use serde::de::Error as _;
+        #[derive(serde::Deserialize)]
+        #[serde(tag = "kind", rename_all = "kebab-case")]
+        enum Tagged {
+            ScanContext(ScanContextConfig),
+            Ring(RingConfig),
+        }
+        let value = toml::Value::deserialize(d)?;
+        let tagged = value.as_table().is_some_and(|t| t.contains_key("kind"));
+        if tagged {
+            Ok(
+                match value.try_into::<Tagged>().map_err(D::Error::custom)? {
+                    Tagged::ScanContext(c) => DescriptorParams::ScanContext(c),
+                    Tagged::Ring(c) => DescriptorParams::Ring(c),
+                },
+            )
+        } else {
+            value
+                .try_into::<ScanContextConfig>()
+                .map(DescriptorParams::ScanContext)
+                .map_err(D::Error::custom)
+        }
+    }
 }
 
 /// The learned model a map's keyframes were made with: they can only be
@@ -69,7 +147,9 @@ pub struct ModelRef {
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct MapParams {
-    pub descriptor: ScanContextConfig,
+    /// The handcrafted global descriptor (`descriptor.kind`), which the
+    /// place index holds unless a learned map retrieves by NetVLAD.
+    pub descriptor: DescriptorParams,
     /// Voxel for keypoints, features and ICP (m).
     pub voxel: f32,
     pub keypoints: usize,
@@ -87,10 +167,9 @@ impl Default for MapParams {
     fn default() -> Self {
         let r = RelocalizerConfig::default();
         MapParams {
-            descriptor: ScanContextConfig {
-                ground: GroundMode::Weight,
-                ..Default::default()
-            },
+            // what maps made before parameters were stored were made with;
+            // new maps choose theirs in `create_map_with`
+            descriptor: DescriptorParams::new(DescriptorKind::ScanContext),
             voxel: r.voxel,
             keypoints: r.keypoints,
             upright_context: r.upright_context,
@@ -103,7 +182,7 @@ impl Default for MapParams {
 impl MapParams {
     /// Whether the place index holds learned descriptors.
     fn learned_retrieval(&self) -> bool {
-        self.model.is_some() && self.retrieval != Some(Retrieval::ScanContext)
+        self.model.is_some() && self.retrieval.is_none_or(|r| r == Retrieval::Netvlad)
     }
 
     /// A map's stored parameters; maps made before they were stored get
@@ -114,43 +193,74 @@ impl MapParams {
         }
         let p: MapParams = toml::from_str(&record.params)
             .map_err(|e| Error::Store(format!("map {:?}: parameters: {e}", record.name)))?;
-        if p.descriptor.rings != RING_KEY {
-            return Err(Error::Store(format!(
-                "map {:?}: {} rings; the index is built for {RING_KEY}",
-                record.name, p.descriptor.rings
-            )));
+        match &p.descriptor {
+            DescriptorParams::ScanContext(c) if c.rings != SC_KEY => Err(Error::Store(format!(
+                "map {:?}: {} rings; the index is built for {SC_KEY}",
+                record.name, c.rings
+            ))),
+            DescriptorParams::Ring(c) if c.frequencies != RING_KEY => Err(Error::Store(format!(
+                "map {:?}: RING of {} frequencies; the index is built for {RING_KEY}",
+                record.name, c.frequencies
+            ))),
+            _ => Ok(p),
         }
-        Ok(p)
     }
 }
 
-/// A map's place index: Scan Context's ring keys, or a learned model's
-/// NetVLAD descriptors (ranked exhaustively: no tree pays at 256-d).
+/// A map's place index: Scan Context's ring keys or RING's invariant keys
+/// (each re-ranked by its exact distance), or a learned model's NetVLAD
+/// descriptors (ranked exhaustively: no tree pays at 256-d).
 enum Places {
-    ScanContext(Box<PlaceIndex<ScanContext, RING_KEY>>),
+    ScanContext(Box<PlaceIndex<ScanContext, SC_KEY>>),
+    Ring(Box<PlaceIndex<Ring, RING_KEY>>),
     Learned(Vec<(u64, Vec<f32>)>, HashMap<u64, usize>),
 }
 
 /// What a query is looked up by in [`Places`].
 enum QueryKey<'a> {
-    ScanContext(&'a PointCloud, &'a [f32]),
+    /// The scan and its P_G, for a handcrafted descriptor.
+    Handcrafted(&'a PointCloud, &'a [f32]),
     Learned(Vec<f32>),
+}
+
+/// The top-k of a handcrafted index by the verified distance, with their
+/// coarse poses: `candidates` from the key, re-ranked by the exact
+/// distance, the best `verify` of those verified. Exhaustive when
+/// `exclude` is set (a prior's radius leaves few).
+fn handcrafted_query<G: GlobalDescriptor, const K: usize>(
+    index: &PlaceIndex<G, K>,
+    query: &G::Descriptor,
+    k: usize,
+    (candidates, verify): (usize, usize),
+    exclude: Option<&(dyn Fn(u64) -> bool + Sync)>,
+) -> Vec<crate::index::Candidate> {
+    let opts = QueryOptions {
+        k,
+        candidates: candidates.max(k),
+        exclude,
+    };
+    index.query_verified(query, opts, exclude.is_some(), verify.max(k))
 }
 
 impl Places {
     fn new(params: &MapParams) -> Places {
         if params.learned_retrieval() {
-            Places::Learned(Vec::new(), HashMap::new())
-        } else {
-            Places::ScanContext(Box::new(PlaceIndex::new(ScanContext::new(
-                params.descriptor.clone(),
-            ))))
+            return Places::Learned(Vec::new(), HashMap::new());
+        }
+        match &params.descriptor {
+            DescriptorParams::ScanContext(c) => {
+                Places::ScanContext(Box::new(PlaceIndex::new(ScanContext::new(c.clone()))))
+            }
+            DescriptorParams::Ring(c) => {
+                Places::Ring(Box::new(PlaceIndex::new(Ring::new(c.clone()))))
+            }
         }
     }
 
     fn len(&self) -> usize {
         match self {
             Places::ScanContext(i) => i.len(),
+            Places::Ring(i) => i.len(),
             Places::Learned(v, _) => v.len(),
         }
     }
@@ -158,6 +268,7 @@ impl Places {
     fn contains(&self, id: u64) -> bool {
         match self {
             Places::ScanContext(i) => i.contains(id),
+            Places::Ring(i) => i.contains(id),
             Places::Learned(_, by_id) => by_id.contains_key(&id),
         }
     }
@@ -165,6 +276,12 @@ impl Places {
     fn insert(&mut self, kf: PlacedRecord) -> Result<()> {
         match self {
             Places::ScanContext(i) => i.insert(kf.id, kf.descriptor),
+            Places::Ring(i) => {
+                let ring = kf.ring.ok_or_else(|| {
+                    Error::Store(format!("keyframe {} of a RING map has no RING", kf.id))
+                })?;
+                i.insert(kf.id, ring)
+            }
             Places::Learned(v, by_id) => {
                 if kf.global.len() != LEARNED_KEY || kf.global.iter().any(|x| !x.is_finite()) {
                     return Err(Error::Store(format!(
@@ -186,8 +303,10 @@ impl Places {
     }
 
     fn rebuild(&mut self) {
-        if let Places::ScanContext(i) = self {
-            i.rebuild();
+        match self {
+            Places::ScanContext(i) => i.rebuild(),
+            Places::Ring(i) => i.rebuild(),
+            Places::Learned(..) => {}
         }
     }
 
@@ -200,26 +319,14 @@ impl Places {
         exclude: Option<&(dyn Fn(u64) -> bool + Sync)>,
     ) -> Result<Vec<crate::index::Candidate>> {
         match (self, key) {
-            (Places::ScanContext(i), QueryKey::ScanContext(cloud, pg)) => {
+            (Places::ScanContext(i), QueryKey::Handcrafted(cloud, pg)) => {
                 let d = i.descriptor.describe(cloud, Some(pg));
-                Ok(match exclude {
-                    None => i.query(
-                        &d,
-                        QueryOptions {
-                            k,
-                            candidates: (k * 2).max(10),
-                            exclude: None,
-                        },
-                    ),
-                    Some(f) => i.query_brute_force(
-                        &d,
-                        QueryOptions {
-                            k,
-                            candidates: k,
-                            exclude: Some(f),
-                        },
-                    ),
-                })
+                Ok(handcrafted_query(i, &d, k, ((k * 2).max(10), k), exclude))
+            }
+            (Places::Ring(i), QueryKey::Handcrafted(cloud, pg)) => {
+                let d = i.descriptor.describe(cloud, Some(pg));
+                let knobs = (ring::KEY_CANDIDATES, ring::VERIFIED);
+                Ok(handcrafted_query(i, &d, k, knobs, exclude))
             }
             (Places::Learned(v, _), QueryKey::Learned(q)) => {
                 let mut out: Vec<crate::index::Candidate> = v
@@ -229,6 +336,7 @@ impl Places {
                         id: *id,
                         distance: crate::learned::descriptor_distance(&q, g),
                         yaw: None,
+                        coarse: None,
                     })
                     .collect();
                 out.sort_by(|a, b| a.distance.total_cmp(&b.distance).then(a.id.cmp(&b.id)));
@@ -256,13 +364,17 @@ struct MapState {
 pub struct Candidate {
     pub keyframe: u64,
     pub session: u64,
-    /// Scan Context distance in [0, 1], lower is closer.
+    /// The descriptor's exact distance in [0, 1], lower is closer (RING:
+    /// (1 − the best normalised correlation) / 2; Scan Context: 1 − the
+    /// mean column cosine; NetVLAD: (1 − cos) / 2).
     pub score: f64,
     /// The keyframe's LiDAR pose in the map frame (KITTI's 12 numbers).
     pub pose: [f64; 12],
-    /// Scan Context's yaw, query frame → keyframe frame (radians).
-    #[serde(skip)]
-    pub yaw: Option<f32>,
+    /// Where the query's sensor sits in the keyframe's frame, coarsely:
+    /// the yaw (radians, query frame → keyframe frame), and x/y (m) where
+    /// the descriptor gives them (RING; null for Scan Context). None for
+    /// NetVLAD. The relocalizer starts from it.
+    pub coarse_pose: Option<CoarsePose>,
 }
 
 /// A relocalization answer: the query scan's pose in the map frame.
@@ -327,6 +439,8 @@ pub struct KeyframeSummary {
     pub keypoints: usize,
     pub cloud_points: usize,
     pub feature_dim: u32,
+    /// The global descriptor's invariant key, which the index's tree holds
+    /// (Scan Context's ring key, or RING's per-frequency means).
     pub ring_key: Vec<f32>,
     pub mean_ground_probability: f64,
     /// A fingerprint of the stored record (see [`Store::keyframe_digest`]).
@@ -633,9 +747,23 @@ impl MapService {
         Ok((id, params, Relocalizer::new(config)))
     }
 
+    /// A map with this build's default descriptor.
     pub fn create_map(&self, name: &str, sensor: &str) -> Result<MapSummary> {
+        self.create_map_with(name, sensor, None)
+    }
+
+    /// A map whose global descriptor is `descriptor` (the default when
+    /// none). With a model, the map retrieves by `service.retrieval`; a
+    /// handcrafted retrieval is the named descriptor when there is one.
+    pub fn create_map_with(
+        &self,
+        name: &str,
+        sensor: &str,
+        descriptor: Option<DescriptorKind>,
+    ) -> Result<MapSummary> {
         sensor_named(sensor)?;
         let mut params = MapParams::default();
+        let mut kind = descriptor.unwrap_or(DEFAULT_DESCRIPTOR);
         if let Some(m) = &self.model {
             params.keypoints = m.config().keypoints;
             params.voxel = m.config().voxel;
@@ -643,8 +771,18 @@ impl MapService {
                 source: m.source.clone(),
                 digest: m.digest.clone(),
             });
-            params.retrieval = Some(self.retrieval);
+            let retrieval = match (self.retrieval.handcrafted(), descriptor) {
+                (None, _) => Retrieval::Netvlad,
+                (Some(own), None) => {
+                    kind = own;
+                    self.retrieval
+                }
+                (Some(_), Some(DescriptorKind::Ring)) => Retrieval::Ring,
+                (Some(_), Some(DescriptorKind::ScanContext)) => Retrieval::ScanContext,
+            };
+            params.retrieval = Some(retrieval);
         }
+        params.descriptor = DescriptorParams::new(kind);
         let text = toml::to_string(&params)
             .map_err(|e| Error::InvalidArgument(format!("map parameters: {e}")))?;
         let record = self.store.create_map(name, sensor, &text)?;
@@ -721,9 +859,12 @@ impl MapService {
             keypoints: kf.keypoints.len(),
             cloud_points: kf.cloud.len(),
             feature_dim: kf.dim,
-            ring_key: ScanContext::new(params.descriptor)
-                .key(&kf.descriptor)
-                .to_vec(),
+            ring_key: match &params.descriptor {
+                DescriptorParams::ScanContext(c) => {
+                    ScanContext::new(c.clone()).key(&kf.descriptor).to_vec()
+                }
+                DescriptorParams::Ring(_) => kf.ring.map(|r| r.key).unwrap_or_default(),
+            },
             mean_ground_probability: pg.iter().map(|&v| v as f64).sum::<f64>()
                 / pg.len().max(1) as f64,
             digest: self.store.keyframe_digest(map_id, id)?,
@@ -896,7 +1037,15 @@ impl MapService {
         self.check_cloud(cloud)?;
         let mut g = GroundProbability::new(reloc.config.ground.clone())?;
         let pg = g.estimate(cloud);
-        let descriptor = ScanContext::new(params.descriptor).describe(cloud, Some(&pg));
+        let descriptor = match &params.descriptor {
+            DescriptorParams::ScanContext(c) => {
+                (ScanContext::new(c.clone()).describe(cloud, Some(&pg)), None)
+            }
+            DescriptorParams::Ring(c) => (
+                Default::default(),
+                Some(Ring::new(c.clone()).describe(cloud, Some(&pg))),
+            ),
+        };
         let prepared = reloc.prepare_with_ground(cloud, pg)?;
         let global = match &reloc.config.learned {
             Some(m) => m.global_from_features(&prepared.features)?,
@@ -990,7 +1139,7 @@ impl MapService {
             .as_ref()
             .filter(|_| params.learned_retrieval())
         {
-            None => QueryKey::ScanContext(cloud, pg),
+            None => QueryKey::Handcrafted(cloud, pg),
             Some(m) => {
                 let prepared_here;
                 let q = match query {
@@ -1027,7 +1176,7 @@ impl MapService {
                     session,
                     score: c.distance as f64,
                     pose: pose.to_kitti(),
-                    yaw: c.yaw,
+                    coarse_pose: c.coarse,
                 })
             })
             .collect())
@@ -1119,7 +1268,7 @@ impl MapService {
             .map(|(s, cands)| RelocalizeJob {
                 query: &s.query,
                 candidates: cands,
-                yaw_hints: &s.hints,
+                hints: &s.hints,
             })
             .collect();
         // one solver call for the whole batch; the relocalizer's sensor only
@@ -1198,14 +1347,23 @@ impl MapService {
             .map(|c| self.store.keyframe(*map_id, c.keyframe)?.prepared())
             .collect::<Result<Vec<_>>>()?;
         tm.load_ms = t.elapsed().as_secs_f64() * 1e3;
-        // a prior's heading, seen from each candidate, seeds its search
+        // each candidate's search starts from the prior seen from it, or
+        // else from the descriptor's coarse pose
         let hints = candidates
             .iter()
-            .map(|c| {
-                let p = r.prior.as_ref()?;
-                let rel = Pose::from_kitti(&c.pose).inverse() * p.pose;
-                let (_, _, yaw) = rel.0.rotation.euler_angles();
-                Some(yaw as f32)
+            .map(|c| match r.prior.as_ref() {
+                Some(p) => {
+                    let rel = Pose::from_kitti(&c.pose).inverse() * p.pose;
+                    let (_, _, yaw) = rel.0.rotation.euler_angles();
+                    let t = rel.translation();
+                    Some(CoarsePose {
+                        yaw: yaw as f32,
+                        x: Some(t.x as f32),
+                        y: Some(t.y as f32),
+                        agreement: 0.0,
+                    })
+                }
+                None => c.coarse_pose,
             })
             .collect();
         Ok(Staged {
@@ -1227,7 +1385,7 @@ struct Staged {
     candidates: Vec<Candidate>,
     prepared: Vec<PreparedScan>,
     query: PreparedScan,
-    hints: Vec<Option<f32>>,
+    hints: Vec<Option<CoarsePose>>,
     reloc: Relocalizer,
 }
 

@@ -17,7 +17,10 @@ use super::metrics::{
 use crate::dataset::Dataset;
 use std::sync::Arc;
 
-use crate::descriptor::{GlobalDescriptor, GroundMode, ScanContext, ScanContextConfig};
+use crate::descriptor::{
+    DescriptorKind, GlobalDescriptor, GroundMode, RING_KEY, Ring, RingConfig, SC_KEY, ScanContext,
+    ScanContextConfig,
+};
 use crate::error::{Error, Result};
 use crate::ground::{GroundConfig, GroundProbability};
 use crate::index::{PlaceIndex, QueryOptions};
@@ -29,13 +32,21 @@ use crate::stats::percentile;
 /// What to evaluate.
 #[derive(Debug, Clone, Serialize)]
 pub struct PlaceRecognitionConfig {
+    /// Which handcrafted descriptor (a model's NetVLAD goes through
+    /// [`evaluate_learned`]).
+    pub descriptor: DescriptorKind,
     pub scan_context: ScanContextConfig,
+    pub ring: RingConfig,
     #[serde(skip)]
     pub ground: GroundConfig,
     /// Key-space candidates re-ranked per query.
     pub candidates: usize,
     /// Protocol 1 over every database frame instead of the index's candidates.
     pub brute_force: bool,
+    /// Top candidates re-ranked by the verified distance (RING's aligned
+    /// images), as the server ranks a query's; 0 for the descriptor's
+    /// distance alone.
+    pub verify: usize,
     pub revisit_radius: f64,
     pub min_gap: usize,
     pub first_query: usize,
@@ -46,10 +57,13 @@ pub struct PlaceRecognitionConfig {
 impl Default for PlaceRecognitionConfig {
     fn default() -> Self {
         PlaceRecognitionConfig {
+            descriptor: DescriptorKind::ScanContext,
             scan_context: ScanContextConfig::default(),
+            ring: RingConfig::default(),
             ground: GroundConfig::default(),
             candidates: 10,
             brute_force: false,
+            verify: 0,
             revisit_radius: 4.0,
             min_gap: 50,
             first_query: 100,
@@ -62,7 +76,7 @@ impl Default for PlaceRecognitionConfig {
 #[derive(Debug, Clone, Serialize)]
 pub struct PlaceRecognitionReport {
     pub dataset: String,
-    /// `scan-context`, or `learned (MODEL)`.
+    /// `scan-context`, `ring`, or `learned (MODEL)`.
     pub descriptor: String,
     pub ground: GroundMode,
     pub frames: usize,
@@ -83,15 +97,29 @@ pub struct PlaceRecognitionReport {
     pub protocol2_curve: Vec<PrPoint>,
 }
 
-/// Runs both protocols on `ds` with Scan Context.
+/// Runs both protocols on `ds` with the configured handcrafted descriptor.
 pub fn evaluate(
     ds: &Dataset,
     cfg: &PlaceRecognitionConfig,
     progress: bool,
 ) -> Result<PlaceRecognitionReport> {
-    let sc = ScanContext::new(cfg.scan_context.clone());
-    let need_ground = cfg.scan_context.ground != GroundMode::Keep;
-    evaluate_with::<_, RING_KEY>(ds, cfg, sc, need_ground, "scan-context", progress)
+    match cfg.descriptor {
+        DescriptorKind::ScanContext => {
+            let sc = ScanContext::new(cfg.scan_context.clone());
+            let need_ground = cfg.scan_context.ground != GroundMode::Keep;
+            evaluate_with::<_, SC_KEY>(ds, cfg, sc, need_ground, "scan-context", progress)
+        }
+        DescriptorKind::Ring => {
+            if cfg.ring.frequencies != RING_KEY {
+                return Err(Error::InvalidArgument(format!(
+                    "RING with {} frequencies: the index is built for {RING_KEY}",
+                    cfg.ring.frequencies
+                )));
+            }
+            let ring = Ring::new(cfg.ring.clone());
+            evaluate_with::<_, RING_KEY>(ds, cfg, ring, true, "ring", progress)
+        }
+    }
 }
 
 /// Runs both protocols on `ds` with a learned model's NetVLAD descriptor.
@@ -118,8 +146,7 @@ pub fn evaluate_learned(
     evaluate_with::<_, LEARNED_KEY>(ds, &cfg, NetVlad(model), true, &name, progress)
 }
 
-/// Scan Context's ring key length, and the learned descriptor's.
-const RING_KEY: usize = 20;
+/// The learned descriptor's length.
 const LEARNED_KEY: usize = 256;
 
 fn evaluate_with<G: GlobalDescriptor + Clone, const K: usize>(
@@ -192,11 +219,7 @@ fn evaluate_with<G: GlobalDescriptor + Clone, const K: usize>(
             exclude: None,
         };
         let t = Instant::now();
-        let top = if cfg.brute_force {
-            index.query_brute_force(&descs[i], opts)
-        } else {
-            index.query(&descs[i], opts)
-        };
+        let top = index.query_verified(&descs[i], opts, cfg.brute_force, cfg.verify);
         query_ms.push(t.elapsed().as_secs_f64() * 1e3);
         let Some(best) = top.first() else { continue };
         let has_loop = revisits.contains(&i);

@@ -225,7 +225,9 @@ pub fn evaluate(
                     sc.describe(&moved, Some(&pq)),
                     sc.describe(target_cloud, Some(&pt)),
                 );
-                sc.distance(&dq, &dt).1
+                sc.distance(&dq, &dt)
+                    .1
+                    .map(|yaw| sc.coarse_pose(&dq, &dt, yaw))
             } else {
                 None
             };

@@ -10,6 +10,7 @@ use tonic::{Code, Request, Response, Status, Streaming};
 
 use super::App;
 use super::auth::{AuthConfig, Denied, grpc_access};
+use crate::descriptor::DescriptorKind;
 use crate::error::{Error, Result};
 use crate::io::{Format, read_cloud_bytes};
 use crate::pose::Pose;
@@ -124,6 +125,7 @@ fn pb_map(m: service::MapSummary) -> pb::Map {
         sensor: m.sensor,
         created: m.created,
         indexed_keyframes: m.indexed_keyframes as u64,
+        descriptor: m.params.descriptor.kind().name().to_string(),
     }
 }
 
@@ -193,8 +195,12 @@ impl Placemap for GrpcService {
             } else {
                 r.sensor
             };
+            let descriptor = match r.descriptor.as_str() {
+                "" => None,
+                d => Some(DescriptorKind::parse(d).map_err(|e| status_of(&e))?),
+            };
             Ok(pb_map(
-                self.blocking(move || s.create_map(&r.name, &sensor))
+                self.blocking(move || s.create_map_with(&r.name, &sensor, descriptor))
                     .await?,
             ))
         })
@@ -361,6 +367,12 @@ impl Placemap for GrpcService {
                         session: c.session,
                         score: c.score,
                         pose: Some(pb_pose(c.pose)),
+                        coarse_pose: c.coarse_pose.map(|p| pb::CoarsePose {
+                            yaw: p.yaw,
+                            x: p.x,
+                            y: p.y,
+                            agreement: p.agreement,
+                        }),
                     })
                     .collect(),
             })

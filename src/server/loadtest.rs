@@ -165,6 +165,7 @@ fn simulated(c: &LoadConfig, out: &Path, start: usize, stride: usize) -> Result<
     if !out.join("poses.txt").is_file() {
         let job = SimulateJob {
             trajectory: c.trajectory.clone(),
+            sessions: Vec::new(),
             calib: c.calib.clone(),
             out: out.to_path_buf(),
             sensor: LidarModel::preset(SensorPreset::Hdl64),
@@ -241,6 +242,7 @@ fn setup(c: &LoadConfig) -> Result<Setup> {
         seq: None,
         stride: 1,
         sensor: "hdl64",
+        descriptor: None,
         remote: &Remote::new(server.grpc.clone()),
         progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
         json: false,

@@ -152,9 +152,10 @@ impl ServerConfig {
                     c.service.retrieval = match v.as_str() {
                         "netvlad" => crate::service::Retrieval::Netvlad,
                         "scan-context" => crate::service::Retrieval::ScanContext,
+                        "ring" => crate::service::Retrieval::Ring,
                         _ => {
                             return Err(Error::InvalidArgument(format!(
-                                "{key}={v:?}: netvlad or scan-context"
+                                "{key}={v:?}: netvlad, scan-context or ring"
                             )));
                         }
                     }

@@ -22,6 +22,7 @@ use utoipa::{OpenApi, ToSchema};
 
 use super::App;
 use crate::cloud::PointCloud;
+use crate::descriptor::DescriptorKind;
 use crate::error::Error;
 use crate::io::{Format, read_cloud_bytes};
 use crate::pose::Pose;
@@ -181,6 +182,9 @@ pub struct NewMap {
     /// `hdl64` (default) or `os1-128`.
     #[serde(default = "default_sensor")]
     sensor: String,
+    /// The global descriptor: `ring` or `scan-context` (the server's
+    /// default, ring, when absent).
+    descriptor: Option<String>,
 }
 
 fn default_sensor() -> String {
@@ -413,7 +417,15 @@ async fn metrics(State(app): State<AppState>) -> Response {
 async fn create_map(State(app): State<AppState>, body: Bytes) -> Reply {
     let m: NewMap = serde_json::from_slice(&body).map_err(|e| bad(format!("map body: {e}")))?;
     let s = app.service.clone();
-    let made = blocking(&app, move || s.create_map(&m.name, &m.sensor)).await?;
+    let descriptor = m
+        .descriptor
+        .as_deref()
+        .map(DescriptorKind::parse)
+        .transpose()?;
+    let made = blocking(&app, move || {
+        s.create_map_with(&m.name, &m.sensor, descriptor)
+    })
+    .await?;
     Ok((StatusCode::CREATED, Json(made)).into_response())
 }
 

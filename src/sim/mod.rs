@@ -54,13 +54,24 @@ impl Simulator {
     /// Builds the world around the whole trajectory, with the sensor's mount
     /// height, and pairs it with the sensor.
     pub fn new(trajectory: &Trajectory, sensor: LidarModel, seed: u64, moving_cars: bool) -> Self {
-        let positions: Vec<[f64; 3]> = trajectory
-            .positions()
+        Simulator::around(&[trajectory], sensor, seed, moving_cars)
+    }
+
+    /// As [`Simulator::new`], with one world built around every trajectory
+    /// (the sessions of one place).
+    pub fn around(
+        trajectories: &[&Trajectory],
+        sensor: LidarModel,
+        seed: u64,
+        moving_cars: bool,
+    ) -> Self {
+        let routes: Vec<Vec<[f64; 3]>> = trajectories
             .iter()
-            .map(|p| [p.x, p.y, p.z])
+            .map(|t| t.positions().iter().map(|p| [p.x, p.y, p.z]).collect())
             .collect();
-        let world = build_world(
-            &positions,
+        let refs: Vec<&[[f64; 3]]> = routes.iter().map(|r| r.as_slice()).collect();
+        let world = world::build_world_around(
+            &refs,
             WorldConfig {
                 seed,
                 mount_height: sensor.mount_height,
@@ -287,12 +298,16 @@ fn azimuth_buckets(
 #[derive(Debug, Clone)]
 pub struct SimulateJob {
     pub trajectory: PathBuf,
+    /// Further sessions' trajectories, in the same frame: one world is built
+    /// around all of them, and each is written to its own sequence folder
+    /// (`OUT/00` for `trajectory`, `OUT/01`, … for these).
+    pub sessions: Vec<PathBuf>,
     pub calib: Option<PathBuf>,
     pub out: PathBuf,
     pub sensor: LidarModel,
     pub seed: u64,
     pub stride: usize,
-    /// Frames [start, end) of the trajectory.
+    /// Frames [start, end) of each trajectory.
     pub frames: (usize, Option<usize>),
     pub moving_cars: bool,
     /// Also render a top-down view of the world (±60 m) around the first
@@ -312,28 +327,111 @@ pub struct SimulateReport {
     pub scans_per_s: f64,
 }
 
-/// Reads the trajectory, builds the world, and writes the KITTI layout:
-/// `velodyne/NNNNNN.bin`, `poses.txt` (LiDAR frame), `calib.txt` (identity
-/// `Tr`), `times.txt`, and `sim.json` saying how it was made.
+/// Reads the trajectories, builds one world around them, and writes each
+/// in the KITTI layout: `velodyne/NNNNNN.bin`, `poses.txt` (LiDAR frame),
+/// `calib.txt` (identity `Tr`), `times.txt`, and `sim.json` saying how it
+/// was made; to `out` for one trajectory, to `out/00`, `out/01`, … for
+/// several.
 pub fn simulate_dataset(job: &SimulateJob, progress: bool) -> Result<SimulateReport> {
     if job.stride == 0 {
         return Err(Error::InvalidArgument("stride must be at least 1".into()));
     }
-    let mut traj = Trajectory::read(&job.trajectory, None)?;
-    if let Some(c) = &job.calib {
-        traj = traj.camera_to_lidar(&read_calib_tr(c)?)?;
+    let paths: Vec<&PathBuf> = std::iter::once(&job.trajectory)
+        .chain(&job.sessions)
+        .collect();
+    let mut trajs = Vec::with_capacity(paths.len());
+    for path in &paths {
+        let mut traj = Trajectory::read(path, None)?;
+        if let Some(c) = &job.calib {
+            traj = traj.camera_to_lidar(&read_calib_tr(c)?)?;
+        }
+        trajs.push(traj);
     }
-    let end = job.frames.1.unwrap_or(traj.len()).min(traj.len());
-    if job.frames.0 >= end {
-        return Err(Error::InvalidArgument(format!(
-            "frame range {}..{end} is empty for a trajectory of {} poses",
-            job.frames.0,
-            traj.len()
-        )));
+    let mut selected = Vec::with_capacity(trajs.len());
+    for (traj, path) in trajs.iter().zip(&paths) {
+        let end = job.frames.1.unwrap_or(traj.len()).min(traj.len());
+        if job.frames.0 >= end {
+            return Err(Error::InvalidArgument(format!(
+                "{}: frame range {}..{end} is empty for a trajectory of {} poses",
+                path.display(),
+                job.frames.0,
+                traj.len()
+            )));
+        }
+        selected.push((
+            end,
+            (job.frames.0..end)
+                .step_by(job.stride)
+                .collect::<Vec<usize>>(),
+        ));
     }
-    let selected: Vec<usize> = (job.frames.0..end).step_by(job.stride).collect();
     let t0 = std::time::Instant::now();
-    let sim = Simulator::new(&traj, job.sensor.clone(), job.seed, job.moving_cars);
+    let refs: Vec<&Trajectory> = trajs.iter().collect();
+    let sim = Simulator::around(&refs, job.sensor.clone(), job.seed, job.moving_cars);
+    let world_s = t0.elapsed().as_secs_f64();
+    tracing::info!(
+        primitives = sim.world.scene.prims.len(),
+        route_m = sim.world.route_length(),
+        world_s,
+        sessions = trajs.len(),
+        "world built"
+    );
+    let (mut frames, mut points, mut scans_s) = (0usize, 0usize, 0.0f64);
+    for (k, (traj, (end, selected))) in trajs.iter().zip(&selected).enumerate() {
+        let out = if trajs.len() == 1 {
+            job.out.clone()
+        } else {
+            job.out.join(format!("{k:02}"))
+        };
+        // another day: the moving cars are elsewhere, the noise is new
+        let session = SessionRun {
+            time_offset: k as f64 * 86_400.0,
+            frame_offset: k as u64 * 1_000_000_000,
+        };
+        let (n, p, s) = write_session(
+            job,
+            &sim,
+            traj,
+            paths[k],
+            (*end, selected),
+            &out,
+            session,
+            progress,
+        )?;
+        (frames, points, scans_s) = (frames + n, points + p, scans_s + s);
+    }
+    Ok(SimulateReport {
+        frames,
+        points,
+        world_primitives: sim.world.scene.prims.len(),
+        route_m: sim.world.route_length(),
+        world_s,
+        scans_s,
+        scans_per_s: frames as f64 / scans_s.max(1e-9),
+    })
+}
+
+/// What sets one session's scans apart from another's in the same world.
+#[derive(Clone, Copy)]
+struct SessionRun {
+    /// Added to the scan times the moving cars see.
+    time_offset: f64,
+    /// Added to the frame numbers that seed the noise.
+    frame_offset: u64,
+}
+
+/// Renders and writes one trajectory's frames: (frames, points, seconds).
+#[allow(clippy::too_many_arguments)]
+fn write_session(
+    job: &SimulateJob,
+    sim: &Simulator,
+    traj: &Trajectory,
+    path: &Path,
+    (end, selected): (usize, &[usize]),
+    out_dir: &Path,
+    session: SessionRun,
+    progress: bool,
+) -> Result<(usize, usize, f64)> {
     let rendered: Vec<Pose> = selected
         .iter()
         .map(|&i| sim.render_pose(&traj.poses[i]))
@@ -343,14 +441,7 @@ pub fn simulate_dataset(job: &SimulateJob, progress: bool) -> Result<SimulateRep
         .zip(&rendered)
         .map(|(&i, p)| (p.translation().z - traj.poses[i].translation().z).abs())
         .fold(0.0, f64::max);
-    let world_s = t0.elapsed().as_secs_f64();
-    tracing::info!(
-        primitives = sim.world.scene.prims.len(),
-        route_m = sim.world.route_length(),
-        world_s,
-        "world built"
-    );
-    let velo = job.out.join("velodyne");
+    let velo = out_dir.join("velodyne");
     std::fs::create_dir_all(&velo).map_err(|e| Error::io(&velo, e))?;
     let bar = progress_bar(selected.len() as u64, progress);
     let points = AtomicUsize::new(0);
@@ -359,7 +450,11 @@ pub fn simulate_dataset(job: &SimulateJob, progress: bool) -> Result<SimulateRep
         .par_iter()
         .enumerate()
         .try_for_each(|(k, &i)| -> Result<()> {
-            let scan = sim.scan(&rendered[k], traj.time(i), i as u64);
+            let scan = sim.scan(
+                &rendered[k],
+                traj.time(i) + session.time_offset,
+                i as u64 + session.frame_offset,
+            );
             points.fetch_add(scan.cloud.len(), Ordering::Relaxed);
             write_kitti_bin(&velo.join(format!("{k:06}.bin")), &scan.cloud)?;
             bar.inc(1);
@@ -371,24 +466,17 @@ pub fn simulate_dataset(job: &SimulateJob, progress: bool) -> Result<SimulateRep
         poses: rendered,
         times: Some(selected.iter().map(|&i| traj.time(i)).collect()),
     };
-    out.write_kitti(&job.out.join("poses.txt"))?;
-    write_identity_calib(&job.out.join("calib.txt"))?;
+    out.write_kitti(&out_dir.join("poses.txt"))?;
+    write_identity_calib(&out_dir.join("calib.txt"))?;
     write_times(
-        &job.out.join("times.txt"),
+        &out_dir.join("times.txt"),
         out.times.as_deref().unwrap_or(&[]),
     )?;
-    let report = SimulateReport {
-        frames: selected.len(),
-        points: points.into_inner(),
-        world_primitives: sim.world.scene.prims.len(),
-        route_m: sim.world.route_length(),
-        world_s,
-        scans_s,
-        scans_per_s: selected.len() as f64 / scans_s.max(1e-9),
-    };
+    let points = points.into_inner();
     let meta = serde_json::json!({
         "generator": concat!("placemap ", env!("CARGO_PKG_VERSION")),
-        "trajectory": job.trajectory,
+        "trajectory": path,
+        "sessions": std::iter::once(&job.trajectory).chain(&job.sessions).collect::<Vec<_>>(),
         "calib": job.calib,
         "sensor": job.sensor,
         "seed": job.seed,
@@ -396,11 +484,13 @@ pub fn simulate_dataset(job: &SimulateJob, progress: bool) -> Result<SimulateRep
         "frames": [job.frames.0, end],
         "source_frames": selected,
         "moving_cars": job.moving_cars,
+        "time_offset_s": session.time_offset,
         "max_height_adjustment_m": max_lift,
-        "report": report,
+        "report": {"frames": selected.len(), "points": points, "scans_s": scans_s},
     });
-    write_json(&job.out.join("sim.json"), &meta)?;
+    write_json(&out_dir.join("sim.json"), &meta)?;
     if let (Some(png), Some(first), Some(&i)) = (&job.overview, out.poses.first(), selected.first())
+        && session.frame_offset == 0
     {
         let (top, shade) = sim.overview(first, traj.time(i), 60.0, 0.1);
         // turn world axes into the first frame's heading, so it matches its scan
@@ -418,7 +508,7 @@ pub fn simulate_dataset(job: &SimulateJob, progress: bool) -> Result<SimulateRep
             800,
         )?;
     }
-    Ok(report)
+    Ok((selected.len(), points, scans_s))
 }
 
 fn write_json(path: &Path, v: &serde_json::Value) -> Result<()> {

@@ -169,7 +169,14 @@ fn mat(class: Class, reflectivity: f32, porosity: f32) -> Material {
 
 /// Builds the world around `positions` (LiDAR-frame, metres).
 pub fn build_world(positions: &[[f64; 3]], config: WorldConfig) -> World {
-    let route = resample(positions);
+    build_world_around(&[positions], config)
+}
+
+/// Builds one world around several routes (sessions driven through the
+/// same place): each is resampled on its own, so no road joins the end of
+/// one to the start of the next, and streets they share are one street.
+pub fn build_world_around(routes: &[&[[f64; 3]]], config: WorldConfig) -> World {
+    let route: Vec<RoutePoint> = routes.iter().flat_map(|p| resample(p)).collect();
     let layout = Layout { seed: config.seed };
     let (mut lo, mut hi) = ([f32::MAX; 2], [f32::MIN; 2]);
     for r in &route {

@@ -8,7 +8,7 @@
 
 use serde::{Deserialize, Serialize, de::DeserializeOwned};
 
-use crate::descriptor::ScanContextDescriptor;
+use crate::descriptor::{RingDescriptor, ScanContextDescriptor};
 use crate::error::{Error, Result};
 use crate::features::PointTree;
 use crate::pose::Pose;
@@ -114,22 +114,27 @@ pub struct KeyframeRecord {
     /// The learned global descriptor, for maps built with a model (empty
     /// otherwise). New in version 2.
     pub global: Vec<f32>,
+    /// RING, for maps that retrieve by it (their `descriptor` is then
+    /// empty). New in version 3.
+    pub ring: Option<RingDescriptor>,
 }
 
-/// Version 1 of a record that version 2 extended by one trailing `Vec`:
-/// postcard writes a struct as its fields in order and an empty `Vec` as a
-/// single zero, so the old bytes plus that zero are the new encoding.
+/// An older version of a record that later versions extended only by
+/// trailing fields that start empty: version 2 added a `Vec`, version 3 an
+/// `Option`. postcard writes a struct as its fields in order, and both an
+/// empty `Vec` and a `None` as a single zero, so the old bytes plus one
+/// zero a version are the new encoding.
 fn decode_with_empty_tail<T: Record>(version: u16, rest: &[u8]) -> Option<Result<T>> {
-    (version == 1).then(|| {
+    (1..T::VERSION).contains(&version).then(|| {
         let mut bytes = rest.to_vec();
-        bytes.push(0);
+        bytes.extend(std::iter::repeat_n(0, (T::VERSION - version) as usize));
         postcard::from_bytes(&bytes)
-            .map_err(|e| Error::Store(format!("a damaged {} (version 1): {e}", T::KIND)))
+            .map_err(|e| Error::Store(format!("a damaged {} (version {version}): {e}", T::KIND)))
     })
 }
 
 impl Record for KeyframeRecord {
-    const VERSION: u16 = 2;
+    const VERSION: u16 = 3;
     const KIND: &'static str = "keyframe";
 
     fn decode_older(version: u16, rest: &[u8]) -> Option<Result<Self>> {
@@ -150,10 +155,12 @@ pub struct PlacedRecord {
     /// The learned global descriptor (empty unless the map has a model).
     /// New in version 2.
     pub global: Vec<f32>,
+    /// RING (for maps that retrieve by it). New in version 3.
+    pub ring: Option<RingDescriptor>,
 }
 
 impl Record for PlacedRecord {
-    const VERSION: u16 = 2;
+    const VERSION: u16 = 3;
     const KIND: &'static str = "placed keyframe";
 
     fn decode_older(version: u16, rest: &[u8]) -> Option<Result<Self>> {
@@ -181,7 +188,7 @@ impl KeyframeRecord {
     /// the learned one, empty without a model).
     pub fn new(
         meta: KeyframeMeta,
-        descriptor: ScanContextDescriptor,
+        (descriptor, ring): (ScanContextDescriptor, Option<RingDescriptor>),
         global: Vec<f32>,
         scan: &PreparedScan,
     ) -> Self {
@@ -199,6 +206,7 @@ impl KeyframeRecord {
             cloud: scan.icp.points.clone(),
             normals: scan.icp.normals.clone(),
             global,
+            ring,
         }
     }
 
@@ -211,6 +219,7 @@ impl KeyframeRecord {
             time: self.time,
             descriptor: self.descriptor.clone(),
             global: self.global.clone(),
+            ring: self.ring.clone(),
         }
     }
 

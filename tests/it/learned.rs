@@ -18,6 +18,7 @@ fn tiny_dataset(dir: &Path) -> std::path::PathBuf {
     simulate_dataset(
         &SimulateJob {
             trajectory: traj_file,
+            sessions: Vec::new(),
             calib: None,
             out: out.clone(),
             sensor: common::tiny_sensor(),

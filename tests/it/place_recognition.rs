@@ -17,6 +17,7 @@ fn a_reverse_loop_is_recognised() {
     simulate_dataset(
         &SimulateJob {
             trajectory: traj_file,
+            sessions: Vec::new(),
             calib: None,
             out: out.clone(),
             sensor,

@@ -22,6 +22,7 @@ fn job(
 ) -> SimulateJob {
     SimulateJob {
         trajectory: data.join("kitti/poses/00.txt"),
+        sessions: Vec::new(),
         calib: Some(data.join("kitti/00/calib.txt")),
         out: out.to_path_buf(),
         sensor,

@@ -357,7 +357,7 @@ fn a_stored_keyframe_relocalizes_as_the_scan_it_came_from() {
             time: 9.4,
         };
         let sc = ScanContext::default();
-        let kf = KeyframeRecord::new(meta, sc.describe(&target, None), Vec::new(), &tb);
+        let kf = KeyframeRecord::new(meta, (sc.describe(&target, None), None), Vec::new(), &tb);
         store.add_keyframe(&kf).unwrap();
         (map.id, kf.id)
     };

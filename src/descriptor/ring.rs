@@ -1,0 +1,661 @@
+//! RING (Lu et al., IROS 2022; RING++, T-RO 2023): a global descriptor that
+//! survives the vehicle turning *and* standing a lane to the side, and
+//! that says by how much.
+//!
+//! 1. A bird's-eye occupancy image of the scan's non-ground points (P_G ≤
+//!    0.5, above their block's ground), over a disc (a square's corners
+//!    would turn in and out of view with the yaw).
+//! 2. Its Radon transform, a sinogram of angle θ ∈ [0, π) × offset ρ. A
+//!    yaw α of the scan shifts it by α along θ; a translation t shifts the
+//!    row at θ by t·(cos θ, sin θ) along ρ.
+//! 3. The magnitude of each row's DFT along ρ (log-compressed): the shift
+//!    along ρ drops out, so what is left is translation invariant and
+//!    turns with the scan as a circular shift along θ (mod π, since the
+//!    row at θ + π is the row at θ reversed, whose magnitude is the same).
+//! 4. Matching: the circular cross-correlation along θ (by FFT) of two
+//!    such spectra gives the score and the yaw mod π. Which of yaw and
+//!    yaw + π is right, and the x/y, come from a 2-D phase correlation of
+//!    the bird's-eye images turned by each ([`Ring::coarse_pose`]).
+//! 5. Retrieval: the spectrum's mean over θ, per frequency, does not change
+//!    with yaw either, so it is the fully invariant key the k-d tree holds;
+//!    the exact correlation re-ranks the tree's candidates, and the best
+//!    few are verified by their coarse pose
+//!    ([`GlobalDescriptor::verified_distance`]): a translation-invariant
+//!    score cannot tell the keyframe 2 m away from the one 8 m down the
+//!    same street, and the coarse translation can.
+//!
+//! Choices, measured with `placemap eval place-recognition --descriptor
+//! ring --brute-force --skip-protocol2 --ring-config F` on simulated KITTI
+//! 08 (seed 11, stride 3, 108 reverse revisits; Protocol 1 AP / R@1):
+//! - **Occupancy, not height**: 0.855 / 0.870 against 0.789 / 0.806 for the
+//!   highest point above the ground (RING's own choice too): a tall
+//!   building seen from its other side is partly hidden, and heights
+//!   weight what is hidden most.
+//! - **log(1 + |DFT|)**: 0.890 / 0.907; the raw magnitudes let the lowest
+//!   frequencies dominate.
+//! - **The grid: 160 × 160 cells of 1 m over ±80 m**: 0.905 / 0.954 against
+//!   0.890 / 0.907 at ±60 m and 0.838 / 0.861 at ±50 m, and 0.823 / 0.852
+//!   for 1.33 m cells over ±80 m. RING's 120 cells over ±70 m are 1.17 m
+//!   cells; the translation comes out in cells, so 1 m cells make a lane
+//!   (3.5 m) three and a half of them. An HDL-64 still sees façades at
+//!   80 m.
+//! - **60 angles over π** (3° bins): 120 gave 0.879 against 0.890 and cost
+//!   twice the memory; ICP refines the yaw.
+//! - **30 offset frequencies** after the constant one (the image's mass,
+//!   the same at every angle).
+//! - **Verification by the coarse pose**, 0.02 of distance a metre of
+//!   coarse translation over the best 5: 0.993 / 1.000 (0.01: 0.986 /
+//!   1.000; 0.05: 0.958 / 1.000); ranking the aligned images' correlation
+//!   instead gave 0.795 / 0.815.
+//!
+//! What it is not for: registration. The coarse pose is good to a bin and
+//! a cell; the relocalizer takes it as a starting pose.
+
+use std::sync::Arc;
+
+use realfft::{ComplexToReal, RealFftPlanner, RealToComplex};
+use rustfft::num_complex::Complex;
+use rustfft::{Fft, FftPlanner};
+use serde::{Deserialize, Serialize};
+
+use super::{CoarsePose, GlobalDescriptor};
+use crate::cloud::PointCloud;
+
+/// RING's parameters, with the reasons in the module doc.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RingConfig {
+    /// Cells a side of the bird's-eye grid (also the sinogram's offsets).
+    pub cells: usize,
+    /// Half the grid's width (m); only the disc of this radius counts.
+    pub range: f32,
+    /// Radon angles over [0, π).
+    pub angles: usize,
+    /// Offset frequencies kept, from the first non-constant one.
+    pub frequencies: usize,
+    /// Where the road is when a part of the grid saw no ground (m below
+    /// the sensor).
+    pub sensor_height: f32,
+    /// Points with P_G above this are ground and left out.
+    pub ground_threshold: f32,
+    /// What a metre of coarse translation adds to the distance when a
+    /// candidate is verified.
+    pub translation_weight: f32,
+}
+
+impl Default for RingConfig {
+    fn default() -> Self {
+        RingConfig {
+            cells: 160,
+            range: 80.0,
+            angles: 60,
+            frequencies: 30,
+            sensor_height: 1.73,
+            ground_threshold: 0.5,
+            translation_weight: 0.02,
+        }
+    }
+}
+
+/// Key-space candidates the exact correlation re-ranks a query (its cost
+/// is some 4 µs a candidate; at 50 the key missed 5 of 108 sim 08
+/// revisits that the correlation finds, at 500 none).
+pub const KEY_CANDIDATES: usize = 500;
+
+/// The best candidates by correlation that are verified by their coarse
+/// pose (a phase correlation each, about 1 ms).
+pub const VERIFIED: usize = 5;
+
+impl RingConfig {
+    /// The side of a cell (m).
+    pub fn cell(&self) -> f32 {
+        2.0 * self.range / self.cells as f32
+    }
+}
+
+/// One scan's RING.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RingDescriptor {
+    /// |DFT along ρ| of the sinogram, frequency-major
+    /// (`spectrum[f * angles + a]`), zero-mean and unit-norm so that the
+    /// correlation is a normalised cross-correlation.
+    pub spectrum: Vec<f32>,
+    /// The spectrum's mean over angles, a frequency each: invariant to yaw
+    /// and translation, the k-d tree's key.
+    pub key: Vec<f32>,
+    /// The bird's-eye occupancy image, a bit a cell (cell `ix * cells +
+    /// iy` is bit `k % 8` of byte `k / 8`): 3.2 KB at 160 × 160.
+    pub bev: Vec<u8>,
+}
+
+/// Whether cell `k` of a packed image is occupied.
+fn occupied(bev: &[u8], k: usize) -> bool {
+    bev.get(k / 8).is_some_and(|b| b & (1 << (k % 8)) != 0)
+}
+
+/// The FFT plans a RING needs, made once.
+struct Plans {
+    offsets: Arc<dyn RealToComplex<f32>>,
+    angles_fwd: Arc<dyn RealToComplex<f32>>,
+    angles_inv: Arc<dyn ComplexToReal<f32>>,
+    grid_fwd: Arc<dyn Fft<f32>>,
+    grid_inv: Arc<dyn Fft<f32>>,
+}
+
+/// The RING descriptor.
+#[derive(Clone)]
+pub struct Ring {
+    pub config: RingConfig,
+    plans: Arc<Plans>,
+}
+
+impl std::fmt::Debug for Ring {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Ring")
+            .field("config", &self.config)
+            .finish()
+    }
+}
+
+impl Default for Ring {
+    fn default() -> Self {
+        Ring::new(RingConfig::default())
+    }
+}
+
+impl Ring {
+    pub fn new(config: RingConfig) -> Ring {
+        let mut real = RealFftPlanner::<f32>::new();
+        let mut complex = FftPlanner::<f32>::new();
+        let plans = Plans {
+            offsets: real.plan_fft_forward(config.cells),
+            angles_fwd: real.plan_fft_forward(config.angles),
+            angles_inv: real.plan_fft_inverse(config.angles),
+            grid_fwd: complex.plan_fft_forward(config.cells),
+            grid_inv: complex.plan_fft_inverse(config.cells),
+        };
+        Ring {
+            config,
+            plans: Arc::new(plans),
+        }
+    }
+
+    /// The bird's-eye occupancy image, packed: cells inside the disc where
+    /// a non-ground point lies above its local ground (the mean ground
+    /// height of its 8 × 8-cell block).
+    fn bird_eye(&self, cloud: &PointCloud, ground_prob: Option<&[f32]>) -> Vec<u8> {
+        let c = &self.config;
+        let n = c.cells;
+        let cell = c.cell();
+        const BLOCK: usize = 8;
+        let nb = n.div_ceil(BLOCK);
+        let at = |p: &[f32; 3]| -> Option<(usize, usize)> {
+            let (x, y) = (p[0] + c.range, p[1] + c.range);
+            if x < 0.0 || y < 0.0 {
+                return None;
+            }
+            let (ix, iy) = ((x / cell) as usize, (y / cell) as usize);
+            (ix < n && iy < n).then_some((ix, iy))
+        };
+        let pg = |i: usize| ground_prob.and_then(|g| g.get(i)).copied().unwrap_or(0.0);
+        let mut ground = vec![(0.0f64, 0u32); nb * nb];
+        for (i, p) in cloud.points.iter().enumerate() {
+            if pg(i) > c.ground_threshold
+                && let Some((ix, iy)) = at(p)
+            {
+                let g = &mut ground[(ix / BLOCK) * nb + iy / BLOCK];
+                g.0 += p[2] as f64;
+                g.1 += 1;
+            }
+        }
+        let level: Vec<f32> = ground
+            .iter()
+            .map(|&(s, k)| {
+                if k == 0 {
+                    -c.sensor_height
+                } else {
+                    (s / k as f64) as f32
+                }
+            })
+            .collect();
+        let mut bits = vec![0u8; (n * n).div_ceil(8)];
+        let r2 = c.range * c.range;
+        for (i, p) in cloud.points.iter().enumerate() {
+            if pg(i) > c.ground_threshold || p[0] * p[0] + p[1] * p[1] >= r2 {
+                continue;
+            }
+            let Some((ix, iy)) = at(p) else { continue };
+            if p[2] > level[(ix / BLOCK) * nb + iy / BLOCK] {
+                let k = ix * n + iy;
+                bits[k / 8] |= 1 << (k % 8);
+            }
+        }
+        bits
+    }
+
+    /// A cell's centre (m).
+    fn centre(&self, ix: usize, iy: usize) -> (f32, f32) {
+        let cell = self.config.cell();
+        (
+            (ix as f32 + 0.5) * cell - self.config.range,
+            (iy as f32 + 0.5) * cell - self.config.range,
+        )
+    }
+
+    /// The translation-invariant spectrum of the image's sinogram,
+    /// log-compressed and normalised, frequency-major.
+    fn spectrum(&self, bev: &[u8]) -> Vec<f32> {
+        let c = &self.config;
+        let (n, na, nf) = (c.cells, c.angles, c.frequencies);
+        let cell = c.cell();
+        let dirs: Vec<(f32, f32)> = (0..na)
+            .map(|a| (std::f32::consts::PI * a as f32 / na as f32).sin_cos())
+            .map(|(s, co)| (co, s))
+            .collect();
+        // the Radon transform by splatting each occupied cell onto every
+        // angle's offset axis, split linearly between the two nearest bins
+        let mut sino = vec![0.0f32; na * n];
+        for k in (0..n * n).filter(|&k| occupied(bev, k)) {
+            let (x, y) = self.centre(k / n, k % n);
+            for (a, &(co, s)) in dirs.iter().enumerate() {
+                let rho = (x * co + y * s + c.range) / cell - 0.5;
+                let lo = rho.floor();
+                let w = rho - lo;
+                let lo = lo as isize;
+                let row = &mut sino[a * n..(a + 1) * n];
+                if lo >= 0 && (lo as usize) < n {
+                    row[lo as usize] += 1.0 - w;
+                }
+                if lo + 1 >= 0 && ((lo + 1) as usize) < n {
+                    row[(lo + 1) as usize] += w;
+                }
+            }
+        }
+        let mut out = vec![0.0f32; nf * na];
+        let mut spec = self.plans.offsets.make_output_vec();
+        let mut scratch = self.plans.offsets.make_scratch_vec();
+        for a in 0..na {
+            let row = &mut sino[a * n..(a + 1) * n];
+            // lengths are the plan's own, so this cannot fail
+            let _ = self
+                .plans
+                .offsets
+                .process_with_scratch(row, &mut spec, &mut scratch);
+            for f in 0..nf {
+                out[f * na + a] = spec.get(f + 1).map_or(0.0, |z| z.norm().ln_1p());
+            }
+        }
+        let mean = out.iter().sum::<f32>() / out.len().max(1) as f32;
+        out.iter_mut().for_each(|v| *v -= mean);
+        let norm = out.iter().map(|v| v * v).sum::<f32>().sqrt();
+        if norm > 0.0 {
+            out.iter_mut().for_each(|v| *v /= norm);
+        }
+        out
+    }
+
+    /// The fully invariant key: the spectrum's mean over angles, a
+    /// frequency each, scaled to unit length (its shape: a whole scan
+    /// seen more or less densely scales it). Measured on sim 08 with 50
+    /// key candidates: R@1 0.963 against 0.954 unscaled; the magnitudes
+    /// of the first angular harmonics, or the spread over angles beside
+    /// the mean, did no better.
+    fn key_of(&self, spectrum: &[f32]) -> Vec<f32> {
+        let (na, nf) = (self.config.angles, self.config.frequencies);
+        let mut key: Vec<f32> = (0..nf)
+            .map(|f| spectrum[f * na..(f + 1) * na].iter().sum::<f32>() / na as f32)
+            .collect();
+        let norm = key.iter().map(|x| x * x).sum::<f32>().sqrt();
+        if norm > 0.0 {
+            key.iter_mut().for_each(|x| *x /= norm);
+        }
+        key
+    }
+
+    /// The normalised cross-correlation of two spectra at every angular
+    /// shift s (query angle θ against candidate angle θ + s), by FFT along θ.
+    pub fn correlation(&self, q: &RingDescriptor, c: &RingDescriptor) -> Vec<f32> {
+        let (na, nf) = (self.config.angles, self.config.frequencies);
+        if q.spectrum.len() != na * nf || c.spectrum.len() != na * nf {
+            return vec![-1.0; na];
+        }
+        let p = &self.plans;
+        let (mut qa, mut ca) = (p.angles_fwd.make_input_vec(), p.angles_fwd.make_input_vec());
+        let (mut qf, mut cf) = (
+            p.angles_fwd.make_output_vec(),
+            p.angles_fwd.make_output_vec(),
+        );
+        let mut acc = p.angles_fwd.make_output_vec();
+        let mut scratch = p.angles_fwd.make_scratch_vec();
+        for f in 0..nf {
+            qa.copy_from_slice(&q.spectrum[f * na..(f + 1) * na]);
+            ca.copy_from_slice(&c.spectrum[f * na..(f + 1) * na]);
+            let _ = p
+                .angles_fwd
+                .process_with_scratch(&mut qa, &mut qf, &mut scratch);
+            let _ = p
+                .angles_fwd
+                .process_with_scratch(&mut ca, &mut cf, &mut scratch);
+            for ((a, x), y) in acc.iter_mut().zip(&qf).zip(&cf) {
+                *a += x.conj() * y;
+            }
+        }
+        // a real signal's spectrum: the first (and, for an even length, the
+        // last) bin is real; rounding must not make the inverse refuse it
+        acc[0].im = 0.0;
+        if na.is_multiple_of(2)
+            && let Some(last) = acc.last_mut()
+        {
+            last.im = 0.0;
+        }
+        let mut corr = p.angles_inv.make_output_vec();
+        let mut scratch = p.angles_inv.make_scratch_vec();
+        let _ = p
+            .angles_inv
+            .process_with_scratch(&mut acc, &mut corr, &mut scratch);
+        corr.iter_mut().for_each(|v| *v /= na as f32);
+        corr
+    }
+
+    /// The best angular shift: its correlation, and the yaw mod π it means
+    /// (radians, query frame → candidate frame), refined between bins by a
+    /// parabola through the peak and its neighbours.
+    fn best_shift(&self, q: &RingDescriptor, c: &RingDescriptor) -> (f32, f32) {
+        let corr = self.correlation(q, c);
+        let na = corr.len();
+        let Some((s, &peak)) = corr.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)) else {
+            return (-1.0, 0.0);
+        };
+        let (l, r) = (corr[(s + na - 1) % na], corr[(s + 1) % na]);
+        let den = l - 2.0 * peak + r;
+        let off = if den < 0.0 {
+            (0.5 * (l - r) / den).clamp(-0.5, 0.5)
+        } else {
+            0.0
+        };
+        let yaw = (s as f32 + off) * std::f32::consts::PI / na as f32;
+        (peak, yaw)
+    }
+
+    /// The query's image turned by `yaw` about the sensor (bilinear), in
+    /// the candidate's orientation.
+    fn turned(&self, bev: &[u8], yaw: f32) -> Vec<Complex<f32>> {
+        let n = self.config.cells;
+        let cell = self.config.cell();
+        let (s, co) = yaw.sin_cos();
+        let value = |ix: isize, iy: isize| -> f32 {
+            if ix < 0 || iy < 0 || ix >= n as isize || iy >= n as isize {
+                0.0
+            } else {
+                occupied(bev, ix as usize * n + iy as usize) as u8 as f32
+            }
+        };
+        let mut out = vec![Complex::new(0.0, 0.0); n * n];
+        for ix in 0..n {
+            for iy in 0..n {
+                let (x, y) = self.centre(ix, iy);
+                // the source point: R⁻¹ x
+                let (sx, sy) = (co * x + s * y, -s * x + co * y);
+                let fx = (sx + self.config.range) / cell - 0.5;
+                let fy = (sy + self.config.range) / cell - 0.5;
+                let (x0, y0) = (fx.floor(), fy.floor());
+                let (wx, wy) = (fx - x0, fy - y0);
+                let (x0, y0) = (x0 as isize, y0 as isize);
+                let v = value(x0, y0) * (1.0 - wx) * (1.0 - wy)
+                    + value(x0 + 1, y0) * wx * (1.0 - wy)
+                    + value(x0, y0 + 1) * (1.0 - wx) * wy
+                    + value(x0 + 1, y0 + 1) * wx * wy;
+                out[ix * n + iy] = Complex::new(v, 0.0);
+            }
+        }
+        out
+    }
+
+    /// A 2-D FFT of an n × n grid, in place: rows, then columns.
+    fn fft2(&self, grid: &mut [Complex<f32>], fft: &Arc<dyn Fft<f32>>) {
+        let n = self.config.cells;
+        fft.process(grid);
+        let mut col = vec![Complex::new(0.0, 0.0); n];
+        for iy in 0..n {
+            for ix in 0..n {
+                col[ix] = grid[ix * n + iy];
+            }
+            fft.process(&mut col);
+            for ix in 0..n {
+                grid[ix * n + iy] = col[ix];
+            }
+        }
+    }
+
+    fn spectrum2(&self, bev: &[u8]) -> Vec<Complex<f32>> {
+        let n = self.config.cells;
+        let mut g: Vec<Complex<f32>> = (0..n * n)
+            .map(|k| Complex::new(occupied(bev, k) as u8 as f32, 0.0))
+            .collect();
+        self.fft2(&mut g, &self.plans.grid_fwd);
+        g
+    }
+
+    /// Phase correlation of the turned query image against the candidate's
+    /// spectrum: the shift t (m) with candidate(x) ≈ turned query(x − t),
+    /// and the peak's height (the share of the energy that agrees).
+    fn phase_correlate(&self, turned: Vec<Complex<f32>>, cand: &[Complex<f32>]) -> ([f32; 2], f32) {
+        let n = self.config.cells;
+        let mut q = turned;
+        self.fft2(&mut q, &self.plans.grid_fwd);
+        let mut r: Vec<Complex<f32>> = cand
+            .iter()
+            .zip(&q)
+            .map(|(c, q)| {
+                let x = c * q.conj();
+                let m = x.norm();
+                if m > 1e-6 {
+                    x / m
+                } else {
+                    Complex::new(0.0, 0.0)
+                }
+            })
+            .collect();
+        self.fft2(&mut r, &self.plans.grid_inv);
+        let scale = 1.0 / (n * n) as f32;
+        let val = |ix: usize, iy: usize| r[(ix % n) * n + iy % n].re * scale;
+        let (mut best, mut at) = (f32::NEG_INFINITY, (0, 0));
+        for ix in 0..n {
+            for iy in 0..n {
+                let v = val(ix, iy);
+                if v > best {
+                    (best, at) = (v, (ix, iy));
+                }
+            }
+        }
+        let sub = |l: f32, m: f32, r: f32| {
+            let den = l - 2.0 * m + r;
+            if den < 0.0 {
+                (0.5 * (l - r) / den).clamp(-0.5, 0.5)
+            } else {
+                0.0
+            }
+        };
+        let (ix, iy) = at;
+        let dx = sub(val(ix + n - 1, iy), best, val(ix + 1, iy));
+        let dy = sub(val(ix, iy + n - 1), best, val(ix, iy + 1));
+        let wrap = |i: usize, d: f32| {
+            let i = if i > n / 2 {
+                i as f32 - n as f32
+            } else {
+                i as f32
+            };
+            (i + d) * self.config.cell()
+        };
+        ([wrap(ix, dx), wrap(iy, dy)], best)
+    }
+}
+
+impl GlobalDescriptor for Ring {
+    type Descriptor = RingDescriptor;
+
+    fn describe(&self, cloud: &PointCloud, ground_prob: Option<&[f32]>) -> RingDescriptor {
+        let bev = self.bird_eye(cloud, ground_prob);
+        let spectrum = self.spectrum(&bev);
+        let key = self.key_of(&spectrum);
+        RingDescriptor { spectrum, key, bev }
+    }
+
+    /// The correlation's distance plus `translation_weight` a metre of
+    /// coarse translation: of two keyframes down one street, which look
+    /// alike to a translation-invariant score, the nearer wins.
+    fn verified_distance(&self, distance: f32, coarse: Option<&CoarsePose>) -> f32 {
+        match coarse.and_then(|c| Some(c.x?.hypot(c.y?))) {
+            Some(t) => distance + self.config.translation_weight * t,
+            None => distance,
+        }
+    }
+
+    fn key<'a>(&self, d: &'a RingDescriptor) -> &'a [f32] {
+        &d.key
+    }
+
+    fn distance(&self, q: &RingDescriptor, c: &RingDescriptor) -> (f32, Option<f32>) {
+        let (peak, yaw) = self.best_shift(q, c);
+        (((1.0 - peak) * 0.5).clamp(0.0, 1.0), Some(yaw))
+    }
+
+    /// Resolves the yaw's π ambiguity and finds x/y: the query's image
+    /// turned by yaw and by yaw + π, each phase-correlated with the
+    /// candidate's; the stronger peak wins.
+    fn coarse_pose(&self, q: &RingDescriptor, c: &RingDescriptor, yaw: f32) -> CoarsePose {
+        let bytes = (self.config.cells * self.config.cells).div_ceil(8);
+        if q.bev.len() != bytes || c.bev.len() != bytes {
+            return CoarsePose {
+                yaw,
+                x: None,
+                y: None,
+                agreement: 0.0,
+            };
+        }
+        let cand = self.spectrum2(&c.bev);
+        let mut best: Option<CoarsePose> = None;
+        for y in [yaw, yaw + std::f32::consts::PI] {
+            let (t, peak) = self.phase_correlate(self.turned(&q.bev, y), &cand);
+            if best.as_ref().is_none_or(|b| peak > b.agreement) {
+                best = Some(CoarsePose {
+                    yaw: super::wrap_angle(y),
+                    x: Some(t[0]),
+                    y: Some(t[1]),
+                    agreement: peak,
+                });
+            }
+        }
+        best.unwrap_or(CoarsePose {
+            yaw,
+            x: None,
+            y: None,
+            agreement: 0.0,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A street with buildings, poles and a corner, and a flat road.
+    fn street() -> (PointCloud, Vec<f32>) {
+        let mut pts = Vec::new();
+        let mut pg = Vec::new();
+        for i in 0..500 {
+            let x = -50.0 + i as f32 * 0.2;
+            for k in 0..12 {
+                let h = k as f32 * 0.5 * (1.0 + (x / 9.0).sin().abs());
+                pts.push([x, 7.0, -1.73 + h]);
+                pts.push([x, -11.0 + (x / 20.0).cos(), -1.73 + k as f32 * 0.3]);
+                pg.extend([0.0, 0.0]);
+            }
+            // a road a little above where the sensor height puts it
+            pts.push([x, 0.0, -1.43]);
+            pg.push(1.0);
+        }
+        for (px, py, h) in [
+            (5.0f32, 3.0f32, 6.0f32),
+            (-12.0, -4.0, 4.0),
+            (20.0, 2.0, 8.0),
+        ] {
+            for k in 0..30 {
+                pts.push([px, py, -1.73 + h * k as f32 / 30.0]);
+                pg.push(0.0);
+            }
+        }
+        for k in 0..200 {
+            pts.push([30.0 + (k % 20) as f32 * 0.5, 15.0 + (k / 20) as f32, 3.0]);
+            pg.push(0.0);
+        }
+        (PointCloud::from_points(pts), pg)
+    }
+
+    /// The scan from a sensor turned by `yaw` and standing at `t`:
+    /// p' = R(yaw)ᵀ (p − t), so that p = R p' + t.
+    fn seen_from(c: &PointCloud, yaw: f32, t: [f32; 2]) -> PointCloud {
+        let (s, co) = yaw.sin_cos();
+        PointCloud::from_points(
+            c.points
+                .iter()
+                .map(|p| {
+                    let (x, y) = (p[0] - t[0], p[1] - t[1]);
+                    [co * x + s * y, -s * x + co * y, p[2]]
+                })
+                .collect(),
+        )
+    }
+
+    #[test]
+    fn turned_and_shifted_street_gives_back_its_pose() {
+        let ring = Ring::default();
+        let (street, pg) = street();
+        let cand = ring.describe(&street, Some(&pg));
+        for (deg, t) in [
+            (0.0f32, [0.0f32, 0.0f32]),
+            (37.0, [2.0, -1.0]),
+            (180.0, [-3.0, 0.5]),
+            (-120.0, [1.5, 2.5]),
+        ] {
+            let yaw = deg.to_radians();
+            let q = ring.describe(&seen_from(&street, yaw, t), Some(&pg));
+            let (d, y) = ring.distance(&q, &cand);
+            assert!(d < 0.05, "{deg}°: distance {d}");
+            let pose = ring.coarse_pose(&q, &cand, y.unwrap());
+            let err = super::super::wrap_angle(pose.yaw - yaw).to_degrees();
+            assert!(
+                err.abs() <= 3.0,
+                "{deg}°: yaw {} off by {err}",
+                pose.yaw.to_degrees()
+            );
+            let xy = [pose.x.unwrap(), pose.y.unwrap()];
+            assert!(
+                (xy[0] - t[0]).abs() <= 1.0 && (xy[1] - t[1]).abs() <= 1.0,
+                "{deg}°: xy {xy:?}, true {t:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn keys_do_not_turn_and_the_ground_is_left_out() {
+        let ring = Ring::default();
+        let (street, pg) = street();
+        let a = ring.describe(&street, Some(&pg));
+        let b = ring.describe(&seen_from(&street, 1.1, [1.0, 1.0]), Some(&pg));
+        let diff: f32 = a.key.iter().zip(&b.key).map(|(x, y)| (x - y).powi(2)).sum();
+        let norm: f32 = a.key.iter().map(|x| x * x).sum();
+        assert!(
+            (diff / norm).sqrt() < 0.1,
+            "key moved by {}",
+            (diff / norm).sqrt()
+        );
+        // the road is ground: without P_G it fills cells that were empty
+        let no_pg = ring.describe(&street, None);
+        let occupied = |d: &RingDescriptor| d.bev.iter().map(|b| b.count_ones()).sum::<u32>();
+        assert!(occupied(&no_pg) > occupied(&a));
+        assert_eq!(a.spectrum.len(), 60 * 30);
+        let n: f32 = a.spectrum.iter().map(|v| v * v).sum();
+        assert!((n - 1.0).abs() < 1e-4);
+    }
+}
