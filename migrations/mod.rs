@@ -4,6 +4,8 @@
 //! A step must be safe to run again: a crash between a step and the version
 //! it records re-runs that step at the next start.
 
+#[path = "0005_descriptor_kind.rs"]
+mod descriptor_kind;
 #[path = "0001_initial.rs"]
 mod initial;
 #[path = "0004_payload_files.rs"]
@@ -27,4 +29,5 @@ pub const STEPS: &[Step] = &[
     (2, "keyframes indexed by session", session_keyframes::up),
     (3, "placed keyframes for a fast index rebuild", placed::up),
     (4, "keyframe payloads to files", payload_files::up),
+    (5, "map parameters name their descriptor", descriptor_kind::up),
 ];

@@ -317,6 +317,42 @@ pub enum EvalCommand {
     /// LCDNet's registration protocol (success, RME, TME), or real pairs
     /// under perturbation.
     Registration(RegistrationArgs),
+    /// The product path: one session's keyframes indexed through the
+    /// service, another's scans relocalized with no prior (recall@1/5,
+    /// success, accuracy, ms a query).
+    CrossSession(CrossSessionArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct CrossSessionArgs {
+    /// The map's session: a sequence folder (as `simulate` writes).
+    #[arg(long)]
+    pub map: PathBuf,
+    /// The queries' session, in the same frame.
+    #[arg(long)]
+    pub queries: PathBuf,
+    /// The map's descriptor (the server's default, ring, unless given).
+    #[arg(long, value_enum)]
+    pub descriptor: Option<DescriptorKind>,
+    /// Candidates each relocalization registers.
+    #[arg(long, default_value_t = 5)]
+    pub k: usize,
+    /// Only queries whose heading differs from the nearest keyframe's by
+    /// more than 90°.
+    #[arg(long)]
+    pub reverse_only: bool,
+    /// A trained model (`placemap train`'s OUT, or `default`), as
+    /// `serve --model` would run.
+    #[arg(long)]
+    pub model: Option<String>,
+    /// Draw the map's track and the queries coloured by outcome.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+    /// Write every query's result too.
+    #[arg(long)]
+    pub details: bool,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -1048,6 +1084,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Eval { which } => match which {
             EvalCommand::PlaceRecognition(a) => eval_place_recognition(a, tty),
             EvalCommand::Registration(a) => eval_registration(a, tty),
+            EvalCommand::CrossSession(a) => eval_cross_session(a, tty),
         },
         Command::Bench { which } => match which {
             BenchCommand::Serve {
@@ -1583,6 +1620,72 @@ fn bench_ground(scans: &Path, repeat: usize, as_json: bool) -> Result<()> {
             all.0, all.1, all.2
         );
     }
+    Ok(())
+}
+
+fn eval_cross_session(a: CrossSessionArgs, progress: bool) -> Result<()> {
+    use crate::eval::cross_session::{CrossSessionConfig, Outcome, evaluate};
+    let map = Dataset::open(&a.map, None)?;
+    let queries = Dataset::open(&a.queries, None)?;
+    let cfg = CrossSessionConfig {
+        descriptor: a.descriptor,
+        k: a.k,
+        reverse_only: a.reverse_only,
+        model: a.model.clone(),
+        ..Default::default()
+    };
+    let mut r = evaluate(&map, &queries, &cfg, progress && !a.json)?;
+    if let Some(png) = &a.plot {
+        let pts: Vec<(f64, f64, usize)> = r
+            .results
+            .iter()
+            .map(|q| {
+                let class = match q.outcome {
+                    Outcome::Accurate => 0,
+                    Outcome::Success => 1,
+                    Outcome::Failed => 2,
+                };
+                (q.x, q.y, class)
+            })
+            .collect();
+        let title = format!(
+            "{} map, {} queries: {:.1} % relocalized",
+            r.descriptor,
+            r.queries,
+            100.0 * r.success_rate
+        );
+        crate::render::render_track_outcomes(
+            png,
+            &title,
+            &r.track,
+            &pts,
+            ["accurate (1°, 0.3 m)", "success (5°, 2 m)", "failed"],
+        )?;
+    }
+    if !a.details {
+        r.results.clear();
+    }
+    if a.json {
+        print_json(&json!(r));
+        return Ok(());
+    }
+    println!(
+        "| map | queries | descriptor | map keyframes | queries | R@1 | R@5 | success (5°, 2 m) | accurate (1°, 0.3 m) | ms a query |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|---|");
+    println!(
+        "| {} | {} | {} | {} | {} | {:.3} | {:.3} | {:.1} % | {:.1} % | {:.0} |",
+        r.map,
+        r.queries_dir,
+        r.descriptor,
+        r.map_keyframes,
+        r.queries,
+        r.recall_at_1,
+        r.recall_at_5,
+        100.0 * r.success_rate,
+        100.0 * r.accurate_rate,
+        r.ms_per_query
+    );
     Ok(())
 }
 

@@ -257,3 +257,90 @@ fn render_plot(
     root.present().map_err(|e| fail(e.to_string()))?;
     Ok(())
 }
+
+/// A map's track (grey) and query positions coloured by what became of
+/// them (`classes` names each colour: green, orange, red), on equal axes.
+pub fn render_track_outcomes(
+    path: &Path,
+    title: &str,
+    track: &[(f64, f64)],
+    queries: &[(f64, f64, usize)],
+    classes: [&str; 3],
+) -> Result<()> {
+    let fail = |e: String| Error::Io {
+        path: path.to_path_buf(),
+        source: std::io::Error::other(e),
+    };
+    let all = track
+        .iter()
+        .copied()
+        .chain(queries.iter().map(|&(x, y, _)| (x, y)));
+    let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
+    for (x, y) in all {
+        (lo[0], lo[1], hi[0], hi[1]) = (lo[0].min(x), lo[1].min(y), hi[0].max(x), hi[1].max(y));
+    }
+    if lo[0] > hi[0] {
+        (lo, hi) = ([0.0; 2], [1.0; 2]);
+    }
+    // equal axes: the larger extent, centred, plus a margin
+    let half = ((hi[0] - lo[0]).max(hi[1] - lo[1]) / 2.0 + 10.0).max(1.0);
+    let c = [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0];
+    let text = font_available();
+    let root = BitMapBackend::new(path, (800, 800)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| fail(e.to_string()))?;
+    let mut builder = ChartBuilder::on(&root);
+    builder.margin(20);
+    if text {
+        builder
+            .caption(title, ("sans-serif", 20))
+            .x_label_area_size(40)
+            .y_label_area_size(50);
+    }
+    let mut chart = builder
+        .build_cartesian_2d(c[0] - half..c[0] + half, c[1] - half..c[1] + half)
+        .map_err(|e| fail(e.to_string()))?;
+    if text {
+        chart
+            .configure_mesh()
+            .x_desc("x (m)")
+            .y_desc("y (m)")
+            .draw()
+            .map_err(|e| fail(e.to_string()))?;
+    }
+    chart
+        .draw_series(LineSeries::new(
+            track.iter().copied(),
+            RGBColor(160, 160, 160).stroke_width(3),
+        ))
+        .map_err(|e| fail(e.to_string()))?;
+    let colours = [
+        RGBColor(44, 160, 44),
+        RGBColor(255, 127, 14),
+        RGBColor(214, 39, 40),
+    ];
+    for (k, name) in classes.iter().enumerate() {
+        let colour = colours[k];
+        let series = chart
+            .draw_series(
+                queries
+                    .iter()
+                    .filter(|q| q.2 == k)
+                    .map(|&(x, y, _)| Circle::new((x, y), 3, colour.filled())),
+            )
+            .map_err(|e| fail(e.to_string()))?;
+        if text {
+            series
+                .label(*name)
+                .legend(move |(x, y)| Circle::new((x + 10, y), 4, colour.filled()));
+        }
+    }
+    if text {
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(|e| fail(e.to_string()))?;
+    }
+    root.present().map_err(|e| fail(e.to_string()))
+}

@@ -1,0 +1,269 @@
+//! `placemap eval cross-session`: the product path, as a vehicle meets it.
+//!
+//! One session (a KITTI-layout folder) becomes a map through the same
+//! [`MapService`] the server runs, in a throwaway store: every keyframe is
+//! described, prepared and indexed. Then every scan of another session
+//! that lies within `near` of a map keyframe is relocalized with no prior,
+//! exactly as `POST /v1/maps/{map}/relocalize` would, and queried for its
+//! top-k. The two sessions must share a frame: simulated sessions of one
+//! world do (`simulate --trajectory A --trajectory B`), and so do two
+//! frame ranges of one sequence (KITTI 08's later frames drive its earlier
+//! streets the other way).
+
+use std::path::Path;
+
+use serde::Serialize;
+
+use crate::dataset::Dataset;
+use crate::descriptor::DescriptorKind;
+use crate::error::{Error, Result};
+use crate::pose::Pose;
+use crate::service::{MapService, ServiceConfig};
+use crate::sim::progress_bar;
+
+/// What to evaluate.
+#[derive(Debug, Clone, Serialize)]
+pub struct CrossSessionConfig {
+    /// The map's descriptor (the service's default when none).
+    pub descriptor: Option<DescriptorKind>,
+    /// Candidates a relocalization registers.
+    pub k: usize,
+    /// Only queries whose heading differs from the nearest keyframe's by
+    /// more than 90°.
+    pub reverse_only: bool,
+    /// A query counts when a map keyframe lies within this (m).
+    pub near: f64,
+    /// A retrieved candidate is right within this of the query (m).
+    pub recall_radius: f64,
+    /// Success: within (degrees, metres); accurate: within (degrees, metres).
+    pub success: (f64, f64),
+    pub accurate: (f64, f64),
+    /// A server model (`placemap train`'s OUT, or `default`).
+    pub model: Option<String>,
+}
+
+impl Default for CrossSessionConfig {
+    fn default() -> Self {
+        CrossSessionConfig {
+            descriptor: None,
+            k: 5,
+            reverse_only: false,
+            near: 5.0,
+            recall_radius: 10.0,
+            success: (5.0, 2.0),
+            accurate: (1.0, 0.3),
+            model: None,
+        }
+    }
+}
+
+/// One query's outcome.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Outcome {
+    Accurate,
+    Success,
+    Failed,
+}
+
+/// One query, for the plot and `--details`.
+#[derive(Debug, Clone, Serialize)]
+pub struct QueryResult {
+    pub frame: usize,
+    /// Its true position (map frame).
+    pub x: f64,
+    pub y: f64,
+    pub outcome: Outcome,
+    pub rotation_error_deg: f64,
+    pub translation_error_m: f64,
+    pub confidence: f64,
+    /// The best candidate's distance to the query's true position (m).
+    pub best_candidate_m: f64,
+    pub ms: f64,
+}
+
+/// The results (the JSON of `--json`).
+#[derive(Debug, Clone, Serialize)]
+pub struct CrossSessionReport {
+    pub map: String,
+    pub queries_dir: String,
+    pub descriptor: String,
+    pub map_keyframes: usize,
+    /// Queries evaluated (within `near` of the map, reverse if asked).
+    pub queries: usize,
+    pub recall_at_1: f64,
+    pub recall_at_5: f64,
+    pub success_rate: f64,
+    pub accurate_rate: f64,
+    pub ms_per_query: f64,
+    /// Building the map: keyframes a second, through the service.
+    pub map_keyframes_per_s: f64,
+    pub config: CrossSessionConfig,
+    /// The map's track (x, y), for the plot.
+    #[serde(skip)]
+    pub track: Vec<(f64, f64)>,
+    pub results: Vec<QueryResult>,
+}
+
+fn wrap_deg(a: f64) -> f64 {
+    (a + 540.0).rem_euclid(360.0) - 180.0
+}
+
+/// Builds the map from `map` and relocalizes the queries of `queries`.
+pub fn evaluate(
+    map: &Dataset,
+    queries: &Dataset,
+    cfg: &CrossSessionConfig,
+    progress: bool,
+) -> Result<CrossSessionReport> {
+    let poses = |ds: &Dataset| -> Result<Vec<Pose>> {
+        let traj = ds.trajectory.as_ref().ok_or_else(|| {
+            Error::InvalidArgument(format!(
+                "{}: no poses, so no ground truth",
+                ds.dir.display()
+            ))
+        })?;
+        Ok(ds.scans.iter().map(|(i, _)| traj.poses[*i]).collect())
+    };
+    let (map_poses, query_poses) = (poses(map)?, poses(queries)?);
+    let store = tempfile_dir()?;
+    let service = MapService::open_with(
+        store.path(),
+        &ServiceConfig {
+            min_free_mib: 0,
+            model: cfg.model.clone(),
+            ..Default::default()
+        },
+    )?;
+    let made = service.create_map_with("eval", "hdl64", cfg.descriptor)?;
+    let session = service.start_session("eval", &map.dir.display().to_string())?;
+    let bar = progress_bar(map.len() as u64, progress);
+    bar.set_message("mapping");
+    let t = std::time::Instant::now();
+    for k in 0..map.len() {
+        let frame = map.load(k)?;
+        let time = frame.time.unwrap_or(k as f64);
+        service.add_keyframe("eval", session.id, &frame.cloud, map_poses[k], time)?;
+        bar.inc(1);
+    }
+    service.complete_session("eval", session.id)?;
+    bar.finish_and_clear();
+    let map_keyframes_per_s = map.len() as f64 / t.elapsed().as_secs_f64().max(1e-9);
+
+    // the queries that have a keyframe near them (and, if asked, face the
+    // other way from the nearest)
+    let picked: Vec<usize> = (0..queries.len())
+        .filter(|&q| {
+            let p = query_poses[q].translation();
+            let nearest = map_poses
+                .iter()
+                .map(|m| ((m.translation() - p).norm(), m))
+                .min_by(|a, b| a.0.total_cmp(&b.0));
+            nearest.is_some_and(|(d, m)| {
+                d <= cfg.near
+                    && (!cfg.reverse_only
+                        || wrap_deg((query_poses[q].yaw() - m.yaw()).to_degrees()).abs() > 90.0)
+            })
+        })
+        .collect();
+    let bar = progress_bar(picked.len() as u64, progress);
+    bar.set_message("relocalizing");
+    let mut results = Vec::with_capacity(picked.len());
+    let (mut hit1, mut hit5) = (0usize, 0usize);
+    for &q in &picked {
+        let frame = queries.load(q)?;
+        let truth = query_poses[q];
+        let at = truth.translation();
+        let t = std::time::Instant::now();
+        let answer = service.relocalize("eval", &frame.cloud, cfg.k);
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        let found = service.query("eval", &frame.cloud, cfg.k.max(5))?;
+        let dist = |c: &crate::service::Candidate| {
+            (Pose::from_kitti(&c.pose).translation() - at).norm()
+        };
+        let best_candidate_m = found.first().map_or(f64::INFINITY, dist);
+        hit1 += (best_candidate_m <= cfg.recall_radius) as usize;
+        hit5 += found.iter().take(5).any(|c| dist(c) <= cfg.recall_radius) as usize;
+        let (rot, trans, confidence) = match &answer {
+            Ok(r) => {
+                let err = truth.inverse() * Pose::from_kitti(&r.pose);
+                (
+                    err.rotation_angle_deg(),
+                    err.translation().norm(),
+                    r.confidence,
+                )
+            }
+            Err(_) => (180.0, f64::INFINITY, 0.0),
+        };
+        let within = |(deg, m): (f64, f64)| rot <= deg && trans <= m;
+        let outcome = if within(cfg.accurate) {
+            Outcome::Accurate
+        } else if within(cfg.success) {
+            Outcome::Success
+        } else {
+            Outcome::Failed
+        };
+        results.push(QueryResult {
+            frame: queries.scans[q].0,
+            x: at.x,
+            y: at.y,
+            outcome,
+            rotation_error_deg: rot,
+            translation_error_m: trans,
+            confidence,
+            best_candidate_m,
+            ms,
+        });
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let n = results.len();
+    let frac = |a: usize| if n == 0 { 0.0 } else { a as f64 / n as f64 };
+    let count = |o: &[Outcome]| results.iter().filter(|r| o.contains(&r.outcome)).count();
+    Ok(CrossSessionReport {
+        map: map.dir.display().to_string(),
+        queries_dir: queries.dir.display().to_string(),
+        descriptor: made.params.descriptor.kind().name().to_string(),
+        map_keyframes: map.len(),
+        queries: n,
+        recall_at_1: frac(hit1),
+        recall_at_5: frac(hit5),
+        success_rate: frac(count(&[Outcome::Accurate, Outcome::Success])),
+        accurate_rate: frac(count(&[Outcome::Accurate])),
+        ms_per_query: results.iter().map(|r| r.ms).sum::<f64>() / n.max(1) as f64,
+        map_keyframes_per_s,
+        config: cfg.clone(),
+        track: map_poses
+            .iter()
+            .map(|p| (p.translation().x, p.translation().y))
+            .collect(),
+        results,
+    })
+}
+
+/// A throwaway store folder, removed when dropped.
+struct TempDir(std::path::PathBuf);
+
+impl TempDir {
+    fn path(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+fn tempfile_dir() -> Result<TempDir> {
+    let dir = std::env::temp_dir().join(format!(
+        "placemap-eval-{}-{}",
+        std::process::id(),
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos())
+    ));
+    std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+    Ok(TempDir(dir))
+}
