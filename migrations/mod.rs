@@ -29,5 +29,9 @@ pub const STEPS: &[Step] = &[
     (2, "keyframes indexed by session", session_keyframes::up),
     (3, "placed keyframes for a fast index rebuild", placed::up),
     (4, "keyframe payloads to files", payload_files::up),
-    (5, "map parameters name their descriptor", descriptor_kind::up),
+    (
+        5,
+        "map parameters name their descriptor",
+        descriptor_kind::up,
+    ),
 ];

@@ -11,6 +11,7 @@ use crate::cloud::PointCloud;
 use crate::dataset::Dataset;
 use crate::descriptor::{
     DescriptorKind, GlobalDescriptor, GroundMode, ScanContext, ScanContextConfig,
+    ScanContextDescriptor,
 };
 use crate::error::{Error, Result};
 use crate::eval::place_recognition::{PlaceRecognitionConfig, evaluate};
@@ -651,6 +652,19 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// RING: descriptor time a real scan, and query time (key candidates,
+    /// exact re-rank, verification) against 1k, 10k and 100k keyframes.
+    Ring {
+        /// A folder of scans (descriptor timing, and seeds for synthetic keyframes).
+        scans: PathBuf,
+        /// Database sizes.
+        #[arg(long, value_delimiter = ',', default_value = "1000,10000,100000")]
+        sizes: Vec<usize>,
+        #[arg(long, default_value_t = 500)]
+        queries: usize,
+        #[arg(long)]
+        json: bool,
+    },
     /// Ground probability time a scan, one thread and all threads.
     Ground {
         /// A folder of scans (or a dataset folder).
@@ -1188,6 +1202,12 @@ pub fn run(cli: Cli) -> Result<()> {
                 queries,
                 json,
             } => bench_scan_context(&scans, &sizes, queries, json),
+            BenchCommand::Ring {
+                scans,
+                sizes,
+                queries,
+                json,
+            } => bench_ring(&scans, &sizes, queries, json),
             BenchCommand::Ground {
                 scans,
                 repeat,
@@ -1780,26 +1800,14 @@ fn eval_place_recognition(a: PlaceRecognitionArgs, progress: bool) -> Result<()>
 
 fn bench_scan_context(scans: &Path, sizes: &[usize], queries: usize, as_json: bool) -> Result<()> {
     use crate::sim::noise::SimRng;
-    let sc = ScanContext::default();
-    let clouds: Vec<PointCloud> = scan_files(scans)?
-        .iter()
-        .map(|f| read_cloud(f))
-        .collect::<Result<_>>()?;
-    let mut desc_ms = Vec::new();
-    let mut seeds = Vec::new();
-    for _ in 0..5 {
-        for c in &clouds {
-            let t = std::time::Instant::now();
-            let d = sc.describe(c, None);
-            desc_ms.push(t.elapsed().as_secs_f64() * 1e3);
-            seeds.push(d);
-        }
-    }
-    desc_ms.sort_by(f64::total_cmp);
+    // as the server's maps describe: heights weighted by 1 − P_G
+    let sc = ScanContext::new(ScanContextConfig {
+        ground: GroundMode::Weight,
+        ..Default::default()
+    });
     // synthetic keyframes: real descriptors, rolled to a random heading,
     // with bins perturbed, so that keys spread like a large map's
-    let mut rng = SimRng::new(42);
-    let synth = |rng: &mut SimRng| {
+    let synth = |sc: &ScanContext, seeds: &[ScanContextDescriptor], rng: &mut SimRng| {
         let base = &seeds[(rng.next_u64() % seeds.len() as u64) as usize];
         let shift = (rng.next_u64() % 60) as usize;
         let mut pts = Vec::new();
@@ -1816,11 +1824,91 @@ fn bench_scan_context(scans: &Path, sizes: &[usize], queries: usize, as_json: bo
         }
         sc.describe(&PointCloud::from_points(pts), None)
     };
+    let opts = QueryOptions {
+        k: 5,
+        candidates: 10,
+        exclude: None,
+    };
+    bench_index::<_, { crate::descriptor::SC_KEY }>(
+        "Scan Context",
+        sc,
+        (scans, sizes, queries),
+        synth,
+        (opts, 5),
+        as_json,
+    )
+}
+
+fn bench_ring(scans: &Path, sizes: &[usize], queries: usize, as_json: bool) -> Result<()> {
+    use crate::descriptor::{Ring, RingDescriptor, ring};
+    use crate::sim::noise::SimRng;
+    let r = Ring::default();
+    let angles = r.config.angles;
+    // synthetic keyframes: real spectra rolled to a random heading, each
+    // value perturbed, so that keys spread like a large map's; the image
+    // (what a verification costs) is the real one's
+    let synth = |r: &Ring, seeds: &[RingDescriptor], rng: &mut SimRng| {
+        let base = &seeds[(rng.next_u64() % seeds.len() as u64) as usize];
+        let shift = (rng.next_u64() % angles as u64) as usize;
+        let spectrum = (0..base.spectrum.len())
+            .map(|k| {
+                let (f, a) = (k / angles, k % angles);
+                base.spectrum[f * angles + (a + shift) % angles] * rng.range(0.7, 1.3)
+                    + rng.range(-0.005, 0.005)
+            })
+            .collect();
+        r.from_parts(spectrum, base.bev.clone())
+    };
+    let opts = QueryOptions {
+        k: 5,
+        candidates: ring::KEY_CANDIDATES,
+        exclude: None,
+    };
+    bench_index::<_, { crate::descriptor::RING_KEY }>(
+        "RING",
+        r,
+        (scans, sizes, queries),
+        synth,
+        (opts, ring::VERIFIED),
+        as_json,
+    )
+}
+
+/// A global descriptor's time a real scan (P_G given, as the server has
+/// it), then query time at each database size of synthetic keyframes,
+/// as the server queries: key candidates, the exact re-rank, and the best
+/// `verify` verified by their coarse pose.
+fn bench_index<G: GlobalDescriptor + Clone, const K: usize>(
+    name: &str,
+    descriptor: G,
+    (scans, sizes, queries): (&Path, &[usize], usize),
+    synth: impl Fn(&G, &[G::Descriptor], &mut crate::sim::noise::SimRng) -> G::Descriptor,
+    (opts, verify): (QueryOptions<'_>, usize),
+    as_json: bool,
+) -> Result<()> {
+    let clouds: Vec<PointCloud> = scan_files(scans)?
+        .iter()
+        .map(|f| read_cloud(f))
+        .collect::<Result<_>>()?;
+    let ground = GroundProbability::new(GroundConfig::preset(SensorPreset::Hdl64))?;
+    let pgs: Vec<Vec<f32>> = clouds.iter().map(|c| ground.estimate_frozen(c)).collect();
+    let mut desc_ms = Vec::new();
+    let mut seeds = Vec::new();
+    for _ in 0..5 {
+        for (c, pg) in clouds.iter().zip(&pgs) {
+            let t = std::time::Instant::now();
+            let d = descriptor.describe(c, Some(pg));
+            desc_ms.push(t.elapsed().as_secs_f64() * 1e3);
+            seeds.push(d);
+        }
+    }
+    desc_ms.sort_by(f64::total_cmp);
+    let mut rng = crate::sim::noise::SimRng::new(42);
     let mut rows = Vec::new();
-    let mut index: PlaceIndex<ScanContext, 20> = PlaceIndex::new(sc.clone());
+    let mut index: PlaceIndex<G, K> = PlaceIndex::new(descriptor.clone());
     for &size in sizes {
         while index.len() < size {
-            let d = synth(&mut rng);
+            let d = synth(&descriptor, &seeds, &mut rng);
             index.insert(index.len() as u64, d)?;
         }
         let t = std::time::Instant::now();
@@ -1828,16 +1916,9 @@ fn bench_scan_context(scans: &Path, sizes: &[usize], queries: usize, as_json: bo
         let rebuild_ms = t.elapsed().as_secs_f64() * 1e3;
         let mut ms = Vec::new();
         for _ in 0..queries {
-            let q = synth(&mut rng);
+            let q = synth(&descriptor, &seeds, &mut rng);
             let t = std::time::Instant::now();
-            std::hint::black_box(index.query(
-                &q,
-                QueryOptions {
-                    k: 5,
-                    candidates: 10,
-                    exclude: None,
-                },
-            ));
+            std::hint::black_box(index.query_verified(&q, opts, false, verify));
             ms.push(t.elapsed().as_secs_f64() * 1e3);
         }
         ms.sort_by(f64::total_cmp);
@@ -1845,16 +1926,20 @@ fn bench_scan_context(scans: &Path, sizes: &[usize], queries: usize, as_json: bo
         rows.push(json!({"keyframes": size, "query_ms_p50": pick(0.5), "query_ms_p99": pick(0.99), "rebuild_ms": rebuild_ms}));
     }
     let pick = |q: f64| percentile(&desc_ms, q);
-    let v = json!({"descriptor_ms_p50": pick(0.5), "descriptor_ms_p99": pick(0.99), "scans": clouds.len(), "queries": rows});
+    let v = json!({"descriptor": name, "descriptor_ms_p50": pick(0.5), "descriptor_ms_p99": pick(0.99), "scans": clouds.len(), "key_candidates": opts.candidates, "verified": verify, "queries": rows});
     if as_json {
         print_json(&v);
         return Ok(());
     }
     println!(
-        "Scan Context descriptor on {} real scans: p50 {:.2} ms, p99 {:.2} ms",
+        "{name} descriptor on {} real scans (P_G given): p50 {:.2} ms, p99 {:.2} ms",
         clouds.len(),
         pick(0.5),
         pick(0.99)
+    );
+    println!(
+        "queries: {} key candidates re-ranked, the best {verify} verified",
+        opts.candidates
     );
     println!("| keyframes | query p50 ms | query p99 ms | tree rebuild ms |");
     println!("|---|---|---|---|");

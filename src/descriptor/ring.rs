@@ -243,7 +243,7 @@ impl Ring {
     }
 
     /// The translation-invariant spectrum of the image's sinogram,
-    /// log-compressed and normalised, frequency-major.
+    /// log-compressed, frequency-major.
     fn spectrum(&self, bev: &[u8]) -> Vec<f32> {
         let c = &self.config;
         let (n, na, nf) = (c.cells, c.angles, c.frequencies);
@@ -285,13 +285,21 @@ impl Ring {
                 out[f * na + a] = spec.get(f + 1).map_or(0.0, |z| z.norm().ln_1p());
             }
         }
-        let mean = out.iter().sum::<f32>() / out.len().max(1) as f32;
-        out.iter_mut().for_each(|v| *v -= mean);
-        let norm = out.iter().map(|v| v * v).sum::<f32>().sqrt();
-        if norm > 0.0 {
-            out.iter_mut().for_each(|v| *v /= norm);
-        }
         out
+    }
+
+    /// A descriptor from a spectrum (normalised here) and an image: what
+    /// `describe` ends with, and how benchmarks make many keyframes from a
+    /// few real scans.
+    pub fn from_parts(&self, mut spectrum: Vec<f32>, bev: Vec<u8>) -> RingDescriptor {
+        let mean = spectrum.iter().sum::<f32>() / spectrum.len().max(1) as f32;
+        spectrum.iter_mut().for_each(|v| *v -= mean);
+        let norm = spectrum.iter().map(|v| v * v).sum::<f32>().sqrt();
+        if norm > 0.0 {
+            spectrum.iter_mut().for_each(|v| *v /= norm);
+        }
+        let key = self.key_of(&spectrum);
+        RingDescriptor { spectrum, key, bev }
     }
 
     /// The fully invariant key: the spectrum's mean over angles, a
@@ -358,8 +366,8 @@ impl Ring {
     }
 
     /// The best angular shift: its correlation, and the yaw mod π it means
-    /// (radians, query frame → candidate frame), refined between bins by a
-    /// parabola through the peak and its neighbours.
+    /// (radians, query frame → candidate frame), both refined between bins
+    /// by a parabola through the peak and its neighbours.
     fn best_shift(&self, q: &RingDescriptor, c: &RingDescriptor) -> (f32, f32) {
         let corr = self.correlation(q, c);
         let na = corr.len();
@@ -374,7 +382,10 @@ impl Ring {
             0.0
         };
         let yaw = (s as f32 + off) * std::f32::consts::PI / na as f32;
-        (peak, yaw)
+        // the parabola's top, not the sample's: a yaw between two bins
+        // should not make a scan look less like itself
+        let top = (peak - 0.25 * (l - r) * off).min(1.0);
+        (top, yaw)
     }
 
     /// The query's image turned by `yaw` about the sensor (bilinear), in
@@ -496,9 +507,7 @@ impl GlobalDescriptor for Ring {
 
     fn describe(&self, cloud: &PointCloud, ground_prob: Option<&[f32]>) -> RingDescriptor {
         let bev = self.bird_eye(cloud, ground_prob);
-        let spectrum = self.spectrum(&bev);
-        let key = self.key_of(&spectrum);
-        RingDescriptor { spectrum, key, bev }
+        self.from_parts(self.spectrum(&bev), bev)
     }
 
     /// The correlation's distance plus `translation_weight` a metre of

@@ -178,9 +178,8 @@ pub fn evaluate(
         let answer = service.relocalize("eval", &frame.cloud, cfg.k);
         let ms = t.elapsed().as_secs_f64() * 1e3;
         let found = service.query("eval", &frame.cloud, cfg.k.max(5))?;
-        let dist = |c: &crate::service::Candidate| {
-            (Pose::from_kitti(&c.pose).translation() - at).norm()
-        };
+        let dist =
+            |c: &crate::service::Candidate| (Pose::from_kitti(&c.pose).translation() - at).norm();
         let best_candidate_m = found.first().map_or(f64::INFINITY, dist);
         hit1 += (best_candidate_m <= cfg.recall_radius) as usize;
         hit5 += found.iter().take(5).any(|c| dist(c) <= cfg.recall_radius) as usize;

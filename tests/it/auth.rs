@@ -80,6 +80,7 @@ async fn keys_guard_both_transports() {
     let create = |name: &str| pb::CreateMapRequest {
         name: name.into(),
         sensor: String::new(),
+        descriptor: String::new(),
     };
     let denied = viewer.create_map(create("v")).await.unwrap_err();
     assert_eq!(denied.code(), Code::PermissionDenied);

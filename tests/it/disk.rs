@@ -113,6 +113,7 @@ async fn writes_refused(server: &Server, map: &str, session: u64, body: &[u8]) {
         .create_map(pb::CreateMapRequest {
             name: "another".into(),
             sensor: String::new(),
+            descriptor: String::new(),
         })
         .await
         .unwrap_err();

@@ -276,7 +276,13 @@ fn a_server_with_the_default_model_builds_and_relocalizes_a_learned_map() {
         (p, sim.scan(&p, traj.time(i), i as u64).cloud)
     };
     let dir = tempfile::tempdir().unwrap();
-    let server = Server::start(dir.path(), &[("PLACEMAP_MODEL", "default")]);
+    let server = Server::start(
+        dir.path(),
+        &[
+            ("PLACEMAP_MODEL", "default"),
+            ("PLACEMAP_RETRIEVAL", "netvlad"),
+        ],
+    );
     let timed = |i: usize| {
         let (p, c) = scan(i);
         (p, c, traj.time(i))

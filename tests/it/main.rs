@@ -21,6 +21,7 @@ mod openapi;
 mod place_recognition;
 mod real_data;
 mod relocalize;
+mod ring;
 mod server;
 mod service;
 mod simulator;

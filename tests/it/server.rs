@@ -80,6 +80,7 @@ async fn upload_query_relocalize_restart() {
     g.create_map(pb::CreateMapRequest {
         name: "kitti-00".into(),
         sensor: "hdl64".into(),
+        descriptor: String::new(),
     })
     .await
     .unwrap();
@@ -114,7 +115,8 @@ async fn upload_query_relocalize_restart() {
     assert_eq!(kf.session, session.id);
     let (rot, te) = pose_error(&kf.pose.unwrap().m, &drive.scan(frames[3]).0);
     assert!(rot < 1e-6 && te < 1e-6, "stored pose off by {rot}°, {te} m");
-    assert_eq!(kf.ring_key.len(), 20);
+    // the default descriptor, RING: its key is one value an offset frequency
+    assert_eq!(kf.ring_key.len(), placemap::descriptor::RING_KEY);
     let rest_kf = server
         .http(
             "GET",
@@ -553,6 +555,7 @@ async fn bad_input_gets_its_status_and_the_server_keeps_serving() {
         .create_map(pb::CreateMapRequest {
             name: "m".into(),
             sensor: String::new(),
+            descriptor: String::new(),
         })
         .await;
     assert_eq!(dup.unwrap_err().code(), Code::AlreadyExists);
@@ -636,6 +639,7 @@ async fn bad_input_gets_its_status_and_the_server_keeps_serving() {
         g.create_map(pb::CreateMapRequest {
             name: name.into(),
             sensor: String::new(),
+            descriptor: String::new(),
         })
         .await
         .unwrap();

@@ -41,6 +41,7 @@ fn keyframe(store: &Store, map: u64, session: u64, k: u64) -> KeyframeRecord {
         cloud: points[..50].to_vec(),
         normals: vec![[0.0, 0.0, 1.0]; 50],
         global: vec![0.5; 4],
+        ring: None,
     }
 }
 
@@ -450,4 +451,62 @@ fn payload_files_are_named_by_records_and_orphans_are_swept() {
     // deleting the map takes its files
     store.delete_map("m").unwrap();
     assert!(!files.exists());
+}
+
+#[test]
+fn maps_from_before_ring_keep_scan_context_and_answer() {
+    use placemap::descriptor::DescriptorKind;
+    use placemap::service::{DescriptorParams, MapService};
+    let dir = tempfile::tempdir().unwrap();
+    copy_dir(&fixture_v1(), dir.path());
+    {
+        // a map as schema 4 stored it: Scan Context's table, no `kind`
+        let old = Store::open_at_version(dir.path(), 4).unwrap();
+        let params = "voxel = 0.5\nkeypoints = 1024\nupright_context = true\n\n\
+                      [descriptor]\nrings = 20\nsectors = 60\nmax_range = 80.0\n\
+                      sensor_height = 1.73\nsearch_radius = 3\nfull_search = false\n\
+                      ground = \"weight\"\n";
+        old.create_map("tabled", "hdl64", params).unwrap();
+    }
+    let svc = MapService::open(dir.path()).unwrap();
+    for name in ["fixture", "tabled"] {
+        let m = svc.map(name).unwrap();
+        assert_eq!(
+            m.params.descriptor.kind(),
+            DescriptorKind::ScanContext,
+            "{name}"
+        );
+    }
+    // migration 5 wrote the kind into the stored parameters
+    drop(svc);
+    let store = Store::open(dir.path()).unwrap();
+    let stored = store.map("tabled").unwrap().params;
+    assert!(stored.contains("kind = \"scan-context\""), "{stored}");
+    assert!(store.map("fixture").unwrap().params.is_empty());
+    drop(store);
+    // the fixture's map still answers a query, by Scan Context
+    let svc = MapService::open(dir.path()).unwrap();
+    let m = svc.map("fixture").unwrap();
+    assert_eq!(m.indexed_keyframes, 3);
+    assert!(matches!(
+        m.params.descriptor,
+        DescriptorParams::ScanContext(_)
+    ));
+    let probe = keyframe(
+        &Store::open(tempfile::tempdir().unwrap().path()).unwrap(),
+        1,
+        1,
+        1,
+    );
+    let cloud = PointCloud::from_points(probe.cloud.clone());
+    let found = svc.query("fixture", &cloud, 2).unwrap();
+    assert_eq!(found.len(), 2);
+    assert!(
+        found
+            .iter()
+            .all(|c| c.coarse_pose.is_some_and(|p| p.x.is_none()))
+    );
+    // and a new map beside it gets the default, RING
+    let made = svc.create_map("new", "hdl64").unwrap();
+    assert_eq!(made.params.descriptor.kind(), DescriptorKind::Ring);
 }

@@ -77,6 +77,7 @@ async fn both_transports_speak_tls_with_the_configured_certificate() {
         .create_map(placemap::server::grpc::pb::CreateMapRequest {
             name: "over-tls".into(),
             sensor: String::new(),
+            descriptor: String::new(),
         })
         .await
         .unwrap()

@@ -1,0 +1,438 @@
+//! RING on real scans and on simulated revisits: the invariances it is
+//! for, reverse and cross-session retrieval, and a RING map through both
+//! transports across a restart.
+
+use crate::common;
+
+use common::server::{Server, kitti_bytes, pose, scan};
+use placemap::PointCloud;
+use placemap::dataset::Dataset;
+use placemap::descriptor::{GlobalDescriptor, Ring, RingConfig, wrap_angle};
+use placemap::ground::{GroundConfig, GroundProbability};
+use placemap::index::{PlaceIndex, QueryOptions};
+use placemap::pose::{Pose, Trajectory};
+use placemap::server::grpc::pb;
+use placemap::sim::{SensorPreset, SimulateJob, simulate_dataset};
+use tonic::Code;
+
+/// The scan a sensor turned by `yaw` and standing at `t` (in the scan's
+/// frame) would see: p' = R(yaw)ᵀ (p − t).
+fn seen_from(c: &PointCloud, yaw: f32, t: [f32; 2]) -> PointCloud {
+    let (s, co) = yaw.sin_cos();
+    PointCloud::from_points(
+        c.points
+            .iter()
+            .map(|p| {
+                let (x, y) = (p[0] - t[0], p[1] - t[1]);
+                [co * x + s * y, -s * x + co * y, p[2]]
+            })
+            .collect(),
+    )
+}
+
+fn ground(cloud: &PointCloud) -> Vec<f32> {
+    GroundProbability::new(GroundConfig::preset(SensorPreset::Hdl64))
+        .unwrap()
+        .estimate(cloud)
+}
+
+#[test]
+fn a_real_scan_turned_and_shifted_gives_its_pose_and_is_nearest() {
+    let Some(data) = common::shared_data() else {
+        return;
+    };
+    let ds = Dataset::open(&data.join("kitti/00"), None).unwrap();
+    let ring = Ring::default();
+    let cfg = RingConfig::default();
+    let bin = 180.0 / cfg.angles as f32;
+    let descs: Vec<_> = (0..ds.len())
+        .map(|k| {
+            let c = ds.load(k).unwrap().cloud;
+            ring.describe(&c, Some(&ground(&c)))
+        })
+        .collect();
+    // real scans 0, 95 and 199, each under two motions
+    for (k, yaw_deg, t) in [
+        (0usize, 37.0f32, [2.0f32, -1.5f32]),
+        (0, -143.0, [-1.0, 2.5]),
+        (12, 180.0, [3.0, 0.0]),
+        (12, 71.0, [-2.0, -2.0]),
+        (15, -90.0, [0.5, 2.9]),
+        (15, 123.0, [-2.5, 1.0]),
+    ] {
+        let cloud = ds.load(k).unwrap().cloud;
+        let moved = seen_from(&cloud, yaw_deg.to_radians(), t);
+        let q = ring.describe(&moved, Some(&ground(&moved)));
+        let (d, yaw) = ring.distance(&q, &descs[k]);
+        let pose = ring.coarse_pose(&q, &descs[k], yaw.unwrap());
+        let yaw_err = wrap_angle(pose.yaw - yaw_deg.to_radians()).to_degrees();
+        assert!(
+            yaw_err.abs() <= bin,
+            "scan {k} at {yaw_deg}°: yaw {:.1}°, off by {yaw_err:.1}° (a bin is {bin}°)",
+            pose.yaw.to_degrees()
+        );
+        let (x, y) = (pose.x.unwrap(), pose.y.unwrap());
+        assert!(
+            (x - t[0]).abs() <= cfg.cell() && (y - t[1]).abs() <= cfg.cell(),
+            "scan {k} at {yaw_deg}°: x/y ({x:.2}, {y:.2}), true {t:?}"
+        );
+        for (j, other) in descs.iter().enumerate() {
+            if j != k {
+                let dj = ring.distance(&q, other).0;
+                assert!(
+                    d < dj,
+                    "scan {k} at {yaw_deg}°: {d:.4} to itself, {dj:.4} to scan {j}"
+                );
+            }
+        }
+    }
+}
+
+/// `poses[range]` of a trajectory to a KITTI file.
+fn stretch(t: &Trajectory, range: std::ops::Range<usize>, path: &std::path::Path) {
+    Trajectory {
+        poses: t.poses[range.clone()].to_vec(),
+        times: t.times.as_ref().map(|v| v[range].to_vec()),
+    }
+    .write_kitti(path)
+    .unwrap();
+}
+
+/// Two sessions of one world, simulated at `stride`: ROOT/00 and ROOT/01.
+fn two_sessions(a: &std::path::Path, b: &std::path::Path, root: &std::path::Path, stride: usize) {
+    let mut sensor = placemap::sim::LidarModel::preset(SensorPreset::Hdl64);
+    sensor.azimuth_steps = 900;
+    simulate_dataset(
+        &SimulateJob {
+            trajectory: a.to_path_buf(),
+            sessions: vec![b.to_path_buf()],
+            calib: None,
+            out: root.to_path_buf(),
+            sensor,
+            seed: 5,
+            stride,
+            frames: (0, None),
+            moving_cars: true,
+            overview: None,
+        },
+        false,
+    )
+    .unwrap();
+}
+
+/// Recall@1 of RING over the queries within `radius` of the map: each
+/// query's best keyframe, verified as the server ranks, within `radius`.
+fn recall_at_1(map: &Dataset, queries: &Dataset, radius: f64) -> (f64, usize) {
+    let ring = Ring::default();
+    let mut index: PlaceIndex<Ring, { placemap::descriptor::RING_KEY }> =
+        PlaceIndex::new(ring.clone());
+    let pos =
+        |ds: &Dataset, k: usize| ds.trajectory.as_ref().unwrap().poses[ds.scans[k].0].translation();
+    for k in 0..map.len() {
+        let c = map.load(k).unwrap().cloud;
+        index
+            .insert(k as u64, ring.describe(&c, Some(&ground(&c))))
+            .unwrap();
+    }
+    index.rebuild();
+    let (mut hits, mut n) = (0, 0);
+    for q in 0..queries.len() {
+        let at = pos(queries, q);
+        if !(0..map.len()).any(|k| (pos(map, k) - at).norm() <= radius) {
+            continue;
+        }
+        let c = queries.load(q).unwrap().cloud;
+        let d = ring.describe(&c, Some(&ground(&c)));
+        let opts = QueryOptions {
+            k: 1,
+            candidates: placemap::descriptor::ring::KEY_CANDIDATES,
+            exclude: None,
+        };
+        let top = index.query_verified(&d, opts, false, placemap::descriptor::ring::VERIFIED);
+        n += 1;
+        hits += top
+            .first()
+            .is_some_and(|b| (pos(map, b.id as usize) - at).norm() <= radius)
+            as usize;
+    }
+    (hits as f64 / n.max(1) as f64, n)
+}
+
+#[test]
+fn reverse_and_cross_session_revisits_are_retrieved() {
+    let Some(data) = common::shared_data() else {
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    // KITTI 08 drives frames 72–249 again the other way at 1620–1845
+    let k08 = common::kitti_lidar_poses(&data, "08");
+    let (a, b) = (tmp.path().join("a.txt"), tmp.path().join("b.txt"));
+    stretch(&k08, 60..260, &a);
+    stretch(&k08, 1610..1850, &b);
+    let root = tmp.path().join("08");
+    two_sessions(&a, &b, &root, 4);
+    let sim: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(root.join("01/sim.json")).unwrap()).unwrap();
+    assert_eq!(sim["time_offset_s"], 86_400.0, "{sim}");
+    let (map, queries) = (
+        Dataset::open(&root.join("00"), None).unwrap(),
+        Dataset::open(&root.join("01"), None).unwrap(),
+    );
+    let (r1, n) = recall_at_1(&map, &queries, 4.0);
+    assert!(n >= 30, "{n} reverse queries");
+    assert!(r1 >= 0.9, "reverse recall@1 {r1:.3} over {n}");
+
+    // MulRan: KAIST02 frames 4718–4981 drive KAIST01's 1000–1200, another day
+    let k1 = Trajectory::read(&data.join("mulran/kaist01_poses.txt"), None).unwrap();
+    let k2 = Trajectory::read(&data.join("mulran/kaist02_poses.txt"), None).unwrap();
+    stretch(&k1, 1000..1200, &a);
+    stretch(&k2, 4718..4982, &b);
+    let root = tmp.path().join("kaist");
+    two_sessions(&a, &b, &root, 5);
+    let (map, queries) = (
+        Dataset::open(&root.join("00"), None).unwrap(),
+        Dataset::open(&root.join("01"), None).unwrap(),
+    );
+    let (r1, n) = recall_at_1(&map, &queries, 4.0);
+    assert!(n >= 30, "{n} cross-session queries");
+    assert!(r1 >= 0.9, "cross-session recall@1 {r1:.3} over {n}");
+}
+
+fn pose_error(a: &[f64], b: &Pose) -> (f64, f64) {
+    let m: [f64; 12] = a.try_into().unwrap();
+    let e = b.inverse() * Pose::from_kitti(&m);
+    (e.rotation_angle_deg(), e.translation().norm())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_ring_map_over_both_transports_relocalizes_a_reverse_revisit() {
+    let Some(data) = common::shared_data() else {
+        return;
+    };
+    let k08 = common::kitti_lidar_poses(&data, "08");
+    let sim = placemap::sim::Simulator::new(
+        &k08,
+        placemap::sim::LidarModel::preset(SensorPreset::Hdl64),
+        3,
+        false,
+    );
+    let shot = |i: usize| {
+        let p = sim.render_pose(&k08.poses[i]);
+        (p, sim.scan(&p, k08.time(i), i as u64).cloud)
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path(), &[]);
+    let mut g = server.grpc().await;
+
+    // a bad descriptor, both ways, names what is allowed
+    let bad = server.http(
+        "POST",
+        "/v1/maps",
+        Some("application/json"),
+        br#"{"name": "x", "descriptor": "m2dp"}"#,
+    );
+    assert_eq!(bad.status, 400);
+    let said = String::from_utf8_lossy(&bad.body).to_string();
+    assert!(said.contains("ring or scan-context"), "{said}");
+    let bad = g
+        .create_map(pb::CreateMapRequest {
+            name: "x".into(),
+            sensor: String::new(),
+            descriptor: "m2dp".into(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(bad.code(), Code::InvalidArgument);
+    assert!(bad.message().contains("ring or scan-context"), "{bad:?}");
+
+    // one RING map over REST, one over gRPC, and the default
+    let made = server.http(
+        "POST",
+        "/v1/maps",
+        Some("application/json"),
+        br#"{"name": "rest", "sensor": "hdl64", "descriptor": "ring"}"#,
+    );
+    assert_eq!(made.status, 201, "{}", String::from_utf8_lossy(&made.body));
+    assert_eq!(made.json().unwrap()["params"]["descriptor"]["kind"], "ring");
+    let m = g
+        .create_map(pb::CreateMapRequest {
+            name: "grpc".into(),
+            sensor: "hdl64".into(),
+            descriptor: "ring".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(m.descriptor, "ring");
+    let sc = g
+        .create_map(pb::CreateMapRequest {
+            name: "sc".into(),
+            sensor: String::new(),
+            descriptor: "scan-context".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(sc.descriptor, "scan-context");
+
+    // frames 72–249 of 08 every 12th; the revisit at 1700 drives them back
+    let frames: Vec<usize> = (72..=249).step_by(12).collect();
+    use pb::upload_session_request::Item;
+    let mut msgs = vec![pb::UploadSessionRequest {
+        item: Some(Item::Start(pb::SessionStart {
+            map: "grpc".into(),
+            source: "tests/it/ring.rs".into(),
+        })),
+    }];
+    for &i in &frames {
+        let (p, cloud) = shot(i);
+        msgs.push(pb::UploadSessionRequest {
+            item: Some(Item::Keyframe(pb::KeyframeUpload {
+                scan: scan(kitti_bytes(&cloud)),
+                pose: pose(&p),
+                time: k08.time(i),
+            })),
+        });
+    }
+    let summary = g
+        .upload_session(tokio_stream::iter(msgs))
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(summary.session.unwrap().complete);
+    let (truth, query) = shot(1700);
+    let nearest = frames
+        .iter()
+        .map(|&i| (k08.poses[i].translation() - truth.translation()).norm())
+        .fold(f64::INFINITY, f64::min);
+    assert!(nearest < 6.0, "the revisit is {nearest:.1} m from the map");
+    let heading = (truth.yaw() - shot(frames[frames.len() / 2]).0.yaw()).to_degrees();
+    assert!(
+        ((heading + 540.0) % 360.0 - 180.0).abs() > 150.0,
+        "not a reverse revisit: {heading:.0}°"
+    );
+    let body = kitti_bytes(&query);
+    let ask = |server: &Server| {
+        let q = server.http(
+            "POST",
+            "/v1/maps/grpc/query?k=3",
+            Some("application/octet-stream"),
+            &body,
+        );
+        assert_eq!(q.status, 200, "{}", String::from_utf8_lossy(&q.body));
+        let q = q.json().unwrap();
+        let r = server.http(
+            "POST",
+            "/v1/maps/grpc/relocalize?k=5",
+            Some("application/octet-stream"),
+            &body,
+        );
+        assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+        (q, r.json().unwrap())
+    };
+    let (q, r) = ask(&server);
+    let best = &q["candidates"][0];
+    let coarse = &best["coarse_pose"];
+    for key in ["yaw", "x", "y"] {
+        assert!(coarse[key].is_number(), "coarse_pose lacks {key}: {q}");
+    }
+    // the coarse pose is the query in the keyframe's frame: check it
+    let kf_pose: [f64; 12] = serde_json::from_value(best["pose"].clone()).unwrap();
+    let rel = Pose::from_kitti(&kf_pose).inverse() * truth;
+    let yaw_err = (coarse["yaw"].as_f64().unwrap() - rel.yaw()).to_degrees();
+    assert!(
+        ((yaw_err + 540.0) % 360.0 - 180.0).abs() < 6.0,
+        "coarse yaw off by {yaw_err:.1}°: {coarse}"
+    );
+    let dx = coarse["x"].as_f64().unwrap() - rel.translation().x;
+    let dy = coarse["y"].as_f64().unwrap() - rel.translation().y;
+    assert!(
+        dx.hypot(dy) < 2.0,
+        "coarse x/y off by {:.2} m: {coarse}",
+        dx.hypot(dy)
+    );
+    let m: Vec<f64> = serde_json::from_value(r["pose"].clone()).unwrap();
+    let (rot, te) = pose_error(&m, &truth);
+    assert!(
+        rot < 1.0 && te < 0.3,
+        "relocalized off by {rot:.3}°, {te:.3} m"
+    );
+    // gRPC's query carries the same coarse pose
+    let gq = g
+        .query(pb::QueryRequest {
+            map: "grpc".into(),
+            scan: scan(body.clone()),
+            k: 3,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let gc = gq.candidates[0].coarse_pose.unwrap();
+    assert_eq!(gq.candidates[0].keyframe, best["keyframe"]);
+    assert!((gc.yaw as f64 - coarse["yaw"].as_f64().unwrap()).abs() < 1e-6);
+    assert!(gc.x.is_some() && gc.y.is_some());
+    let kf = g
+        .get_keyframe(pb::GetKeyframeRequest {
+            map: "grpc".into(),
+            id: summary.keyframes[0],
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(kf.ring_key.len(), placemap::descriptor::RING_KEY);
+
+    // a restart answers the same
+    server.stop();
+    let server = Server::start(dir.path(), &[]);
+    let (q2, r2) = ask(&server);
+    assert_eq!(q2["candidates"], q["candidates"]);
+    assert_eq!(r2["keyframe"], r["keyframe"]);
+    let m2: Vec<f64> = serde_json::from_value(r2["pose"].clone()).unwrap();
+    assert!(
+        m.iter().zip(&m2).all(|(a, b)| (a - b).abs() < 1e-9),
+        "{m:?} {m2:?}"
+    );
+    let maps = server
+        .http("GET", "/v1/maps/rest", None, b"")
+        .json()
+        .unwrap();
+    assert_eq!(maps["params"]["descriptor"]["kind"], "ring");
+    let maps = server.http("GET", "/v1/maps/sc", None, b"").json().unwrap();
+    assert_eq!(maps["params"]["descriptor"]["kind"], "scan-context");
+}
+
+#[test]
+#[ignore]
+fn scratch_distances() {
+    let data = common::shared_data().unwrap();
+    let ds = Dataset::open(&data.join("kitti/00"), None).unwrap();
+    let ring = Ring::default();
+    let c12 = ds.load(12).unwrap().cloud;
+    let c13 = ds.load(13).unwrap().cloud;
+    let d12 = ring.describe(&c12, Some(&ground(&c12)));
+    let d13 = ring.describe(&c13, Some(&ground(&c13)));
+    let d12n = ring.describe(&c12, None);
+    eprintln!(
+        "12 vs 13: {:.4}; 12 vs itself without P_G {:.4}",
+        ring.distance(&d12, &d13).0,
+        ring.distance(&d12, &d12n).0
+    );
+    for (yaw, t) in [
+        (0.0f32, [0.0f32, 0.0f32]),
+        (71.0, [0.0, 0.0]),
+        (72.0, [0.0, 0.0]),
+        (0.0, [-2.0, -2.0]),
+        (0.0, [-0.5, 0.0]),
+        (71.0, [-2.0, -2.0]),
+    ] {
+        let m = seen_from(&c12, yaw.to_radians(), t);
+        let q = ring.describe(&m, Some(&ground(&m)));
+        let q0 = ring.describe(&m, Some(&ground(&c12)));
+        eprintln!(
+            "yaw {yaw} t {t:?}: to 12 {:.4} (same P_G {:.4}), to 13 {:.4}",
+            ring.distance(&q, &d12).0,
+            ring.distance(&q0, &d12).0,
+            ring.distance(&q, &d13).0
+        );
+    }
+}
