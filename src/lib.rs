@@ -4,8 +4,10 @@
 //!
 //! 1. [`cloud`], [`io`], [`voxel`]: a scan arrives as a point cloud;
 //! 2. [`ground`]: every point gets its ground probability P_G;
-//! 3. [`descriptor`]: a global descriptor (Scan Context) of the scan;
-//! 4. [`index`]: the map's keyframes nearest to it, re-ranked;
+//! 3. [`descriptor`]: a global descriptor of the scan, RING (invariant to
+//!    yaw and translation, and giving both back) or Scan Context;
+//! 4. [`index`]: the map's keyframes nearest to it, re-ranked, each with a
+//!    coarse 3-DoF pose that seeds step 7;
 //! 5. [`features`]: keypoints with local features F;
 //! 6. [`uot`]: the unbalanced transport plan between query and candidates;
 //! 7. [`relocalize`]: NFC weights, weighted Kabsch ([`registration`]), ICP,

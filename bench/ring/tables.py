@@ -9,8 +9,10 @@ out = sys.argv[1]
 
 
 def load(name):
-    path = os.path.join(out, name)
-    return json.load(open(path)) if os.path.exists(path) else None
+    try:
+        return json.load(open(os.path.join(out, name)))
+    except (OSError, ValueError):  # not run (yet)
+        return None
 
 
 seeds = sorted({p.rsplit("-s", 1)[1][:-5] for p in glob.glob(os.path.join(out, "pr-ring-*-s*.json"))})

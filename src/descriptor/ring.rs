@@ -5,7 +5,11 @@
 //! 1. A bird's-eye occupancy image of the scan's non-ground points (P_G ≤
 //!    0.5, above their block's ground), over a disc (a square's corners
 //!    would turn in and out of view with the yaw).
-//! 2. Its Radon transform, a sinogram of angle θ ∈ [0, π) × offset ρ. A
+//! 2. Its Radon transform, a sinogram of angle θ ∈ [0, π) × offset ρ,
+//!    each occupied cell a unit mass at its points' centroid (which turns
+//!    with the scan, where a cell's centre turns with the grid), each
+//!    angle bin the mean of four angles across it (one sample a bin
+//!    aliases, and a yaw between bins then costs more than it should). A
 //!    yaw α of the scan shifts it by α along θ; a translation t shifts the
 //!    row at θ by t·(cos θ, sin θ) along ρ.
 //! 3. The magnitude of each row's DFT along ρ (log-compressed): the shift
@@ -26,7 +30,9 @@
 //!
 //! Choices, measured with `placemap eval place-recognition --descriptor
 //! ring --brute-force --skip-protocol2 --ring-config F` on simulated KITTI
-//! 08 (seed 11, stride 3, 108 reverse revisits; Protocol 1 AP / R@1):
+//! 08 (seed 11, stride 3, 108 reverse revisits; Protocol 1 AP / R@1; the
+//! first ones before centroids and oversampling, which then took a real
+//! scan turned by 71° from 0.079 to 0.051 of distance to itself):
 //! - **Occupancy, not height**: 0.855 / 0.870 against 0.789 / 0.806 for the
 //!   highest point above the ground (RING's own choice too): a tall
 //!   building seen from its other side is partly hidden, and heights
@@ -128,6 +134,9 @@ pub struct RingDescriptor {
     pub bev: Vec<u8>,
 }
 
+/// Radon angles averaged into each angle bin ([`Ring::spectrum`]).
+const OVERSAMPLE: usize = 4;
+
 /// Whether cell `k` of a packed image is occupied.
 fn occupied(bev: &[u8], k: usize) -> bool {
     bev.get(k / 8).is_some_and(|b| b & (1 << (k % 8)) != 0)
@@ -183,7 +192,14 @@ impl Ring {
     /// The bird's-eye occupancy image, packed: cells inside the disc where
     /// a non-ground point lies above its local ground (the mean ground
     /// height of its 8 × 8-cell block).
-    fn bird_eye(&self, cloud: &PointCloud, ground_prob: Option<&[f32]>) -> Vec<u8> {
+    /// Also each occupied cell's centroid (m), where the Radon transform
+    /// puts its mass: a cell's centre would move with the grid, not with
+    /// the scan, when the scan turns.
+    fn bird_eye(
+        &self,
+        cloud: &PointCloud,
+        ground_prob: Option<&[f32]>,
+    ) -> (Vec<u8>, Vec<[f32; 2]>) {
         let c = &self.config;
         let n = c.cells;
         let cell = c.cell();
@@ -219,6 +235,7 @@ impl Ring {
             })
             .collect();
         let mut bits = vec![0u8; (n * n).div_ceil(8)];
+        let mut sums = vec![(0.0f64, 0.0f64, 0u32); n * n];
         let r2 = c.range * c.range;
         for (i, p) in cloud.points.iter().enumerate() {
             if pg(i) > c.ground_threshold || p[0] * p[0] + p[1] * p[1] >= r2 {
@@ -228,9 +245,16 @@ impl Ring {
             if p[2] > level[(ix / BLOCK) * nb + iy / BLOCK] {
                 let k = ix * n + iy;
                 bits[k / 8] |= 1 << (k % 8);
+                let s = &mut sums[k];
+                (s.0, s.1, s.2) = (s.0 + p[0] as f64, s.1 + p[1] as f64, s.2 + 1);
             }
         }
-        bits
+        let centroids = sums
+            .iter()
+            .filter(|s| s.2 > 0)
+            .map(|s| [(s.0 / s.2 as f64) as f32, (s.1 / s.2 as f64) as f32])
+            .collect();
+        (bits, centroids)
     }
 
     /// A cell's centre (m).
@@ -242,21 +266,30 @@ impl Ring {
         )
     }
 
-    /// The translation-invariant spectrum of the image's sinogram,
-    /// log-compressed, frequency-major.
-    fn spectrum(&self, bev: &[u8]) -> Vec<f32> {
+    /// The translation-invariant spectrum of the sinogram of the occupied
+    /// cells (unit mass each, at its centroid), log-compressed,
+    /// frequency-major.
+    fn spectrum(&self, centroids: &[[f32; 2]]) -> Vec<f32> {
         let c = &self.config;
         let (n, na, nf) = (c.cells, c.angles, c.frequencies);
         let cell = c.cell();
-        let dirs: Vec<(f32, f32)> = (0..na)
-            .map(|a| (std::f32::consts::PI * a as f32 / na as f32).sin_cos())
+        // each angle bin is the mean of OVERSAMPLE angles across it: a
+        // yaw between two bins then moves the spectrum smoothly, where
+        // one sample a bin would alias (on a real scan turned by 71°, a
+        // bin and a third, the distance to itself was 0.071 with one)
+        let fine = na * OVERSAMPLE;
+        let dirs: Vec<(f32, f32)> = (0..fine)
+            .map(|a| {
+                let centre = (a % OVERSAMPLE) as f32 + 0.5 - OVERSAMPLE as f32 / 2.0;
+                let bin = (a / OVERSAMPLE) as f32 + centre / OVERSAMPLE as f32;
+                (std::f32::consts::PI * bin / na as f32).sin_cos()
+            })
             .map(|(s, co)| (co, s))
             .collect();
         // the Radon transform by splatting each occupied cell onto every
         // angle's offset axis, split linearly between the two nearest bins
-        let mut sino = vec![0.0f32; na * n];
-        for k in (0..n * n).filter(|&k| occupied(bev, k)) {
-            let (x, y) = self.centre(k / n, k % n);
+        let mut sino = vec![0.0f32; fine * n];
+        for &[x, y] in centroids {
             for (a, &(co, s)) in dirs.iter().enumerate() {
                 let rho = (x * co + y * s + c.range) / cell - 0.5;
                 let lo = rho.floor();
@@ -274,15 +307,17 @@ impl Ring {
         let mut out = vec![0.0f32; nf * na];
         let mut spec = self.plans.offsets.make_output_vec();
         let mut scratch = self.plans.offsets.make_scratch_vec();
-        for a in 0..na {
+        for a in 0..fine {
             let row = &mut sino[a * n..(a + 1) * n];
             // lengths are the plan's own, so this cannot fail
             let _ = self
                 .plans
                 .offsets
                 .process_with_scratch(row, &mut spec, &mut scratch);
+            let bin = a / OVERSAMPLE;
             for f in 0..nf {
-                out[f * na + a] = spec.get(f + 1).map_or(0.0, |z| z.norm().ln_1p());
+                out[f * na + bin] +=
+                    spec.get(f + 1).map_or(0.0, |z| z.norm().ln_1p()) / OVERSAMPLE as f32;
             }
         }
         out
@@ -506,8 +541,8 @@ impl GlobalDescriptor for Ring {
     type Descriptor = RingDescriptor;
 
     fn describe(&self, cloud: &PointCloud, ground_prob: Option<&[f32]>) -> RingDescriptor {
-        let bev = self.bird_eye(cloud, ground_prob);
-        self.from_parts(self.spectrum(&bev), bev)
+        let (bev, centroids) = self.bird_eye(cloud, ground_prob);
+        self.from_parts(self.spectrum(&centroids), bev)
     }
 
     /// The correlation's distance plus `translation_weight` a metre of

@@ -382,6 +382,33 @@ fn a_server_with_the_default_model_builds_and_relocalizes_a_learned_map() {
     // the learned map is still served beside it
     let m = ok(&server.http("GET", "/v1/maps/learned", None, b""), "map");
     assert_eq!(m["params"]["retrieval"], "netvlad", "{m}");
+    // a request's descriptor picks the handcrafted retrieval
+    let made = server.http(
+        "POST",
+        "/v1/maps",
+        Some("application/json"),
+        br#"{"name": "named", "descriptor": "ring"}"#,
+    );
+    assert_eq!(made.status, 201, "{}", String::from_utf8_lossy(&made.body));
+    let made = made.json().unwrap();
+    assert_eq!(made["params"]["retrieval"], "ring", "{made}");
+    assert_eq!(made["params"]["descriptor"]["kind"], "ring", "{made}");
+    server.stop();
+
+    // with no setting, learned maps retrieve by RING (NetVLAD trails it on
+    // the README's tables), with the model's features
+    let server = Server::start(dir.path(), &[("PLACEMAP_MODEL", "default")]);
+    let made = server.http(
+        "POST",
+        "/v1/maps",
+        Some("application/json"),
+        br#"{"name": "plain"}"#,
+    );
+    assert_eq!(made.status, 201, "{}", String::from_utf8_lossy(&made.body));
+    let made = made.json().unwrap();
+    assert_eq!(made["params"]["retrieval"], "ring", "{made}");
+    assert_eq!(made["params"]["descriptor"]["kind"], "ring", "{made}");
+    assert_eq!(made["params"]["model"]["source"], "default", "{made}");
     server.stop();
 }
 

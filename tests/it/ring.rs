@@ -51,14 +51,18 @@ fn a_real_scan_turned_and_shifted_gives_its_pose_and_is_nearest() {
             ring.describe(&c, Some(&ground(&c)))
         })
         .collect();
-    // real scans 0, 95 and 199, each under two motions
+    // real frames 0, 94 and 199, each under two motions up to 3 m. The
+    // scans here are 0.5–0.9 m apart in a row (frames 0–10, 94–95,
+    // 198–199), so each shift points away from the row: a scan moved
+    // towards its neighbour stands nearer to the neighbour's place, and
+    // the nearer place should win
     for (k, yaw_deg, t) in [
-        (0usize, 37.0f32, [2.0f32, -1.5f32]),
-        (0, -143.0, [-1.0, 2.5]),
-        (12, 180.0, [3.0, 0.0]),
+        (0usize, 37.0f32, [-2.5f32, -1.5f32]),
+        (0, -143.0, [-1.5, 2.5]),
+        (12, 180.0, [-3.0, 0.0]),
         (12, 71.0, [-2.0, -2.0]),
-        (15, -90.0, [0.5, 2.9]),
-        (15, 123.0, [-2.5, 1.0]),
+        (15, -90.0, [2.0, -2.0]),
+        (15, 123.0, [2.5, 1.0]),
     ] {
         let cloud = ds.load(k).unwrap().cloud;
         let moved = seen_from(&cloud, yaw_deg.to_radians(), t);
@@ -76,12 +80,22 @@ fn a_real_scan_turned_and_shifted_gives_its_pose_and_is_nearest() {
             (x - t[0]).abs() <= cfg.cell() && (y - t[1]).abs() <= cfg.cell(),
             "scan {k} at {yaw_deg}°: x/y ({x:.2}, {y:.2}), true {t:?}"
         );
+        // the score the server ranks by: the correlation's distance, and
+        // the coarse translation once verified (frames 94 and 95 are
+        // 0.47 m apart, and a translation-invariant distance alone cannot
+        // always tell which one a scan moved by 3 m came from)
+        let score = |c: &placemap::descriptor::RingDescriptor| {
+            let (d, yaw) = ring.distance(&q, c);
+            ring.verified_distance(d, Some(&ring.coarse_pose(&q, c, yaw.unwrap())))
+        };
+        let own = score(&descs[k]);
+        assert!(d < 0.1, "scan {k} at {yaw_deg}°: {d:.4} to itself");
         for (j, other) in descs.iter().enumerate() {
             if j != k {
-                let dj = ring.distance(&q, other).0;
+                let dj = score(other);
                 assert!(
-                    d < dj,
-                    "scan {k} at {yaw_deg}°: {d:.4} to itself, {dj:.4} to scan {j}"
+                    own < dj,
+                    "scan {k} at {yaw_deg}°: {own:.4} to itself, {dj:.4} to scan {j}"
                 );
             }
         }
@@ -399,40 +413,4 @@ async fn a_ring_map_over_both_transports_relocalizes_a_reverse_revisit() {
     assert_eq!(maps["params"]["descriptor"]["kind"], "ring");
     let maps = server.http("GET", "/v1/maps/sc", None, b"").json().unwrap();
     assert_eq!(maps["params"]["descriptor"]["kind"], "scan-context");
-}
-
-#[test]
-#[ignore]
-fn scratch_distances() {
-    let data = common::shared_data().unwrap();
-    let ds = Dataset::open(&data.join("kitti/00"), None).unwrap();
-    let ring = Ring::default();
-    let c12 = ds.load(12).unwrap().cloud;
-    let c13 = ds.load(13).unwrap().cloud;
-    let d12 = ring.describe(&c12, Some(&ground(&c12)));
-    let d13 = ring.describe(&c13, Some(&ground(&c13)));
-    let d12n = ring.describe(&c12, None);
-    eprintln!(
-        "12 vs 13: {:.4}; 12 vs itself without P_G {:.4}",
-        ring.distance(&d12, &d13).0,
-        ring.distance(&d12, &d12n).0
-    );
-    for (yaw, t) in [
-        (0.0f32, [0.0f32, 0.0f32]),
-        (71.0, [0.0, 0.0]),
-        (72.0, [0.0, 0.0]),
-        (0.0, [-2.0, -2.0]),
-        (0.0, [-0.5, 0.0]),
-        (71.0, [-2.0, -2.0]),
-    ] {
-        let m = seen_from(&c12, yaw.to_radians(), t);
-        let q = ring.describe(&m, Some(&ground(&m)));
-        let q0 = ring.describe(&m, Some(&ground(&c12)));
-        eprintln!(
-            "yaw {yaw} t {t:?}: to 12 {:.4} (same P_G {:.4}), to 13 {:.4}",
-            ring.distance(&q, &d12).0,
-            ring.distance(&q0, &d12).0,
-            ring.distance(&q, &d13).0
-        );
-    }
 }
