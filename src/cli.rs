@@ -497,8 +497,8 @@ pub struct PlaceRecognitionArgs {
     pub brute_force: bool,
     /// Re-rank each query's best N by the verified distance (RING: with
     /// its coarse translation), as the server does: RING 5 unless given;
-    /// 0 for the descriptor's distance alone. Protocol 2 scores pairs by
-    /// the distance alone.
+    /// 0 for the descriptor's distance alone. Protocol 2 then verifies
+    /// each query's best N pairs and ranks them before its other pairs.
     #[arg(long)]
     pub verify: Option<usize>,
     /// Search all 60 column shifts, not ±3 around the sector-key alignment.

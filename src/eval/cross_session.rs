@@ -140,10 +140,10 @@ pub fn evaluate(
     let bar = progress_bar(map.len() as u64, progress);
     bar.set_message("mapping");
     let t = std::time::Instant::now();
-    for k in 0..map.len() {
+    for (k, &pose) in map_poses.iter().enumerate() {
         let frame = map.load(k)?;
         let time = frame.time.unwrap_or(k as f64);
-        service.add_keyframe("eval", session.id, &frame.cloud, map_poses[k], time)?;
+        service.add_keyframe("eval", session.id, &frame.cloud, pose, time)?;
         bar.inc(1);
     }
     service.complete_session("eval", session.id)?;

@@ -43,9 +43,10 @@ pub struct PlaceRecognitionConfig {
     pub candidates: usize,
     /// Protocol 1 over every database frame instead of the index's candidates.
     pub brute_force: bool,
-    /// Top candidates re-ranked by the verified distance (RING's aligned
-    /// images), as the server ranks a query's; 0 for the descriptor's
-    /// distance alone.
+    /// Top candidates re-ranked by the verified distance (RING's, with its
+    /// coarse translation), as the server ranks a query's; in Protocol 2,
+    /// each query's best pairs by distance are verified and ranked before
+    /// the rest. 0: the descriptor's distance alone.
     pub verify: usize,
     pub revisit_radius: f64,
     pub min_gap: usize,
@@ -146,6 +147,10 @@ pub fn evaluate_learned(
     evaluate_with::<_, LEARNED_KEY>(ds, &cfg, NetVlad(model), true, &name, progress)
 }
 
+/// What Protocol 2 adds to the distance of a pair it did not verify, to
+/// rank it after every verified one (verified distances stay below 3).
+const UNVERIFIED: f32 = 10.0;
+
 /// The learned descriptor's length.
 const LEARNED_KEY: usize = 256;
 
@@ -245,10 +250,24 @@ fn evaluate_with<G: GlobalDescriptor + Clone, const K: usize>(
             .into_par_iter()
             .map(|i| {
                 let js = 0..i.saturating_sub(cfg.min_gap);
-                let scores = js
+                let found: Vec<(f32, Option<f32>)> = js
                     .clone()
-                    .map(|j| -sc.distance(&descs[i], &descs[j]).0)
+                    .map(|j| sc.distance(&descs[i], &descs[j]))
                     .collect();
+                let mut scores: Vec<f32> = found.iter().map(|f| -f.0).collect();
+                if cfg.verify > 0 {
+                    // as the server ranks: the query's best `verify` pairs
+                    // verified by their coarse pose, every other pair after
+                    // them (a score it could not confirm)
+                    let mut order: Vec<usize> = (0..found.len()).collect();
+                    order.sort_by(|&a, &b| found[a].0.total_cmp(&found[b].0));
+                    scores.iter_mut().for_each(|v| *v -= UNVERIFIED);
+                    for &j in order.iter().take(cfg.verify) {
+                        let (d, yaw) = found[j];
+                        let coarse = yaw.map(|y| sc.coarse_pose(&descs[i], &descs[j], y));
+                        scores[j] = -sc.verified_distance(d, coarse.as_ref());
+                    }
+                }
                 let labels = js.map(|j| near(i, j)).collect();
                 bar.inc(1);
                 (scores, labels)
