@@ -4,6 +4,7 @@
 
 use crate::common;
 
+use common::pose_error;
 use common::server::{Server, kitti_bytes, pose, scan};
 use placemap::PointCloud;
 use placemap::dataset::Dataset;
@@ -16,16 +17,17 @@ use placemap::sim::{SensorPreset, SimulateJob, simulate_dataset};
 use tonic::Code;
 
 /// The scan a sensor turned by `yaw` and standing at `t` (in the scan's
-/// frame) would see: p' = R(yaw)ᵀ (p − t).
+/// frame) would see: the points in the frame of that pose.
 fn seen_from(c: &PointCloud, yaw: f32, t: [f32; 2]) -> PointCloud {
-    let (s, co) = yaw.sin_cos();
+    let sensor = Pose::from_parts(
+        nalgebra::Vector3::new(t[0] as f64, t[1] as f64, 0.0),
+        nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.0, yaw as f64),
+    )
+    .inverse();
     PointCloud::from_points(
         c.points
             .iter()
-            .map(|p| {
-                let (x, y) = (p[0] - t[0], p[1] - t[1]);
-                [co * x + s * y, -s * x + co * y, p[2]]
-            })
+            .map(|&p| sensor.transform_point(p))
             .collect(),
     )
 }
@@ -210,12 +212,6 @@ fn reverse_and_cross_session_revisits_are_retrieved() {
     let (r1, n) = recall_at_1(&map, &queries, 4.0);
     assert!(n >= 30, "{n} cross-session queries");
     assert!(r1 >= 0.9, "cross-session recall@1 {r1:.3} over {n}");
-}
-
-fn pose_error(a: &[f64], b: &Pose) -> (f64, f64) {
-    let m: [f64; 12] = a.try_into().unwrap();
-    let e = b.inverse() * Pose::from_kitti(&m);
-    (e.rotation_angle_deg(), e.translation().norm())
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

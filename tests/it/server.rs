@@ -7,6 +7,7 @@
 
 use crate::common;
 
+use common::pose_error;
 use common::server::{Server, http, kitti_bytes, pose, pose_param, scan};
 use placemap::PointCloud;
 use placemap::pose::Pose;
@@ -35,12 +36,6 @@ impl Drive {
             self.sim.scan(&pose, self.traj.time(i), i as u64).cloud,
         )
     }
-}
-
-fn pose_error(a: &[f64], b: &Pose) -> (f64, f64) {
-    let m: [f64; 12] = a.try_into().unwrap();
-    let e = b.inverse() * Pose::from_kitti(&m);
-    (e.rotation_angle_deg(), e.translation().norm())
 }
 
 fn upload_messages(drive: &Drive, map: &str, frames: &[usize]) -> Vec<pb::UploadSessionRequest> {

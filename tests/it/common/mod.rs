@@ -23,6 +23,14 @@ pub fn shared_data() -> Option<PathBuf> {
     None
 }
 
+/// How far a pose's 12 numbers (an answer) are from the truth: degrees and
+/// metres.
+pub fn pose_error(a: &[f64], truth: &placemap::Pose) -> (f64, f64) {
+    let m: [f64; 12] = a.try_into().unwrap();
+    let e = truth.inverse() * placemap::Pose::from_kitti(&m);
+    (e.rotation_angle_deg(), e.translation().norm())
+}
+
 /// A tiny sensor so that simulator tests stay fast in debug builds.
 pub fn tiny_sensor() -> placemap::sim::LidarModel {
     let mut m = placemap::sim::LidarModel::preset(placemap::sim::SensorPreset::Hdl64);
