@@ -1800,11 +1800,7 @@ fn eval_place_recognition(a: PlaceRecognitionArgs, progress: bool) -> Result<()>
 
 fn bench_scan_context(scans: &Path, sizes: &[usize], queries: usize, as_json: bool) -> Result<()> {
     use crate::sim::noise::SimRng;
-    // as the server's maps describe: heights weighted by 1 − P_G
-    let sc = ScanContext::new(ScanContextConfig {
-        ground: GroundMode::Weight,
-        ..Default::default()
-    });
+    let sc = ScanContext::new(ScanContextConfig::for_maps());
     // synthetic keyframes: real descriptors, rolled to a random heading,
     // with bins perturbed, so that keys spread like a large map's
     let synth = |sc: &ScanContext, seeds: &[ScanContextDescriptor], rng: &mut SimRng| {

@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 use rayon::prelude::*;
 
 use crate::cloud::PointCloud;
-use crate::math::fast_atan2;
+use crate::math::{fast_atan2, wrap_angle};
 
 pub use ring::{Ring, RingConfig, RingDescriptor};
 
@@ -34,16 +34,6 @@ pub struct CoarsePose {
     /// How strongly the descriptor agrees with this pose (RING: the phase
     /// correlation's peak; 0 when it cannot tell).
     pub agreement: f32,
-}
-
-/// An angle brought into (−π, π].
-pub fn wrap_angle(a: f32) -> f32 {
-    let t = std::f32::consts::TAU;
-    let mut a = a.rem_euclid(t);
-    if a > std::f32::consts::PI {
-        a -= t;
-    }
-    a
 }
 
 /// A global place descriptor.
@@ -164,6 +154,17 @@ impl Default for ScanContextConfig {
             search_radius: 3,
             full_search: false,
             ground: GroundMode::Keep,
+        }
+    }
+}
+
+impl ScanContextConfig {
+    /// What maps are made with: heights weighted by 1 − P_G, which is what
+    /// makes the ring-key stage work (the README's place-recognition table).
+    pub fn for_maps() -> ScanContextConfig {
+        ScanContextConfig {
+            ground: GroundMode::Weight,
+            ..Default::default()
         }
     }
 }

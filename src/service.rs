@@ -16,8 +16,8 @@ use serde::Serialize;
 use crate::cloud::PointCloud;
 use crate::descriptor::ring;
 use crate::descriptor::{
-    CoarsePose, DescriptorKind, GlobalDescriptor, GroundMode, RING_KEY, Ring, RingConfig, SC_KEY,
-    ScanContext, ScanContextConfig,
+    CoarsePose, DescriptorKind, GlobalDescriptor, RING_KEY, Ring, RingConfig, SC_KEY, ScanContext,
+    ScanContextConfig,
 };
 use crate::error::{Error, Result};
 use crate::ground::{GroundConfig, GroundProbability};
@@ -85,10 +85,9 @@ impl DescriptorParams {
     /// A kind's parameters as this build makes them for new maps.
     pub fn new(kind: DescriptorKind) -> DescriptorParams {
         match kind {
-            DescriptorKind::ScanContext => DescriptorParams::ScanContext(ScanContextConfig {
-                ground: GroundMode::Weight,
-                ..Default::default()
-            }),
+            DescriptorKind::ScanContext => {
+                DescriptorParams::ScanContext(ScanContextConfig::for_maps())
+            }
             DescriptorKind::Ring => DescriptorParams::Ring(RingConfig::default()),
         }
     }
@@ -364,9 +363,11 @@ struct MapState {
 pub struct Candidate {
     pub keyframe: u64,
     pub session: u64,
-    /// The descriptor's exact distance in [0, 1], lower is closer (RING:
-    /// (1 − the best normalised correlation) / 2; Scan Context: 1 − the
-    /// mean column cosine; NetVLAD: (1 − cos) / 2).
+    /// The score the candidates are ranked by, lower is closer: the
+    /// descriptor's distance in [0, 1] (RING: (1 − the best normalised
+    /// correlation) / 2; Scan Context: 1 − the mean column cosine; NetVLAD:
+    /// (1 − cos) / 2), plus for RING its verification (0.02 a metre of
+    /// coarse translation), which can take it past 1.
     pub score: f64,
     /// The keyframe's LiDAR pose in the map frame (KITTI's 12 numbers).
     pub pose: [f64; 12],

@@ -583,7 +583,7 @@ impl GlobalDescriptor for Ring {
             let (t, peak) = self.phase_correlate(self.turned(&q.bev, y), &cand);
             if best.as_ref().is_none_or(|b| peak > b.agreement) {
                 best = Some(CoarsePose {
-                    yaw: super::wrap_angle(y),
+                    yaw: crate::math::wrap_angle(y),
                     x: Some(t[0]),
                     y: Some(t[1]),
                     agreement: peak,
@@ -667,7 +667,7 @@ mod tests {
             let (d, y) = ring.distance(&q, &cand);
             assert!(d < 0.05, "{deg}°: distance {d}");
             let pose = ring.coarse_pose(&q, &cand, y.unwrap());
-            let err = super::super::wrap_angle(pose.yaw - yaw).to_degrees();
+            let err = crate::math::wrap_angle(pose.yaw - yaw).to_degrees();
             assert!(
                 err.abs() <= 3.0,
                 "{deg}°: yaw {} off by {err}",

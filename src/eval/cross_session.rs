@@ -10,13 +10,12 @@
 //! frame ranges of one sequence (KITTI 08's later frames drive its earlier
 //! streets the other way).
 
-use std::path::Path;
-
 use serde::Serialize;
 
 use crate::dataset::Dataset;
 use crate::descriptor::DescriptorKind;
 use crate::error::{Error, Result};
+use crate::math::wrap_deg;
 use crate::pose::Pose;
 use crate::service::{MapService, ServiceConfig};
 use crate::sim::progress_bar;
@@ -105,10 +104,6 @@ pub struct CrossSessionReport {
     pub results: Vec<QueryResult>,
 }
 
-fn wrap_deg(a: f64) -> f64 {
-    (a + 540.0).rem_euclid(360.0) - 180.0
-}
-
 /// Builds the map from `map` and relocalizes the queries of `queries`.
 pub fn evaluate(
     map: &Dataset,
@@ -126,7 +121,10 @@ pub fn evaluate(
         Ok(ds.scans.iter().map(|(i, _)| traj.poses[*i]).collect())
     };
     let (map_poses, query_poses) = (poses(map)?, poses(queries)?);
-    let store = tempfile_dir()?;
+    let store = tempfile::Builder::new()
+        .prefix("placemap-eval-")
+        .tempdir()
+        .map_err(|e| Error::io(&std::env::temp_dir(), e))?;
     let service = MapService::open_with(
         store.path(),
         &ServiceConfig {
@@ -238,31 +236,4 @@ pub fn evaluate(
             .collect(),
         results,
     })
-}
-
-/// A throwaway store folder, removed when dropped.
-struct TempDir(std::path::PathBuf);
-
-impl TempDir {
-    fn path(&self) -> &Path {
-        &self.0
-    }
-}
-
-impl Drop for TempDir {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
-
-fn tempfile_dir() -> Result<TempDir> {
-    let dir = std::env::temp_dir().join(format!(
-        "placemap-eval-{}-{}",
-        std::process::id(),
-        std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_nanos())
-    ));
-    std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
-    Ok(TempDir(dir))
 }

@@ -148,7 +148,8 @@ pub fn evaluate_learned(
 }
 
 /// What Protocol 2 adds to the distance of a pair it did not verify, to
-/// rank it after every verified one (verified distances stay below 3).
+/// rank it after every verified one (a RING distance is at most 1, and its
+/// verification adds at most 0.02 × the grid's 113 m diagonal reach).
 const UNVERIFIED: f32 = 10.0;
 
 /// The learned descriptor's length.

@@ -15,6 +15,7 @@ use crate::dataset::Dataset;
 use crate::descriptor::{GlobalDescriptor, GroundMode, ScanContext, ScanContextConfig};
 use crate::error::{Error, Result};
 use crate::ground::GroundProbability;
+use crate::math::wrap_deg;
 use crate::pose::Pose;
 use crate::relocalize::{PreparedScan, Relocalizer, RelocalizerConfig, Weighting};
 use crate::sim::progress_bar;
@@ -99,10 +100,6 @@ pub struct RegistrationReport {
     /// Success rate in confidence bins [0, 0.1), …, [0.9, 1]: (count, successes).
     pub reliability: Vec<(usize, usize)>,
     pub results: Vec<PairResult>,
-}
-
-fn wrap_deg(a: f64) -> f64 {
-    (a + 540.0).rem_euclid(360.0) - 180.0
 }
 
 /// The revisit pairs of a dataset, by scan position.

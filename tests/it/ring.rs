@@ -8,9 +8,10 @@ use common::pose_error;
 use common::server::{Server, kitti_bytes, pose, scan};
 use placemap::PointCloud;
 use placemap::dataset::Dataset;
-use placemap::descriptor::{GlobalDescriptor, Ring, RingConfig, wrap_angle};
+use placemap::descriptor::{GlobalDescriptor, Ring, RingConfig};
 use placemap::ground::{GroundConfig, GroundProbability};
 use placemap::index::{PlaceIndex, QueryOptions};
+use placemap::math::{wrap_angle, wrap_deg};
 use placemap::pose::{Pose, Trajectory};
 use placemap::server::grpc::pb;
 use placemap::sim::{SensorPreset, SimulateJob, simulate_dataset};
@@ -114,8 +115,14 @@ fn stretch(t: &Trajectory, range: std::ops::Range<usize>, path: &std::path::Path
     .unwrap();
 }
 
-/// Two sessions of one world, simulated at `stride`: ROOT/00 and ROOT/01.
-fn two_sessions(a: &std::path::Path, b: &std::path::Path, root: &std::path::Path, stride: usize) {
+/// Two sessions of one world, simulated at `stride` to ROOT/00 and
+/// ROOT/01, opened as the map and the queries.
+fn two_sessions(
+    a: &std::path::Path,
+    b: &std::path::Path,
+    root: &std::path::Path,
+    stride: usize,
+) -> (Dataset, Dataset) {
     let mut sensor = placemap::sim::LidarModel::preset(SensorPreset::Hdl64);
     sensor.azimuth_steps = 900;
     simulate_dataset(
@@ -134,6 +141,10 @@ fn two_sessions(a: &std::path::Path, b: &std::path::Path, root: &std::path::Path
         false,
     )
     .unwrap();
+    (
+        Dataset::open(&root.join("00"), None).unwrap(),
+        Dataset::open(&root.join("01"), None).unwrap(),
+    )
 }
 
 /// Recall@1 of RING over the queries within `radius` of the map: each
@@ -186,14 +197,10 @@ fn reverse_and_cross_session_revisits_are_retrieved() {
     stretch(&k08, 60..260, &a);
     stretch(&k08, 1610..1850, &b);
     let root = tmp.path().join("08");
-    two_sessions(&a, &b, &root, 4);
+    let (map, queries) = two_sessions(&a, &b, &root, 4);
     let sim: serde_json::Value =
         serde_json::from_slice(&std::fs::read(root.join("01/sim.json")).unwrap()).unwrap();
     assert_eq!(sim["time_offset_s"], 86_400.0, "{sim}");
-    let (map, queries) = (
-        Dataset::open(&root.join("00"), None).unwrap(),
-        Dataset::open(&root.join("01"), None).unwrap(),
-    );
     let (r1, n) = recall_at_1(&map, &queries, 4.0);
     assert!(n >= 30, "{n} reverse queries");
     assert!(r1 >= 0.9, "reverse recall@1 {r1:.3} over {n}");
@@ -204,11 +211,7 @@ fn reverse_and_cross_session_revisits_are_retrieved() {
     stretch(&k1, 1000..1200, &a);
     stretch(&k2, 4718..4982, &b);
     let root = tmp.path().join("kaist");
-    two_sessions(&a, &b, &root, 5);
-    let (map, queries) = (
-        Dataset::open(&root.join("00"), None).unwrap(),
-        Dataset::open(&root.join("01"), None).unwrap(),
-    );
+    let (map, queries) = two_sessions(&a, &b, &root, 5);
     let (r1, n) = recall_at_1(&map, &queries, 4.0);
     assert!(n >= 30, "{n} cross-session queries");
     assert!(r1 >= 0.9, "cross-session recall@1 {r1:.3} over {n}");
@@ -318,7 +321,7 @@ async fn a_ring_map_over_both_transports_relocalizes_a_reverse_revisit() {
     assert!(nearest < 6.0, "the revisit is {nearest:.1} m from the map");
     let heading = (truth.yaw() - shot(frames[frames.len() / 2]).0.yaw()).to_degrees();
     assert!(
-        ((heading + 540.0) % 360.0 - 180.0).abs() > 150.0,
+        wrap_deg(heading).abs() > 150.0,
         "not a reverse revisit: {heading:.0}°"
     );
     let body = kitti_bytes(&query);
@@ -351,7 +354,7 @@ async fn a_ring_map_over_both_transports_relocalizes_a_reverse_revisit() {
     let rel = Pose::from_kitti(&kf_pose).inverse() * truth;
     let yaw_err = (coarse["yaw"].as_f64().unwrap() - rel.yaw()).to_degrees();
     assert!(
-        ((yaw_err + 540.0) % 360.0 - 180.0).abs() < 6.0,
+        wrap_deg(yaw_err).abs() < 6.0,
         "coarse yaw off by {yaw_err:.1}°: {coarse}"
     );
     let dx = coarse["x"].as_f64().unwrap() - rel.translation().x;
