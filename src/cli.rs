@@ -1845,11 +1845,12 @@ fn bench_ring(scans: &Path, sizes: &[usize], queries: usize, as_json: bool) -> R
     // (what a verification costs) is the real one's
     let synth = |r: &Ring, seeds: &[RingDescriptor], rng: &mut SimRng| {
         let base = &seeds[(rng.next_u64() % seeds.len() as u64) as usize];
+        let base_spectrum = r.spectrum_of(base);
         let shift = (rng.next_u64() % angles as u64) as usize;
-        let spectrum = (0..base.spectrum.len())
+        let spectrum = (0..base_spectrum.len())
             .map(|k| {
                 let (f, a) = (k / angles, k % angles);
-                base.spectrum[f * angles + (a + shift) % angles] * rng.range(0.7, 1.3)
+                base_spectrum[f * angles + (a + shift) % angles] * rng.range(0.7, 1.3)
                     + rng.range(-0.005, 0.005)
             })
             .collect();

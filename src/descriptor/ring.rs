@@ -122,10 +122,15 @@ impl RingConfig {
 /// One scan's RING.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RingDescriptor {
-    /// |DFT along ρ| of the sinogram, frequency-major
-    /// (`spectrum[f * angles + a]`), zero-mean and unit-norm so that the
-    /// correlation is a normalised cross-correlation.
-    pub spectrum: Vec<f32>,
+    /// The spectrum (log |DFT along ρ| of the sinogram, zero-mean and
+    /// unit-norm, so that the correlation is a normalised one), held as
+    /// each frequency's DFT along the angles: `angles / 2 + 1` complex bins
+    /// a frequency, re and im interleaved, frequency-major. Held so rather
+    /// than as the spectrum itself (the same 7.4 KB), because matching a
+    /// candidate then needs no forward FFT of either side, only one
+    /// inverse ([`Ring::correlation`]); [`Ring::spectrum_of`] gives the
+    /// spectrum back.
+    pub angular: Vec<f32>,
     /// The spectrum's mean over angles, a frequency each: invariant to yaw
     /// and translation, the k-d tree's key.
     pub key: Vec<f32>,
@@ -136,6 +141,19 @@ pub struct RingDescriptor {
 
 /// Radon angles averaged into each angle bin ([`Ring::spectrum`]).
 const OVERSAMPLE: usize = 4;
+
+/// A real signal's spectrum has a real first bin (and, for an even length
+/// `n`, a real last one): rounding must not make the inverse refuse it.
+fn real_ends(bins: &mut [Complex<f32>], n: usize) {
+    if let Some(first) = bins.first_mut() {
+        first.im = 0.0;
+    }
+    if n.is_multiple_of(2)
+        && let Some(last) = bins.last_mut()
+    {
+        last.im = 0.0;
+    }
+}
 
 /// Whether cell `k` of a packed image is occupied.
 fn occupied(bev: &[u8], k: usize) -> bool {
@@ -334,7 +352,43 @@ impl Ring {
             spectrum.iter_mut().for_each(|v| *v /= norm);
         }
         let key = self.key_of(&spectrum);
-        RingDescriptor { spectrum, key, bev }
+        let (na, nf) = (self.config.angles, self.config.frequencies);
+        let p = &self.plans;
+        let mut col = p.angles_fwd.make_input_vec();
+        let mut out = p.angles_fwd.make_output_vec();
+        let mut scratch = p.angles_fwd.make_scratch_vec();
+        let mut angular = Vec::with_capacity(nf * out.len() * 2);
+        for f in 0..nf.min(spectrum.len() / na.max(1)) {
+            col.copy_from_slice(&spectrum[f * na..(f + 1) * na]);
+            // lengths are the plan's own, so this cannot fail
+            let _ = p
+                .angles_fwd
+                .process_with_scratch(&mut col, &mut out, &mut scratch);
+            angular.extend(out.iter().flat_map(|z| [z.re, z.im]));
+        }
+        RingDescriptor { angular, key, bev }
+    }
+
+    /// The spectrum behind a descriptor, frequency-major (`[f * angles +
+    /// a]`): for benchmarks that make keyframes from real ones, and tests.
+    pub fn spectrum_of(&self, d: &RingDescriptor) -> Vec<f32> {
+        let na = self.config.angles;
+        let p = &self.plans;
+        let mut bins = p.angles_inv.make_input_vec();
+        let mut col = p.angles_inv.make_output_vec();
+        let mut scratch = p.angles_inv.make_scratch_vec();
+        let mut out = Vec::with_capacity(d.angular.len() / 2 / bins.len().max(1) * na);
+        for chunk in d.angular.chunks_exact(bins.len() * 2) {
+            for (z, v) in bins.iter_mut().zip(chunk.chunks_exact(2)) {
+                *z = Complex::new(v[0], v[1]);
+            }
+            real_ends(&mut bins, na);
+            let _ = p
+                .angles_inv
+                .process_with_scratch(&mut bins, &mut col, &mut scratch);
+            out.extend(col.iter().map(|v| v / na as f32));
+        }
+        out
     }
 
     /// The fully invariant key: the spectrum's mean over angles, a
@@ -356,41 +410,28 @@ impl Ring {
     }
 
     /// The normalised cross-correlation of two spectra at every angular
-    /// shift s (query angle θ against candidate angle θ + s), by FFT along θ.
+    /// shift s (query angle θ against candidate angle θ + s), by FFT along
+    /// θ: the descriptors hold their DFTs, so it is one inverse FFT.
     pub fn correlation(&self, q: &RingDescriptor, c: &RingDescriptor) -> Vec<f32> {
         let (na, nf) = (self.config.angles, self.config.frequencies);
-        if q.spectrum.len() != na * nf || c.spectrum.len() != na * nf {
+        let p = &self.plans;
+        let mut acc = p.angles_inv.make_input_vec();
+        let len = nf * acc.len() * 2;
+        if q.angular.len() != len || c.angular.len() != len {
             return vec![-1.0; na];
         }
-        let p = &self.plans;
-        let (mut qa, mut ca) = (p.angles_fwd.make_input_vec(), p.angles_fwd.make_input_vec());
-        let (mut qf, mut cf) = (
-            p.angles_fwd.make_output_vec(),
-            p.angles_fwd.make_output_vec(),
-        );
-        let mut acc = p.angles_fwd.make_output_vec();
-        let mut scratch = p.angles_fwd.make_scratch_vec();
-        for f in 0..nf {
-            qa.copy_from_slice(&q.spectrum[f * na..(f + 1) * na]);
-            ca.copy_from_slice(&c.spectrum[f * na..(f + 1) * na]);
-            let _ = p
-                .angles_fwd
-                .process_with_scratch(&mut qa, &mut qf, &mut scratch);
-            let _ = p
-                .angles_fwd
-                .process_with_scratch(&mut ca, &mut cf, &mut scratch);
-            for ((a, x), y) in acc.iter_mut().zip(&qf).zip(&cf) {
+        // Σ over frequencies of conj(Q_f) · C_f, bin by bin
+        for (k, a) in acc.iter_mut().enumerate() {
+            for f in 0..nf {
+                let i = (f * (len / nf / 2) + k) * 2;
+                let (x, y) = (
+                    Complex::new(q.angular[i], q.angular[i + 1]),
+                    Complex::new(c.angular[i], c.angular[i + 1]),
+                );
                 *a += x.conj() * y;
             }
         }
-        // a real signal's spectrum: the first (and, for an even length, the
-        // last) bin is real; rounding must not make the inverse refuse it
-        acc[0].im = 0.0;
-        if na.is_multiple_of(2)
-            && let Some(last) = acc.last_mut()
-        {
-            last.im = 0.0;
-        }
+        real_ends(&mut acc, na);
         let mut corr = p.angles_inv.make_output_vec();
         let mut scratch = p.angles_inv.make_scratch_vec();
         let _ = p
@@ -698,8 +739,9 @@ mod tests {
         let no_pg = ring.describe(&street, None);
         let occupied = |d: &RingDescriptor| d.bev.iter().map(|b| b.count_ones()).sum::<u32>();
         assert!(occupied(&no_pg) > occupied(&a));
-        assert_eq!(a.spectrum.len(), 60 * 30);
-        let n: f32 = a.spectrum.iter().map(|v| v * v).sum();
+        let spectrum = ring.spectrum_of(&a);
+        assert_eq!(spectrum.len(), 60 * 30);
+        let n: f32 = spectrum.iter().map(|v| v * v).sum();
         assert!((n - 1.0).abs() < 1e-4);
     }
 }
