@@ -95,6 +95,7 @@ impl DescriptorKind {
     /// The names requests and flags take.
     pub const NAMES: &'static str = "ring or scan-context";
 
+    /// Its name, as flags, requests and serde spell it.
     pub fn name(self) -> &'static str {
         match self {
             DescriptorKind::Ring => "ring",
@@ -102,16 +103,12 @@ impl DescriptorKind {
         }
     }
 
-    /// Parses a request's name, with an error naming the allowed values.
+    /// Parses a request's name (clap's parser, the flags' own), with an
+    /// error naming the allowed values.
     pub fn parse(s: &str) -> crate::error::Result<DescriptorKind> {
-        match s {
-            "ring" => Ok(DescriptorKind::Ring),
-            "scan-context" => Ok(DescriptorKind::ScanContext),
-            other => Err(crate::error::Error::InvalidArgument(format!(
-                "descriptor {other:?}: {}",
-                Self::NAMES
-            ))),
-        }
+        <DescriptorKind as clap::ValueEnum>::from_str(s, false).map_err(|_| {
+            crate::error::Error::InvalidArgument(format!("descriptor {s:?}: {}", Self::NAMES))
+        })
     }
 }
 
@@ -437,6 +434,16 @@ mod tests {
         let b = sc.describe(&other, None);
         assert!(sc.distance(&a, &b).0 > sc.distance(&a, &a).0 + 0.1);
         assert!(sc.distance(&a, &a).0 < 1e-5);
+    }
+
+    #[test]
+    fn descriptor_names_agree_with_serde_and_clap() {
+        for kind in [DescriptorKind::Ring, DescriptorKind::ScanContext] {
+            assert_eq!(DescriptorKind::parse(kind.name()).unwrap(), kind);
+            assert_eq!(serde_json::to_value(kind).unwrap(), kind.name());
+        }
+        let e = DescriptorKind::parse("m2dp").unwrap_err().to_string();
+        assert!(e.contains(DescriptorKind::NAMES), "{e}");
     }
 
     #[test]

@@ -77,6 +77,21 @@ pub fn with_avx2<R>(f: impl FnOnce() -> R) -> R {
     f()
 }
 
+/// An angle (radians) brought into (−π, π].
+pub fn wrap_angle(a: f32) -> f32 {
+    let t = std::f32::consts::TAU;
+    let mut a = a.rem_euclid(t);
+    if a > std::f32::consts::PI {
+        a -= t;
+    }
+    a
+}
+
+/// An angle in degrees brought into [−180, 180).
+pub fn wrap_deg(a: f64) -> f64 {
+    (a + 540.0).rem_euclid(360.0) - 180.0
+}
+
 #[cfg(test)]
 mod tests {
     #[test]
@@ -111,19 +126,4 @@ mod tests {
         let v: Vec<f32> = (0..1000).map(|i| i as f32).collect();
         assert_eq!(super::with_avx2(|| v.iter().sum::<f32>()), 499_500.0);
     }
-}
-
-/// An angle (radians) brought into (−π, π].
-pub fn wrap_angle(a: f32) -> f32 {
-    let t = std::f32::consts::TAU;
-    let mut a = a.rem_euclid(t);
-    if a > std::f32::consts::PI {
-        a -= t;
-    }
-    a
-}
-
-/// An angle in degrees brought into [−180, 180).
-pub fn wrap_deg(a: f64) -> f64 {
-    (a + 540.0).rem_euclid(360.0) - 180.0
 }
