@@ -16,7 +16,7 @@ pub fn up(db: &sled::Db, _store: &std::path::Path) -> sled::Result<()> {
         let kf = KeyframeRecord::decode(&value[8..])
             .map_err(|e| sled::Error::Unsupported(e.to_string()))?;
         let enc = kf
-            .placed()
+            .placed(Some(crate::digest::digest(&value)))
             .encode()
             .map_err(|e| sled::Error::Unsupported(e.to_string()))?;
         placed.insert(key, enc)?;

@@ -12,6 +12,8 @@ mod initial;
 mod payload_files;
 #[path = "0003_placed.rs"]
 mod placed;
+#[path = "0006_placed_digests.rs"]
+mod placed_digests;
 #[path = "0002_session_keyframes.rs"]
 mod session_keyframes;
 
@@ -33,5 +35,10 @@ pub const STEPS: &[Step] = &[
         5,
         "map parameters name their descriptor",
         descriptor_kind::up,
+    ),
+    (
+        6,
+        "placed keyframes carry their digests",
+        placed_digests::up,
     ),
 ];

@@ -735,8 +735,8 @@ pub fn main() -> ExitCode {
 /// (full size: features, P_G and the ICP cloud), each with its own
 /// descriptor, then `MapService::open` timed three times.
 fn bench_rebuild(n: usize, store: &Path, json_out: bool) -> Result<()> {
+    use crate::store::Store;
     use crate::store::records::KeyframeMeta;
-    use crate::store::{KeyframeRecord, Store};
     let marker = store.join("placemap-bench-complete");
     if !marker.is_file() {
         let _ = std::fs::remove_dir_all(store);
@@ -754,8 +754,8 @@ fn bench_rebuild(n: usize, store: &Path, json_out: bool) -> Result<()> {
         let map = s.create_map("bench", "hdl64", "")?;
         let session = s.create_session(map.id, "bench rebuild")?;
         let t = std::time::Instant::now();
-        let bar = crate::sim::progress_bar(n as u64, true);
-        let mut rng = crate::sim::noise::SimRng::new(3);
+        let bar = crate::progress::progress_bar(n as u64, true);
+        let mut rng = crate::rng::Rng::new(3);
         for i in 0..n {
             let mut d = base.clone();
             // each keyframe its own place: the rings shuffled a little
@@ -769,7 +769,7 @@ fn bench_rebuild(n: usize, store: &Path, json_out: bool) -> Result<()> {
                 pose: crate::pose::Pose::identity(),
                 time: i as f64 * 0.1,
             };
-            s.add_keyframe(&KeyframeRecord::new(meta, (d, None), Vec::new(), &prepared))?;
+            s.add_keyframe(&prepared.to_keyframe(meta, (d, None), Vec::new()))?;
             bar.inc(1);
         }
         bar.finish_and_clear();
@@ -1799,11 +1799,11 @@ fn eval_place_recognition(a: PlaceRecognitionArgs, progress: bool) -> Result<()>
 }
 
 fn bench_scan_context(scans: &Path, sizes: &[usize], queries: usize, as_json: bool) -> Result<()> {
-    use crate::sim::noise::SimRng;
+    use crate::rng::Rng;
     let sc = ScanContext::new(ScanContextConfig::for_maps());
     // synthetic keyframes: real descriptors, rolled to a random heading,
     // with bins perturbed, so that keys spread like a large map's
-    let synth = |sc: &ScanContext, seeds: &[ScanContextDescriptor], rng: &mut SimRng| {
+    let synth = |sc: &ScanContext, seeds: &[ScanContextDescriptor], rng: &mut Rng| {
         let base = &seeds[(rng.next_u64() % seeds.len() as u64) as usize];
         let shift = (rng.next_u64() % 60) as usize;
         let mut pts = Vec::new();
@@ -1837,13 +1837,13 @@ fn bench_scan_context(scans: &Path, sizes: &[usize], queries: usize, as_json: bo
 
 fn bench_ring(scans: &Path, sizes: &[usize], queries: usize, as_json: bool) -> Result<()> {
     use crate::descriptor::{Ring, RingDescriptor, ring};
-    use crate::sim::noise::SimRng;
+    use crate::rng::Rng;
     let r = Ring::default();
     let angles = r.config.angles;
     // synthetic keyframes: real spectra rolled to a random heading, each
     // value perturbed, so that keys spread like a large map's; the image
     // (what a verification costs) is the real one's
-    let synth = |r: &Ring, seeds: &[RingDescriptor], rng: &mut SimRng| {
+    let synth = |r: &Ring, seeds: &[RingDescriptor], rng: &mut Rng| {
         let base = &seeds[(rng.next_u64() % seeds.len() as u64) as usize];
         let base_spectrum = r.spectrum_of(base);
         let shift = (rng.next_u64() % angles as u64) as usize;
@@ -1879,7 +1879,7 @@ fn bench_index<G: GlobalDescriptor + Clone, const K: usize>(
     name: &str,
     descriptor: G,
     (scans, sizes, queries): (&Path, &[usize], usize),
-    synth: impl Fn(&G, &[G::Descriptor], &mut crate::sim::noise::SimRng) -> G::Descriptor,
+    synth: impl Fn(&G, &[G::Descriptor], &mut crate::rng::Rng) -> G::Descriptor,
     (opts, verify): (QueryOptions<'_>, usize),
     as_json: bool,
 ) -> Result<()> {
@@ -1900,7 +1900,7 @@ fn bench_index<G: GlobalDescriptor + Clone, const K: usize>(
         }
     }
     desc_ms.sort_by(f64::total_cmp);
-    let mut rng = crate::sim::noise::SimRng::new(42);
+    let mut rng = crate::rng::Rng::new(42);
     let mut rows = Vec::new();
     let mut index: PlaceIndex<G, K> = PlaceIndex::new(descriptor.clone());
     for &size in sizes {
@@ -2238,7 +2238,7 @@ fn bench_uot(
                     rows.push(json!({"engine": name, "batch": b, "n": n, "skipped": format!("working set {gib:.1} GiB > {max_gib} GiB")}));
                     continue;
                 }
-                let mut rng = crate::sim::noise::SimRng::new(7);
+                let mut rng = crate::rng::Rng::new(7);
                 let cost: Vec<f32> = (0..b * n * n).map(|_| rng.range(0.0, 2.0)).collect();
                 let la = vec![-(n as f32).ln(); b * n];
                 let mut times = Vec::new();

@@ -37,12 +37,13 @@ pub struct CoarsePose {
 }
 
 /// A global place descriptor.
-pub trait GlobalDescriptor: Send + Sync {
+/// What the place index needs of a global descriptor: its invariant key
+/// and its distances. Apart from [`GlobalDescriptor::describe`] because a
+/// learned map's index ranks its keyframes whether or not the model that
+/// described them is loaded (only a new scan needs the model).
+pub trait DescriptorMetric: Send + Sync {
     /// The per-scan descriptor.
     type Descriptor: Clone + Send + Sync;
-    /// Describes a scan; `ground_prob` (P_G a point) lets it leave out or
-    /// down-weight the ground.
-    fn describe(&self, cloud: &PointCloud, ground_prob: Option<&[f32]>) -> Self::Descriptor;
     /// The rotation-invariant key the index searches.
     fn key<'a>(&self, d: &'a Self::Descriptor) -> &'a [f32];
     /// Distance in [0, 1] (0: identical) and, when the descriptor knows it,
@@ -72,6 +73,14 @@ pub trait GlobalDescriptor: Send + Sync {
     fn verified_distance(&self, distance: f32, _coarse: Option<&CoarsePose>) -> f32 {
         distance
     }
+}
+
+/// A global descriptor: how a scan is described, and (its
+/// [`DescriptorMetric`]) how two descriptions compare.
+pub trait GlobalDescriptor: DescriptorMetric {
+    /// Describes a scan; `ground_prob` (P_G a point) lets it leave out or
+    /// down-weight the ground.
+    fn describe(&self, cloud: &PointCloud, ground_prob: Option<&[f32]>) -> Self::Descriptor;
 }
 
 /// Scan Context's ring key length, and RING's key length (its offset
@@ -254,9 +263,25 @@ impl ScanContext {
     }
 }
 
-impl GlobalDescriptor for ScanContext {
+impl DescriptorMetric for ScanContext {
     type Descriptor = ScanContextDescriptor;
 
+    fn key<'a>(&self, d: &'a ScanContextDescriptor) -> &'a [f32] {
+        &d.ring_key
+    }
+
+    fn distance(&self, q: &ScanContextDescriptor, c: &ScanContextDescriptor) -> (f32, Option<f32>) {
+        let (d, s) = self.best_shift(q, c);
+        let n = self.config.sectors as f32;
+        let mut yaw = s as f32 * std::f32::consts::TAU / n;
+        if yaw > std::f32::consts::PI {
+            yaw -= std::f32::consts::TAU;
+        }
+        (d, Some(yaw))
+    }
+}
+
+impl GlobalDescriptor for ScanContext {
     fn describe(&self, cloud: &PointCloud, ground_prob: Option<&[f32]>) -> ScanContextDescriptor {
         let c = &self.config;
         let (nr, ns) = (c.rings, c.sectors);
@@ -331,20 +356,6 @@ impl GlobalDescriptor for ScanContext {
             sector_key,
             col_norm,
         }
-    }
-
-    fn key<'a>(&self, d: &'a ScanContextDescriptor) -> &'a [f32] {
-        &d.ring_key
-    }
-
-    fn distance(&self, q: &ScanContextDescriptor, c: &ScanContextDescriptor) -> (f32, Option<f32>) {
-        let (d, s) = self.best_shift(q, c);
-        let n = self.config.sectors as f32;
-        let mut yaw = s as f32 * std::f32::consts::TAU / n;
-        if yaw > std::f32::consts::PI {
-            yaw -= std::f32::consts::TAU;
-        }
-        (d, Some(yaw))
     }
 }
 

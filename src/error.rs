@@ -54,6 +54,11 @@ pub enum Error {
     /// A learned model that cannot be read, does not fit, or failed to train.
     #[error("model: {0}")]
     Model(String),
+    /// Our own fault, not the request's: a thread or pool that could not
+    /// start, a worker that panicked, a result that could not be read
+    /// back, a value we could not serialize. Answered as 500 / INTERNAL.
+    #[error("internal: {0}")]
+    Internal(String),
     /// The store was written by a newer placemap; opening it could corrupt it.
     #[error("the store at {} has schema version {found}, newer than this build's {supported}: upgrade placemap", path.display())]
     SchemaTooNew {
@@ -63,21 +68,54 @@ pub enum Error {
     },
 }
 
-impl From<sled::Error> for Error {
-    fn from(e: sled::Error) -> Self {
-        match e {
-            sled::Error::Io(io) if crate::store::space::is_full(&io) => {
-                Error::StorageFull(io.to_string())
-            }
-            e => Error::Store(e.to_string()),
-        }
-    }
-}
-
 /// Result alias used across the crate.
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 impl Error {
+    /// The same error again, kind and message kept: a batch that fails as
+    /// one answers each of its requests with it. (`std::io::Error` is not
+    /// `Clone`; its kind and message are.)
+    pub fn replicate(&self) -> Error {
+        match self {
+            Error::Io { path, source } => Error::Io {
+                path: path.clone(),
+                source: std::io::Error::new(source.kind(), source.to_string()),
+            },
+            Error::Malformed {
+                path,
+                format,
+                detail,
+            } => Error::Malformed {
+                path: path.clone(),
+                format,
+                detail: detail.clone(),
+            },
+            Error::Unsupported { path, detail } => Error::Unsupported {
+                path: path.clone(),
+                detail: detail.clone(),
+            },
+            Error::InvalidArgument(m) => Error::InvalidArgument(m.clone()),
+            Error::NotFound(m) => Error::NotFound(m.clone()),
+            Error::AlreadyExists(m) => Error::AlreadyExists(m.clone()),
+            Error::Exhausted(m) => Error::Exhausted(m.clone()),
+            Error::StorageFull(m) => Error::StorageFull(m.clone()),
+            Error::Unavailable(m) => Error::Unavailable(m.clone()),
+            Error::DeadlineExceeded(m) => Error::DeadlineExceeded(m.clone()),
+            Error::Store(m) => Error::Store(m.clone()),
+            Error::Model(m) => Error::Model(m.clone()),
+            Error::Internal(m) => Error::Internal(m.clone()),
+            Error::SchemaTooNew {
+                path,
+                found,
+                supported,
+            } => Error::SchemaTooNew {
+                path: path.clone(),
+                found: *found,
+                supported: *supported,
+            },
+        }
+    }
+
     pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
         Error::Io {
             path: path.to_path_buf(),

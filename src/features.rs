@@ -481,9 +481,8 @@ mod tests {
             }
         }
         // jitter (deterministic), so that no pair feature sits on a bin edge
-        let j = |k: usize, a: u64| {
-            0.02 * (crate::sim::noise::unit(crate::sim::noise::hash(&[k as u64, a])) - 0.5)
-        };
+        let j =
+            |k: usize, a: u64| 0.02 * (crate::rng::unit(crate::rng::hash(&[k as u64, a])) - 0.5);
         pts.iter()
             .enumerate()
             .map(|(k, p)| [p[0] + j(k, 0), p[1] + j(k, 1), p[2] + j(k, 2)])

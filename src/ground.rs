@@ -29,7 +29,7 @@ use serde::{Deserialize, Serialize};
 use crate::cloud::PointCloud;
 use crate::error::{Error, Result};
 use crate::math::fast_atan2;
-use crate::sim::SensorPreset;
+use crate::sensor::SensorPreset;
 
 /// Every parameter of the ground model. Defaults are Patchwork++'s for KITTI.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -13,20 +13,29 @@
 //! rings are all zeros), and a mutable tree cannot split a bucket of equal
 //! values; an immutable tree built over everything has no such limit, and
 //! rebuilding costs little (milliseconds at 100k entries) amortised over
-//! the inserts that caused it. [`PlaceIndex::rebuild`] can also be called
-//! off the request path.
+//! the inserts that caused it. A server builds it off the request path
+//! and off every lock: [`PlaceIndex::push`] only buffers,
+//! [`PlaceIndex::tree_job`] copies the keys out, [`TreeJob::build`] runs
+//! with no lock held, and [`PlaceIndex::install`] swaps the tree in (a
+//! session of 1514 keyframes once held the server's one write lock
+//! through its inserts and the rebuild, and every map's queries waited).
+//!
+//! Learned descriptors (NetVLAD, 256-d) get the same index without a
+//! tree ([`PlaceIndex::exhaustive`]): past twenty-odd dimensions a k-d
+//! tree visits most of its leaves anyway, so every query ranks all.
 
 use std::collections::HashMap;
 use std::num::NonZero;
 
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 
-use crate::descriptor::{CoarsePose, GlobalDescriptor};
+use crate::descriptor::{CoarsePose, DescriptorMetric};
 use crate::error::{Error, Result};
 
-/// One retrieval result.
+/// One retrieval result: a keyframe near the query in descriptor space
+/// (the service makes it a [`crate::service::Candidate`] with its pose).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Candidate {
+pub struct Neighbour {
     pub id: u64,
     /// Full descriptor distance (lower is closer).
     pub distance: f32,
@@ -64,8 +73,10 @@ struct Entry<D> {
 }
 
 /// An incremental two-stage index over descriptors with `K`-d keys.
-pub struct PlaceIndex<G: GlobalDescriptor, const K: usize> {
+pub struct PlaceIndex<G: DescriptorMetric, const K: usize> {
     pub descriptor: G,
+    /// No tree: every query ranks every entry.
+    exhaustive: bool,
     entries: Vec<Entry<G::Descriptor>>,
     keys: Vec<[f32; K]>,
     by_id: HashMap<u64, usize>,
@@ -74,15 +85,52 @@ pub struct PlaceIndex<G: GlobalDescriptor, const K: usize> {
     tree_len: usize,
 }
 
-impl<G: GlobalDescriptor, const K: usize> PlaceIndex<G, K> {
+/// A k-d tree over the first `len` keys, built off the index's lock.
+pub struct BuiltTree<const K: usize> {
+    tree: ImmutableKdTree<f32, K>,
+    len: usize,
+}
+
+/// The keys a tree is to be built over, copied out of the index.
+pub struct TreeJob<const K: usize> {
+    keys: Vec<[f32; K]>,
+}
+
+impl<const K: usize> TreeJob<K> {
+    /// Builds the tree (milliseconds at 100k keys); None only past 2^32
+    /// entries, where the index goes on from its buffer.
+    pub fn build(self) -> Option<BuiltTree<K>> {
+        match ImmutableKdTree::<f32, K>::new_from_slice(&self.keys) {
+            Ok(tree) => Some(BuiltTree {
+                tree,
+                len: self.keys.len(),
+            }),
+            Err(e) => {
+                tracing::error!("k-d tree rebuild failed: {e}");
+                None
+            }
+        }
+    }
+}
+
+impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
     pub fn new(descriptor: G) -> Self {
         PlaceIndex {
             descriptor,
+            exhaustive: false,
             entries: Vec::new(),
             keys: Vec::new(),
             by_id: HashMap::new(),
             tree: None,
             tree_len: 0,
+        }
+    }
+
+    /// An index without a tree (see the module doc).
+    pub fn exhaustive(descriptor: G) -> Self {
+        PlaceIndex {
+            exhaustive: true,
+            ..PlaceIndex::new(descriptor)
         }
     }
 
@@ -112,8 +160,19 @@ impl<G: GlobalDescriptor, const K: usize> PlaceIndex<G, K> {
         self.entries.iter().map(|e| e.id)
     }
 
-    /// Adds a keyframe's descriptor. Ids are unique.
+    /// Adds a keyframe's descriptor, rebuilding the tree in place once the
+    /// buffer outgrows it. Ids are unique.
     pub fn insert(&mut self, id: u64, descriptor: G::Descriptor) -> Result<()> {
+        self.push(id, descriptor)?;
+        if self.needs_rebuild() {
+            self.rebuild();
+        }
+        Ok(())
+    }
+
+    /// Adds a keyframe's descriptor to the buffer, never rebuilding: the
+    /// caller runs [`PlaceIndex::tree_job`] when it holds no lock.
+    pub fn push(&mut self, id: u64, descriptor: G::Descriptor) -> Result<()> {
         if self.by_id.contains_key(&id) {
             return Err(Error::InvalidArgument(format!(
                 "keyframe {id} is already indexed"
@@ -134,24 +193,36 @@ impl<G: GlobalDescriptor, const K: usize> PlaceIndex<G, K> {
         self.by_id.insert(id, self.entries.len());
         self.entries.push(Entry { id, descriptor });
         self.keys.push(key);
-        if self.buffered() > (self.tree_len / 8).max(256) {
-            self.rebuild();
-        }
         Ok(())
+    }
+
+    /// Whether the buffer has outgrown an eighth of the tree (at least
+    /// 256 entries).
+    pub fn needs_rebuild(&self) -> bool {
+        !self.exhaustive && self.buffered() > (self.tree_len / 8).max(256)
+    }
+
+    /// The keys to build a tree over, when there are any not in the tree.
+    pub fn tree_job(&self) -> Option<TreeJob<K>> {
+        (!self.exhaustive && self.buffered() > 0).then(|| TreeJob {
+            keys: self.keys.clone(),
+        })
+    }
+
+    /// Swaps in a tree built by [`TreeJob::build`]. Entries only ever
+    /// append, so a tree over the first `len` keys stays right; one older
+    /// than the tree in place is dropped.
+    pub fn install(&mut self, built: BuiltTree<K>) {
+        if built.len > self.tree_len && built.len <= self.keys.len() {
+            self.tree = Some(built.tree);
+            self.tree_len = built.len;
+        }
     }
 
     /// Rebuilds the tree over every entry, emptying the buffer.
     pub fn rebuild(&mut self) {
-        if self.keys.is_empty() {
-            return;
-        }
-        match ImmutableKdTree::<f32, K>::new_from_slice(&self.keys) {
-            Ok(tree) => {
-                self.tree = Some(tree);
-                self.tree_len = self.keys.len();
-            }
-            // cannot happen below 2^32 entries; keep serving from the buffer
-            Err(e) => tracing::error!("k-d tree rebuild failed: {e}"),
+        if let Some(built) = self.tree_job().and_then(TreeJob::build) {
+            self.install(built);
         }
     }
 
@@ -204,12 +275,12 @@ impl<G: GlobalDescriptor, const K: usize> PlaceIndex<G, K> {
         query: &G::Descriptor,
         positions: impl Iterator<Item = usize>,
         k: usize,
-    ) -> Vec<Candidate> {
-        let mut out: Vec<Candidate> = positions
+    ) -> Vec<Neighbour> {
+        let mut out: Vec<Neighbour> = positions
             .map(|p| {
                 let e = &self.entries[p];
                 let (distance, yaw) = self.descriptor.distance(query, &e.descriptor);
-                Candidate {
+                Neighbour {
                     id: e.id,
                     distance,
                     yaw,
@@ -223,7 +294,10 @@ impl<G: GlobalDescriptor, const K: usize> PlaceIndex<G, K> {
     }
 
     /// Two-stage search: key candidates re-ranked by the full distance.
-    pub fn query(&self, query: &G::Descriptor, opts: QueryOptions<'_>) -> Vec<Candidate> {
+    pub fn query(&self, query: &G::Descriptor, opts: QueryOptions<'_>) -> Vec<Neighbour> {
+        if self.exhaustive {
+            return self.query_brute_force(query, opts);
+        }
         let Ok(key) = <[f32; K]>::try_from(self.descriptor.key(query)) else {
             return Vec::new();
         };
@@ -235,7 +309,7 @@ impl<G: GlobalDescriptor, const K: usize> PlaceIndex<G, K> {
     /// Each ranked candidate's coarse pose, from its yaw: a step of its own
     /// because it can cost more than the ranking (RING's is a phase
     /// correlation of two images), so only the top-k pay it.
-    pub fn coarse_poses(&self, query: &G::Descriptor, found: &mut [Candidate]) {
+    pub fn coarse_poses(&self, query: &G::Descriptor, found: &mut [Neighbour]) {
         use rayon::prelude::*;
         found.par_iter_mut().for_each(|c| {
             if let (Some(d), Some(yaw)) = (self.get(c.id), c.yaw) {
@@ -254,7 +328,7 @@ impl<G: GlobalDescriptor, const K: usize> PlaceIndex<G, K> {
         opts: QueryOptions<'_>,
         brute_force: bool,
         verify: usize,
-    ) -> Vec<Candidate> {
+    ) -> Vec<Neighbour> {
         let k = opts.k;
         let wide = QueryOptions {
             k: k.max(verify),
@@ -282,7 +356,7 @@ impl<G: GlobalDescriptor, const K: usize> PlaceIndex<G, K> {
         &self,
         query: &G::Descriptor,
         opts: QueryOptions<'_>,
-    ) -> Vec<Candidate> {
+    ) -> Vec<Neighbour> {
         let allowed = |p: &usize| opts.exclude.is_none_or(|f| !f(self.entries[*p].id));
         self.rank(query, (0..self.entries.len()).filter(allowed), opts.k)
     }
@@ -291,10 +365,10 @@ impl<G: GlobalDescriptor, const K: usize> PlaceIndex<G, K> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::descriptor::{ScanContext, ScanContextDescriptor};
-    use crate::sim::noise::SimRng;
+    use crate::descriptor::{GlobalDescriptor, ScanContext, ScanContextDescriptor};
+    use crate::rng::Rng;
 
-    fn synthetic(rng: &mut SimRng) -> ScanContextDescriptor {
+    fn synthetic(rng: &mut Rng) -> ScanContextDescriptor {
         // a random street-like column profile, rolled by a random shift
         let sc = ScanContext::default();
         let mut pts = Vec::new();
@@ -308,7 +382,7 @@ mod tests {
 
     #[test]
     fn tree_buffer_and_brute_force_agree() {
-        let mut rng = SimRng::new(1);
+        let mut rng = Rng::new(1);
         let mut idx: PlaceIndex<ScanContext, 20> = PlaceIndex::new(ScanContext::default());
         let descs: Vec<_> = (0..1500).map(|_| synthetic(&mut rng)).collect();
         for (i, d) in descs.iter().enumerate() {
@@ -352,7 +426,7 @@ mod tests {
 
     #[test]
     fn tree_candidates_equal_linear_key_search() {
-        let mut rng = SimRng::new(5);
+        let mut rng = Rng::new(5);
         let mut idx: PlaceIndex<ScanContext, 20> = PlaceIndex::new(ScanContext::default());
         for i in 0..3000 {
             idx.insert(i, synthetic(&mut rng)).unwrap();

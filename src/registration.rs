@@ -126,7 +126,7 @@ pub fn consensus_seeds(
     if n < 2 || total <= 0.0 {
         return Vec::new();
     }
-    let mut rng = crate::sim::noise::SimRng::new(seed);
+    let mut rng = crate::rng::Rng::new(seed);
     let mut draw = || {
         let x = rng.range(0.0, 1.0) as f64 * total;
         cdf.partition_point(|&c| c < x).min(n - 1)
@@ -412,7 +412,7 @@ mod tests {
             UnitQuaternion::from_euler_angles(0.0, 0.0, 3.0),
         );
         let a = cloud();
-        let mut rng = crate::sim::noise::SimRng::new(3);
+        let mut rng = crate::rng::Rng::new(3);
         // one match in ten is right; the rest point at random places
         let b: Vec<[f32; 3]> = a
             .iter()

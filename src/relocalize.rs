@@ -26,7 +26,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::cloud::PointCloud;
-use crate::descriptor::CoarsePose;
+use crate::descriptor::{CoarsePose, RingDescriptor, ScanContextDescriptor};
 use crate::error::{Error, Result};
 use crate::features::{
     CONTEXT_DIM, Fpfh, LocalFeatures, NORMAL_NN, Neighbourhoods, PointTree,
@@ -38,6 +38,7 @@ use crate::pose::Pose;
 use crate::registration::{
     IcpConfig, IcpTarget, consensus_seeds, weighted_kabsch, weighted_kabsch_upright,
 };
+use crate::store::{KeyframeMeta, KeyframeRecord};
 use crate::uot::{Engine, Iterations, NO_MASS, UnbalancedSinkhorn, cosine_cost};
 use crate::voxel::voxel_downsample_carrying;
 
@@ -91,6 +92,34 @@ pub struct RelocalizerConfig {
 }
 
 impl RelocalizerConfig {
+    /// What the solving half of a relocalization (UOT, weights, EM,
+    /// Kabsch, ICP) depends on, as a key: two requests may share one
+    /// batched solve only if their keys are equal. Everything but the
+    /// ground model, which only `prepare` uses, and with a learned model
+    /// by its digest.
+    pub fn solver_key(&self) -> String {
+        format!(
+            "{:?}|{}|{:?}|{}|{:?}|{:?}|{}|{}|{}|{}|{}|{:?}|{}|{}|{:?}|{}|{:?}",
+            self.voxel,
+            self.keypoints,
+            self.fpfh,
+            self.upright_context,
+            self.uot,
+            self.weighting,
+            self.em_rounds,
+            self.seeds,
+            self.seed_trials,
+            self.sigma,
+            self.sigma_decay,
+            self.icp,
+            self.icp_source,
+            self.icp_candidates,
+            self.dtype,
+            self.upright,
+            self.learned.as_ref().map(|m| m.digest.as_str()),
+        )
+    }
+
     /// This configuration with `model`'s features, its keypoint count and
     /// the transport parameters it was trained under.
     pub fn with_model(self, model: Arc<LearnedModel>) -> RelocalizerConfig {
@@ -149,9 +178,69 @@ pub struct PreparedScan {
     pub icp: IcpTarget,
 }
 
-/// One candidate's answer.
+impl PreparedScan {
+    /// The keyframe the store keeps of this scan, with its descriptors
+    /// (`global`: the learned one, empty without a model).
+    pub fn to_keyframe(
+        &self,
+        meta: KeyframeMeta,
+        (descriptor, ring): (ScanContextDescriptor, Option<RingDescriptor>),
+        global: Vec<f32>,
+    ) -> KeyframeRecord {
+        KeyframeRecord {
+            id: meta.id,
+            map: meta.map,
+            session: meta.session,
+            pose: meta.pose.to_kitti(),
+            time: meta.time,
+            descriptor,
+            keypoints: self.keypoints.clone(),
+            features: self.features.clone(),
+            dim: self.dim as u32,
+            ground_prob: self.ground_prob.clone(),
+            cloud: self.icp.points.clone(),
+            normals: self.icp.normals.clone(),
+            global,
+            ring,
+        }
+    }
+
+    /// A stored keyframe, back to what the relocalizer matches against:
+    /// its arrays checked against each other, and ICP's k-d tree rebuilt
+    /// (it is not stored).
+    pub fn from_keyframe(kf: &KeyframeRecord) -> Result<PreparedScan> {
+        let n = kf.keypoints.len();
+        let dim = kf.dim as usize;
+        if kf.features.len() != n * dim
+            || kf.ground_prob.len() != n
+            || kf.normals.len() != kf.cloud.len()
+        {
+            return Err(Error::Store(format!(
+                "keyframe {}: {} keypoints, {} features of {dim}, {} P_G, {} points, {} normals",
+                kf.id,
+                n,
+                kf.features.len(),
+                kf.ground_prob.len(),
+                kf.cloud.len(),
+                kf.normals.len()
+            )));
+        }
+        let tree = PointTree::new(&kf.cloud)
+            .ok_or_else(|| Error::Store(format!("keyframe {}: an empty cloud", kf.id)))?;
+        Ok(PreparedScan {
+            keypoints: kf.keypoints.clone(),
+            features: kf.features.clone(),
+            dim,
+            ground_prob: kf.ground_prob.clone(),
+            icp: IcpTarget::from_parts(kf.cloud.clone(), kf.normals.clone(), tree),
+        })
+    }
+}
+
+/// One candidate's answer: the query aligned to that keyframe (the service
+/// turns the best into a [`crate::service::Relocalized`] in the map frame).
 #[derive(Debug, Clone, Copy, Serialize)]
-pub struct Relocalization {
+pub struct Alignment {
     /// Position of the candidate in the input.
     pub candidate: usize,
     /// Query frame → candidate frame.
@@ -578,7 +667,7 @@ impl Relocalizer {
         &self,
         query: &PreparedScan,
         candidates: &[&PreparedScan],
-    ) -> Result<(Vec<Relocalization>, Timings)> {
+    ) -> Result<(Vec<Alignment>, Timings)> {
         self.relocalize_hinted(query, candidates, &[])
     }
 
@@ -591,7 +680,7 @@ impl Relocalizer {
         query: &PreparedScan,
         candidates: &[&PreparedScan],
         hints: &[Option<CoarsePose>],
-    ) -> Result<(Vec<Relocalization>, Timings)> {
+    ) -> Result<(Vec<Alignment>, Timings)> {
         let job = RelocalizeJob {
             query,
             candidates,
@@ -608,7 +697,7 @@ impl Relocalizer {
     pub fn relocalize_many(
         &self,
         jobs: &[RelocalizeJob<'_>],
-    ) -> Result<Vec<(Vec<Relocalization>, Timings)>> {
+    ) -> Result<Vec<(Vec<Alignment>, Timings)>> {
         let t = Instant::now();
         let pairs: Vec<(&PreparedScan, &[&PreparedScan])> =
             jobs.iter().map(|j| (j.query, j.candidates)).collect();
@@ -626,11 +715,7 @@ impl Relocalizer {
     }
 
     /// Steps 3–6 for one query whose plans are solved: poses, then ICP.
-    fn finish(
-        &self,
-        job: &RelocalizeJob<'_>,
-        plans: &[SparsePlan],
-    ) -> (Vec<Relocalization>, Timings) {
+    fn finish(&self, job: &RelocalizeJob<'_>, plans: &[SparsePlan]) -> (Vec<Alignment>, Timings) {
         let RelocalizeJob {
             query,
             candidates,
@@ -677,7 +762,7 @@ impl Relocalizer {
                 let (f, r) = cand.icp.score(&source, &uot_pose, inlier);
                 (uot_pose, f, r)
             };
-            out.push(Relocalization {
+            out.push(Alignment {
                 candidate: k,
                 pose,
                 uot_pose,

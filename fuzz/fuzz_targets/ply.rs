@@ -6,7 +6,7 @@ use libfuzzer_sys::fuzz_target;
 use placemap::io::{Format, read_cloud_bytes};
 
 fuzz_target!(|data: &[u8]| {
-    if let Ok(cloud) = read_cloud_bytes(Format::Ply, data) {
+    if let Ok(cloud) = read_cloud_bytes(Format::Ply, data, 1 << 22) {
         assert!(!cloud.is_empty());
         assert!(cloud.validate().is_ok());
     }

@@ -64,7 +64,7 @@ use rustfft::num_complex::Complex;
 use rustfft::{Fft, FftPlanner};
 use serde::{Deserialize, Serialize};
 
-use super::{CoarsePose, GlobalDescriptor};
+use super::{CoarsePose, DescriptorMetric, GlobalDescriptor};
 use crate::cloud::PointCloud;
 
 /// RING's parameters, with the reasons in the module doc.
@@ -578,13 +578,8 @@ impl Ring {
     }
 }
 
-impl GlobalDescriptor for Ring {
+impl DescriptorMetric for Ring {
     type Descriptor = RingDescriptor;
-
-    fn describe(&self, cloud: &PointCloud, ground_prob: Option<&[f32]>) -> RingDescriptor {
-        let (bev, centroids) = self.bird_eye(cloud, ground_prob);
-        self.from_parts(self.spectrum(&centroids), bev)
-    }
 
     /// The correlation's distance plus `translation_weight` a metre of
     /// coarse translation: of two keyframes down one street, which look
@@ -637,6 +632,13 @@ impl GlobalDescriptor for Ring {
             y: None,
             agreement: 0.0,
         })
+    }
+}
+
+impl GlobalDescriptor for Ring {
+    fn describe(&self, cloud: &PointCloud, ground_prob: Option<&[f32]>) -> RingDescriptor {
+        let (bev, centroids) = self.bird_eye(cloud, ground_prob);
+        self.from_parts(self.spectrum(&centroids), bev)
     }
 }
 

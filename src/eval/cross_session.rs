@@ -17,8 +17,8 @@ use crate::descriptor::DescriptorKind;
 use crate::error::{Error, Result};
 use crate::math::wrap_deg;
 use crate::pose::Pose;
+use crate::progress::progress_bar;
 use crate::service::{MapService, ServiceConfig};
-use crate::sim::progress_bar;
 
 /// What to evaluate.
 #[derive(Debug, Clone, Serialize)]
@@ -133,7 +133,7 @@ pub fn evaluate(
             ..Default::default()
         },
     )?;
-    let made = service.create_map_with("eval", "hdl64", cfg.descriptor)?;
+    let made = service.create_map_with("eval", Some("hdl64"), cfg.descriptor)?;
     let session = service.start_session("eval", &map.dir.display().to_string())?;
     let bar = progress_bar(map.len() as u64, progress);
     bar.set_message("mapping");
@@ -173,9 +173,9 @@ pub fn evaluate(
         let truth = query_poses[q];
         let at = truth.translation();
         let t = std::time::Instant::now();
-        let answer = service.relocalize("eval", &frame.cloud, cfg.k);
+        let answer = service.relocalize("eval", &frame.cloud, Some(cfg.k));
         let ms = t.elapsed().as_secs_f64() * 1e3;
-        let found = service.query("eval", &frame.cloud, cfg.k.max(5))?;
+        let found = service.query("eval", &frame.cloud, Some(cfg.k.max(5)))?;
         let dist =
             |c: &crate::service::Candidate| (Pose::from_kitti(&c.pose).translation() - at).norm();
         let best_candidate_m = found.first().map_or(f64::INFINITY, dist);

@@ -12,13 +12,15 @@ use nalgebra::{UnitQuaternion, Vector3};
 use serde::Serialize;
 
 use crate::dataset::Dataset;
-use crate::descriptor::{GlobalDescriptor, GroundMode, ScanContext, ScanContextConfig};
+use crate::descriptor::{
+    DescriptorMetric, GlobalDescriptor, GroundMode, ScanContext, ScanContextConfig,
+};
 use crate::error::{Error, Result};
 use crate::ground::GroundProbability;
 use crate::math::wrap_deg;
 use crate::pose::Pose;
+use crate::progress::progress_bar;
 use crate::relocalize::{PreparedScan, Relocalizer, RelocalizerConfig, Weighting};
-use crate::sim::progress_bar;
 
 /// What to evaluate.
 #[derive(Debug, Clone)]

@@ -13,12 +13,12 @@ const RECORD: usize = 16;
 /// multiple of 16 bytes, and any NaN or infinite value.
 pub fn read_kitti_bin(path: &Path) -> Result<PointCloud> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    read_kitti_bin_bytes(path, &bytes)
+    read_kitti_bin_bytes(path, &bytes, usize::MAX)
 }
 
 /// Decodes KITTI bytes already in memory (an upload body, say); `path` only
 /// labels errors.
-pub fn read_kitti_bin_bytes(path: &Path, bytes: &[u8]) -> Result<PointCloud> {
+pub fn read_kitti_bin_bytes(path: &Path, bytes: &[u8], max_points: usize) -> Result<PointCloud> {
     if bytes.is_empty() {
         return Err(Error::malformed(path, FORMAT, "the file is empty"));
     }
@@ -35,6 +35,9 @@ pub fn read_kitti_bin_bytes(path: &Path, bytes: &[u8]) -> Result<PointCloud> {
         ));
     }
     let n = bytes.len() / RECORD;
+    if n > max_points {
+        return Err(super::too_many_points(n, max_points));
+    }
     let mut points = Vec::with_capacity(n);
     let mut intensity = Vec::with_capacity(n);
     for rec in bytes.chunks_exact(RECORD) {

@@ -83,14 +83,20 @@ impl Format {
     }
 }
 
-/// Reads a scan sent over the wire. LAS is for files only: its readers
-/// want to seek. An empty scan is refused here, once for both transports.
-pub fn read_cloud_bytes(format: Format, bytes: &[u8]) -> Result<PointCloud> {
+/// Reads a scan sent over the wire, of at most `max_points` points. LAS is
+/// for files only: its readers want to seek. An empty scan is refused
+/// here, once for both transports.
+///
+/// The limit goes into the readers, which check it against what the
+/// header claims before they allocate: checked after decoding, a 64 MiB
+/// body could make an ascii PCD reserve room for 64 M points (1.1 GB)
+/// and a `binary_compressed` one decompress to 7 GiB.
+pub fn read_cloud_bytes(format: Format, bytes: &[u8], max_points: usize) -> Result<PointCloud> {
     let name = Path::new("request body");
     let cloud = match format {
-        Format::KittiBin => read_kitti_bin_bytes(name, bytes)?,
-        Format::Pcd => read_pcd_bytes(name, bytes)?,
-        Format::Ply => read_ply_bytes(name, bytes)?,
+        Format::KittiBin => read_kitti_bin_bytes(name, bytes, max_points)?,
+        Format::Pcd => read_pcd_bytes(name, bytes, max_points)?,
+        Format::Ply => read_ply_bytes(name, bytes, max_points)?,
         Format::Las => {
             return Err(Error::Unsupported {
                 path: name.into(),
@@ -103,6 +109,13 @@ pub fn read_cloud_bytes(format: Format, bytes: &[u8]) -> Result<PointCloud> {
     }
     cloud.validate()?;
     Ok(cloud)
+}
+
+/// The error of a scan over the point limit, once for every reader.
+pub(crate) fn too_many_points(n: usize, max_points: usize) -> Error {
+    Error::InvalidArgument(format!(
+        "a scan of {n} points: at most {max_points} (service.max_points)"
+    ))
 }
 
 /// Options for writers that have several encodings.

@@ -41,7 +41,7 @@ fn first_scalar(f: &Field) -> Option<f64> {
 /// Reads a PCD file of any of the three encodings.
 pub fn read_pcd(path: &Path) -> Result<PointCloud> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    read_pcd_bytes(path, &bytes)
+    read_pcd_bytes(path, &bytes, usize::MAX)
 }
 
 /// Reads PCD bytes (a request body); `name` stands in for the path in errors.
@@ -50,8 +50,11 @@ pub fn read_pcd(path: &Path) -> Result<PointCloud> {
 /// 0 made it slice out of bounds (found by `fuzz/` target `pcd`), and a
 /// binary_compressed header's sizes are allocated as given, so 30 bytes
 /// could ask for 4 GiB. Its parser runs behind `catch_unwind` all the same.
-pub fn read_pcd_bytes(name: &Path, bytes: &[u8]) -> Result<PointCloud> {
-    check_header(name, bytes)?;
+/// A header that claims more than `max_points` points, or data that
+/// would decompress past [`DECODED_BYTES_A_POINT`] a permitted point, is
+/// refused before anything is allocated.
+pub fn read_pcd_bytes(name: &Path, bytes: &[u8], max_points: usize) -> Result<PointCloud> {
+    check_header(name, bytes, max_points)?;
     let run = std::panic::AssertUnwindSafe(|| read_pcd_from(name, DynReader::from_bytes(bytes)));
     std::panic::catch_unwind(run).unwrap_or_else(|_| {
         Err(Error::malformed(
@@ -65,10 +68,16 @@ pub fn read_pcd_bytes(name: &Path, bytes: &[u8]) -> Result<PointCloud> {
 /// LZF expands at most about 100 times; a header claiming more is lying.
 const MAX_LZF_RATIO: usize = 110;
 
+/// What `binary_compressed` data may decompress to, a permitted point:
+/// x, y, z, intensity, ring, time and a dozen more 4-byte fields. An
+/// Ouster PCD's records are 48 bytes; the 2 M points of the default limit
+/// may decompress to 128 MiB, not the 7 GiB a 64 MiB body could claim.
+pub const DECODED_BYTES_A_POINT: usize = 64;
+
 /// What `pcd-rs` would otherwise take on trust: every COUNT and SIZE is
 /// positive, WIDTH × HEIGHT = POINTS, and the data can hold POINTS records
 /// (binary), or its sizes agree with them and with each other (compressed).
-fn check_header(name: &Path, bytes: &[u8]) -> Result<()> {
+fn check_header(name: &Path, bytes: &[u8], max_points: usize) -> Result<()> {
     let bad = |detail: String| Error::malformed(name, FORMAT, detail);
     let mut at = 0usize;
     let value = |key: &str, line: &str| -> Option<Vec<String>> {
@@ -129,6 +138,9 @@ fn check_header(name: &Path, bytes: &[u8]) -> Result<()> {
             )));
         }
     };
+    if n > max_points {
+        return Err(super::too_many_points(n, max_points));
+    }
     let body = &bytes[at.min(bytes.len())..];
     let want = n
         .checked_mul(record)
@@ -154,6 +166,12 @@ fn check_header(name: &Path, bytes: &[u8]) -> Result<()> {
             } else if unpacked != want {
                 Err(bad(format!(
                     "{unpacked} bytes uncompressed said, {n} points of {record} bytes are {want}"
+                )))
+            } else if unpacked > max_points.saturating_mul(DECODED_BYTES_A_POINT) {
+                Err(Error::InvalidArgument(format!(
+                    "binary_compressed data of {unpacked} bytes: at most {} for {max_points} \
+                     points (service.max_points)",
+                    max_points.saturating_mul(DECODED_BYTES_A_POINT)
                 )))
             } else if unpacked > packed.saturating_mul(MAX_LZF_RATIO) + 4096 {
                 Err(bad(format!(

@@ -44,19 +44,38 @@ fn scalar(p: &Property) -> Option<f64> {
 /// Reads the vertices of a PLY file.
 pub fn read_ply(path: &Path) -> Result<PointCloud> {
     let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    read_ply_from(path, &mut BufReader::new(file))
+    read_ply_from(path, &mut BufReader::new(file), usize::MAX)
 }
 
 /// Reads PLY bytes (a request body); `name` stands in for the path in errors.
-pub fn read_ply_bytes(name: &Path, bytes: &[u8]) -> Result<PointCloud> {
-    read_ply_from(name, &mut std::io::Cursor::new(bytes))
+/// A header that claims more than `max_points` elements of any kind is
+/// refused before the payload is read.
+pub fn read_ply_bytes(name: &Path, bytes: &[u8], max_points: usize) -> Result<PointCloud> {
+    read_ply_from(name, &mut std::io::Cursor::new(bytes), max_points)
 }
 
-fn read_ply_from(path: &Path, reader: &mut impl std::io::BufRead) -> Result<PointCloud> {
+fn read_ply_from(
+    path: &Path,
+    reader: &mut impl std::io::BufRead,
+    max_points: usize,
+) -> Result<PointCloud> {
     let bad = |detail: String| Error::malformed(path, FORMAT, detail);
-    let ply = Parser::<DefaultElement>::new()
-        .read_ply(reader)
+    let parser = Parser::<DefaultElement>::new();
+    let mut reader = ply_rs_bw::parser::Reader::new(reader);
+    let header = parser
+        .read_header(&mut reader)
         .map_err(|e| bad(e.to_string()))?;
+    if let Some(count) = header.elements.values().map(|e| e.count).max()
+        && count > max_points
+    {
+        return Err(super::too_many_points(count, max_points));
+    }
+    let payload = parser
+        .read_payload(&mut reader, &header)
+        .map_err(|e| bad(e.to_string()))?;
+    let mut ply = Ply::<DefaultElement>::new();
+    ply.header = header;
+    ply.payload = payload;
     let Some(def) = ply.header.elements.get("vertex") else {
         return Err(bad("no `vertex` element in the header".into()));
     };

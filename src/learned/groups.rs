@@ -112,7 +112,7 @@ mod tests {
     /// Turning the scan about z (and moving it) leaves the layout as it was.
     #[test]
     fn the_layout_does_not_turn_with_the_scan() {
-        let mut rng = crate::sim::noise::SimRng::new(7);
+        let mut rng = crate::rng::Rng::new(7);
         let mut rnd = || rng.range(-1.0, 1.0);
         let pts: Vec<[f32; 3]> = (0..400)
             .map(|_| [rnd() * 10.0, rnd() * 6.0 + rnd() * rnd() * 3.0, rnd()])

@@ -25,7 +25,7 @@ use burn::tensor::{Bytes, Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
 use crate::cloud::PointCloud;
-use crate::descriptor::GlobalDescriptor;
+use crate::descriptor::{DescriptorMetric, GlobalDescriptor};
 use crate::error::{Error, Result};
 use crate::features::{LocalFeatures, PointTree, farthest_point_sampling};
 use crate::voxel::voxel_downsample_carrying;
@@ -92,7 +92,7 @@ impl LearnedModel {
     fn from_parts(meta: &str, weights: Vec<u8>, source: &str) -> Result<LearnedModel> {
         let meta: ModelMeta = serde_json::from_str(meta)
             .map_err(|e| Error::Model(format!("{source}: its metadata: {e}")))?;
-        let digest = crate::store::digest(&weights);
+        let digest = crate::digest::digest(&weights);
         let net = load_net(&meta.config, weights, &Device::flex())
             .map_err(|e| Error::Model(format!("{source}: {e}")))?;
         Ok(LearnedModel {
@@ -159,7 +159,7 @@ fn to_vec<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
     t.into_data()
         .convert::<f32>()
         .try_into_vec::<f32>()
-        .map_err(|e| Error::Model(format!("reading a result back: {e:?}")))
+        .map_err(|e| Error::Internal(format!("reading a result back: {e:?}")))
 }
 
 /// A network of shape `config` with the weights in `bytes` (burnpack).
@@ -212,17 +212,27 @@ pub struct LearnedDescriptor(pub Vec<f32>);
 #[derive(Debug, Clone)]
 pub struct NetVlad(pub Arc<LearnedModel>);
 
-impl GlobalDescriptor for NetVlad {
+impl DescriptorMetric for NetVlad {
     type Descriptor = LearnedDescriptor;
 
-    fn describe(&self, cloud: &PointCloud, ground_prob: Option<&[f32]>) -> LearnedDescriptor {
-        let g = self
-            .0
-            .describe_cloud(cloud, ground_prob)
-            .and_then(|f| self.0.global_from_features(&f));
-        LearnedDescriptor(g.unwrap_or_else(|_| vec![0.0; self.0.config().global_dim]))
+    fn key<'a>(&self, d: &'a LearnedDescriptor) -> &'a [f32] {
+        LearnedMetric.key(d)
     }
 
+    fn distance(&self, q: &LearnedDescriptor, c: &LearnedDescriptor) -> (f32, Option<f32>) {
+        LearnedMetric.distance(q, c)
+    }
+}
+
+/// How learned descriptors compare, without the model that makes them:
+/// what a learned map's place index ranks by.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct LearnedMetric;
+
+impl DescriptorMetric for LearnedMetric {
+    type Descriptor = LearnedDescriptor;
+
+    /// The descriptor itself (the index holds it without a tree).
     fn key<'a>(&self, d: &'a LearnedDescriptor) -> &'a [f32] {
         &d.0
     }
@@ -230,6 +240,16 @@ impl GlobalDescriptor for NetVlad {
     /// [`descriptor_distance`]; no yaw.
     fn distance(&self, q: &LearnedDescriptor, c: &LearnedDescriptor) -> (f32, Option<f32>) {
         (descriptor_distance(&q.0, &c.0), None)
+    }
+}
+
+impl GlobalDescriptor for NetVlad {
+    fn describe(&self, cloud: &PointCloud, ground_prob: Option<&[f32]>) -> LearnedDescriptor {
+        let g = self
+            .0
+            .describe_cloud(cloud, ground_prob)
+            .and_then(|f| self.0.global_from_features(&f));
+        LearnedDescriptor(g.unwrap_or_else(|_| vec![0.0; self.0.config().global_dim]))
     }
 }
 
@@ -244,7 +264,7 @@ mod tests {
     fn the_default_model_is_unit_and_turns_with_the_scan() {
         let m = LearnedModel::load("default").unwrap();
         assert_eq!(m.config().global_dim, 256);
-        let mut rng = crate::sim::noise::SimRng::new(3);
+        let mut rng = crate::rng::Rng::new(3);
         let mut rnd = || rng.range(-1.0, 1.0);
         // a street: a road, two façades, some posts
         let mut pts = Vec::new();

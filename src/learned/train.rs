@@ -35,9 +35,9 @@ use crate::error::{Error, Result};
 use crate::features::{PointTree, farthest_point_sampling};
 use crate::ground::{GroundConfig, GroundProbability};
 use crate::pose::Pose;
+use crate::progress::progress_bar;
 use crate::relocalize::Weighting;
-use crate::sim::noise::SimRng;
-use crate::sim::progress_bar;
+use crate::rng::Rng;
 use crate::uot::{Iterations, UnbalancedSinkhorn, cosine_cost};
 use crate::voxel::voxel_downsample_carrying;
 
@@ -224,7 +224,7 @@ fn prepare(cfg: &TrainConfig, progress: bool) -> Result<Vec<Scan>> {
 }
 
 /// A random rigid motion within the augmentation bounds.
-fn augmentation(cfg: &TrainConfig, rng: &mut SimRng) -> Pose {
+fn augmentation(cfg: &TrainConfig, rng: &mut Rng) -> Pose {
     let rad = |d: f32| d.to_radians();
     let yaw = rng.range(-rad(cfg.yaw_deg), rad(cfg.yaw_deg)) as f64;
     let roll = rng.range(-rad(cfg.tilt_deg), rad(cfg.tilt_deg)) as f64;
@@ -263,7 +263,7 @@ fn step_input(
     cfg: &TrainConfig,
     scans: &[Scan],
     anchors: &[usize],
-    rng: &mut SimRng,
+    rng: &mut Rng,
     device: &Device,
 ) -> StepInput {
     let (b, n, k) = (anchors.len(), cfg.keypoints, cfg.model.k);
@@ -525,7 +525,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, progress: bool) -> Res
     while step < cfg.steps {
         // the sampling of a step depends on the seed and the step only, so
         // a resumed run draws what the uninterrupted one would have
-        let mut rng = SimRng::new(cfg.seed ^ (step as u64).wrapping_mul(0x9E37_79B9));
+        let mut rng = Rng::new(cfg.seed ^ (step as u64).wrapping_mul(0x9E37_79B9));
         let anchors: Vec<usize> = (0..cfg.batch)
             .map(|_| usable[(rng.next_u64() % usable.len() as u64) as usize])
             .collect();

@@ -6,6 +6,10 @@
 //!
 //! Workers are plain threads that run each batch inside the configured
 //! rayon pool, off the async runtime: health checks never wait behind UOT.
+//! A batch that panics is caught: its requests are answered 500 /
+//! INTERNAL and the worker goes on (two panics once left relocalization
+//! answering UNAVAILABLE while `/readyz` said ready). Should a worker
+//! stop all the same, `/readyz` counts the live ones.
 
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError};
 use std::sync::{Arc, Mutex};
@@ -57,10 +61,40 @@ pub struct Batcher {
     tx: SyncSender<Job>,
 }
 
+/// What a worker runs a batch with: the service's
+/// [`MapService::relocalize_batch`], or a stand-in in the tests.
+pub type Solve = dyn Fn(Vec<RelocalizeRequest>) -> Vec<Result<Relocalized>> + Send + Sync;
+
+/// Counts a worker alive from its start to its end, however it ends.
+struct Alive(Arc<Metrics>);
+
+impl Alive {
+    fn new(metrics: Arc<Metrics>) -> Alive {
+        metrics.worker(true);
+        Alive(metrics)
+    }
+}
+
+impl Drop for Alive {
+    fn drop(&mut self) {
+        self.0.worker(false);
+    }
+}
+
 impl Batcher {
     /// Starts the workers over `service`.
     pub fn start(
         service: Arc<MapService>,
+        config: &BatchConfig,
+        metrics: Arc<Metrics>,
+    ) -> Result<Batcher> {
+        let solve: Arc<Solve> = Arc::new(move |r| service.relocalize_batch(r));
+        Batcher::start_with(solve, config, metrics)
+    }
+
+    /// Starts the workers over `solve`.
+    pub fn start_with(
+        solve: Arc<Solve>,
         config: &BatchConfig,
         metrics: Arc<Metrics>,
     ) -> Result<Batcher> {
@@ -71,17 +105,21 @@ impl Batcher {
                 .num_threads(config.threads)
                 .thread_name(|i| format!("placemap-compute-{i}"))
                 .build()
-                .map_err(|e| Error::InvalidArgument(format!("compute pool: {e}")))?,
+                .map_err(|e| Error::Internal(format!("compute pool: {e}")))?,
         );
         let window = Duration::from_secs_f64(config.window_ms.max(0.0) / 1e3);
         let max = config.max_batch.max(1);
         for w in 0..config.workers.max(1) {
-            let (rx, service, pool, metrics) =
-                (rx.clone(), service.clone(), pool.clone(), metrics.clone());
+            let (rx, solve, pool, metrics) =
+                (rx.clone(), solve.clone(), pool.clone(), metrics.clone());
+            let alive = Alive::new(metrics.clone());
             std::thread::Builder::new()
                 .name(format!("placemap-batcher-{w}"))
-                .spawn(move || worker(&rx, &service, &pool, &metrics, window, max))
-                .map_err(|e| Error::InvalidArgument(format!("batcher thread: {e}")))?;
+                .spawn(move || {
+                    let _alive = alive;
+                    worker(&rx, &*solve, &pool, &metrics, window, max)
+                })
+                .map_err(|e| Error::Internal(format!("batcher thread: {e}")))?;
         }
         Ok(Batcher { tx })
     }
@@ -102,7 +140,7 @@ impl Batcher {
         })?;
         answer
             .await
-            .map_err(|_| Error::Unavailable("the batcher dropped the request".into()))?
+            .map_err(|_| Error::Internal("the batcher dropped the request".into()))?
     }
 }
 
@@ -110,7 +148,7 @@ impl Batcher {
 /// window, up to `max`), runs it, answers, and loops until the channel closes.
 fn worker(
     rx: &Mutex<Receiver<Job>>,
-    service: &MapService,
+    solve: &Solve,
     pool: &rayon::ThreadPool,
     metrics: &Metrics,
     window: Duration,
@@ -147,7 +185,24 @@ fn worker(
             jobs.into_iter().map(|j| (j.request, j.reply)).unzip();
         metrics.observe_batch(requests.len());
         tracing::debug!(batch = requests.len(), "relocalization batch");
-        let answers = pool.install(|| service.relocalize_batch(requests));
+        let n = requests.len();
+        let run = std::panic::AssertUnwindSafe(|| pool.install(|| solve(requests)));
+        let answers = std::panic::catch_unwind(run).unwrap_or_else(|panic| {
+            let why = panic
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| panic.downcast_ref::<String>().cloned())
+                .unwrap_or_default();
+            tracing::error!(batch = n, panic = %why, "a relocalization batch panicked");
+            metrics.batch_panicked();
+            (0..n)
+                .map(|_| {
+                    Err(Error::Internal(format!(
+                        "the relocalization batch failed: {why}"
+                    )))
+                })
+                .collect()
+        });
         for ((answer, reply), wait) in answers.into_iter().zip(replies).zip(waits) {
             let answer = answer.map(|mut r| {
                 r.timings_ms.queue_ms = wait;
@@ -156,5 +211,51 @@ fn worker(
             });
             let _ = reply.send(answer);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn request(map: &str) -> RelocalizeRequest {
+        RelocalizeRequest {
+            map: map.into(),
+            cloud: crate::cloud::PointCloud::from_points(vec![[1.0, 0.0, 0.0]]),
+            k: None,
+            prior: None,
+        }
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_panicking_batch_leaves_the_workers_alive() {
+        let metrics = Arc::new(Metrics::default());
+        let solve: Arc<Solve> = Arc::new(|requests: Vec<RelocalizeRequest>| {
+            if requests.iter().any(|r| r.map == "panic") {
+                panic!("a stand-in fault");
+            }
+            requests
+                .iter()
+                .map(|r| Err(Error::NotFound(r.map.clone())))
+                .collect()
+        });
+        let config = BatchConfig {
+            workers: 2,
+            window_ms: 0.0,
+            max_batch: 1,
+            ..Default::default()
+        };
+        let batcher = Batcher::start_with(solve, &config, metrics.clone()).unwrap();
+        assert_eq!(metrics.workers(), 2);
+        // more panics than workers: each is answered, none kills a worker
+        for _ in 0..5 {
+            let e = batcher.relocalize(request("panic")).await.unwrap_err();
+            assert!(matches!(e, Error::Internal(_)), "{e:?}");
+            assert!(e.to_string().contains("a stand-in fault"), "{e}");
+        }
+        let e = batcher.relocalize(request("fine")).await.unwrap_err();
+        assert!(matches!(e, Error::NotFound(ref m) if m == "fine"), "{e:?}");
+        assert_eq!(metrics.workers(), 2);
+        assert_eq!(metrics.batch_panics(), 5);
     }
 }

@@ -25,7 +25,7 @@ use serde::Serialize;
 use super::http1::{Send, request};
 use super::loadtest::{Spawned, serve_command, spawn};
 use crate::error::{Error, Result};
-use crate::sim::noise::SimRng;
+use crate::rng::Rng;
 
 /// What to crash, and how often.
 pub struct CrashConfig {
@@ -144,14 +144,20 @@ fn snapshot(addr: SocketAddr) -> Result<Snapshot> {
                 complete,
                 s["keyframes"].as_u64().unwrap_or(0),
             ));
-            let path = format!("/v1/maps/{name}/sessions/{id}/keyframes");
+            // verify: each digest hashed from the bytes as they are now,
+            // not the one stored beside them
+            let path = format!("/v1/maps/{name}/sessions/{id}/keyframes?verify=true");
             for k in pages(addr, &path, "keyframes")? {
+                let mut digest = k["digest"].as_str().unwrap_or_default().to_string();
+                if k["verified"].as_bool() != Some(true) {
+                    digest.push_str(" (not the digest written with it)");
+                }
                 snap.keyframes.push((
                     name.clone(),
                     id,
                     k["id"].as_u64().unwrap_or(0),
                     k["time"].as_f64().unwrap_or(-1.0),
-                    k["digest"].as_str().unwrap_or_default().to_string(),
+                    digest,
                     k["indexed"].as_bool().unwrap_or(false),
                 ));
             }
@@ -255,7 +261,7 @@ fn client(
     addr: SocketAddr,
     ledger: Arc<Mutex<Ledger>>,
     scans: Arc<Vec<Vec<u8>>>,
-    mut rng: SimRng,
+    mut rng: Rng,
     next_time: Arc<std::sync::atomic::AtomicU64>,
     stop: Arc<AtomicBool>,
 ) {
@@ -307,7 +313,7 @@ pub fn run(c: &CrashConfig) -> Result<CrashReport> {
     if let Some(from) = &c.from {
         copy_dir(from, &c.data)?;
     }
-    let mut rng = SimRng::new(c.seed);
+    let mut rng = Rng::new(c.seed);
     let mut report = CrashReport::default();
     let ledger = Arc::new(Mutex::new(Ledger::default()));
     let scans = Arc::new(c.scans.clone());
@@ -373,7 +379,7 @@ pub fn run(c: &CrashConfig) -> Result<CrashReport> {
                     next_time.clone(),
                     stop.clone(),
                 );
-                let r = SimRng::new(c.seed ^ ((report.kills as u64) << 8) ^ w as u64);
+                let r = Rng::new(c.seed ^ ((report.kills as u64) << 8) ^ w as u64);
                 std::thread::spawn(move || client(addr, l, s, r, n, st))
             })
             .collect();

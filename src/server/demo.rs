@@ -130,13 +130,20 @@ pub fn ensure_demo_map(service: &MapService, data: &Path) -> Result<DemoInfo> {
     service.create_map(DEMO_MAP, "hdl64")?;
     let session = service.start_session(DEMO_MAP, &format!("demo: {source}"))?;
     let time = |i: usize| traj.time(i);
+    // ids in drive order, taken before the scans are made in parallel: the
+    // dashboard draws a track in id order
+    let slots = mapped
+        .iter()
+        .map(|_| service.reserve_keyframe())
+        .collect::<Result<Vec<_>>>()?;
     let ids: Vec<u64> = mapped
         .par_iter()
-        .map(|&i| {
+        .zip(slots)
+        .map(|(&i, slot)| {
             let pose = sim.render_pose(&traj.poses[i]);
             let cloud = sim.scan(&pose, time(i), i as u64).cloud;
             service
-                .add_keyframe(DEMO_MAP, session.id, &cloud, pose, time(i))
+                .add_keyframe_in(slot, DEMO_MAP, session.id, &cloud, pose, time(i))
                 .map(|added| added.id)
         })
         .collect::<Result<_>>()?;

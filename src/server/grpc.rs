@@ -8,13 +8,13 @@ use std::time::Instant;
 use tokio::task::JoinSet;
 use tonic::{Code, Request, Response, Status, Streaming};
 
-use super::App;
 use super::auth::{AuthConfig, Denied, grpc_access};
+use super::{App, RelocalizeParams, Scan};
 use crate::descriptor::DescriptorKind;
 use crate::error::{Error, Result};
-use crate::io::{Format, read_cloud_bytes};
+use crate::io::Format;
 use crate::pose::Pose;
-use crate::service::{self, PRIOR_RADIUS, Prior, RelocalizeRequest};
+use crate::service::{self, Paging, Prior};
 
 /// The generated messages, server and client.
 pub mod pb {
@@ -38,9 +38,11 @@ pub fn status_of(e: &Error) -> Status {
         Error::Exhausted(_) | Error::StorageFull(_) => Code::ResourceExhausted,
         Error::Unavailable(_) => Code::Unavailable,
         Error::DeadlineExceeded(_) => Code::DeadlineExceeded,
-        Error::Io { .. } | Error::Store(_) | Error::Model(_) | Error::SchemaTooNew { .. } => {
-            Code::Internal
-        }
+        Error::Io { .. }
+        | Error::Store(_)
+        | Error::Model(_)
+        | Error::Internal(_)
+        | Error::SchemaTooNew { .. } => Code::Internal,
     };
     Status::new(code, e.to_string())
 }
@@ -71,52 +73,54 @@ fn pb_pose(m: [f64; 12]) -> pb::Pose {
     pb::Pose { m: m.to_vec() }
 }
 
-fn scan_of(s: Option<&pb::Scan>) -> Result<crate::cloud::PointCloud> {
+/// A scan message, unread: its bytes are parsed under a permit, off the
+/// runtime ([`App::run`]).
+fn scan_of(s: Option<pb::Scan>) -> Result<Scan> {
     let s = s.ok_or_else(|| Error::InvalidArgument("a scan is required".into()))?;
-    read_cloud_bytes(Format::from_media(&s.format)?, &s.data)
+    Ok(Scan {
+        format: Format::from_media(&s.format)?,
+        bytes: s.data.into(),
+    })
 }
 
-/// A relocalization request as the service takes it: every check of the
-/// wire message in one place (public for the protobuf fuzz target).
-pub fn relocalize_request(r: pb::RelocalizeRequest) -> Result<RelocalizeRequest> {
-    let cloud = scan_of(r.scan.as_ref())?;
+/// proto3 cannot tell an unset number from zero: zero is "the service's
+/// default".
+fn unset_if_zero<T: Default + PartialEq>(v: T) -> Option<T> {
+    (v != T::default()).then_some(v)
+}
+
+/// A relocalization request as the transports hand it on: every check of
+/// the wire message in one place (public for the protobuf fuzz target).
+/// A radius of 0 is unset (the service's default); a negative or
+/// non-finite one is refused by the service, as REST's is.
+pub fn relocalize_request(r: pb::RelocalizeRequest) -> Result<(Scan, RelocalizeParams)> {
+    let scan = scan_of(r.scan)?;
     let prior = match &r.prior {
         None => None,
         Some(p) => Some(Prior {
             pose: pose_of(p.pose.as_ref(), "prior")?,
-            radius: match p.radius {
-                0.0 => PRIOR_RADIUS,
-                r if r.is_finite() && r > 0.0 => r,
-                r => return Err(Error::InvalidArgument(format!("prior radius {r}"))),
-            },
+            radius: unset_if_zero(p.radius),
         }),
     };
-    Ok(RelocalizeRequest {
+    let params = RelocalizeParams {
         map: r.map,
-        cloud,
-        k: k_of(r.k),
+        k: unset_if_zero(r.k as usize),
         prior,
-    })
+    };
+    Ok((scan, params))
 }
 
-/// The `n`th keyframe of an upload stream, checked: its cloud and pose.
-pub fn keyframe_upload(
-    kf: &pb::KeyframeUpload,
-    n: usize,
-) -> Result<(crate::cloud::PointCloud, Pose)> {
-    let cloud = scan_of(kf.scan.as_ref())
-        .map_err(|e| Error::InvalidArgument(format!("keyframe {n}: {e}")))?;
+/// The `n`th keyframe of an upload stream, checked: its scan and pose.
+pub fn keyframe_upload(kf: pb::KeyframeUpload, n: usize) -> Result<(Scan, Pose, f64)> {
     let pose = pose_of(kf.pose.as_ref(), &format!("keyframe {n}"))?;
-    Ok((cloud, pose))
+    let scan =
+        scan_of(kf.scan).map_err(|e| Error::InvalidArgument(format!("keyframe {n}: {e}")))?;
+    Ok((scan, pose, kf.time))
 }
 
 /// A query's scan and k, checked.
-pub fn query_request(r: &pb::QueryRequest) -> Result<(crate::cloud::PointCloud, usize)> {
-    Ok((scan_of(r.scan.as_ref())?, k_of(r.k)))
-}
-
-fn k_of(k: u32) -> usize {
-    if k == 0 { 5 } else { k as usize }
+pub fn query_request(r: pb::QueryRequest) -> Result<(String, Scan, Option<usize>)> {
+    Ok((r.map, scan_of(r.scan)?, unset_if_zero(r.k as usize)))
 }
 
 fn pb_map(m: service::MapSummary) -> pb::Map {
@@ -129,7 +133,7 @@ fn pb_map(m: service::MapSummary) -> pb::Map {
     }
 }
 
-fn pb_session(map: &str, s: crate::store::SessionRecord) -> pb::Session {
+fn pb_session(map: &str, s: service::Session) -> pb::Session {
     pb::Session {
         id: s.id,
         map: map.to_string(),
@@ -140,12 +144,11 @@ fn pb_session(map: &str, s: crate::store::SessionRecord) -> pb::Session {
     }
 }
 
-fn opt_cursor(c: &str) -> Option<&str> {
-    (!c.is_empty()).then_some(c)
-}
-
-fn limit_of(l: u32) -> usize {
-    if l == 0 { 100 } else { l as usize }
+fn paging(limit: u32, cursor: &str) -> Paging {
+    Paging::new(
+        unset_if_zero(limit as usize),
+        (!cursor.is_empty()).then_some(cursor),
+    )
 }
 
 pub struct GrpcService {
@@ -190,17 +193,13 @@ impl Placemap for GrpcService {
         let r = r.into_inner();
         self.observed("CreateMap", async {
             let s = self.app.service.clone();
-            let sensor = if r.sensor.is_empty() {
-                "hdl64".to_string()
-            } else {
-                r.sensor
-            };
             let descriptor = match r.descriptor.as_str() {
                 "" => None,
                 d => Some(DescriptorKind::parse(d).map_err(|e| status_of(&e))?),
             };
+            let sensor = unset_if_zero(r.sensor);
             Ok(pb_map(
-                self.blocking(move || s.create_map_with(&r.name, &sensor, descriptor))
+                self.blocking(move || s.create_map_with(&r.name, sensor.as_deref(), descriptor))
                     .await?,
             ))
         })
@@ -216,7 +215,7 @@ impl Placemap for GrpcService {
             let page = self
                 .app
                 .service
-                .maps_page(limit_of(r.limit), opt_cursor(&r.cursor))
+                .maps_page(&paging(r.limit, &r.cursor))
                 .map_err(|e| status_of(&e))?;
             Ok(pb::ListMapsResponse {
                 maps: page.items.into_iter().map(pb_map).collect(),
@@ -269,7 +268,7 @@ impl Placemap for GrpcService {
             let s = self.app.service.clone();
             let map = r.map.clone();
             let page = self
-                .blocking(move || s.sessions_page(&map, limit_of(r.limit), opt_cursor(&r.cursor)))
+                .blocking(move || s.sessions_page(&map, &paging(r.limit, &r.cursor)))
                 .await?;
             Ok(pb::ListSessionsResponse {
                 sessions: page
@@ -290,7 +289,9 @@ impl Placemap for GrpcService {
         let r = r.into_inner();
         self.observed("GetKeyframe", async {
             let s = self.app.service.clone();
-            let k = self.blocking(move || s.keyframe(&r.map, r.id)).await?;
+            let k = self
+                .blocking(move || s.keyframe_with(&r.map, r.id, r.verify))
+                .await?;
             Ok(pb::Keyframe {
                 id: k.id,
                 session: k.session,
@@ -303,6 +304,7 @@ impl Placemap for GrpcService {
                 mean_ground_probability: k.mean_ground_probability,
                 digest: k.digest,
                 indexed: k.indexed,
+                verified: k.verified,
             })
         })
         .await
@@ -315,11 +317,7 @@ impl Placemap for GrpcService {
         let r = r.into_inner();
         self.observed("GetTracks", async {
             let s = self.app.service.clone();
-            let max = if r.max_points == 0 {
-                service::TRACK_POINTS
-            } else {
-                r.max_points as usize
-            };
+            let max = unset_if_zero(r.max_points as usize);
             let t = self.blocking(move || s.tracks(&r.map, max)).await?;
             Ok(pb::Tracks {
                 map: t.map,
@@ -356,9 +354,14 @@ impl Placemap for GrpcService {
     ) -> std::result::Result<Response<pb::QueryResponse>, Status> {
         let r = r.into_inner();
         self.observed("Query", async {
-            let (cloud, k) = query_request(&r).map_err(|e| status_of(&e))?;
+            let (map, scan, k) = query_request(r).map_err(|e| status_of(&e))?;
             let s = self.app.service.clone();
-            let found = self.blocking(move || s.query(&r.map, &cloud, k)).await?;
+            let found = self
+                .blocking(move || {
+                    let cloud = s.read_scan(scan.format, &scan.bytes)?;
+                    s.query(&map, &cloud, k)
+                })
+                .await?;
             Ok(pb::QueryResponse {
                 candidates: found
                     .into_iter()
@@ -386,14 +389,12 @@ impl Placemap for GrpcService {
     ) -> std::result::Result<Response<pb::RelocalizeResponse>, Status> {
         let r = r.into_inner();
         self.observed("Relocalize", async {
-            let request = relocalize_request(r).map_err(|e| status_of(&e))?;
-            let a = tokio::time::timeout(
-                self.app.config.request_timeout(),
-                self.app.batcher.relocalize(request),
-            )
-            .await
-            .map_err(|_| Status::deadline_exceeded("the request ran past the server's deadline"))?
-            .map_err(|e| status_of(&e))?;
+            let (scan, params) = relocalize_request(r).map_err(|e| status_of(&e))?;
+            let a = self
+                .app
+                .relocalize(scan, params)
+                .await
+                .map_err(|e| status_of(&e))?;
             let t = &a.timings_ms;
             Ok(pb::RelocalizeResponse {
                 pose: Some(pb_pose(a.pose)),
@@ -452,10 +453,15 @@ impl GrpcService {
             .blocking(move || s.start_session(&map, &source))
             .await?;
         let limit = self.app.config.upload_concurrency.max(1);
-        let mut running: JoinSet<Result<(usize, u64)>> = JoinSet::new();
-        let mut ids: Vec<(usize, u64)> = Vec::new();
+        let mut running: JoinSet<Result<u64>> = JoinSet::new();
+        let mut ids: Vec<u64> = Vec::new();
         let mut n = 0usize;
         let fail = |e: Error| status_of(&e);
+        let joined = |done: std::result::Result<Result<u64>, tokio::task::JoinError>| {
+            done.map_err(|e| Error::Internal(format!("an upload task failed: {e}")))
+                .and_then(|r| r)
+                .map_err(fail)
+        };
         while let Some(msg) = stream.message().await.map_err(size_status)? {
             let Some(Item::Keyframe(kf)) = msg.item else {
                 return Err(Status::invalid_argument(format!(
@@ -463,41 +469,48 @@ impl GrpcService {
                     n + 1
                 )));
             };
-            let (cloud, pose) = keyframe_upload(&kf, n).map_err(fail)?;
+            let (scan, pose, time) = keyframe_upload(kf, n).map_err(fail)?;
             while running.len() >= limit {
                 if let Some(done) = running.join_next().await {
-                    ids.push(
-                        done.map_err(|e| Status::internal(format!("worker: {e}")))?
-                            .map_err(fail)?,
-                    );
+                    joined(done)?;
                 }
             }
-            let (s, map, id, time, seq) = (
-                self.app.service.clone(),
-                start.map.clone(),
-                session.id,
-                kf.time,
-                n,
-            );
-            running.spawn_blocking(move || {
-                Ok((seq, s.add_keyframe(&map, id, &cloud, pose, time)?.id))
+            // the id is taken here, in stream order, however long each
+            // keyframe then takes to prepare
+            let s = self.app.service.clone();
+            let slot = self.blocking(move || s.reserve_keyframe()).await?;
+            ids.push(slot.id());
+            let (app, map, session) = (self.app.clone(), start.map.clone(), session.id);
+            running.spawn(async move {
+                let s = app.service.clone();
+                let added = app
+                    .run_queued(move || {
+                        let cloud = s.read_scan(scan.format, &scan.bytes)?;
+                        s.add_keyframe_in(slot, &map, session, &cloud, pose, time)
+                    })
+                    .await
+                    .map_err(|e| match e {
+                        e @ (Error::InvalidArgument(_)
+                        | Error::Malformed { .. }
+                        | Error::Unsupported { .. }) => {
+                            Error::InvalidArgument(format!("keyframe {n}: {e}"))
+                        }
+                        e => e,
+                    })?;
+                app.metrics.keyframe_ingested();
+                Ok(added.id)
             });
-            self.app.metrics.keyframe_ingested();
             n += 1;
         }
         while let Some(done) = running.join_next().await {
-            ids.push(
-                done.map_err(|e| Status::internal(format!("worker: {e}")))?
-                    .map_err(fail)?,
-            );
+            joined(done)?;
         }
-        ids.sort();
         let s = self.app.service.clone();
         let (map, id) = (start.map.clone(), session.id);
         let done = self.blocking(move || s.complete_session(&map, id)).await?;
         Ok(pb::UploadSummary {
-            session: Some(pb_session(&start.map, done)),
-            keyframes: ids.into_iter().map(|(_, id)| id).collect(),
+            session: Some(pb_session(&start.map, done.into())),
+            keyframes: ids,
             seconds: t.elapsed().as_secs_f64(),
         })
     }

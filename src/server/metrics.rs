@@ -70,6 +70,14 @@ struct Inner {
     latency: BTreeMap<(&'static str, String), Histogram>,
     batches: Option<Histogram>,
     keyframes_ingested: u64,
+    /// Blocking work running under the `max_inflight` permits, and the
+    /// most at once since start.
+    inflight: usize,
+    inflight_peak: usize,
+    /// Relocalization batches that panicked (answered 500 / INTERNAL).
+    batch_panics: u64,
+    /// Batcher workers alive.
+    workers: usize,
 }
 
 /// The server's counters, shared by both transports and the batcher.
@@ -104,6 +112,40 @@ impl Metrics {
 
     pub fn keyframe_ingested(&self) {
         self.lock().keyframes_ingested += 1;
+    }
+
+    /// Blocking work started (`true`) or ended under a permit.
+    pub fn inflight(&self, started: bool) {
+        let mut m = self.lock();
+        if started {
+            m.inflight += 1;
+            m.inflight_peak = m.inflight_peak.max(m.inflight);
+        } else {
+            m.inflight = m.inflight.saturating_sub(1);
+        }
+    }
+
+    pub fn batch_panicked(&self) {
+        self.lock().batch_panics += 1;
+    }
+
+    pub fn batch_panics(&self) -> u64 {
+        self.lock().batch_panics
+    }
+
+    /// A batcher worker started (`true`) or stopped.
+    pub fn worker(&self, started: bool) {
+        let mut m = self.lock();
+        if started {
+            m.workers += 1;
+        } else {
+            m.workers = m.workers.saturating_sub(1);
+        }
+    }
+
+    /// Batcher workers alive.
+    pub fn workers(&self) -> usize {
+        self.lock().workers
     }
 
     /// The exposition text, with the service's sizes read now.
@@ -152,6 +194,18 @@ impl Metrics {
             "placemap_keyframes_ingested_total {}",
             m.keyframes_ingested
         );
+        out.push_str("# HELP placemap_inflight Blocking requests computing under the max_inflight permits.\n");
+        out.push_str("# TYPE placemap_inflight gauge\n");
+        let _ = writeln!(out, "placemap_inflight {}", m.inflight);
+        out.push_str("# HELP placemap_inflight_peak The most blocking requests computing at once since start.\n");
+        out.push_str("# TYPE placemap_inflight_peak gauge\n");
+        let _ = writeln!(out, "placemap_inflight_peak {}", m.inflight_peak);
+        out.push_str("# HELP placemap_batch_panics_total Relocalization batches that panicked.\n");
+        out.push_str("# TYPE placemap_batch_panics_total counter\n");
+        let _ = writeln!(out, "placemap_batch_panics_total {}", m.batch_panics);
+        out.push_str("# HELP placemap_batcher_workers Relocalization workers alive.\n");
+        out.push_str("# TYPE placemap_batcher_workers gauge\n");
+        let _ = writeln!(out, "placemap_batcher_workers {}", m.workers);
         let _ = writeln!(
             out,
             "placemap_index_rebuild_seconds {}",

@@ -23,7 +23,7 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::service::{MapService, ServiceConfig};
+use crate::service::{MapService, Prior, RelocalizeRequest, Relocalized, ServiceConfig};
 use batcher::{BatchConfig, Batcher};
 use metrics::Metrics;
 
@@ -222,8 +222,11 @@ impl App {
     }
 
     /// Runs service work off the async runtime, within the request
-    /// deadline, if a permit is free. The permit goes with the work, so a
-    /// request that timed out still counts until its work ends.
+    /// deadline, if a permit is free (429 / RESOURCE_EXHAUSTED if not). The
+    /// permit goes with the work, so a request that timed out still counts
+    /// until its work ends. Every CPU- or disk-heavy step of a request goes
+    /// through here or [`App::run_queued`]: parsing a scan body, reading
+    /// the store, preparing a keyframe.
     pub async fn run<T: Send + 'static>(
         &self,
         f: impl FnOnce() -> Result<T> + Send + 'static,
@@ -234,16 +237,108 @@ impl App {
                 self.config.max_inflight
             ))
         })?;
+        self.execute(permit, f).await
+    }
+
+    /// As [`App::run`], but waits (within the deadline) for a permit: an
+    /// upload stream's keyframes, which push back on the stream instead of
+    /// failing it. However many streams, at most `max_inflight` keyframes
+    /// compute at once.
+    pub async fn run_queued<T: Send + 'static>(
+        &self,
+        f: impl FnOnce() -> Result<T> + Send + 'static,
+    ) -> Result<T> {
+        let permit = tokio::time::timeout(
+            self.config.request_timeout(),
+            self.inflight.clone().acquire_owned(),
+        )
+        .await
+        .map_err(|_| {
+            Error::Exhausted(format!(
+                "waited {} ms for one of {} permits: retry with backoff",
+                self.config.request_timeout_ms, self.config.max_inflight
+            ))
+        })?
+        .map_err(|_| Error::Unavailable("the server is shutting down".into()))?;
+        self.execute(permit, f).await
+    }
+
+    async fn execute<T: Send + 'static>(
+        &self,
+        permit: tokio::sync::OwnedSemaphorePermit,
+        f: impl FnOnce() -> Result<T> + Send + 'static,
+    ) -> Result<T> {
+        let metrics = self.metrics.clone();
+        metrics.inflight(true);
         let work = tokio::task::spawn_blocking(move || {
             let out = f();
+            metrics.inflight(false);
             drop(permit);
             out
         });
         tokio::time::timeout(self.config.request_timeout(), work)
             .await
             .map_err(|_| Error::DeadlineExceeded("the request ran past its deadline".into()))?
-            .map_err(|e| Error::Unavailable(format!("worker: {e}")))?
+            .map_err(|e| Error::Internal(format!("a request's worker failed: {e}")))?
     }
+
+    /// A relocalization, for both transports: the scan read under a
+    /// permit, then queued in the batcher, within the request deadline.
+    pub async fn relocalize(&self, scan: Scan, request: RelocalizeParams) -> Result<Relocalized> {
+        let s = self.service.clone();
+        let cloud = self
+            .run(move || s.read_scan(scan.format, &scan.bytes))
+            .await?;
+        let request = RelocalizeRequest {
+            map: request.map,
+            cloud,
+            k: request.k,
+            prior: request.prior,
+        };
+        tokio::time::timeout(
+            self.config.request_timeout(),
+            self.batcher.relocalize(request),
+        )
+        .await
+        .map_err(|_| Error::DeadlineExceeded("the request ran past its deadline".into()))?
+    }
+
+    /// Whether the server can answer every kind of request: the store is
+    /// open and its indexes built (both before it listens), and the
+    /// relocalization workers are alive.
+    pub fn ready(&self) -> Result<String> {
+        let workers = self.metrics.workers();
+        if workers == 0 {
+            return Err(Error::Unavailable(
+                "not ready: the relocalization workers have stopped".into(),
+            ));
+        }
+        let (keyframes, maps) = self.service.sizes();
+        // reads are still served on a full disk, so the server stays ready
+        let writes = if self.service.space().writable {
+            ""
+        } else {
+            "; writes refused: the store's disk is full"
+        };
+        Ok(format!(
+            "ready: {maps} maps, {keyframes} indexed keyframes, {workers} relocalization workers{writes}"
+        ))
+    }
+}
+
+/// A scan as it came over the wire: its format and bytes, read under a
+/// permit (a body may be 64 MiB).
+pub struct Scan {
+    pub format: crate::io::Format,
+    pub bytes: axum::body::Bytes,
+}
+
+/// A relocalization's parameters, as a transport read them; the service
+/// gives the defaults.
+pub struct RelocalizeParams {
+    pub map: String,
+    pub k: Option<usize>,
+    pub prior: Option<Prior>,
 }
 
 fn bind_error(addr: SocketAddr, e: std::io::Error) -> Error {

@@ -20,18 +20,15 @@ use axum::routing::{get, post};
 use serde::{Deserialize, Serialize};
 use utoipa::{OpenApi, ToSchema};
 
-use super::App;
-use crate::cloud::PointCloud;
+use super::{App, RelocalizeParams, Scan};
 use crate::descriptor::DescriptorKind;
 use crate::error::Error;
-use crate::io::{Format, read_cloud_bytes};
+use crate::io::Format;
 use crate::pose::Pose;
 use crate::service::{
-    Candidate, KeyframeSummary, MapSummary, MapTracks, PRIOR_RADIUS, Prior, RelocalizeRequest,
-    Relocalized, TRACK_POINTS,
+    Candidate, KeyframeEntry, KeyframeSummary, MapSummary, MapTracks, Paging as PageRequest, Prior,
+    QueryRecord, Relocalized, Session,
 };
-use crate::store::SessionRecord;
-use crate::store::records::QueryLogEntry;
 
 type AppState = Arc<App>;
 
@@ -60,9 +57,11 @@ pub fn status_of(e: &Error) -> StatusCode {
         Error::StorageFull(_) => StatusCode::INSUFFICIENT_STORAGE,
         Error::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
         Error::DeadlineExceeded(_) => StatusCode::GATEWAY_TIMEOUT,
-        Error::Io { .. } | Error::Store(_) | Error::Model(_) | Error::SchemaTooNew { .. } => {
-            StatusCode::INTERNAL_SERVER_ERROR
-        }
+        Error::Io { .. }
+        | Error::Store(_)
+        | Error::Model(_)
+        | Error::Internal(_)
+        | Error::SchemaTooNew { .. } => StatusCode::INTERNAL_SERVER_ERROR,
     }
 }
 
@@ -104,11 +103,12 @@ async fn blocking<T: Send + 'static>(
     app.run(f).await.map_err(Problem::from)
 }
 
-/// A scan from a request: a raw body in the format its `Content-Type`
-/// names, or a `multipart/form-data` part named `scan` (its own content
-/// type or file name says the format). Other text parts come back as
-/// fields, so a form may carry `pose` and `time` too.
-async fn scan_of(req: Request) -> Result<(PointCloud, HashMap<String, String>), Problem> {
+/// A scan from a request, unread: a raw body in the format its
+/// `Content-Type` names, or a `multipart/form-data` part named `scan` (its
+/// own content type or file name says the format). Other text parts come
+/// back as fields, so a form may carry `pose` and `time` too. The bytes
+/// are parsed under a permit, off the runtime ([`App::run`]).
+async fn scan_of(req: Request) -> Result<(Scan, HashMap<String, String>), Problem> {
     let kind = req
         .headers()
         .get(header::CONTENT_TYPE)
@@ -119,7 +119,7 @@ async fn scan_of(req: Request) -> Result<(PointCloud, HashMap<String, String>), 
         let mut form = Multipart::from_request(req, &())
             .await
             .map_err(|e| bad(format!("multipart: {e}")))?;
-        let (mut cloud, mut fields) = (None, HashMap::new());
+        let (mut scan, mut fields) = (None, HashMap::new());
         while let Some(part) = form
             .next_field()
             .await
@@ -135,7 +135,7 @@ async fn scan_of(req: Request) -> Result<(PointCloud, HashMap<String, String>), 
                     .bytes()
                     .await
                     .map_err(|e| bad(format!("multipart: {e}")))?;
-                cloud = Some(read_cloud_bytes(format, &bytes)?);
+                scan = Some(Scan { format, bytes });
             } else {
                 let text = part
                     .text()
@@ -144,23 +144,24 @@ async fn scan_of(req: Request) -> Result<(PointCloud, HashMap<String, String>), 
                 fields.insert(name, text);
             }
         }
-        let cloud = cloud.ok_or_else(|| bad("the form has no part named \"scan\""))?;
-        return Ok((cloud, fields));
+        let scan = scan.ok_or_else(|| bad("the form has no part named \"scan\""))?;
+        return Ok((scan, fields));
     }
     let format = Format::from_media(&kind)?;
-    let body = Bytes::from_request(req, &())
+    let bytes = Bytes::from_request(req, &())
         .await
         .map_err(|e| Problem(e.status(), format!("body: {e}")))?;
-    Ok((read_cloud_bytes(format, &body)?, HashMap::new()))
+    Ok((Scan { format, bytes }, HashMap::new()))
 }
 
-fn count_of(q: &HashMap<String, String>, key: &str, default: usize) -> Result<usize, Problem> {
-    match q.get(key) {
-        None => Ok(default),
-        Some(v) => v
-            .parse()
-            .map_err(|_| bad(format!("{key} = {v:?} is not a count"))),
-    }
+/// A count from the query string, if given.
+fn count_of(q: &HashMap<String, String>, key: &str) -> Result<Option<usize>, Problem> {
+    q.get(key)
+        .map(|v| {
+            v.parse()
+                .map_err(|_| bad(format!("{key} = {v:?} is not a count")))
+        })
+        .transpose()
 }
 
 /// KITTI's 12 numbers, from `r11,r12,...,t3`.
@@ -180,15 +181,10 @@ fn pose_of(raw: &str) -> Result<Pose, Problem> {
 pub struct NewMap {
     name: String,
     /// `hdl64` (default) or `os1-128`.
-    #[serde(default = "default_sensor")]
-    sensor: String,
+    sensor: Option<String>,
     /// The global descriptor: `ring` or `scan-context` (the server's
     /// default, ring, when absent).
     descriptor: Option<String>,
-}
-
-fn default_sensor() -> String {
-    "hdl64".into()
 }
 
 #[derive(Deserialize, Default, ToSchema)]
@@ -205,13 +201,13 @@ pub struct MapsPage {
 
 #[derive(Serialize, ToSchema)]
 pub struct SessionsPage {
-    sessions: Vec<SessionRecord>,
+    sessions: Vec<Session>,
     next_cursor: Option<String>,
 }
 
 #[derive(Serialize, ToSchema)]
 pub struct QueriesPage {
-    queries: Vec<QueryLogEntry>,
+    queries: Vec<QueryRecord>,
     next_cursor: Option<String>,
 }
 
@@ -229,7 +225,7 @@ pub struct KeyframeCreated {
 
 #[derive(Serialize, ToSchema)]
 pub struct KeyframesPage {
-    keyframes: Vec<crate::service::KeyframeEntry>,
+    keyframes: Vec<KeyframeEntry>,
     next_cursor: Option<String>,
 }
 
@@ -263,6 +259,22 @@ pub struct Paging {
     limit: Option<usize>,
     /// The previous page's `next_cursor`.
     cursor: Option<String>,
+}
+
+impl Paging {
+    fn request(&self) -> PageRequest {
+        PageRequest::new(self.limit, self.cursor.as_deref())
+    }
+}
+
+/// A keyframe listing's or lookup's parameters.
+#[derive(Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct Verify {
+    /// Hash each keyframe's stored bytes as read now, and say whether they
+    /// still have the digest written with them (`verified`); without it,
+    /// the digest written with them, and no payload is read for a listing.
+    verify: Option<bool>,
 }
 
 #[derive(OpenApi)]
@@ -387,18 +399,11 @@ async fn healthz() -> &'static str {
     "ok"
 }
 
-/// Readiness: the store is open and the indexes rebuilt (true once
-/// listening, since both happen before the bind).
-#[utoipa::path(get, path = "/readyz", responses((status = 200, body = String)))]
-async fn readyz(State(app): State<AppState>) -> String {
-    let (keyframes, maps) = app.service.sizes();
-    // reads are still served on a full disk, so the server stays ready
-    let writes = if app.service.space().writable {
-        ""
-    } else {
-        "; writes refused: the store's disk is full"
-    };
-    format!("ready: {maps} maps, {keyframes} indexed keyframes{writes}")
+/// Readiness: the store is open and the indexes rebuilt (both happen
+/// before the bind), and the relocalization workers are alive; 503 if not.
+#[utoipa::path(get, path = "/readyz", responses((status = 200, body = String), (status = 503, body = ProblemDoc, content_type = "application/problem+json")))]
+async fn readyz(State(app): State<AppState>) -> Reply {
+    Ok(app.ready()?.into_response())
 }
 
 /// Prometheus metrics.
@@ -423,7 +428,7 @@ async fn create_map(State(app): State<AppState>, body: Bytes) -> Reply {
         .map(DescriptorKind::parse)
         .transpose()?;
     let made = blocking(&app, move || {
-        s.create_map_with(&m.name, &m.sensor, descriptor)
+        s.create_map_with(&m.name, m.sensor.as_deref(), descriptor)
     })
     .await?;
     Ok((StatusCode::CREATED, Json(made)).into_response())
@@ -432,9 +437,7 @@ async fn create_map(State(app): State<AppState>, body: Bytes) -> Reply {
 /// Lists maps by name.
 #[utoipa::path(get, path = "/v1/maps", params(Paging), responses((status = 200, body = MapsPage)))]
 async fn list_maps(State(app): State<AppState>, Query(p): Query<Paging>) -> Reply {
-    let page = app
-        .service
-        .maps_page(p.limit.unwrap_or(100), p.cursor.as_deref())?;
+    let page = app.service.maps_page(&p.request())?;
     Ok(Json(MapsPage {
         maps: page.items,
         next_cursor: page.next_cursor,
@@ -486,9 +489,8 @@ async fn list_sessions(
     UrlPath(map): UrlPath<String>,
     Query(p): Query<Paging>,
 ) -> Reply {
-    let page = app
-        .service
-        .sessions_page(&map, p.limit.unwrap_or(100), p.cursor.as_deref())?;
+    let s = app.service.clone();
+    let page = blocking(&app, move || s.sessions_page(&map, &p.request())).await?;
     Ok(Json(SessionsPage {
         sessions: page.items,
         next_cursor: page.next_cursor,
@@ -512,7 +514,7 @@ async fn add_keyframe(
     Query(mut q): Query<HashMap<String, String>>,
     req: Request,
 ) -> Reply {
-    let (cloud, form) = scan_of(req).await?;
+    let (scan, form) = scan_of(req).await?;
     q.extend(form);
     let pose =
         pose_of(q.get("pose").ok_or_else(|| {
@@ -524,7 +526,9 @@ async fn add_keyframe(
     };
     let s = app.service.clone();
     let (id, digest) = blocking(&app, move || {
-        let added = s.add_keyframe(&map, session, &cloud, pose, time)?;
+        let slot = s.reserve_keyframe()?;
+        let cloud = s.read_scan(scan.format, &scan.bytes)?;
+        let added = s.add_keyframe_in(slot, &map, session, &cloud, pose, time)?;
         Ok((added.id, added.digest))
     })
     .await?;
@@ -541,17 +545,18 @@ async fn add_keyframe(
 
 /// A session's keyframes, by id: time, fingerprint, and whether indexed.
 #[utoipa::path(get, path = "/v1/maps/{map}/sessions/{session}/keyframes",
-    params(("map" = String, Path, description = "map name"), ("session" = u64, Path, description = "session id"), Paging),
+    params(("map" = String, Path, description = "map name"), ("session" = u64, Path, description = "session id"), Paging, Verify),
     responses((status = 200, body = KeyframesPage), (status = 404, body = ProblemDoc, content_type = "application/problem+json")))]
 async fn list_keyframes(
     State(app): State<AppState>,
     UrlPath((map, session)): UrlPath<(String, u64)>,
     Query(p): Query<Paging>,
+    Query(v): Query<Verify>,
 ) -> Reply {
     let s = app.service.clone();
-    let limit = p.limit.unwrap_or(100);
+    let verify = v.verify.unwrap_or(false);
     let page = blocking(&app, move || {
-        s.session_keyframes(&map, session, limit, p.cursor.as_deref())
+        s.session_keyframes(&map, session, &p.request(), verify)
     })
     .await?;
     Ok(Json(KeyframesPage {
@@ -563,24 +568,26 @@ async fn list_keyframes(
 
 /// Completes a session: its keyframes enter the index.
 #[utoipa::path(post, path = "/v1/maps/{map}/sessions/{session}/complete", params(("map" = String, Path, description = "map name"), ("session" = u64, Path, description = "session id")),
-    responses((status = 200, body = SessionRecord), (status = 404, body = ProblemDoc, content_type = "application/problem+json"), (status = 507, body = ProblemDoc, content_type = "application/problem+json", description = "the disk is within its reserve")))]
+    responses((status = 200, body = Session), (status = 404, body = ProblemDoc, content_type = "application/problem+json"), (status = 507, body = ProblemDoc, content_type = "application/problem+json", description = "the disk is within its reserve")))]
 async fn complete_session(
     State(app): State<AppState>,
     UrlPath((map, session)): UrlPath<(String, u64)>,
 ) -> Reply {
     let s = app.service.clone();
     let done = blocking(&app, move || s.complete_session(&map, session)).await?;
-    Ok(Json(done).into_response())
+    Ok(Json(Session::from(done)).into_response())
 }
 
-#[utoipa::path(get, path = "/v1/maps/{map}/keyframes/{id}", params(("map" = String, Path, description = "map name"), ("id" = u64, Path, description = "keyframe id")),
+#[utoipa::path(get, path = "/v1/maps/{map}/keyframes/{id}", params(("map" = String, Path, description = "map name"), ("id" = u64, Path, description = "keyframe id"), Verify),
     responses((status = 200, body = KeyframeSummary), (status = 404, body = ProblemDoc, content_type = "application/problem+json")))]
 async fn get_keyframe(
     State(app): State<AppState>,
     UrlPath((map, id)): UrlPath<(String, u64)>,
+    Query(v): Query<Verify>,
 ) -> Reply {
     let s = app.service.clone();
-    Ok(Json(blocking(&app, move || s.keyframe(&map, id)).await?).into_response())
+    let verify = v.verify.unwrap_or(false);
+    Ok(Json(blocking(&app, move || s.keyframe_with(&map, id, verify)).await?).into_response())
 }
 
 /// The top-k places for a scan.
@@ -595,10 +602,14 @@ async fn query(
     Query(q): Query<HashMap<String, String>>,
     req: Request,
 ) -> Reply {
-    let k = count_of(&q, "k", 5)?;
-    let (cloud, _) = scan_of(req).await?;
+    let k = count_of(&q, "k")?;
+    let (scan, _) = scan_of(req).await?;
     let s = app.service.clone();
-    let found = blocking(&app, move || s.query(&map, &cloud, k)).await?;
+    let found = blocking(&app, move || {
+        let cloud = s.read_scan(scan.format, &scan.bytes)?;
+        s.query(&map, &cloud, k)
+    })
+    .await?;
     Ok(Json(QueryAnswer { candidates: found }).into_response())
 }
 
@@ -619,38 +630,20 @@ async fn relocalize(
     Query(q): Query<HashMap<String, String>>,
     req: Request,
 ) -> Reply {
-    let k = count_of(&q, "k", 5)?;
+    let k = count_of(&q, "k")?;
     let prior = match q.get("prior") {
         None => None,
         Some(p) => Some(Prior {
             pose: pose_of(p)?,
-            radius: match q.get("radius") {
-                None => PRIOR_RADIUS,
-                Some(r) => r
-                    .parse::<f64>()
-                    .ok()
-                    .filter(|r| r.is_finite() && *r > 0.0)
-                    .ok_or_else(|| bad(format!("radius = {r:?}")))?,
-            },
+            radius: q
+                .get("radius")
+                .map(|r| r.parse::<f64>().map_err(|_| bad(format!("radius = {r:?}"))))
+                .transpose()?,
         }),
     };
-    let (cloud, _) = scan_of(req).await?;
-    let request = RelocalizeRequest {
-        map,
-        cloud,
-        k,
-        prior,
-    };
-    let answer: Relocalized = tokio::time::timeout(
-        app.config.request_timeout(),
-        app.batcher.relocalize(request),
-    )
-    .await
-    .map_err(|_| {
-        Problem::from(Error::DeadlineExceeded(
-            "the request ran past its deadline".into(),
-        ))
-    })??;
+    let (scan, _) = scan_of(req).await?;
+    let params = RelocalizeParams { map, k, prior };
+    let answer: Relocalized = app.relocalize(scan, params).await?;
     Ok(Json(answer).into_response())
 }
 
@@ -664,7 +657,7 @@ async fn tracks(
     UrlPath(map): UrlPath<String>,
     Query(q): Query<HashMap<String, String>>,
 ) -> Reply {
-    let max_points = count_of(&q, "max_points", TRACK_POINTS)?;
+    let max_points = count_of(&q, "max_points")?;
     let s = app.service.clone();
     Ok(Json(blocking(&app, move || s.tracks(&map, max_points)).await?).into_response())
 }
@@ -672,14 +665,8 @@ async fn tracks(
 /// Recent queries and relocalizations, newest first.
 #[utoipa::path(get, path = "/v1/queries", params(Paging), responses((status = 200, body = QueriesPage)))]
 async fn queries(State(app): State<AppState>, Query(p): Query<Paging>) -> Reply {
-    let before = p
-        .cursor
-        .as_deref()
-        .map(|c| c.parse::<u64>().map_err(|_| bad(format!("cursor {c:?}"))))
-        .transpose()?;
     let s = app.service.clone();
-    let limit = p.limit.unwrap_or(100);
-    let page = blocking(&app, move || s.queries(limit, before)).await?;
+    let page = blocking(&app, move || s.queries(&p.request())).await?;
     Ok(Json(QueriesPage {
         queries: page.items,
         next_cursor: page.next_cursor,

@@ -25,7 +25,8 @@ use crate::dataset::write_times;
 use crate::error::{Error, Result};
 use crate::io::write_kitti_bin;
 use crate::pose::{Pose, Trajectory, read_calib_tr, write_identity_calib};
-use noise::{gauss, hash, unit};
+use crate::progress::progress_bar;
+use crate::rng::{gauss, hash, unit};
 use raycast::{Class, Primitive};
 pub use sensor::{LidarModel, SensorPreset};
 pub use world::{World, WorldConfig, build_world};
@@ -255,7 +256,7 @@ impl Simulator {
 
 #[inline]
 fn mix2(h: u64, k: u64) -> u64 {
-    noise::mix(h ^ k.wrapping_mul(0xA24B_AED4_963E_E407))
+    crate::rng::mix(h ^ k.wrapping_mul(0xA24B_AED4_963E_E407))
 }
 
 /// For every azimuth column, the dynamic primitives whose footprint it can
@@ -514,18 +515,4 @@ fn write_session(
 fn write_json(path: &Path, v: &serde_json::Value) -> Result<()> {
     let s = serde_json::to_string_pretty(v).map_err(|e| Error::InvalidArgument(e.to_string()))?;
     std::fs::write(path, s).map_err(|e| Error::io(path, e))
-}
-
-/// A progress bar on stderr, or a hidden one.
-pub fn progress_bar(len: u64, visible: bool) -> indicatif::ProgressBar {
-    if !visible {
-        return indicatif::ProgressBar::hidden();
-    }
-    let bar = indicatif::ProgressBar::new(len);
-    if let Ok(style) = indicatif::ProgressStyle::with_template(
-        "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} frames ({per_sec}, eta {eta})",
-    ) {
-        bar.set_style(style);
-    }
-    bar
 }

@@ -2,18 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-/// Named sensor presets.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
-pub enum SensorPreset {
-    /// Velodyne HDL-64E as on KITTI's car.
-    #[value(name = "hdl64")]
-    #[serde(rename = "hdl64")]
-    Hdl64,
-    /// Ouster OS1-128.
-    #[value(name = "os1-128")]
-    #[serde(rename = "os1-128")]
-    Os1_128,
-}
+pub use crate::sensor::SensorPreset;
 
 /// A spinning multi-beam LiDAR.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -8,8 +8,9 @@
 //! cars are the one thing that depends on time: they differ between visits,
 //! as they do on a real street.
 
-use super::noise::{SimRng, fbm};
+use super::noise::fbm;
 use super::raycast::{Class, Material, Primitive, Scene, Shape, Surface, Terrain};
+use crate::rng::Rng;
 
 /// What the world builder needs to know.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -190,7 +191,7 @@ pub fn build_world_around(routes: &[&[[f64; 3]]], config: WorldConfig) -> World 
     let ny = ((hi[1] - lo[1] + 2.0 * MARGIN) / TERRAIN_RES) as usize + 2;
     let mut fields = distance_fields(&route, origin, nx, ny, config.mount_height);
     let terrain = terrain(&fields, &layout, config.seed);
-    let mut rng = SimRng::new(config.seed ^ 0xB0B);
+    let mut rng = Rng::new(config.seed ^ 0xB0B);
     let mut prims = Vec::new();
     populate(&route, &layout, &terrain, &mut fields, &mut rng, &mut prims);
     let movers = if config.moving_cars {
@@ -424,7 +425,7 @@ fn populate(
     layout: &Layout,
     terrain: &Terrain,
     f: &mut Fields,
-    rng: &mut SimRng,
+    rng: &mut Rng,
     prims: &mut Vec<Primitive>,
 ) {
     // next arc length at which each kind of object is tried, per side
@@ -621,7 +622,7 @@ fn mark(f: &mut Fields, rect: Rect) {
 
 /// A building: a main block, sometimes a wing or a set-back upper storey,
 /// sometimes roof structures.
-fn building(rng: &mut SimRng, rect: Rect, z0: f32, height: f32, prims: &mut Vec<Primitive>) {
+fn building(rng: &mut Rng, rect: Rect, z0: f32, height: f32, prims: &mut Vec<Primitive>) {
     let m = mat(Class::Building, rng.range(0.15, 0.6), 0.0);
     let z0 = z0 - 0.4;
     prims.push(Primitive {
@@ -687,7 +688,7 @@ fn building(rng: &mut SimRng, rect: Rect, z0: f32, height: f32, prims: &mut Vec<
 /// cars parked off the street.
 #[allow(clippy::too_many_arguments)]
 fn lot(
-    rng: &mut SimRng,
+    rng: &mut Rng,
     layout: &Layout,
     terrain: &Terrain,
     f: &mut Fields,
@@ -786,7 +787,7 @@ fn lot(
 /// along the frontage, and shrubs.
 #[allow(clippy::too_many_arguments)]
 fn garden(
-    rng: &mut SimRng,
+    rng: &mut Rng,
     layout: &Layout,
     terrain: &Terrain,
     f: &mut Fields,
@@ -837,7 +838,7 @@ fn garden(
 /// A hedge along `front`, of half-width and height drawn from the ranges.
 #[allow(clippy::too_many_arguments)]
 fn hedge(
-    rng: &mut SimRng,
+    rng: &mut Rng,
     layout: &Layout,
     terrain: &Terrain,
     f: &mut Fields,
@@ -859,14 +860,7 @@ fn hedge(
 }
 
 /// A shrub of radius `rx` standing at `c`, its height drawn from `rz`.
-fn shrub(
-    rng: &mut SimRng,
-    c: [f32; 2],
-    rx: f32,
-    z0: f32,
-    rz: (f32, f32),
-    prims: &mut Vec<Primitive>,
-) {
+fn shrub(rng: &mut Rng, c: [f32; 2], rx: f32, z0: f32, rz: (f32, f32), prims: &mut Vec<Primitive>) {
     let rz = rng.range(rz.0, rz.1);
     prims.push(Primitive {
         shape: Shape::Ellipsoid {
@@ -877,7 +871,7 @@ fn shrub(
     });
 }
 
-fn tree(rng: &mut SimRng, c: [f32; 2], z0: f32, prims: &mut Vec<Primitive>) {
+fn tree(rng: &mut Rng, c: [f32; 2], z0: f32, prims: &mut Vec<Primitive>) {
     let trunk_h = rng.range(1.6, 3.8);
     prims.push(Primitive {
         shape: Shape::Cylinder {
@@ -904,13 +898,7 @@ fn tree(rng: &mut SimRng, c: [f32; 2], z0: f32, prims: &mut Vec<Primitive>) {
 
 /// A street light, a sign or a bare pole at the curb; `n` points away from
 /// the road.
-fn street_furniture(
-    rng: &mut SimRng,
-    c: [f32; 2],
-    n: [f32; 2],
-    z0: f32,
-    prims: &mut Vec<Primitive>,
-) {
+fn street_furniture(rng: &mut Rng, c: [f32; 2], n: [f32; 2], z0: f32, prims: &mut Vec<Primitive>) {
     let kind = rng.range(0.0, 1.0);
     let metal = mat(Class::Pole, rng.range(0.3, 0.6), 0.0);
     if kind < 0.5 {

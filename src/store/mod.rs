@@ -20,8 +20,11 @@ use std::path::{Path, PathBuf};
 use sled::Transactional;
 use sled::transaction::{ConflictableTransactionError, TransactionError};
 
-pub use records::{KeyframeRecord, MapRecord, PlacedRecord, QueryLogEntry, Record, SessionRecord};
+pub use records::{
+    KeyframeMeta, KeyframeRecord, MapRecord, PlacedRecord, QueryLogEntry, Record, SessionRecord,
+};
 
+use crate::digest::digest;
 use crate::error::{Error, Result};
 
 #[path = "../../migrations/mod.rs"]
@@ -69,7 +72,7 @@ pub fn payloads_dir(path: &Path) -> PathBuf {
 
 /// A keyframe's value in sled from schema 4: its session alone (the
 /// payload is a file). Longer values are whole records, as before.
-const POINTER_LEN: usize = 8;
+pub(crate) const POINTER_LEN: usize = 8;
 
 fn key2(a: u64, b: u64) -> [u8; 16] {
     let mut k = [0u8; 16];
@@ -83,14 +86,6 @@ fn key3(a: u64, b: u64, c: u64) -> [u8; 24] {
     k[..16].copy_from_slice(&key2(a, b));
     k[16..].copy_from_slice(&c.to_be_bytes());
     k
-}
-
-/// FNV-1a over bytes, as 16 hex digits.
-pub fn digest(bytes: &[u8]) -> String {
-    let h = bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| {
-        (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3)
-    });
-    format!("{h:016x}")
 }
 
 /// Unix seconds.
@@ -341,7 +336,7 @@ impl Store {
                 self.blobs.put(kf.map, kf.id, &value)?;
                 value.truncate(POINTER_LEN);
             }
-            let placed_value = kf.placed().encode()?;
+            let placed_value = kf.placed(Some(stored.clone())).encode()?;
             let skey = key2(kf.map, kf.session);
             let trees = (
                 &self.sessions,
@@ -391,12 +386,29 @@ impl Store {
         })
     }
 
-    /// Marks a session complete (its keyframes may then be indexed).
+    /// Marks a session complete (its keyframes may then be indexed), in a
+    /// transaction on the session's record like [`Store::add_keyframe`]'s:
+    /// a read-modify-write outside it could write back the count from
+    /// before a racing add, and lose that keyframe from the count.
     pub fn complete_session(&self, map: u64, id: u64) -> Result<SessionRecord> {
         self.space.write(|| {
-            let mut s = self.session(map, id)?;
-            s.complete = true;
-            self.sessions.insert(key2(map, id), s.encode()?)?;
+            let key = key2(map, id);
+            let s = self
+                .sessions
+                .transaction(|sessions| {
+                    let raw = sessions.get(key)?.ok_or_else(|| {
+                        ConflictableTransactionError::Abort(Error::NotFound(format!(
+                            "session {id}"
+                        )))
+                    })?;
+                    let mut s =
+                        SessionRecord::decode(&raw).map_err(ConflictableTransactionError::Abort)?;
+                    s.complete = true;
+                    let enc = s.encode().map_err(ConflictableTransactionError::Abort)?;
+                    sessions.insert(&key, enc)?;
+                    Ok(s)
+                })
+                .map_err(tx_error)?;
             self.flush()?;
             Ok(s)
         })
@@ -430,9 +442,17 @@ impl Store {
         Store::decode_keyframe(&self.keyframe_bytes(map, id)?)
     }
 
-    /// A fingerprint of a keyframe's stored bytes (FNV-1a, 64 bits, hex):
-    /// what a client compares to tell that a keyframe is byte-identical to
-    /// the one it was acknowledged as.
+    /// A keyframe and the digest of its stored bytes, read once.
+    pub fn keyframe_and_digest(&self, map: u64, id: u64) -> Result<(KeyframeRecord, String)> {
+        let bytes = self.keyframe_bytes(map, id)?;
+        Ok((Store::decode_keyframe(&bytes)?, digest(&bytes)))
+    }
+
+    /// A fingerprint of a keyframe's stored bytes (FNV-1a, 64 bits, hex),
+    /// hashed from the bytes as they are now: what a client compares to
+    /// tell that a keyframe is byte-identical to the one it was
+    /// acknowledged as. Listings show the digest stored at write time
+    /// ([`PlacedRecord::digest`]); this is their `verify`.
     pub fn keyframe_digest(&self, map: u64, id: u64) -> Result<String> {
         Ok(digest(&self.keyframe_bytes(map, id)?))
     }

@@ -10,10 +10,7 @@ use serde::{Deserialize, Serialize, de::DeserializeOwned};
 
 use crate::descriptor::{RingDescriptor, ScanContextDescriptor};
 use crate::error::{Error, Result};
-use crate::features::PointTree;
 use crate::pose::Pose;
-use crate::registration::IcpTarget;
-use crate::relocalize::PreparedScan;
 
 /// A record with an explicit encoding version.
 pub trait Record: Serialize + DeserializeOwned {
@@ -120,8 +117,8 @@ pub struct KeyframeRecord {
 }
 
 /// An older version of a record that later versions extended only by
-/// trailing fields that start empty: version 2 added a `Vec`, version 3 an
-/// `Option`. postcard writes a struct as its fields in order, and both an
+/// trailing fields that start empty: version 2 added a `Vec`, versions 3
+/// and 4 an `Option`. postcard writes a struct as its fields in order, and both an
 /// empty `Vec` and a `None` as a single zero, so the old bytes plus one
 /// zero a version are the new encoding.
 fn decode_with_empty_tail<T: Record>(version: u16, rest: &[u8]) -> Option<Result<T>> {
@@ -157,10 +154,15 @@ pub struct PlacedRecord {
     pub global: Vec<f32>,
     /// RING (for maps that retrieve by it). New in version 3.
     pub ring: Option<RingDescriptor>,
+    /// The digest of the keyframe's stored bytes, computed when they were
+    /// written, so that listings need not read and hash every payload (a
+    /// page of 1000 once read 540 MB). None for keyframes written before
+    /// version 4; their digest is computed from the bytes.
+    pub digest: Option<String>,
 }
 
 impl Record for PlacedRecord {
-    const VERSION: u16 = 3;
+    const VERSION: u16 = 4;
     const KIND: &'static str = "placed keyframe";
 
     fn decode_older(version: u16, rest: &[u8]) -> Option<Result<Self>> {
@@ -184,34 +186,8 @@ pub struct KeyframeMeta {
 }
 
 impl KeyframeRecord {
-    /// A keyframe from a prepared scan and its descriptors (`global`:
-    /// the learned one, empty without a model).
-    pub fn new(
-        meta: KeyframeMeta,
-        (descriptor, ring): (ScanContextDescriptor, Option<RingDescriptor>),
-        global: Vec<f32>,
-        scan: &PreparedScan,
-    ) -> Self {
-        KeyframeRecord {
-            id: meta.id,
-            map: meta.map,
-            session: meta.session,
-            pose: meta.pose.to_kitti(),
-            time: meta.time,
-            descriptor,
-            keypoints: scan.keypoints.clone(),
-            features: scan.features.clone(),
-            dim: scan.dim as u32,
-            ground_prob: scan.ground_prob.clone(),
-            cloud: scan.icp.points.clone(),
-            normals: scan.icp.normals.clone(),
-            global,
-            ring,
-        }
-    }
-
-    /// Its entry in the `placed` tree.
-    pub fn placed(&self) -> PlacedRecord {
+    /// Its entry in the `placed` tree, with its stored bytes' digest.
+    pub fn placed(&self, digest: Option<String>) -> PlacedRecord {
         PlacedRecord {
             id: self.id,
             session: self.session,
@@ -220,42 +196,13 @@ impl KeyframeRecord {
             descriptor: self.descriptor.clone(),
             global: self.global.clone(),
             ring: self.ring.clone(),
+            digest,
         }
     }
 
     /// The pose in the map frame.
     pub fn map_pose(&self) -> Pose {
         Pose::from_kitti(&self.pose)
-    }
-
-    /// Back to what the relocalizer matches against (the k-d tree is
-    /// rebuilt; it is not stored).
-    pub fn prepared(&self) -> Result<PreparedScan> {
-        let n = self.keypoints.len();
-        let dim = self.dim as usize;
-        if self.features.len() != n * dim
-            || self.ground_prob.len() != n
-            || self.normals.len() != self.cloud.len()
-        {
-            return Err(Error::Store(format!(
-                "keyframe {}: {} keypoints, {} features of {dim}, {} P_G, {} points, {} normals",
-                self.id,
-                n,
-                self.features.len(),
-                self.ground_prob.len(),
-                self.cloud.len(),
-                self.normals.len()
-            )));
-        }
-        let tree = PointTree::new(&self.cloud)
-            .ok_or_else(|| Error::Store(format!("keyframe {}: an empty cloud", self.id)))?;
-        Ok(PreparedScan {
-            keypoints: self.keypoints.clone(),
-            features: self.features.clone(),
-            dim,
-            ground_prob: self.ground_prob.clone(),
-            icp: IcpTarget::from_parts(self.cloud.clone(), self.normals.clone(), tree),
-        })
     }
 }
 

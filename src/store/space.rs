@@ -152,3 +152,14 @@ mod tests {
         assert!(other.check().is_ok());
     }
 }
+
+/// sled's errors as ours: a full disk is [`Error::StorageFull`] (writes
+/// refused, reads go on), anything else the store's fault.
+impl From<sled::Error> for Error {
+    fn from(e: sled::Error) -> Self {
+        match e {
+            sled::Error::Io(io) if is_full(&io) => Error::StorageFull(io.to_string()),
+            e => Error::Store(e.to_string()),
+        }
+    }
+}

@@ -193,9 +193,9 @@ impl UnbalancedSinkhorn {
                 );
                 let data = plan
                     .try_into_data()
-                    .map_err(|e| Error::InvalidArgument(format!("reading the plan back: {e:?}")))?
+                    .map_err(|e| Error::Internal(format!("reading the plan back: {e:?}")))?
                     .try_into_vec_as::<f64>()
-                    .map_err(|e| Error::InvalidArgument(format!("reading the plan back: {e:?}")))?;
+                    .map_err(|e| Error::Internal(format!("reading the plan back: {e:?}")))?;
                 (data, it)
             }
         };

@@ -390,7 +390,7 @@ fn fuzz_found_pcd_inputs_are_errors() {
     let fixture =
         Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/fuzz/pcd-count-zero.pcd");
     let bytes = std::fs::read(&fixture).unwrap();
-    let e = read_cloud_bytes(Format::Pcd, &bytes).unwrap_err();
+    let e = read_cloud_bytes(Format::Pcd, &bytes, usize::MAX).unwrap_err();
     assert!(err_text(e).contains("COUNT"));
 
     let head = |points: u64, data: &str| {
@@ -404,7 +404,7 @@ fn fuzz_found_pcd_inputs_are_errors() {
     lie.extend(12u32.to_le_bytes());
     lie.extend(u32::MAX.to_le_bytes());
     lie.extend([0u8; 12]);
-    let e = err_text(read_cloud_bytes(Format::Pcd, &lie).unwrap_err());
+    let e = err_text(read_cloud_bytes(Format::Pcd, &lie, usize::MAX).unwrap_err());
     assert!(
         e.contains("uncompressed") || e.contains("cannot hold"),
         "{e}"
@@ -414,17 +414,17 @@ fn fuzz_found_pcd_inputs_are_errors() {
     lie.extend(12u32.to_le_bytes());
     lie.extend(12_000_000u32.to_le_bytes());
     lie.extend([0u8; 12]);
-    let e = err_text(read_cloud_bytes(Format::Pcd, &lie).unwrap_err());
+    let e = err_text(read_cloud_bytes(Format::Pcd, &lie, usize::MAX).unwrap_err());
     assert!(e.contains("cannot hold"), "{e}");
     // binary data shorter than POINTS records
     let mut lie = head(1_000_000_000, "binary");
     lie.extend([0u8; 24]);
-    let e = err_text(read_cloud_bytes(Format::Pcd, &lie).unwrap_err());
+    let e = err_text(read_cloud_bytes(Format::Pcd, &lie, usize::MAX).unwrap_err());
     assert!(e.contains("need"), "{e}");
     // text that cannot hold its points
     let mut lie = head(1_000_000_000, "ascii");
     lie.extend(b"1 2 3\n");
-    let e = err_text(read_cloud_bytes(Format::Pcd, &lie).unwrap_err());
+    let e = err_text(read_cloud_bytes(Format::Pcd, &lie, usize::MAX).unwrap_err());
     assert!(e.contains("cannot fit"), "{e}");
     // WIDTH × HEIGHT against POINTS
     let mut lie = head(10, "binary");
@@ -433,7 +433,7 @@ fn fuzz_found_pcd_inputs_are_errors() {
         .replace("POINTS 10", "POINTS 11")
         .into_bytes();
     lie.extend([0u8; 132]);
-    let e = err_text(read_cloud_bytes(Format::Pcd, &lie).unwrap_err());
+    let e = err_text(read_cloud_bytes(Format::Pcd, &lie, usize::MAX).unwrap_err());
     assert!(e.contains("WIDTH"), "{e}");
     // and a good compressed file still reads
     let dir = tempfile::tempdir().unwrap();
@@ -448,6 +448,6 @@ fn fuzz_found_pcd_inputs_are_errors() {
         },
     )
     .unwrap();
-    let back = read_cloud_bytes(Format::Pcd, &std::fs::read(&path).unwrap()).unwrap();
+    let back = read_cloud_bytes(Format::Pcd, &std::fs::read(&path).unwrap(), usize::MAX).unwrap();
     assert_same_xyz(&cloud, &back);
 }

@@ -8,7 +8,7 @@ use common::pose_error;
 use common::server::{Server, kitti_bytes, pose, scan};
 use placemap::PointCloud;
 use placemap::dataset::Dataset;
-use placemap::descriptor::{GlobalDescriptor, Ring, RingConfig};
+use placemap::descriptor::{DescriptorMetric, GlobalDescriptor, Ring, RingConfig};
 use placemap::ground::{GroundConfig, GroundProbability};
 use placemap::index::{PlaceIndex, QueryOptions};
 use placemap::math::{wrap_angle, wrap_deg};
@@ -388,6 +388,7 @@ async fn a_ring_map_over_both_transports_relocalizes_a_reverse_revisit() {
         .get_keyframe(pb::GetKeyframeRequest {
             map: "grpc".into(),
             id: summary.keyframes[0],
+            verify: false,
         })
         .await
         .unwrap()

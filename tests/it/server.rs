@@ -103,6 +103,7 @@ async fn upload_query_relocalize_restart() {
         .get_keyframe(pb::GetKeyframeRequest {
             map: "kitti-00".into(),
             id: summary.keyframes[3],
+            verify: false,
         })
         .await
         .unwrap()
@@ -678,7 +679,8 @@ async fn bad_input_gets_its_status_and_the_server_keeps_serving() {
 
     // the same scan as PCD by content type, and as PLY in a form
     let tmp = tempfile::tempdir().unwrap();
-    let cloud = placemap::io::read_kitti_bin_bytes(std::path::Path::new("q"), &good).unwrap();
+    let cloud =
+        placemap::io::read_kitti_bin_bytes(std::path::Path::new("q"), &good, usize::MAX).unwrap();
     let pcd = tmp.path().join("q.pcd");
     placemap::io::write_pcd(&pcd, &cloud, &[], placemap::io::PcdData::Binary).unwrap();
     let pcd = std::fs::read(pcd).unwrap();

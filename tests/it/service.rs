@@ -53,23 +53,26 @@ fn ingest_query_relocalize_and_restart() {
         assert_eq!(svc.map("sim-00").unwrap().indexed_keyframes, 0);
         let (_, q) = scan(held_out);
         assert!(matches!(
-            svc.relocalize("sim-00", &q, 3),
+            svc.relocalize("sim-00", &q, Some(3)),
             Err(Error::NotFound(_))
         ));
         svc.complete_session("sim-00", s.id).unwrap();
         assert_eq!(svc.map("sim-00").unwrap().indexed_keyframes, ids.len());
         // bad k, unknown map
         assert!(matches!(
-            svc.query("sim-00", &q, 0),
+            svc.query("sim-00", &q, Some(0)),
             Err(Error::InvalidArgument(_))
         ));
         assert!(matches!(
-            svc.query("sim-00", &q, 10_000),
+            svc.query("sim-00", &q, Some(10_000)),
             Err(Error::InvalidArgument(_))
         ));
-        assert!(matches!(svc.query("nope", &q, 3), Err(Error::NotFound(_))));
+        assert!(matches!(
+            svc.query("nope", &q, Some(3)),
+            Err(Error::NotFound(_))
+        ));
         // the held-out scan sits between keyframes 60 and 70
-        let found = svc.query("sim-00", &q, 3).unwrap();
+        let found = svc.query("sim-00", &q, Some(3)).unwrap();
         assert_eq!(found.len(), 3);
         assert!(
             found[..2]
@@ -77,7 +80,7 @@ fn ingest_query_relocalize_and_restart() {
                 .any(|c| c.keyframe == ids[6] || c.keyframe == ids[7]),
             "{found:?}"
         );
-        let r = svc.relocalize("sim-00", &q, 3).unwrap();
+        let r = svc.relocalize("sim-00", &q, Some(3)).unwrap();
         let (rot, te) = pose_error(&r.pose, &truth);
         assert!(rot < 1.0 && te < 0.3, "{rot}° {te} m: {r:?}");
         assert!(r.confidence > 0.5, "{r:?}");
@@ -92,7 +95,7 @@ fn ingest_query_relocalize_and_restart() {
     assert_eq!(maps[0].indexed_keyframes, 13);
     assert!(svc.sessions("sim-00").unwrap()[0].complete);
     let (_, q) = scan(held_out);
-    let r = svc.relocalize("sim-00", &q, 3).unwrap();
+    let r = svc.relocalize("sim-00", &q, Some(3)).unwrap();
     assert_eq!(r.keyframe, first_answer.keyframe);
     let (rot, te) = pose_error(&r.pose, &truth);
     assert!(rot < 1.0 && te < 0.3, "after restart: {rot}° {te} m");
@@ -162,7 +165,7 @@ fn tracks_place_every_keyframe_and_thin_evenly() {
         svc.add_keyframe("m", b.id, &cloud, at(-1.0, 5.0 + i as f64, -1.5), 0.0)
             .unwrap();
     }
-    let all = svc.tracks("m", 1000).unwrap();
+    let all = svc.tracks("m", Some(1000)).unwrap();
     assert_eq!(all.bounds, Some([-1.0, 0.0, 14.0, 7.0]));
     assert_eq!(all.tracks.len(), 2);
     let (ta, tb) = (&all.tracks[0], &all.tracks[1]);
@@ -179,14 +182,14 @@ fn tracks_place_every_keyframe_and_thin_evenly() {
     // ids rise along each track
     assert!(ta.points.windows(2).all(|w| w[0][0] < w[1][0]));
     // thinned to 6 of 11: a stride of 3 (2 gives 7), and each track keeps its end
-    let thin = svc.tracks("m", 6).unwrap();
+    let thin = svc.tracks("m", Some(6)).unwrap();
     assert_eq!((thin.stride, thin.truncated), (3, false));
     let xs: Vec<f64> = thin.tracks[0].points.iter().map(|p| p[1]).collect();
     assert_eq!(xs, [0.0, 6.0, 12.0, 14.0]);
     let ys: Vec<f64> = thin.tracks[1].points.iter().map(|p| p[2]).collect();
     assert_eq!(ys, [5.0, 7.0]);
     // never more than asked: with room for 3, only the first session fits
-    let tight = svc.tracks("m", 3).unwrap();
+    let tight = svc.tracks("m", Some(3)).unwrap();
     assert!(tight.truncated);
     assert_eq!(tight.tracks.len(), 1);
     assert_eq!(tight.tracks[0].points.len(), 2);
@@ -195,9 +198,12 @@ fn tracks_place_every_keyframe_and_thin_evenly() {
     assert_eq!(thin.tracks[0].keyframes, 8);
     for bad in [0, placemap::service::MAX_TRACK_POINTS + 1] {
         assert!(matches!(
-            svc.tracks("m", bad),
+            svc.tracks("m", Some(bad)),
             Err(Error::InvalidArgument(_))
         ));
     }
-    assert!(matches!(svc.tracks("none", 10), Err(Error::NotFound(_))));
+    assert!(matches!(
+        svc.tracks("none", Some(10)),
+        Err(Error::NotFound(_))
+    ));
 }

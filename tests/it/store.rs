@@ -213,11 +213,16 @@ fn a_schema_1_store_migrates_and_keeps_its_data() {
         store.session_keyframes(map.id, sessions[0].id).unwrap(),
         kfs
     );
-    // migration 3 placed every stored keyframe for the index rebuild
+    // migration 3 placed every stored keyframe for the index rebuild, and
+    // 3 or 6 wrote beside it the digest of its stored bytes
     let placed: Vec<_> = store.placed(map.id).map(|p| p.unwrap()).collect();
     let full: Vec<_> = store
         .keyframes(map.id)
-        .map(|k| k.unwrap().placed())
+        .map(|k| {
+            let k = k.unwrap();
+            let d = store.keyframe_digest(map.id, k.id).unwrap();
+            k.placed(Some(d))
+        })
         .collect();
     assert_eq!(placed, full);
     // migration 4 moved each payload to a file, byte for byte
@@ -235,9 +240,12 @@ fn a_schema_1_store_migrates_and_keeps_its_data() {
     // and new keyframes go into both
     let s = store.create_session(map.id, "after the migration").unwrap();
     let kf = keyframe(&store, map.id, s.id, 7);
-    store.add_keyframe(&kf).unwrap();
+    let (_, digest) = store.add_keyframe(&kf).unwrap();
     assert_eq!(store.session_keyframes(map.id, s.id).unwrap(), [kf.id]);
-    assert_eq!(store.placed(map.id).last().unwrap().unwrap(), kf.placed());
+    assert_eq!(
+        store.placed(map.id).last().unwrap().unwrap(),
+        kf.placed(Some(digest))
+    );
 }
 
 /// Writes `tests/fixtures/store_v1` afresh: `cargo test --test it store:: --
@@ -334,7 +342,7 @@ fn a_stored_keyframe_relocalizes_as_the_scan_it_came_from() {
     use placemap::ground::{GroundConfig, GroundProbability};
     use placemap::io::read_kitti_bin;
     use placemap::pose::Pose;
-    use placemap::relocalize::{Relocalizer, RelocalizerConfig};
+    use placemap::relocalize::{PreparedScan, Relocalizer, RelocalizerConfig};
     use placemap::store::records::KeyframeMeta;
     let Some(data) = common::shared_data() else {
         return;
@@ -358,12 +366,12 @@ fn a_stored_keyframe_relocalizes_as_the_scan_it_came_from() {
             time: 9.4,
         };
         let sc = ScanContext::default();
-        let kf = KeyframeRecord::new(meta, (sc.describe(&target, None), None), Vec::new(), &tb);
+        let kf = tb.to_keyframe(meta, (sc.describe(&target, None), None), Vec::new());
         store.add_keyframe(&kf).unwrap();
         (map.id, kf.id)
     };
     let store = Store::open(dir.path()).unwrap();
-    let back = store.keyframe(map, kf_id).unwrap().prepared().unwrap();
+    let back = PreparedScan::from_keyframe(&store.keyframe(map, kf_id).unwrap()).unwrap();
     let (direct, _) = reloc.relocalize(&qa, &[&tb]).unwrap();
     let (stored, _) = reloc.relocalize(&qa, &[&back]).unwrap();
     // the same answer, but for the order rayon sums ICP's normal equations in
@@ -499,7 +507,7 @@ fn maps_from_before_ring_keep_scan_context_and_answer() {
         1,
     );
     let cloud = PointCloud::from_points(probe.cloud.clone());
-    let found = svc.query("fixture", &cloud, 2).unwrap();
+    let found = svc.query("fixture", &cloud, Some(2)).unwrap();
     assert_eq!(found.len(), 2);
     assert!(
         found

@@ -1,0 +1,233 @@
+//! One map's place index, on [`crate::index`]: Scan Context's ring keys
+//! or RING's invariant keys in a k-d tree, each re-ranked by its exact
+//! distance and verified by its coarse pose; or a learned map's NetVLAD
+//! descriptors, ranked exhaustively. Beside it, where each indexed
+//! keyframe sits in the map, for priors and answers.
+
+use std::collections::HashMap;
+
+use crate::cloud::PointCloud;
+use crate::descriptor::ring;
+use crate::descriptor::{DescriptorMetric, GlobalDescriptor, RING_KEY, Ring, SC_KEY, ScanContext};
+use crate::error::{Error, Result};
+use crate::index::{Neighbour, PlaceIndex, QueryOptions, TreeJob};
+use crate::learned::{LearnedDescriptor, LearnedMetric};
+use crate::pose::Pose;
+use crate::store::PlacedRecord;
+
+use super::params::{DescriptorParams, MapParams};
+
+/// The learned global descriptor's length.
+const LEARNED_KEY: usize = 256;
+
+/// Scan Context's key candidates a wanted result (at least 10): its ring
+/// keys separate places less than RING's do.
+const SC_CANDIDATES_A_RESULT: usize = 2;
+
+/// The descriptors a map's index holds.
+enum Places {
+    ScanContext(Box<PlaceIndex<ScanContext, SC_KEY>>),
+    Ring(Box<PlaceIndex<Ring, RING_KEY>>),
+    Learned(Box<PlaceIndex<LearnedMetric, LEARNED_KEY>>),
+}
+
+/// What a query is looked up by.
+pub enum QueryKey<'a> {
+    /// The scan and its P_G, for a handcrafted descriptor.
+    Handcrafted(&'a PointCloud, &'a [f32]),
+    /// The learned descriptor of the scan's features.
+    Learned(Vec<f32>),
+}
+
+/// A tree to build with no lock held (see [`crate::index`]).
+pub enum PendingTree {
+    ScanContext(TreeJob<SC_KEY>),
+    Ring(TreeJob<RING_KEY>),
+}
+
+/// A tree built from a [`PendingTree`], to install.
+pub enum BuiltTree {
+    ScanContext(crate::index::BuiltTree<SC_KEY>),
+    Ring(crate::index::BuiltTree<RING_KEY>),
+}
+
+impl PendingTree {
+    pub fn build(self) -> Option<BuiltTree> {
+        match self {
+            PendingTree::ScanContext(j) => j.build().map(BuiltTree::ScanContext),
+            PendingTree::Ring(j) => j.build().map(BuiltTree::Ring),
+        }
+    }
+}
+
+/// One map's index and the map poses of its keyframes.
+pub struct MapIndex {
+    places: Places,
+    /// Keyframe id → (session, map pose), for indexed keyframes.
+    placed: HashMap<u64, (u64, Pose)>,
+}
+
+impl MapIndex {
+    pub fn new(params: &MapParams) -> MapIndex {
+        let places = if params.learned_retrieval() {
+            Places::Learned(Box::new(PlaceIndex::exhaustive(LearnedMetric)))
+        } else {
+            match &params.descriptor {
+                DescriptorParams::ScanContext(c) => {
+                    Places::ScanContext(Box::new(PlaceIndex::new(ScanContext::new(c.clone()))))
+                }
+                DescriptorParams::Ring(c) => {
+                    Places::Ring(Box::new(PlaceIndex::new(Ring::new(c.clone()))))
+                }
+            }
+        };
+        MapIndex {
+            places,
+            placed: HashMap::new(),
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        match &self.places {
+            Places::ScanContext(i) => i.len(),
+            Places::Ring(i) => i.len(),
+            Places::Learned(i) => i.len(),
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    pub fn contains(&self, id: u64) -> bool {
+        self.placed.contains_key(&id)
+    }
+
+    /// Where an indexed keyframe sits: its session and map pose.
+    pub fn placed(&self, id: u64) -> Option<(u64, Pose)> {
+        self.placed.get(&id).copied()
+    }
+
+    /// Buffers a keyframe (no tree rebuild: see [`MapIndex::tree_job`]).
+    /// One already indexed is skipped.
+    pub fn push(&mut self, kf: PlacedRecord) -> Result<()> {
+        if self.contains(kf.id) {
+            return Ok(());
+        }
+        let (id, at) = (kf.id, (kf.session, kf.map_pose()));
+        match &mut self.places {
+            Places::ScanContext(i) => i.push(id, kf.descriptor)?,
+            Places::Ring(i) => {
+                let ring = kf.ring.ok_or_else(|| {
+                    Error::Store(format!("keyframe {id} of a RING map has no RING"))
+                })?;
+                i.push(id, ring)?
+            }
+            Places::Learned(i) => {
+                if kf.global.len() != LEARNED_KEY || kf.global.iter().any(|x| !x.is_finite()) {
+                    return Err(Error::Store(format!(
+                        "keyframe {id}: a learned descriptor of {} values, not {LEARNED_KEY}",
+                        kf.global.len()
+                    )));
+                }
+                i.push(id, LearnedDescriptor(kf.global))?
+            }
+        }
+        self.placed.insert(id, at);
+        Ok(())
+    }
+
+    /// The keys of a tree to build off the lock, when the buffer has
+    /// anything (`all`) or has outgrown the tree.
+    pub fn tree_job(&self, all: bool) -> Option<PendingTree> {
+        match &self.places {
+            Places::ScanContext(i) if all || i.needs_rebuild() => {
+                i.tree_job().map(PendingTree::ScanContext)
+            }
+            Places::Ring(i) if all || i.needs_rebuild() => i.tree_job().map(PendingTree::Ring),
+            _ => None,
+        }
+    }
+
+    pub fn install(&mut self, built: BuiltTree) {
+        match (&mut self.places, built) {
+            (Places::ScanContext(i), BuiltTree::ScanContext(t)) => i.install(t),
+            (Places::Ring(i), BuiltTree::Ring(t)) => i.install(t),
+            _ => {}
+        }
+    }
+
+    /// The invariant key a keyframe's descriptor is indexed by (Scan
+    /// Context's ring key, RING's per-frequency means).
+    pub fn key_of(params: &MapParams, kf: &crate::store::KeyframeRecord) -> Vec<f32> {
+        match &params.descriptor {
+            DescriptorParams::ScanContext(c) => {
+                ScanContext::new(c.clone()).key(&kf.descriptor).to_vec()
+            }
+            DescriptorParams::Ring(_) => {
+                kf.ring.as_ref().map(|r| r.key.clone()).unwrap_or_default()
+            }
+        }
+    }
+
+    /// The `k` nearest by the verified distance, among the keyframes
+    /// within `radius` of `near` when a prior gives them (searched
+    /// exhaustively then: a radius leaves few).
+    pub fn query(
+        &self,
+        key: QueryKey<'_>,
+        k: usize,
+        near: Option<(nalgebra::Vector3<f64>, f64)>,
+    ) -> Result<Vec<Neighbour>> {
+        let far = near.map(|(at, radius)| {
+            move |id: u64| {
+                self.placed
+                    .get(&id)
+                    .is_none_or(|(_, q)| (q.0.translation.vector - at).norm() > radius)
+            }
+        });
+        let exclude = far.as_ref().map(|f| f as &(dyn Fn(u64) -> bool + Sync));
+        match (&self.places, key) {
+            (Places::ScanContext(i), QueryKey::Handcrafted(cloud, pg)) => {
+                let d = i.descriptor.describe(cloud, Some(pg));
+                let wide = (k * SC_CANDIDATES_A_RESULT).max(10);
+                Ok(verified(i, &d, k, (wide, k), exclude))
+            }
+            (Places::Ring(i), QueryKey::Handcrafted(cloud, pg)) => {
+                let d = i.descriptor.describe(cloud, Some(pg));
+                let knobs = (ring::KEY_CANDIDATES, ring::VERIFIED);
+                Ok(verified(i, &d, k, knobs, exclude))
+            }
+            (Places::Learned(i), QueryKey::Learned(q)) => Ok(i.query(
+                &LearnedDescriptor(q),
+                QueryOptions {
+                    k,
+                    candidates: k,
+                    exclude,
+                },
+            )),
+            _ => Err(Error::Internal(
+                "a query described for the other kind of index".into(),
+            )),
+        }
+    }
+}
+
+/// The top-k of a handcrafted index by the verified distance, with their
+/// coarse poses: `candidates` from the key, re-ranked by the exact
+/// distance, the best `verify` of those verified. Exhaustive when
+/// `exclude` is set (a prior's radius leaves few).
+fn verified<G: DescriptorMetric, const K: usize>(
+    index: &PlaceIndex<G, K>,
+    query: &G::Descriptor,
+    k: usize,
+    (candidates, verify): (usize, usize),
+    exclude: Option<&(dyn Fn(u64) -> bool + Sync)>,
+) -> Vec<Neighbour> {
+    let opts = QueryOptions {
+        k,
+        candidates: candidates.max(k),
+        exclude,
+    };
+    index.query_verified(query, opts, exclude.is_some(), verify.max(k))
+}

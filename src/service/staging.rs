@@ -1,0 +1,282 @@
+//! Relocalization, as the batcher runs it: each request of a batch is
+//! staged on its own (checks, P_G, its keypoints and features, retrieval,
+//! its candidates read from the store), in parallel; then the staged
+//! requests that share a solver ([`RelocalizerConfig::solver_key`]) share
+//! one UOT call, and each gets its pose in the map frame.
+//!
+//! A batch may mix maps: a learned map's features and a handcrafted map's
+//! differ in dimension, and maps may differ in λ, ρ or keypoints, so a
+//! batch is solved a group at a time; a group that fails answers each of
+//! its requests with its error, kind kept, and the other groups go on.
+//!
+//! [`RelocalizerConfig::solver_key`]: crate::relocalize::RelocalizerConfig::solver_key
+
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::time::Instant;
+
+use rayon::prelude::*;
+
+use crate::cloud::PointCloud;
+use crate::descriptor::CoarsePose;
+use crate::error::{Error, Result};
+use crate::ground::GroundProbability;
+use crate::pose::Pose;
+use crate::relocalize::{Alignment, PreparedScan, RelocalizeJob, Relocalizer, Timings};
+
+use super::MapService;
+use super::views::{Alternative, Candidate, Relocalized, TimingsMs};
+
+/// The prior radius (m) when a prior names none.
+pub const PRIOR_RADIUS: f64 = 25.0;
+
+/// Where a vehicle thinks it is: narrows the candidates to keyframes
+/// within `radius` and seeds each candidate's search.
+#[derive(Debug, Clone, Copy)]
+pub struct Prior {
+    /// The LiDAR pose in the map frame.
+    pub pose: Pose,
+    /// Metres, positive ([`PRIOR_RADIUS`] when None).
+    pub radius: Option<f64>,
+}
+
+impl Prior {
+    fn radius(&self) -> Result<f64> {
+        match self.radius.unwrap_or(PRIOR_RADIUS) {
+            r if r.is_finite() && r > 0.0 => Ok(r),
+            r => Err(Error::InvalidArgument(format!(
+                "prior radius {r}: a positive number of metres"
+            ))),
+        }
+    }
+}
+
+/// One relocalization request, as the batcher queues it.
+pub struct RelocalizeRequest {
+    pub map: String,
+    pub cloud: PointCloud,
+    /// Candidates registered ([`super::DEFAULT_K`] when None).
+    pub k: Option<usize>,
+    pub prior: Option<Prior>,
+}
+
+/// A request of a batch, retrieved and prepared, waiting for its plans.
+struct Staged {
+    t0: Instant,
+    tm: TimingsMs,
+    k: usize,
+    candidates: Vec<Candidate>,
+    prepared: Vec<PreparedScan>,
+    query: PreparedScan,
+    hints: Vec<Option<CoarsePose>>,
+    reloc: Arc<Relocalizer>,
+}
+
+impl MapService {
+    /// The scan's pose in the map frame: the top-k candidates registered
+    /// in one batch, the most confident first.
+    pub fn relocalize(
+        &self,
+        map: &str,
+        cloud: &PointCloud,
+        k: Option<usize>,
+    ) -> Result<Relocalized> {
+        let req = RelocalizeRequest {
+            map: map.to_string(),
+            cloud: cloud.clone(),
+            k,
+            prior: None,
+        };
+        self.relocalize_batch(vec![req])
+            .pop()
+            .unwrap_or_else(|| Err(Error::Internal("an empty batch answer".into())))
+    }
+
+    /// Several relocalizations at once, answers in request order (see the
+    /// module doc).
+    pub fn relocalize_batch(&self, requests: Vec<RelocalizeRequest>) -> Vec<Result<Relocalized>> {
+        let batch = requests.len();
+        let staged: Vec<Result<Staged>> = requests.par_iter().map(|r| self.stage(r)).collect();
+        // groups by solver, in the order they first appear
+        let mut groups: Vec<Vec<usize>> = Vec::new();
+        let mut group_of: HashMap<String, usize> = HashMap::new();
+        for (i, s) in staged.iter().enumerate() {
+            if let Ok(s) = s {
+                let g = *group_of
+                    .entry(s.reloc.config.solver_key())
+                    .or_insert_with(|| {
+                        groups.push(Vec::new());
+                        groups.len() - 1
+                    });
+                groups[g].push(i);
+            }
+        }
+        let mut solved: Vec<Option<Result<(Vec<Alignment>, Timings)>>> =
+            (0..batch).map(|_| None).collect();
+        for members in &groups {
+            let ok: Vec<&Staged> = members
+                .iter()
+                .filter_map(|&i| staged[i].as_ref().ok())
+                .collect();
+            let refs: Vec<Vec<&PreparedScan>> =
+                ok.iter().map(|s| s.prepared.iter().collect()).collect();
+            let jobs: Vec<RelocalizeJob<'_>> = ok
+                .iter()
+                .zip(&refs)
+                .map(|(s, cands)| RelocalizeJob {
+                    query: &s.query,
+                    candidates: cands,
+                    hints: &s.hints,
+                })
+                .collect();
+            match ok[0].reloc.relocalize_many(&jobs) {
+                Ok(answers) => {
+                    for (&i, a) in members.iter().zip(answers) {
+                        solved[i] = Some(Ok(a));
+                    }
+                }
+                Err(e) => {
+                    for &i in members {
+                        solved[i] = Some(Err(e.replicate()));
+                    }
+                }
+            }
+        }
+        staged
+            .into_iter()
+            .zip(solved)
+            .zip(&requests)
+            .map(|((s, solved), req)| {
+                let s = s?;
+                let (k, t0) = (s.k, s.t0);
+                let out = solved
+                    .unwrap_or_else(|| Err(Error::Internal("a request left unsolved".into())))
+                    .and_then(|(answers, timings)| s.answer(answers, timings, batch));
+                let best = out.as_ref().ok().map(|r| (r.keyframe, r.confidence));
+                let pose = out.as_ref().ok().map(|r| r.pose);
+                self.log(&req.map, "relocalize", k, best, pose, t0);
+                out
+            })
+            .collect()
+    }
+
+    /// Retrieval, loading and preparation for one request of a batch.
+    fn stage(&self, r: &RelocalizeRequest) -> Result<Staged> {
+        let t0 = Instant::now();
+        let mut tm = TimingsMs::default();
+        let k = Self::k_of(r.k)?;
+        let near = r
+            .prior
+            .as_ref()
+            .map(|p| Ok::<_, Error>((p.pose.0.translation.vector, p.radius()?)))
+            .transpose()?;
+        self.check_cloud(&r.cloud)?;
+        let setup = self.setup(&r.map)?;
+        let reloc = &setup.reloc;
+        // P_G once, for the descriptor and for the keypoints
+        let t = Instant::now();
+        let pg = GroundProbability::new(reloc.config.ground.clone())?.estimate(&r.cloud);
+        let ground_ms = t.elapsed().as_secs_f64() * 1e3;
+        // the query's keypoints and features first: a learned map's
+        // descriptor is made from them
+        let t = Instant::now();
+        let query = reloc.prepare_with_ground(&r.cloud, pg.clone())?;
+        tm.prepare_ms = t.elapsed().as_secs_f64() * 1e3;
+        let t = Instant::now();
+        let candidates = self.candidates(&setup, &r.cloud, &pg, k, near, Some(&query))?;
+        tm.retrieval_ms = ground_ms + t.elapsed().as_secs_f64() * 1e3;
+        if candidates.is_empty() {
+            return Err(Error::NotFound(match near {
+                None => format!("map {:?} has no indexed keyframes", r.map),
+                Some((_, radius)) => format!(
+                    "map {:?} has no indexed keyframes within {radius} m of the prior",
+                    r.map
+                ),
+            }));
+        }
+        let t = Instant::now();
+        let prepared = candidates
+            .iter()
+            .map(|c| PreparedScan::from_keyframe(&self.store.keyframe(setup.map_id(), c.keyframe)?))
+            .collect::<Result<Vec<_>>>()?;
+        tm.load_ms = t.elapsed().as_secs_f64() * 1e3;
+        // each candidate's search starts from the prior seen from it, or
+        // else from the descriptor's coarse pose
+        let hints = candidates
+            .iter()
+            .map(|c| match r.prior.as_ref() {
+                Some(p) => {
+                    let rel = Pose::from_kitti(&c.pose).inverse() * p.pose;
+                    let (_, _, yaw) = rel.0.rotation.euler_angles();
+                    let t = rel.translation();
+                    Some(CoarsePose {
+                        yaw: yaw as f32,
+                        x: Some(t.x as f32),
+                        y: Some(t.y as f32),
+                        agreement: 0.0,
+                    })
+                }
+                None => c.coarse_pose,
+            })
+            .collect();
+        Ok(Staged {
+            t0,
+            tm,
+            k,
+            candidates,
+            prepared,
+            query,
+            hints,
+            reloc: setup.reloc.clone(),
+        })
+    }
+}
+
+impl Staged {
+    /// The answer in the map frame: the most confident alignment, then
+    /// the others.
+    fn answer(
+        self,
+        answers: Vec<Alignment>,
+        timings: Timings,
+        batch: usize,
+    ) -> Result<Relocalized> {
+        let Staged {
+            t0,
+            mut tm,
+            candidates,
+            ..
+        } = self;
+        let Timings {
+            uot_ms,
+            pose_ms,
+            icp_ms,
+            ..
+        } = timings;
+        (tm.uot_ms, tm.pose_ms, tm.icp_ms) = (uot_ms, pose_ms, icp_ms);
+        tm.batch_size = batch;
+        // query → keyframe, then keyframe → map
+        let in_map = |a: &Alignment| {
+            let kf_pose = Pose::from_kitti(&candidates[a.candidate].pose);
+            (kf_pose * a.pose).to_kitti()
+        };
+        let best = answers
+            .first()
+            .ok_or_else(|| Error::Internal("no candidate could be registered".into()))?;
+        tm.total_ms = t0.elapsed().as_secs_f64() * 1e3;
+        Ok(Relocalized {
+            pose: in_map(best),
+            confidence: best.confidence,
+            keyframe: candidates[best.candidate].keyframe,
+            alternatives: answers[1..]
+                .iter()
+                .map(|a| Alternative {
+                    keyframe: candidates[a.candidate].keyframe,
+                    pose: in_map(a),
+                    confidence: a.confidence,
+                })
+                .collect(),
+            timings_ms: tm,
+        })
+    }
+}
