@@ -449,9 +449,13 @@ impl GrpcService {
         };
         let s = self.app.service.clone();
         let (map, source) = (start.map.clone(), start.source.clone());
+        // an upload's every step queues for a permit rather than failing:
+        // a mapping job's stream pushes back instead
         let session = self
-            .blocking(move || s.start_session(&map, &source))
-            .await?;
+            .app
+            .run_queued(move || s.start_session(&map, &source))
+            .await
+            .map_err(|e| status_of(&e))?;
         let limit = self.app.config.upload_concurrency.max(1);
         let mut running: JoinSet<Result<u64>> = JoinSet::new();
         let mut ids: Vec<u64> = Vec::new();
@@ -477,8 +481,9 @@ impl GrpcService {
             }
             // the id is taken here, in stream order, however long each
             // keyframe then takes to prepare
-            let s = self.app.service.clone();
-            let slot = self.blocking(move || s.reserve_keyframe()).await?;
+            // (sled hands ids out from memory; it writes one to disk a
+            // million ids, so this stays on the runtime)
+            let slot = self.app.service.reserve_keyframe().map_err(fail)?;
             ids.push(slot.id());
             let (app, map, session) = (self.app.clone(), start.map.clone(), session.id);
             running.spawn(async move {
@@ -507,7 +512,13 @@ impl GrpcService {
         }
         let s = self.app.service.clone();
         let (map, id) = (start.map.clone(), session.id);
-        let done = self.blocking(move || s.complete_session(&map, id)).await?;
+        // queued, not refused: the stream's keyframes are in, and a busy
+        // server must not throw the upload away at its last step
+        let done = self
+            .app
+            .run_queued(move || s.complete_session(&map, id))
+            .await
+            .map_err(fail)?;
         Ok(pb::UploadSummary {
             session: Some(pb_session(&start.map, done.into())),
             keyframes: ids,

@@ -594,3 +594,106 @@ mod limit_tests {
         assert_eq!(app.run(|| Ok(3)).await.unwrap(), 3);
     }
 }
+
+#[cfg(test)]
+mod error_tests {
+    use crate::error::Error;
+
+    /// Every kind once, on both transports; `replicate` keeps each.
+    #[test]
+    fn each_error_kind_has_its_status_and_survives_replication() {
+        use axum::http::StatusCode as H;
+        use tonic::Code as G;
+        let io = std::io::Error::new(std::io::ErrorKind::PermissionDenied, "no");
+        let cases: Vec<(Error, H, G)> = vec![
+            (
+                Error::InvalidArgument("k".into()),
+                H::BAD_REQUEST,
+                G::InvalidArgument,
+            ),
+            (
+                Error::Malformed {
+                    path: "b".into(),
+                    format: "PCD",
+                    detail: "d".into(),
+                },
+                H::BAD_REQUEST,
+                G::InvalidArgument,
+            ),
+            (
+                Error::Unsupported {
+                    path: "b".into(),
+                    detail: "d".into(),
+                },
+                H::UNSUPPORTED_MEDIA_TYPE,
+                G::InvalidArgument,
+            ),
+            (Error::NotFound("m".into()), H::NOT_FOUND, G::NotFound),
+            (
+                Error::AlreadyExists("m".into()),
+                H::CONFLICT,
+                G::AlreadyExists,
+            ),
+            (
+                Error::Exhausted("q".into()),
+                H::TOO_MANY_REQUESTS,
+                G::ResourceExhausted,
+            ),
+            (
+                Error::StorageFull("d".into()),
+                H::INSUFFICIENT_STORAGE,
+                G::ResourceExhausted,
+            ),
+            (
+                Error::Unavailable("w".into()),
+                H::SERVICE_UNAVAILABLE,
+                G::Unavailable,
+            ),
+            (
+                Error::DeadlineExceeded("t".into()),
+                H::GATEWAY_TIMEOUT,
+                G::DeadlineExceeded,
+            ),
+            (
+                Error::Store("s".into()),
+                H::INTERNAL_SERVER_ERROR,
+                G::Internal,
+            ),
+            (
+                Error::Model("m".into()),
+                H::INTERNAL_SERVER_ERROR,
+                G::Internal,
+            ),
+            (
+                Error::Internal("ours".into()),
+                H::INTERNAL_SERVER_ERROR,
+                G::Internal,
+            ),
+            (
+                Error::Io {
+                    path: "p".into(),
+                    source: io,
+                },
+                H::INTERNAL_SERVER_ERROR,
+                G::Internal,
+            ),
+            (
+                Error::SchemaTooNew {
+                    path: "p".into(),
+                    found: 9,
+                    supported: 6,
+                },
+                H::INTERNAL_SERVER_ERROR,
+                G::Internal,
+            ),
+        ];
+        for (e, rest, grpc) in cases {
+            let again = e.replicate();
+            assert_eq!(again.to_string(), e.to_string());
+            for e in [&e, &again] {
+                assert_eq!(super::rest::status_of(e), rest, "{e}");
+                assert_eq!(super::grpc::status_of(e).code(), grpc, "{e}");
+            }
+        }
+    }
+}

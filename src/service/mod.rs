@@ -707,3 +707,38 @@ fn summary(m: &MapEntry) -> MapSummary {
         params: m.params.clone(),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_map_whose_index_is_held_does_not_hold_up_another() {
+        let dir = tempfile::tempdir().unwrap();
+        let svc = Arc::new(MapService::open(dir.path()).unwrap());
+        svc.create_map("a", "hdl64").unwrap();
+        svc.create_map("b", "hdl64").unwrap();
+        let cloud = PointCloud::from_points(
+            (0..2000)
+                .map(|i| {
+                    let a = i as f32 * 0.01;
+                    [a.cos() * 8.0, a.sin() * 8.0, (i % 9) as f32 * 0.3]
+                })
+                .collect(),
+        );
+        // map a's index held for writing, as a completing session holds it
+        let a = svc.entry("a").unwrap();
+        let held = write(&a.index);
+        let (tx, rx) = std::sync::mpsc::channel();
+        let (s, c) = (svc.clone(), cloud.clone());
+        std::thread::spawn(move || {
+            let _ = tx.send(s.query("b", &c, Some(1)));
+        });
+        // generous: the query is milliseconds; a global lock never answers
+        let b = rx
+            .recv_timeout(std::time::Duration::from_secs(30))
+            .expect("a query on map b waited for map a's lock");
+        assert!(b.unwrap().is_empty());
+        drop(held);
+    }
+}

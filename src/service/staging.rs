@@ -60,6 +60,9 @@ pub struct RelocalizeRequest {
     pub prior: Option<Prior>,
 }
 
+/// A request's share of its group's solve: its alignments and timings.
+type Solved = Result<(Vec<Alignment>, Timings)>;
+
 /// A request of a batch, retrieved and prepared, waiting for its plans.
 struct Staged {
     t0: Instant,
@@ -111,8 +114,7 @@ impl MapService {
                 groups[g].push(i);
             }
         }
-        let mut solved: Vec<Option<Result<(Vec<Alignment>, Timings)>>> =
-            (0..batch).map(|_| None).collect();
+        let mut solved: Vec<Option<Solved>> = (0..batch).map(|_| None).collect();
         for members in &groups {
             let ok: Vec<&Staged> = members
                 .iter()

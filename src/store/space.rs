@@ -123,6 +123,17 @@ impl Space {
     }
 }
 
+/// sled's errors as ours: a full disk is [`Error::StorageFull`] (writes
+/// refused, reads go on), anything else the store's fault.
+impl From<sled::Error> for Error {
+    fn from(e: sled::Error) -> Self {
+        match e {
+            sled::Error::Io(io) if is_full(&io) => Error::StorageFull(io.to_string()),
+            e => Error::Store(e.to_string()),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -150,16 +161,5 @@ mod tests {
         let other = Space::new(dir.path(), 1);
         let _ = other.write(|| -> Result<()> { Err(Error::Store("x".into())) });
         assert!(other.check().is_ok());
-    }
-}
-
-/// sled's errors as ours: a full disk is [`Error::StorageFull`] (writes
-/// refused, reads go on), anything else the store's fault.
-impl From<sled::Error> for Error {
-    fn from(e: sled::Error) -> Self {
-        match e {
-            sled::Error::Io(io) if is_full(&io) => Error::StorageFull(io.to_string()),
-            e => Error::Store(e.to_string()),
-        }
     }
 }

@@ -352,6 +352,19 @@ fn a_server_with_the_default_model_builds_and_relocalizes_a_learned_map() {
     );
     assert_eq!(r.status, 503, "{}", String::from_utf8_lossy(&r.body));
     assert!(String::from_utf8_lossy(&r.body).contains("model"));
+    // reading a keyframe needs no model: it shows stored fields only
+    let kf_path = format!("/v1/maps/learned/keyframes/{}", first.unwrap());
+    let plain = ok(
+        &server.http("GET", &kf_path, None, b""),
+        "keyframe, no model",
+    );
+    assert_eq!(plain["feature_dim"], 64, "{plain}");
+    assert_eq!(plain["digest"], kf["digest"], "{plain}");
+    let checked = ok(
+        &server.http("GET", &format!("{kf_path}?verify=true"), None, b""),
+        "keyframe, verified",
+    );
+    assert_eq!(checked["verified"], true, "{checked}");
     server.stop();
 
     // the model's features with Scan Context's retrieval: a map of its own

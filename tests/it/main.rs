@@ -10,6 +10,7 @@ mod common;
 
 mod auth;
 mod cli;
+mod concurrency;
 mod crash;
 mod dashboard;
 mod deploy;

@@ -1,0 +1,473 @@
+//! The server under concurrency and mixed maps: each test here is the
+//! regression test of a fault found by running it as a new user would.
+//!
+//! - an upload prepared several keyframes at a time keeps its frame order;
+//! - a learned map's and a handcrafted map's relocalizations in one batch
+//!   are each solved with their own parameters;
+//! - a scan header that claims a billion points is refused before anything
+//!   is allocated;
+//! - listings read no payload, unless asked to verify the bytes;
+//! - a session completing while keyframes are added loses none of them
+//!   from its count;
+//! - uploads compute under the `max_inflight` permits, and health answers
+//!   while they do.
+
+use std::sync::Arc;
+
+use crate::common;
+use common::server::{Server, kitti_bytes, pose, scan};
+use placemap::error::Error;
+use placemap::pose::Pose;
+use placemap::server::grpc::pb;
+use placemap::service::{MapService, Paging, RelocalizeRequest, ServiceConfig};
+use placemap::sim::{LidarModel, SensorPreset, Simulator};
+
+/// Simulated HDL-64 scans along KITTI 00.
+struct Drive {
+    traj: placemap::Trajectory,
+    sim: Simulator,
+}
+
+impl Drive {
+    fn new() -> Option<Drive> {
+        let data = common::shared_data()?;
+        let traj = common::kitti_lidar_poses(&data, "00");
+        let sim = Simulator::new(&traj, LidarModel::preset(SensorPreset::Hdl64), 0, false);
+        Some(Drive { traj, sim })
+    }
+
+    fn scan(&self, i: usize) -> (Pose, placemap::PointCloud) {
+        let pose = self.sim.render_pose(&self.traj.poses[i]);
+        (
+            pose,
+            self.sim.scan(&pose, self.traj.time(i), i as u64).cloud,
+        )
+    }
+}
+
+/// Every `keep`-th point: a small scan, quick to prepare.
+fn thinned(cloud: &placemap::PointCloud, keep: usize) -> placemap::PointCloud {
+    placemap::PointCloud::from_points(cloud.points.iter().step_by(keep).copied().collect())
+}
+
+fn upload(
+    map: &str,
+    frames: &[(Pose, placemap::PointCloud, f64)],
+) -> Vec<pb::UploadSessionRequest> {
+    use pb::upload_session_request::Item;
+    let mut msgs = vec![pb::UploadSessionRequest {
+        item: Some(Item::Start(pb::SessionStart {
+            map: map.into(),
+            source: "tests/it/concurrency.rs".into(),
+        })),
+    }];
+    for (p, cloud, t) in frames {
+        msgs.push(pb::UploadSessionRequest {
+            item: Some(Item::Keyframe(pb::KeyframeUpload {
+                scan: scan(kitti_bytes(cloud)),
+                pose: pose(p),
+                time: *t,
+            })),
+        });
+    }
+    msgs
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_concurrent_upload_keeps_its_frame_order() {
+    let Some(drive) = Drive::new() else { return };
+    // full scans and thin ones by turns: prepared four at a time, a thin
+    // one finishes before the full one sent before it
+    let frames: Vec<(Pose, placemap::PointCloud, f64)> = (0..12)
+        .map(|n| {
+            let i = n * 15;
+            let (p, c) = drive.scan(i);
+            let c = if n % 2 == 0 { c } else { thinned(&c, 12) };
+            (p, c, drive.traj.time(i))
+        })
+        .collect();
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(
+        dir.path(),
+        &[
+            ("PLACEMAP_UPLOAD_CONCURRENCY", "4"),
+            ("PLACEMAP_MAX_INFLIGHT", "4"),
+        ],
+    );
+    let mut g = server.grpc().await;
+    g.create_map(pb::CreateMapRequest {
+        name: "drive".into(),
+        sensor: "hdl64".into(),
+        descriptor: String::new(),
+    })
+    .await
+    .unwrap();
+    let summary = g
+        .upload_session(tokio_stream::iter(upload("drive", &frames)))
+        .await
+        .unwrap()
+        .into_inner();
+    let ids = summary.keyframes.clone();
+    assert_eq!(ids.len(), frames.len());
+    assert!(
+        ids.windows(2).all(|w| w[0] < w[1]),
+        "ids out of order: {ids:?}"
+    );
+    // the track, drawn in id order, is the drive
+    let tracks = server
+        .http("GET", "/v1/maps/drive/tracks", None, b"")
+        .json()
+        .unwrap();
+    let points = tracks["tracks"][0]["points"].as_array().unwrap();
+    assert_eq!(points.len(), frames.len());
+    for (n, (pt, (p, _, _))) in points.iter().zip(&frames).enumerate() {
+        let t = p.translation();
+        let (x, y) = (pt[1].as_f64().unwrap(), pt[2].as_f64().unwrap());
+        assert!(
+            (x - t.x).abs() < 1e-6 && (y - t.y).abs() < 1e-6,
+            "track point {n} at ({x}, {y}) is frame {n}'s ({}, {})",
+            t.x,
+            t.y
+        );
+        assert_eq!(pt[0].as_f64().unwrap() as u64, ids[n]);
+    }
+    // and so is the session's listing, by time
+    let session = summary.session.unwrap().id;
+    let list = server
+        .http(
+            "GET",
+            &format!("/v1/maps/drive/sessions/{session}/keyframes"),
+            None,
+            b"",
+        )
+        .json()
+        .unwrap();
+    let times: Vec<f64> = list["keyframes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|k| k["time"].as_f64().unwrap())
+        .collect();
+    let sent: Vec<f64> = frames.iter().map(|f| f.2).collect();
+    assert_eq!(times, sent);
+    server.stop();
+}
+
+/// The pose error of an answer against the truth: (degrees, metres).
+fn off(answer: &[f64; 12], truth: &Pose) -> (f64, f64) {
+    let e = truth.inverse() * Pose::from_kitti(answer);
+    (e.rotation_angle_deg(), e.translation().norm())
+}
+
+fn ingest(svc: &MapService, map: &str, drive: &Drive, frames: impl Iterator<Item = usize>) {
+    let s = svc.start_session(map, "tests/it/concurrency.rs").unwrap();
+    for i in frames {
+        let (p, cloud) = drive.scan(i);
+        svc.add_keyframe(map, s.id, &cloud, p, drive.traj.time(i))
+            .unwrap();
+    }
+    svc.complete_session(map, s.id).unwrap();
+}
+
+#[test]
+fn a_learned_map_and_a_handcrafted_map_share_a_batch() {
+    let Some(drive) = Drive::new() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    {
+        // a map made before the server ran a model keeps FPFH (33 + 2 dims)
+        let svc = MapService::open(dir.path()).unwrap();
+        svc.create_map("fpfh", "hdl64").unwrap();
+        ingest(&svc, "fpfh", &drive, (0..=60).step_by(10));
+    }
+    let config = ServiceConfig {
+        model: Some("default".into()),
+        ..Default::default()
+    };
+    let svc = MapService::open_with(dir.path(), &config).unwrap();
+    // the model's 64-d features, and its own λ, ρ and 512 keypoints
+    svc.create_map("learned", "hdl64").unwrap();
+    ingest(&svc, "learned", &drive, (0..=60).step_by(10));
+    let learned = svc.map("learned").unwrap();
+    assert!(learned.params.model.is_some());
+    assert!(svc.map("fpfh").unwrap().params.model.is_none());
+    let queries = [24usize, 35];
+    let requests = |maps: [&str; 4]| -> Vec<RelocalizeRequest> {
+        maps.iter()
+            .zip(queries.iter().cycle())
+            .map(|(m, &i)| RelocalizeRequest {
+                map: m.to_string(),
+                cloud: drive.scan(i).1,
+                k: Some(3),
+                prior: None,
+            })
+            .collect()
+    };
+    let batch = requests(["fpfh", "learned", "learned", "fpfh"]);
+    let answers = svc.relocalize_batch(batch);
+    for (n, (a, &i)) in answers.iter().zip(queries.iter().cycle()).enumerate() {
+        let a = a.as_ref().unwrap_or_else(|e| panic!("request {n}: {e}"));
+        let (deg, m) = off(&a.pose, &drive.scan(i).0);
+        assert!(
+            deg < 1.0 && m < 0.3,
+            "request {n}: off by {deg:.2}°, {m:.2} m"
+        );
+        assert_eq!(a.timings_ms.batch_size, 4);
+    }
+}
+
+/// A PCD header over `body`, claiming `points` points.
+fn pcd_claiming(points: u64, data: &str, body: &[u8]) -> Vec<u8> {
+    let mut v = format!(
+        "VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH {points}\nHEIGHT 1\n\
+         VIEWPOINT 0 0 0 1 0 0 0\nPOINTS {points}\nDATA {data}\n"
+    )
+    .into_bytes();
+    v.extend(body);
+    v
+}
+
+/// The most memory the process has held (VmHWM), in MiB.
+fn peak_rss_mib(pid: u32) -> f64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    let line = status.lines().find(|l| l.starts_with("VmHWM:")).unwrap();
+    let kb: f64 = line.split_whitespace().nth(1).unwrap().parse().unwrap();
+    kb / 1024.0
+}
+
+#[test]
+fn a_header_that_claims_a_billion_points_is_refused_before_allocating() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path(), &[]);
+    let made = server.http(
+        "POST",
+        "/v1/maps",
+        Some("application/json"),
+        br#"{"name": "m"}"#,
+    );
+    assert_eq!(made.status, 201);
+    // 48 MiB of text claiming 10^9 points, an LZF body that says it
+    // unpacks to 4 GiB, and a PLY of 10^9 vertices
+    let text = b"1 2 3\n".repeat(8 << 20);
+    let ascii = pcd_claiming(1_000_000_000, "ascii", &text);
+    // as many points as the text has bytes: room for them was reserved
+    // (480 MB) before the limit was checked
+    let ascii_fits = pcd_claiming(text.len() as u64, "ascii", &text);
+    let mut lzf = 20u32.to_le_bytes().to_vec();
+    lzf.extend(u32::MAX.to_le_bytes());
+    lzf.extend(vec![0u8; 40 << 20]);
+    let compressed = pcd_claiming(357_913_941, "binary_compressed", &lzf);
+    let mut ply = b"ply\nformat binary_little_endian 1.0\nelement vertex 1000000000\n\
+                   property float x\nproperty float y\nproperty float z\nend_header\n"
+        .to_vec();
+    ply.extend(vec![0u8; 1 << 20]);
+    for (what, kind, body) in [
+        ("ascii PCD", "application/x-pcd", &ascii),
+        ("ascii PCD of its length", "application/x-pcd", &ascii_fits),
+        ("binary_compressed PCD", "application/x-pcd", &compressed),
+        ("PLY", "application/x-ply", &ply),
+    ] {
+        for route in ["/v1/maps/m/query", "/v1/maps/m/relocalize"] {
+            let r = server.http("POST", route, Some(kind), body);
+            assert!(
+                r.status == 400 || r.status == 413,
+                "{what} to {route}: {} {}",
+                r.status,
+                String::from_utf8_lossy(&r.body)
+            );
+        }
+    }
+    let peak = peak_rss_mib(server.pid());
+    assert!(peak < 300.0, "the server's RSS peaked at {peak:.0} MiB");
+    assert_eq!(server.http("GET", "/healthz", None, b"").status, 200);
+    server.stop();
+}
+
+#[test]
+fn listings_read_no_payload_unless_asked_to_verify() {
+    let dir = tempfile::tempdir().unwrap();
+    let svc = MapService::open(dir.path()).unwrap();
+    svc.create_map("m", "hdl64").unwrap();
+    let s = svc.start_session("m", "test").unwrap();
+    let cloud = placemap::PointCloud::from_points(
+        (0..3000)
+            .map(|i| {
+                let a = i as f32 * 0.01;
+                [
+                    a.cos() * (4.0 + i as f32 * 0.01),
+                    a.sin() * 9.0,
+                    (i % 13) as f32 * 0.2,
+                ]
+            })
+            .collect(),
+    );
+    let added: Vec<_> = (0..3)
+        .map(|k| {
+            let at = Pose::from_kitti(&[
+                1.0, 0.0, 0.0, k as f64, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0,
+            ]);
+            svc.add_keyframe("m", s.id, &cloud, at, k as f64).unwrap()
+        })
+        .collect();
+    svc.complete_session("m", s.id).unwrap();
+    let page = svc
+        .session_keyframes("m", s.id, &Paging::default(), false)
+        .unwrap();
+    let digests: Vec<&str> = page.items.iter().map(|k| k.digest.as_str()).collect();
+    let acked: Vec<&str> = added.iter().map(|a| a.digest.as_str()).collect();
+    assert_eq!(digests, acked);
+    assert!(page.items.iter().all(|k| k.verified.is_none()));
+
+    // one payload damaged on disk: the listing does not read it ...
+    let file = std::fs::read_dir(placemap::store::payloads_dir(dir.path()))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path()
+        .join(format!("{:016x}", added[1].id));
+    let mut bytes = std::fs::read(&file).unwrap();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 0xff;
+    std::fs::write(&file, &bytes).unwrap();
+    let again = svc
+        .session_keyframes("m", s.id, &Paging::default(), false)
+        .unwrap();
+    assert_eq!(again.items[1].digest, added[1].digest);
+    // ... verify does, and says so; the others are still what was acked
+    let checked = svc
+        .session_keyframes("m", s.id, &Paging::default(), true)
+        .unwrap();
+    let verified: Vec<Option<bool>> = checked.items.iter().map(|k| k.verified).collect();
+    assert_eq!(verified, [Some(true), Some(false), Some(true)]);
+    assert_ne!(checked.items[1].digest, added[1].digest);
+    assert_eq!(checked.items[0].digest, added[0].digest);
+    let one = svc.keyframe_with("m", added[1].id, true).unwrap();
+    assert_eq!(one.verified, Some(false));
+    let plain = svc.keyframe("m", added[0].id).unwrap();
+    assert_eq!((plain.digest.as_str(), plain.verified), (acked[0], None));
+}
+
+#[test]
+fn a_session_completing_while_keyframes_arrive_counts_every_one() {
+    use placemap::store::{KeyframeRecord, Store};
+    let dir = tempfile::tempdir().unwrap();
+    let store = Arc::new(Store::open(dir.path()).unwrap());
+    let map = store.create_map("m", "hdl64", "").unwrap();
+    let record = |store: &Store, session: u64| KeyframeRecord {
+        id: store.next_id().unwrap(),
+        map: map.id,
+        session,
+        pose: Pose::identity().to_kitti(),
+        time: 0.0,
+        descriptor: Default::default(),
+        keypoints: vec![[0.0; 3]],
+        features: vec![1.0],
+        dim: 1,
+        ground_prob: vec![0.0],
+        cloud: vec![[0.0; 3]],
+        normals: vec![[0.0, 0.0, 1.0]],
+        global: Vec::new(),
+        ring: None,
+    };
+    for trial in 0..30 {
+        let s = store.create_session(map.id, "race").unwrap();
+        let adders: Vec<_> = (0..3)
+            .map(|_| {
+                let store = store.clone();
+                let kf = (0..4).map(|_| record(&store, s.id)).collect::<Vec<_>>();
+                std::thread::spawn(move || {
+                    kf.iter()
+                        .filter(|kf| store.add_keyframe(kf).is_ok())
+                        .count() as u64
+                })
+            })
+            .collect();
+        std::thread::sleep(std::time::Duration::from_micros(200 * (trial % 5)));
+        let completed = store.complete_session(map.id, s.id).unwrap();
+        let acked: u64 = adders.into_iter().map(|t| t.join().unwrap()).sum();
+        let now = store.session(map.id, s.id).unwrap();
+        let listed = store.session_keyframes(map.id, s.id).unwrap().len() as u64;
+        assert!(now.complete, "trial {trial}");
+        assert_eq!(now.keyframes, acked, "trial {trial}: the count lost an add");
+        assert_eq!(listed, acked, "trial {trial}");
+        assert!(completed.keyframes <= acked, "trial {trial}");
+        // a keyframe for a complete session is refused, not counted
+        let late = store.add_keyframe(&record(&store, s.id));
+        assert!(matches!(late, Err(Error::InvalidArgument(_))), "{late:?}");
+    }
+}
+
+/// `placemap_NAME VALUE` from a metrics page.
+fn gauge(metrics: &str, name: &str) -> f64 {
+    metrics
+        .lines()
+        .find_map(|l| l.strip_prefix(&format!("{name} ")))
+        .unwrap_or_else(|| panic!("{name} not in the metrics"))
+        .parse()
+        .unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn uploads_compute_under_the_permits_and_health_answers_meanwhile() {
+    let Some(drive) = Drive::new() else { return };
+    let frames: Vec<(Pose, placemap::PointCloud, f64)> = (0..6)
+        .map(|n| {
+            let (p, c) = drive.scan(n * 10);
+            (p, c, n as f64)
+        })
+        .collect();
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(
+        dir.path(),
+        &[
+            ("PLACEMAP_UPLOAD_CONCURRENCY", "4"),
+            ("PLACEMAP_MAX_INFLIGHT", "2"),
+        ],
+    );
+    let mut g = server.grpc().await;
+    for name in ["a", "b", "c"] {
+        g.create_map(pb::CreateMapRequest {
+            name: name.into(),
+            sensor: String::new(),
+            descriptor: String::new(),
+        })
+        .await
+        .unwrap();
+    }
+    // three streams of four keyframes in flight each: twelve at once before
+    let streams: Vec<_> = ["a", "b", "c"]
+        .into_iter()
+        .map(|name| {
+            let msgs = upload(name, &frames);
+            let addr = server.grpc;
+            tokio::spawn(async move {
+                let remote = placemap::client::Remote::new(addr.to_string());
+                let mut g = placemap::client::connect(&remote).await.unwrap();
+                g.upload_session(tokio_stream::iter(msgs)).await
+            })
+        })
+        .collect();
+    let rest = server.rest;
+    let probes = tokio::task::spawn_blocking(move || {
+        (0..20)
+            .map(|_| {
+                std::thread::sleep(std::time::Duration::from_millis(50));
+                common::server::http(rest, "GET", "/healthz", None, b"").status
+            })
+            .collect::<Vec<u16>>()
+    });
+    for s in streams {
+        let summary = s.await.unwrap().unwrap().into_inner();
+        assert_eq!(summary.keyframes.len(), frames.len());
+    }
+    assert!(probes.await.unwrap().iter().all(|&s| s == 200));
+    let metrics = String::from_utf8(server.http("GET", "/metrics", None, b"").body).unwrap();
+    let peak = gauge(&metrics, "placemap_inflight_peak");
+    assert!(
+        (1.0..=2.0).contains(&peak),
+        "{peak} computed at once, max_inflight 2"
+    );
+    let ready = server.http("GET", "/readyz", None, b"");
+    assert_eq!(ready.status, 200);
+    server.stop();
+}
