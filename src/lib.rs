@@ -23,6 +23,7 @@
 //! revisits along real trajectories, [`stats`] and [`render`] for looking at
 //! scans, and [`cli`] for the `placemap` command.
 
+pub mod bench;
 pub mod cli;
 pub mod client;
 pub mod cloud;

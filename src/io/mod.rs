@@ -9,7 +9,7 @@ mod las;
 mod pcd;
 mod ply;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 pub use kitti_bin::{kitti_bin_bytes, read_kitti_bin, read_kitti_bin_bytes, write_kitti_bin};
 pub use las::read_las;
@@ -147,6 +147,32 @@ pub fn write_cloud(path: &Path, cloud: &PointCloud, opts: WriteOptions) -> Resul
             detail: "LAS is read-only in placemap".into(),
         }),
     }
+}
+
+/// Scan files behind a path: the file itself, a folder of .bin, or a
+/// dataset's `velodyne/`.
+pub fn scan_files(path: &Path) -> Result<Vec<PathBuf>> {
+    if path.is_file() {
+        return Ok(vec![path.to_path_buf()]);
+    }
+    let dir = if path.join("velodyne").is_dir() {
+        path.join("velodyne")
+    } else {
+        path.to_path_buf()
+    };
+    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .map_err(|e| Error::io(&dir, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| Format::from_path(p).is_ok())
+        .collect();
+    files.sort();
+    if files.is_empty() {
+        return Err(Error::InvalidArgument(format!(
+            "{}: no scans",
+            path.display()
+        )));
+    }
+    Ok(files)
 }
 
 /// Finds the first non-finite coordinate, for readers' error messages.

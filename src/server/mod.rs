@@ -5,12 +5,9 @@
 
 pub mod auth;
 pub mod batcher;
-pub mod crashtest;
 pub mod dashboard;
-pub mod demo;
 pub mod grpc;
 pub mod http1;
-pub mod loadtest;
 pub mod metrics;
 pub mod rest;
 pub mod tls;
@@ -341,14 +338,23 @@ pub struct RelocalizeParams {
     pub prior: Option<Prior>,
 }
 
+/// What to print once the server listens, given its REST and gRPC
+/// addresses.
+pub type Announce = Box<dyn Fn(SocketAddr, SocketAddr) -> String + Send + Sync>;
+
+/// Work on the open service before the server listens (the demo's map),
+/// with the store's folder; it returns what to announce.
+pub type Setup = Box<dyn FnOnce(&MapService, &Path) -> Result<Announce>>;
+
 fn bind_error(addr: SocketAddr, e: std::io::Error) -> Error {
     Error::Unavailable(format!("binding {addr}: {e}"))
 }
 
 /// Serves both transports until Ctrl-C or SIGTERM, then drains in-flight
-/// requests and flushes the store. With `demo`, a demo map is ingested
-/// first (once per store) and example commands are printed.
-pub fn serve(config: ServerConfig, demo: bool) -> Result<()> {
+/// requests and flushes the store. `setup` runs on the open service before
+/// it listens (`serve --demo` ingests its map there); what it returns is
+/// printed with the bound addresses.
+pub fn serve(config: ServerConfig, setup: Option<Setup>) -> Result<()> {
     // `main` restores SIGPIPE's default for the CLI's sake (`| head`), but a
     // server must never die of a client that hung up: writev on a socket,
     // which hyper and rustls use, raises SIGPIPE (send has MSG_NOSIGNAL,
@@ -374,11 +380,9 @@ pub fn serve(config: ServerConfig, demo: bool) -> Result<()> {
         tls::install_provider();
     }
     let app = Arc::new(App::open(config)?);
-    let demo_info = if demo {
-        Some(demo::ensure_demo_map(&app.service, &app.config.data)?)
-    } else {
-        None
-    };
+    let announce = setup
+        .map(|f| f(&app.service, &app.config.data))
+        .transpose()?;
     let outcome = runtime.block_on(async move {
         let rest = tokio::net::TcpListener::bind(app.config.rest_addr)
             .await
@@ -402,8 +406,8 @@ pub fn serve(config: ServerConfig, demo: bool) -> Result<()> {
         if identity.is_some() {
             println!("placemap TLS on both transports");
         }
-        if let Some(d) = &demo_info {
-            println!("{}", d.instructions(rest_addr, grpc_addr));
+        if let Some(announce) = &announce {
+            println!("{}", announce(rest_addr, grpc_addr));
         }
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {

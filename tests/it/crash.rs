@@ -18,16 +18,17 @@ fn kills_lose_nothing_acknowledged() {
         .unwrap_or(20);
     let dir = tempfile::tempdir().unwrap();
     let fixture = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/store_v1");
-    let config = placemap::server::crashtest::CrashConfig {
+    let config = placemap::bench::crashtest::CrashConfig {
         exe: PathBuf::from(env!("CARGO_BIN_EXE_placemap")),
         data: dir.path().join("store"),
         from: Some(fixture),
         kills,
         clients: 3,
         seed: 7,
-        scans: placemap::cli::crashtest_scans(&data.join("kitti/00/velodyne")).unwrap(),
+        scans: placemap::bench::crashtest::crashtest_scans(&data.join("kitti/00/velodyne"))
+            .unwrap(),
     };
-    let r = placemap::server::crashtest::run(&config).unwrap();
+    let r = placemap::bench::crashtest::run(&config).unwrap();
     eprintln!("{r:?}");
     assert!(r.violations.is_empty(), "{:#?}", r.violations);
     assert_eq!(r.kills, kills);

@@ -1036,7 +1036,7 @@ async fn a_short_mixed_load_has_no_errors() {
             (kitti_bytes(&c), p)
         })
         .collect();
-    let config = placemap::server::loadtest::MixedConfig {
+    let config = placemap::bench::load::MixedConfig {
         clients: 16,
         seconds: 5.0,
         map: "m".into(),
@@ -1044,7 +1044,7 @@ async fn a_short_mixed_load_has_no_errors() {
         k: 3,
     };
     let remote = placemap::client::Remote::new(server.grpc.to_string());
-    let r = placemap::server::loadtest::mixed(&remote, server.pid(), &config)
+    let r = placemap::bench::load::mixed(&remote, server.pid(), &config)
         .await
         .unwrap();
     eprintln!("{r:?}");

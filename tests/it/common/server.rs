@@ -9,7 +9,7 @@ use placemap::server::grpc::pb;
 
 /// The server binary, running; killed on drop, unless stopped by SIGTERM.
 pub struct Server {
-    inner: placemap::server::loadtest::Spawned,
+    inner: placemap::bench::load::Spawned,
     pub rest: SocketAddr,
     pub grpc: SocketAddr,
 }
@@ -24,7 +24,7 @@ impl Server {
             .collect();
         env.push(("RUST_LOG".into(), "warn".into()));
         let exe = Path::new(env!("CARGO_BIN_EXE_placemap"));
-        let s = placemap::server::loadtest::spawn(exe, data, &env).unwrap();
+        let s = placemap::bench::load::spawn(exe, data, &env).unwrap();
         Server {
             rest: s.rest.parse().unwrap(),
             grpc: s.grpc.parse().unwrap(),

@@ -12,11 +12,11 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use super::grpc::pb;
 use crate::client::{Client, IngestArgs, Remote, connect, error_of, upload_dataset};
 use crate::dataset::Dataset;
 use crate::error::{Error, Result};
 use crate::pose::Pose;
+use crate::server::grpc::pb;
 use crate::sim::{LidarModel, SensorPreset, SimulateJob, simulate_dataset};
 use crate::stats::percentile;
 
@@ -363,7 +363,8 @@ fn rebuild_ms(rest: &str) -> Option<f64> {
 
 /// A bare GET: the status and the body as text.
 fn http_get(rest: &str, path: &str) -> Option<(u16, String)> {
-    let r = super::http1::request(rest.parse().ok()?, "GET", path, Default::default()).ok()?;
+    let r =
+        crate::server::http1::request(rest.parse().ok()?, "GET", path, Default::default()).ok()?;
     Some((r.status, String::from_utf8_lossy(&r.body).into_owned()))
 }
 

@@ -1,4 +1,5 @@
-//! `serve --demo`: a map to query within a minute of the first start.
+//! `serve --demo`: a map to query within a minute of the first start. Part
+//! of the command line, not the server: it simulates its drive.
 //!
 //! A short drive is simulated along KITTI 00's real trajectory (from
 //! `../shared/data` when it is there; otherwise along an embedded

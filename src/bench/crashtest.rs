@@ -22,10 +22,10 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
-use super::http1::{Send, request};
-use super::loadtest::{Spawned, serve_command, spawn};
+use super::load::{Spawned, serve_command, spawn};
 use crate::error::{Error, Result};
 use crate::rng::Rng;
+use crate::server::http1::{Send, request};
 
 /// What to crash, and how often.
 pub struct CrashConfig {
@@ -81,7 +81,7 @@ fn http(
     path: &str,
     ct: Option<&str>,
     body: &[u8],
-) -> Result<super::http1::Http> {
+) -> Result<crate::server::http1::Http> {
     request(
         addr,
         method,
@@ -426,6 +426,76 @@ fn copy_dir(from: &Path, to: &Path) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// `placemap crashtest`: the harness, run from the command line.
+pub fn command(
+    kills: usize,
+    clients: usize,
+    seed: u64,
+    scans: &Path,
+    from: Option<PathBuf>,
+    data: PathBuf,
+    json: bool,
+) -> Result<()> {
+    let exe = std::env::current_exe().map_err(|e| Error::io(Path::new("placemap"), e))?;
+    let config = CrashConfig {
+        exe,
+        data,
+        from,
+        kills,
+        clients,
+        seed,
+        scans: crashtest_scans(scans)?,
+    };
+    let r = run(&config)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&r).unwrap_or_default());
+    } else {
+        println!(
+            "{} kills ({} at start-up), {} checks: {} keyframes acknowledged, {} more durable unacknowledged, {} sessions ({} completed); longest restart {:.0} ms; {:.0} s",
+            r.kills,
+            r.kills_at_startup,
+            r.checks,
+            r.acknowledged_keyframes,
+            r.durable_unacknowledged,
+            r.sessions,
+            r.sessions_completed,
+            r.restart_ms_max,
+            r.seconds
+        );
+        for v in &r.violations {
+            println!("VIOLATION: {v}");
+        }
+    }
+    if r.violations.is_empty() {
+        Ok(())
+    } else {
+        Err(Error::Store(format!(
+            "{} invariant violations",
+            r.violations.len()
+        )))
+    }
+}
+
+/// The crash harness's scans: the first four of a folder, every 4th point
+/// (light enough that a debug build ingests several a second).
+pub fn crashtest_scans(dir: &Path) -> Result<Vec<Vec<u8>>> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| Error::io(dir, e))?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "bin"))
+        .collect();
+    files.sort();
+    files
+        .iter()
+        .take(4)
+        .map(|f| {
+            let c = crate::io::read_cloud(f)?;
+            Ok(crate::io::kitti_bin_bytes(&c.select(|i| i % 4 == 0)))
+        })
+        .collect()
 }
 
 #[cfg(test)]

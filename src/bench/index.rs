@@ -1,0 +1,175 @@
+//! `bench scan-context` and `bench ring`: a global descriptor's time a
+//! scan and the place index's query time at growing sizes.
+
+use std::path::Path;
+
+use serde_json::json;
+
+use crate::cli::print_json;
+use crate::cloud::PointCloud;
+use crate::descriptor::{GlobalDescriptor, ScanContext, ScanContextConfig, ScanContextDescriptor};
+use crate::error::Result;
+use crate::ground::{GroundConfig, GroundProbability};
+use crate::index::{PlaceIndex, QueryOptions};
+use crate::io::{read_cloud, scan_files};
+use crate::sim::SensorPreset;
+use crate::stats::percentile;
+
+pub fn bench_scan_context(
+    scans: &Path,
+    sizes: &[usize],
+    queries: usize,
+    as_json: bool,
+) -> Result<()> {
+    use crate::rng::Rng;
+    let sc = ScanContext::new(ScanContextConfig::for_maps());
+    // synthetic keyframes: real descriptors, rolled to a random heading,
+    // with bins perturbed, so that keys spread like a large map's
+    let synth = |sc: &ScanContext, seeds: &[ScanContextDescriptor], rng: &mut Rng| {
+        let base = &seeds[(rng.next_u64() % seeds.len() as u64) as usize];
+        let shift = (rng.next_u64() % 60) as usize;
+        let mut pts = Vec::new();
+        for s in 0..60 {
+            for r in 0..20 {
+                let v = base.desc[((s + shift) % 60) * 20 + r];
+                if v > 0.0 {
+                    let h = (v * rng.range(0.7, 1.3)).max(0.01);
+                    let range = (r as f32 + 0.5) * 4.0;
+                    let a = (s as f32 + 0.5) * std::f32::consts::TAU / 60.0;
+                    pts.push([range * a.cos(), range * a.sin(), h - 1.73]);
+                }
+            }
+        }
+        sc.describe(&PointCloud::from_points(pts), None)
+    };
+    let opts = QueryOptions {
+        k: 5,
+        candidates: 10,
+        exclude: None,
+    };
+    bench_index::<_, { crate::descriptor::SC_KEY }>(
+        "Scan Context",
+        sc,
+        (scans, sizes, queries),
+        synth,
+        (opts, 5),
+        as_json,
+    )
+}
+
+pub fn bench_ring(scans: &Path, sizes: &[usize], queries: usize, as_json: bool) -> Result<()> {
+    use crate::descriptor::{Ring, RingDescriptor, ring};
+    use crate::rng::Rng;
+    let r = Ring::default();
+    let angles = r.config.angles;
+    // synthetic keyframes: real spectra rolled to a random heading, each
+    // value perturbed, so that keys spread like a large map's; the image
+    // (what a verification costs) is the real one's
+    let synth = |r: &Ring, seeds: &[RingDescriptor], rng: &mut Rng| {
+        let base = &seeds[(rng.next_u64() % seeds.len() as u64) as usize];
+        let base_spectrum = r.spectrum_of(base);
+        let shift = (rng.next_u64() % angles as u64) as usize;
+        let spectrum = (0..base_spectrum.len())
+            .map(|k| {
+                let (f, a) = (k / angles, k % angles);
+                base_spectrum[f * angles + (a + shift) % angles] * rng.range(0.7, 1.3)
+                    + rng.range(-0.005, 0.005)
+            })
+            .collect();
+        r.from_parts(spectrum, base.bev.clone())
+    };
+    let opts = QueryOptions {
+        k: 5,
+        candidates: ring::KEY_CANDIDATES,
+        exclude: None,
+    };
+    bench_index::<_, { crate::descriptor::RING_KEY }>(
+        "RING",
+        r,
+        (scans, sizes, queries),
+        synth,
+        (opts, ring::VERIFIED),
+        as_json,
+    )
+}
+
+/// A global descriptor's time a real scan (P_G given, as the server has
+/// it), then query time at each database size of synthetic keyframes,
+/// as the server queries: key candidates, the exact re-rank, and the best
+/// `verify` verified by their coarse pose.
+pub fn bench_index<G: GlobalDescriptor + Clone, const K: usize>(
+    name: &str,
+    descriptor: G,
+    (scans, sizes, queries): (&Path, &[usize], usize),
+    synth: impl Fn(&G, &[G::Descriptor], &mut crate::rng::Rng) -> G::Descriptor,
+    (opts, verify): (QueryOptions<'_>, usize),
+    as_json: bool,
+) -> Result<()> {
+    let clouds: Vec<PointCloud> = scan_files(scans)?
+        .iter()
+        .map(|f| read_cloud(f))
+        .collect::<Result<_>>()?;
+    let ground = GroundProbability::new(GroundConfig::preset(SensorPreset::Hdl64))?;
+    let pgs: Vec<Vec<f32>> = clouds.iter().map(|c| ground.estimate_frozen(c)).collect();
+    let mut desc_ms = Vec::new();
+    let mut seeds = Vec::new();
+    for _ in 0..5 {
+        for (c, pg) in clouds.iter().zip(&pgs) {
+            let t = std::time::Instant::now();
+            let d = descriptor.describe(c, Some(pg));
+            desc_ms.push(t.elapsed().as_secs_f64() * 1e3);
+            seeds.push(d);
+        }
+    }
+    desc_ms.sort_by(f64::total_cmp);
+    let mut rng = crate::rng::Rng::new(42);
+    let mut rows = Vec::new();
+    let mut index: PlaceIndex<G, K> = PlaceIndex::new(descriptor.clone());
+    for &size in sizes {
+        while index.len() < size {
+            let d = synth(&descriptor, &seeds, &mut rng);
+            index.insert(index.len() as u64, d)?;
+        }
+        let t = std::time::Instant::now();
+        index.rebuild();
+        let rebuild_ms = t.elapsed().as_secs_f64() * 1e3;
+        let mut ms = Vec::new();
+        for _ in 0..queries {
+            let q = synth(&descriptor, &seeds, &mut rng);
+            let t = std::time::Instant::now();
+            std::hint::black_box(index.query_verified(&q, opts, false, verify));
+            ms.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        ms.sort_by(f64::total_cmp);
+        let pick = |q: f64| percentile(&ms, q);
+        rows.push(json!({"keyframes": size, "query_ms_p50": pick(0.5), "query_ms_p99": pick(0.99), "rebuild_ms": rebuild_ms}));
+    }
+    let pick = |q: f64| percentile(&desc_ms, q);
+    let v = json!({"descriptor": name, "descriptor_ms_p50": pick(0.5), "descriptor_ms_p99": pick(0.99), "scans": clouds.len(), "key_candidates": opts.candidates, "verified": verify, "queries": rows});
+    if as_json {
+        print_json(&v);
+        return Ok(());
+    }
+    println!(
+        "{name} descriptor on {} real scans (P_G given): p50 {:.2} ms, p99 {:.2} ms",
+        clouds.len(),
+        pick(0.5),
+        pick(0.99)
+    );
+    println!(
+        "queries: {} key candidates re-ranked, the best {verify} verified",
+        opts.candidates
+    );
+    println!("| keyframes | query p50 ms | query p99 ms | tree rebuild ms |");
+    println!("|---|---|---|---|");
+    for r in &rows {
+        println!(
+            "| {} | {:.3} | {:.3} | {:.1} |",
+            r["keyframes"],
+            r["query_ms_p50"].as_f64().unwrap_or(0.0),
+            r["query_ms_p99"].as_f64().unwrap_or(0.0),
+            r["rebuild_ms"].as_f64().unwrap_or(0.0)
+        );
+    }
+    Ok(())
+}

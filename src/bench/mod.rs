@@ -1,0 +1,326 @@
+//! `placemap bench …` and `placemap crashtest`: benchmarks and harnesses
+//! that drive the library or a running server and report tables. They are
+//! not the server: nothing here runs inside it.
+
+pub mod crashtest;
+pub mod index;
+pub mod load;
+pub mod rebuild;
+pub mod reloc;
+pub mod scans;
+pub mod uot;
+
+use std::path::PathBuf;
+
+use clap::Subcommand;
+
+use crate::error::{Error, Result};
+use crate::sim::SensorPreset;
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// The server end to end over loopback: a simulated map streamed in
+    /// (keyframes/s), Query p50/p99, and Relocalize under concurrent
+    /// clients (p50/p99, req/s, batch sizes, success against the truth).
+    Serve {
+        #[arg(long, default_value = "../shared/data/kitti/poses/00.txt")]
+        trajectory: PathBuf,
+        #[arg(long, default_value = "../shared/data/kitti/poses/Tr_00-02.txt")]
+        calib: PathBuf,
+        /// Every K-th frame is a keyframe (KITTI 00 at 3: about 1500).
+        #[arg(long, default_value_t = 3)]
+        stride: usize,
+        #[arg(long, default_value_t = 40)]
+        queries: usize,
+        /// Concurrent clients, in turn.
+        #[arg(long, value_delimiter = ',', default_value = "1,8,32")]
+        clients: Vec<usize>,
+        /// Relocalizations at each concurrency, shared by its clients (each
+        /// sends at least 2).
+        #[arg(long, default_value_t = 64)]
+        requests: usize,
+        #[arg(long, default_value_t = 5)]
+        k: u32,
+        /// Relocalizations a batch may hold (1: no batching), for comparison.
+        #[arg(long)]
+        max_batch: Option<usize>,
+        /// Where the simulated scans are kept between runs.
+        #[arg(long, default_value = "placemap-bench")]
+        work: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// A mixed load over loopback (Query, Relocalize and uploads from many
+    /// clients at once, for a while): errors, p50/p99, throughput, and the
+    /// server's resident memory sampled each second.
+    Load {
+        #[arg(long, default_value_t = 64)]
+        clients: usize,
+        #[arg(long, default_value_t = 60.0)]
+        seconds: f64,
+        #[arg(long, default_value = "../shared/data/kitti/poses/00.txt")]
+        trajectory: PathBuf,
+        #[arg(long, default_value = "../shared/data/kitti/poses/Tr_00-02.txt")]
+        calib: PathBuf,
+        #[arg(long, default_value_t = 3)]
+        stride: usize,
+        #[arg(long, default_value = "placemap-bench")]
+        work: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The start-up index rebuild over a store of N full-size keyframes.
+    Rebuild {
+        #[arg(long, default_value_t = 10_000)]
+        keyframes: usize,
+        /// Where the store is made (kept, so reruns only time the open).
+        #[arg(long, default_value = "placemap-bench/rebuild-store")]
+        store: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The batched UOT kernel alone: ms a solve, GFLOP/s, GB/s, and the
+    /// memory-bandwidth floor.
+    Uot {
+        #[arg(long, value_delimiter = ',', default_value = "1,5,32")]
+        batch: Vec<usize>,
+        #[arg(long, value_delimiter = ',', default_value = "256,1024,4096")]
+        size: Vec<usize>,
+        #[arg(long, default_value_t = 5)]
+        iterations: usize,
+        #[arg(long, default_value_t = 3)]
+        repeat: usize,
+        /// Skip shapes whose working set would pass this many GiB.
+        #[arg(long, default_value_t = 6.0)]
+        max_gib: f64,
+        /// Engines to time, side by side: `cpu` (the fused kernel), `flex`
+        /// (burn's CPU backend) and, when built with `--features wgpu`, `wgpu`.
+        #[arg(
+            long,
+            alias = "device",
+            value_delimiter = ',',
+            default_value = "cpu,flex"
+        )]
+        engine: Vec<String>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The relocalizer end to end: one real query against precomputed
+    /// candidates (ground, keypoints and features of the query; UOT for all
+    /// candidates in one batch; weights, EM and SVD; ICP), ms a stage.
+    Relocalize {
+        /// A folder of scans.
+        #[arg(long, default_value = "../shared/data/kitti/00/velodyne")]
+        scans: PathBuf,
+        /// The query's file stem.
+        #[arg(long, default_value = "000095")]
+        query: String,
+        /// The candidates' file stems.
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "000094,000199,000198,000010,000000"
+        )]
+        candidates: Vec<String>,
+        #[arg(long, default_value_t = 1024)]
+        keypoints: usize,
+        #[arg(long, default_value_t = 15)]
+        repeat: usize,
+        /// `cpu` (the fused kernel), `flex`, or `wgpu`.
+        #[arg(long, default_value = "cpu")]
+        engine: String,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Scan Context: descriptor time a real scan, and query time against
+    /// 1k, 10k and 100k keyframes.
+    ScanContext {
+        /// A folder of scans (descriptor timing, and seeds for synthetic keyframes).
+        scans: PathBuf,
+        /// Database sizes.
+        #[arg(long, value_delimiter = ',', default_value = "1000,10000,100000")]
+        sizes: Vec<usize>,
+        #[arg(long, default_value_t = 500)]
+        queries: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// RING: descriptor time a real scan, and query time (key candidates,
+    /// exact re-rank, verification) against 1k, 10k and 100k keyframes.
+    Ring {
+        /// A folder of scans (descriptor timing, and seeds for synthetic keyframes).
+        scans: PathBuf,
+        /// Database sizes.
+        #[arg(long, value_delimiter = ',', default_value = "1000,10000,100000")]
+        sizes: Vec<usize>,
+        #[arg(long, default_value_t = 500)]
+        queries: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Ground probability time a scan, one thread and all threads.
+    Ground {
+        /// A folder of scans (or a dataset folder).
+        scans: PathBuf,
+        #[arg(long, default_value_t = 5)]
+        repeat: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Scans a second of the simulator along a trajectory.
+    Simulate {
+        #[arg(long)]
+        trajectory: PathBuf,
+        #[arg(long)]
+        calib: Option<PathBuf>,
+        #[arg(long, value_enum, default_value = "hdl64")]
+        sensor: SensorPreset,
+        /// Scans to render.
+        #[arg(long, default_value_t = 60)]
+        scans: usize,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+pub(crate) fn parse_range(s: &str) -> std::result::Result<(usize, Option<usize>), String> {
+    let (a, b) = s
+        .split_once("..")
+        .ok_or_else(|| format!("{s:?} is not A..B"))?;
+    let a = if a.is_empty() {
+        0
+    } else {
+        a.parse().map_err(|_| format!("bad start {a:?}"))?
+    };
+    let b = if b.is_empty() {
+        None
+    } else {
+        Some(b.parse().map_err(|_| format!("bad end {b:?}"))?)
+    };
+    Ok((a, b))
+}
+
+/// Runs one benchmark.
+pub fn run(which: BenchCommand) -> Result<()> {
+    match which {
+        BenchCommand::Serve {
+            trajectory,
+            calib,
+            stride,
+            queries,
+            clients,
+            requests,
+            k,
+            max_batch,
+            work,
+            json,
+        } => {
+            let config = load::LoadConfig {
+                trajectory,
+                calib: Some(calib),
+                stride,
+                queries,
+                clients,
+                requests,
+                k,
+                server_env: max_batch
+                    .map(|b| vec![("PLACEMAP_BATCH_MAX".to_string(), b.to_string())])
+                    .unwrap_or_default(),
+                work,
+            };
+            let r = load::run(&config)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r).unwrap_or_default());
+            } else {
+                load::print(&r);
+            }
+            Ok(())
+        }
+        BenchCommand::Rebuild {
+            keyframes,
+            store,
+            json,
+        } => rebuild::bench_rebuild(keyframes, &store, json),
+        BenchCommand::Load {
+            clients,
+            seconds,
+            trajectory,
+            calib,
+            stride,
+            work,
+            json,
+        } => {
+            let config = load::LoadConfig {
+                trajectory,
+                calib: Some(calib),
+                stride,
+                queries: 40,
+                clients: vec![clients],
+                requests: 0,
+                k: 5,
+                server_env: Vec::new(),
+                work,
+            };
+            let r = load::run_mixed(&config, clients, seconds)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r).unwrap_or_default());
+            } else {
+                load::print_mixed(&r);
+            }
+            if r.errors > 0 {
+                return Err(Error::Unavailable(format!("{} requests failed", r.errors)));
+            }
+            Ok(())
+        }
+        BenchCommand::Uot {
+            batch,
+            size,
+            iterations,
+            repeat,
+            max_gib,
+            engine,
+            json,
+        } => uot::bench_uot(&batch, &size, iterations, repeat, max_gib, &engine, json),
+        BenchCommand::Relocalize {
+            scans,
+            query,
+            candidates,
+            keypoints,
+            repeat,
+            engine,
+            json,
+        } => reloc::bench_relocalize(
+            &scans,
+            &query,
+            &candidates,
+            keypoints,
+            repeat,
+            &engine,
+            json,
+        ),
+        BenchCommand::ScanContext {
+            scans,
+            sizes,
+            queries,
+            json,
+        } => index::bench_scan_context(&scans, &sizes, queries, json),
+        BenchCommand::Ring {
+            scans,
+            sizes,
+            queries,
+            json,
+        } => index::bench_ring(&scans, &sizes, queries, json),
+        BenchCommand::Ground {
+            scans,
+            repeat,
+            json,
+        } => scans::bench_ground(&scans, repeat, json),
+        BenchCommand::Simulate {
+            trajectory,
+            calib,
+            sensor,
+            scans,
+            json,
+        } => scans::bench_simulate(&trajectory, calib.as_deref(), sensor, scans, json),
+    }
+}
