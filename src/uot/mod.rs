@@ -214,6 +214,78 @@ impl UnbalancedSinkhorn {
         Ok((plans, it))
     }
 
+    /// The plans between pairs of unit feature sets (row-major, `d` wide)
+    /// under the cosine cost K = 1 − cos and uniform masses (1/n, 1/m),
+    /// all in one call on `engine`: what the relocalizer solves. Each
+    /// finished plan row goes through `keep(row, m)` (its real `m`
+    /// columns), so that a sparse caller never holds the dense batch;
+    /// returns each pair's real rows, in order. The padding to the largest
+    /// pair, its zero mass, the engine's dispatch and the read-back are
+    /// here, once.
+    pub fn cosine_plans<T: Send>(
+        &self,
+        engine: &Engine,
+        pairs: &[(&[f32], &[f32])],
+        d: usize,
+        keep: impl Fn(&[f32], usize) -> T + Sync,
+    ) -> Result<Vec<Vec<T>>> {
+        use rayon::prelude::*;
+        let rows_of = |f: &[f32]| f.len() / d.max(1);
+        let n = pairs.iter().map(|p| rows_of(p.0)).max().unwrap_or(0);
+        let m = pairs.iter().map(|p| rows_of(p.1)).max().unwrap_or(0);
+        let b = pairs.len();
+        let mut la = vec![NO_MASS as f32; b * n];
+        let mut lb = vec![NO_MASS as f32; b * m];
+        for (k, (fa, fb)) in pairs.iter().enumerate() {
+            let (nk, mk) = (rows_of(fa), rows_of(fb));
+            la[k * n..k * n + nk].fill(-(nk as f32).ln());
+            lb[k * m..k * m + mk].fill(-(mk as f32).ln());
+        }
+        let fa: Vec<&[f32]> = pairs.iter().map(|p| p.0).collect();
+        let fb: Vec<&[f32]> = pairs.iter().map(|p| p.1).collect();
+        let width = |r: usize| rows_of(pairs[r / n.max(1)].1);
+        let mut rows: Vec<T> = match engine {
+            Engine::Cpu => {
+                let marg = (la.as_slice(), lb.as_slice());
+                self.solve_cpu_cosine(&fa, &fb, d, marg, |r, row| keep(row, width(r)))?
+            }
+            Engine::Tensor(device, dtype) => {
+                let opts = (device, *dtype);
+                let t = |v: Vec<f32>, shape: [usize; 3]| {
+                    Tensor::<3>::from_data(TensorData::new(v, shape), opts)
+                };
+                let pack = |f: &[&[f32]], rows: usize| {
+                    let mut out = vec![0.0f32; b * rows * d];
+                    for (k, f) in f.iter().enumerate() {
+                        out[k * rows * d..k * rows * d + f.len()].copy_from_slice(f);
+                    }
+                    out
+                };
+                let cost = cosine_cost(t(pack(&fa, n), [b, n, d]), t(pack(&fb, m), [b, m, d]));
+                let (plan, _) = self.solve_tensors(cost, t(la, [b, n, 1]), t(lb, [b, 1, m]));
+                let dense = plan
+                    .try_into_data()
+                    .map_err(|e| Error::Internal(format!("reading the plan back: {e:?}")))?
+                    .try_into_vec_as::<f32>()
+                    .map_err(|e| Error::Internal(format!("reading the plan back: {e:?}")))?;
+                dense
+                    .par_chunks(m.max(1))
+                    .enumerate()
+                    .map(|(r, row)| keep(row, width(r)))
+                    .collect()
+            }
+        };
+        // each pair's n padded rows, of which its own come first
+        let mut out = Vec::with_capacity(b);
+        for (fa, _) in pairs {
+            let rest = rows.split_off(n.min(rows.len()));
+            rows.truncate(rows_of(fa));
+            out.push(rows);
+            rows = rest;
+        }
+        Ok(out)
+    }
+
     /// The fused CPU kernel on a dense batch, in place: `cost` holds K,
     /// row-major [B, N, M], and ends as the plans; `log_a` is [B, N] and
     /// `log_b` [B, M] (padding at [`NO_MASS`]). Returns the iterations run.
