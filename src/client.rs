@@ -217,7 +217,7 @@ pub async fn upload_dataset(a: IngestArgs<'_>) -> Result<IngestReport> {
             Err(s) if s.code() == tonic::Code::AlreadyExists => {}
             Err(s) => return Err(error_of(s)),
         }
-        let bar = crate::progress::progress_bar(picked.len() as u64, a.progress);
+        let bar = crate::report::progress_bar(picked.len() as u64, a.progress);
         bar.set_message(format!("→ {}", a.map));
         let (tx, rx) = tokio::sync::mpsc::channel::<pb::UploadSessionRequest>(8);
         let start = pb::UploadSessionRequest {

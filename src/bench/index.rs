@@ -5,13 +5,13 @@ use std::path::Path;
 
 use serde_json::json;
 
-use crate::cli::print_json;
 use crate::cloud::PointCloud;
 use crate::descriptor::{GlobalDescriptor, ScanContext, ScanContextConfig, ScanContextDescriptor};
 use crate::error::Result;
 use crate::ground::{GroundConfig, GroundProbability};
 use crate::index::{PlaceIndex, QueryOptions};
 use crate::io::{read_cloud, scan_files};
+use crate::report::print_json;
 use crate::sim::SensorPreset;
 use crate::stats::percentile;
 

@@ -33,7 +33,7 @@ pub fn bench_rebuild(n: usize, store: &Path, json_out: bool) -> Result<()> {
         let map = s.create_map("bench", "hdl64", "")?;
         let session = s.create_session(map.id, "bench rebuild")?;
         let t = std::time::Instant::now();
-        let bar = crate::progress::progress_bar(n as u64, true);
+        let bar = crate::report::progress_bar(n as u64, true);
         let mut rng = crate::rng::Rng::new(3);
         for i in 0..n {
             let mut d = base.clone();

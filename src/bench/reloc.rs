@@ -4,11 +4,11 @@ use std::path::Path;
 
 use serde_json::json;
 
-use crate::cli::print_json;
 use crate::error::{Error, Result};
 use crate::ground::GroundProbability;
 use crate::io::read_cloud;
 use crate::relocalize::{Relocalizer, RelocalizerConfig};
+use crate::report::print_json;
 use crate::stats::percentile;
 
 pub fn bench_relocalize(

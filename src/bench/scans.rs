@@ -5,12 +5,12 @@ use std::path::Path;
 
 use serde_json::json;
 
-use crate::cli::print_json;
 use crate::cloud::PointCloud;
 use crate::error::{Error, Result};
 use crate::ground::{GroundConfig, GroundProbability};
 use crate::io::{read_cloud, scan_files};
 use crate::pose::Trajectory;
+use crate::report::print_json;
 use crate::sim::{LidarModel, SensorPreset, Simulator};
 use crate::stats::percentile;
 

@@ -3,8 +3,8 @@
 
 use serde_json::json;
 
-use crate::cli::print_json;
 use crate::error::Result;
+use crate::report::print_json;
 
 /// Memory read bandwidth (GB/s), best of three streams over 256 MiB on
 /// every thread, summed in lanes so the adds are not the limit: the floor

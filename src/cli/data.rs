@@ -17,7 +17,7 @@ use crate::render::{Colouring, render_bev};
 use crate::sim::{LidarModel, SensorPreset, SimulateJob, simulate_dataset};
 use crate::stats::{RANGE_EDGES, ScanStats, scan_stats};
 
-use super::print_json;
+use crate::report::print_json;
 
 #[derive(Debug, clap::Args)]
 pub struct SimulateArgs {

@@ -17,7 +17,7 @@ use crate::relocalize::{Relocalizer, RelocalizerConfig, Weighting};
 use crate::render::render_pr_curves;
 use crate::sim::SensorPreset;
 
-use super::print_json;
+use crate::report::print_json;
 
 #[derive(Debug, Subcommand)]
 pub enum EvalCommand {

@@ -401,7 +401,3 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Bench { which } => crate::bench::run(which),
     }
 }
-
-pub fn print_json(v: &serde_json::Value) {
-    println!("{}", serde_json::to_string_pretty(v).unwrap_or_default());
-}

@@ -17,7 +17,7 @@ use crate::descriptor::DescriptorKind;
 use crate::error::{Error, Result};
 use crate::math::wrap_deg;
 use crate::pose::Pose;
-use crate::progress::progress_bar;
+use crate::report::progress_bar;
 use crate::service::{MapService, ServiceConfig};
 
 /// What to evaluate.

@@ -26,7 +26,7 @@ use crate::ground::{GroundConfig, GroundProbability};
 use crate::index::{PlaceIndex, QueryOptions};
 use crate::learned::{LearnedModel, NetVlad};
 use crate::pose::revisit_frames;
-use crate::progress::progress_bar;
+use crate::report::progress_bar;
 use crate::stats::percentile;
 
 /// What to evaluate.

@@ -19,8 +19,8 @@ use crate::error::{Error, Result};
 use crate::ground::GroundProbability;
 use crate::math::wrap_deg;
 use crate::pose::Pose;
-use crate::progress::progress_bar;
 use crate::relocalize::{PreparedScan, Relocalizer, RelocalizerConfig, Weighting};
+use crate::report::progress_bar;
 
 /// What to evaluate.
 #[derive(Debug, Clone)]

@@ -47,8 +47,14 @@ fn col(x: &Tensor<2>, i: usize) -> Tensor<2> {
 }
 
 /// The rotation and translation of the weighted Kabsch fit b ≈ R a + t, per
-/// batch: `a`, `b` [B, N, 3], `w` [B, N, 1] (non-negative).
-pub fn weighted_kabsch(a: Tensor<3>, b: Tensor<3>, w: Tensor<3>) -> Result<(Tensor<3>, Tensor<3>)> {
+/// batch: `a`, `b` [B, N, 3], `w` [B, N, 1] (non-negative). The same fit as
+/// [`crate::registration::weighted_kabsch`], on tensors and differentiable
+/// (Horn's quaternion form), for training; inference uses that one.
+pub fn differentiable_kabsch(
+    a: Tensor<3>,
+    b: Tensor<3>,
+    w: Tensor<3>,
+) -> Result<(Tensor<3>, Tensor<3>)> {
     let [bsz, _, _] = a.dims();
     let wn = w.clone() / w.sum_dim(1).clamp_min(1e-12);
     let ca = (a.clone() * wn.clone()).sum_dim(1); // [B, 1, 3]
@@ -199,7 +205,7 @@ pub fn registration_losses(plan: Tensor<3>, batch: &PairBatch) -> Result<(Tensor
         )
     };
     let (matched, mass) = matches(&batch.w_pose);
-    let (r, t) = weighted_kabsch(batch.a.clone(), matched, mass)?;
+    let (r, t) = differentiable_kabsch(batch.a.clone(), matched, mass)?;
     let moved = transform(batch.a.clone(), r, t);
     let pose = (moved - batch.a_gt.clone()).abs().sum_dim(2).mean();
     let (matched, _) = matches(&batch.w_aux);
@@ -271,11 +277,11 @@ mod tests {
         let ta = t3(flat(&a), [1, 40, 3], &dev);
         let tb = t3(flat(&b), [1, 40, 3], &dev).require_grad();
         let w = t3(vec![1.0; 40], [1, 40, 1], &dev);
-        let (r, t) = weighted_kabsch(ta.clone(), tb.clone(), w).unwrap();
+        let (r, t) = differentiable_kabsch(ta.clone(), tb.clone(), w).unwrap();
         let moved = transform(ta, r, t);
         let err = (moved - tb.clone()).abs().max().into_scalar::<f32>();
         assert!(err < 1e-3, "residual {err}");
-        let (r2, t2) = weighted_kabsch(
+        let (r2, t2) = differentiable_kabsch(
             t3(flat(&a), [1, 40, 3], &dev),
             tb.clone(),
             t3(vec![1.0; 40], [1, 40, 1], &dev),
@@ -302,7 +308,7 @@ mod tests {
             p[0] += ((i * 7) % 5) as f32 * 0.05;
         }
         let tb2 = t3(flat(&b_noisy), [1, 40, 3], &dev).require_grad();
-        let (r3, t3_) = weighted_kabsch(
+        let (r3, t3_) = differentiable_kabsch(
             t3(flat(&a), [1, 40, 3], &dev),
             tb2.clone(),
             t3(vec![1.0; 40], [1, 40, 1], &dev),

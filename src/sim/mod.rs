@@ -25,7 +25,7 @@ use crate::dataset::write_times;
 use crate::error::{Error, Result};
 use crate::io::write_kitti_bin;
 use crate::pose::{Pose, Trajectory, read_calib_tr, write_identity_calib};
-use crate::progress::progress_bar;
+use crate::report::progress_bar;
 use crate::rng::{gauss, hash, unit};
 use raycast::{Class, Primitive};
 pub use sensor::{LidarModel, SensorPreset};

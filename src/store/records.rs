@@ -67,7 +67,7 @@ impl Record for MapRecord {
 }
 
 /// One upload into a map.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SessionRecord {
     pub id: u64,
     pub map: u64,
@@ -207,7 +207,7 @@ impl KeyframeRecord {
 }
 
 /// One query, for the dashboard's history.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct QueryLogEntry {
     pub seq: u64,
     /// Unix seconds.

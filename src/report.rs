@@ -1,5 +1,6 @@
-//! Progress on stderr for the long commands (simulate, eval, ingest),
-//! one style for all; hidden when asked (`--no-progress`, tests).
+//! How the commands report, one style for all: progress on stderr for the
+//! long ones (simulate, eval, ingest; hidden when asked or not a
+//! terminal), and results as pretty JSON on stdout (`--json`).
 
 /// A progress bar on stderr, or a hidden one.
 pub fn progress_bar(len: u64, visible: bool) -> indicatif::ProgressBar {
@@ -13,4 +14,8 @@ pub fn progress_bar(len: u64, visible: bool) -> indicatif::ProgressBar {
         bar.set_style(style);
     }
     bar
+}
+
+pub fn print_json(v: &serde_json::Value) {
+    println!("{}", serde_json::to_string_pretty(v).unwrap_or_default());
 }
