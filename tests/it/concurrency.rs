@@ -15,35 +15,12 @@
 use std::sync::Arc;
 
 use crate::common;
+use common::Drive;
 use common::server::{Server, kitti_bytes, pose, scan};
 use placemap::error::Error;
 use placemap::pose::Pose;
 use placemap::server::grpc::pb;
 use placemap::service::{MapService, Paging, RelocalizeRequest, ServiceConfig};
-use placemap::sim::{LidarModel, SensorPreset, Simulator};
-
-/// Simulated HDL-64 scans along KITTI 00.
-struct Drive {
-    traj: placemap::Trajectory,
-    sim: Simulator,
-}
-
-impl Drive {
-    fn new() -> Option<Drive> {
-        let data = common::shared_data()?;
-        let traj = common::kitti_lidar_poses(&data, "00");
-        let sim = Simulator::new(&traj, LidarModel::preset(SensorPreset::Hdl64), 0, false);
-        Some(Drive { traj, sim })
-    }
-
-    fn scan(&self, i: usize) -> (Pose, placemap::PointCloud) {
-        let pose = self.sim.render_pose(&self.traj.poses[i]);
-        (
-            pose,
-            self.sim.scan(&pose, self.traj.time(i), i as u64).cloud,
-        )
-    }
-}
 
 /// Every `keep`-th point: a small scan, quick to prepare.
 fn thinned(cloud: &placemap::PointCloud, keep: usize) -> placemap::PointCloud {

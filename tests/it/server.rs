@@ -6,37 +6,13 @@
 //! serving; and the batcher merging concurrent requests.
 
 use crate::common;
+use common::Drive;
 
 use common::pose_error;
 use common::server::{Server, http, kitti_bytes, pose, pose_param, scan};
-use placemap::PointCloud;
 use placemap::pose::Pose;
 use placemap::server::grpc::pb;
-use placemap::sim::{LidarModel, SensorPreset, Simulator};
 use tonic::Code;
-
-/// KITTI 00's start (mapped) and its revisit 4 400 frames later.
-struct Drive {
-    traj: placemap::Trajectory,
-    sim: Simulator,
-}
-
-impl Drive {
-    fn new() -> Option<Drive> {
-        let data = common::shared_data()?;
-        let traj = common::kitti_lidar_poses(&data, "00");
-        let sim = Simulator::new(&traj, LidarModel::preset(SensorPreset::Hdl64), 0, false);
-        Some(Drive { traj, sim })
-    }
-
-    fn scan(&self, i: usize) -> (Pose, PointCloud) {
-        let pose = self.sim.render_pose(&self.traj.poses[i]);
-        (
-            pose,
-            self.sim.scan(&pose, self.traj.time(i), i as u64).cloud,
-        )
-    }
-}
 
 fn upload_messages(drive: &Drive, map: &str, frames: &[usize]) -> Vec<pb::UploadSessionRequest> {
     use pb::upload_session_request::Item;

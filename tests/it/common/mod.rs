@@ -113,3 +113,29 @@ pub fn block_loop() -> placemap::Trajectory {
         .collect();
     placemap::Trajectory { poses, times: None }
 }
+
+/// Simulated HDL-64 scans along KITTI 00's real trajectory (its start is
+/// mapped, its loop comes back 4 400 frames later).
+pub struct Drive {
+    pub traj: placemap::Trajectory,
+    pub sim: placemap::sim::Simulator,
+}
+
+impl Drive {
+    pub fn new() -> Option<Drive> {
+        use placemap::sim::{LidarModel, SensorPreset, Simulator};
+        let data = shared_data()?;
+        let traj = kitti_lidar_poses(&data, "00");
+        let sim = Simulator::new(&traj, LidarModel::preset(SensorPreset::Hdl64), 0, false);
+        Some(Drive { traj, sim })
+    }
+
+    /// Frame `i`'s LiDAR pose and scan.
+    pub fn scan(&self, i: usize) -> (placemap::Pose, placemap::PointCloud) {
+        let pose = self.sim.render_pose(&self.traj.poses[i]);
+        (
+            pose,
+            self.sim.scan(&pose, self.traj.time(i), i as u64).cloud,
+        )
+    }
+}
