@@ -86,7 +86,22 @@ fn demo_trajectory() -> (Trajectory, String) {
     }
 }
 
-/// Ingests the demo map unless the store has it already.
+/// Whether the demo map's keyframes are in drive order (ids follow time):
+/// a demo map made before ids were taken in stream order is not, and its
+/// tracks zig-zag across the map, so it is made again.
+fn in_drive_order(service: &MapService) -> bool {
+    let Ok(sessions) = service.sessions(DEMO_MAP) else {
+        return false;
+    };
+    sessions.iter().all(|s| {
+        let paging = crate::service::Paging::new(Some(crate::service::MAX_PAGE), None);
+        service
+            .session_keyframes(DEMO_MAP, s.id, &paging, false)
+            .is_ok_and(|page| page.items.windows(2).all(|w| w[0].time <= w[1].time))
+    })
+}
+
+/// Ingests the demo map unless the store has it already, in drive order.
 pub fn ensure_demo_map(service: &MapService, data: &Path) -> Result<DemoInfo> {
     let (traj, source) = demo_trajectory();
     std::fs::create_dir_all(data).map_err(|e| Error::io(data, e))?;
@@ -112,6 +127,7 @@ pub fn ensure_demo_map(service: &MapService, data: &Path) -> Result<DemoInfo> {
     if let Ok(m) = service.map(DEMO_MAP)
         && m.indexed_keyframes > 0
         && query.is_file()
+        && in_drive_order(service)
     {
         return Ok(DemoInfo {
             query,

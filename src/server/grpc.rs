@@ -538,6 +538,27 @@ pub async fn serve(
     let app_auth = app.config.auth.clone();
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<PlacemapServer<GrpcService>>().await;
+    // grpc.health.v1 follows /readyz: NOT_SERVING while no relocalization
+    // worker is alive
+    let watched = app.clone();
+    tokio::spawn(async move {
+        let mut serving = true;
+        loop {
+            tokio::time::sleep(std::time::Duration::from_secs(1)).await;
+            let ready = watched.ready().is_ok();
+            if ready != serving {
+                serving = ready;
+                if ready {
+                    health.set_serving::<PlacemapServer<GrpcService>>().await;
+                } else {
+                    tracing::error!("not ready: gRPC health says NOT_SERVING");
+                    health
+                        .set_not_serving::<PlacemapServer<GrpcService>>()
+                        .await;
+                }
+            }
+        }
+    });
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
