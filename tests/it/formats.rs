@@ -451,3 +451,56 @@ fn fuzz_found_pcd_inputs_are_errors() {
     let back = read_cloud_bytes(Format::Pcd, &std::fs::read(&path).unwrap(), usize::MAX).unwrap();
     assert_same_xyz(&cloud, &back);
 }
+
+/// A request body's reader takes the server's point limit and checks it
+/// against what the header claims, before it allocates; a file from disk
+/// has none. A PLY with faces, lists and an intensity still reads.
+#[test]
+fn request_bodies_are_read_within_the_point_limit() {
+    use placemap::io::{Format, read_cloud_bytes};
+    let over = |e: Error| {
+        let t = err_text(e);
+        assert!(t.contains("at most 1000"), "{t}");
+    };
+    // KITTI: 1001 points of 16 bytes
+    over(read_cloud_bytes(Format::KittiBin, &vec![0u8; 16 * 1001], 1000).unwrap_err());
+    assert_eq!(
+        read_cloud_bytes(Format::KittiBin, &vec![0u8; 16 * 1000], 1000)
+            .unwrap()
+            .len(),
+        1000
+    );
+    // PCD, each encoding, claiming a billion points in a few bytes
+    let head = |data: &str| {
+        format!(
+            "VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 1000000000\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 1000000000\nDATA {data}\n1 2 3\n"
+        )
+        .into_bytes()
+    };
+    for data in ["ascii", "binary", "binary_compressed"] {
+        over(read_cloud_bytes(Format::Pcd, &head(data), 1000).unwrap_err());
+    }
+    // binary_compressed that unpacks past 64 bytes a permitted point
+    let mut big = b"VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 100\nWIDTH 900\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 900\nDATA binary_compressed\n".to_vec();
+    let unpacked = 900u32 * (4 + 4 + 400);
+    big.extend(4000u32.to_le_bytes());
+    big.extend(unpacked.to_le_bytes());
+    big.extend(vec![0u8; 4000]);
+    let t = err_text(read_cloud_bytes(Format::Pcd, &big, 1000).unwrap_err());
+    assert!(t.contains("binary_compressed data of"), "{t}");
+    // PLY: a vertex count, and any element's, over the limit
+    let ply = |n: usize| {
+        format!(
+            "ply\nformat ascii 1.0\nelement vertex {n}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar intensity\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n{}3 0 1 2\n",
+            (0..n.min(3)).map(|i| format!("{i} 1 2 {}\n", 10 * i)).collect::<String>()
+        )
+        .into_bytes()
+    };
+    over(read_cloud_bytes(Format::Ply, &ply(1_000_000_000), 1000).unwrap_err());
+    let cloud = read_cloud_bytes(Format::Ply, &ply(3), 1000).unwrap();
+    assert_eq!(
+        cloud.points,
+        vec![[0.0, 1.0, 2.0], [1.0, 1.0, 2.0], [2.0, 1.0, 2.0]]
+    );
+    assert_eq!(cloud.intensity, Some(vec![0.0, 10.0, 20.0]));
+}
