@@ -222,17 +222,23 @@ fn a_header_that_claims_a_billion_points_is_refused_before_allocating() {
         br#"{"name": "m"}"#,
     );
     assert_eq!(made.status, 201);
-    // 48 MiB of text claiming 10^9 points, an LZF body that says it
-    // unpacks to 4 GiB, and a PLY of 10^9 vertices
+    // 48 MiB of text claiming 10^9 points, and as many as it has bytes
+    // (room for them was reserved before the limit was checked)
     let text = b"1 2 3\n".repeat(8 << 20);
     let ascii = pcd_claiming(1_000_000_000, "ascii", &text);
-    // as many points as the text has bytes: room for them was reserved
-    // (480 MB) before the limit was checked
     let ascii_fits = pcd_claiming(text.len() as u64, "ascii", &text);
-    let mut lzf = 20u32.to_le_bytes().to_vec();
-    lzf.extend(u32::MAX.to_le_bytes());
-    lzf.extend(vec![0u8; 40 << 20]);
-    let compressed = pcd_claiming(357_913_941, "binary_compressed", &lzf);
+    // 30 MB of LZF that really unpacks to 2.6 GB (220 M points): a
+    // 12-byte literal, then back-references of 264 bytes in 3. It once
+    // unpacked all of it (5.2 GB peak) before max_points was checked.
+    let triples = 10_000_000usize;
+    let mut lzf = vec![0x0bu8];
+    lzf.extend(1..=12u8);
+    lzf.extend([0xe0u8, 0xff, 0x00].repeat(triples));
+    let unpacked = 12 + triples * 264;
+    let mut sizes = (lzf.len() as u32).to_le_bytes().to_vec();
+    sizes.extend((unpacked as u32).to_le_bytes());
+    sizes.extend(&lzf);
+    let compressed = pcd_claiming((unpacked / 12) as u64, "binary_compressed", &sizes);
     let mut ply = b"ply\nformat binary_little_endian 1.0\nelement vertex 1000000000\n\
                    property float x\nproperty float y\nproperty float z\nend_header\n"
         .to_vec();
