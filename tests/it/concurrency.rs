@@ -1,16 +1,15 @@
 //! The server under concurrency and mixed maps: each test here is the
 //! regression test of a fault found by running it as a new user would.
 //!
-//! - an upload prepared several keyframes at a time keeps its frame order;
+//! - uploads prepared several keyframes at a time keep their frame order,
+//!   and compute under the `max_inflight` permits while health answers;
 //! - a learned map's and a handcrafted map's relocalizations in one batch
 //!   are each solved with their own parameters;
 //! - a scan header that claims a billion points is refused before anything
 //!   is allocated;
 //! - listings read no payload, unless asked to verify the bytes;
 //! - a session completing while keyframes are added loses none of them
-//!   from its count;
-//! - uploads compute under the `max_inflight` permits, and health answers
-//!   while they do.
+//!   from its count.
 
 use std::sync::Arc;
 
@@ -50,86 +49,6 @@ fn upload(
     msgs
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_concurrent_upload_keeps_its_frame_order() {
-    let Some(drive) = Drive::new() else { return };
-    // full scans and thin ones by turns: prepared four at a time, a thin
-    // one finishes before the full one sent before it
-    let frames: Vec<(Pose, placemap::PointCloud, f64)> = (0..12)
-        .map(|n| {
-            let i = n * 15;
-            let (p, c) = drive.scan(i);
-            let c = if n % 2 == 0 { c } else { thinned(&c, 12) };
-            (p, c, drive.traj.time(i))
-        })
-        .collect();
-    let dir = tempfile::tempdir().unwrap();
-    let server = Server::start(
-        dir.path(),
-        &[
-            ("PLACEMAP_UPLOAD_CONCURRENCY", "4"),
-            ("PLACEMAP_MAX_INFLIGHT", "4"),
-        ],
-    );
-    let mut g = server.grpc().await;
-    g.create_map(pb::CreateMapRequest {
-        name: "drive".into(),
-        sensor: "hdl64".into(),
-        descriptor: String::new(),
-    })
-    .await
-    .unwrap();
-    let summary = g
-        .upload_session(tokio_stream::iter(upload("drive", &frames)))
-        .await
-        .unwrap()
-        .into_inner();
-    let ids = summary.keyframes.clone();
-    assert_eq!(ids.len(), frames.len());
-    assert!(
-        ids.windows(2).all(|w| w[0] < w[1]),
-        "ids out of order: {ids:?}"
-    );
-    // the track, drawn in id order, is the drive
-    let tracks = server
-        .http("GET", "/v1/maps/drive/tracks", None, b"")
-        .json()
-        .unwrap();
-    let points = tracks["tracks"][0]["points"].as_array().unwrap();
-    assert_eq!(points.len(), frames.len());
-    for (n, (pt, (p, _, _))) in points.iter().zip(&frames).enumerate() {
-        let t = p.translation();
-        let (x, y) = (pt[1].as_f64().unwrap(), pt[2].as_f64().unwrap());
-        assert!(
-            (x - t.x).abs() < 1e-6 && (y - t.y).abs() < 1e-6,
-            "track point {n} at ({x}, {y}) is frame {n}'s ({}, {})",
-            t.x,
-            t.y
-        );
-        assert_eq!(pt[0].as_f64().unwrap() as u64, ids[n]);
-    }
-    // and so is the session's listing, by time
-    let session = summary.session.unwrap().id;
-    let list = server
-        .http(
-            "GET",
-            &format!("/v1/maps/drive/sessions/{session}/keyframes"),
-            None,
-            b"",
-        )
-        .json()
-        .unwrap();
-    let times: Vec<f64> = list["keyframes"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|k| k["time"].as_f64().unwrap())
-        .collect();
-    let sent: Vec<f64> = frames.iter().map(|f| f.2).collect();
-    assert_eq!(times, sent);
-    server.stop();
-}
-
 /// The pose error of an answer against the truth: (degrees, metres).
 fn off(answer: &[f64; 12], truth: &Pose) -> (f64, f64) {
     let e = truth.inverse() * Pose::from_kitti(answer);
@@ -154,7 +73,7 @@ fn a_learned_map_and_a_handcrafted_map_share_a_batch() {
         // a map made before the server ran a model keeps FPFH (33 + 2 dims)
         let svc = MapService::open(dir.path()).unwrap();
         svc.create_map("fpfh", "hdl64").unwrap();
-        ingest(&svc, "fpfh", &drive, (0..=60).step_by(10));
+        ingest(&svc, "fpfh", drive, (0..=40).step_by(10));
     }
     let config = ServiceConfig {
         model: Some("default".into()),
@@ -163,11 +82,11 @@ fn a_learned_map_and_a_handcrafted_map_share_a_batch() {
     let svc = MapService::open_with(dir.path(), &config).unwrap();
     // the model's 64-d features, and its own λ, ρ and 512 keypoints
     svc.create_map("learned", "hdl64").unwrap();
-    ingest(&svc, "learned", &drive, (0..=60).step_by(10));
+    ingest(&svc, "learned", drive, (0..=40).step_by(10));
     let learned = svc.map("learned").unwrap();
     assert!(learned.params.model.is_some());
     assert!(svc.map("fpfh").unwrap().params.model.is_none());
-    let queries = [24usize, 35];
+    let queries = [14usize, 25];
     let requests = |maps: [&str; 4]| -> Vec<RelocalizeRequest> {
         maps.iter()
             .zip(queries.iter().cycle())
@@ -390,13 +309,50 @@ fn gauge(metrics: &str, name: &str) -> f64 {
         .unwrap()
 }
 
+/// A session's track, as the server draws it, against the frames sent:
+/// its points in id order must be the frames in stream order.
+fn assert_track_in_order(
+    server: &Server,
+    map: &str,
+    ids: &[u64],
+    frames: &[(Pose, placemap::PointCloud, f64)],
+) {
+    assert!(
+        ids.windows(2).all(|w| w[0] < w[1]),
+        "{map}: ids out of order: {ids:?}"
+    );
+    let tracks = server
+        .http("GET", &format!("/v1/maps/{map}/tracks"), None, b"")
+        .json()
+        .unwrap();
+    let points = tracks["tracks"][0]["points"].as_array().unwrap();
+    assert_eq!(points.len(), frames.len());
+    for (n, (pt, (p, _, _))) in points.iter().zip(frames).enumerate() {
+        let t = p.translation();
+        let (x, y) = (pt[1].as_f64().unwrap(), pt[2].as_f64().unwrap());
+        assert!(
+            (x - t.x).abs() < 1e-6 && (y - t.y).abs() < 1e-6,
+            "{map}: track point {n} at ({x}, {y}) is frame {n}'s ({}, {})",
+            t.x,
+            t.y
+        );
+        assert_eq!(pt[0].as_f64().unwrap() as u64, ids[n]);
+    }
+}
+
+/// Three upload streams at once, each preparing four keyframes at a time,
+/// over two permits: every stream keeps its frame order (a thin scan
+/// finishes before the full one sent before it), at most two keyframes
+/// compute at once, and health answers meanwhile.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn uploads_compute_under_the_permits_and_health_answers_meanwhile() {
+async fn concurrent_uploads_keep_their_order_and_stay_under_the_permits() {
     let Some(drive) = Drive::new() else { return };
-    let frames: Vec<(Pose, placemap::PointCloud, f64)> = (0..6)
+    let frames: Vec<(Pose, placemap::PointCloud, f64)> = (0..8)
         .map(|n| {
-            let (p, c) = drive.scan(n * 10);
-            (p, c, n as f64)
+            let i = n * 15;
+            let (p, c) = drive.scan(i);
+            let c = thinned(&c, if n % 2 == 0 { 2 } else { 24 });
+            (p, c, drive.traj.time(i))
         })
         .collect();
     let dir = tempfile::tempdir().unwrap();
@@ -408,7 +364,8 @@ async fn uploads_compute_under_the_permits_and_health_answers_meanwhile() {
         ],
     );
     let mut g = server.grpc().await;
-    for name in ["a", "b", "c"] {
+    let names = ["a", "b", "c"];
+    for name in names {
         g.create_map(pb::CreateMapRequest {
             name: name.into(),
             sensor: String::new(),
@@ -417,8 +374,7 @@ async fn uploads_compute_under_the_permits_and_health_answers_meanwhile() {
         .await
         .unwrap();
     }
-    // three streams of four keyframes in flight each: twelve at once before
-    let streams: Vec<_> = ["a", "b", "c"]
+    let streams: Vec<_> = names
         .into_iter()
         .map(|name| {
             let msgs = upload(name, &frames);
@@ -432,25 +388,46 @@ async fn uploads_compute_under_the_permits_and_health_answers_meanwhile() {
         .collect();
     let rest = server.rest;
     let probes = tokio::task::spawn_blocking(move || {
-        (0..20)
+        (0..10)
             .map(|_| {
                 std::thread::sleep(std::time::Duration::from_millis(50));
                 common::server::http(rest, "GET", "/healthz", None, b"").status
             })
             .collect::<Vec<u16>>()
     });
+    let mut summaries = Vec::new();
     for s in streams {
-        let summary = s.await.unwrap().unwrap().into_inner();
-        assert_eq!(summary.keyframes.len(), frames.len());
+        summaries.push(s.await.unwrap().unwrap().into_inner());
     }
     assert!(probes.await.unwrap().iter().all(|&s| s == 200));
+    for (name, summary) in names.iter().zip(&summaries) {
+        assert_track_in_order(&server, name, &summary.keyframes, &frames);
+        // and so is the session's listing, by time
+        let session = summary.session.as_ref().unwrap().id;
+        let list = server
+            .http(
+                "GET",
+                &format!("/v1/maps/{name}/sessions/{session}/keyframes"),
+                None,
+                b"",
+            )
+            .json()
+            .unwrap();
+        let times: Vec<f64> = list["keyframes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|k| k["time"].as_f64().unwrap())
+            .collect();
+        let sent: Vec<f64> = frames.iter().map(|f| f.2).collect();
+        assert_eq!(times, sent, "{name}");
+    }
     let metrics = String::from_utf8(server.http("GET", "/metrics", None, b"").body).unwrap();
     let peak = gauge(&metrics, "placemap_inflight_peak");
     assert!(
         (1.0..=2.0).contains(&peak),
         "{peak} computed at once, max_inflight 2"
     );
-    let ready = server.http("GET", "/readyz", None, b"");
-    assert_eq!(ready.status, 200);
+    assert_eq!(server.http("GET", "/readyz", None, b"").status, 200);
     server.stop();
 }

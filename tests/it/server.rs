@@ -55,7 +55,7 @@ async fn upload_query_relocalize_restart() {
     })
     .await
     .unwrap();
-    let msgs = upload_messages(&drive, "kitti-00", &frames);
+    let msgs = upload_messages(drive, "kitti-00", &frames);
     let summary = g
         .upload_session(tokio_stream::iter(msgs))
         .await
@@ -396,7 +396,7 @@ async fn bad_input_gets_its_status_and_the_server_keeps_serving() {
     let dir = tempfile::tempdir().unwrap();
     // a 4 MiB limit, so that an oversized message is cheap to make
     let server = Server::start(dir.path(), &[("PLACEMAP_MAX_MESSAGE_BYTES", "4194304")]);
-    let (good, _) = small_map(&server, &drive, "m");
+    let (good, _) = small_map(&server, drive, "m");
     let mut g = server.grpc().await;
     let query =
         |body: &[u8], ct: Option<&str>, path: &str| http(server.rest, "POST", path, ct, body);
@@ -556,7 +556,7 @@ async fn bad_input_gets_its_status_and_the_server_keeps_serving() {
 
     // a broken upload: the bad keyframe fails the stream and the session
     // stays incomplete, its good keyframes stored but never indexed
-    let mut msgs = upload_messages(&drive, "m", &[30, 40]);
+    let mut msgs = upload_messages(drive, "m", &[30, 40]);
     msgs.push(pb::UploadSessionRequest {
         item: Some(pb::upload_session_request::Item::Keyframe(
             pb::KeyframeUpload {
@@ -601,7 +601,7 @@ async fn bad_input_gets_its_status_and_the_server_keeps_serving() {
     assert_eq!(map.indexed_keyframes, 3);
     let first_not_start = g
         .upload_session(tokio_stream::iter(
-            upload_messages(&drive, "m", &[50]).split_off(1),
+            upload_messages(drive, "m", &[50]).split_off(1),
         ))
         .await;
     assert_eq!(first_not_start.unwrap_err().code(), Code::InvalidArgument);
@@ -728,7 +728,7 @@ async fn concurrent_relocalizations_share_a_batch() {
             ("PLACEMAP_BATCH_WORKERS", "1"),
         ],
     );
-    let (good, truth) = small_map(&server, &drive, "m");
+    let (good, truth) = small_map(&server, drive, "m");
     let g = server.grpc().await;
     let calls = (0..6).map(|_| {
         let mut g = g.clone();
@@ -942,7 +942,7 @@ async fn limits_answer_with_their_status() {
             ("PLACEMAP_BATCH_MAX", "1"),
         ],
     );
-    let (good, _) = small_map(&server, &drive, "m");
+    let (good, _) = small_map(&server, drive, "m");
     let g = server.grpc().await;
     let calls: Vec<_> = (0..6)
         .map(|_| {
@@ -1004,7 +1004,7 @@ async fn a_short_mixed_load_has_no_errors() {
     let Some(drive) = Drive::new() else { return };
     let dir = tempfile::tempdir().unwrap();
     let server = Server::start(dir.path(), &[]);
-    small_map(&server, &drive, "m");
+    small_map(&server, drive, "m");
     let scans: Vec<(Vec<u8>, Pose)> = [5, 12, 17]
         .into_iter()
         .map(|i| {
@@ -1013,8 +1013,10 @@ async fn a_short_mixed_load_has_no_errors() {
         })
         .collect();
     let config = placemap::bench::load::MixedConfig {
+        // long enough for every kind of request to overlap the others many
+        // times over (some 50 requests); the long runs are `bench load`'s
         clients: 16,
-        seconds: 5.0,
+        seconds: 3.0,
         map: "m".into(),
         scans,
         k: 3,

@@ -122,12 +122,19 @@ pub struct Drive {
 }
 
 impl Drive {
-    pub fn new() -> Option<Drive> {
+    /// The one drive of this test binary, built on first use: its world
+    /// takes about a second to build, and eight tests drive it.
+    pub fn new() -> Option<&'static Drive> {
         use placemap::sim::{LidarModel, SensorPreset, Simulator};
-        let data = shared_data()?;
-        let traj = kitti_lidar_poses(&data, "00");
-        let sim = Simulator::new(&traj, LidarModel::preset(SensorPreset::Hdl64), 0, false);
-        Some(Drive { traj, sim })
+        static DRIVE: std::sync::OnceLock<Option<Drive>> = std::sync::OnceLock::new();
+        DRIVE
+            .get_or_init(|| {
+                let data = shared_data()?;
+                let traj = kitti_lidar_poses(&data, "00");
+                let sim = Simulator::new(&traj, LidarModel::preset(SensorPreset::Hdl64), 0, false);
+                Some(Drive { traj, sim })
+            })
+            .as_ref()
     }
 
     /// Frame `i`'s LiDAR pose and scan.
