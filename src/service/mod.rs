@@ -8,7 +8,8 @@
 //! - [`staging`]: relocalization, staged a request at a time and solved a
 //!   batch at a time;
 //! - [`tracks`]: the bird's-eye view's tracks;
-//! - [`views`]: what the service answers, apart from what the store holds.
+//! - [`views`]: what the service answers, apart from what the store holds;
+//! - [`config`]: its limits (`[service]` in the server's file).
 //!
 //! Each map has its own state behind its own lock: a session completing on
 //! one map (its inserts buffered briefly, its tree built with no lock
