@@ -545,7 +545,7 @@ pub async fn serve(
         let mut serving = true;
         loop {
             tokio::time::sleep(std::time::Duration::from_secs(1)).await;
-            let ready = watched.ready().is_ok();
+            let ready = watched.metrics.workers() > 0;
             if ready != serving {
                 serving = ready;
                 if ready {

@@ -80,6 +80,15 @@ struct Inner {
     workers: usize,
 }
 
+/// A gauge one up (`true`) or one down.
+fn step(gauge: &mut usize, up: bool) {
+    if up {
+        *gauge += 1;
+    } else {
+        *gauge = gauge.saturating_sub(1);
+    }
+}
+
 /// The server's counters, shared by both transports and the batcher.
 #[derive(Default)]
 pub struct Metrics {
@@ -117,12 +126,8 @@ impl Metrics {
     /// Blocking work started (`true`) or ended under a permit.
     pub fn inflight(&self, started: bool) {
         let mut m = self.lock();
-        if started {
-            m.inflight += 1;
-            m.inflight_peak = m.inflight_peak.max(m.inflight);
-        } else {
-            m.inflight = m.inflight.saturating_sub(1);
-        }
+        step(&mut m.inflight, started);
+        m.inflight_peak = m.inflight_peak.max(m.inflight);
     }
 
     pub fn batch_panicked(&self) {
@@ -135,12 +140,7 @@ impl Metrics {
 
     /// A batcher worker started (`true`) or stopped.
     pub fn worker(&self, started: bool) {
-        let mut m = self.lock();
-        if started {
-            m.workers += 1;
-        } else {
-            m.workers = m.workers.saturating_sub(1);
-        }
+        step(&mut self.lock().workers, started);
     }
 
     /// Batcher workers alive.

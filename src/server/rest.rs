@@ -274,7 +274,8 @@ pub struct Verify {
     /// Hash each keyframe's stored bytes as read now, and say whether they
     /// still have the digest written with them (`verified`); without it,
     /// the digest written with them, and no payload is read for a listing.
-    verify: Option<bool>,
+    #[serde(default)]
+    verify: bool,
 }
 
 #[derive(OpenApi)]
@@ -554,9 +555,8 @@ async fn list_keyframes(
     Query(v): Query<Verify>,
 ) -> Reply {
     let s = app.service.clone();
-    let verify = v.verify.unwrap_or(false);
     let page = blocking(&app, move || {
-        s.session_keyframes(&map, session, &p.request(), verify)
+        s.session_keyframes(&map, session, &p.request(), v.verify)
     })
     .await?;
     Ok(Json(KeyframesPage {
@@ -586,8 +586,7 @@ async fn get_keyframe(
     Query(v): Query<Verify>,
 ) -> Reply {
     let s = app.service.clone();
-    let verify = v.verify.unwrap_or(false);
-    Ok(Json(blocking(&app, move || s.keyframe_with(&map, id, verify)).await?).into_response())
+    Ok(Json(blocking(&app, move || s.keyframe_with(&map, id, v.verify)).await?).into_response())
 }
 
 /// The top-k places for a scan.

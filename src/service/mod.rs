@@ -67,9 +67,10 @@ pub const DEFAULT_DESCRIPTOR: DescriptorKind = DescriptorKind::Ring;
 struct MapEntry {
     record: MapRecord,
     params: MapParams,
-    /// What prepares this map's scans and solves its plans, made once;
-    /// why not, when the map's model is not the one loaded.
-    solver: std::result::Result<Arc<Relocalizer>, String>,
+    /// What prepares this map's scans and solves its plans, and its
+    /// [`RelocalizerConfig::solver_key`], made once; why not, when the
+    /// map's model is not the one loaded.
+    solver: std::result::Result<(Arc<Relocalizer>, Arc<str>), String>,
     /// Queries read it; a completing session writes it briefly.
     index: RwLock<MapIndex>,
     /// Sessions completing on this map, one at a time.
@@ -80,6 +81,8 @@ struct MapEntry {
 pub struct MapSetup {
     entry: Arc<MapEntry>,
     pub reloc: Arc<Relocalizer>,
+    /// The relocalizer's solver key: requests with equal keys share a solve.
+    pub solver_key: Arc<str>,
 }
 
 impl MapSetup {
@@ -216,18 +219,22 @@ impl MapService {
         &self,
         record: &MapRecord,
         params: &MapParams,
-    ) -> std::result::Result<Arc<Relocalizer>, String> {
+    ) -> std::result::Result<(Arc<Relocalizer>, Arc<str>), String> {
         let config = params
             .relocalizer_config(&record.sensor, &self.reloc_config)
             .map_err(|e| e.to_string())?;
+        let made = |config: RelocalizerConfig| {
+            let key = config.solver_key().into();
+            (Arc::new(Relocalizer::new(config)), key)
+        };
         let Some(want) = &params.model else {
-            return Ok(Arc::new(Relocalizer::new(config)));
+            return Ok(made(config));
         };
         match self.model.as_ref().filter(|m| m.digest == want.digest) {
-            Some(model) => Ok(Arc::new(Relocalizer::new(RelocalizerConfig {
+            Some(model) => Ok(made(RelocalizerConfig {
                 keypoints: params.keypoints,
                 ..config.with_model(model.clone())
-            }))),
+            })),
             None => Err(format!(
                 "map {:?} was built with the model {} ({}); this server runs {}",
                 record.name,
@@ -251,8 +258,12 @@ impl MapService {
     /// A map's state and relocalizer, for work that prepares scans.
     pub fn setup(&self, map: &str) -> Result<MapSetup> {
         let entry = self.entry(map)?;
-        let reloc = entry.solver.clone().map_err(Error::Unavailable)?;
-        Ok(MapSetup { entry, reloc })
+        let (reloc, solver_key) = entry.solver.clone().map_err(Error::Unavailable)?;
+        Ok(MapSetup {
+            entry,
+            reloc,
+            solver_key,
+        })
     }
 
     /// A map with this build's default descriptor.
@@ -395,7 +406,8 @@ impl MapService {
                 (n, Some(same))
             }
             (Some(s), None) => (s, None),
-            (None, Some(n)) => (n, Some(true)),
+            // nothing was written to compare against
+            (None, Some(n)) => (n, None),
             (None, None) => (self.store.keyframe_digest(map_id, id)?, None),
         })
     }

@@ -73,6 +73,7 @@ struct Staged {
     query: PreparedScan,
     hints: Vec<Option<CoarsePose>>,
     reloc: Arc<Relocalizer>,
+    solver_key: Arc<str>,
 }
 
 impl MapService {
@@ -102,20 +103,21 @@ impl MapService {
         let staged: Vec<Result<Staged>> = requests.par_iter().map(|r| self.stage(r)).collect();
         // groups by solver, in the order they first appear
         let mut groups: Vec<Vec<usize>> = Vec::new();
-        let mut group_of: HashMap<String, usize> = HashMap::new();
+        let mut group_of: HashMap<&str, usize> = HashMap::new();
         for (i, s) in staged.iter().enumerate() {
             if let Ok(s) = s {
-                let g = *group_of
-                    .entry(s.reloc.config.solver_key())
-                    .or_insert_with(|| {
-                        groups.push(Vec::new());
-                        groups.len() - 1
-                    });
+                let g = *group_of.entry(&s.solver_key).or_insert_with(|| {
+                    groups.push(Vec::new());
+                    groups.len() - 1
+                });
                 groups[g].push(i);
             }
         }
         let mut solved: Vec<Option<Solved>> = (0..batch).map(|_| None).collect();
+        // each request shares its UOT call with its group only
+        let mut shared = vec![1; batch];
         for members in &groups {
+            members.iter().for_each(|&i| shared[i] = members.len());
             let ok: Vec<&Staged> = members
                 .iter()
                 .filter_map(|&i| staged[i].as_ref().ok())
@@ -148,12 +150,13 @@ impl MapService {
             .into_iter()
             .zip(solved)
             .zip(&requests)
-            .map(|((s, solved), req)| {
+            .zip(shared)
+            .map(|(((s, solved), req), shared)| {
                 let s = s?;
                 let (k, t0) = (s.k, s.t0);
                 let out = solved
                     .unwrap_or_else(|| Err(Error::Internal("a request left unsolved".into())))
-                    .and_then(|(answers, timings)| s.answer(answers, timings, batch));
+                    .and_then(|(answers, timings)| s.answer(answers, timings, shared));
                 let best = out.as_ref().ok().map(|r| (r.keyframe, r.confidence));
                 let pose = out.as_ref().ok().map(|r| r.pose);
                 self.log(&req.map, "relocalize", k, best, pose, t0);
@@ -230,6 +233,7 @@ impl MapService {
             query,
             hints,
             reloc: setup.reloc.clone(),
+            solver_key: setup.solver_key.clone(),
         })
     }
 }
@@ -241,7 +245,7 @@ impl Staged {
         self,
         answers: Vec<Alignment>,
         timings: Timings,
-        batch: usize,
+        shared: usize,
     ) -> Result<Relocalized> {
         let Staged {
             t0,
@@ -256,7 +260,7 @@ impl Staged {
             ..
         } = timings;
         (tm.uot_ms, tm.pose_ms, tm.icp_ms) = (uot_ms, pose_ms, icp_ms);
-        tm.batch_size = batch;
+        tm.batch_size = shared;
         // query → keyframe, then keyframe → map
         let in_map = |a: &Alignment| {
             let kf_pose = Pose::from_kitti(&candidates[a.candidate].pose);

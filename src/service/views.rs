@@ -68,7 +68,8 @@ pub struct TimingsMs {
     pub icp_ms: f64,
     /// Time spent waiting in the batcher before the batch ran.
     pub queue_ms: f64,
-    /// Requests that shared this one's batched UOT call (1 alone).
+    /// Requests that shared this one's batched UOT call (1 alone): those of
+    /// its batch with the same solver (map parameters and model).
     pub batch_size: usize,
     pub total_ms: f64,
 }
