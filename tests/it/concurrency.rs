@@ -21,11 +21,6 @@ use placemap::pose::Pose;
 use placemap::server::grpc::pb;
 use placemap::service::{MapService, Paging, RelocalizeRequest, ServiceConfig};
 
-/// Every `keep`-th point: a small scan, quick to prepare.
-fn thinned(cloud: &placemap::PointCloud, keep: usize) -> placemap::PointCloud {
-    placemap::PointCloud::from_points(cloud.points.iter().step_by(keep).copied().collect())
-}
-
 fn upload(
     map: &str,
     frames: &[(Pose, placemap::PointCloud, f64)],
@@ -107,7 +102,8 @@ fn a_learned_map_and_a_handcrafted_map_share_a_batch() {
             deg < 1.0 && m < 0.3,
             "request {n}: off by {deg:.2}°, {m:.2} m"
         );
-        assert_eq!(a.timings_ms.batch_size, 4);
+        // one batch, solved as two groups of two (one a map's solver)
+        assert_eq!(a.timings_ms.batch_size, 2, "request {n}");
     }
 }
 
@@ -120,14 +116,6 @@ fn pcd_claiming(points: u64, data: &str, body: &[u8]) -> Vec<u8> {
     .into_bytes();
     v.extend(body);
     v
-}
-
-/// The most memory the process has held (VmHWM), in MiB.
-fn peak_rss_mib(pid: u32) -> f64 {
-    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
-    let line = status.lines().find(|l| l.starts_with("VmHWM:")).unwrap();
-    let kb: f64 = line.split_whitespace().nth(1).unwrap().parse().unwrap();
-    kb / 1024.0
 }
 
 #[test]
@@ -178,7 +166,7 @@ fn a_header_that_claims_a_billion_points_is_refused_before_allocating() {
             );
         }
     }
-    let peak = peak_rss_mib(server.pid());
+    let peak = placemap::bench::load::peak_rss_mib(server.pid()).unwrap();
     assert!(peak < 300.0, "the server's RSS peaked at {peak:.0} MiB");
     assert_eq!(server.http("GET", "/healthz", None, b"").status, 200);
     server.stop();
@@ -299,16 +287,6 @@ fn a_session_completing_while_keyframes_arrive_counts_every_one() {
     }
 }
 
-/// `placemap_NAME VALUE` from a metrics page.
-fn gauge(metrics: &str, name: &str) -> f64 {
-    metrics
-        .lines()
-        .find_map(|l| l.strip_prefix(&format!("{name} ")))
-        .unwrap_or_else(|| panic!("{name} not in the metrics"))
-        .parse()
-        .unwrap()
-}
-
 /// A session's track, as the server draws it, against the frames sent:
 /// its points in id order must be the frames in stream order.
 fn assert_track_in_order(
@@ -351,7 +329,8 @@ async fn concurrent_uploads_keep_their_order_and_stay_under_the_permits() {
         .map(|n| {
             let i = n * 15;
             let (p, c) = drive.scan(i);
-            let c = thinned(&c, if n % 2 == 0 { 2 } else { 24 });
+            let keep = if n % 2 == 0 { 2 } else { 24 };
+            let c = c.select(|i| i % keep == 0);
             (p, c, drive.traj.time(i))
         })
         .collect();
@@ -422,8 +401,7 @@ async fn concurrent_uploads_keep_their_order_and_stay_under_the_permits() {
         let sent: Vec<f64> = frames.iter().map(|f| f.2).collect();
         assert_eq!(times, sent, "{name}");
     }
-    let metrics = String::from_utf8(server.http("GET", "/metrics", None, b"").body).unwrap();
-    let peak = gauge(&metrics, "placemap_inflight_peak");
+    let peak = server.metric("placemap_inflight_peak");
     assert!(
         (1.0..=2.0).contains(&peak),
         "{peak} computed at once, max_inflight 2"

@@ -153,15 +153,6 @@ async fn upload_one(
         .map(|r| r.into_inner())
 }
 
-fn metric(server: &Server, name: &str) -> f64 {
-    let text = String::from_utf8(server.http("GET", "/metrics", None, b"").body).unwrap();
-    text.lines()
-        .find_map(|l| l.strip_prefix(&format!("{name} ")))
-        .unwrap_or_else(|| panic!("{name} not in /metrics"))
-        .parse()
-        .unwrap()
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn under_the_reserve_writes_get_507_and_reads_go_on() {
     let Some(data) = common::shared_data() else {
@@ -183,7 +174,7 @@ async fn under_the_reserve_writes_get_507_and_reads_go_on() {
             kf = r.json().unwrap()["keyframe"].as_u64().unwrap();
         }
         let open = new_session(&server, "m");
-        assert_eq!(metric(&server, "placemap_store_writable"), 1.0);
+        assert_eq!(server.metric("placemap_store_writable"), 1.0);
         let done = server.http(
             "POST",
             &format!("/v1/maps/m/sessions/{s}/complete"),
@@ -205,8 +196,8 @@ async fn under_the_reserve_writes_get_507_and_reads_go_on() {
     let ready = server.http("GET", "/readyz", None, b"");
     assert_eq!(ready.status, 200);
     assert!(String::from_utf8_lossy(&ready.body).contains("writes refused"));
-    assert_eq!(metric(&server, "placemap_store_writable"), 0.0);
-    assert!(metric(&server, "placemap_store_free_bytes") > 0.0);
+    assert_eq!(server.metric("placemap_store_writable"), 0.0);
+    assert!(server.metric("placemap_store_free_bytes") > 0.0);
     // the query log pauses with the writes
     let after = server.http("GET", "/v1/queries", None, b"").json().unwrap()["queries"]
         .as_array()
@@ -342,7 +333,7 @@ async fn a_really_full_disk_refuses_writes_keeps_reads_and_loses_nothing_acknowl
     let t = Instant::now();
     assert_eq!(add(&server, "m", s2, 1.0, &body).status, 507);
     assert!(t.elapsed() < Duration::from_secs(2), "{:?}", t.elapsed());
-    assert_eq!(metric(&server, "placemap_store_writable"), 0.0);
+    assert_eq!(server.metric("placemap_store_writable"), 0.0);
     reads_work(&server, "m", kf, &body).await;
     server.stop();
 

@@ -46,6 +46,16 @@ impl Server {
         http(self.rest, method, path, content_type, body)
     }
 
+    /// One unlabelled value from `/metrics`.
+    pub fn metric(&self, name: &str) -> f64 {
+        let text = String::from_utf8(self.http("GET", "/metrics", None, b"").body).unwrap();
+        text.lines()
+            .find_map(|l| l.strip_prefix(&format!("{name} ")))
+            .unwrap_or_else(|| panic!("{name} not in /metrics"))
+            .parse()
+            .unwrap()
+    }
+
     pub fn pid(&self) -> u32 {
         self.inner.child.id()
     }
