@@ -180,53 +180,85 @@ impl Metrics {
             .unwrap_or_else(|| Histogram::new(&BATCH))
             .write(&mut out, "placemap_relocalize_batch_size", "");
         let (indexed, maps) = service.sizes();
-        out.push_str("# HELP placemap_index_keyframes Keyframes in the place indexes.\n");
-        out.push_str("# TYPE placemap_index_keyframes gauge\n");
-        let _ = writeln!(out, "placemap_index_keyframes {indexed}");
-        out.push_str("# HELP placemap_maps Maps served.\n# TYPE placemap_maps gauge\n");
-        let _ = writeln!(out, "placemap_maps {maps}");
-        out.push_str(
-            "# HELP placemap_keyframes_ingested_total Keyframes acknowledged since start.\n",
-        );
-        out.push_str("# TYPE placemap_keyframes_ingested_total counter\n");
-        let _ = writeln!(
-            out,
-            "placemap_keyframes_ingested_total {}",
-            m.keyframes_ingested
-        );
-        out.push_str("# HELP placemap_inflight Blocking requests computing under the max_inflight permits.\n");
-        out.push_str("# TYPE placemap_inflight gauge\n");
-        let _ = writeln!(out, "placemap_inflight {}", m.inflight);
-        out.push_str("# HELP placemap_inflight_peak The most blocking requests computing at once since start.\n");
-        out.push_str("# TYPE placemap_inflight_peak gauge\n");
-        let _ = writeln!(out, "placemap_inflight_peak {}", m.inflight_peak);
-        out.push_str("# HELP placemap_batch_panics_total Relocalization batches that panicked.\n");
-        out.push_str("# TYPE placemap_batch_panics_total counter\n");
-        let _ = writeln!(out, "placemap_batch_panics_total {}", m.batch_panics);
-        out.push_str("# HELP placemap_batcher_workers Relocalization workers alive.\n");
-        out.push_str("# TYPE placemap_batcher_workers gauge\n");
-        let _ = writeln!(out, "placemap_batcher_workers {}", m.workers);
-        let _ = writeln!(
-            out,
-            "placemap_index_rebuild_seconds {}",
-            service.opened.0 / 1e3
-        );
         let space = service.space();
-        out.push_str("# HELP placemap_store_free_bytes Free bytes on the store's disk.\n");
-        out.push_str("# TYPE placemap_store_free_bytes gauge\n");
-        let _ = writeln!(out, "placemap_store_free_bytes {}", space.free_bytes);
-        out.push_str(
-            "# HELP placemap_store_min_free_bytes The reserve below which writes are refused.\n",
+        let one =
+            |out: &mut String, name: &str, kind: &str, help: &str, v: &dyn std::fmt::Display| {
+                let _ = writeln!(
+                    out,
+                    "# HELP {name} {help}\n# TYPE {name} {kind}\n{name} {v}"
+                );
+            };
+        one(
+            &mut out,
+            "placemap_index_keyframes",
+            "gauge",
+            "Keyframes in the place indexes.",
+            &indexed,
         );
-        out.push_str("# TYPE placemap_store_min_free_bytes gauge\n");
-        let _ = writeln!(
-            out,
-            "placemap_store_min_free_bytes {}",
-            space.min_free_bytes
+        one(&mut out, "placemap_maps", "gauge", "Maps served.", &maps);
+        one(
+            &mut out,
+            "placemap_keyframes_ingested_total",
+            "counter",
+            "Keyframes acknowledged since start.",
+            &m.keyframes_ingested,
         );
-        out.push_str("# HELP placemap_store_writable 1 while writes are taken.\n");
-        out.push_str("# TYPE placemap_store_writable gauge\n");
-        let _ = writeln!(out, "placemap_store_writable {}", u8::from(space.writable));
+        one(
+            &mut out,
+            "placemap_inflight",
+            "gauge",
+            "Blocking requests computing under the max_inflight permits.",
+            &m.inflight,
+        );
+        one(
+            &mut out,
+            "placemap_inflight_peak",
+            "gauge",
+            "The most blocking requests computing at once since start.",
+            &m.inflight_peak,
+        );
+        one(
+            &mut out,
+            "placemap_batch_panics_total",
+            "counter",
+            "Relocalization batches that panicked.",
+            &m.batch_panics,
+        );
+        one(
+            &mut out,
+            "placemap_batcher_workers",
+            "gauge",
+            "Relocalization workers alive.",
+            &m.workers,
+        );
+        one(
+            &mut out,
+            "placemap_index_rebuild_seconds",
+            "gauge",
+            "How long the start-up index rebuild took.",
+            &(service.opened.0 / 1e3),
+        );
+        one(
+            &mut out,
+            "placemap_store_free_bytes",
+            "gauge",
+            "Free bytes on the store's disk.",
+            &space.free_bytes,
+        );
+        one(
+            &mut out,
+            "placemap_store_min_free_bytes",
+            "gauge",
+            "The reserve below which writes are refused.",
+            &space.min_free_bytes,
+        );
+        one(
+            &mut out,
+            "placemap_store_writable",
+            "gauge",
+            "1 while writes are taken.",
+            &u8::from(space.writable),
+        );
         out
     }
 }
