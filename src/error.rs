@@ -60,9 +60,12 @@ pub enum Error {
     #[error("internal: {0}")]
     Internal(String),
     /// The store was written by a newer placemap; opening it could corrupt it.
-    #[error("the store at {} has schema version {found}, newer than this build's {supported}: upgrade placemap", path.display())]
+    #[error(
+        "the store at {store} has schema version {found}, newer than this build's {supported}: upgrade placemap"
+    )]
     SchemaTooNew {
-        path: PathBuf,
+        /// A folder (sled) or a URL without its password (postgres).
+        store: String,
         found: u32,
         supported: u32,
     },
@@ -105,11 +108,11 @@ impl Error {
             Error::Model(m) => Error::Model(m.clone()),
             Error::Internal(m) => Error::Internal(m.clone()),
             Error::SchemaTooNew {
-                path,
+                store,
                 found,
                 supported,
             } => Error::SchemaTooNew {
-                path: path.clone(),
+                store: store.clone(),
                 found: *found,
                 supported: *supported,
             },

@@ -14,8 +14,8 @@ use crate::relocalize::{Relocalizer, RelocalizerConfig};
 /// (full size: features, P_G and the ICP cloud), each with its own
 /// descriptor, then `MapService::open` timed three times.
 pub fn bench_rebuild(n: usize, store: &Path, json_out: bool) -> Result<()> {
-    use crate::store::Store;
     use crate::store::records::KeyframeMeta;
+    use crate::store::{SledStore, Store};
     let marker = store.join("placemap-bench-complete");
     if !marker.is_file() {
         let _ = std::fs::remove_dir_all(store);
@@ -29,7 +29,7 @@ pub fn bench_rebuild(n: usize, store: &Path, json_out: bool) -> Result<()> {
             ..Default::default()
         });
         let base = sc.describe(&cloud, Some(&pg));
-        let s = Store::open(store)?;
+        let s = SledStore::open(store)?;
         let map = s.create_map("bench", "hdl64", "")?;
         let session = s.create_session(map.id, "bench rebuild")?;
         let t = std::time::Instant::now();

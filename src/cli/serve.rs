@@ -10,6 +10,10 @@ pub struct ServeArgs {
     /// The embedded store's folder [default: ./placemap-data].
     #[arg(long)]
     pub data: Option<PathBuf>,
+    /// The shared store, `postgres://USER@HOST:PORT/DB` (`store.url`,
+    /// `PLACEMAP_STORE`): any number of servers over one database.
+    #[arg(long, conflicts_with = "data")]
+    pub store: Option<String>,
     /// [default: 127.0.0.1:50051]
     #[arg(long)]
     pub grpc_addr: Option<std::net::SocketAddr>,
@@ -42,6 +46,9 @@ pub fn serve(a: ServeArgs) -> Result<()> {
         crate::server::ServerConfig::load(a.config.as_deref(), |k| std::env::var(k).ok())?;
     if let Some(d) = a.data {
         config.data = d;
+    }
+    if let Some(s) = a.store {
+        config.store.url = Some(s);
     }
     if let Some(g) = a.grpc_addr {
         config.grpc_addr = g;

@@ -180,7 +180,6 @@ impl Metrics {
             .unwrap_or_else(|| Histogram::new(&BATCH))
             .write(&mut out, "placemap_relocalize_batch_size", "");
         let (indexed, maps) = service.sizes();
-        let space = service.space();
         let one =
             |out: &mut String, name: &str, kind: &str, help: &str, v: &dyn std::fmt::Display| {
                 let _ = writeln!(
@@ -238,27 +237,99 @@ impl Metrics {
             "How long the start-up index rebuild took.",
             &(service.opened.0 / 1e3),
         );
-        one(
-            &mut out,
-            "placemap_store_free_bytes",
-            "gauge",
-            "Free bytes on the store's disk.",
-            &space.free_bytes,
+        if let Some(space) = service.space() {
+            one(
+                &mut out,
+                "placemap_store_free_bytes",
+                "gauge",
+                "Free bytes on the store's disk.",
+                &space.free_bytes,
+            );
+            one(
+                &mut out,
+                "placemap_store_min_free_bytes",
+                "gauge",
+                "The reserve below which writes are refused.",
+                &space.min_free_bytes,
+            );
+            one(
+                &mut out,
+                "placemap_store_writable",
+                "gauge",
+                "1 while writes are taken.",
+                &u8::from(space.writable),
+            );
+        }
+        let store = service.store_health();
+        let (followed, lag_ms) = service.followed();
+        let labelled = format!("backend=\"{}\"", store.backend);
+        let _ = writeln!(
+            out,
+            "# HELP placemap_store_reachable 1 while the store answered its last call.\n\
+             # TYPE placemap_store_reachable gauge\nplacemap_store_reachable{{{labelled}}} {}",
+            u8::from(store.reachable)
         );
-        one(
-            &mut out,
-            "placemap_store_min_free_bytes",
-            "gauge",
-            "The reserve below which writes are refused.",
-            &space.min_free_bytes,
-        );
-        one(
-            &mut out,
-            "placemap_store_writable",
-            "gauge",
-            "1 while writes are taken.",
-            &u8::from(space.writable),
-        );
+        if store.backend == "postgres" {
+            for (name, kind, help, v) in [
+                (
+                    "placemap_store_pool_connections",
+                    "gauge",
+                    "Database connections open.",
+                    store.pool_size as u64,
+                ),
+                (
+                    "placemap_store_pool_available",
+                    "gauge",
+                    "Database connections idle.",
+                    store.pool_available as u64,
+                ),
+                (
+                    "placemap_store_pool_waiting",
+                    "gauge",
+                    "Calls waiting for a database connection.",
+                    store.pool_waiting as u64,
+                ),
+                (
+                    "placemap_store_cache_bytes",
+                    "gauge",
+                    "Keyframe payloads held in memory.",
+                    store.cache_bytes,
+                ),
+                (
+                    "placemap_store_cache_capacity_bytes",
+                    "gauge",
+                    "The payload cache's budget (store.cache_mib).",
+                    store.cache_capacity_bytes,
+                ),
+                (
+                    "placemap_store_cache_hits_total",
+                    "counter",
+                    "Payload reads the cache answered.",
+                    store.cache_hits,
+                ),
+                (
+                    "placemap_store_cache_misses_total",
+                    "counter",
+                    "Payload reads that went to the database.",
+                    store.cache_misses,
+                ),
+                (
+                    "placemap_change_seq",
+                    "gauge",
+                    "The last change of the shared store this replica applied.",
+                    followed,
+                ),
+            ] {
+                one(&mut out, name, kind, help, &v);
+            }
+            one(
+                &mut out,
+                "placemap_change_lag_seconds",
+                "gauge",
+                "From a change's commit to this replica applying it (the last one).",
+                &(lag_ms as f64 / 1e3),
+            );
+        }
         out
     }
 }

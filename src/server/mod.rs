@@ -47,6 +47,8 @@ pub struct ServerConfig {
     pub max_inflight: usize,
     /// Bind beyond loopback without API keys (a trusted network only).
     pub insecure: bool,
+    /// `[store]`: PostgreSQL's URL and its options; unset, sled in `data`.
+    pub store: crate::store::StoreConfig,
     pub service: ServiceConfig,
     pub batch: BatchConfig,
     pub auth: auth::AuthConfig,
@@ -65,6 +67,7 @@ impl Default for ServerConfig {
             upload_concurrency: 2,
             max_inflight: 64,
             insecure: false,
+            store: Default::default(),
             service: ServiceConfig::default(),
             batch: BatchConfig::default(),
             auth: auth::AuthConfig::default(),
@@ -74,8 +77,12 @@ impl Default for ServerConfig {
 }
 
 /// The environment variables [`ServerConfig::load`] reads.
-pub const ENV_KEYS: [&str; 21] = [
+pub const ENV_KEYS: [&str; 25] = [
     "PLACEMAP_DATA",
+    "PLACEMAP_STORE",
+    "PLACEMAP_STORE_READ_URL",
+    "PLACEMAP_STORE_CACHE_MIB",
+    "PLACEMAP_MAPS",
     "PLACEMAP_GRPC_ADDR",
     "PLACEMAP_REST_ADDR",
     "PLACEMAP_MAX_MESSAGE_BYTES",
@@ -127,6 +134,10 @@ impl ServerConfig {
             let Some(v) = env(key) else { continue };
             match key {
                 "PLACEMAP_DATA" => c.data = PathBuf::from(v),
+                "PLACEMAP_STORE" => c.store.url = Some(v),
+                "PLACEMAP_STORE_READ_URL" => c.store.read_url = Some(v),
+                "PLACEMAP_STORE_CACHE_MIB" => c.store.cache_mib = parsed(key, &v)?,
+                "PLACEMAP_MAPS" => c.service.maps = keys(&v),
                 "PLACEMAP_GRPC_ADDR" => c.grpc_addr = parsed(key, &v)?,
                 "PLACEMAP_REST_ADDR" => c.rest_addr = parsed(key, &v)?,
                 "PLACEMAP_MAX_MESSAGE_BYTES" => c.max_message_bytes = parsed(key, &v)?,
@@ -200,9 +211,14 @@ pub struct App {
 impl App {
     /// Opens the store (rebuilding the indexes) and starts the batcher.
     pub fn open(config: ServerConfig) -> Result<App> {
-        let service = Arc::new(MapService::open_with(&config.data, &config.service)?);
+        let service = Arc::new(MapService::open_from(
+            &config.store,
+            &config.data,
+            &config.service,
+        )?);
+        service.follow();
         tracing::info!(
-            data = %config.data.display(),
+            store = %service.store_health().backend,
             keyframes = service.opened.1,
             rebuild_ms = service.opened.0,
             "store open"
@@ -312,10 +328,15 @@ impl App {
         }
         let (keyframes, maps) = self.service.sizes();
         // reads are still served on a full disk, so the server stays ready
-        let writes = if self.service.space().writable {
-            ""
-        } else {
+        // and a replica whose database went away serves its loaded maps
+        // from memory: leaving the load balancer would take those away too
+        let store = self.service.store_health();
+        let writes = if self.service.space().is_some_and(|s| !s.writable) {
             "; writes refused: the store's disk is full"
+        } else if !store.reachable {
+            "; writes refused: the database does not answer"
+        } else {
+            ""
         };
         Ok(format!(
             "ready: {maps} maps, {keyframes} indexed keyframes, {workers} relocalization workers{writes}"
@@ -683,7 +704,7 @@ mod error_tests {
             ),
             (
                 Error::SchemaTooNew {
-                    path: "p".into(),
+                    store: "p".into(),
                     found: 9,
                     supported: 6,
                 },

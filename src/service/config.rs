@@ -10,7 +10,8 @@ pub struct ServiceConfig {
     pub max_points: usize,
     /// Sessions a map may have.
     pub max_sessions: usize,
-    /// The store's page cache (MiB).
+    /// sled's page cache (MiB); a database's payload cache is
+    /// `store.cache_mib`.
     pub cache_mib: u64,
     /// Free disk (MiB) below which writes are refused (507 /
     /// RESOURCE_EXHAUSTED) so that the store never meets a full disk; 0
@@ -24,6 +25,10 @@ pub struct ServiceConfig {
     /// (the default) or `scan-context` (that descriptor's retrieval, the
     /// model's features for the pose), or `netvlad` (the model's own).
     pub retrieval: Retrieval,
+    /// Glob patterns of the maps this server serves (`eu-*`, `depot-?`):
+    /// replica groups over one database can split maps by region, each
+    /// holding only its own indexes. Empty serves every map.
+    pub maps: Vec<String>,
 }
 
 impl Default for ServiceConfig {
@@ -35,6 +40,7 @@ impl Default for ServiceConfig {
             min_free_mib: 512,
             model: None,
             retrieval: Retrieval::default(),
+            maps: Vec::new(),
         }
     }
 }

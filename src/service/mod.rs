@@ -37,7 +37,10 @@ use crate::io::{Format, read_cloud_bytes};
 use crate::learned::LearnedModel;
 use crate::pose::Pose;
 use crate::relocalize::{PreparedScan, Relocalizer, RelocalizerConfig};
-use crate::store::{KeyframeMeta, MapRecord, PlacedRecord, QueryLogEntry, SessionRecord, Store};
+use crate::store::{
+    Change, ChangeKind, KeyframeMeta, MapRecord, QueryLogEntry, SessionRecord, SledStore, Store,
+    StoreHealth,
+};
 
 pub use config::ServiceConfig;
 pub use params::{DescriptorParams, MapParams, ModelRef, Retrieval};
@@ -119,8 +122,14 @@ fn write<T>(l: &RwLock<T>) -> std::sync::RwLockWriteGuard<'_, T> {
 }
 
 pub struct MapService {
-    store: Store,
+    store: Arc<dyn Store>,
     maps: RwLock<HashMap<String, Arc<MapEntry>>>,
+    /// The maps this server serves (`service.maps`); all when empty.
+    serves: Vec<glob::Pattern>,
+    /// Over a shared store: the last change applied, and how long after
+    /// its commit it was applied (ms; see [`MapService::follow`]).
+    followed: std::sync::atomic::AtomicU64,
+    change_lag_ms: std::sync::atomic::AtomicU64,
     reloc_config: RelocalizerConfig,
     /// The model new maps are made with (`service.model`), and what they
     /// retrieve by (`service.retrieval`).
@@ -141,6 +150,30 @@ impl MapService {
 
     /// As [`MapService::open`], with limits.
     pub fn open_with(path: &Path, config: &ServiceConfig) -> Result<MapService> {
+        let store = SledStore::open_with_cache(path, config.cache_mib << 20)?;
+        store.space.set_min_free(config.min_free_mib << 20);
+        Self::open_store(Arc::new(store), config)
+    }
+
+    /// The store `store` names (PostgreSQL when it has a `url`, else sled
+    /// in `data`), opened.
+    pub fn open_from(
+        store: &crate::store::StoreConfig,
+        data: &Path,
+        config: &ServiceConfig,
+    ) -> Result<MapService> {
+        match &store.url {
+            Some(_) => Self::open_store(Arc::new(crate::store::PgStore::open(store)?), config),
+            None => Self::open_with(data, config),
+        }
+    }
+
+    /// The service over an open store: every served map's index rebuilt
+    /// from the keyframes of its complete sessions. Over a shared store,
+    /// changes from the head read *before* the rebuild are replayed by
+    /// [`MapService::follow`] (a replay of what the rebuild already saw
+    /// changes nothing).
+    pub fn open_store(store: Arc<dyn Store>, config: &ServiceConfig) -> Result<MapService> {
         let t = Instant::now();
         let model = config
             .model
@@ -150,11 +183,21 @@ impl MapService {
         if let Some(m) = &model {
             tracing::info!(model = %m.source, digest = %m.digest, "learned model loaded");
         }
-        let store = Store::open_with_cache(path, config.cache_mib << 20)?;
-        store.space.set_min_free(config.min_free_mib << 20);
+        let serves = config
+            .maps
+            .iter()
+            .map(|g| {
+                glob::Pattern::new(g)
+                    .map_err(|e| Error::InvalidArgument(format!("service.maps {g:?}: {e}")))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let head = store.change_head()?;
         let mut service = MapService {
             store,
             maps: RwLock::new(HashMap::new()),
+            serves,
+            followed: head.into(),
+            change_lag_ms: 0.into(),
             reloc_config: RelocalizerConfig::default(),
             model,
             retrieval: config.retrieval,
@@ -165,6 +208,9 @@ impl MapService {
         let mut maps = HashMap::new();
         let mut total = 0;
         for record in service.store.maps()? {
+            if !service.serves(&record.name) {
+                continue;
+            }
             let entry = service.load(record)?;
             total += read(&entry.index).len();
             maps.insert(entry.record.name.clone(), Arc::new(entry));
@@ -172,8 +218,140 @@ impl MapService {
         service.maps = RwLock::new(maps);
         let ms = t.elapsed().as_secs_f64() * 1e3;
         service.opened = (ms, total);
-        tracing::info!(keyframes = total, ms, "indexes rebuilt from the store");
+        tracing::info!(keyframes = total, ms, store = %service.store.describe(), "indexes rebuilt from the store");
         Ok(service)
+    }
+
+    /// Whether this server serves the map `name` (`service.maps`).
+    pub fn serves(&self, name: &str) -> bool {
+        self.serves.is_empty() || self.serves.iter().any(|p| p.matches(name))
+    }
+
+    /// Over a shared store, a thread that keeps this replica's maps equal
+    /// to the store: woken by the store's notifications, and polling the
+    /// change feed every second all the same. It holds the service weakly
+    /// and ends with it. None for a store with one writer (this one).
+    pub fn follow(self: &Arc<Self>) -> Option<std::thread::JoinHandle<()>> {
+        if !self.store.shared() {
+            return None;
+        }
+        let weak = Arc::downgrade(self);
+        let store = self.store.clone();
+        std::thread::Builder::new()
+            .name("placemap-follow".into())
+            .spawn(move || {
+                let mut backoff = std::time::Duration::from_millis(250);
+                loop {
+                    store.wait_for_change(std::time::Duration::from_secs(1));
+                    let Some(service) = weak.upgrade() else {
+                        return;
+                    };
+                    match service.catch_up() {
+                        Ok(_) => backoff = std::time::Duration::from_millis(250),
+                        Err(e) => {
+                            tracing::warn!(error = %e, "following the store's changes");
+                            drop(service);
+                            std::thread::sleep(backoff);
+                            backoff = (backoff * 2).min(std::time::Duration::from_secs(8));
+                        }
+                    }
+                }
+            })
+            .ok()
+    }
+
+    /// Applies every change after the last one applied; returns how many.
+    pub fn catch_up(&self) -> Result<usize> {
+        use std::sync::atomic::Ordering;
+        let mut applied = 0;
+        loop {
+            let after = self.followed.load(Ordering::Acquire);
+            let changes = self.store.changes_after(after, 1000)?;
+            let Some(last) = changes.last().map(|c| c.seq) else {
+                return Ok(applied);
+            };
+            for change in &changes {
+                self.apply(change)?;
+                let lag = (crate::store::now() - change.at).max(0.0) * 1e3;
+                self.change_lag_ms.store(lag as u64, Ordering::Relaxed);
+            }
+            applied += changes.len();
+            self.followed.store(last, Ordering::Release);
+        }
+    }
+
+    /// (the last change applied, its lag in ms) over a shared store.
+    pub fn followed(&self) -> (u64, u64) {
+        use std::sync::atomic::Ordering;
+        (
+            self.followed.load(Ordering::Acquire),
+            self.change_lag_ms.load(Ordering::Relaxed),
+        )
+    }
+
+    /// One change from another replica (or our own, seen again: each step
+    /// is idempotent). A map is known by its id as well as its name, so
+    /// a map deleted and made again under its name is not confused with
+    /// the old one.
+    fn apply(&self, change: &Change) -> Result<()> {
+        if !self.serves(&change.map_name) {
+            return Ok(());
+        }
+        let known = read(&self.maps)
+            .get(&change.map_name)
+            .filter(|e| e.record.id == change.map)
+            .cloned();
+        match (change.kind, known) {
+            (ChangeKind::MapDeleted, _) => {
+                let mut maps = write(&self.maps);
+                if maps
+                    .get(&change.map_name)
+                    .is_some_and(|e| e.record.id == change.map)
+                {
+                    maps.remove(&change.map_name);
+                    tracing::info!(map = %change.map_name, "map deleted by another replica");
+                }
+                drop(maps);
+                self.store.evict_map(change.map);
+            }
+            (ChangeKind::SessionCompleted(session), Some(entry)) => {
+                self.index_session(&entry, session)?;
+            }
+            (ChangeKind::MapCreated | ChangeKind::SessionCompleted(_), None) => {
+                let record = match self.store.map(&change.map_name) {
+                    Ok(r) if r.id == change.map => r,
+                    // gone again, or made again: a later change says so
+                    Ok(_) | Err(Error::NotFound(_)) => return Ok(()),
+                    Err(e) => return Err(e),
+                };
+                let entry = Arc::new(self.load(record)?);
+                tracing::info!(map = %change.map_name, keyframes = read(&entry.index).len(), "map loaded from the store");
+                write(&self.maps).insert(change.map_name.clone(), entry);
+            }
+            (ChangeKind::MapCreated, Some(_)) => {}
+        }
+        Ok(())
+    }
+
+    /// Puts a complete session's keyframes into its map's index (those not
+    /// there yet: the session may have been indexed by the other path, a
+    /// replica's own completion or the change feed), one session at a
+    /// time a map. The small placed records (pose, descriptor), never the
+    /// full keyframes: a 1514-keyframe session once decoded 820 MB here at
+    /// once, and the process kept it.
+    fn index_session(&self, entry: &MapEntry, session: u64) -> Result<()> {
+        let _one = entry.completing.lock().unwrap_or_else(|e| e.into_inner());
+        let placed = self.store.session_placed(entry.record.id, session)?;
+        {
+            let mut index = write(&entry.index);
+            for kf in placed {
+                if !index.contains(kf.id) {
+                    index.push(kf)?;
+                }
+            }
+        }
+        build_tree(entry, false);
+        Ok(())
     }
 
     /// A map's state, its index rebuilt from its complete sessions'
@@ -189,8 +367,7 @@ impl MapService {
         let entry = self.entry_for(record)?;
         {
             let mut index = write(&entry.index);
-            for kf in self.store.placed(entry.record.id) {
-                let kf = kf?;
+            for kf in self.store.placed(entry.record.id)? {
                 if complete.contains(&kf.session) {
                     index.push(kf)?;
                 }
@@ -249,10 +426,21 @@ impl MapService {
     }
 
     fn entry(&self, name: &str) -> Result<Arc<MapEntry>> {
-        read(&self.maps)
-            .get(name)
-            .cloned()
-            .ok_or_else(|| Error::NotFound(format!("map {name:?}")))
+        if let Some(e) = read(&self.maps).get(name) {
+            return Ok(e.clone());
+        }
+        Err(Error::NotFound(if self.serves(name) {
+            format!("map {name:?}")
+        } else {
+            format!(
+                "map {name:?}: this server serves maps matching {:?} (service.maps)",
+                self.globs()
+            )
+        }))
+    }
+
+    fn globs(&self) -> Vec<&str> {
+        self.serves.iter().map(|p| p.as_str()).collect()
     }
 
     /// A map's state and relocalizer, for work that prepares scans.
@@ -281,6 +469,12 @@ impl MapService {
         sensor: Option<&str>,
         descriptor: Option<DescriptorKind>,
     ) -> Result<MapSummary> {
+        if !self.serves(name) {
+            return Err(Error::InvalidArgument(format!(
+                "map {name:?}: this server serves maps matching {:?} (service.maps)",
+                self.globs()
+            )));
+        }
         let sensor = params::sensor_named(sensor.unwrap_or(DEFAULT_SENSOR))?.name();
         let mut params = MapParams::default();
         let mut kind = descriptor.unwrap_or(DEFAULT_DESCRIPTOR);
@@ -450,7 +644,7 @@ impl MapService {
     /// ([`TRACK_POINTS`] when none).
     pub fn tracks(&self, map: &str, max_points: Option<usize>) -> Result<MapTracks> {
         let id = self.entry(map)?.record.id;
-        tracks::tracks(&self.store, id, map, max_points)
+        tracks::tracks(self.store.as_ref(), id, map, max_points)
     }
 
     /// Makes everything written so far durable (shutdown; the query log).
@@ -458,9 +652,15 @@ impl MapService {
         self.store.flush()
     }
 
-    /// The store's disk: free bytes, the reserve, and whether writes go.
-    pub fn space(&self) -> crate::store::space::SpaceState {
-        self.store.space.state()
+    /// The store's disk: free bytes, the reserve, and whether writes go
+    /// (None for a database, whose disk is not ours to watch).
+    pub fn space(&self) -> Option<crate::store::space::SpaceState> {
+        self.store.space()
+    }
+
+    /// The store's backend, reachability, pool and cache.
+    pub fn store_health(&self) -> StoreHealth {
+        self.store.health()
     }
 
     /// Indexed keyframes over all maps, and maps.
@@ -557,25 +757,8 @@ impl MapService {
     /// hold the map's own lock briefly, and a tree rebuild holds none.
     pub fn complete_session(&self, map: &str, session: u64) -> Result<SessionRecord> {
         let entry = self.entry(map)?;
-        let _one = entry.completing.lock().unwrap_or_else(|e| e.into_inner());
-        let map_id = entry.record.id;
-        let s = self.store.complete_session(map_id, session)?;
-        // the small placed records (pose, descriptor), never the full
-        // keyframes: a 1514-keyframe session once decoded 820 MB here at
-        // once, and the process kept it
-        let placed: Vec<PlacedRecord> = self
-            .store
-            .session_keyframes(map_id, session)?
-            .into_iter()
-            .map(|id| self.store.placed_one(map_id, id))
-            .collect::<Result<_>>()?;
-        {
-            let mut index = write(&entry.index);
-            for kf in placed {
-                index.push(kf)?;
-            }
-        }
-        build_tree(&entry, false);
+        let s = self.store.complete_session(entry.record.id, session)?;
+        self.index_session(&entry, session)?;
         Ok(s)
     }
 
@@ -688,7 +871,10 @@ impl MapService {
         match self.store.log_query(entry) {
             Ok(_) => {}
             // the disk is within its reserve: history pauses, lookups go on
-            Err(e @ Error::StorageFull(_)) => tracing::debug!(error = %e, "query log"),
+            // or the database is away: history pauses, lookups go on
+            Err(e @ (Error::StorageFull(_) | Error::Unavailable(_))) => {
+                tracing::debug!(error = %e, "query log")
+            }
             Err(e) => tracing::warn!(error = %e, "query log"),
         }
     }

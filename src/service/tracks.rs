@@ -65,7 +65,7 @@ pub const MAX_TRACK_POINTS: usize = 100_000;
 /// Every session's keyframe positions, at most `max_points` in all:
 /// one pass over the small placed records, never the scans.
 pub fn tracks(
-    store: &Store,
+    store: &dyn Store,
     map_id: u64,
     map: &str,
     max_points: Option<usize>,
@@ -78,8 +78,7 @@ pub fn tracks(
     }
     let mut by_session: BTreeMap<u64, Vec<[f64; 4]>> = BTreeMap::new();
     let mut bounds: Option<[f64; 4]> = None;
-    for placed in store.placed(map_id) {
-        let placed = placed?;
+    for placed in store.placed(map_id)? {
         let pose = Pose::from_kitti(&placed.pose);
         let t = pose.translation();
         let b = bounds.get_or_insert([t.x, t.y, t.x, t.y]);

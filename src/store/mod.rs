@@ -1,92 +1,41 @@
-//! The map store: maps, sessions, keyframes and a bounded query log, in an
-//! embedded sled database.
+//! The map store: maps, sessions, keyframes and a bounded query log, behind
+//! one trait with two backends.
 //!
-//! Keys are big-endian ids so that a map's sessions and keyframes sit
-//! together and iterate in id order: `maps` is keyed by name, `sessions`
-//! and `keyframes` by map ‖ id, `session_keyframes` by map ‖ session ‖
-//! keyframe, and `placed` (a keyframe's pose and descriptor alone, what
-//! the index rebuild reads) by map ‖ keyframe. A keyframe's payload (its
-//! features and ICP cloud) is a file in `payloads/` ([`blobs`]), since
-//! sled keeps every value it touches in memory. A write returns only after
-//! `flush` (sled is durable only then), so an acknowledged keyframe
-//! survives a crash.
+//! - [`sled`] ([`SledStore`]): embedded, one process, the default
+//!   (`--data DIR`). Nothing to run beside the server.
+//! - [`postgres`] ([`PgStore`]): any number of server replicas over one
+//!   PostgreSQL database (`--store postgres://…`), each holding the
+//!   indexes of the maps it serves in memory and following the others'
+//!   writes through the [`Change`] feed.
+//!
+//! Both keep the same promises, which `tests/it/conformance.rs` checks on
+//! each: a keyframe is acknowledged only once its transaction is durable;
+//! a session's keyframes, its count and its completion change in one
+//! transaction, so a racing add is either counted or refused; a payload's
+//! digest is hashed from the bytes written and stored beside them; ids
+//! grow, so listings page by id; a full disk or a lost database is a
+//! typed error (507 / 503), never a hang.
+//!
+//! The store holds data and knows no algorithm: it never decodes a
+//! descriptor or looks at a point.
 
 pub mod blobs;
+pub mod cache;
+pub mod postgres;
 pub mod records;
+pub mod sled;
 pub mod space;
 
-use std::path::{Path, PathBuf};
-
-use sled::Transactional;
-use sled::transaction::{ConflictableTransactionError, TransactionError};
-
+pub use self::postgres::{PgStore, StoreConfig};
+pub use self::sled::{DEFAULT_CACHE, SledStore, payloads_dir, schema_version};
 pub use records::{
     KeyframeMeta, KeyframeRecord, MapRecord, PlacedRecord, QueryLogEntry, Record, SessionRecord,
 };
 
+pub(crate) use self::sled::POINTER_LEN;
+
 use crate::digest::digest;
 use crate::error::{Error, Result};
-
-#[path = "../../migrations/mod.rs"]
-mod migrations;
-
-/// The schema this build writes: the last migration step's version.
-pub fn schema_version() -> u32 {
-    migrations::STEPS.last().map_or(0, |s| s.0)
-}
-
-const SCHEMA_KEY: &[u8] = b"schema_version";
-
-/// sled's page cache unless told: its own default is 1 GiB, which a server
-/// reading a few candidates a request fills and keeps.
-pub const DEFAULT_CACHE: u64 = 256 << 20;
-
-/// The open store.
-pub struct Store {
-    path: PathBuf,
-    db: sled::Db,
-    meta: sled::Tree,
-    maps: sled::Tree,
-    sessions: sled::Tree,
-    keyframes: sled::Tree,
-    session_keyframes: sled::Tree,
-    /// Keyframe id, session, pose and descriptor: what a rebuild reads.
-    placed: sled::Tree,
-    query_log: sled::Tree,
-    /// Entries the query log keeps; older ones are dropped.
-    pub query_log_cap: usize,
-    /// Entries in the query log (sled's `len` walks the tree).
-    query_log_len: std::sync::atomic::AtomicUsize,
-    /// The schema this handle writes (older only for test fixtures).
-    version: u32,
-    /// Every write asks it first (see [`space`]).
-    pub space: space::Space,
-    /// Keyframe payloads, from schema 4 (see [`blobs`]).
-    blobs: blobs::Blobs,
-}
-
-/// The folder of keyframe payloads inside a store.
-pub fn payloads_dir(path: &Path) -> PathBuf {
-    path.join("payloads")
-}
-
-/// A keyframe's value in sled from schema 4: its session alone (the
-/// payload is a file). Longer values are whole records, as before.
-pub(crate) const POINTER_LEN: usize = 8;
-
-fn key2(a: u64, b: u64) -> [u8; 16] {
-    let mut k = [0u8; 16];
-    k[..8].copy_from_slice(&a.to_be_bytes());
-    k[8..].copy_from_slice(&b.to_be_bytes());
-    k
-}
-
-fn key3(a: u64, b: u64, c: u64) -> [u8; 24] {
-    let mut k = [0u8; 24];
-    k[..16].copy_from_slice(&key2(a, b));
-    k[16..].copy_from_slice(&c.to_be_bytes());
-    k
-}
 
 /// Unix seconds.
 pub fn now() -> f64 {
@@ -95,357 +44,156 @@ pub fn now() -> f64 {
         .map_or(0.0, |d| d.as_secs_f64())
 }
 
-fn tx_error(e: TransactionError<Error>) -> Error {
-    match e {
-        TransactionError::Abort(e) => e,
-        TransactionError::Storage(e) => e.into(),
+/// Map names: 1–128 characters, no '/' (they sit in URL paths).
+pub fn check_map_name(name: &str) -> Result<()> {
+    if name.is_empty() || name.len() > 128 || name.contains('/') {
+        return Err(Error::InvalidArgument(format!(
+            "map name {name:?}: 1–128 characters, no '/'"
+        )));
     }
+    Ok(())
 }
 
-impl Store {
-    /// Opens (or creates) the store at `path`, bringing its schema up to
-    /// this build's. A store from a newer build is refused, untouched.
-    pub fn open(path: &Path) -> Result<Store> {
-        Store::open_at_version(path, schema_version())
-    }
+/// What another writer changed, in the order it committed: what a replica
+/// over a shared database replays to keep its in-memory indexes equal to
+/// the store. A single-process store has none (its one writer is us).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Change {
+    /// Strictly increasing in commit order (see [`postgres`]).
+    pub seq: u64,
+    pub map: u64,
+    pub map_name: String,
+    pub kind: ChangeKind,
+    /// Unix seconds when it committed, for the change lag.
+    pub at: f64,
+}
 
-    /// Opens the store migrating only as far as `version`: how the test
-    /// fixtures of older schemas are made.
-    pub fn open_at_version(path: &Path, version: u32) -> Result<Store> {
-        Store::open_with(path, version, DEFAULT_CACHE)
-    }
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ChangeKind {
+    MapCreated,
+    /// This session's keyframes may now be indexed.
+    SessionCompleted(u64),
+    MapDeleted,
+}
 
-    /// As [`Store::open`], with sled's page cache at `cache_bytes`.
-    pub fn open_with_cache(path: &Path, cache_bytes: u64) -> Result<Store> {
-        Store::open_with(path, schema_version(), cache_bytes)
-    }
+/// The store's side of `/metrics` and `/readyz`.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct StoreHealth {
+    /// `sled` or `postgres`.
+    pub backend: &'static str,
+    /// Whether the last exchange with the database succeeded (always true
+    /// for sled, whose failures are the disk's: see [`space`]).
+    pub reachable: bool,
+    /// Connections open, idle, and requests waiting for one.
+    pub pool_size: usize,
+    pub pool_available: usize,
+    pub pool_waiting: usize,
+    /// The payload cache (postgres).
+    pub cache_bytes: u64,
+    pub cache_capacity_bytes: u64,
+    pub cache_hits: u64,
+    pub cache_misses: u64,
+}
 
-    fn open_with(path: &Path, version: u32, cache_bytes: u64) -> Result<Store> {
-        let db = sled::Config::new()
-            .path(path)
-            .cache_capacity(cache_bytes)
-            .open()
-            .map_err(|e| match Error::from(e) {
-                Error::StorageFull(why) => Error::StorageFull(format!(
-                    "opening {}: {why}; sled writes as it opens: free some space or grow the disk",
-                    path.display()
-                )),
-                e => Error::Store(format!("{}: {e}", path.display())),
-            })?;
-        let meta = db.open_tree("meta")?;
-        let found = meta
-            .get(SCHEMA_KEY)?
-            .map(|v| {
-                let b: [u8; 4] = v.as_ref().try_into().unwrap_or([0; 4]);
-                u32::from_be_bytes(b)
-            })
-            .unwrap_or(0);
-        if found > schema_version() {
-            return Err(Error::SchemaTooNew {
-                path: path.to_path_buf(),
-                found,
-                supported: schema_version(),
-            });
-        }
-        for &(step, name, up) in migrations::STEPS {
-            if step <= found || step > version {
-                continue;
-            }
-            tracing::info!(step, name, "migrating the store");
-            up(&db, path).map_err(|e| Error::Store(format!("migration {step} ({name}): {e}")))?;
-            meta.insert(SCHEMA_KEY, &step.to_be_bytes())?;
-            db.flush()?;
-        }
-        let query_log = db.open_tree("query_log")?;
-        let blobs = blobs::Blobs::open(&payloads_dir(path))?;
-        let keyframes = db.open_tree("keyframes")?;
-        if version >= 4 {
-            // payloads no record names: a crash between the two writes
-            let mut live = std::collections::HashSet::new();
-            for k in keyframes.iter().keys() {
-                let k = k?;
-                if let (Ok(m), Ok(i)) = (k[..8].try_into(), k[8..16].try_into()) {
-                    live.insert((u64::from_be_bytes(m), u64::from_be_bytes(i)));
-                }
-            }
-            let swept = blobs.sweep(&live)?;
-            if swept > 0 {
-                tracing::info!(swept, "removed keyframe payloads that no record names");
-            }
-        }
-        Ok(Store {
-            blobs,
-            query_log_len: query_log.len().into(),
-            version: version.max(found),
-            path: path.to_path_buf(),
-            maps: db.open_tree("maps")?,
-            sessions: db.open_tree("sessions")?,
-            keyframes,
-            session_keyframes: db.open_tree("session_keyframes")?,
-            placed: db.open_tree("placed")?,
-            query_log,
-            meta,
-            db,
-            query_log_cap: 10_000,
-            space: space::Space::new(path, 0),
-        })
-    }
+/// What the service needs of a store. Every method blocks until its work
+/// is durable (writes) or read; callers run them off the async runtime.
+pub trait Store: Send + Sync {
+    /// Where it is, for logs (a path, or a URL without its password).
+    fn describe(&self) -> String;
 
-    pub fn path(&self) -> &Path {
-        &self.path
-    }
+    /// Makes every write so far durable (shutdown; the query log).
+    fn flush(&self) -> Result<()>;
 
-    /// The schema version recorded in the store.
-    pub fn version(&self) -> Result<u32> {
-        Ok(self
-            .meta
-            .get(SCHEMA_KEY)?
-            .and_then(|v| <[u8; 4]>::try_from(v.as_ref()).ok())
-            .map_or(0, u32::from_be_bytes))
-    }
-
-    /// Makes every write so far durable; refused (rather than left to
-    /// block) once a write met a full disk.
-    pub fn flush(&self) -> Result<()> {
-        self.space.check_open()?;
-        self.space
-            .note(self.db.flush().map(|_| ()).map_err(Error::from))
-    }
-
-    pub fn create_map(&self, name: &str, sensor: &str, params: &str) -> Result<MapRecord> {
-        self.space.write(|| {
-            if name.is_empty() || name.len() > 128 || name.contains('/') {
-                return Err(Error::InvalidArgument(format!(
-                    "map name {name:?}: 1–128 characters, no '/'"
-                )));
-            }
-            let rec = MapRecord {
-                id: self.db.generate_id()?,
-                name: name.to_string(),
-                sensor: sensor.to_string(),
-                params: params.to_string(),
-                created: now(),
-            };
-            let swapped = self.maps.compare_and_swap(
-                name.as_bytes(),
-                None as Option<&[u8]>,
-                Some(rec.encode()?),
-            )?;
-            if swapped.is_err() {
-                return Err(Error::AlreadyExists(format!("map {name:?}")));
-            }
-            self.flush()?;
-            Ok(rec)
-        })
-    }
-
-    pub fn map(&self, name: &str) -> Result<MapRecord> {
-        let v = self
-            .maps
-            .get(name.as_bytes())?
-            .ok_or_else(|| Error::NotFound(format!("map {name:?}")))?;
-        MapRecord::decode(&v)
-    }
-
+    fn create_map(&self, name: &str, sensor: &str, params: &str) -> Result<MapRecord>;
+    fn map(&self, name: &str) -> Result<MapRecord>;
     /// Every map, by name.
-    pub fn maps(&self) -> Result<Vec<MapRecord>> {
-        self.maps
-            .iter()
-            .map(|kv| MapRecord::decode(&kv?.1))
-            .collect()
-    }
-
+    fn maps(&self) -> Result<Vec<MapRecord>>;
     /// Deletes a map with its sessions and keyframes.
-    /// Allowed below the reserve: deleting is how an operator makes room.
-    pub fn delete_map(&self, name: &str) -> Result<MapRecord> {
-        self.space.check_open()?;
-        let delete = || {
-            let map = self.map(name)?;
-            // the name first: from here on the map is gone for every reader
-            self.maps.remove(name.as_bytes())?;
-            let prefix = map.id.to_be_bytes();
-            for tree in [
-                &self.sessions,
-                &self.keyframes,
-                &self.session_keyframes,
-                &self.placed,
-            ] {
-                let mut batch = sled::Batch::default();
-                for k in tree.scan_prefix(prefix).keys() {
-                    batch.remove(k?);
-                }
-                tree.apply_batch(batch)?;
-            }
-            self.flush()?;
-            // the records are gone, so the files are orphans already
-            self.blobs.remove_map(map.id)?;
-            Ok(map)
-        };
-        self.space.note(delete())
-    }
+    fn delete_map(&self, name: &str) -> Result<MapRecord>;
 
-    pub fn create_session(&self, map: u64, source: &str) -> Result<SessionRecord> {
-        self.space.write(|| {
-            let rec = SessionRecord {
-                id: self.db.generate_id()?,
-                map,
-                source: source.to_string(),
-                created: now(),
-                keyframes: 0,
-                complete: false,
-            };
-            self.sessions.insert(key2(map, rec.id), rec.encode()?)?;
-            self.flush()?;
-            Ok(rec)
-        })
-    }
-
-    pub fn session(&self, map: u64, id: u64) -> Result<SessionRecord> {
-        let v = self
-            .sessions
-            .get(key2(map, id))?
-            .ok_or_else(|| Error::NotFound(format!("session {id}")))?;
-        SessionRecord::decode(&v)
-    }
-
+    fn create_session(&self, map: u64, source: &str) -> Result<SessionRecord>;
+    fn session(&self, map: u64, id: u64) -> Result<SessionRecord>;
     /// A map's sessions, oldest first.
-    pub fn sessions(&self, map: u64) -> Result<Vec<SessionRecord>> {
-        self.sessions
-            .scan_prefix(map.to_be_bytes())
-            .map(|kv| SessionRecord::decode(&kv?.1))
-            .collect()
-    }
+    fn sessions(&self, map: u64) -> Result<Vec<SessionRecord>>;
 
-    /// A fresh keyframe id.
-    pub fn next_id(&self) -> Result<u64> {
-        Ok(self.db.generate_id()?)
-    }
+    /// A fresh id (keyframes take theirs before their work starts).
+    fn next_id(&self) -> Result<u64>;
 
     /// Stores a keyframe of an open session, its session index entry and
     /// the session's count in one transaction, and returns once durable,
     /// with the session as it now stands and the stored bytes' digest
-    /// (hashed here, from the bytes in hand, rather than read back).
-    pub fn add_keyframe(&self, kf: &KeyframeRecord) -> Result<(SessionRecord, String)> {
-        self.space.write(|| {
-            let mut value = kf.session.to_be_bytes().to_vec();
-            value.extend(kf.encode()?);
-            let stored = digest(&value);
-            // the payload is durable before the record that names it
-            let payload = self.version >= 4;
-            if payload {
-                self.blobs.put(kf.map, kf.id, &value)?;
-                value.truncate(POINTER_LEN);
-            }
-            let placed_value = kf.placed(Some(stored.clone())).encode()?;
-            let skey = key2(kf.map, kf.session);
-            let trees = (
-                &self.sessions,
-                &self.keyframes,
-                &self.session_keyframes,
-                &self.placed,
-            );
-            let session = trees
-                .transaction(|(sessions, keyframes, index, placed)| {
-                    let raw = sessions.get(skey)?.ok_or_else(|| {
-                        ConflictableTransactionError::Abort(Error::NotFound(format!(
-                            "session {}",
-                            kf.session
-                        )))
-                    })?;
-                    let mut s =
-                        SessionRecord::decode(&raw).map_err(ConflictableTransactionError::Abort)?;
-                    if s.complete {
-                        return Err(ConflictableTransactionError::Abort(Error::InvalidArgument(
-                            format!("session {} is complete: start a new one", s.id),
-                        )));
-                    }
-                    s.keyframes += 1;
-                    let enc = s.encode().map_err(ConflictableTransactionError::Abort)?;
-                    sessions.insert(&skey, enc)?;
-                    keyframes.insert(&key2(kf.map, kf.id), value.as_slice())?;
-                    if self.version >= 2 {
-                        index.insert(&key3(kf.map, kf.session, kf.id), &[])?;
-                    }
-                    if self.version >= 3 {
-                        placed.insert(&key2(kf.map, kf.id), placed_value.as_slice())?;
-                    }
-                    Ok(s)
-                })
-                .map_err(tx_error);
-            let session = match session {
-                Ok(s) => s,
-                Err(e) => {
-                    if payload {
-                        self.blobs.remove(kf.map, kf.id);
-                    }
-                    return Err(e);
-                }
-            };
-            self.flush()?;
-            Ok((session, stored))
-        })
-    }
+    /// (hashed from the bytes in hand, rather than read back).
+    fn add_keyframe(&self, kf: &KeyframeRecord) -> Result<(SessionRecord, String)>;
 
     /// Marks a session complete (its keyframes may then be indexed), in a
-    /// transaction on the session's record like [`Store::add_keyframe`]'s:
-    /// a read-modify-write outside it could write back the count from
-    /// before a racing add, and lose that keyframe from the count.
-    pub fn complete_session(&self, map: u64, id: u64) -> Result<SessionRecord> {
-        self.space.write(|| {
-            let key = key2(map, id);
-            let s = self
-                .sessions
-                .transaction(|sessions| {
-                    let raw = sessions.get(key)?.ok_or_else(|| {
-                        ConflictableTransactionError::Abort(Error::NotFound(format!(
-                            "session {id}"
-                        )))
-                    })?;
-                    let mut s =
-                        SessionRecord::decode(&raw).map_err(ConflictableTransactionError::Abort)?;
-                    s.complete = true;
-                    let enc = s.encode().map_err(ConflictableTransactionError::Abort)?;
-                    sessions.insert(&key, enc)?;
-                    Ok(s)
-                })
-                .map_err(tx_error)?;
-            self.flush()?;
-            Ok(s)
-        })
+    /// transaction on the session's record like [`Store::add_keyframe`]'s.
+    fn complete_session(&self, map: u64, id: u64) -> Result<SessionRecord>;
+
+    /// A keyframe's stored bytes: its session (8 bytes, big-endian) ‖ its
+    /// encoded record. Both backends store exactly these, so a digest
+    /// means the same on each.
+    fn keyframe_bytes(&self, map: u64, id: u64) -> Result<Vec<u8>>;
+
+    /// A map's placed keyframes (pose, time, descriptor: what the index
+    /// needs, no bulk), in id order.
+    fn placed(&self, map: u64) -> Result<Vec<PlacedRecord>>;
+    fn placed_one(&self, map: u64, id: u64) -> Result<PlacedRecord>;
+    /// The ids of a session's keyframes, in order.
+    fn session_keyframes(&self, map: u64, session: u64) -> Result<Vec<u64>>;
+    /// A session's placed keyframes, in order (what indexing it reads).
+    fn session_placed(&self, map: u64, session: u64) -> Result<Vec<PlacedRecord>> {
+        self.session_keyframes(map, session)?
+            .into_iter()
+            .map(|id| self.placed_one(map, id))
+            .collect()
     }
 
-    fn decode_keyframe(value: &[u8]) -> Result<KeyframeRecord> {
-        if value.len() < 8 {
-            return Err(Error::Store(
-                "a keyframe value shorter than its prefix".into(),
-            ));
-        }
-        KeyframeRecord::decode(&value[8..])
+    /// Appends to the query log, dropping the oldest past its cap. History
+    /// may lose its last entries in a crash.
+    fn log_query(&self, entry: QueryLogEntry) -> Result<u64>;
+    /// The newest `limit` queries before `before` (a cursor: the oldest
+    /// `seq` of the previous page), newest first.
+    fn queries(&self, before: Option<u64>, limit: usize) -> Result<Vec<QueryLogEntry>>;
+
+    /// The local disk under the store, when it has one (sled).
+    fn space(&self) -> Option<space::SpaceState>;
+
+    fn health(&self) -> StoreHealth;
+
+    /// Whether other processes write to this store (so that a replica must
+    /// follow [`Store::changes_after`]).
+    fn shared(&self) -> bool {
+        false
     }
 
-    /// A keyframe's stored bytes: its session ‖ its encoded record, from
-    /// its payload file (schema 4) or inline (before).
-    fn keyframe_bytes(&self, map: u64, id: u64) -> Result<Vec<u8>> {
-        let v = self
-            .keyframes
-            .get(key2(map, id))?
-            .ok_or_else(|| Error::NotFound(format!("keyframe {id}")))?;
-        if v.len() != POINTER_LEN {
-            return Ok(v.to_vec());
-        }
-        self.blobs
-            .get(map, id)?
-            .ok_or_else(|| Error::Store(format!("keyframe {id}: its payload file is missing")))
+    /// The newest change's seq: where a replica starts following.
+    fn change_head(&self) -> Result<u64> {
+        Ok(0)
     }
 
-    pub fn keyframe(&self, map: u64, id: u64) -> Result<KeyframeRecord> {
-        Store::decode_keyframe(&self.keyframe_bytes(map, id)?)
+    /// Changes after `seq`, oldest first, at most `limit`.
+    fn changes_after(&self, _seq: u64, _limit: usize) -> Result<Vec<Change>> {
+        Ok(Vec::new())
+    }
+
+    /// Blocks until another writer may have changed something, or
+    /// `timeout` passes (a notification is a hint; the feed is the truth).
+    fn wait_for_change(&self, timeout: std::time::Duration) {
+        std::thread::sleep(timeout)
+    }
+
+    /// Forgets cached payloads of a map that is gone.
+    fn evict_map(&self, _map: u64) {}
+
+    /// A keyframe, decoded.
+    fn keyframe(&self, map: u64, id: u64) -> Result<KeyframeRecord> {
+        decode_keyframe(&self.keyframe_bytes(map, id)?)
     }
 
     /// A keyframe and the digest of its stored bytes, read once.
-    pub fn keyframe_and_digest(&self, map: u64, id: u64) -> Result<(KeyframeRecord, String)> {
+    fn keyframe_and_digest(&self, map: u64, id: u64) -> Result<(KeyframeRecord, String)> {
         let bytes = self.keyframe_bytes(map, id)?;
-        Ok((Store::decode_keyframe(&bytes)?, digest(&bytes)))
+        Ok((decode_keyframe(&bytes)?, digest(&bytes)))
     }
 
     /// A fingerprint of a keyframe's stored bytes (FNV-1a, 64 bits, hex),
@@ -453,87 +201,24 @@ impl Store {
     /// tell that a keyframe is byte-identical to the one it was
     /// acknowledged as. Listings show the digest stored at write time
     /// ([`PlacedRecord::digest`]); this is their `verify`.
-    pub fn keyframe_digest(&self, map: u64, id: u64) -> Result<String> {
+    fn keyframe_digest(&self, map: u64, id: u64) -> Result<String> {
         Ok(digest(&self.keyframe_bytes(map, id)?))
     }
+}
 
-    /// A map's keyframes in id order, decoded as the iterator advances.
-    pub fn keyframes(&self, map: u64) -> impl Iterator<Item = Result<KeyframeRecord>> + '_ {
-        self.keyframes
-            .scan_prefix(map.to_be_bytes())
-            .keys()
-            .map(move |k| {
-                let k = k?;
-                let id: [u8; 8] = k[8..16]
-                    .try_into()
-                    .map_err(|_| Error::Store("a short keyframe key".into()))?;
-                self.keyframe(map, u64::from_be_bytes(id))
-            })
-    }
+/// The bytes a keyframe is stored as: its session ‖ its encoded record.
+pub fn keyframe_value(kf: &KeyframeRecord) -> Result<Vec<u8>> {
+    let mut value = kf.session.to_be_bytes().to_vec();
+    value.extend(kf.encode()?);
+    Ok(value)
+}
 
-    /// A map's placed keyframes (what the index needs), in id order.
-    pub fn placed(&self, map: u64) -> impl Iterator<Item = Result<PlacedRecord>> + '_ {
-        self.placed
-            .scan_prefix(map.to_be_bytes())
-            .map(|kv| PlacedRecord::decode(&kv?.1))
+/// A keyframe from its stored bytes (see [`keyframe_value`]).
+pub fn decode_keyframe(value: &[u8]) -> Result<KeyframeRecord> {
+    if value.len() < 8 {
+        return Err(Error::Store(
+            "a keyframe value shorter than its prefix".into(),
+        ));
     }
-
-    /// One placed keyframe (pose, time, descriptor: no bulk).
-    pub fn placed_one(&self, map: u64, id: u64) -> Result<PlacedRecord> {
-        let v = self
-            .placed
-            .get(key2(map, id))?
-            .ok_or_else(|| Error::NotFound(format!("keyframe {id}")))?;
-        PlacedRecord::decode(&v)
-    }
-
-    /// The ids of a session's keyframes, in order.
-    pub fn session_keyframes(&self, map: u64, session: u64) -> Result<Vec<u64>> {
-        self.session_keyframes
-            .scan_prefix(key2(map, session))
-            .keys()
-            .map(|k| {
-                let k = k?;
-                let id: [u8; 8] = k[16..24]
-                    .try_into()
-                    .map_err(|_| Error::Store("a short session index key".into()))?;
-                Ok(u64::from_be_bytes(id))
-            })
-            .collect()
-    }
-
-    /// Appends to the query log, dropping the oldest past the cap. Not
-    /// flushed on its own: history may lose its last entries in a crash.
-    pub fn log_query(&self, mut entry: QueryLogEntry) -> Result<u64> {
-        self.space.write(|| {
-            use std::sync::atomic::Ordering;
-            entry.seq = self.db.generate_id()?;
-            if self
-                .query_log
-                .insert(entry.seq.to_be_bytes(), entry.encode()?)?
-                .is_none()
-            {
-                self.query_log_len.fetch_add(1, Ordering::Relaxed);
-            }
-            while self.query_log_len.load(Ordering::Relaxed) > self.query_log_cap {
-                if self.query_log.pop_min()?.is_none() {
-                    break;
-                }
-                self.query_log_len.fetch_sub(1, Ordering::Relaxed);
-            }
-            Ok(entry.seq)
-        })
-    }
-
-    /// The newest `limit` queries before `before` (a cursor: the oldest
-    /// `seq` of the previous page), newest first.
-    pub fn queries(&self, before: Option<u64>, limit: usize) -> Result<Vec<QueryLogEntry>> {
-        let end = before.unwrap_or(u64::MAX).to_be_bytes();
-        self.query_log
-            .range(..end)
-            .rev()
-            .take(limit)
-            .map(|kv| QueryLogEntry::decode(&kv?.1))
-            .collect()
-    }
+    KeyframeRecord::decode(&value[8..])
 }

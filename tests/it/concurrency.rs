@@ -11,12 +11,9 @@
 //! - a session completing while keyframes are added loses none of them
 //!   from its count.
 
-use std::sync::Arc;
-
 use crate::common;
 use common::Drive;
 use common::server::{Server, kitti_bytes, pose, scan};
-use placemap::error::Error;
 use placemap::pose::Pose;
 use placemap::server::grpc::pb;
 use placemap::service::{MapService, Paging, RelocalizeRequest, ServiceConfig};
@@ -235,56 +232,6 @@ fn listings_read_no_payload_unless_asked_to_verify() {
     assert_eq!(one.verified, Some(false));
     let plain = svc.keyframe("m", added[0].id).unwrap();
     assert_eq!((plain.digest.as_str(), plain.verified), (acked[0], None));
-}
-
-#[test]
-fn a_session_completing_while_keyframes_arrive_counts_every_one() {
-    use placemap::store::{KeyframeRecord, Store};
-    let dir = tempfile::tempdir().unwrap();
-    let store = Arc::new(Store::open(dir.path()).unwrap());
-    let map = store.create_map("m", "hdl64", "").unwrap();
-    let record = |store: &Store, session: u64| KeyframeRecord {
-        id: store.next_id().unwrap(),
-        map: map.id,
-        session,
-        pose: Pose::identity().to_kitti(),
-        time: 0.0,
-        descriptor: Default::default(),
-        keypoints: vec![[0.0; 3]],
-        features: vec![1.0],
-        dim: 1,
-        ground_prob: vec![0.0],
-        cloud: vec![[0.0; 3]],
-        normals: vec![[0.0, 0.0, 1.0]],
-        global: Vec::new(),
-        ring: None,
-    };
-    for trial in 0..30 {
-        let s = store.create_session(map.id, "race").unwrap();
-        let adders: Vec<_> = (0..3)
-            .map(|_| {
-                let store = store.clone();
-                let kf = (0..4).map(|_| record(&store, s.id)).collect::<Vec<_>>();
-                std::thread::spawn(move || {
-                    kf.iter()
-                        .filter(|kf| store.add_keyframe(kf).is_ok())
-                        .count() as u64
-                })
-            })
-            .collect();
-        std::thread::sleep(std::time::Duration::from_micros(200 * (trial % 5)));
-        let completed = store.complete_session(map.id, s.id).unwrap();
-        let acked: u64 = adders.into_iter().map(|t| t.join().unwrap()).sum();
-        let now = store.session(map.id, s.id).unwrap();
-        let listed = store.session_keyframes(map.id, s.id).unwrap().len() as u64;
-        assert!(now.complete, "trial {trial}");
-        assert_eq!(now.keyframes, acked, "trial {trial}: the count lost an add");
-        assert_eq!(listed, acked, "trial {trial}");
-        assert!(completed.keyframes <= acked, "trial {trial}");
-        // a keyframe for a complete session is refused, not counted
-        let late = store.add_keyframe(&record(&store, s.id));
-        assert!(matches!(late, Err(Error::InvalidArgument(_))), "{late:?}");
-    }
 }
 
 /// A session's track, as the server draws it, against the frames sent:

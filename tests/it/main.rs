@@ -11,6 +11,7 @@ mod common;
 mod auth;
 mod cli;
 mod concurrency;
+mod conformance;
 mod crash;
 mod dashboard;
 mod deploy;

@@ -7,102 +7,6 @@ use crate::common;
 use placemap::error::Error;
 use placemap::pose::Pose;
 use placemap::service::MapService;
-use placemap::sim::{LidarModel, SensorPreset, Simulator};
-
-fn pose_error(a: &[f64; 12], b: &Pose) -> (f64, f64) {
-    let e = b.inverse() * Pose::from_kitti(a);
-    (e.rotation_angle_deg(), e.translation().norm())
-}
-
-#[test]
-fn ingest_query_relocalize_and_restart() {
-    let Some(data) = common::shared_data() else {
-        return;
-    };
-    let t = common::kitti_lidar_poses(&data, "00");
-    let sim = Simulator::new(&t, LidarModel::preset(SensorPreset::Hdl64), 0, false);
-    let scan = |i: usize| {
-        let pose = sim.render_pose(&t.poses[i]);
-        (pose, sim.scan(&pose, t.time(i), i as u64).cloud)
-    };
-    let dir = tempfile::tempdir().unwrap();
-    let held_out = 62;
-    let truth = scan(held_out).0;
-    let first_answer = {
-        let svc = MapService::open(dir.path()).unwrap();
-        svc.create_map("sim-00", "hdl64").unwrap();
-        assert!(matches!(
-            svc.create_map("sim-00", "hdl64"),
-            Err(Error::AlreadyExists(_))
-        ));
-        assert!(matches!(
-            svc.create_map("other", "velodyne-9000"),
-            Err(Error::InvalidArgument(_))
-        ));
-        let s = svc.start_session("sim-00", "test").unwrap();
-        let mut ids = Vec::new();
-        for i in (0..=120).step_by(10) {
-            let (pose, cloud) = scan(i);
-            ids.push(
-                svc.add_keyframe("sim-00", s.id, &cloud, pose, t.time(i))
-                    .unwrap()
-                    .id,
-            );
-        }
-        // nothing is indexed until the session completes
-        assert_eq!(svc.map("sim-00").unwrap().indexed_keyframes, 0);
-        let (_, q) = scan(held_out);
-        assert!(matches!(
-            svc.relocalize("sim-00", &q, Some(3)),
-            Err(Error::NotFound(_))
-        ));
-        svc.complete_session("sim-00", s.id).unwrap();
-        assert_eq!(svc.map("sim-00").unwrap().indexed_keyframes, ids.len());
-        // bad k, unknown map
-        assert!(matches!(
-            svc.query("sim-00", &q, Some(0)),
-            Err(Error::InvalidArgument(_))
-        ));
-        assert!(matches!(
-            svc.query("sim-00", &q, Some(10_000)),
-            Err(Error::InvalidArgument(_))
-        ));
-        assert!(matches!(
-            svc.query("nope", &q, Some(3)),
-            Err(Error::NotFound(_))
-        ));
-        // the held-out scan sits between keyframes 60 and 70
-        let found = svc.query("sim-00", &q, Some(3)).unwrap();
-        assert_eq!(found.len(), 3);
-        assert!(
-            found[..2]
-                .iter()
-                .any(|c| c.keyframe == ids[6] || c.keyframe == ids[7]),
-            "{found:?}"
-        );
-        let r = svc.relocalize("sim-00", &q, Some(3)).unwrap();
-        let (rot, te) = pose_error(&r.pose, &truth);
-        assert!(rot < 1.0 && te < 0.3, "{rot}° {te} m: {r:?}");
-        assert!(r.confidence > 0.5, "{r:?}");
-        assert_eq!(r.alternatives.len(), 2);
-        r
-    };
-    // a restart: the index comes back from the store, and so does the answer
-    let svc = MapService::open(dir.path()).unwrap();
-    assert_eq!(svc.opened.1, 13);
-    let maps = svc.maps();
-    assert_eq!(maps.len(), 1);
-    assert_eq!(maps[0].indexed_keyframes, 13);
-    assert!(svc.sessions("sim-00").unwrap()[0].complete);
-    let (_, q) = scan(held_out);
-    let r = svc.relocalize("sim-00", &q, Some(3)).unwrap();
-    assert_eq!(r.keyframe, first_answer.keyframe);
-    let (rot, te) = pose_error(&r.pose, &truth);
-    assert!(rot < 1.0 && te < 0.3, "after restart: {rot}° {te} m");
-    svc.delete_map("sim-00").unwrap();
-    assert!(svc.maps().is_empty());
-    assert!(matches!(svc.map("sim-00"), Err(Error::NotFound(_))));
-}
 
 #[test]
 fn a_map_keeps_the_parameters_it_was_made_with() {
@@ -113,7 +17,8 @@ fn a_map_keeps_the_parameters_it_was_made_with() {
     let dir = tempfile::tempdir().unwrap();
     {
         // a map from a build whose voxel was 1 m: written as that build would
-        let store = placemap::store::Store::open(dir.path()).unwrap();
+        let store = placemap::store::SledStore::open(dir.path()).unwrap();
+        use placemap::store::Store;
         let params = placemap::service::MapParams {
             voxel: 1.0,
             ..Default::default()

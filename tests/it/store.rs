@@ -1,15 +1,16 @@
-//! The sled store: records round-trip, survive a reopen, are durable when
-//! acknowledged, and old schemas migrate while newer ones are refused.
+//! The sled store's own: durable when acknowledged through a kill, old
+//! schemas migrate while newer ones are refused, payload files. What both
+//! backends promise is in `conformance.rs`.
 
 use std::path::{Path, PathBuf};
 
 use placemap::cloud::PointCloud;
 use placemap::descriptor::{GlobalDescriptor, ScanContext};
 use placemap::error::Error;
-use placemap::store::{KeyframeRecord, QueryLogEntry, Store, schema_version};
+use placemap::store::{KeyframeRecord, QueryLogEntry, SledStore, Store, schema_version};
 
 /// A small keyframe made by the project's own code.
-fn keyframe(store: &Store, map: u64, session: u64, k: u64) -> KeyframeRecord {
+pub fn keyframe(store: &dyn Store, map: u64, session: u64, k: u64) -> KeyframeRecord {
     let points: Vec<[f32; 3]> = (0..400)
         .map(|i| {
             let a = i as f32 * 0.05 + k as f32;
@@ -63,74 +64,9 @@ fn copy_dir(from: &Path, to: &Path) {
 }
 
 #[test]
-fn maps_sessions_and_keyframes_survive_a_reopen() {
-    let dir = tempfile::tempdir().unwrap();
-    let (map_id, session_id, ids) = {
-        let store = Store::open(dir.path()).unwrap();
-        assert_eq!(store.version().unwrap(), schema_version());
-        let map = store.create_map("kitti-00", "hdl64", "").unwrap();
-        assert!(matches!(
-            store.create_map("kitti-00", "hdl64", ""),
-            Err(Error::AlreadyExists(_))
-        ));
-        assert!(matches!(
-            store.create_map("a/b", "hdl64", ""),
-            Err(Error::InvalidArgument(_))
-        ));
-        let s = store.create_session(map.id, "test").unwrap();
-        let mut ids = Vec::new();
-        for k in 0..3 {
-            let kf = keyframe(&store, map.id, s.id, k);
-            ids.push(kf.id);
-            let (after, digest) = store.add_keyframe(&kf).unwrap();
-            assert_eq!(after.keyframes, k + 1);
-            // the digest it answers is the stored bytes' own
-            assert_eq!(digest, store.keyframe_digest(map.id, kf.id).unwrap());
-        }
-        assert!(!store.session(map.id, s.id).unwrap().complete);
-        store.complete_session(map.id, s.id).unwrap();
-        // a complete session takes no more keyframes
-        let late = keyframe(&store, map.id, s.id, 9);
-        assert!(matches!(
-            store.add_keyframe(&late),
-            Err(Error::InvalidArgument(_))
-        ));
-        // nor does a session that does not exist
-        let stray = keyframe(&store, map.id, 12345, 9);
-        assert!(matches!(
-            store.add_keyframe(&stray),
-            Err(Error::NotFound(_))
-        ));
-        (map.id, s.id, ids)
-    };
-    // a fresh handle: everything acknowledged is there
-    let store = Store::open(dir.path()).unwrap();
-    let maps = store.maps().unwrap();
-    assert_eq!(maps.len(), 1);
-    assert_eq!(maps[0].name, "kitti-00");
-    let s = store.session(map_id, session_id).unwrap();
-    assert!(s.complete);
-    assert_eq!(s.keyframes, 3);
-    assert_eq!(store.session_keyframes(map_id, session_id).unwrap(), ids);
-    let kfs: Vec<KeyframeRecord> = store.keyframes(map_id).map(|k| k.unwrap()).collect();
-    assert_eq!(kfs.iter().map(|k| k.id).collect::<Vec<_>>(), ids);
-    assert_eq!(kfs[1], store.keyframe(map_id, ids[1]).unwrap());
-    assert_eq!(kfs[2].pose[3], 2.0);
-    // deleting the map takes its sessions and keyframes with it
-    store.delete_map("kitti-00").unwrap();
-    assert!(matches!(store.map("kitti-00"), Err(Error::NotFound(_))));
-    assert!(store.sessions(map_id).unwrap().is_empty());
-    assert_eq!(store.keyframes(map_id).count(), 0);
-    assert!(matches!(
-        store.delete_map("kitti-00"),
-        Err(Error::NotFound(_))
-    ));
-}
-
-#[test]
 fn the_query_log_is_bounded_and_pages_newest_first() {
     let dir = tempfile::tempdir().unwrap();
-    let mut store = Store::open(dir.path()).unwrap();
+    let mut store = SledStore::open(dir.path()).unwrap();
     store.query_log_cap = 5;
     for i in 0..8 {
         store
@@ -167,7 +103,7 @@ fn a_store_from_a_newer_build_is_refused_untouched() {
             .unwrap();
         db.flush().unwrap();
     }
-    match Store::open(dir.path()) {
+    match SledStore::open(dir.path()) {
         Err(Error::SchemaTooNew {
             found, supported, ..
         }) => {
@@ -193,14 +129,14 @@ fn a_schema_1_store_migrates_and_keeps_its_data() {
     copy_dir(&fixture_v1(), dir.path());
     // the digests as schema 1 stored them, before any migration
     let before: Vec<String> = {
-        let old = Store::open_at_version(dir.path(), 1).unwrap();
+        let old = SledStore::open_at_version(dir.path(), 1).unwrap();
         let m = old.map("fixture").unwrap();
         let ids: Vec<u64> = old.keyframes(m.id).map(|k| k.unwrap().id).collect();
         ids.iter()
             .map(|&id| old.keyframe_digest(m.id, id).unwrap())
             .collect()
     };
-    let store = Store::open(dir.path()).unwrap();
+    let store = SledStore::open(dir.path()).unwrap();
     assert_eq!(store.version().unwrap(), schema_version());
     let map = store.map("fixture").unwrap();
     let sessions = store.sessions(map.id).unwrap();
@@ -215,7 +151,7 @@ fn a_schema_1_store_migrates_and_keeps_its_data() {
     );
     // migration 3 placed every stored keyframe for the index rebuild, and
     // 3 or 6 wrote beside it the digest of its stored bytes
-    let placed: Vec<_> = store.placed(map.id).map(|p| p.unwrap()).collect();
+    let placed: Vec<_> = store.placed_iter(map.id).map(|p| p.unwrap()).collect();
     let full: Vec<_> = store
         .keyframes(map.id)
         .map(|k| {
@@ -243,7 +179,7 @@ fn a_schema_1_store_migrates_and_keeps_its_data() {
     let (_, digest) = store.add_keyframe(&kf).unwrap();
     assert_eq!(store.session_keyframes(map.id, s.id).unwrap(), [kf.id]);
     assert_eq!(
-        store.placed(map.id).last().unwrap().unwrap(),
+        store.placed_iter(map.id).last().unwrap().unwrap(),
         kf.placed(Some(digest))
     );
 }
@@ -256,7 +192,7 @@ fn a_schema_1_store_migrates_and_keeps_its_data() {
 fn make_the_schema_1_fixture() {
     let path = fixture_v1();
     let _ = std::fs::remove_dir_all(&path);
-    let store = Store::open_at_version(&path, 1).unwrap();
+    let store = SledStore::open_at_version(&path, 1).unwrap();
     assert_eq!(store.version().unwrap(), 1);
     let map = store.create_map("fixture", "hdl64", "").unwrap();
     let s = store.create_session(map.id, "fixture").unwrap();
@@ -278,7 +214,7 @@ fn child_writes_keyframes_until_killed() {
         return;
     };
     use std::io::Write;
-    let store = Store::open(Path::new(&dir)).unwrap();
+    let store = SledStore::open(Path::new(&dir)).unwrap();
     let map = store.create_map("crash", "hdl64", "").unwrap();
     let s = store.create_session(map.id, "child").unwrap();
     let mut out = std::io::stdout().lock();
@@ -322,7 +258,7 @@ fn acknowledged_keyframes_survive_a_kill() {
     child.kill().unwrap();
     child.wait().unwrap();
     assert_eq!(acked.len(), 25, "the child stopped early");
-    let store = Store::open(dir.path()).unwrap();
+    let store = SledStore::open(dir.path()).unwrap();
     let map = store.map("crash").unwrap();
     let stored: std::collections::HashSet<u64> =
         store.keyframes(map.id).map(|k| k.unwrap().id).collect();
@@ -355,7 +291,7 @@ fn a_stored_keyframe_relocalizes_as_the_scan_it_came_from() {
     let qa = reloc.prepare(&query, &mut g).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let (map, kf_id) = {
-        let store = Store::open(dir.path()).unwrap();
+        let store = SledStore::open(dir.path()).unwrap();
         let map = store.create_map("real", "hdl64", "").unwrap();
         let s = store.create_session(map.id, "kitti 00").unwrap();
         let meta = KeyframeMeta {
@@ -370,7 +306,7 @@ fn a_stored_keyframe_relocalizes_as_the_scan_it_came_from() {
         store.add_keyframe(&kf).unwrap();
         (map.id, kf.id)
     };
-    let store = Store::open(dir.path()).unwrap();
+    let store = SledStore::open(dir.path()).unwrap();
     let back = PreparedScan::from_keyframe(&store.keyframe(map, kf_id).unwrap()).unwrap();
     let (direct, _) = reloc.relocalize(&qa, &[&tb]).unwrap();
     let (stored, _) = reloc.relocalize(&qa, &[&back]).unwrap();
@@ -430,7 +366,7 @@ fn query_log_entries_of_version_1_still_read() {
 fn payload_files_are_named_by_records_and_orphans_are_swept() {
     let dir = tempfile::tempdir().unwrap();
     let (map, ids) = {
-        let store = Store::open(dir.path()).unwrap();
+        let store = SledStore::open(dir.path()).unwrap();
         let m = store.create_map("m", "hdl64", "").unwrap();
         let s = store.create_session(m.id, "t").unwrap();
         let mut ids = Vec::new();
@@ -451,7 +387,7 @@ fn payload_files_are_named_by_records_and_orphans_are_swept() {
     std::fs::write(files.join(format!("{:016x}", 999_999)), b"orphan").unwrap();
     std::fs::write(files.join("00000000000003e7.tmp"), b"half").unwrap();
     std::fs::remove_file(files.join(format!("{:016x}", ids[2]))).unwrap();
-    let store = Store::open(dir.path()).unwrap();
+    let store = SledStore::open(dir.path()).unwrap();
     assert_eq!(std::fs::read_dir(&files).unwrap().count(), 2);
     assert!(store.keyframe(map, ids[0]).is_ok());
     let e = store.keyframe(map, ids[2]).unwrap_err().to_string();
@@ -469,7 +405,7 @@ fn maps_from_before_ring_keep_scan_context_and_answer() {
     copy_dir(&fixture_v1(), dir.path());
     {
         // a map as schema 4 stored it: Scan Context's table, no `kind`
-        let old = Store::open_at_version(dir.path(), 4).unwrap();
+        let old = SledStore::open_at_version(dir.path(), 4).unwrap();
         let params = "voxel = 0.5\nkeypoints = 1024\nupright_context = true\n\n\
                       [descriptor]\nrings = 20\nsectors = 60\nmax_range = 80.0\n\
                       sensor_height = 1.73\nsearch_radius = 3\nfull_search = false\n\
@@ -487,7 +423,7 @@ fn maps_from_before_ring_keep_scan_context_and_answer() {
     }
     // migration 5 wrote the kind into the stored parameters
     drop(svc);
-    let store = Store::open(dir.path()).unwrap();
+    let store = SledStore::open(dir.path()).unwrap();
     let stored = store.map("tabled").unwrap().params;
     assert!(stored.contains("kind = \"scan-context\""), "{stored}");
     assert!(store.map("fixture").unwrap().params.is_empty());
@@ -501,7 +437,7 @@ fn maps_from_before_ring_keep_scan_context_and_answer() {
         DescriptorParams::ScanContext(_)
     ));
     let probe = keyframe(
-        &Store::open(tempfile::tempdir().unwrap().path()).unwrap(),
+        &SledStore::open(tempfile::tempdir().unwrap().path()).unwrap(),
         1,
         1,
         1,

@@ -3,6 +3,7 @@
 
 use std::path::PathBuf;
 
+pub mod postgres;
 pub mod server;
 
 /// The shared real-data folder (`../shared/data` from the project root).

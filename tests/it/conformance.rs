@@ -1,0 +1,468 @@
+//! What both stores promise, checked on each: one suite, run once on sled
+//! and once on a real PostgreSQL (a throwaway cluster, see
+//! `common/postgres.rs`), so the backends cannot drift apart. Each case is
+//! a plain function of a [`Backend`]; `conformance!` makes a test of it
+//! per backend (`conformance::sled::…`, `conformance::postgres::…`).
+
+use std::sync::Arc;
+
+use crate::common;
+use crate::store::keyframe;
+
+use placemap::error::Error;
+use placemap::pose::Pose;
+use placemap::service::{MapService, Paging, ServiceConfig};
+use placemap::sim::{LidarModel, SensorPreset, Simulator};
+use placemap::store::{KeyframeRecord, PgStore, QueryLogEntry, SledStore, Store, StoreConfig};
+
+/// One store to run a case on. sled lets one handle at a time open its
+/// folder, so a case drops its handle before it asks for another.
+pub enum Backend {
+    Sled(tempfile::TempDir),
+    Postgres(String),
+}
+
+impl Backend {
+    pub fn sled() -> Option<Backend> {
+        Some(Backend::Sled(tempfile::tempdir().unwrap()))
+    }
+
+    /// A fresh database on the shared cluster (None: skipped, outside CI).
+    pub fn postgres() -> Option<Backend> {
+        common::postgres::database().map(Backend::Postgres)
+    }
+
+    pub fn config(url: &str) -> StoreConfig {
+        StoreConfig {
+            url: Some(url.to_string()),
+            ..Default::default()
+        }
+    }
+
+    /// A new handle on the same store.
+    pub fn store(&self) -> Arc<dyn Store> {
+        match self {
+            Backend::Sled(d) => Arc::new(SledStore::open(d.path()).unwrap()),
+            Backend::Postgres(url) => Arc::new(PgStore::open(&Backend::config(url)).unwrap()),
+        }
+    }
+
+    /// A service over a new handle, its indexes rebuilt from the store.
+    pub fn service(&self) -> MapService {
+        self.service_with(&ServiceConfig::default())
+    }
+
+    pub fn service_with(&self, config: &ServiceConfig) -> MapService {
+        MapService::open_store(self.store(), config).unwrap()
+    }
+}
+
+macro_rules! conformance {
+    ($($case:ident),* $(,)?) => {
+        mod sled {
+            $( #[test] fn $case() { super::$case(&super::Backend::sled().unwrap()) } )*
+        }
+        mod postgres {
+            $( #[test] fn $case() {
+                if let Some(b) = super::Backend::postgres() { super::$case(&b) }
+            } )*
+        }
+    };
+}
+
+conformance!(
+    maps_sessions_and_keyframes_survive_a_reopen,
+    ingest_query_relocalize_and_restart,
+    a_session_completing_while_keyframes_arrive_counts_every_one,
+    listings_page_by_cursor_and_digests_verify,
+    an_incomplete_session_is_never_indexed,
+    the_query_log_pages_newest_first,
+    service_maps_serves_only_the_maps_its_globs_match,
+);
+
+fn pose_error(a: &[f64; 12], b: &Pose) -> (f64, f64) {
+    let e = b.inverse() * Pose::from_kitti(a);
+    (e.rotation_angle_deg(), e.translation().norm())
+}
+
+/// A small cloud the whole pipeline takes (ground, a wall, a post), seeded.
+fn small_cloud(seed: u64) -> placemap::PointCloud {
+    let mut rng = placemap::rng::Rng::new(seed);
+    let mut points = Vec::new();
+    for _ in 0..6000 {
+        let (x, y) = (rng.range(-20.0, 20.0), rng.range(-20.0, 20.0));
+        points.push([x, y, -1.7]);
+    }
+    for _ in 0..3000 {
+        let (x, z) = (rng.range(-15.0, 15.0), rng.range(-1.7, 2.3));
+        points.push([x, 8.0 + x * 0.1, z]);
+    }
+    for _ in 0..1000 {
+        let (a, z) = (rng.range(0.0, 6.3), rng.range(-1.7, 3.3));
+        points.push([-6.0 + 0.3 * a.cos(), 3.0 + 0.3 * a.sin(), z]);
+    }
+    placemap::PointCloud::from_points(points)
+}
+
+fn maps_sessions_and_keyframes_survive_a_reopen(b: &Backend) {
+    let (map_id, session_id, ids) = {
+        let store = b.store();
+        let map = store.create_map("kitti-00", "hdl64", "").unwrap();
+        assert!(matches!(
+            store.create_map("kitti-00", "hdl64", ""),
+            Err(Error::AlreadyExists(_))
+        ));
+        assert!(matches!(
+            store.create_map("a/b", "hdl64", ""),
+            Err(Error::InvalidArgument(_))
+        ));
+        let s = store.create_session(map.id, "test").unwrap();
+        let mut ids = Vec::new();
+        for k in 0..3 {
+            let kf = keyframe(store.as_ref(), map.id, s.id, k);
+            ids.push(kf.id);
+            let (after, digest) = store.add_keyframe(&kf).unwrap();
+            assert_eq!(after.keyframes, k + 1);
+            // the digest it answers is the stored bytes' own
+            assert_eq!(digest, store.keyframe_digest(map.id, kf.id).unwrap());
+        }
+        assert!(!store.session(map.id, s.id).unwrap().complete);
+        store.complete_session(map.id, s.id).unwrap();
+        // a complete session takes no more keyframes
+        let late = keyframe(store.as_ref(), map.id, s.id, 9);
+        assert!(matches!(
+            store.add_keyframe(&late),
+            Err(Error::InvalidArgument(_))
+        ));
+        // nor does a session that does not exist
+        let stray = keyframe(store.as_ref(), map.id, 12345, 9);
+        assert!(matches!(
+            store.add_keyframe(&stray),
+            Err(Error::NotFound(_))
+        ));
+        (map.id, s.id, ids)
+    };
+    // a fresh handle: everything acknowledged is there
+    let store = b.store();
+    let maps = store.maps().unwrap();
+    assert_eq!(maps.len(), 1);
+    assert_eq!(maps[0].name, "kitti-00");
+    let s = store.session(map_id, session_id).unwrap();
+    assert!(s.complete);
+    assert_eq!(s.keyframes, 3);
+    assert_eq!(store.session_keyframes(map_id, session_id).unwrap(), ids);
+    let kfs: Vec<KeyframeRecord> = store
+        .placed(map_id)
+        .unwrap()
+        .iter()
+        .map(|p| store.keyframe(map_id, p.id).unwrap())
+        .collect();
+    assert_eq!(kfs.iter().map(|k| k.id).collect::<Vec<_>>(), ids);
+    assert_eq!(kfs[1], store.keyframe(map_id, ids[1]).unwrap());
+    assert_eq!(kfs[2].pose[3], 2.0);
+    // deleting the map takes its sessions and keyframes with it
+    store.delete_map("kitti-00").unwrap();
+    assert!(matches!(store.map("kitti-00"), Err(Error::NotFound(_))));
+    assert!(store.sessions(map_id).unwrap().is_empty());
+    assert!(store.placed(map_id).unwrap().is_empty());
+    assert!(matches!(
+        store.keyframe(map_id, ids[0]),
+        Err(Error::NotFound(_))
+    ));
+    assert!(matches!(
+        store.delete_map("kitti-00"),
+        Err(Error::NotFound(_))
+    ));
+}
+
+fn ingest_query_relocalize_and_restart(b: &Backend) {
+    let Some(data) = common::shared_data() else {
+        return;
+    };
+    let t = common::kitti_lidar_poses(&data, "00");
+    let sim = Simulator::new(&t, LidarModel::preset(SensorPreset::Hdl64), 0, false);
+    let scan = |i: usize| {
+        let pose = sim.render_pose(&t.poses[i]);
+        (pose, sim.scan(&pose, t.time(i), i as u64).cloud)
+    };
+    let held_out = 62;
+    let truth = scan(held_out).0;
+    let first_answer = {
+        let svc = b.service();
+        svc.create_map("sim-00", "hdl64").unwrap();
+        assert!(matches!(
+            svc.create_map("sim-00", "hdl64"),
+            Err(Error::AlreadyExists(_))
+        ));
+        assert!(matches!(
+            svc.create_map("other", "velodyne-9000"),
+            Err(Error::InvalidArgument(_))
+        ));
+        let s = svc.start_session("sim-00", "test").unwrap();
+        let mut ids = Vec::new();
+        for i in (0..=120).step_by(10) {
+            let (pose, cloud) = scan(i);
+            ids.push(
+                svc.add_keyframe("sim-00", s.id, &cloud, pose, t.time(i))
+                    .unwrap()
+                    .id,
+            );
+        }
+        // nothing is indexed until the session completes
+        assert_eq!(svc.map("sim-00").unwrap().indexed_keyframes, 0);
+        let (_, q) = scan(held_out);
+        assert!(matches!(
+            svc.relocalize("sim-00", &q, Some(3)),
+            Err(Error::NotFound(_))
+        ));
+        svc.complete_session("sim-00", s.id).unwrap();
+        assert_eq!(svc.map("sim-00").unwrap().indexed_keyframes, ids.len());
+        // bad k, unknown map
+        assert!(matches!(
+            svc.query("sim-00", &q, Some(0)),
+            Err(Error::InvalidArgument(_))
+        ));
+        assert!(matches!(
+            svc.query("sim-00", &q, Some(10_000)),
+            Err(Error::InvalidArgument(_))
+        ));
+        assert!(matches!(
+            svc.query("nope", &q, Some(3)),
+            Err(Error::NotFound(_))
+        ));
+        // the held-out scan sits between keyframes 60 and 70
+        let found = svc.query("sim-00", &q, Some(3)).unwrap();
+        assert_eq!(found.len(), 3);
+        assert!(
+            found[..2]
+                .iter()
+                .any(|c| c.keyframe == ids[6] || c.keyframe == ids[7]),
+            "{found:?}"
+        );
+        let r = svc.relocalize("sim-00", &q, Some(3)).unwrap();
+        let (rot, te) = pose_error(&r.pose, &truth);
+        assert!(rot < 1.0 && te < 0.3, "{rot}° {te} m: {r:?}");
+        assert!(r.confidence > 0.5, "{r:?}");
+        assert_eq!(r.alternatives.len(), 2);
+        r
+    };
+    // a restart: the index comes back from the store, and so does the answer
+    let svc = b.service();
+    assert_eq!(svc.opened.1, 13);
+    let maps = svc.maps();
+    assert_eq!(maps.len(), 1);
+    assert_eq!(maps[0].indexed_keyframes, 13);
+    assert!(svc.sessions("sim-00").unwrap()[0].complete);
+    let (_, q) = scan(held_out);
+    let r = svc.relocalize("sim-00", &q, Some(3)).unwrap();
+    assert_eq!(r.keyframe, first_answer.keyframe);
+    let (rot, te) = pose_error(&r.pose, &truth);
+    assert!(rot < 1.0 && te < 0.3, "after restart: {rot}° {te} m");
+    svc.delete_map("sim-00").unwrap();
+    assert!(svc.maps().is_empty());
+    assert!(matches!(svc.map("sim-00"), Err(Error::NotFound(_))));
+}
+
+fn a_session_completing_while_keyframes_arrive_counts_every_one(b: &Backend) {
+    let store = b.store();
+    let map = store.create_map("m", "hdl64", "").unwrap();
+    let record = |store: &dyn Store, session: u64| KeyframeRecord {
+        id: store.next_id().unwrap(),
+        map: map.id,
+        session,
+        pose: Pose::identity().to_kitti(),
+        time: 0.0,
+        descriptor: Default::default(),
+        keypoints: vec![[0.0; 3]],
+        features: vec![1.0],
+        dim: 1,
+        ground_prob: vec![0.0],
+        cloud: vec![[0.0; 3]],
+        normals: vec![[0.0, 0.0, 1.0]],
+        global: Vec::new(),
+        ring: None,
+    };
+    for trial in 0..30 {
+        let s = store.create_session(map.id, "race").unwrap();
+        let adders: Vec<_> = (0..3)
+            .map(|_| {
+                let store = store.clone();
+                let kf = (0..4)
+                    .map(|_| record(store.as_ref(), s.id))
+                    .collect::<Vec<_>>();
+                std::thread::spawn(move || {
+                    kf.iter()
+                        .filter(|kf| store.add_keyframe(kf).is_ok())
+                        .count() as u64
+                })
+            })
+            .collect();
+        std::thread::sleep(std::time::Duration::from_micros(200 * (trial % 5)));
+        let completed = store.complete_session(map.id, s.id).unwrap();
+        let acked: u64 = adders.into_iter().map(|t| t.join().unwrap()).sum();
+        let now = store.session(map.id, s.id).unwrap();
+        let listed = store.session_keyframes(map.id, s.id).unwrap().len() as u64;
+        assert!(now.complete, "trial {trial}");
+        assert_eq!(now.keyframes, acked, "trial {trial}: the count lost an add");
+        assert_eq!(listed, acked, "trial {trial}");
+        assert!(completed.keyframes <= acked, "trial {trial}");
+        // a keyframe for a complete session is refused, not counted
+        let late = store.add_keyframe(&record(store.as_ref(), s.id));
+        assert!(matches!(late, Err(Error::InvalidArgument(_))), "{late:?}");
+    }
+}
+
+fn listings_page_by_cursor_and_digests_verify(b: &Backend) {
+    let svc = b.service();
+    svc.create_map("m", "hdl64").unwrap();
+    let mut sessions = Vec::new();
+    let mut acked = Vec::new();
+    for s in 0..3 {
+        let session = svc.start_session("m", "test").unwrap();
+        for k in 0..3 {
+            let cloud = small_cloud(s * 10 + k);
+            let pose = Pose::from_parts(
+                nalgebra::Vector3::new(k as f64, s as f64, 0.0),
+                nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.0, 0.1 * k as f64),
+            );
+            acked.push(
+                svc.add_keyframe("m", session.id, &cloud, pose, k as f64)
+                    .unwrap(),
+            );
+        }
+        sessions.push(session.id);
+    }
+    let page = |cursor: Option<String>| Paging {
+        cursor,
+        limit: Some(2),
+    };
+    let first = svc.sessions_page("m", &page(None)).unwrap();
+    assert_eq!(
+        first.items.iter().map(|s| s.id).collect::<Vec<_>>(),
+        sessions[..2]
+    );
+    let rest = svc
+        .sessions_page("m", &page(first.next_cursor.clone()))
+        .unwrap();
+    assert_eq!(
+        rest.items.iter().map(|s| s.id).collect::<Vec<_>>(),
+        sessions[2..]
+    );
+    assert!(rest.next_cursor.is_none());
+    let kfs = svc
+        .session_keyframes("m", sessions[1], &page(None), true)
+        .unwrap();
+    assert_eq!(kfs.items.len(), 2);
+    let more = svc
+        .session_keyframes("m", sessions[1], &page(kfs.next_cursor.clone()), true)
+        .unwrap();
+    let listed: Vec<_> = kfs.items.iter().chain(&more.items).collect();
+    for (entry, added) in listed.iter().zip(&acked[3..6]) {
+        assert_eq!(entry.id, added.id);
+        assert_eq!(entry.digest, added.digest, "the digest acknowledged");
+        assert_eq!(
+            entry.verified,
+            Some(true),
+            "re-hashed from the bytes read now"
+        );
+        assert!(!entry.indexed, "the session is not complete");
+    }
+    let one = svc.keyframe_with("m", acked[4].id, true).unwrap();
+    assert_eq!(
+        (one.digest.as_str(), one.verified),
+        (acked[4].digest.as_str(), Some(true))
+    );
+    let maps = svc.maps_page(&page(None)).unwrap();
+    assert_eq!(maps.items.len(), 1);
+    assert!(matches!(
+        svc.session_keyframes("m", 999_999, &page(None), false),
+        Err(Error::NotFound(_))
+    ));
+}
+
+fn an_incomplete_session_is_never_indexed(b: &Backend) {
+    let (done, open) = {
+        let svc = b.service();
+        svc.create_map("m", "hdl64").unwrap();
+        let add = |s: u64, k: u64| {
+            svc.add_keyframe("m", s, &small_cloud(k), Pose::identity(), 0.0)
+                .unwrap()
+                .id
+        };
+        let done = svc.start_session("m", "done").unwrap().id;
+        let open = svc.start_session("m", "broken upload").unwrap().id;
+        let ids = [add(done, 1), add(open, 2), add(done, 3)];
+        assert_eq!(svc.map("m").unwrap().indexed_keyframes, 0);
+        let s = svc.complete_session("m", done).unwrap();
+        assert_eq!((s.keyframes, s.complete), (2, true));
+        assert_eq!(svc.map("m").unwrap().indexed_keyframes, 2);
+        assert!(svc.keyframe("m", ids[0]).unwrap().indexed);
+        assert!(!svc.keyframe("m", ids[1]).unwrap().indexed);
+        (done, open)
+    };
+    // a restart (another replica, for postgres) rebuilds the same
+    let svc = b.service();
+    assert_eq!(svc.map("m").unwrap().indexed_keyframes, 2);
+    let sessions = svc.sessions("m").unwrap();
+    let state: Vec<(u64, bool, u64)> = sessions
+        .iter()
+        .map(|s| (s.id, s.complete, s.keyframes))
+        .collect();
+    assert_eq!(state, [(done, true, 2), (open, false, 1)]);
+    svc.delete_map("m").unwrap();
+    assert!(matches!(svc.map("m"), Err(Error::NotFound(_))));
+    drop(svc);
+    assert!(b.service().maps().is_empty());
+}
+
+fn the_query_log_pages_newest_first(b: &Backend) {
+    let store = b.store();
+    for i in 0..8 {
+        store
+            .log_query(QueryLogEntry {
+                seq: 0,
+                time: i as f64,
+                map: "m".into(),
+                kind: "query".into(),
+                k: 5,
+                best: Some((i, 0.1)),
+                ms: 1.0,
+                pose: None,
+            })
+            .unwrap();
+    }
+    let page = store.queries(None, 3).unwrap();
+    assert_eq!(
+        page.iter().map(|q| q.time).collect::<Vec<_>>(),
+        [7.0, 6.0, 5.0]
+    );
+    let next = store.queries(Some(page[2].seq), 3).unwrap();
+    assert_eq!(
+        next.iter().map(|q| q.time).collect::<Vec<_>>(),
+        [4.0, 3.0, 2.0]
+    );
+    assert!(page[0].seq > page[2].seq && page[2].seq > next[0].seq);
+}
+
+fn service_maps_serves_only_the_maps_its_globs_match(b: &Backend) {
+    {
+        let svc = b.service();
+        svc.create_map("eu-berlin", "hdl64").unwrap();
+        svc.create_map("us-austin", "hdl64").unwrap();
+    }
+    let eu = b.service_with(&ServiceConfig {
+        maps: vec!["eu-*".into()],
+        ..Default::default()
+    });
+    let names: Vec<String> = eu.maps().into_iter().map(|m| m.name).collect();
+    assert_eq!(names, ["eu-berlin"]);
+    match eu.map("us-austin") {
+        Err(Error::NotFound(why)) => assert!(why.contains("service.maps"), "{why}"),
+        other => panic!("{other:?}"),
+    }
+    assert!(matches!(
+        eu.create_map("us-denver", "hdl64"),
+        Err(Error::InvalidArgument(_))
+    ));
+    eu.create_map("eu-paris", "hdl64").unwrap();
+}
