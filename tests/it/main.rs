@@ -23,6 +23,7 @@ mod openapi;
 mod place_recognition;
 mod real_data;
 mod relocalize;
+mod replicas;
 mod ring;
 mod server;
 mod service;

@@ -350,7 +350,7 @@ async fn upload_query_relocalize_restart() {
 }
 
 /// A map with a few keyframes, over REST alone.
-fn small_map(server: &Server, drive: &Drive, name: &str) -> (Vec<u8>, Pose) {
+pub fn small_map(server: &Server, drive: &Drive, name: &str) -> (Vec<u8>, Pose) {
     let made = server.http(
         "POST",
         "/v1/maps",
