@@ -11,6 +11,11 @@
 //! - the index equals the store: a keyframe is indexed exactly when its
 //!   session is complete, and the map's index holds all of those;
 //! - everything present at the first start (a fixture) stays as it was.
+//!
+//! With `--store postgres://…` the killed server is one replica over that
+//! database, and a second replica runs beside it all along, never killed:
+//! after each restart its index must equal the store's too (it follows
+//! through the change feed, within 3 s).
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::net::SocketAddr;
@@ -34,6 +39,9 @@ pub struct CrashConfig {
     /// The store (made fresh, or a copy of `from`).
     pub data: PathBuf,
     pub from: Option<PathBuf>,
+    /// A PostgreSQL URL: the store is that database (its `crash` map is
+    /// dropped at the first start), with a replica beside the one killed.
+    pub store: Option<String>,
     pub kills: usize,
     pub clients: usize,
     pub seed: u64,
@@ -247,6 +255,64 @@ fn check(snap: &Snapshot, ledger: &Ledger, report: &mut CrashReport) {
     }
 }
 
+fn rest_addr(s: &Spawned) -> Result<SocketAddr> {
+    s.rest
+        .parse()
+        .map_err(|_| Error::Unavailable(format!("REST address {:?}", s.rest)))
+}
+
+/// The replica beside the killed one must index what the store says its
+/// complete sessions hold (the restarted replica's snapshot, checked
+/// against the ledger) within 3 s: it follows the change feed.
+fn check_beside(addr: SocketAddr, store: &Snapshot, report: &mut CrashReport) -> Result<()> {
+    let want: HashMap<&String, u64> = store
+        .indexed
+        .keys()
+        .map(|m| {
+            let complete: HashSet<u64> = store
+                .sessions
+                .iter()
+                .filter(|s| &s.0 == m && s.2)
+                .map(|s| s.1)
+                .collect();
+            let n = store
+                .keyframes
+                .iter()
+                .filter(|k| &k.0 == m && complete.contains(&k.1))
+                .count() as u64;
+            (m, n)
+        })
+        .collect();
+    let t = Instant::now();
+    loop {
+        let seen: HashMap<String, u64> = pages(addr, "/v1/maps", "maps")?
+            .iter()
+            .map(|m| {
+                (
+                    m["name"].as_str().unwrap_or_default().to_string(),
+                    m["indexed_keyframes"].as_u64().unwrap_or(0),
+                )
+            })
+            .collect();
+        let differs: Vec<String> = want
+            .iter()
+            .filter(|(m, n)| seen.get(m.as_str()) != Some(n))
+            .map(|(m, n)| format!("{m}: {:?} of {n}", seen.get(m.as_str())))
+            .collect();
+        if differs.is_empty() {
+            return Ok(());
+        }
+        if t.elapsed() > Duration::from_secs(3) {
+            report.violations.push(format!(
+                "the replica beside indexes otherwise than the store after 3 s: {}",
+                differs.join(", ")
+            ));
+            return Ok(());
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
 fn kill(s: &mut Spawned) {
     let _ = s.child.kill(); // SIGKILL on Unix
     let _ = s.child.wait();
@@ -313,18 +379,41 @@ pub fn run(c: &CrashConfig) -> Result<CrashReport> {
     if let Some(from) = &c.from {
         copy_dir(from, &c.data)?;
     }
+    std::fs::create_dir_all(&c.data).map_err(|e| Error::io(&c.data, e))?;
     let mut rng = Rng::new(c.seed);
     let mut report = CrashReport::default();
     let ledger = Arc::new(Mutex::new(Ledger::default()));
     let scans = Arc::new(c.scans.clone());
     let next_time = Arc::new(std::sync::atomic::AtomicU64::new(1));
-    let env: Vec<(String, String)> = vec![("RUST_LOG".into(), "error".into())];
+    let mut env: Vec<(String, String)> = vec![("RUST_LOG".into(), "error".into())];
+    if let Some(url) = &c.store {
+        env.push(("PLACEMAP_STORE".into(), url.clone()));
+    }
+    // the replica beside: its own (unused) folder, the same database
+    let beside_dir = c.data.join("beside");
+    let mut beside = match &c.store {
+        Some(_) => {
+            let mut s = spawn(&c.exe, &beside_dir, &env)?;
+            let addr = rest_addr(&s)?;
+            let gone = http(addr, "DELETE", &format!("/v1/maps/{MAP}"), None, b"")?;
+            if gone.status != 204 && gone.status != 404 {
+                kill(&mut s);
+                return Err(Error::Unavailable(format!(
+                    "dropping the earlier {MAP} map: {}",
+                    gone.status
+                )));
+            }
+            Some((s, addr))
+        }
+        None => None,
+    };
     let mut first = true;
     while report.kills < c.kills {
         // a kill during start-up (migrations at the first, index rebuilds
         // later) one time in four, and always first
         if first || rng.range(0.0, 1.0) < 0.25 {
             let mut child = serve_command(&c.exe, &c.data)
+                .envs(env.iter().map(|(k, v)| (k, v)))
                 .stdout(Stdio::null())
                 .stderr(Stdio::null())
                 .spawn()
@@ -340,11 +429,11 @@ pub fn run(c: &CrashConfig) -> Result<CrashReport> {
         let t = Instant::now();
         let mut server = spawn(&c.exe, &c.data, &env)?;
         report.restart_ms_max = report.restart_ms_max.max(t.elapsed().as_secs_f64() * 1e3);
-        let addr: SocketAddr = server
-            .rest
-            .parse()
-            .map_err(|_| Error::Unavailable(format!("REST address {:?}", server.rest)))?;
+        let addr = rest_addr(&server)?;
         let snap = snapshot(addr)?;
+        if let Some((_, b)) = &beside {
+            check_beside(*b, &snap, &mut report)?;
+        }
         {
             let mut l = lock(&ledger);
             if l.baseline.is_empty() {
@@ -393,14 +482,17 @@ pub fn run(c: &CrashConfig) -> Result<CrashReport> {
     }
     // the last word: a clean start, the invariants, a clean stop
     let mut server = spawn(&c.exe, &c.data, &env)?;
-    let addr: SocketAddr = server
-        .rest
-        .parse()
-        .map_err(|_| Error::Unavailable("REST address".into()))?;
+    let addr = rest_addr(&server)?;
     let snap = snapshot(addr)?;
+    if let Some((_, b)) = &beside {
+        check_beside(*b, &snap, &mut report)?;
+    }
     let l = lock(&ledger);
     check(&snap, &l, &mut report);
     kill(&mut server);
+    if let Some((s, _)) = &mut beside {
+        kill(s);
+    }
     let acked: HashSet<u64> = l.acked.keys().copied().collect();
     report.acknowledged_keyframes = acked.len();
     report.durable_unacknowledged = snap
@@ -436,6 +528,7 @@ pub fn command(
     scans: &Path,
     from: Option<PathBuf>,
     data: PathBuf,
+    store: Option<String>,
     json: bool,
 ) -> Result<()> {
     let exe = std::env::current_exe().map_err(|e| Error::io(Path::new("placemap"), e))?;
@@ -443,6 +536,7 @@ pub fn command(
         exe,
         data,
         from,
+        store,
         kills,
         clients,
         seed,

@@ -156,6 +156,10 @@ pub enum Command {
         /// The store the server uses (made afresh).
         #[arg(long, default_value = "placemap-crashtest")]
         data: PathBuf,
+        /// A PostgreSQL URL: kill a replica over that database instead,
+        /// with a second replica beside it whose index is checked too.
+        #[arg(long)]
+        store: Option<String>,
         #[arg(long)]
         json: bool,
     },
@@ -339,8 +343,11 @@ pub fn run(cli: Cli) -> Result<()> {
             scans,
             from,
             data,
+            store,
             json,
-        } => crate::bench::crashtest::command(kills, clients, seed, &scans, from, data, json),
+        } => {
+            crate::bench::crashtest::command(kills, clients, seed, &scans, from, data, store, json)
+        }
         Command::Ingest {
             dataset,
             map,
