@@ -521,27 +521,7 @@ fn copy_dir(from: &Path, to: &Path) -> Result<()> {
 }
 
 /// `placemap crashtest`: the harness, run from the command line.
-pub fn command(
-    kills: usize,
-    clients: usize,
-    seed: u64,
-    scans: &Path,
-    from: Option<PathBuf>,
-    data: PathBuf,
-    store: Option<String>,
-    json: bool,
-) -> Result<()> {
-    let exe = std::env::current_exe().map_err(|e| Error::io(Path::new("placemap"), e))?;
-    let config = CrashConfig {
-        exe,
-        data,
-        from,
-        store,
-        kills,
-        clients,
-        seed,
-        scans: crashtest_scans(scans)?,
-    };
+pub fn command(config: CrashConfig, json: bool) -> Result<()> {
     let r = run(&config)?;
     if json {
         println!("{}", serde_json::to_string_pretty(&r).unwrap_or_default());

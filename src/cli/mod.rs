@@ -345,9 +345,20 @@ pub fn run(cli: Cli) -> Result<()> {
             data,
             store,
             json,
-        } => {
-            crate::bench::crashtest::command(kills, clients, seed, &scans, from, data, store, json)
-        }
+        } => crate::bench::crashtest::command(
+            crate::bench::crashtest::CrashConfig {
+                exe: std::env::current_exe()
+                    .map_err(|e| Error::io(std::path::Path::new("placemap"), e))?,
+                data,
+                from,
+                store,
+                kills,
+                clients,
+                seed,
+                scans: crate::bench::crashtest::crashtest_scans(&scans)?,
+            },
+            json,
+        ),
         Command::Ingest {
             dataset,
             map,
