@@ -9,9 +9,9 @@ fn file(p: &str) -> String {
     std::fs::read_to_string(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(p)).unwrap()
 }
 
-#[test]
-fn the_configmap_toml_is_a_server_config() {
-    let yaml = file("deploy/k8s/configmap.yaml");
+/// The TOML in a manifest's `placemap.toml: |`, as a `ServerConfig`.
+fn configmap_config(path: &str) -> placemap::server::ServerConfig {
+    let yaml = file(path);
     let start = yaml.find("placemap.toml: |").unwrap();
     let body: Vec<&str> = yaml[start..]
         .lines()
@@ -22,16 +22,33 @@ fn the_configmap_toml_is_a_server_config() {
     let dir = tempfile::tempdir().unwrap();
     let toml = dir.path().join("placemap.toml");
     std::fs::write(&toml, body.join("\n")).unwrap();
-    let c = placemap::server::ServerConfig::load(Some(&toml), |_| None).unwrap();
+    placemap::server::ServerConfig::load(Some(&toml), |_| None).unwrap()
+}
+
+#[test]
+fn the_configmap_toml_is_a_server_config() {
+    let c = configmap_config("deploy/k8s/configmap.yaml");
     assert_eq!(c.data, PathBuf::from("/data"));
     assert_eq!(c.rest_addr.port(), 8080);
     assert_eq!(c.grpc_addr.port(), 50051);
 }
 
 #[test]
+fn the_replicated_configmap_is_a_server_config_over_postgres() {
+    let c = configmap_config("deploy/k8s/replicated/deployment.yaml");
+    assert_eq!(c.store.cache_mib, 1024);
+    assert_eq!(c.rest_addr.port(), 8080);
+    // the URL is the Secret's, through the environment
+    let env = file("deploy/k8s/replicated/deployment.yaml");
+    assert!(env.contains("name: PLACEMAP_STORE\n"));
+}
+
+#[test]
 fn every_placemap_variable_set_is_read() {
     for f in [
         "Dockerfile",
+        "deploy/k8s/replicated/deployment.yaml",
+        "deploy/compose-replicated.yml",
         "deploy/k8s/statefulset.yaml",
         "deploy/docker-compose.yml",
         "deploy/placemap.service",
