@@ -36,6 +36,13 @@ pub struct LoadConfig {
     pub server_env: Vec<(String, String)>,
     /// Where the simulated datasets go (kept, so reruns skip simulating).
     pub work: PathBuf,
+    /// A PostgreSQL URL: the servers keep their maps there (its `bench`
+    /// map is dropped first), not in sled.
+    pub store: Option<String>,
+    /// Servers over that one database, the clients spread over them in
+    /// turn; the first ingests the map, the others start after it and
+    /// load it (their catch-up).
+    pub replicas: usize,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -202,7 +209,21 @@ struct Setup {
     rt: tokio::runtime::Runtime,
     exe: PathBuf,
     server: Spawned,
+    /// Servers past the first (replicas over a database).
+    others: Vec<Spawned>,
     ingest: crate::client::IngestReport,
+    /// Each other replica's start, from launch to listening with the map
+    /// loaded (s).
+    catch_up_s: Vec<f64>,
+}
+
+/// The servers' settings: `server_env`, and the database when there is one.
+fn server_env(c: &LoadConfig) -> Vec<(String, String)> {
+    let mut env = c.server_env.clone();
+    if let Some(url) = &c.store {
+        env.push(("PLACEMAP_STORE".into(), url.clone()));
+    }
+    env
 }
 
 fn setup(c: &LoadConfig) -> Result<Setup> {
@@ -235,7 +256,21 @@ fn setup(c: &LoadConfig) -> Result<Setup> {
         .map_err(|e| Error::Unavailable(format!("runtime: {e}")))?;
     let exe =
         std::env::current_exe().map_err(|e| Error::Unavailable(format!("this binary: {e}")))?;
-    let server = spawn(&exe, &store, &c.server_env)?;
+    if c.replicas > 1 && c.store.is_none() {
+        return Err(Error::InvalidArgument(
+            "--replicas above 1 needs --store postgres://…: sled has one writer".into(),
+        ));
+    }
+    let env = server_env(c);
+    let server = spawn(&exe, &store.join("replica-0"), &env)?;
+    if c.store.is_some() {
+        let gone = http_get_method(&server.rest, "DELETE", "/v1/maps/bench");
+        if !matches!(gone, Some(204) | Some(404)) {
+            return Err(Error::Unavailable(format!(
+                "dropping the database's earlier bench map: {gone:?}"
+            )));
+        }
+    }
     let ingest = rt.block_on(upload_dataset(IngestArgs {
         dataset: &map_ds.dir,
         map: "bench",
@@ -251,20 +286,36 @@ fn setup(c: &LoadConfig) -> Result<Setup> {
         "ingested {} keyframes at {:.1}/s",
         ingest.keyframes, ingest.keyframes_per_second
     );
+    let mut others = Vec::new();
+    let mut catch_up_s = Vec::new();
+    for i in 1..c.replicas.max(1) {
+        let s = spawn(&exe, &store.join(format!("replica-{i}")), &env)?;
+        eprintln!(
+            "replica {i} listening with the map loaded after {:.2} s",
+            s.startup_s
+        );
+        catch_up_s.push(s.startup_s);
+        others.push(s);
+    }
     Ok(Setup {
         queries,
         store,
         rt,
         exe,
         server,
+        others,
         ingest,
+        catch_up_s,
     })
 }
 
 /// `bench load`: the map, then `clients` mixed clients for `seconds`.
 pub fn run_mixed(c: &LoadConfig, clients: usize, seconds: f64) -> Result<MixedReport> {
     let s = setup(c)?;
-    let remote = Remote::new(s.server.grpc.clone());
+    let remotes: Vec<Remote> = std::iter::once(&s.server)
+        .chain(&s.others)
+        .map(|r| Remote::new(r.grpc.clone()))
+        .collect();
     let config = MixedConfig {
         clients,
         seconds,
@@ -272,10 +323,16 @@ pub fn run_mixed(c: &LoadConfig, clients: usize, seconds: f64) -> Result<MixedRe
         scans: s.queries.clone(),
         k: c.k,
     };
-    let r = s.rt.block_on(mixed(&remote, s.server.child.id(), &config));
+    let r = s.rt.block_on(mixed(&remotes, s.server.child.id(), &config));
     drop(s.server);
+    drop(s.others);
     let _ = std::fs::remove_dir_all(&s.store);
-    r
+    let mut r = r?;
+    r.replicas = remotes.len();
+    r.ingest_keyframes = s.ingest.keyframes;
+    r.ingest_keyframes_per_second = s.ingest.keyframes_per_second;
+    r.replica_catch_up_s = s.catch_up_s;
+    Ok(r)
 }
 
 /// Runs the whole benchmark.
@@ -286,11 +343,14 @@ pub fn run(c: &LoadConfig) -> Result<LoadReport> {
         rt,
         exe,
         server,
+        others,
         ingest,
+        ..
     } = setup(c)?;
     // restart: the rebuild the next start pays, read off the metrics
+    drop(others);
     drop(server);
-    let server = spawn(&exe, &store, &c.server_env)?;
+    let server = spawn(&exe, &store.join("replica-0"), &server_env(c))?;
     let rebuild = rebuild_ms(&server.rest);
     let report = rt.block_on(async {
         let mut client = connect(&Remote::new(server.grpc.clone())).await?;
@@ -359,6 +419,13 @@ fn rebuild_ms(rest: &str) -> Option<f64> {
         .parse::<f64>()
         .ok()
         .map(|s| s * 1e3)
+}
+
+/// A bare request without a body: its status.
+fn http_get_method(rest: &str, method: &str, path: &str) -> Option<u16> {
+    let r =
+        crate::server::http1::request(rest.parse().ok()?, method, path, Default::default()).ok()?;
+    Some(r.status)
 }
 
 /// A bare GET: the status and the body as text.
@@ -542,6 +609,13 @@ pub struct MixedConfig {
 #[derive(Debug, Clone, Serialize)]
 pub struct MixedReport {
     pub clients: usize,
+    /// Servers the clients were spread over (replicas over one database).
+    pub replicas: usize,
+    /// The map, as the first server ingested it.
+    pub ingest_keyframes: usize,
+    pub ingest_keyframes_per_second: f64,
+    /// Each later replica's start with the map loaded (s).
+    pub replica_catch_up_s: Vec<f64>,
     pub seconds: f64,
     pub query: Latency,
     pub relocalize: Latency,
@@ -587,7 +661,9 @@ fn status_mib(pid: u32, key: &str) -> Option<f64> {
 
 /// `clients` clients for `seconds`, each cycling Query, Relocalize, Query,
 /// Relocalize, … with an upload every tenth call, over one channel each.
-pub async fn mixed(remote: &Remote, pid: u32, c: &MixedConfig) -> Result<MixedReport> {
+/// Clients connect to `remotes` in turn (client w to w mod n); the first
+/// one's memory is sampled.
+pub async fn mixed(remotes: &[Remote], pid: u32, c: &MixedConfig) -> Result<MixedReport> {
     use pb::upload_session_request::Item;
     let stop_at = Instant::now() + std::time::Duration::from_secs_f64(c.seconds);
     let rss = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
@@ -606,7 +682,7 @@ pub async fn mixed(remote: &Remote, pid: u32, c: &MixedConfig) -> Result<MixedRe
     let t = Instant::now();
     let mut tasks = Vec::new();
     for w in 0..c.clients {
-        let mut client = connect(remote).await?;
+        let mut client = connect(&remotes[w % remotes.len().max(1)]).await?;
         let scans = c.scans.clone();
         let (map, k) = (c.map.clone(), c.k);
         tasks.push(tokio::spawn(async move {
@@ -704,6 +780,10 @@ pub async fn mixed(remote: &Remote, pid: u32, c: &MixedConfig) -> Result<MixedRe
     let errors: Vec<String> = all.iter().filter_map(|a| a.2.clone()).collect();
     Ok(MixedReport {
         clients: c.clients,
+        replicas: remotes.len(),
+        ingest_keyframes: 0,
+        ingest_keyframes_per_second: 0.0,
+        replica_catch_up_s: Vec::new(),
         seconds: wall,
         query: pick(0),
         relocalize: pick(1),
@@ -725,6 +805,16 @@ const STEP: usize = 7;
 
 /// The table `bench load` prints.
 pub fn print_mixed(r: &MixedReport) {
+    println!(
+        "{} server(s); the map: {} keyframes ingested at {:.1}/s; later replicas listening with it loaded after {:?} s",
+        r.replicas,
+        r.ingest_keyframes,
+        r.ingest_keyframes_per_second,
+        r.replica_catch_up_s
+            .iter()
+            .map(|s| (s * 100.0).round() / 100.0)
+            .collect::<Vec<_>>()
+    );
     println!(
         "{} clients for {:.0} s: {:.1} requests/s, {} errors; server RSS {:.0} → {:.0} after a quarter → {:.0} MiB at the end (max {:.0})",
         r.clients,

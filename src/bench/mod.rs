@@ -66,6 +66,14 @@ pub enum BenchCommand {
         stride: usize,
         #[arg(long, default_value = "placemap-bench")]
         work: PathBuf,
+        /// A PostgreSQL URL: the servers keep the map there (its `bench`
+        /// map is dropped first).
+        #[arg(long)]
+        store: Option<String>,
+        /// Servers over that database, the clients spread over them; the
+        /// first ingests, the others start after and load the map.
+        #[arg(long, default_value_t = 1)]
+        replicas: usize,
         #[arg(long)]
         json: bool,
     },
@@ -227,6 +235,8 @@ pub fn run(which: BenchCommand) -> Result<()> {
                     .map(|b| vec![("PLACEMAP_BATCH_MAX".to_string(), b.to_string())])
                     .unwrap_or_default(),
                 work,
+                store: None,
+                replicas: 1,
             };
             let r = load::run(&config)?;
             if json {
@@ -248,6 +258,8 @@ pub fn run(which: BenchCommand) -> Result<()> {
             calib,
             stride,
             work,
+            store,
+            replicas,
             json,
         } => {
             let config = load::LoadConfig {
@@ -260,6 +272,8 @@ pub fn run(which: BenchCommand) -> Result<()> {
                 k: 5,
                 server_env: Vec::new(),
                 work,
+                store,
+                replicas,
             };
             let r = load::run_mixed(&config, clients, seconds)?;
             if json {

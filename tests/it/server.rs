@@ -1022,7 +1022,7 @@ async fn a_short_mixed_load_has_no_errors() {
         k: 3,
     };
     let remote = placemap::client::Remote::new(server.grpc.to_string());
-    let r = placemap::bench::load::mixed(&remote, server.pid(), &config)
+    let r = placemap::bench::load::mixed(std::slice::from_ref(&remote), server.pid(), &config)
         .await
         .unwrap();
     eprintln!("{r:?}");
