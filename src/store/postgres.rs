@@ -90,6 +90,10 @@ pub struct StoreConfig {
     /// A PEM file of CA certificates for TLS to the database, beside the
     /// system's roots (`sslmode=require` in the URL turns TLS on).
     pub ca_file: Option<std::path::PathBuf>,
+    /// How long a starting server waits for the database to answer (s),
+    /// retrying with backoff, before it gives up: a replica and its
+    /// database started together (compose, a node restart) need not race.
+    pub startup_wait_s: u64,
 }
 
 impl Default for StoreConfig {
@@ -101,6 +105,7 @@ impl Default for StoreConfig {
             pool_size: 16,
             connect_timeout_ms: 2_000,
             ca_file: None,
+            startup_wait_s: 60,
         }
     }
 }
@@ -154,8 +159,15 @@ fn redacted(config: &tokio_postgres::Config) -> String {
 /// 503, a full disk 507, a taken name 409, the rest the store's own.
 pub fn db_error(e: tokio_postgres::Error) -> Error {
     let Some(code) = e.code() else {
-        // no SQLSTATE: the connection itself (refused, reset, closed)
-        return Error::Unavailable(format!("the database: {e}"));
+        // no SQLSTATE: the connection itself (refused, reset, closed, a
+        // certificate not trusted), its cause chain kept
+        let mut why = e.to_string();
+        let mut source = std::error::Error::source(&e);
+        while let Some(s) = source {
+            why = format!("{why}: {s}");
+            source = s.source();
+        }
+        return Error::Unavailable(format!("the database: {why}"));
     };
     let detail = e
         .as_db_error()
@@ -424,10 +436,22 @@ impl PgStore {
             described,
             rt: Some(rt),
         };
-        store.run(async {
-            let mut client = store.write.get().await.map_err(pool_error)?;
-            migrate(&mut client, &store.described).await
-        })?;
+        let deadline = std::time::Instant::now() + Duration::from_secs(config.startup_wait_s);
+        let mut backoff = Duration::from_millis(250);
+        loop {
+            let migrated = store.run(async {
+                let mut client = store.write.get().await.map_err(pool_error)?;
+                migrate(&mut client, &store.described).await
+            });
+            match migrated {
+                Err(Error::Unavailable(why)) if std::time::Instant::now() < deadline => {
+                    tracing::warn!(store = %store.described, %why, "waiting for the database");
+                    std::thread::sleep(backoff);
+                    backoff = (backoff * 2).min(Duration::from_secs(8));
+                }
+                other => break other?,
+            }
+        }
         store.rt().spawn(listen(write_config, tls, wake));
         tracing::info!(store = %store.described, schema = pg_schema_version(), "database ready");
         Ok(store)

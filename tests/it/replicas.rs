@@ -394,3 +394,50 @@ fn the_database_restarted_under_load_loses_nothing_acknowledged() {
     );
     Arc::try_unwrap(server).ok().unwrap().stop();
 }
+
+/// TLS to the database (rustls): with `sslmode=require` and the server's
+/// CA in `store.ca_file` the store opens; a CA that did not sign the
+/// server's certificate is refused, so the certificate is really checked.
+#[test]
+fn tls_to_the_database_checks_its_certificate() {
+    let Some(cluster) = Cluster::start() else {
+        return;
+    };
+    let made = rcgen::generate_simple_self_signed(vec!["127.0.0.1".into()]).unwrap();
+    cluster.put_file("server.crt", made.cert.pem().as_bytes());
+    cluster.put_file("server.key", made.signing_key.serialize_pem().as_bytes());
+    cluster
+        .sql("postgres", "ALTER SYSTEM SET ssl = on")
+        .unwrap();
+    cluster.sql("postgres", "SELECT pg_reload_conf()").unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    let url = cluster
+        .create_database()
+        .replace("sslmode=disable", "sslmode=require");
+    let dir = tempfile::tempdir().unwrap();
+    let ca = dir.path().join("ca.pem");
+    std::fs::write(&ca, made.cert.pem()).unwrap();
+    let with = |ca: &std::path::Path| StoreConfig {
+        ca_file: Some(ca.to_path_buf()),
+        startup_wait_s: 0,
+        ..config(&url)
+    };
+    let store = PgStore::open(&with(&ca)).unwrap();
+    assert!(store.maps().unwrap().is_empty());
+    let ssl = cluster
+        .sql(
+            "postgres",
+            "SELECT count(*) FROM pg_stat_ssl JOIN pg_stat_activity USING (pid) \
+             WHERE ssl AND application_name = 'placemap'",
+        )
+        .unwrap();
+    assert_ne!(ssl, ["0"], "no placemap connection used TLS");
+    let other = rcgen::generate_simple_self_signed(vec!["127.0.0.1".into()]).unwrap();
+    let wrong = dir.path().join("wrong.pem");
+    std::fs::write(&wrong, other.cert.pem()).unwrap();
+    match PgStore::open(&with(&wrong)) {
+        Err(Error::Unavailable(why)) => eprintln!("refused as it should be: {why}"),
+        Err(e) => panic!("refused, but as {e}"),
+        Ok(_) => panic!("a server whose certificate no trusted CA signed was accepted"),
+    }
+}

@@ -255,6 +255,19 @@ impl Cluster {
         }
     }
 
+    /// Writes a file into the data folder, owned by the server's user
+    /// (a TLS key must be, and 0600).
+    pub fn put_file(&self, name: &str, bytes: &[u8]) -> PathBuf {
+        use std::os::unix::fs::PermissionsExt;
+        let path = self.dir.join(name);
+        std::fs::write(&path, bytes).unwrap();
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600)).unwrap();
+        if let Some((uid, gid)) = self.user {
+            std::os::unix::fs::chown(&path, Some(uid), Some(gid)).unwrap();
+        }
+        path
+    }
+
     pub fn url(&self, db: &str) -> String {
         format!(
             "postgres://placemap@127.0.0.1:{}/{db}?sslmode=disable",
