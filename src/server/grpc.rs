@@ -480,10 +480,13 @@ impl GrpcService {
                 }
             }
             // the id is taken here, in stream order, however long each
-            // keyframe then takes to prepare
-            // (sled hands ids out from memory; it writes one to disk a
-            // million ids, so this stays on the runtime)
-            let slot = self.app.service.reserve_keyframe().map_err(fail)?;
+            // keyframe then takes to prepare; off the runtime, since a
+            // database's id is a round trip (sled's comes from memory)
+            let service = self.app.service.clone();
+            let slot = tokio::task::spawn_blocking(move || service.reserve_keyframe())
+                .await
+                .map_err(|e| fail(Error::Internal(format!("reserving a keyframe id: {e}"))))?
+                .map_err(fail)?;
             ids.push(slot.id());
             let (app, map, session) = (self.app.clone(), start.map.clone(), session.id);
             running.spawn(async move {

@@ -380,7 +380,7 @@ async fn listen(
                             Ok(tokio_postgres::AsyncMessage::Notification(_)) => wake.ring(),
                             Ok(_) => {}
                             Err(e) => {
-                                tracing::warn!(error = %e, "the LISTEN connection failed");
+                                tracing::warn!(error = %db_error(e), "the LISTEN connection failed");
                                 break;
                             }
                         }
@@ -465,8 +465,20 @@ impl PgStore {
     /// (the service's blocking pool, a test, a CLI), and notes whether the
     /// database answered.
     fn run<T>(&self, f: impl Future<Output = Result<T>>) -> Result<T> {
-        let _g = self.rt().enter();
-        let out = futures_executor::block_on(f);
+        let handle = self.rt().handle();
+        // the service calls the store off the runtime (the blocking pool,
+        // the batcher's threads), where blocking on our runtime is what
+        // tokio documents; should a call ever come from one of a
+        // multi-threaded runtime's workers, that worker first hands its
+        // other tasks over (an id reserved on the runtime once stalled an
+        // upload stream for good)
+        let on_worker = tokio::runtime::Handle::try_current()
+            .is_ok_and(|h| h.runtime_flavor() == tokio::runtime::RuntimeFlavor::MultiThread);
+        let out = if on_worker {
+            tokio::task::block_in_place(|| handle.block_on(f))
+        } else {
+            handle.block_on(f)
+        };
         match &out {
             Err(Error::Unavailable(_)) => self.reachable.store(false, Ordering::Relaxed),
             _ => self.reachable.store(true, Ordering::Relaxed),

@@ -72,6 +72,33 @@ fn what_one_replica_writes_another_answers_within_2s() {
         &query,
     );
     assert_eq!(found.status, 200);
+    // a session streamed over gRPC through B (its ids are reserved in
+    // stream order, a database round trip each): A indexes it too
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let summary = rt.block_on(async {
+        let mut client = b.grpc().await;
+        let msgs = crate::server::upload_messages(drive, "shared", &[60, 70, 80]);
+        client
+            .upload_session(tokio_stream::iter(msgs))
+            .await
+            .unwrap()
+            .into_inner()
+    });
+    assert_eq!(summary.keyframes.len(), 3, "{summary:?}");
+    assert!(summary.keyframes.windows(2).all(|w| w[0] < w[1]));
+    let indexed = |server: &Server| {
+        server
+            .http("GET", "/v1/maps/shared", None, b"")
+            .json()
+            .unwrap()["indexed_keyframes"]
+            .as_u64()
+            .unwrap()
+    };
+    within_2s("A indexes B's gRPC session", || indexed(&a) == 6);
     // a second session through B, then A sees it too
     let s = b
         .http("POST", "/v1/maps/shared/sessions", None, b"")
@@ -90,15 +117,7 @@ fn what_one_replica_writes_another_answers_within_2s() {
         &kitti_bytes(&cloud),
     );
     assert_eq!(added.status, 201);
-    let indexed = |server: &Server| {
-        server
-            .http("GET", "/v1/maps/shared", None, b"")
-            .json()
-            .unwrap()["indexed_keyframes"]
-            .as_u64()
-            .unwrap()
-    };
-    assert_eq!(indexed(&a), 3, "an incomplete session is not indexed");
+    assert_eq!(indexed(&a), 6, "an incomplete session is not indexed");
     let done = b.http(
         "POST",
         &format!("/v1/maps/shared/sessions/{s}/complete"),
@@ -106,7 +125,7 @@ fn what_one_replica_writes_another_answers_within_2s() {
         b"",
     );
     assert_eq!(done.status, 200);
-    within_2s("A indexes B's session", || indexed(&a) == 4);
+    within_2s("A indexes B's session", || indexed(&a) == 7);
     assert!(a.metric("placemap_change_seq") >= 3.0);
     // deleted through B: A stops answering for it
     assert_eq!(b.http("DELETE", "/v1/maps/shared", None, b"").status, 204);

@@ -14,7 +14,11 @@ use placemap::pose::Pose;
 use placemap::server::grpc::pb;
 use tonic::Code;
 
-fn upload_messages(drive: &Drive, map: &str, frames: &[usize]) -> Vec<pb::UploadSessionRequest> {
+pub fn upload_messages(
+    drive: &Drive,
+    map: &str,
+    frames: &[usize],
+) -> Vec<pb::UploadSessionRequest> {
     use pb::upload_session_request::Item;
     let mut msgs = vec![pb::UploadSessionRequest {
         item: Some(Item::Start(pb::SessionStart {
