@@ -2,9 +2,10 @@
 //! within a byte budget (`store.cache_mib`).
 //!
 //! A relocalization reads its k candidates' payloads (their features and
-//! ICP clouds, ~0.3–0.5 MB each for an HDL-64 keyframe); a fleet driving
-//! the same roads asks for the same few again and again, and a round trip
-//! plus a `bytea` decode of 5 payloads costs more than the solve's UOT.
+//! ICP clouds: 484 KB on average over the 1630 simulated HDL-64 keyframes
+//! of `bench load`'s map); a fleet driving
+//! the same roads asks for the same few again and again, and each miss is
+//! a round trip carrying half a megabyte.
 //! Payloads never change once written (a keyframe is immutable; a map's
 //! deletion evicts its own), so a cached one is never stale. While the
 //! database is away, what is cached still serves.
