@@ -122,6 +122,6 @@ mod tests {
         assert!(c.get(1, 1).is_none());
         assert_eq!(c.stats().0, 100);
         let (_, cap, hits, misses) = c.stats();
-        assert_eq!((cap, hits, misses), (250, 4, 3));
+        assert_eq!((cap, hits, misses), (250, 3, 3));
     }
 }

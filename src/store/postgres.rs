@@ -486,19 +486,38 @@ impl PgStore {
         out
     }
 
-    fn reader(&self) -> &Pool {
-        self.read.as_ref().unwrap_or(&self.write)
+    /// A connection for a read that may lag (lookups, payloads): the read
+    /// replica's, or the primary's when there is none or it does not
+    /// answer (a replica down costs the primary some reads, not errors).
+    async fn read_conn(&self) -> Result<deadpool_postgres::Object> {
+        if let Some(read) = &self.read {
+            match read.get().await {
+                Ok(c) => return Ok(c),
+                Err(e) => {
+                    tracing::debug!(error = %pool_error(e), "the read replica does not answer: reading from the primary")
+                }
+            }
+        }
+        self.write.get().await.map_err(pool_error)
     }
 
-    async fn one_payload(&self, pool: &Pool, map: u64, id: u64) -> Result<Option<Vec<u8>>> {
-        let c = pool.get().await.map_err(pool_error)?;
-        let row = c
-            .query_opt(
-                "SELECT bytes FROM payloads WHERE map = $1 AND id = $2",
-                &[&(map as i64), &(id as i64)],
-            )
-            .await
-            .map_err(db_error)?;
+    /// One row by (map, id) from `sql`: from the read replica (or the
+    /// primary, see [`PgStore::read_conn`]), and from the primary when the
+    /// replica has not caught up with it yet.
+    async fn read_one<T: tokio_postgres::types::FromSqlOwned>(
+        &self,
+        sql: &str,
+        map: u64,
+        id: u64,
+    ) -> Result<Option<T>> {
+        let key: [&(dyn tokio_postgres::types::ToSql + Sync); 2] = [&(map as i64), &(id as i64)];
+        let c = self.read_conn().await?;
+        let row = c.query_opt(sql, &key).await.map_err(db_error)?;
+        if row.is_some() || self.read.is_none() {
+            return Ok(row.map(|r| r.get(0)));
+        }
+        let c = self.write.get().await.map_err(pool_error)?;
+        let row = c.query_opt(sql, &key).await.map_err(db_error)?;
         Ok(row.map(|r| r.get(0)))
     }
 
@@ -744,12 +763,14 @@ impl Store for PgStore {
         if let Some(b) = self.cache.get(map, id) {
             return Ok(b.as_ref().clone());
         }
-        let bytes = self.run(async {
-            let mut found = self.one_payload(self.reader(), map, id).await?;
-            if found.is_none() && self.read.is_some() {
-                found = self.one_payload(&self.write, map, id).await?;
-            }
-            found.ok_or_else(|| Error::NotFound(format!("keyframe {id}")))
+        let bytes: Vec<u8> = self.run(async {
+            self.read_one(
+                "SELECT bytes FROM payloads WHERE map = $1 AND id = $2",
+                map,
+                id,
+            )
+            .await?
+            .ok_or_else(|| Error::NotFound(format!("keyframe {id}")))
         })?;
         let bytes = Arc::new(bytes);
         self.cache.put(map, id, bytes.clone());
@@ -773,16 +794,15 @@ impl Store for PgStore {
 
     fn placed_one(&self, map: u64, id: u64) -> Result<PlacedRecord> {
         self.run(async {
-            let c = self.reader().get().await.map_err(pool_error)?;
-            let row = c
-                .query_opt(
+            let placed: Vec<u8> = self
+                .read_one(
                     "SELECT placed FROM keyframes WHERE map = $1 AND id = $2",
-                    &[&(map as i64), &(id as i64)],
+                    map,
+                    id,
                 )
-                .await
-                .map_err(db_error)?
+                .await?
                 .ok_or_else(|| Error::NotFound(format!("keyframe {id}")))?;
-            PlacedRecord::decode(row.get(0))
+            PlacedRecord::decode(&placed)
         })
     }
 
@@ -848,7 +868,7 @@ impl Store for PgStore {
     fn queries(&self, before: Option<u64>, limit: usize) -> Result<Vec<QueryLogEntry>> {
         let before = before.map_or(i64::MAX, |b| b.min(i64::MAX as u64) as i64);
         self.run(async {
-            let c = self.reader().get().await.map_err(pool_error)?;
+            let c = self.read_conn().await?;
             c.query(
                 "SELECT entry FROM query_log WHERE seq < $1 ORDER BY seq DESC LIMIT $2",
                 &[&before, &(limit as i64)],

@@ -460,3 +460,50 @@ fn tls_to_the_database_checks_its_certificate() {
         Ok(_) => panic!("a server whose certificate no trusted CA signed was accepted"),
     }
 }
+
+/// `store.read_url`: lookups and payloads come from a streaming standby
+/// (pg_basebackup), falling back to the primary for what the standby has
+/// not replayed yet, and for everything once the standby is down.
+#[test]
+fn reads_go_to_the_read_replica_and_fall_back_to_the_primary() {
+    let Some(primary) = Cluster::start() else {
+        return;
+    };
+    let url = primary.create_database();
+    let standby = primary.standby();
+    let db = url.rsplit('/').next().unwrap().split('?').next().unwrap();
+    let read_url = standby.url(db);
+    let store = PgStore::open(&StoreConfig {
+        read_url: Some(read_url),
+        ..config(&url)
+    })
+    .unwrap();
+    let map = store.create_map("m", "hdl64", "").unwrap();
+    let s = store.create_session(map.id, "test").unwrap();
+    let mut acked = Vec::new();
+    for k in 0..3 {
+        let kf = crate::store::keyframe(&store, map.id, s.id, k);
+        let (_, digest) = store.add_keyframe(&kf).unwrap();
+        acked.push((kf.id, digest));
+    }
+    // at once: what the standby may not have yet comes from the primary
+    let (id, digest) = &acked[0];
+    assert_eq!(&store.keyframe_digest(map.id, *id).unwrap(), digest);
+    assert_eq!(
+        store.placed_one(map.id, *id).unwrap().digest.as_ref(),
+        Some(digest)
+    );
+    let served = standby
+        .sql(
+            "postgres",
+            "SELECT count(*) FROM pg_stat_activity WHERE application_name = 'placemap'",
+        )
+        .unwrap();
+    assert_ne!(served, ["0"], "no read went to the standby");
+    // the standby down: reads go on from the primary
+    standby.pause();
+    let (id, digest) = &acked[1];
+    assert_eq!(&store.keyframe_digest(map.id, *id).unwrap(), digest);
+    assert_eq!(store.placed_one(map.id, acked[2].0).unwrap().id, acked[2].0);
+    assert_eq!(store.queries(None, 5).unwrap().len(), 0);
+}

@@ -197,6 +197,52 @@ impl Cluster {
         Some(c)
     }
 
+    /// A streaming standby of this cluster (`pg_basebackup -R`), running:
+    /// what `store.read_url` names in production.
+    pub fn standby(&self) -> Cluster {
+        let tmp = tempfile::Builder::new()
+            .prefix("placemap-pg-")
+            .tempdir()
+            .expect("a temp dir");
+        let dir = tmp.path().join("data");
+        if let Some((uid, gid)) = self.user {
+            std::os::unix::fs::chown(tmp.path(), Some(uid), Some(gid)).unwrap();
+        }
+        let out = command(&self.bin.join("pg_basebackup"), self.user, false)
+            .arg("-D")
+            .arg(&dir)
+            .args([
+                "-R",
+                "-X",
+                "stream",
+                "-c",
+                "fast",
+                "-h",
+                "127.0.0.1",
+                "-U",
+                "placemap",
+            ])
+            .args(["-p", &self.port.to_string()])
+            .stdin(Stdio::null())
+            .output()
+            .expect("pg_basebackup runs");
+        assert!(
+            out.status.success(),
+            "pg_basebackup: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let c = Cluster {
+            bin: self.bin.clone(),
+            dir,
+            port: free_port(),
+            user: self.user,
+            postmaster: Mutex::new(None),
+            _tmp: tmp,
+        };
+        c.resume();
+        c
+    }
+
     /// Starts the server (again), and waits until it takes connections.
     pub fn resume(&self) {
         let mut cmd = command(&self.bin.join("postgres"), self.user, true);
