@@ -415,9 +415,9 @@ fn an_incomplete_session_is_never_indexed(b: &Backend) {
     assert!(b.service().maps().is_empty());
 }
 
-fn the_query_log_pages_newest_first(b: &Backend) {
-    let store = b.store();
-    for i in 0..8 {
+/// Logs `n` queries whose times are 0, 1, ...
+pub fn log_queries(store: &dyn Store, n: u64) {
+    for i in 0..n {
         store
             .log_query(QueryLogEntry {
                 seq: 0,
@@ -431,6 +431,11 @@ fn the_query_log_pages_newest_first(b: &Backend) {
             })
             .unwrap();
     }
+}
+
+fn the_query_log_pages_newest_first(b: &Backend) {
+    let store = b.store();
+    log_queries(store.as_ref(), 8);
     let page = store.queries(None, 3).unwrap();
     assert_eq!(
         page.iter().map(|q| q.time).collect::<Vec<_>>(),

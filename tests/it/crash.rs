@@ -7,29 +7,29 @@ use crate::common;
 
 use std::path::PathBuf;
 
-#[test]
-fn kills_lose_nothing_acknowledged() {
-    let Some(data) = common::shared_data() else {
-        return;
-    };
+use placemap::bench::crashtest::{CrashConfig, CrashReport, crashtest_scans, run};
+
+/// Runs the harness (`PLACEMAP_CRASH_KILLS` kills, 20 unless told) on a
+/// sled store copied from `from`, or on the database `store`, and checks
+/// what every run must hold.
+fn crash(from: Option<PathBuf>, store: Option<String>, seed: u64) -> Option<CrashReport> {
+    let data = common::shared_data()?;
     let kills = std::env::var("PLACEMAP_CRASH_KILLS")
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(20);
     let dir = tempfile::tempdir().unwrap();
-    let fixture = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/store_v1");
-    let config = placemap::bench::crashtest::CrashConfig {
+    let config = CrashConfig {
         exe: PathBuf::from(env!("CARGO_BIN_EXE_placemap")),
         data: dir.path().join("store"),
-        from: Some(fixture),
-        store: None,
+        from,
+        store,
         kills,
         clients: 3,
-        seed: 7,
-        scans: placemap::bench::crashtest::crashtest_scans(&data.join("kitti/00/velodyne"))
-            .unwrap(),
+        seed,
+        scans: crashtest_scans(&data.join("kitti/00/velodyne")).unwrap(),
     };
-    let r = placemap::bench::crashtest::run(&config).unwrap();
+    let r = run(&config).unwrap();
     eprintln!("{r:?}");
     assert!(r.violations.is_empty(), "{:#?}", r.violations);
     assert_eq!(r.kills, kills);
@@ -39,7 +39,15 @@ fn kills_lose_nothing_acknowledged() {
         "too little was written to test: {r:?}"
     );
     assert!(r.sessions_completed > 0, "{r:?}");
-    assert_eq!(r.checks, r.kills - r.kills_at_startup + 1);
+    Some(r)
+}
+
+#[test]
+fn kills_lose_nothing_acknowledged() {
+    let fixture = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/store_v1");
+    if let Some(r) = crash(Some(fixture), None, 7) {
+        assert_eq!(r.checks, r.kills - r.kills_at_startup + 1);
+    }
 }
 
 /// The same against PostgreSQL: a replica killed during uploads and while
@@ -48,33 +56,7 @@ fn kills_lose_nothing_acknowledged() {
 /// restart.
 #[test]
 fn kills_of_a_replica_lose_nothing_acknowledged() {
-    let (Some(data), Some(url)) = (common::shared_data(), common::postgres::database()) else {
-        return;
-    };
-    let kills = std::env::var("PLACEMAP_CRASH_KILLS")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(20);
-    let dir = tempfile::tempdir().unwrap();
-    let config = placemap::bench::crashtest::CrashConfig {
-        exe: PathBuf::from(env!("CARGO_BIN_EXE_placemap")),
-        data: dir.path().join("store"),
-        from: None,
-        store: Some(url),
-        kills,
-        clients: 3,
-        seed: 11,
-        scans: placemap::bench::crashtest::crashtest_scans(&data.join("kitti/00/velodyne"))
-            .unwrap(),
-    };
-    let r = placemap::bench::crashtest::run(&config).unwrap();
-    eprintln!("{r:?}");
-    assert!(r.violations.is_empty(), "{:#?}", r.violations);
-    assert_eq!(r.kills, kills);
-    assert!(r.kills_at_startup >= 1);
-    assert!(
-        r.acknowledged_keyframes > kills,
-        "too little was written to test: {r:?}"
-    );
-    assert!(r.sessions_completed > 0, "{r:?}");
+    if let Some(url) = common::postgres::database() {
+        crash(None, Some(url), 11);
+    }
 }

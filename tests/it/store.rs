@@ -63,25 +63,13 @@ fn copy_dir(from: &Path, to: &Path) {
     }
 }
 
+/// The cap is sled's own knob; the paging of both is in `conformance.rs`.
 #[test]
 fn the_query_log_is_bounded_and_pages_newest_first() {
     let dir = tempfile::tempdir().unwrap();
     let mut store = SledStore::open(dir.path()).unwrap();
     store.query_log_cap = 5;
-    for i in 0..8 {
-        store
-            .log_query(QueryLogEntry {
-                seq: 0,
-                time: i as f64,
-                map: "m".into(),
-                kind: "query".into(),
-                k: 5,
-                best: Some((i, 0.1)),
-                ms: 1.0,
-                pose: None,
-            })
-            .unwrap();
-    }
+    crate::conformance::log_queries(&store, 8);
     let page = store.queries(None, 3).unwrap();
     assert_eq!(
         page.iter().map(|q| q.time).collect::<Vec<_>>(),
