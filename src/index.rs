@@ -309,9 +309,13 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
     /// Each ranked candidate's coarse pose, from its yaw: a step of its own
     /// because it can cost more than the ranking (RING's is a phase
     /// correlation of two images), so only the top-k pay it.
+    ///
+    /// One after another, not on the compute pool: the service calls this
+    /// under its map's read lock, where parallel work could deadlock (see
+    /// `service::places::MapIndex::describe`); a relocalization batch is
+    /// parallel over its requests already.
     pub fn coarse_poses(&self, query: &G::Descriptor, found: &mut [Neighbour]) {
-        use rayon::prelude::*;
-        found.par_iter_mut().for_each(|c| {
+        found.iter_mut().for_each(|c| {
             if let (Some(d), Some(yaw)) = (self.get(c.id), c.yaw) {
                 c.coarse = Some(self.descriptor.coarse_pose(query, d, yaw));
             }

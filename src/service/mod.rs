@@ -811,7 +811,7 @@ impl MapService {
             .as_ref()
             .filter(|_| setup.params().learned_retrieval())
         {
-            None => QueryKey::Handcrafted(cloud, pg),
+            None => MapIndex::describe(setup.params(), cloud, pg),
             Some(m) => {
                 let prepared_here;
                 let q = match query {
@@ -824,6 +824,8 @@ impl MapService {
                 QueryKey::Learned(m.global_from_features(&q.features)?)
             }
         };
+        // nothing under this lock may run on the compute pool: see
+        // MapIndex::describe
         let index = read(&setup.entry.index);
         let found = index.query(key, k, near)?;
         Ok(found

@@ -31,10 +31,11 @@ enum Places {
     Learned(Box<PlaceIndex<LearnedMetric, LEARNED_KEY>>),
 }
 
-/// What a query is looked up by.
-pub enum QueryKey<'a> {
-    /// The scan and its P_G, for a handcrafted descriptor.
-    Handcrafted(&'a PointCloud, &'a [f32]),
+/// What a query is looked up by: described before the index's lock is
+/// taken (see [`MapIndex::describe`]).
+pub enum QueryKey {
+    ScanContext(crate::descriptor::ScanContextDescriptor),
+    Ring(crate::descriptor::RingDescriptor),
     /// The learned descriptor of the scan's features.
     Learned(Vec<f32>),
 }
@@ -84,6 +85,25 @@ impl MapIndex {
         MapIndex {
             places,
             placed: HashMap::new(),
+        }
+    }
+
+    /// A scan's handcrafted descriptor, as a map of `params` indexes it.
+    /// Made with no lock held: describing runs on the compute pool (Scan
+    /// Context bins in parallel), and rayon work under the index's read
+    /// lock deadlocked the server. The thread waiting for its parallel
+    /// parts steals other tasks meanwhile, such as another request's
+    /// read of the same lock, which then queues behind a waiting writer
+    /// (a session completing) that waits for the first read: every
+    /// relocalization of that map hung for good.
+    pub fn describe(params: &MapParams, cloud: &PointCloud, pg: &[f32]) -> QueryKey {
+        match &params.descriptor {
+            DescriptorParams::ScanContext(c) => {
+                QueryKey::ScanContext(ScanContext::new(c.clone()).describe(cloud, Some(pg)))
+            }
+            DescriptorParams::Ring(c) => {
+                QueryKey::Ring(Ring::new(c.clone()).describe(cloud, Some(pg)))
+            }
         }
     }
 
@@ -175,7 +195,7 @@ impl MapIndex {
     /// exhaustively then: a radius leaves few).
     pub fn query(
         &self,
-        key: QueryKey<'_>,
+        key: QueryKey,
         k: usize,
         near: Option<(nalgebra::Vector3<f64>, f64)>,
     ) -> Result<Vec<Neighbour>> {
@@ -188,13 +208,11 @@ impl MapIndex {
         });
         let exclude = far.as_ref().map(|f| f as &(dyn Fn(u64) -> bool + Sync));
         match (&self.places, key) {
-            (Places::ScanContext(i), QueryKey::Handcrafted(cloud, pg)) => {
-                let d = i.descriptor.describe(cloud, Some(pg));
+            (Places::ScanContext(i), QueryKey::ScanContext(d)) => {
                 let wide = (k * SC_CANDIDATES_A_RESULT).max(10);
                 Ok(verified(i, &d, k, (wide, k), exclude))
             }
-            (Places::Ring(i), QueryKey::Handcrafted(cloud, pg)) => {
-                let d = i.descriptor.describe(cloud, Some(pg));
+            (Places::Ring(i), QueryKey::Ring(d)) => {
                 let knobs = (ring::KEY_CANDIDATES, ring::VERIFIED);
                 Ok(verified(i, &d, k, knobs, exclude))
             }
