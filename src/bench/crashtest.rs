@@ -133,16 +133,42 @@ fn pages(addr: SocketAddr, path: &str, field: &str) -> Result<Vec<serde_json::Va
     }
 }
 
+impl Snapshot {
+    /// The keyframes of `map`'s complete sessions: what its index must hold.
+    fn complete_keyframes(&self, map: &str) -> u64 {
+        let complete: HashSet<u64> = self
+            .sessions
+            .iter()
+            .filter(|s| s.0 == map && s.2)
+            .map(|s| s.1)
+            .collect();
+        self.keyframes
+            .iter()
+            .filter(|k| k.0 == map && complete.contains(&k.1))
+            .count() as u64
+    }
+}
+
+/// Each map's indexed keyframes, as a server lists them.
+fn indexed(addr: SocketAddr) -> Result<HashMap<String, u64>> {
+    Ok(pages(addr, "/v1/maps", "maps")?
+        .iter()
+        .map(|m| {
+            (
+                m["name"].as_str().unwrap_or_default().to_string(),
+                m["indexed_keyframes"].as_u64().unwrap_or(0),
+            )
+        })
+        .collect())
+}
+
 fn snapshot(addr: SocketAddr) -> Result<Snapshot> {
     let mut snap = Snapshot {
         keyframes: Vec::new(),
         sessions: Vec::new(),
-        indexed: HashMap::new(),
+        indexed: indexed(addr)?,
     };
-    for m in pages(addr, "/v1/maps", "maps")? {
-        let name = m["name"].as_str().unwrap_or_default().to_string();
-        snap.indexed
-            .insert(name.clone(), m["indexed_keyframes"].as_u64().unwrap_or(0));
+    for name in snap.indexed.keys() {
         for s in pages(addr, &format!("/v1/maps/{name}/sessions"), "sessions")? {
             let id = s["id"].as_u64().unwrap_or(0);
             let complete = s["complete"].as_bool().unwrap_or(false);
@@ -242,11 +268,7 @@ fn check(snap: &Snapshot, ledger: &Ledger, report: &mut CrashReport) {
         }
     }
     for (map, n) in &snap.indexed {
-        let want = snap
-            .keyframes
-            .iter()
-            .filter(|k| &k.0 == map && complete.get(&k.1).copied().unwrap_or(false))
-            .count() as u64;
+        let want = snap.complete_keyframes(map);
         if *n != want {
             bad(format!(
                 "map {map} indexes {n} keyframes; its complete sessions hold {want}"
@@ -268,32 +290,11 @@ fn check_beside(addr: SocketAddr, store: &Snapshot, report: &mut CrashReport) ->
     let want: HashMap<&String, u64> = store
         .indexed
         .keys()
-        .map(|m| {
-            let complete: HashSet<u64> = store
-                .sessions
-                .iter()
-                .filter(|s| &s.0 == m && s.2)
-                .map(|s| s.1)
-                .collect();
-            let n = store
-                .keyframes
-                .iter()
-                .filter(|k| &k.0 == m && complete.contains(&k.1))
-                .count() as u64;
-            (m, n)
-        })
+        .map(|m| (m, store.complete_keyframes(m)))
         .collect();
     let t = Instant::now();
     loop {
-        let seen: HashMap<String, u64> = pages(addr, "/v1/maps", "maps")?
-            .iter()
-            .map(|m| {
-                (
-                    m["name"].as_str().unwrap_or_default().to_string(),
-                    m["indexed_keyframes"].as_u64().unwrap_or(0),
-                )
-            })
-            .collect();
+        let seen = indexed(addr)?;
         let differs: Vec<String> = want
             .iter()
             .filter(|(m, n)| seen.get(m.as_str()) != Some(n))

@@ -432,15 +432,14 @@ impl MapService {
         Err(Error::NotFound(if self.serves(name) {
             format!("map {name:?}")
         } else {
-            format!(
-                "map {name:?}: this server serves maps matching {:?} (service.maps)",
-                self.globs()
-            )
+            self.not_served(name)
         }))
     }
 
-    fn globs(&self) -> Vec<&str> {
-        self.serves.iter().map(|p| p.as_str()).collect()
+    /// Why this server does not answer for the map `name`.
+    fn not_served(&self, name: &str) -> String {
+        let globs: Vec<&str> = self.serves.iter().map(|p| p.as_str()).collect();
+        format!("map {name:?}: this server serves maps matching {globs:?} (service.maps)")
     }
 
     /// A map's state and relocalizer, for work that prepares scans.
@@ -470,10 +469,7 @@ impl MapService {
         descriptor: Option<DescriptorKind>,
     ) -> Result<MapSummary> {
         if !self.serves(name) {
-            return Err(Error::InvalidArgument(format!(
-                "map {name:?}: this server serves maps matching {:?} (service.maps)",
-                self.globs()
-            )));
+            return Err(Error::InvalidArgument(self.not_served(name)));
         }
         let sensor = params::sensor_named(sensor.unwrap_or(DEFAULT_SENSOR))?.name();
         let mut params = MapParams::default();

@@ -520,18 +520,6 @@ impl PgStore {
         let row = c.query_opt(sql, &key).await.map_err(db_error)?;
         Ok(row.map(|r| r.get(0)))
     }
-
-    /// Empties every table: for tests and benchmarks that reuse a database.
-    pub fn wipe(&self) -> Result<()> {
-        self.run(async {
-            let c = self.write.get().await.map_err(pool_error)?;
-            c.batch_execute(
-                "TRUNCATE maps, sessions, keyframes, payloads, query_log, changes CASCADE",
-            )
-            .await
-            .map_err(db_error)
-        })
-    }
 }
 
 impl Drop for PgStore {
