@@ -30,7 +30,7 @@ use std::sync::{Arc, Mutex, RwLock};
 use std::time::Instant;
 
 use crate::cloud::PointCloud;
-use crate::descriptor::{DescriptorKind, GlobalDescriptor, Ring, ScanContext};
+use crate::descriptor::DescriptorKind;
 use crate::error::{Error, Result};
 use crate::ground::GroundProbability;
 use crate::io::{Format, read_cloud_bytes};
@@ -721,15 +721,7 @@ impl MapService {
         let reloc = &setup.reloc;
         self.check_cloud(cloud)?;
         let pg = GroundProbability::new(reloc.config.ground.clone())?.estimate(cloud);
-        let descriptors = match &setup.params().descriptor {
-            DescriptorParams::ScanContext(c) => {
-                (ScanContext::new(c.clone()).describe(cloud, Some(&pg)), None)
-            }
-            DescriptorParams::Ring(c) => (
-                Default::default(),
-                Some(Ring::new(c.clone()).describe(cloud, Some(&pg))),
-            ),
-        };
+        let descriptors = MapIndex::describe(setup.params(), cloud, &pg).stored();
         let prepared = reloc.prepare_with_ground(cloud, pg)?;
         let global = match &reloc.config.learned {
             Some(m) => m.global_from_features(&prepared.features)?,
@@ -807,7 +799,7 @@ impl MapService {
             .as_ref()
             .filter(|_| setup.params().learned_retrieval())
         {
-            None => MapIndex::describe(setup.params(), cloud, pg),
+            None => QueryKey::Handcrafted(MapIndex::describe(setup.params(), cloud, pg)),
             Some(m) => {
                 let prepared_here;
                 let q = match query {

@@ -8,7 +8,10 @@ use std::collections::HashMap;
 
 use crate::cloud::PointCloud;
 use crate::descriptor::ring;
-use crate::descriptor::{DescriptorMetric, GlobalDescriptor, RING_KEY, Ring, SC_KEY, ScanContext};
+use crate::descriptor::{
+    DescriptorMetric, GlobalDescriptor, RING_KEY, Ring, RingDescriptor, SC_KEY, ScanContext,
+    ScanContextDescriptor,
+};
 use crate::error::{Error, Result};
 use crate::index::{Neighbour, PlaceIndex, QueryOptions, TreeJob};
 use crate::learned::{LearnedDescriptor, LearnedMetric};
@@ -31,11 +34,26 @@ enum Places {
     Learned(Box<PlaceIndex<LearnedMetric, LEARNED_KEY>>),
 }
 
+/// A scan's handcrafted descriptor, the kind its map indexes.
+pub enum Handcrafted {
+    ScanContext(ScanContextDescriptor),
+    Ring(RingDescriptor),
+}
+
+impl Handcrafted {
+    /// As a keyframe stores it: a RING map's Scan Context stays empty.
+    pub fn stored(self) -> (ScanContextDescriptor, Option<RingDescriptor>) {
+        match self {
+            Handcrafted::ScanContext(d) => (d, None),
+            Handcrafted::Ring(r) => (ScanContextDescriptor::default(), Some(r)),
+        }
+    }
+}
+
 /// What a query is looked up by: described before the index's lock is
 /// taken (see [`MapIndex::describe`]).
 pub enum QueryKey {
-    ScanContext(crate::descriptor::ScanContextDescriptor),
-    Ring(crate::descriptor::RingDescriptor),
+    Handcrafted(Handcrafted),
     /// The learned descriptor of the scan's features.
     Learned(Vec<f32>),
 }
@@ -88,21 +106,21 @@ impl MapIndex {
         }
     }
 
-    /// A scan's handcrafted descriptor, as a map of `params` indexes it.
-    /// Made with no lock held: describing runs on the compute pool (Scan
+    /// A scan's handcrafted descriptor, as a map of `params` indexes it
+    /// (a keyframe's when it is stored, a query's). Made with no lock held: describing runs on the compute pool (Scan
     /// Context bins in parallel), and rayon work under the index's read
     /// lock deadlocked the server. The thread waiting for its parallel
     /// parts steals other tasks meanwhile, such as another request's
     /// read of the same lock, which then queues behind a waiting writer
     /// (a session completing) that waits for the first read: every
     /// relocalization of that map hung for good.
-    pub fn describe(params: &MapParams, cloud: &PointCloud, pg: &[f32]) -> QueryKey {
+    pub fn describe(params: &MapParams, cloud: &PointCloud, pg: &[f32]) -> Handcrafted {
         match &params.descriptor {
             DescriptorParams::ScanContext(c) => {
-                QueryKey::ScanContext(ScanContext::new(c.clone()).describe(cloud, Some(pg)))
+                Handcrafted::ScanContext(ScanContext::new(c.clone()).describe(cloud, Some(pg)))
             }
             DescriptorParams::Ring(c) => {
-                QueryKey::Ring(Ring::new(c.clone()).describe(cloud, Some(pg)))
+                Handcrafted::Ring(Ring::new(c.clone()).describe(cloud, Some(pg)))
             }
         }
     }
@@ -208,11 +226,11 @@ impl MapIndex {
         });
         let exclude = far.as_ref().map(|f| f as &(dyn Fn(u64) -> bool + Sync));
         match (&self.places, key) {
-            (Places::ScanContext(i), QueryKey::ScanContext(d)) => {
+            (Places::ScanContext(i), QueryKey::Handcrafted(Handcrafted::ScanContext(d))) => {
                 let wide = (k * SC_CANDIDATES_A_RESULT).max(10);
                 Ok(verified(i, &d, k, (wide, k), exclude))
             }
-            (Places::Ring(i), QueryKey::Ring(d)) => {
+            (Places::Ring(i), QueryKey::Handcrafted(Handcrafted::Ring(d))) => {
                 let knobs = (ring::KEY_CANDIDATES, ring::VERIFIED);
                 Ok(verified(i, &d, k, knobs, exclude))
             }
