@@ -131,8 +131,9 @@ pub trait Store: Send + Sync {
 
     /// A keyframe's stored bytes: its session (8 bytes, big-endian) ‖ its
     /// encoded record. Both backends store exactly these, so a digest
-    /// means the same on each.
-    fn keyframe_bytes(&self, map: u64, id: u64) -> Result<Vec<u8>>;
+    /// means the same on each. Shared, not copied: a cached payload
+    /// (postgres) is half a megabyte.
+    fn keyframe_bytes(&self, map: u64, id: u64) -> Result<std::sync::Arc<Vec<u8>>>;
 
     /// A map's placed keyframes (pose, time, descriptor: what the index
     /// needs, no bulk), in id order.

@@ -747,9 +747,9 @@ impl Store for PgStore {
 
     /// From the cache, else the read replica, else (not there yet: the
     /// replica lags) the primary.
-    fn keyframe_bytes(&self, map: u64, id: u64) -> Result<Vec<u8>> {
+    fn keyframe_bytes(&self, map: u64, id: u64) -> Result<Arc<Vec<u8>>> {
         if let Some(b) = self.cache.get(map, id) {
-            return Ok(b.as_ref().clone());
+            return Ok(b);
         }
         let bytes: Vec<u8> = self.run(async {
             self.read_one(
@@ -762,7 +762,7 @@ impl Store for PgStore {
         })?;
         let bytes = Arc::new(bytes);
         self.cache.put(map, id, bytes.clone());
-        Ok(Arc::unwrap_or_clone(bytes))
+        Ok(bytes)
     }
 
     fn placed(&self, map: u64) -> Result<Vec<PlacedRecord>> {

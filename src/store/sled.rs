@@ -423,17 +423,19 @@ impl Store for SledStore {
 
     /// A keyframe's stored bytes: its session ‖ its encoded record, from
     /// its payload file (schema 4) or inline (before).
-    fn keyframe_bytes(&self, map: u64, id: u64) -> Result<Vec<u8>> {
+    fn keyframe_bytes(&self, map: u64, id: u64) -> Result<std::sync::Arc<Vec<u8>>> {
         let v = self
             .keyframes
             .get(key2(map, id))?
             .ok_or_else(|| Error::NotFound(format!("keyframe {id}")))?;
         if v.len() != POINTER_LEN {
-            return Ok(v.to_vec());
+            return Ok(v.to_vec().into());
         }
-        self.blobs
+        let bytes = self
+            .blobs
             .get(map, id)?
-            .ok_or_else(|| Error::Store(format!("keyframe {id}: its payload file is missing")))
+            .ok_or_else(|| Error::Store(format!("keyframe {id}: its payload file is missing")))?;
+        Ok(bytes.into())
     }
 
     /// One placed keyframe (pose, time, descriptor: no bulk).
