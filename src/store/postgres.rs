@@ -269,6 +269,16 @@ fn session_row(r: &tokio_postgres::Row) -> SessionRecord {
 
 const SESSION_COLUMNS: &str = "map, id, source, created, keyframes, complete";
 
+/// An add's statements, prepared once a connection (each is a round trip
+/// fewer on every keyframe).
+const COUNT_KEYFRAME: &str = "UPDATE sessions SET keyframes = keyframes + 1 \
+     WHERE map = $1 AND id = $2 AND NOT complete \
+     RETURNING map, id, source, created, keyframes, complete";
+const INSERT_KEYFRAME: &str =
+    "INSERT INTO keyframes (map, id, session, placed) VALUES ($1, $2, $3, $4)";
+const INSERT_PAYLOAD: &str =
+    "INSERT INTO payloads (map, id, digest, bytes) VALUES ($1, $2, $3, $4)";
+
 /// Appends a change in the caller's transaction (see the module doc for
 /// why the seq comes from a locked row).
 async fn record_change(
@@ -512,12 +522,14 @@ impl PgStore {
     ) -> Result<Option<T>> {
         let key: [&(dyn tokio_postgres::types::ToSql + Sync); 2] = [&(map as i64), &(id as i64)];
         let c = self.read_conn().await?;
-        let row = c.query_opt(sql, &key).await.map_err(db_error)?;
+        let st = c.prepare_cached(sql).await.map_err(db_error)?;
+        let row = c.query_opt(&st, &key).await.map_err(db_error)?;
         if row.is_some() || self.read.is_none() {
             return Ok(row.map(|r| r.get(0)));
         }
         let c = self.write.get().await.map_err(pool_error)?;
-        let row = c.query_opt(sql, &key).await.map_err(db_error)?;
+        let st = c.prepare_cached(sql).await.map_err(db_error)?;
+        let row = c.query_opt(&st, &key).await.map_err(db_error)?;
         Ok(row.map(|r| r.get(0)))
     }
 }
@@ -659,11 +671,11 @@ impl Store for PgStore {
     fn next_id(&self) -> Result<u64> {
         self.run(async {
             let c = self.write.get().await.map_err(pool_error)?;
-            let id: i64 = c
-                .query_one("SELECT nextval('placemap_ids')", &[])
+            let st = c
+                .prepare_cached("SELECT nextval('placemap_ids')")
                 .await
-                .map_err(db_error)?
-                .get(0);
+                .map_err(db_error)?;
+            let id: i64 = c.query_one(&st, &[]).await.map_err(db_error)?.get(0);
             Ok(id as u64)
         })
     }
@@ -676,39 +688,35 @@ impl Store for PgStore {
         let s = self.run(async {
             let mut c = self.write.get().await.map_err(pool_error)?;
             let tx = c.transaction().await.map_err(db_error)?;
-            let row = tx
-                .query_opt(
-                    "SELECT complete FROM sessions WHERE map = $1 AND id = $2 FOR UPDATE",
-                    &[&map, &session],
-                )
+            // counted under the session row's lock, as complete_session
+            // takes it: a racing completion lands before (no row: refused)
+            // or waits for this commit
+            let count = tx.prepare_cached(COUNT_KEYFRAME).await.map_err(db_error)?;
+            let Some(row) = tx
+                .query_opt(&count, &[&map, &session])
                 .await
                 .map_err(db_error)?
-                .ok_or_else(|| Error::NotFound(format!("session {session}")))?;
-            if row.get::<_, bool>(0) {
-                return Err(Error::InvalidArgument(format!(
-                    "session {session} is complete: start a new one"
-                )));
-            }
-            tx.execute(
-                "INSERT INTO keyframes (map, id, session, placed) VALUES ($1, $2, $3, $4)",
-                &[&map, &id, &session, &placed],
-            )
-            .await
-            .map_err(db_error)?;
-            tx.execute(
-                "INSERT INTO payloads (map, id, digest, bytes) VALUES ($1, $2, $3, $4)",
-                &[&map, &id, &stored, &value],
-            )
-            .await
-            .map_err(db_error)?;
-            let row = tx
-                .query_one(
-                    &format!(
-                        "UPDATE sessions SET keyframes = keyframes + 1 \
-                         WHERE map = $1 AND id = $2 RETURNING {SESSION_COLUMNS}"
-                    ),
-                    &[&map, &session],
-                )
+            else {
+                let known = tx
+                    .query_opt(
+                        "SELECT 1 FROM sessions WHERE map = $1 AND id = $2",
+                        &[&map, &session],
+                    )
+                    .await
+                    .map_err(db_error)?;
+                return Err(match known {
+                    Some(_) => Error::InvalidArgument(format!(
+                        "session {session} is complete: start a new one"
+                    )),
+                    None => Error::NotFound(format!("session {session}")),
+                });
+            };
+            let st = tx.prepare_cached(INSERT_KEYFRAME).await.map_err(db_error)?;
+            tx.execute(&st, &[&map, &id, &session, &placed])
+                .await
+                .map_err(db_error)?;
+            let st = tx.prepare_cached(INSERT_PAYLOAD).await.map_err(db_error)?;
+            tx.execute(&st, &[&map, &id, &stored, &value])
                 .await
                 .map_err(db_error)?;
             tx.commit().await.map_err(db_error)?;
@@ -825,21 +833,25 @@ impl Store for PgStore {
     }
 
     fn log_query(&self, mut entry: QueryLogEntry) -> Result<u64> {
+        entry.seq = 0;
         let trim = self.logged.fetch_add(1, Ordering::Relaxed) % 64 == 63;
         self.run(async {
             let c = self.write.get().await.map_err(pool_error)?;
+            // the seq is the row's, given by the insert (the entry's own
+            // is read back from the column)
+            let st = c
+                .prepare_cached(
+                    "INSERT INTO query_log (seq, entry) \
+                     VALUES (nextval('placemap_ids'), $1) RETURNING seq",
+                )
+                .await
+                .map_err(db_error)?;
             let seq: i64 = c
-                .query_one("SELECT nextval('placemap_ids')", &[])
+                .query_one(&st, &[&entry.encode()?])
                 .await
                 .map_err(db_error)?
                 .get(0);
             entry.seq = seq as u64;
-            c.execute(
-                "INSERT INTO query_log (seq, entry) VALUES ($1, $2)",
-                &[&seq, &entry.encode()?],
-            )
-            .await
-            .map_err(db_error)?;
             if trim {
                 c.execute(
                     "DELETE FROM query_log WHERE seq < (SELECT min(seq) FROM \
@@ -858,13 +870,17 @@ impl Store for PgStore {
         self.run(async {
             let c = self.read_conn().await?;
             c.query(
-                "SELECT entry FROM query_log WHERE seq < $1 ORDER BY seq DESC LIMIT $2",
+                "SELECT seq, entry FROM query_log WHERE seq < $1 ORDER BY seq DESC LIMIT $2",
                 &[&before, &(limit as i64)],
             )
             .await
             .map_err(db_error)?
             .iter()
-            .map(|r| QueryLogEntry::decode(r.get(0)))
+            .map(|r| {
+                let mut e = QueryLogEntry::decode(r.get(1))?;
+                e.seq = r.get::<_, i64>(0) as u64;
+                Ok(e)
+            })
             .collect()
         })
     }
@@ -908,12 +924,16 @@ impl Store for PgStore {
     fn changes_after(&self, seq: u64, limit: usize) -> Result<Vec<Change>> {
         self.run(async {
             let c = self.write.get().await.map_err(pool_error)?;
-            let rows = c
-                .query(
+            // every replica asks each second
+            let st = c
+                .prepare_cached(
                     "SELECT seq, kind, map, map_name, session, at FROM changes \
                      WHERE seq > $1 ORDER BY seq LIMIT $2",
-                    &[&(seq as i64), &(limit as i64)],
                 )
+                .await
+                .map_err(db_error)?;
+            let rows = c
+                .query(&st, &[&(seq as i64), &(limit as i64)])
                 .await
                 .map_err(db_error)?;
             rows.iter()

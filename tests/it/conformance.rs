@@ -42,7 +42,21 @@ impl Backend {
     /// A new handle on the same store.
     pub fn store(&self) -> Arc<dyn Store> {
         match self {
-            Backend::Sled(d) => Arc::new(SledStore::open(d.path()).unwrap()),
+            Backend::Sled(d) => {
+                // sled lets go of its folder's lock when its flusher thread
+                // ends, a moment after the last handle is dropped: a reopen
+                // at once failed here once, under load
+                let t = std::time::Instant::now();
+                loop {
+                    match SledStore::open(d.path()) {
+                        Ok(s) => break Arc::new(s),
+                        Err(e) if t.elapsed() > std::time::Duration::from_secs(5) => {
+                            panic!("reopening the sled store: {e}")
+                        }
+                        Err(_) => std::thread::sleep(std::time::Duration::from_millis(20)),
+                    }
+                }
+            }
             Backend::Postgres(url) => Arc::new(PgStore::open(&Backend::config(url)).unwrap()),
         }
     }
