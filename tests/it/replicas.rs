@@ -51,26 +51,16 @@ fn what_one_replica_writes_another_answers_within_2s() {
     let (query, truth) = small_map(&a, drive, "shared");
     let path = "/v1/maps/shared/relocalize?k=3";
     let took = within_2s("B relocalizes A's map", || {
-        b.http("POST", path, Some("application/octet-stream"), &query)
-            .status
-            == 200
+        b.post_scan(path, &query).status == 200
     });
     eprintln!("B answered {took:?} after A's session completed");
-    let r = b
-        .http("POST", path, Some("application/octet-stream"), &query)
-        .json()
-        .unwrap();
+    let r = b.post_scan(path, &query).json().unwrap();
     let pose: Vec<f64> = serde_json::from_value(r["pose"].clone()).unwrap();
     let (rot, te) = pose_error(&pose, &truth);
     assert!(rot < 1.0 && te < 0.3, "through B: {rot}° {te} m: {r}");
     let listed = b.http("GET", "/v1/maps/shared", None, b"").json().unwrap();
     assert_eq!(listed["indexed_keyframes"], 3, "{listed}");
-    let found = b.http(
-        "POST",
-        "/v1/maps/shared/query?k=2",
-        Some("application/octet-stream"),
-        &query,
-    );
+    let found = b.post_scan("/v1/maps/shared/query?k=2", &query);
     assert_eq!(found.status, 200);
     // a session streamed over gRPC through B (its ids are reserved in
     // stream order, a database round trip each): A indexes it too
@@ -107,13 +97,11 @@ fn what_one_replica_writes_another_answers_within_2s() {
         .as_u64()
         .unwrap();
     let (p, cloud) = drive.scan(40);
-    let added = b.http(
-        "POST",
+    let added = b.post_scan(
         &format!(
             "/v1/maps/shared/sessions/{s}/keyframes?pose={}&time=4",
             pose_param(&p)
         ),
-        Some("application/octet-stream"),
         &kitti_bytes(&cloud),
     );
     assert_eq!(added.status, 201);
@@ -130,9 +118,7 @@ fn what_one_replica_writes_another_answers_within_2s() {
     // deleted through B: A stops answering for it
     assert_eq!(b.http("DELETE", "/v1/maps/shared", None, b"").status, 204);
     within_2s("A forgets the map B deleted", || {
-        a.http("POST", path, Some("application/octet-stream"), &query)
-            .status
-            == 404
+        a.post_scan(path, &query).status == 404
     });
     assert_eq!(a.http("GET", "/v1/maps/shared", None, b"").status, 404);
     // made again under its name through A, empty: B follows the new one
@@ -163,12 +149,7 @@ fn replicas_split_maps_by_glob() {
     within_2s("the eu replica loads eu-berlin", || {
         eu.http("GET", "/v1/maps/eu-berlin", None, b"").status == 200
     });
-    let us = eu.http(
-        "POST",
-        "/v1/maps/us-austin/relocalize",
-        Some("application/octet-stream"),
-        &query,
-    );
+    let us = eu.post_scan("/v1/maps/us-austin/relocalize", &query);
     assert_eq!(us.status, 404);
     assert!(String::from_utf8_lossy(&us.body).contains("service.maps"));
     let maps = eu.http("GET", "/v1/maps", None, b"").json().unwrap();
@@ -262,15 +243,7 @@ fn the_database_restarted_under_load_loses_nothing_acknowledged() {
     let (server, _d) = replica(&url, &[("PLACEMAP_REQUEST_TIMEOUT_MS", "10000")]);
     let (query, _) = small_map(&server, drive, "m");
     // the candidates' payloads are now cached
-    let reloc = |s: &Server| {
-        s.http(
-            "POST",
-            "/v1/maps/m/relocalize?k=3",
-            Some("application/octet-stream"),
-            &query,
-        )
-        .status
-    };
+    let reloc = |s: &Server| s.post_scan("/v1/maps/m/relocalize?k=3", &query).status;
     assert_eq!(reloc(&server), 200);
     let scans: Vec<Vec<u8>> = [30, 50]
         .iter()
@@ -312,10 +285,8 @@ fn the_database_restarted_under_load_loses_nothing_acknowledged() {
                         nalgebra::Vector3::new(c as f64, n as f64, 0.0),
                         nalgebra::UnitQuaternion::identity(),
                     ));
-                    let r = server.http(
-                        "POST",
+                    let r = server.post_scan(
                         &format!("/v1/maps/m/sessions/{s}/keyframes?pose={pose}&time={n}"),
-                        Some("application/octet-stream"),
                         &scans[c],
                     );
                     match r.status {

@@ -46,6 +46,11 @@ impl Server {
         http(self.rest, method, path, content_type, body)
     }
 
+    /// A POST of a scan's bytes (a keyframe, a query, a relocalization).
+    pub fn post_scan(&self, path: &str, scan: &[u8]) -> Http {
+        self.http("POST", path, Some("application/octet-stream"), scan)
+    }
+
     /// One unlabelled value from `/metrics`.
     pub fn metric(&self, name: &str) -> f64 {
         let text = String::from_utf8(self.http("GET", "/metrics", None, b"").body).unwrap();
