@@ -264,7 +264,7 @@ fn setup(c: &LoadConfig) -> Result<Setup> {
     let env = server_env(c);
     let server = spawn(&exe, &store.join("replica-0"), &env)?;
     if c.store.is_some() {
-        let gone = http_get_method(&server.rest, "DELETE", "/v1/maps/bench");
+        let gone = bare(&server.rest, "DELETE", "/v1/maps/bench").map(|r| r.0);
         if !matches!(gone, Some(204) | Some(404)) {
             return Err(Error::Unavailable(format!(
                 "dropping the database's earlier bench map: {gone:?}"
@@ -421,17 +421,15 @@ fn rebuild_ms(rest: &str) -> Option<f64> {
         .map(|s| s * 1e3)
 }
 
-/// A bare request without a body: its status.
-fn http_get_method(rest: &str, method: &str, path: &str) -> Option<u16> {
-    let r =
-        crate::server::http1::request(rest.parse().ok()?, method, path, Default::default()).ok()?;
-    Some(r.status)
-}
-
 /// A bare GET: the status and the body as text.
 fn http_get(rest: &str, path: &str) -> Option<(u16, String)> {
+    bare(rest, "GET", path)
+}
+
+/// A request without a body: the status and the body as text.
+fn bare(rest: &str, method: &str, path: &str) -> Option<(u16, String)> {
     let r =
-        crate::server::http1::request(rest.parse().ok()?, "GET", path, Default::default()).ok()?;
+        crate::server::http1::request(rest.parse().ok()?, method, path, Default::default()).ok()?;
     Some((r.status, String::from_utf8_lossy(&r.body).into_owned()))
 }
 
