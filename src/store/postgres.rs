@@ -496,41 +496,47 @@ impl PgStore {
         out
     }
 
-    /// A connection for a read that may lag (lookups, payloads): the read
-    /// replica's, or the primary's when there is none or it does not
-    /// answer (a replica down costs the primary some reads, not errors).
-    async fn read_conn(&self) -> Result<deadpool_postgres::Object> {
+    /// Rows of `sql` from the read replica, when there is one and it
+    /// answers; else from the primary. A replica that fails (down, or not
+    /// yet replaying the primary's schema: "relation does not exist") costs
+    /// the primary some reads, not errors; with `again_if_empty`, so does
+    /// one that has no row yet (it lags the write).
+    async fn read_rows(
+        &self,
+        sql: &str,
+        params: &[&(dyn tokio_postgres::types::ToSql + Sync)],
+        again_if_empty: bool,
+    ) -> Result<Vec<tokio_postgres::Row>> {
         if let Some(read) = &self.read {
-            match read.get().await {
-                Ok(c) => return Ok(c),
+            let on_replica = async {
+                let c = read.get().await.map_err(pool_error)?;
+                let st = c.prepare_cached(sql).await.map_err(db_error)?;
+                c.query(&st, params).await.map_err(db_error)
+            };
+            match on_replica.await {
+                Ok(rows) if !(rows.is_empty() && again_if_empty) => return Ok(rows),
+                Ok(_) => {}
                 Err(e) => {
-                    tracing::debug!(error = %pool_error(e), "the read replica does not answer: reading from the primary")
+                    tracing::debug!(error = %e, "the read replica failed: reading from the primary")
                 }
             }
         }
-        self.write.get().await.map_err(pool_error)
+        let c = self.write.get().await.map_err(pool_error)?;
+        let st = c.prepare_cached(sql).await.map_err(db_error)?;
+        c.query(&st, params).await.map_err(db_error)
     }
 
-    /// One row by (map, id) from `sql`: from the read replica (or the
-    /// primary, see [`PgStore::read_conn`]), and from the primary when the
-    /// replica has not caught up with it yet.
+    /// One column of one row by (map, id), as [`PgStore::read_rows`] reads.
     async fn read_one<T: tokio_postgres::types::FromSqlOwned>(
         &self,
         sql: &str,
         map: u64,
         id: u64,
     ) -> Result<Option<T>> {
-        let key: [&(dyn tokio_postgres::types::ToSql + Sync); 2] = [&(map as i64), &(id as i64)];
-        let c = self.read_conn().await?;
-        let st = c.prepare_cached(sql).await.map_err(db_error)?;
-        let row = c.query_opt(&st, &key).await.map_err(db_error)?;
-        if row.is_some() || self.read.is_none() {
-            return Ok(row.map(|r| r.get(0)));
-        }
-        let c = self.write.get().await.map_err(pool_error)?;
-        let st = c.prepare_cached(sql).await.map_err(db_error)?;
-        let row = c.query_opt(&st, &key).await.map_err(db_error)?;
-        Ok(row.map(|r| r.get(0)))
+        let rows = self
+            .read_rows(sql, &[&(map as i64), &(id as i64)], true)
+            .await?;
+        Ok(rows.first().map(|r| r.get(0)))
     }
 }
 
@@ -868,13 +874,12 @@ impl Store for PgStore {
     fn queries(&self, before: Option<u64>, limit: usize) -> Result<Vec<QueryLogEntry>> {
         let before = before.map_or(i64::MAX, |b| b.min(i64::MAX as u64) as i64);
         self.run(async {
-            let c = self.read_conn().await?;
-            c.query(
+            self.read_rows(
                 "SELECT seq, entry FROM query_log WHERE seq < $1 ORDER BY seq DESC LIMIT $2",
                 &[&before, &(limit as i64)],
+                false,
             )
-            .await
-            .map_err(db_error)?
+            .await?
             .iter()
             .map(|r| {
                 let mut e = QueryLogEntry::decode(r.get(1))?;

@@ -433,8 +433,9 @@ fn tls_to_the_database_checks_its_certificate() {
 }
 
 /// `store.read_url`: lookups and payloads come from a streaming standby
-/// (pg_basebackup), falling back to the primary for what the standby has
-/// not replayed yet, and for everything once the standby is down.
+/// (pg_basebackup); what it has not replayed yet (here, with its replay
+/// paused, even the schema) comes from the primary, and so does everything
+/// once the standby is down.
 #[test]
 fn reads_go_to_the_read_replica_and_fall_back_to_the_primary() {
     let Some(primary) = Cluster::start() else {
@@ -443,9 +444,13 @@ fn reads_go_to_the_read_replica_and_fall_back_to_the_primary() {
     let url = primary.create_database();
     let standby = primary.standby();
     let db = url.rsplit('/').next().unwrap().split('?').next().unwrap();
-    let read_url = standby.url(db);
+    standby
+        .sql("postgres", "SELECT pg_wal_replay_pause()")
+        .unwrap();
+    // no cache: every read below goes to a database
     let store = PgStore::open(&StoreConfig {
-        read_url: Some(read_url),
+        read_url: Some(standby.url(db)),
+        cache_mib: 0,
         ..config(&url)
     })
     .unwrap();
@@ -457,24 +462,39 @@ fn reads_go_to_the_read_replica_and_fall_back_to_the_primary() {
         let (_, digest) = store.add_keyframe(&kf).unwrap();
         acked.push((kf.id, digest));
     }
-    // at once: what the standby may not have yet comes from the primary
-    let (id, digest) = &acked[0];
-    assert_eq!(&store.keyframe_digest(map.id, *id).unwrap(), digest);
-    assert_eq!(
-        store.placed_one(map.id, *id).unwrap().digest.as_ref(),
-        Some(digest)
-    );
-    let served = standby
-        .sql(
-            "postgres",
-            "SELECT count(*) FROM pg_stat_activity WHERE application_name = 'placemap'",
-        )
+    let reads = |why: &str| {
+        for (id, digest) in &acked {
+            assert_eq!(
+                &store.keyframe_digest(map.id, *id).unwrap(),
+                digest,
+                "{why}"
+            );
+            assert_eq!(
+                store.placed_one(map.id, *id).unwrap().digest.as_ref(),
+                Some(digest),
+                "{why}"
+            );
+        }
+        assert_eq!(store.queries(None, 5).unwrap().len(), 0, "{why}");
+    };
+    // the standby has not even the tables: the primary answers
+    reads("the standby behind the schema");
+    standby
+        .sql("postgres", "SELECT pg_wal_replay_resume()")
         .unwrap();
-    assert_ne!(served, ["0"], "no read went to the standby");
-    // the standby down: reads go on from the primary
+    let t = Instant::now();
+    while standby.sql(db, "SELECT count(*) FROM payloads") != Ok(vec!["3".to_string()]) {
+        assert!(
+            t.elapsed() < Duration::from_secs(10),
+            "the standby did not catch up"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // the primary down: the reads are the standby's alone
+    primary.pause();
+    reads("the primary down");
+    primary.resume();
+    // the standby down: the primary again
     standby.pause();
-    let (id, digest) = &acked[1];
-    assert_eq!(&store.keyframe_digest(map.id, *id).unwrap(), digest);
-    assert_eq!(store.placed_one(map.id, acked[2].0).unwrap().id, acked[2].0);
-    assert_eq!(store.queries(None, 5).unwrap().len(), 0);
+    reads("the standby down");
 }
