@@ -13,8 +13,16 @@
 //!   below 1e-38, which a few iterations cannot revive; should u or v still
 //!   leave [e⁻³⁰, e³⁰], they are absorbed and a log-domain iteration runs.
 //!
+//! - the first iteration (from g = 0) writes K̃ in the pass that sums the
+//!   columns, and leaves the rest of g in the scaling v: two passes, where
+//!   a log iteration and an absorption take three ([`first_iteration`]).
+//!
 //! That is the stabilised scaling of Schmitzer (2019), exact in exact
 //! arithmetic. Everything is in units of λ: X = −K/λ, potentials f/λ, g/λ.
+//!
+//! Measured on `bench relocalize` (5 × 1024², 2 cores): 58 ms before the
+//! first-iteration pass, the matrix-multiply cost, the huge pages and the
+//! branch-free selects; 31 ms after.
 
 use rayon::prelude::*;
 
@@ -214,6 +222,113 @@ fn log_iteration(
     }
 }
 
+/// The first iteration, from g = 0, leaving the kernel K̃ absorbed for
+/// the scaling that follows, in two passes where a log iteration and an
+/// absorption take three:
+///
+/// 1. each row's f_i = τ (log a_i − LSE_j X_ij), and the column maxima
+///    c_j = max_i (X_ij + f_i);
+/// 2. K̃_ij = exp(X_ij + f_i − c_j), written out, and its column sums S_j.
+///
+/// Then g_j = τ (log b_j − c_j − log S_j), and K̃ carries potentials f and
+/// −c: `g` is left at −c (the absorbed potential) and `v` at
+/// exp(g_j + c_j), the scaling that makes up the difference, which stays
+/// near 1 since τ is (τ = 0.99 at λ = 0.01: v ≈ b_j e^{0.01 c_j} / S_j).
+/// Every column holds its maximum at exp(0), so none is empty. Returns
+/// the true g, for the convergence test.
+#[allow(clippy::too_many_arguments)]
+fn first_iteration(
+    x: &[f32],
+    sh: Shape,
+    (log_a, log_b): (&[f32], &[f32]),
+    tau: f32,
+    padded: &[bool],
+    f: &mut [f32],
+    g: &mut [f32],
+    kt: &mut [f32],
+    v: &mut [f32],
+) -> Vec<f32> {
+    let m = sh.m;
+    let g_ro: &[f32] = g;
+    let (new_f, parts) = sh.pass(
+        || vec![f32::NEG_INFINITY; m],
+        |mx, k, r| {
+            let row = &x[r * m..(r + 1) * m];
+            let fi = tau * (log_a[r] - row_lse(row, &g_ro[k * m..(k + 1) * m]));
+            mx.iter_mut()
+                .zip(row)
+                .for_each(|(mx, &v)| *mx = mx.max(v + fi));
+            fi
+        },
+    );
+    f.copy_from_slice(&new_f);
+    let mut top = vec![f32::NEG_INFINITY; sh.b * m];
+    for (k, parts) in parts.into_iter().enumerate() {
+        for pm in parts {
+            top[k * m..(k + 1) * m]
+                .iter_mut()
+                .zip(&pm)
+                .for_each(|(a, &b)| *a = a.max(b));
+        }
+    }
+    top.iter_mut()
+        .zip(padded)
+        .filter(|(_, p)| **p)
+        .for_each(|(c, _)| *c = f32::INFINITY);
+    // pass 2: each task writes its own rows of K̃ and sums their columns
+    let (f_ro, top_ro): (&[f32], &[f32]) = (f, &top);
+    let mut slices: Vec<(usize, &mut [f32])> = Vec::with_capacity(sh.b * sh.blocks);
+    let mut rest: &mut [f32] = kt;
+    for t in 0..sh.b * sh.blocks {
+        let (_, rows) = sh.block(t);
+        let (mine, tail) = std::mem::take(&mut rest).split_at_mut(rows.len() * m);
+        slices.push((t, mine));
+        rest = tail;
+    }
+    let parts: Vec<Vec<f32>> = slices
+        .into_par_iter()
+        .map(|(t, out)| {
+            let (k, rows) = sh.block(t);
+            let mut sum = vec![0.0f32; m];
+            let c = &top_ro[k * m..(k + 1) * m];
+            with_avx2(|| {
+                for (i, o) in rows.zip(out.chunks_mut(m)) {
+                    let r = k * sh.n + i;
+                    let (row, fi) = (&x[r * m..(r + 1) * m], f_ro[r]);
+                    for ((o, s), (&xv, &cj)) in
+                        o.iter_mut().zip(sum.iter_mut()).zip(row.iter().zip(c))
+                    {
+                        // padding's c is +∞: a select, no branch
+                        let e = xv + fi - cj;
+                        let z = if e < TINY { 0.0 } else { fast_exp(e) };
+                        *o = z;
+                        *s += z;
+                    }
+                }
+            });
+            sum
+        })
+        .collect();
+    let mut sum = vec![0.0f32; sh.b * m];
+    for (t, part) in parts.into_iter().enumerate() {
+        let k = t / sh.blocks;
+        sum[k * m..(k + 1) * m]
+            .iter_mut()
+            .zip(&part)
+            .for_each(|(a, &b)| *a += b);
+    }
+    let mut g_true = g.to_vec();
+    for j in 0..sh.b * m {
+        if padded[j] {
+            continue;
+        }
+        g_true[j] = tau * (log_b[j] - (top[j] + sum[j].ln()));
+        g[j] = -top[j];
+        v[j] = (g_true[j] + top[j]).exp();
+    }
+    g_true
+}
+
 /// Solves `b` problems of `n` × `m` in place: `x` holds −K/λ, row-major
 /// [b, n, m], and ends as the plans. `log_a` is [b, n] and `log_b` [b, m]
 /// (padding at `NO_MASS`); `tau` = ρ / (ρ + λ). `emit(r, row)` sees each
@@ -242,6 +357,9 @@ pub(super) fn solve<T: Send>(
     };
     let no_mass = super::NO_MASS as f32;
     let padded: Vec<bool> = log_b.iter().map(|&l| l < no_mass / 2.0).collect();
+    // padded rows take no part in the scaling (u = 0), so that a batch of
+    // unequal problems scales as each would alone
+    let padded_row: Vec<bool> = log_a.iter().map(|&l| l < no_mass / 2.0).collect();
     let mut f = vec![0.0f32; b * n];
     // g starts at 0, padding at no mass (as the tensor path does)
     let mut g: Vec<f32> = padded
@@ -264,40 +382,66 @@ pub(super) fn solve<T: Send>(
     };
     // folds scalings u, v back into the potentials f, g
     let fold = |f: &mut [f32], g: &mut [f32], u: &[f32], v: &[f32]| {
-        f.iter_mut().zip(u).for_each(|(f, u)| *f += u.ln());
+        f.iter_mut()
+            .zip(u)
+            .zip(&padded_row)
+            .filter(|(_, p)| !**p)
+            .for_each(|((f, u), _)| *f += u.ln());
         g.iter_mut()
             .zip(v)
             .zip(&padded)
             .for_each(|((g, v), p)| *g = if *p { no_mass } else { *g + v.ln() });
     };
-    let mut kt = vec![0.0f32; if max > 1 { x.len() } else { 0 }];
+    let mut kt: Vec<f32> = crate::math::zeroed_vec(if max > 1 { x.len() } else { 0 });
     let (mut u, mut v) = (vec![1.0f32; b * n], vec![1.0f32; b * m]);
     let mut it = 0;
+    let mut first = max > 1;
     'outer: while it < max {
         let g_old = g.clone();
-        log_iteration(x, sh, (log_a, log_b), tau, &mut f, &mut g, &mut shift);
-        it += 1;
-        if it >= max || tol.is_some_and(|t| moved(&g_old, &g) < t) {
-            break;
+        // the first iteration leaves K̃ absorbed and v set, unless v is out
+        // of range (costs far from the cosine's); later ones, after scaling
+        // left f32's range, run in the log domain and absorb anew
+        let absorbed = if std::mem::take(&mut first) {
+            let marg = (log_a, log_b);
+            let g_new = first_iteration(x, sh, marg, tau, &padded, &mut f, &mut g, &mut kt, &mut v);
+            it += 1;
+            let done = it >= max || tol.is_some_and(|t| moved(&g_old, &g_new) < t);
+            let in_range = v.iter().all(|x| x.ln().abs() <= ABSORB_AT);
+            if done || !in_range {
+                g = g_new;
+            }
+            if done {
+                break;
+            }
+            in_range
+        } else {
+            log_iteration(x, sh, (log_a, log_b), tau, &mut f, &mut g, &mut shift);
+            it += 1;
+            if it >= max || tol.is_some_and(|t| moved(&g_old, &g) < t) {
+                break;
+            }
+            false
+        };
+        if !absorbed {
+            // absorb: K̃ = exp(X + f + g), then scale from u = v = 1
+            kt.par_chunks_mut(m)
+                .zip(x.par_chunks(m))
+                .enumerate()
+                .for_each(|(r, (kr, xr))| {
+                    let (k, fi) = (r / n, f[r]);
+                    let gk = &g[k * m..(k + 1) * m];
+                    with_avx2(|| {
+                        for ((o, &xv), &gj) in kr.iter_mut().zip(xr).zip(gk) {
+                            // below e⁻⁸⁰ an entry is no mass; a true 0 also
+                            // keeps the products below out of denormals
+                            let e = xv + fi + gj;
+                            *o = if e < TINY { 0.0 } else { fast_exp(e) };
+                        }
+                    })
+                });
+            v.iter_mut().for_each(|x| *x = 1.0);
         }
-        // absorb: K̃ = exp(X + f + g), then scale
-        kt.par_chunks_mut(m)
-            .zip(x.par_chunks(m))
-            .enumerate()
-            .for_each(|(r, (kr, xr))| {
-                let (k, fi) = (r / n, f[r]);
-                let gk = &g[k * m..(k + 1) * m];
-                with_avx2(|| {
-                    for ((o, &xv), &gj) in kr.iter_mut().zip(xr).zip(gk) {
-                        // below e⁻⁸⁰ an entry is no mass; a true 0 also keeps
-                        // the products below out of denormal arithmetic
-                        let e = xv + fi + gj;
-                        *o = if e < TINY { 0.0 } else { fast_exp(e) };
-                    }
-                })
-            });
         u.iter_mut().for_each(|x| *x = 1.0);
-        v.iter_mut().for_each(|x| *x = 1.0);
         // with f and g absorbed in K̃, the update f + log u = τ(log a −
         // LSE(X + g + log v)) reads u = (a / K̃v)^τ · e^{−(1−τ) f}; the
         // second factor folds into the masses
@@ -323,7 +467,9 @@ pub(super) fn solve<T: Send>(
                     let s = dot(row, &v_ro[k * m..(k + 1) * m]);
                     // an empty row (all its mass below e⁻⁸⁰) marks itself with
                     // u = ∞, and the log domain takes over
-                    let ui = if s > 0.0 {
+                    let ui = if padded_row[r] {
+                        0.0
+                    } else if s > 0.0 {
                         (a_mass[r] / s).powf(tau)
                     } else {
                         f32::INFINITY
@@ -350,7 +496,11 @@ pub(super) fn solve<T: Send>(
                 }
             }
             let in_range = |x: &f32| x.ln().abs() <= ABSORB_AT;
-            if !(new_u.iter().all(in_range) && new_v.iter().all(in_range)) {
+            let rows_in_range = new_u
+                .iter()
+                .zip(&padded_row)
+                .all(|(u, &p)| p || in_range(u));
+            if !(rows_in_range && new_v.iter().all(in_range)) {
                 // this step would leave f32's comfortable range (or found an
                 // empty row or column): drop it, fold the last good u, v
                 // into the potentials, and go back to the log domain
@@ -366,22 +516,25 @@ pub(super) fn solve<T: Send>(
                 // fold u, v back into the potentials
                 fold(&mut f, &mut g, &u, &v);
                 if done {
-                    // the plan is K̃ scaled by u and v
+                    // the plan is K̃ scaled by u and v; padding gets v = 0
+                    let v_out: Vec<f32> = v
+                        .iter()
+                        .zip(&padded)
+                        .map(|(&v, &p)| if p { 0.0 } else { v })
+                        .collect();
                     let out = x
                         .par_chunks_mut(m)
                         .zip(kt.par_chunks(m))
                         .enumerate()
                         .map(|(r, (xr, kr))| {
                             let (k, ui) = (r / n, u[r]);
-                            let vk = &v[k * m..(k + 1) * m];
-                            let pk = &padded[k * m..(k + 1) * m];
+                            let vk = &v_out[k * m..(k + 1) * m];
                             let tiny = TINY.exp();
+                            // a select, no branch: the loop vectorises
                             with_avx2(|| {
-                                for ((o, &kv), (&vj, &p)) in
-                                    xr.iter_mut().zip(kr).zip(vk.iter().zip(pk))
-                                {
+                                for ((o, &kv), &vj) in xr.iter_mut().zip(kr).zip(vk) {
                                     let z = kv * ui * vj;
-                                    *o = if p || z < tiny { 0.0 } else { z };
+                                    *o = if z < tiny { 0.0 } else { z };
                                 }
                             });
                             emit(r, xr)

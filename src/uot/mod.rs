@@ -416,6 +416,12 @@ pub fn cosine_cost_batch(fa: &[f32], fb: &[&[f32]], d: usize) -> (Vec<f32>, (usi
 /// [`cosine_cost_batch`] times `scale`, in the same pass, with one query
 /// per problem (`fa[k]` against `fb[k]`) or one for all (`fa.len() == 1`).
 /// N = max N_k as M = max M_k; padded rows cost 1 like padded columns.
+///
+/// The products are a matrix multiply (matrixmultiply's packed, blocked
+/// sgemm), a block of rows a task: the row-at-a-time loop it replaced
+/// streamed the candidate's D × M features through L1 for every row and
+/// ran at a quarter of the speed (20.5 against 5 ms for 5 × 1024² at
+/// D = 58, `bench relocalize`).
 fn scaled_cosine_cost_batch(
     fa: &[&[f32]],
     fb: &[&[f32]],
@@ -427,39 +433,59 @@ fn scaled_cosine_cost_batch(
     let n = fa.iter().map(|f| rows(f)).max().unwrap_or(0);
     let m = fb.iter().map(|f| rows(f)).max().unwrap_or(0);
     let b = fb.len();
-    let transposed: Vec<Vec<f32>> = fb
-        .iter()
-        .map(|f| {
-            let mk = rows(f);
-            let mut t = vec![0.0f32; d * m];
-            for j in 0..mk {
-                for q in 0..d {
-                    t[q * m + j] = f[j * d + q];
-                }
-            }
-            t
-        })
-        .collect();
-    let mut cost = vec![0.0f32; b * n * m];
-    if m == 0 || fa.is_empty() {
+    let mut cost = crate::math::zeroed_vec(b * n * m);
+    if m == 0 || n == 0 || d == 0 || fa.is_empty() {
         return (cost, (b, n, m));
     }
-    cost.par_chunks_mut(m).enumerate().for_each(|(r, row)| {
-        let (k, i) = (r / n, r % n);
-        let t = &transposed[k];
-        let a = fa[if fa.len() == 1 { 0 } else { k }];
-        crate::math::with_avx2(|| {
-            row.iter_mut().for_each(|v| *v = scale);
-            if i >= rows(a) {
-                return;
-            }
-            for q in 0..d {
-                let a = a[i * d + q] * scale;
-                row.iter_mut()
-                    .zip(&t[q * m..(q + 1) * m])
-                    .for_each(|(v, &x)| *v -= a * x);
-            }
-        })
-    });
+    cost.par_chunks_mut(n * m)
+        .enumerate()
+        .for_each(|(k, problem)| {
+            let a = fa[if fa.len() == 1 { 0 } else { k }];
+            let (nk, mk) = (rows(a), rows(fb[k]));
+            problem
+                .par_chunks_mut(COST_BLOCK_ROWS * m)
+                .enumerate()
+                .for_each(|(t, block)| {
+                    let lo = t * COST_BLOCK_ROWS;
+                    let hi = (lo + COST_BLOCK_ROWS).min(nk).max(lo);
+                    if hi == lo || mk == 0 {
+                        block.fill(scale);
+                        return;
+                    }
+                    // C ← −scale · A Bᵀ, then + scale: scale · (1 − cos)
+                    // SAFETY: A is rows lo..hi of `a` (row stride d), Bᵀ is
+                    // d × mk over `fb[k]` (row stride 1, column stride d), and C
+                    // the block's first hi − lo rows and mk columns (row stride
+                    // m): all in bounds, and C aliases neither.
+                    unsafe {
+                        matrixmultiply::sgemm(
+                            hi - lo,
+                            d,
+                            mk,
+                            -scale,
+                            a[lo * d..].as_ptr(),
+                            d as isize,
+                            1,
+                            fb[k].as_ptr(),
+                            1,
+                            d as isize,
+                            0.0,
+                            block.as_mut_ptr(),
+                            m as isize,
+                            1,
+                        );
+                    }
+                    // the padding (rows past nk, columns past mk) costs 1
+                    for (r, row) in block.chunks_mut(m).enumerate() {
+                        let real = if lo + r < nk { mk } else { 0 };
+                        row[..real].iter_mut().for_each(|v| *v += scale);
+                        row[real..].fill(scale);
+                    }
+                });
+        });
     (cost, (b, n, m))
 }
+
+/// Rows of the cost batch one sgemm call computes: a task's worth, and
+/// what packing B for it (D × M) is small against.
+const COST_BLOCK_ROWS: usize = 64;
