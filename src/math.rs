@@ -1,19 +1,15 @@
 //! Small numerical helpers shared by the pipeline stages.
 
 /// atan2 to within 2e-6 rad: enough to bin sectors, several times cheaper
-/// than libm's.
-#[inline]
+/// than libm's. Written with selects, not branches, so that loops over it
+/// vectorise (FPFH's pair features are most of its calls).
+#[inline(always)]
 pub fn fast_atan2(y: f32, x: f32) -> f32 {
     use std::f32::consts::{FRAC_PI_2, PI};
     let (ax, ay) = (x.abs(), y.abs());
-    if ax == 0.0 && ay == 0.0 {
-        return 0.0;
-    }
-    let (a, swap) = if ax >= ay {
-        (ay / ax, false)
-    } else {
-        (ax / ay, true)
-    };
+    let (lo, hi) = (ax.min(ay), ax.max(ay));
+    // 0 / 0 (both zero) gives 0, as atan2(0, 0) is taken to be
+    let a = if hi > 0.0 { lo / hi } else { 0.0 };
     let s = a * a;
     // minimax polynomial for atan on [0, 1], max error 1.7e-6 rad
     let mut r = a
@@ -21,12 +17,8 @@ pub fn fast_atan2(y: f32, x: f32) -> f32 {
             + s * (-0.332_623_47
                 + s * (0.193_543_46
                     + s * (-0.116_432_87 + s * (0.052_653_32 + s * -0.011_721_2)))));
-    if swap {
-        r = FRAC_PI_2 - r;
-    }
-    if x < 0.0 {
-        r = PI - r;
-    }
+    r = if ay > ax { FRAC_PI_2 - r } else { r };
+    r = if x < 0.0 { PI - r } else { r };
     if y < 0.0 { -r } else { r }
 }
 
