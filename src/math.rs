@@ -69,36 +69,6 @@ pub fn with_avx2<R>(f: impl FnOnce() -> R) -> R {
     f()
 }
 
-/// `len` zeros, in memory asked to be backed by huge pages where it is
-/// large enough to be worth it.
-///
-/// The plan batches are tens of MB, allocated fresh each call. In 4 KiB
-/// pages the kernel's first-touch faults were 6.6 % of `bench relocalize`'s
-/// samples and half the cost matrix's time (12–24 ms for 5 × 1024², 20 MB,
-/// against 4–5 ms in 2 MiB pages touched by the threads that fill them).
-/// These machines run transparent huge pages in `madvise` mode, so they
-/// must be asked for, and before the first touch: a zeroed allocation this
-/// size is fresh mapped memory, untouched until written.
-pub fn zeroed_vec<T: Copy + Default>(len: usize) -> Vec<T> {
-    let v = vec![T::default(); len];
-    let bytes = len * std::mem::size_of::<T>();
-    #[cfg(target_os = "linux")]
-    if bytes >= 4 << 20 {
-        const PAGE: usize = 4096;
-        let start = (v.as_ptr() as usize).div_ceil(PAGE) * PAGE;
-        let end = (v.as_ptr() as usize + bytes) / PAGE * PAGE;
-        if end > start {
-            // SAFETY: the range lies within the vector's allocation; the
-            // advice changes how it is backed, not its contents (a hint the
-            // kernel may ignore, so its result is not checked)
-            unsafe {
-                libc::madvise(start as *mut libc::c_void, end - start, libc::MADV_HUGEPAGE);
-            }
-        }
-    }
-    v
-}
-
 /// An angle (radians) brought into (−π, π].
 pub fn wrap_angle(a: f32) -> f32 {
     let t = std::f32::consts::TAU;

@@ -138,9 +138,18 @@ impl<'a> CorrespondenceWeights<'a> {
                         let q = cand.keypoints[j];
                         let d2 =
                             (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2);
-                        cij *= (-d2 / (sigma * sigma)).exp();
+                        // far matches would make denormals, whose every later
+                        // multiply-add costs a hundred cycles: under load, this
+                        // loop was a quarter of a serving process's samples.
+                        // Below e⁻⁸⁰ (or a normal float) an entry is no weight
+                        let e = -d2 / (sigma * sigma);
+                        cij = if e < -80.0 {
+                            0.0
+                        } else {
+                            cij * crate::math::fast_exp(e)
+                        };
                     }
-                    if cij > 0.0 {
+                    if cij >= f32::MIN_POSITIVE {
                         w += cij;
                         let q = cand.keypoints[j];
                         acc = [

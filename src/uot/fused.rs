@@ -392,7 +392,9 @@ pub(super) fn solve<T: Send>(
             .zip(&padded)
             .for_each(|((g, v), p)| *g = if *p { no_mass } else { *g + v.ln() });
     };
-    let mut kt: Vec<f32> = crate::math::zeroed_vec(if max > 1 { x.len() } else { 0 });
+    // every element is written before it is read: by the first iteration's
+    // second pass, or by an absorption
+    let mut kt: Vec<f32> = super::scratch::take(if max > 1 { x.len() } else { 0 });
     let (mut u, mut v) = (vec![1.0f32; b * n], vec![1.0f32; b * m]);
     let mut it = 0;
     let mut first = max > 1;
@@ -540,6 +542,7 @@ pub(super) fn solve<T: Send>(
                             emit(r, xr)
                         })
                         .collect();
+                    super::scratch::give(kt);
                     return (it, out);
                 }
                 continue 'outer;
@@ -561,5 +564,6 @@ pub(super) fn solve<T: Send>(
             emit(r, row)
         })
         .collect();
+    super::scratch::give(kt);
     (it, out)
 }

@@ -21,6 +21,7 @@
 //! does in one pass what burn does in ten, the default on a CPU.
 
 mod fused;
+mod scratch;
 
 use burn::tensor::{DType, Device, Tensor, TensorData};
 
@@ -344,7 +345,9 @@ impl UnbalancedSinkhorn {
         }
         let tau = (self.rho / (self.rho + self.lambda)) as f32;
         let marg = (log_a, log_b);
-        Ok(fused::solve(&mut x, (b, n, m), marg, tau, self.iterations, emit).1)
+        let rows = fused::solve(&mut x, (b, n, m), marg, tau, self.iterations, emit).1;
+        scratch::give(x);
+        Ok(rows)
     }
 
     fn check(&self) -> Result<()> {
@@ -433,7 +436,9 @@ fn scaled_cosine_cost_batch(
     let n = fa.iter().map(|f| rows(f)).max().unwrap_or(0);
     let m = fb.iter().map(|f| rows(f)).max().unwrap_or(0);
     let b = fb.len();
-    let mut cost = crate::math::zeroed_vec(b * n * m);
+    // every element is written below: the padding with `scale`, the rest
+    // by sgemm (β = 0) and the shift
+    let mut cost = scratch::take(b * n * m);
     if m == 0 || n == 0 || d == 0 || fa.is_empty() {
         return (cost, (b, n, m));
     }
