@@ -609,7 +609,7 @@ mod tests {
 
     #[test]
     fn pair_features_in_lanes_equal_open3d_pair_by_pair() {
-        let r = |k: u64| crate::rng::unit(crate::rng::hash(&[k])) as f32 * 2.0 - 1.0;
+        let r = |k: u64| crate::rng::unit(crate::rng::hash(&[k])) * 2.0 - 1.0;
         let unit = |v: [f32; 3]| {
             let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
             [v[0] / n, v[1] / n, v[2] / n]
