@@ -14,6 +14,12 @@ whole pair, and the query side only (the target's features precomputed, as
 a map stores them and as placemap's figure is taken).
 
 usage: open3d_compare.py PLACEMAP_BINARY KITTI_ROOT [PAIRS]   (PAIRS: 95:94,199:198)
+       open3d_compare.py PLACEMAP_BINARY KITTI_ROOT --relocalize [QUERY CANDIDATES]
+
+--relocalize times what `placemap bench relocalize` times, in the same run:
+one query (95) against its candidates (94, 199, 198, 10, 0), their features
+precomputed, so the query's preparation plus one registration each; the
+ratio of the medians is the README's "against Open3D" figure.
 """
 import json, os, subprocess, sys, time
 
@@ -21,7 +27,8 @@ import numpy as np
 import open3d as o3d
 
 binary, root = sys.argv[1], sys.argv[2]
-pairs = [tuple(int(x) for x in p.split(":")) for p in (sys.argv[3] if len(sys.argv) > 3 else "95:94,199:198").split(",")]
+relocalize = len(sys.argv) > 3 and sys.argv[3] == "--relocalize"
+pairs = [] if relocalize else [tuple(int(x) for x in p.split(":")) for p in (sys.argv[3] if len(sys.argv) > 3 else "95:94,199:198").split(",")]
 PERTURBATIONS = [(0.0, (0.0, 0.0)), (90.0, (3.0, -2.0)), (180.0, (-2.5, 1.5)), (-143.0, (1.0, 4.0))]
 VOXEL = 0.5
 
@@ -71,6 +78,33 @@ def errors(est, gt):
     d = np.linalg.inv(gt) @ est
     rot = np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1)))
     return rot, np.linalg.norm(est[:3, 3] - gt[:3, 3])
+
+def relocalize_run():
+    query = int(sys.argv[4]) if len(sys.argv) > 4 else 95
+    cands = [int(c) for c in (sys.argv[5] if len(sys.argv) > 5 else "94,199,198,10,0").split(",")]
+    truth_of = {c: np.linalg.inv(lidar[c]) @ lidar[query] for c in cands}
+    prepared = {c: prepare(scan(c)) for c in cands}  # the map's side, once
+    times, best = [], None
+    for _ in range(5):
+        t0 = time.perf_counter()
+        q = prepare(scan(query))
+        ests = {c: register(q, prepared[c]) for c in cands}
+        times.append((time.perf_counter() - t0) * 1e3)
+        best = ests
+    ours = json.loads(subprocess.check_output(
+        [binary, "bench", "relocalize", "--scans", os.path.join(root, "00", "velodyne"),
+         "--query", f"{query:06d}", "--candidates", ",".join(f"{c:06d}" for c in cands), "--json"]))
+    p50 = next(s["p50_ms"] for s in ours["stages"] if s["stage"] == "end to end")
+    rot, te = errors(best[cands[0]], truth_of[cands[0]])
+    print("| method | query + candidates | ms (median of runs) | error to the true candidate |")
+    print("|---|---|---|---|")
+    print(f"| Open3D FPFH + RANSAC + ICP | {query} + {len(cands)} | {np.median(times):.0f} | {rot:.2f}°, {te:.3f} m |")
+    print(f"| placemap bench relocalize | {query} + {len(cands)} | {p50:.1f} (p50) | best {ours['best']['candidate']} |")
+    print(f"placemap is {np.median(times) / p50:.1f}× faster on the same query and candidates")
+    sys.exit(0)
+
+if relocalize:
+    relocalize_run()
 
 rows = []
 for (i, j) in pairs:
