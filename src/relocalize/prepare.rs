@@ -48,9 +48,17 @@ impl Relocalizer {
         let (down, pg) = voxel_downsample_carrying(cloud, pg, c.voxel)?;
         let tree = PointTree::new(&down.points)
             .ok_or_else(|| Error::InvalidArgument("cannot index an empty scan".into()))?;
-        let nb = c.fpfh.neighbourhoods(&down.points, &tree);
-        let nrm = normals(&down.points, &nb, c.fpfh.normal_radius, NORMAL_NN);
-        let keys = farthest_point_sampling(&down.points, c.keypoints);
+        // farthest-point sampling is one thread's sequential picks (5 ms
+        // for 1024 of 9k voxels), and needs only the voxels: it runs beside
+        // the neighbour search and the normals, which fill the other cores
+        let ((nb, nrm), keys) = rayon::join(
+            || {
+                let nb = c.fpfh.neighbourhoods(&down.points, &tree);
+                let nrm = normals(&down.points, &nb, c.fpfh.normal_radius, NORMAL_NN);
+                (nb, nrm)
+            },
+            || farthest_point_sampling(&down.points, c.keypoints),
+        );
         let (features, dim) = match &c.learned {
             Some(m) => (
                 m.local_features(&down.points, &pg, &keys, &tree)?,
