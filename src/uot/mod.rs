@@ -423,8 +423,8 @@ pub fn cosine_cost_batch(fa: &[f32], fb: &[&[f32]], d: usize) -> (Vec<f32>, (usi
 /// The products are a matrix multiply (matrixmultiply's packed, blocked
 /// sgemm), a block of rows a task: the row-at-a-time loop it replaced
 /// streamed the candidate's D × M features through L1 for every row and
-/// ran at a quarter of the speed (20.5 against 5 ms for 5 × 1024² at
-/// D = 58, `bench relocalize`).
+/// ran at a quarter of the speed (20.5 against 5.5 ms for 5 × 1024² at
+/// D = 58, `bench relocalize`, with the buffer in huge pages).
 fn scaled_cosine_cost_batch(
     fa: &[&[f32]],
     fb: &[&[f32]],
@@ -440,6 +440,8 @@ fn scaled_cosine_cost_batch(
     // by sgemm (β = 0) and the shift
     let mut cost = scratch::take(b * n * m);
     if m == 0 || n == 0 || d == 0 || fa.is_empty() {
+        // no features: every cosine is 0 (and the buffer may hold stale values)
+        cost.fill(scale);
         return (cost, (b, n, m));
     }
     cost.par_chunks_mut(n * m)
