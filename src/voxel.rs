@@ -5,7 +5,8 @@
 //! and free of any bound on the cloud's extent. The map hashes with
 //! foldhash, not std's SipHash (whose resistance to chosen keys a voxel
 //! grid does not need), and the keys' `floor` is an instruction, not a
-//! libm call: 5.0 → 1.6 ms for a 120k-point HDL-64 scan.
+//! libm call: 5.0 → 2.8–3.6 ms for a 120k-point HDL-64 scan (its P_G
+//! carried, as `prepare` calls it).
 
 use std::collections::HashMap;
 
@@ -56,33 +57,28 @@ pub fn voxel_downsample(cloud: &PointCloud, voxel_size: f32) -> Result<PointClou
     let mut sum: Vec<[f64; 4]> = Vec::new();
     let mut count: Vec<u32> = Vec::new();
     let mut ring: Vec<u16> = Vec::new();
-    let keys: Vec<[i32; 3]> = crate::math::with_avx2(|| {
-        cloud
-            .points
-            .iter()
-            .map(|p| {
-                [
-                    (p[0] * inv).floor() as i32,
-                    (p[1] * inv).floor() as i32,
-                    (p[2] * inv).floor() as i32,
-                ]
-            })
-            .collect()
+    // in AVX2, so that `floor` is an instruction
+    crate::math::with_avx2(|| {
+        for (i, p) in cloud.points.iter().enumerate() {
+            let key = [
+                (p[0] * inv).floor() as i32,
+                (p[1] * inv).floor() as i32,
+                (p[2] * inv).floor() as i32,
+            ];
+            let slot = *slots.entry(key).or_insert_with(|| {
+                sum.push([0.0; 4]);
+                count.push(0);
+                ring.push(cloud.ring.as_ref().map_or(0, |r| r[i]));
+                sum.len() - 1
+            });
+            let s = &mut sum[slot];
+            s[0] += p[0] as f64;
+            s[1] += p[1] as f64;
+            s[2] += p[2] as f64;
+            s[3] += cloud.intensity.as_ref().map_or(0.0, |v| v[i] as f64);
+            count[slot] += 1;
+        }
     });
-    for (i, (p, &key)) in cloud.points.iter().zip(&keys).enumerate() {
-        let slot = *slots.entry(key).or_insert_with(|| {
-            sum.push([0.0; 4]);
-            count.push(0);
-            ring.push(cloud.ring.as_ref().map_or(0, |r| r[i]));
-            sum.len() - 1
-        });
-        let s = &mut sum[slot];
-        s[0] += p[0] as f64;
-        s[1] += p[1] as f64;
-        s[2] += p[2] as f64;
-        s[3] += cloud.intensity.as_ref().map_or(0.0, |v| v[i] as f64);
-        count[slot] += 1;
-    }
     let points = sum
         .iter()
         .zip(&count)
