@@ -398,6 +398,8 @@ pub(super) fn solve<T: Send>(
     let (mut u, mut v) = (vec![1.0f32; b * n], vec![1.0f32; b * m]);
     let mut it = 0;
     let mut first = max > 1;
+    // a scaling f32 holds comfortably
+    let in_range = |x: &f32| x.ln().abs() <= ABSORB_AT;
     'outer: while it < max {
         let g_old = g.clone();
         // the first iteration leaves K̃ absorbed and v set, unless v is out
@@ -408,14 +410,14 @@ pub(super) fn solve<T: Send>(
             let g_new = first_iteration(x, sh, marg, tau, &padded, &mut f, &mut g, &mut kt, &mut v);
             it += 1;
             let done = it >= max || tol.is_some_and(|t| moved(&g_old, &g_new) < t);
-            let in_range = v.iter().all(|x| x.ln().abs() <= ABSORB_AT);
-            if done || !in_range {
+            let v_in_range = v.iter().all(in_range);
+            if done || !v_in_range {
                 g = g_new;
             }
             if done {
                 break;
             }
-            in_range
+            v_in_range
         } else {
             log_iteration(x, sh, (log_a, log_b), tau, &mut f, &mut g, &mut shift);
             it += 1;
@@ -497,7 +499,6 @@ pub(super) fn solve<T: Send>(
                     step = step.max((new_v[idx].ln() - v[idx].ln()).abs());
                 }
             }
-            let in_range = |x: &f32| x.ln().abs() <= ABSORB_AT;
             let rows_in_range = new_u
                 .iter()
                 .zip(&padded_row)

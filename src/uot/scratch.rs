@@ -36,10 +36,8 @@ pub fn take(len: usize) -> Vec<f32> {
     };
     match kept {
         Some(mut v) => {
-            // within capacity: no reallocation, and no writes past the
-            // old length but the growth's
+            // within capacity: no reallocation, and no writes but the growth's
             v.resize(len, 0.0);
-            v.truncate(len);
             v
         }
         None => zeroed(len),
