@@ -336,6 +336,61 @@ impl Trajectory {
         })
     }
 
+    /// The pose at time `t` (seconds), from the two poses around it:
+    /// positions interpolated linearly, rotations by slerp. A pose within a
+    /// microsecond of `t` is returned as it is, so a recording whose scans
+    /// carry their poses' own stamps reads back the very poses written.
+    ///
+    /// Needs times in increasing order ([`Trajectory::sorted_by_time`]).
+    /// Beyond either end there is nothing to interpolate: no
+    /// extrapolation, however close.
+    pub fn at_time(&self, t: f64, max_gap: f64) -> PoseAt {
+        const SNAP: f64 = 1e-6;
+        let Some(times) = self.times.as_deref() else {
+            return PoseAt::Outside;
+        };
+        let n = times.len().min(self.poses.len());
+        let after = times[..n].partition_point(|&x| x < t);
+        if after < n && (times[after] - t).abs() <= SNAP {
+            return PoseAt::Found(self.poses[after]);
+        }
+        if after > 0 && (t - times[after - 1]).abs() <= SNAP {
+            return PoseAt::Found(self.poses[after - 1]);
+        }
+        if after == 0 || after == n {
+            return PoseAt::Outside;
+        }
+        let (t0, t1) = (times[after - 1], times[after]);
+        if t1 - t0 > max_gap {
+            return PoseAt::Gap { from: t0, to: t1 };
+        }
+        let s = (t - t0) / (t1 - t0);
+        let (a, b) = (&self.poses[after - 1].0, &self.poses[after].0);
+        let translation = a.translation.vector.lerp(&b.translation.vector, s);
+        // antipodal rotations have no unique slerp; 180° within one gap
+        // is no real motion, so take the nearer pose's
+        let rotation = a
+            .rotation
+            .try_slerp(&b.rotation, s, 1e-9)
+            .unwrap_or(if s < 0.5 { a.rotation } else { b.rotation });
+        PoseAt::Found(Pose::from_parts(translation, rotation))
+    }
+
+    /// The poses ordered by time (stable, so equal stamps keep file
+    /// order); a trajectory without times is returned as it is.
+    pub fn sorted_by_time(self) -> Trajectory {
+        let Some(times) = self.times else {
+            return self;
+        };
+        let mut pairs: Vec<(f64, Pose)> = times.into_iter().zip(self.poses).collect();
+        pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let (times, poses) = pairs.into_iter().unzip();
+        Trajectory {
+            poses,
+            times: Some(times),
+        }
+    }
+
     /// Positions only, as the place-recognition ground truth uses them.
     pub fn positions(&self) -> Vec<Vector3<f64>> {
         self.poses.iter().map(|p| p.translation()).collect()
@@ -348,6 +403,19 @@ impl Trajectory {
             .map(|w| (w[1].translation() - w[0].translation()).norm())
             .sum()
     }
+}
+
+/// What [`Trajectory::at_time`] found.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum PoseAt {
+    Found(Pose),
+    /// Before the first pose or after the last.
+    Outside,
+    /// Between two poses further apart than the limit (seconds).
+    Gap {
+        from: f64,
+        to: f64,
+    },
 }
 
 /// Frames that revisit a place: frame `i` counts when some frame
@@ -469,5 +537,38 @@ mod tests {
         // Frame 61 + k sits at x = 60 − k, and may only look at frames
         // j ≤ 10 + k (x = j). |60 − k − j| ≤ √(16 − 0.25) first holds at k = 24.
         assert_eq!(r, (85..=121).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn poses_between_stamps_are_slerped_and_gaps_refused() {
+        let a = Pose::from_parts(Vector3::new(0.0, 0.0, 0.0), UnitQuaternion::identity());
+        let b = Pose::from_parts(
+            Vector3::new(2.0, 0.0, 0.0),
+            UnitQuaternion::from_euler_angles(0.0, 0.0, 1.0),
+        );
+        let c = Pose::from_parts(Vector3::new(3.0, 0.0, 0.0), UnitQuaternion::identity());
+        let t = Trajectory {
+            poses: vec![b, a, c],
+            times: Some(vec![10.1, 10.0, 12.0]),
+        }
+        .sorted_by_time();
+        assert_eq!(t.times.as_deref(), Some(&[10.0, 10.1, 12.0][..]));
+        let PoseAt::Found(m) = t.at_time(10.075, 0.5) else {
+            panic!("no pose")
+        };
+        assert!((m.translation() - Vector3::new(1.5, 0.0, 0.0)).norm() < 1e-9);
+        assert!((m.yaw() - 0.75).abs() < 1e-9, "{}", m.yaw());
+        // a stamp on a pose gives that pose, bit for bit
+        assert_eq!(t.at_time(10.1, 0.5), PoseAt::Found(b));
+        assert_eq!(
+            t.at_time(11.0, 0.5),
+            PoseAt::Gap {
+                from: 10.1,
+                to: 12.0
+            }
+        );
+        assert!(matches!(t.at_time(11.0, 2.0), PoseAt::Found(_)));
+        assert_eq!(t.at_time(9.9, 0.5), PoseAt::Outside);
+        assert_eq!(t.at_time(12.5, 0.5), PoseAt::Outside);
     }
 }

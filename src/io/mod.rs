@@ -4,10 +4,13 @@
 //! Every reader either returns a whole, valid cloud or an error that names the
 //! file and the problem: no panic and no partial result.
 
+pub mod bag;
+pub mod cdr;
 mod kitti_bin;
 mod las;
 mod pcd;
 mod ply;
+pub mod ros;
 
 use std::path::{Path, PathBuf};
 
