@@ -2,7 +2,7 @@
 //! streams a dataset as one session, `query` and `relocalize` send a scan.
 //! They use the same generated client any other program would.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use serde_json::json;
@@ -12,6 +12,8 @@ use tonic::transport::{Channel, Endpoint};
 use crate::dataset::Dataset;
 use crate::error::{Error, Result};
 use crate::io::Format;
+use crate::pose::Pose;
+use crate::recording::{Recording, RecordingSpec, Skip, Skipped, Spacing, Step};
 use crate::server::grpc::pb;
 use pb::placemap_client::PlacemapClient;
 
@@ -151,12 +153,27 @@ fn runtime() -> Result<tokio::runtime::Runtime> {
         .map_err(|e| Error::Unavailable(format!("runtime: {e}")))
 }
 
+/// Where an ingest's keyframes come from.
+#[derive(Debug, Clone)]
+pub enum IngestSource {
+    /// A KITTI-layout folder (or a KITTI root with `seq`), or a folder of
+    /// `.pcd` / `.ply` scans with a `poses.txt`.
+    Dataset {
+        path: PathBuf,
+        seq: Option<String>,
+        /// Every K-th scan.
+        stride: usize,
+        /// A keyframe every so many metres travelled.
+        every: Option<f64>,
+    },
+    /// A ROS 2 bag (MCAP).
+    Recording(RecordingSpec),
+}
+
 /// What `ingest` was asked to do.
 pub struct IngestArgs<'a> {
-    pub dataset: &'a Path,
+    pub source: IngestSource,
     pub map: &'a str,
-    pub seq: Option<&'a str>,
-    pub stride: usize,
     pub sensor: &'a str,
     /// The map's descriptor if it is created (the server's default if none).
     pub descriptor: Option<crate::descriptor::DescriptorKind>,
@@ -174,6 +191,10 @@ pub struct IngestReport {
     pub complete: bool,
     pub seconds: f64,
     pub keyframes_per_second: f64,
+    /// Scans read from the source (kept or not).
+    pub scans: u64,
+    /// Scans not sent, by reason.
+    pub skipped: Skipped,
 }
 
 /// `placemap ingest`: [`upload_dataset`], printed.
@@ -183,102 +204,253 @@ pub fn ingest(a: IngestArgs<'_>) -> Result<()> {
     if json_out {
         println!("{}", serde_json::to_string(&r).unwrap_or_default());
     } else {
+        let s = r.skipped;
+        let skipped = if s.spacing + s.no_pose + s.empty > 0 {
+            format!(
+                "; of {} scans, skipped {} by --every, {} without a pose, {} empty",
+                r.scans, s.spacing, s.no_pose, s.empty
+            )
+        } else {
+            String::new()
+        };
         println!(
-            "session {} of map {:?}: {} keyframes in {:.1} s ({:.1}/s), complete: {}",
+            "session {} of map {:?}: {} keyframes in {:.1} s ({:.1}/s), complete: {}{skipped}",
             r.session, r.map, r.keyframes, r.seconds, r.keyframes_per_second, r.complete
         );
     }
     Ok(())
 }
 
-/// Streams every `stride`-th scan of a dataset, with its pose, as one
-/// session; creates the map when it does not exist.
+/// An ingest source, opened: its poses read, its scans not yet.
+enum Opened {
+    Dataset {
+        ds: Box<Dataset>,
+        stride: usize,
+        every: Option<f64>,
+    },
+    Recording(Box<Recording>),
+}
+
+/// One keyframe as it goes on the wire.
+struct Upload {
+    scan: pb::Scan,
+    pose: Pose,
+    time: f64,
+}
+
+impl Opened {
+    fn open(source: IngestSource) -> Result<Opened> {
+        match source {
+            IngestSource::Dataset {
+                path,
+                seq,
+                stride,
+                every,
+            } => {
+                let ds = Dataset::open(&path, seq.as_deref())?;
+                if ds.trajectory.is_none() {
+                    return Err(Error::InvalidArgument(format!(
+                        "{}: no poses; ingest needs every scan's pose",
+                        ds.dir.display()
+                    )));
+                }
+                Spacing::new(every)?;
+                Ok(Opened::Dataset {
+                    ds: Box::new(ds),
+                    stride: stride.max(1),
+                    every,
+                })
+            }
+            IngestSource::Recording(spec) => {
+                Ok(Opened::Recording(Box::new(Recording::open(spec)?)))
+            }
+        }
+    }
+
+    /// Scans the progress bar counts.
+    fn scans(&self) -> u64 {
+        match self {
+            Opened::Dataset { ds, stride, .. } => ds.len().div_ceil(*stride) as u64,
+            Opened::Recording(r) => r.scans(),
+        }
+    }
+
+    /// The session's `source`.
+    fn label(&self) -> String {
+        match self {
+            Opened::Dataset { ds, .. } => format!("placemap ingest {}", ds.dir.display()),
+            Opened::Recording(r) => format!(
+                "placemap ingest {} {} (poses: {})",
+                r.path().display(),
+                r.topic(),
+                r.pose_source()
+            ),
+        }
+    }
+
+    /// Hands `emit` every scan in order, kept or skipped, until it
+    /// returns `false`.
+    fn for_each(
+        &self,
+        mut emit: impl FnMut(std::result::Result<Upload, Skip>) -> bool,
+    ) -> Result<()> {
+        match self {
+            Opened::Dataset { ds, stride, every } => {
+                let mut spacing = Spacing::new(*every)?;
+                for (frame, path) in ds.scans.iter().step_by(*stride) {
+                    let pose = ds.pose(*frame).ok_or_else(|| {
+                        Error::InvalidArgument(format!("frame {frame} has no pose"))
+                    })?;
+                    let step = if spacing.keep(pose.translation()) {
+                        Ok(Upload {
+                            scan: scan_file(path)?,
+                            pose,
+                            time: ds.trajectory.as_ref().map_or(0.0, |t| t.time(*frame)),
+                        })
+                    } else {
+                        Err(Skip::Spacing)
+                    };
+                    if !emit(step) {
+                        break;
+                    }
+                }
+                Ok(())
+            }
+            Opened::Recording(r) => r.for_each(|step| {
+                Ok(emit(match step {
+                    Step::Keyframe(k) => Ok(Upload {
+                        scan: pb::Scan {
+                            data: crate::io::kitti_bin_bytes(&k.cloud),
+                            format: "kitti-bin".into(),
+                        },
+                        pose: k.pose,
+                        time: k.time,
+                    }),
+                    Step::Skipped(s) => Err(s),
+                }))
+            }),
+        }
+    }
+}
+
+/// Streams a dataset's or a recording's keyframes, with their poses, as
+/// one session; creates the map when it does not exist.
+///
+/// A source that fails part-way (a truncated bag, a broken scan file)
+/// cancels the call rather than ending the stream, so the server leaves
+/// the session incomplete (never indexed) instead of completing it with
+/// the keyframes that happened to come before the fault.
 pub async fn upload_dataset(a: IngestArgs<'_>) -> Result<IngestReport> {
-    let ds = Dataset::open(a.dataset, a.seq)?;
-    if ds.trajectory.is_none() {
-        return Err(Error::InvalidArgument(format!(
-            "{}: no poses; ingest needs every scan's pose",
-            ds.dir.display()
+    let opened = Opened::open(a.source)?;
+    let mut client = connect(a.remote).await?;
+    match client
+        .create_map(pb::CreateMapRequest {
+            name: a.map.to_string(),
+            sensor: a.sensor.to_string(),
+            descriptor: a.descriptor.map_or("", |d| d.name()).to_string(),
+        })
+        .await
+    {
+        Ok(_) => {}
+        Err(s) if s.code() == tonic::Code::AlreadyExists => {}
+        Err(s) => return Err(error_of(s)),
+    }
+    let bar = crate::report::progress_bar(opened.scans(), a.progress);
+    bar.set_message(format!("→ {}", a.map));
+    // `None` on the channel is a failed read: the stream then never ends, so
+    // the server cannot take it for a clean end and complete the session
+    let (tx, rx) = tokio::sync::mpsc::channel::<Option<pb::UploadSessionRequest>>(8);
+    let start = pb::UploadSessionRequest {
+        item: Some(pb::upload_session_request::Item::Start(pb::SessionStart {
+            map: a.map.to_string(),
+            source: opened.label(),
+        })),
+    };
+    let bar2 = bar.clone();
+    // scans are read off the runtime while earlier ones are in flight
+    let mut reader = tokio::task::spawn_blocking(move || {
+        let _ = tx.blocking_send(Some(start));
+        let (mut sent, mut scans, mut skipped) = (0usize, 0u64, Skipped::default());
+        let read = opened.for_each(|step| {
+            scans += 1;
+            bar2.inc(1);
+            let kf = match step {
+                Ok(u) => u,
+                Err(s) => {
+                    skipped.add(s);
+                    return true;
+                }
+            };
+            let msg = pb::UploadSessionRequest {
+                item: Some(pb::upload_session_request::Item::Keyframe(
+                    pb::KeyframeUpload {
+                        scan: Some(kf.scan),
+                        pose: Some(pb::Pose {
+                            m: kf.pose.to_kitti().to_vec(),
+                        }),
+                        time: kf.time,
+                    },
+                )),
+            };
+            if tx.blocking_send(Some(msg)).is_err() {
+                return false; // the call failed; its status says why
+            }
+            sent += 1;
+            true
+        });
+        if read.is_err() {
+            let _ = tx.blocking_send(None);
+        }
+        read.map(|()| (sent, scans, skipped))
+    });
+    let t = Instant::now();
+    use futures_util::StreamExt;
+    let stream = tokio_stream::wrappers::ReceiverStream::new(rx).flat_map(|m| match m {
+        Some(m) => futures_util::stream::iter(Some(m)).left_stream(),
+        None => futures_util::stream::pending().right_stream(),
+    });
+    let mut call = Box::pin(client.upload_session(stream));
+    let mut early = None;
+    let read = tokio::select! {
+        r = &mut reader => r,
+        s = &mut call => {
+            early = Some(s);
+            reader.await
+        }
+    }
+    .map_err(|e| Error::Internal(format!("reader: {e}")))?;
+    let (sent, scans, skipped) = match read {
+        Ok(r) => r,
+        Err(e) => {
+            bar.abandon();
+            drop(call); // resets the stream: the session stays incomplete
+            return Err(e);
+        }
+    };
+    let summary = match early {
+        Some(s) => s,
+        None => call.await,
+    };
+    bar.finish_and_clear();
+    let summary = summary.map_err(error_of)?.into_inner();
+    let secs = t.elapsed().as_secs_f64();
+    let session = summary.session.unwrap_or_default();
+    if sent != summary.keyframes.len() {
+        return Err(Error::Unavailable(format!(
+            "sent {sent} keyframes, {} acknowledged",
+            summary.keyframes.len()
         )));
     }
-    let picked: Vec<(usize, std::path::PathBuf)> =
-        ds.scans.iter().step_by(a.stride.max(1)).cloned().collect();
-    {
-        let mut client = connect(a.remote).await?;
-        match client
-            .create_map(pb::CreateMapRequest {
-                name: a.map.to_string(),
-                sensor: a.sensor.to_string(),
-                descriptor: a.descriptor.map_or("", |d| d.name()).to_string(),
-            })
-            .await
-        {
-            Ok(_) => {}
-            Err(s) if s.code() == tonic::Code::AlreadyExists => {}
-            Err(s) => return Err(error_of(s)),
-        }
-        let bar = crate::report::progress_bar(picked.len() as u64, a.progress);
-        bar.set_message(format!("→ {}", a.map));
-        let (tx, rx) = tokio::sync::mpsc::channel::<pb::UploadSessionRequest>(8);
-        let start = pb::UploadSessionRequest {
-            item: Some(pb::upload_session_request::Item::Start(pb::SessionStart {
-                map: a.map.to_string(),
-                source: format!("placemap ingest {}", ds.dir.display()),
-            })),
-        };
-        let ds2 = ds.clone();
-        let bar2 = bar.clone();
-        // files are read off the runtime while earlier ones are in flight
-        let reader = tokio::task::spawn_blocking(move || -> Result<usize> {
-            let _ = tx.blocking_send(start);
-            let mut sent = 0;
-            for (frame, path) in picked {
-                let pose = ds2
-                    .pose(frame)
-                    .ok_or_else(|| Error::InvalidArgument(format!("frame {frame} has no pose")))?;
-                let kf = pb::KeyframeUpload {
-                    scan: Some(scan_file(&path)?),
-                    pose: Some(pb::Pose {
-                        m: pose.to_kitti().to_vec(),
-                    }),
-                    time: ds2.trajectory.as_ref().map_or(0.0, |t| t.time(frame)),
-                };
-                let msg = pb::UploadSessionRequest {
-                    item: Some(pb::upload_session_request::Item::Keyframe(kf)),
-                };
-                if tx.blocking_send(msg).is_err() {
-                    break; // the call failed; its status says why
-                }
-                sent += 1;
-                bar2.inc(1);
-            }
-            Ok(sent)
-        });
-        let t = Instant::now();
-        let stream = tokio_stream::wrappers::ReceiverStream::new(rx);
-        let summary = client.upload_session(stream).await;
-        let sent = reader
-            .await
-            .map_err(|e| Error::Unavailable(format!("reader: {e}")))??;
-        bar.finish_and_clear();
-        let summary = summary.map_err(error_of)?.into_inner();
-        let secs = t.elapsed().as_secs_f64();
-        let session = summary.session.unwrap_or_default();
-        if sent != summary.keyframes.len() {
-            return Err(Error::Unavailable(format!(
-                "sent {sent} keyframes, {} acknowledged",
-                summary.keyframes.len()
-            )));
-        }
-        Ok(IngestReport {
-            map: a.map.to_string(),
-            session: session.id,
-            keyframes: summary.keyframes.len(),
-            complete: session.complete,
-            seconds: secs,
-            keyframes_per_second: summary.keyframes.len() as f64 / secs.max(1e-9),
-        })
-    }
+    Ok(IngestReport {
+        map: a.map.to_string(),
+        session: session.id,
+        keyframes: summary.keyframes.len(),
+        complete: session.complete,
+        seconds: secs,
+        keyframes_per_second: summary.keyframes.len() as f64 / secs.max(1e-9),
+        scans,
+        skipped,
+    })
 }
 
 fn pose_line(p: Option<&pb::Pose>) -> String {

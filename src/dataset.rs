@@ -11,7 +11,7 @@ use nalgebra::Matrix4;
 
 use crate::cloud::PointCloud;
 use crate::error::{Error, Result};
-use crate::io::read_kitti_bin;
+use crate::io::read_cloud;
 use crate::pose::{Pose, Trajectory, read_calib_tr};
 
 /// One scan with its ground-truth pose.
@@ -60,27 +60,7 @@ impl Dataset {
         } else {
             seq_dir.clone()
         };
-        let entries = std::fs::read_dir(&velo).map_err(|e| Error::io(&velo, e))?;
-        let mut scans = Vec::new();
-        for entry in entries {
-            let path = entry.map_err(|e| Error::io(&velo, e))?.path();
-            if path.extension().and_then(|e| e.to_str()) != Some("bin") {
-                continue;
-            }
-            let index = path
-                .file_stem()
-                .and_then(|s| s.to_str())
-                .and_then(|s| s.parse::<usize>().ok())
-                .ok_or_else(|| {
-                    Error::malformed(
-                        &path,
-                        "KITTI dataset",
-                        "scan file name is not a frame number",
-                    )
-                })?;
-            scans.push((index, path));
-        }
-        scans.sort();
+        let files = scan_files_in(&velo)?;
         let name = seq_dir
             .file_name()
             .and_then(|s| s.to_str())
@@ -122,6 +102,7 @@ impl Dataset {
         if let (Some(traj), true) = (trajectory.as_mut(), times_file.is_file()) {
             traj.times = Some(read_times(&times_file)?);
         }
+        let scans = number_scans(files, trajectory.as_ref(), pose_file.as_deref())?;
         if let (Some(traj), Some((last, path))) = (&trajectory, scans.last())
             && *last >= traj.len()
         {
@@ -166,7 +147,7 @@ impl Dataset {
             index: *index,
             pose: self.pose(*index),
             time: self.trajectory.as_ref().map(|t| t.time(*index)),
-            cloud: read_kitti_bin(path)?,
+            cloud: read_cloud(path)?,
         })
     }
 
@@ -176,7 +157,103 @@ impl Dataset {
     }
 }
 
-fn read_times(path: &Path) -> Result<Vec<f64>> {
+/// The scans of a folder: its `.bin` files (the KITTI layout), or else
+/// its `.pcd` and `.ply` files, sorted by name.
+fn scan_files_in(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut by_ext: [Vec<PathBuf>; 2] = [Vec::new(), Vec::new()];
+    for entry in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
+        let path = entry.map_err(|e| Error::io(dir, e))?.path();
+        match path
+            .extension()
+            .and_then(|e| e.to_str())
+            .map(str::to_ascii_lowercase)
+            .as_deref()
+        {
+            Some("bin") => by_ext[0].push(path),
+            Some("pcd") | Some("ply") => by_ext[1].push(path),
+            _ => {}
+        }
+    }
+    let [bins, others] = by_ext;
+    let mut files = if bins.is_empty() { others } else { bins };
+    files.sort();
+    Ok(files)
+}
+
+/// Gives every scan file its frame number, the index of its pose.
+///
+/// KITTI `.bin` files are named by frame number. PCD and PLY folders come
+/// from many tools, so their files match the poses by stem when the stems
+/// are frame numbers, or stamps within a millisecond of a pose's time (a
+/// TUM file); else by order, when there are as many scans as poses.
+fn number_scans(
+    files: Vec<PathBuf>,
+    trajectory: Option<&Trajectory>,
+    pose_file: Option<&Path>,
+) -> Result<Vec<(usize, PathBuf)>> {
+    let stem = |p: &Path| {
+        p.file_stem()
+            .and_then(|s| s.to_str())
+            .unwrap_or("")
+            .to_string()
+    };
+    let kitti = files
+        .iter()
+        .any(|p| p.extension().and_then(|e| e.to_str()) == Some("bin"));
+    let numbers: Option<Vec<usize>> = files.iter().map(|p| stem(p).parse().ok()).collect();
+    if kitti {
+        let Some(numbers) = numbers else {
+            let bad = files.iter().find(|p| stem(p).parse::<usize>().is_err());
+            return Err(Error::malformed(
+                bad.map_or(Path::new("?"), |p| p.as_path()),
+                "KITTI dataset",
+                "scan file name is not a frame number",
+            ));
+        };
+        let mut scans: Vec<(usize, PathBuf)> = numbers.into_iter().zip(files).collect();
+        scans.sort();
+        return Ok(scans);
+    }
+    let Some(traj) = trajectory else {
+        return Ok(files.into_iter().enumerate().collect());
+    };
+    let mut scans: Vec<(usize, PathBuf)> = match numbers {
+        Some(n) if n.iter().all(|&i| i < traj.len()) => n.into_iter().zip(files).collect(),
+        _ => {
+            let by_time = traj.times.as_ref().and_then(|times| {
+                files
+                    .iter()
+                    .map(|p| {
+                        let t: f64 = stem(p).parse().ok()?;
+                        let (i, d) = times
+                            .iter()
+                            .map(|x| (x - t).abs())
+                            .enumerate()
+                            .min_by(|a, b| a.1.total_cmp(&b.1))?;
+                        (d <= 1e-3).then_some(i)
+                    })
+                    .collect::<Option<Vec<usize>>>()
+            });
+            match by_time {
+                Some(idx) => idx.into_iter().zip(files).collect(),
+                None if files.len() == traj.len() => files.into_iter().enumerate().collect(),
+                None => {
+                    return Err(Error::InvalidArgument(format!(
+                        "{} scans and {} poses in {}: the file stems are neither frame numbers nor pose times, and the counts differ, so the scans cannot be matched to poses",
+                        files.len(),
+                        traj.len(),
+                        pose_file.map_or("?".into(), |p| p.display().to_string())
+                    )));
+                }
+            }
+        }
+    };
+    scans.sort();
+    Ok(scans)
+}
+
+/// One time (seconds) a line, as KITTI's `times.txt`.
+pub fn read_times(path: &Path) -> Result<Vec<f64>> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
     text.lines()
         .enumerate()

@@ -39,6 +39,7 @@ pub mod io;
 pub mod learned;
 pub mod math;
 pub mod pose;
+pub mod recording;
 pub mod registration;
 pub mod relocalize;
 pub mod render;

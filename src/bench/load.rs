@@ -272,10 +272,13 @@ fn setup(c: &LoadConfig) -> Result<Setup> {
         }
     }
     let ingest = rt.block_on(upload_dataset(IngestArgs {
-        dataset: &map_ds.dir,
+        source: crate::client::IngestSource::Dataset {
+            path: map_ds.dir.clone(),
+            seq: None,
+            stride: 1,
+            every: None,
+        },
         map: "bench",
-        seq: None,
-        stride: 1,
         sensor: "hdl64",
         descriptor: None,
         remote: &Remote::new(server.grpc.clone()),

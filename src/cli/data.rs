@@ -9,6 +9,7 @@ use crate::cloud::PointCloud;
 use crate::dataset::Dataset;
 use crate::error::{Error, Result};
 use crate::ground::{GroundConfig, GroundProbability};
+use crate::io::bag::{Bag, BagCompression};
 use crate::io::{
     PcdData, PlyEncoding, WriteOptions, read_cloud, scan_files, write_cloud, write_pcd,
 };
@@ -41,6 +42,14 @@ pub struct SimulateArgs {
     /// Frames A..B of the trajectory (B exclusive; either side may be empty).
     #[arg(long, value_parser = crate::bench::parse_range)]
     pub frames: Option<(usize, Option<usize>)>,
+    /// Also write the drive as a ROS 2 bag (rosbag2 MCAP: PointCloud2 on
+    /// /points, Odometry on /odom, the LiDAR extrinsic on /tf_static).
+    /// With several sessions, one bag each: OUT-00.mcap, OUT-01.mcap, …
+    #[arg(long)]
+    pub mcap: Option<PathBuf>,
+    /// How the bag's chunks are compressed.
+    #[arg(long, value_enum, default_value = "zstd", requires = "mcap")]
+    pub mcap_compression: BagCompression,
     /// Leave out the cars that drive along the route.
     #[arg(long)]
     pub no_moving_cars: bool,
@@ -54,6 +63,7 @@ pub struct SimulateArgs {
 
 /// `placemap simulate`.
 pub fn simulate(a: SimulateArgs, tty: bool) -> Result<()> {
+    let sessions = a.trajectory.len();
     let mut trajectories = a.trajectory.into_iter();
     let job = SimulateJob {
         trajectory: trajectories
@@ -70,9 +80,35 @@ pub fn simulate(a: SimulateArgs, tty: bool) -> Result<()> {
         overview: a.overview.clone(),
     };
     let r = simulate_dataset(&job, tty)?;
+    let mut bags = Vec::new();
+    if let Some(mcap) = &a.mcap {
+        for k in 0..sessions {
+            let (dir, bag) = if sessions == 1 {
+                (a.out.clone(), mcap.clone())
+            } else {
+                let stem = mcap.file_stem().and_then(|s| s.to_str()).unwrap_or("drive");
+                (
+                    a.out.join(format!("{k:02}")),
+                    mcap.with_file_name(format!("{stem}-{k:02}.mcap")),
+                )
+            };
+            let ds = Dataset::open(&dir, None)?;
+            bags.push(crate::recording::write_bag(&ds, &bag, a.mcap_compression)?);
+        }
+    }
     if a.json {
-        print_json(&json!(r));
+        let mut v = json!(r);
+        v["bags"] = json!(bags);
+        print_json(&v);
     } else {
+        for b in &bags {
+            println!(
+                "wrote {} scans to {} ({:.1} MB)",
+                b.scans,
+                b.path.display(),
+                b.bytes as f64 / 1e6
+            );
+        }
         println!(
             "wrote {} frames ({:.0} points a scan) to {} in {:.1} s ({:.1} scans/s; world of {} primitives along {:.0} m built in {:.2} s)",
             r.frames,
@@ -114,6 +150,9 @@ pub fn convert(
 }
 
 pub fn info(path: &Path, as_json: bool) -> Result<()> {
+    if super::ingest::is_bag(path) {
+        return bag_info(path, as_json);
+    }
     if path.is_dir() {
         let ds = Dataset::open(path, None)?;
         let (length, poses, frame_revisits, pose_revisits) = match &ds.trajectory {
@@ -188,6 +227,38 @@ pub fn info(path: &Path, as_json: bool) -> Result<()> {
                 b.min[0], b.max[0], b.min[1], b.max[1], b.min[2], b.max[2]
             );
         }
+    }
+    Ok(())
+}
+
+/// `placemap info RECORDING.mcap`: topics, types, counts, time range.
+fn bag_info(path: &Path, as_json: bool) -> Result<()> {
+    let info = Bag::open(path)?.info()?;
+    let duration = info.start.zip(info.end).map(|(s, e)| e - s);
+    if as_json {
+        let mut v = json!(info);
+        v["kind"] = json!("mcap");
+        v["path"] = json!(path);
+        v["duration_s"] = json!(duration);
+        print_json(&v);
+        return Ok(());
+    }
+    println!("recording {}", path.display());
+    println!(
+        "messages  {}{}",
+        info.messages,
+        if info.from_summary {
+            ""
+        } else {
+            " (no summary: counted)"
+        }
+    );
+    if let (Some(s), Some(e)) = (info.start, info.end) {
+        println!("time      {s:.3} .. {e:.3} s ({:.1} s)", e - s);
+    }
+    let width = info.topics.iter().map(|t| t.name.len()).max().unwrap_or(0);
+    for t in &info.topics {
+        println!("  {:width$}  {:>7}  {}", t.name, t.messages, t.kind);
     }
     Ok(())
 }

@@ -1,12 +1,13 @@
 //! The `placemap` command line: parse, dispatch, print. No logic of its own
 //! beyond formatting; every subcommand calls the library. One file a
-//! command group: [`data`] (scans and datasets), [`serve`], [`eval`]
+//! command group: [`data`] (scans and datasets), [`ingest`], [`serve`], [`eval`]
 //! (training and the protocols); the benchmarks and the crash harness are
 //! [`crate::bench`]'s, the gRPC client commands [`crate::client`]'s.
 
 pub mod data;
 pub mod demo;
 pub mod eval;
+pub mod ingest;
 pub mod serve;
 
 use std::path::PathBuf;
@@ -14,7 +15,6 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
-use crate::descriptor::DescriptorKind;
 use crate::error::{Error, Result};
 use crate::io::{PcdData, PlyEncoding};
 use crate::relocalize::Weighting;
@@ -36,6 +36,8 @@ pub struct Cli {
     pub command: Command,
 }
 
+// parsed once per process: a variant's size costs nothing
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Simulate a LiDAR along a trajectory and write a KITTI-layout dataset.
@@ -163,29 +165,9 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// Stream a dataset to a running server as one session (gRPC).
-    Ingest {
-        /// A sequence folder, or a KITTI root with `--seq`.
-        dataset: PathBuf,
-        #[arg(long)]
-        map: String,
-        #[arg(long)]
-        seq: Option<String>,
-        /// Every K-th scan.
-        #[arg(long, default_value_t = 1)]
-        stride: usize,
-        /// The map's sensor, if the map is created.
-        #[arg(long, default_value = "hdl64")]
-        sensor: String,
-        /// The map's global descriptor, if the map is created (the
-        /// server's default, ring, unless given).
-        #[arg(long, value_enum)]
-        descriptor: Option<DescriptorKind>,
-        #[command(flatten)]
-        server: ServerAddr,
-        #[arg(long)]
-        json: bool,
-    },
+    /// Stream a dataset, a folder of PCD/PLY scans or a ROS 2 bag
+    /// (MCAP) to a running server as one session (gRPC).
+    Ingest(ingest::IngestArgs),
     /// The top-k places for a scan, from a running server.
     Query {
         scan: PathBuf,
@@ -359,26 +341,7 @@ pub fn run(cli: Cli) -> Result<()> {
             },
             json,
         ),
-        Command::Ingest {
-            dataset,
-            map,
-            seq,
-            stride,
-            sensor,
-            descriptor,
-            server,
-            json,
-        } => crate::client::ingest(crate::client::IngestArgs {
-            dataset: &dataset,
-            map: &map,
-            seq: seq.as_deref(),
-            stride,
-            sensor: &sensor,
-            descriptor,
-            remote: &server.remote(),
-            progress: tty && !json,
-            json,
-        }),
+        Command::Ingest(a) => ingest::ingest(a, tty),
         Command::Query {
             scan,
             map,
