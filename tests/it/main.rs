@@ -22,6 +22,7 @@ mod learned;
 mod openapi;
 mod place_recognition;
 mod real_data;
+mod recordings;
 mod relocalize;
 mod replicas;
 mod ring;
