@@ -2,8 +2,11 @@
 //!
 //! Accepts a sequence folder (`velodyne/*.bin` with `poses.txt` or a sibling
 //! `../poses/NN.txt`, `calib.txt`, `times.txt`), which is what `simulate`
-//! writes, or a KITTI root with a sequence number. Scans load lazily: a
-//! sequence is gigabytes, and evaluation streams it.
+//! writes, or a KITTI root with a sequence number. A folder of `.pcd` or
+//! `.ply` scans with a `poses.txt` (TUM or KITTI) works too, as other
+//! tools write them: see `number_scans` for how their files meet their
+//! poses. Scans load lazily: a sequence is gigabytes, and evaluation
+//! streams it.
 
 use std::path::{Path, PathBuf};
 

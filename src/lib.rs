@@ -19,9 +19,10 @@
 //! [`eval`] runs the paper's protocols over whole sequences.
 //!
 //! Around it: [`pose`] and [`dataset`] for trajectories and KITTI-layout
-//! data, [`sim`] for the LiDAR simulator that gives us loops and reverse
-//! revisits along real trajectories, [`stats`] and [`render`] for looking at
-//! scans, and [`cli`] for the `placemap` command.
+//! data, [`recording`] for ROS 2 bags as mapping sessions, [`sim`] for
+//! the LiDAR simulator that gives us loops and reverse revisits along real
+//! trajectories, [`stats`] and [`render`] for looking at scans, and [`cli`]
+//! for the `placemap` command.
 
 pub mod bench;
 pub mod cli;

@@ -637,34 +637,28 @@ pub struct BagReport {
     pub bytes: u64,
 }
 
-/// Writes a dataset as a rosbag2 recording: `/points` (PointCloud2,
+/// One scan for [`write_bag`]: its stamp (s), the LiDAR's pose, the cloud.
+pub type BagFrame = (f64, Pose, PointCloud);
+
+/// Writes scans as a rosbag2 recording: `/points` (PointCloud2,
 /// x y z intensity FLOAT32, frame `velodyne`), `/odom` (Odometry of
 /// `base_link` in `map`, at each scan's stamp) and `/tf_static` (the
-/// LiDAR on the body). Reading it back gives the dataset's scans bit for
-/// bit, and its LiDAR poses to rounding.
+/// LiDAR on the body). Reading it back gives the scans bit for bit, and
+/// their LiDAR poses to rounding (1e-15).
 pub fn write_bag(
-    ds: &crate::dataset::Dataset,
     path: &Path,
     compression: crate::io::bag::BagCompression,
+    frames: impl IntoIterator<Item = Result<BagFrame>>,
 ) -> Result<BagReport> {
     use crate::io::bag::BagWriter;
     use crate::io::ros::{CloudLayout, Header, encode_odometry, encode_pointcloud2, encode_tf};
     let mut w = BagWriter::create(path, compression)?;
     let extrinsic = simulated_extrinsic();
-    let mut t0 = None;
-    for frame in ds.frames() {
-        let frame = frame?;
-        let pose = frame.pose.ok_or_else(|| {
-            Error::InvalidArgument(format!(
-                "{}: frame {} has no pose",
-                ds.dir.display(),
-                frame.index
-            ))
-        })?;
-        let t = frame.time.unwrap_or(frame.index as f64 * 0.1);
+    let mut scans = 0;
+    for frame in frames {
+        let (t, pose, cloud) = frame?;
         let ns = (t * 1e9).round().max(0.0) as i64;
-        if t0.is_none() {
-            t0 = Some(ns);
+        if scans == 0 {
             let tf = StampedPose {
                 header: Header {
                     stamp_ns: ns,
@@ -694,9 +688,8 @@ pub fn write_bag(
             ns as u64,
             &encode_odometry(&odom),
         )?;
-        let intensity = frame.cloud.intensity.as_deref();
-        let points: Vec<[f64; 4]> = frame
-            .cloud
+        let intensity = cloud.intensity.as_deref();
+        let points: Vec<[f64; 4]> = cloud
             .points
             .iter()
             .enumerate()
@@ -711,6 +704,7 @@ pub fn write_bag(
         };
         let msg = encode_pointcloud2(&header, &points, &CloudLayout::xyzi_f32());
         w.write("/points", MessageType::PointCloud2, ns as u64, &msg)?;
+        scans += 1;
     }
     w.finish()?;
     let bytes = std::fs::metadata(path)
@@ -718,8 +712,19 @@ pub fn write_bag(
         .len();
     Ok(BagReport {
         path: path.to_path_buf(),
-        scans: ds.len(),
+        scans,
         bytes,
+    })
+}
+
+/// A dataset's frames for [`write_bag`], read as it writes.
+pub fn dataset_frames(ds: &crate::dataset::Dataset) -> impl Iterator<Item = Result<BagFrame>> + '_ {
+    ds.frames().map(|f| {
+        let f = f?;
+        let pose = f
+            .pose
+            .ok_or_else(|| Error::InvalidArgument(format!("frame {} has no pose", f.index)))?;
+        Ok((f.time.unwrap_or(f.index as f64 * 0.1), pose, f.cloud))
     })
 }
 
@@ -778,7 +783,8 @@ mod tests {
             .iter()
             .map(|&x| s.keep(Vector3::new(x, 0.0, 0.0)))
             .collect();
-        assert_eq!(kept, [true, false, true, false, true, false, false, true]);
+        // 0 kept; 1; 2 (2 m: kept); 2.5; 3 (1 m); 4 (2 m: kept); 4 (0 m); 7 (3 m: kept)
+        assert_eq!(kept, [true, false, true, false, false, true, false, true]);
         assert!(Spacing::new(Some(-1.0)).is_err());
     }
 }

@@ -93,7 +93,12 @@ pub fn simulate(a: SimulateArgs, tty: bool) -> Result<()> {
                 )
             };
             let ds = Dataset::open(&dir, None)?;
-            bags.push(crate::recording::write_bag(&ds, &bag, a.mcap_compression)?);
+            let frames = crate::recording::dataset_frames(&ds);
+            bags.push(crate::recording::write_bag(
+                &bag,
+                a.mcap_compression,
+                frames,
+            )?);
         }
     }
     if a.json {

@@ -22,6 +22,8 @@ pub const DEMO_MAP: &str = "demo";
 /// What the demo made, for its instructions.
 pub struct DemoInfo {
     pub query: PathBuf,
+    /// A ROS 2 bag of the drive's last stretch, to try `ingest` on.
+    pub bag: PathBuf,
     pub keyframes: usize,
     pub source: String,
 }
@@ -29,12 +31,15 @@ pub struct DemoInfo {
 impl DemoInfo {
     pub fn instructions(&self, rest: SocketAddr, grpc: SocketAddr) -> String {
         let q = self.query.display();
+        let b = self.bag.display();
         format!(
             "demo map {DEMO_MAP:?}: {} keyframes simulated along {}. Try:\n  \
              curl -s http://{rest}/v1/maps\n  \
              curl -s --data-binary @{q} -H 'content-type: application/octet-stream' 'http://{rest}/v1/maps/{DEMO_MAP}/query?k=3'\n  \
              curl -s --data-binary @{q} -H 'content-type: application/octet-stream' 'http://{rest}/v1/maps/{DEMO_MAP}/relocalize?k=5'\n  \
              placemap relocalize {q} --map {DEMO_MAP} --grpc-addr {grpc}\n  \
+             placemap info {b}\n  \
+             placemap ingest {b} --map demo-revisit --grpc-addr {grpc}\n  \
              grpcurl -plaintext {grpc} list",
             self.keyframes, self.source
         )
@@ -101,11 +106,42 @@ fn in_drive_order(service: &MapService) -> bool {
     })
 }
 
+/// The demo's world: the same for the map and the bag.
+fn demo_simulator(traj: &Trajectory) -> Simulator {
+    Simulator::new(traj, LidarModel::preset(SensorPreset::Hdl64), 0, false)
+}
+
+/// The drive's last stretch, where the loop comes home (every 10th of
+/// its frames from `from`), as a rosbag2 MCAP; written beside the store.
+fn write_revisit_bag(sim: &Simulator, traj: &Trajectory, bag: &Path, from: usize) -> Result<()> {
+    let frames: Vec<usize> = (from..traj.len()).step_by(10).collect();
+    let scans: Vec<crate::recording::BagFrame> = frames
+        .par_iter()
+        .map(|&i| {
+            let pose = sim.render_pose(&traj.poses[i]);
+            let cloud = sim.scan(&pose, traj.time(i), i as u64).cloud;
+            (traj.time(i), pose, cloud)
+        })
+        .collect();
+    // written under a temporary name, so a bag that is there is whole
+    let part = bag.with_extension("mcap.part");
+    let r = crate::recording::write_bag(&part, Default::default(), scans.into_iter().map(Ok))?;
+    std::fs::rename(&part, bag).map_err(|e| Error::io(bag, e))?;
+    eprintln!(
+        "demo: {} scans of the revisit in {} ({:.0} MB)",
+        r.scans,
+        bag.display(),
+        r.bytes as f64 / 1e6
+    );
+    Ok(())
+}
+
 /// Ingests the demo map unless the store has it already, in drive order.
 pub fn ensure_demo_map(service: &MapService, data: &Path) -> Result<DemoInfo> {
     let (traj, source) = demo_trajectory();
     std::fs::create_dir_all(data).map_err(|e| Error::io(data, e))?;
     let query = data.join("demo-query.bin");
+    let bag = data.join("demo-revisit.mcap");
     let n = traj.len();
     // the map: every 20th frame but the last 100; the query is the frame
     // of that last stretch (where the loop comes home) nearest a keyframe
@@ -129,8 +165,12 @@ pub fn ensure_demo_map(service: &MapService, data: &Path) -> Result<DemoInfo> {
         && query.is_file()
         && in_drive_order(service)
     {
+        if !bag.is_file() {
+            write_revisit_bag(&demo_simulator(&traj), &traj, &bag, end)?;
+        }
         return Ok(DemoInfo {
             query,
+            bag,
             keyframes: m.indexed_keyframes,
             source,
         });
@@ -140,7 +180,7 @@ pub fn ensure_demo_map(service: &MapService, data: &Path) -> Result<DemoInfo> {
         "demo: simulating {} scans along {source}…",
         mapped.len() + 1
     );
-    let sim = Simulator::new(&traj, LidarModel::preset(SensorPreset::Hdl64), 0, false);
+    let sim = demo_simulator(&traj);
     if service.map(DEMO_MAP).is_ok() {
         service.delete_map(DEMO_MAP)?;
     }
@@ -177,8 +217,10 @@ pub fn ensure_demo_map(service: &MapService, data: &Path) -> Result<DemoInfo> {
         ids.len(),
         t.elapsed().as_secs_f64()
     );
+    write_revisit_bag(&sim, &traj, &bag, end)?;
     Ok(DemoInfo {
         query,
+        bag,
         keyframes: ids.len(),
         source,
     })
