@@ -154,6 +154,27 @@ impl<'a> PointCloud2<'a> {
         })
     }
 
+    /// The message as CDR, as it stands: a test may make it lie.
+    pub fn encode(&self) -> Vec<u8> {
+        let mut w = CdrWriter::new(false);
+        self.header.write(&mut w);
+        w.u32(self.height);
+        w.u32(self.width);
+        w.u32(self.fields.len() as u32);
+        for f in &self.fields {
+            w.string(&f.name);
+            w.u32(f.offset);
+            w.u8(f.datatype);
+            w.u32(f.count);
+        }
+        w.bool(self.is_bigendian);
+        w.u32(self.point_step);
+        w.u32(self.row_step);
+        w.bytes(self.data);
+        w.bool(self.is_dense);
+        w.finish()
+    }
+
     fn column(&self, name: &str, xyz: bool) -> CdrResult<Option<Column>> {
         let Some(f) = self.fields.iter().find(|f| f.name == name) else {
             return Ok(None);
@@ -346,25 +367,20 @@ pub fn encode_pointcloud2(header: &Header, points: &[[f64; 4]], layout: &CloudLa
             );
         }
     }
-    let mut w = CdrWriter::new(false);
-    header.write(&mut w);
-    w.u32(height as u32);
-    w.u32(width as u32);
-    w.u32(layout.fields.len() as u32);
-    for f in &layout.fields {
-        w.string(&f.name);
-        w.u32(f.offset);
-        w.u8(f.datatype);
-        w.u32(f.count);
+    let is_dense =
+        width * height == points.len() && points.iter().all(|p| p.iter().all(|v| v.is_finite()));
+    PointCloud2 {
+        header: header.clone(),
+        height: height as u32,
+        width: width as u32,
+        fields: layout.fields.clone(),
+        is_bigendian: layout.big_endian,
+        point_step: layout.point_step,
+        row_step: row_step as u32,
+        data: &data,
+        is_dense,
     }
-    w.bool(layout.big_endian);
-    w.u32(layout.point_step);
-    w.u32(row_step as u32);
-    w.bytes(&data);
-    w.bool(
-        !points.iter().any(|p| p.iter().any(|v| !v.is_finite())) && width * height == points.len(),
-    );
-    w.finish()
+    .encode()
 }
 
 fn write_value(out: &mut [u8], t: u8, v: f64, big: bool) {

@@ -274,7 +274,7 @@ fn nan_points_are_dropped_and_lying_fields_are_errors_naming_the_message() {
         // encoded with room, then the message claims a 16-byte step
         let mut v = placemap::io::ros::PointCloud2::decode(&msg).unwrap();
         v.point_step = 16;
-        let lie = reencode(&v);
+        let lie = v.encode();
         w.write(
             "/points",
             MessageType::PointCloud2,
@@ -328,29 +328,6 @@ fn nan_points_are_dropped_and_lying_fields_are_errors_naming_the_message() {
     write_bag(&bag, &l, 1, &odom_times(9.0, 11.0), BagCompression::None);
     let err = read_all(spec(&bag)).unwrap_err().to_string();
     assert!(err.contains("not FLOAT32 (7) or FLOAT64 (8)"), "{err}");
-}
-
-/// A PointCloud2 written again with its (possibly altered) header fields.
-fn reencode(v: &placemap::io::ros::PointCloud2) -> Vec<u8> {
-    let mut w = placemap::io::cdr::CdrWriter::new(false);
-    w.i32((v.header.stamp_ns / S) as i32);
-    w.u32((v.header.stamp_ns % S) as u32);
-    w.string(&v.header.frame_id);
-    w.u32(v.height);
-    w.u32(v.width);
-    w.u32(v.fields.len() as u32);
-    for f in &v.fields {
-        w.string(&f.name);
-        w.u32(f.offset);
-        w.u8(f.datatype);
-        w.u32(f.count);
-    }
-    w.bool(v.is_bigendian);
-    w.u32(v.point_step);
-    w.u32(v.row_step);
-    w.bytes(v.data);
-    w.bool(v.is_dense);
-    w.finish()
 }
 
 #[test]
@@ -826,4 +803,62 @@ fn a_simulated_bag_and_a_pcd_folder_relocalize_as_the_kitti_folder_does() {
     assert_eq!(s.len(), 1);
     assert_eq!(s[0]["complete"], false, "{s:?}");
     server.stop();
+}
+
+#[test]
+fn pcd_and_ply_folders_meet_their_poses_by_stem_or_order() {
+    use placemap::dataset::Dataset;
+    let dir = tempfile::tempdir().unwrap();
+    let cloud = placemap::PointCloud::from_points(vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.5]]);
+    let kitti_poses = |n: usize| placemap::Trajectory {
+        poses: (0..n).map(|i| pose_x(i as f64, 0.0)).collect(),
+        times: None,
+    };
+    let write = |d: &Path, names: &[&str], poses: &placemap::Trajectory, tum: bool| {
+        std::fs::create_dir_all(d).unwrap();
+        for n in names {
+            placemap::io::write_cloud(&d.join(n), &cloud, Default::default()).unwrap();
+        }
+        if tum {
+            poses.write_tum(&d.join("poses.txt")).unwrap();
+        } else {
+            poses.write_kitti(&d.join("poses.txt")).unwrap();
+        }
+    };
+    // frame numbers, not all of them, PLY and PCD mixed
+    let d = dir.path().join("numbers");
+    write(&d, &["3.pcd", "1.ply"], &kitti_poses(5), false);
+    let ds = Dataset::open(&d, None).unwrap();
+    let idx: Vec<usize> = ds.scans.iter().map(|s| s.0).collect();
+    assert_eq!(idx, [1, 3]);
+    assert_eq!(ds.load(1).unwrap().pose.unwrap().translation().x, 3.0);
+    // names that are neither: by order, when the counts agree
+    let d = dir.path().join("order");
+    write(
+        &d,
+        &["scan_b.pcd", "scan_a.pcd", "scan_c.pcd"],
+        &kitti_poses(3),
+        false,
+    );
+    let ds = Dataset::open(&d, None).unwrap();
+    assert!(ds.scans[0].1.ends_with("scan_a.pcd"));
+    assert_eq!(ds.load(2).unwrap().pose.unwrap().translation().x, 2.0);
+    // and when they do not, an error that says why
+    let d = dir.path().join("short");
+    write(&d, &["scan_a.pcd", "scan_b.pcd"], &kitti_poses(3), false);
+    let err = Dataset::open(&d, None).unwrap_err().to_string();
+    assert!(err.contains("2 scans and 3 poses"), "{err}");
+    // stamps: matched to a TUM file's times
+    let d = dir.path().join("stamps");
+    let mut tum = kitti_poses(4);
+    tum.times = Some(vec![1e9 + 0.1, 1e9 + 0.2, 1e9 + 0.3, 1e9 + 0.4]);
+    write(
+        &d,
+        &["1000000000.300000.pcd", "1000000000.100000.pcd"],
+        &tum,
+        true,
+    );
+    let ds = Dataset::open(&d, None).unwrap();
+    let idx: Vec<usize> = ds.scans.iter().map(|s| s.0).collect();
+    assert_eq!(idx, [0, 2]);
 }
