@@ -6,6 +6,7 @@ pub mod crashtest;
 pub mod index;
 pub mod load;
 pub mod rebuild;
+pub mod recording;
 pub mod reloc;
 pub mod scans;
 pub mod uot;
@@ -163,6 +164,22 @@ pub enum BenchCommand {
         sizes: Vec<usize>,
         #[arg(long, default_value_t = 500)]
         queries: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// A ROS 2 bag read into keyframes (poses, then scans), beside the
+    /// same scans as a KITTI folder (`--folder`).
+    Recording {
+        bag: PathBuf,
+        #[arg(long)]
+        topic: Option<String>,
+        #[arg(long)]
+        pose_topic: Option<String>,
+        /// The KITTI folder the bag was written from (`simulate --mcap`).
+        #[arg(long)]
+        folder: Option<PathBuf>,
+        #[arg(long, default_value_t = 3)]
+        repeat: usize,
         #[arg(long)]
         json: bool,
     },
@@ -329,6 +346,14 @@ pub fn run(which: BenchCommand) -> Result<()> {
             repeat,
             json,
         } => scans::bench_ground(&scans, repeat, json),
+        BenchCommand::Recording {
+            bag,
+            topic,
+            pose_topic,
+            folder,
+            repeat,
+            json,
+        } => recording::bench_recording(&bag, topic, pose_topic, folder.as_deref(), repeat, json),
         BenchCommand::Simulate {
             trajectory,
             calib,
