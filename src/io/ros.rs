@@ -257,26 +257,41 @@ impl<'a> PointCloud2<'a> {
         let mut values = intensity.map(|_| Vec::with_capacity(n));
         let mut rings = ring.map(|_| Vec::with_capacity(n));
         let big = self.is_bigendian;
-        for r in 0..self.height as usize {
-            let row = &self.data[r * self.row_step as usize..];
-            for c in 0..self.width as usize {
-                let p = &row[c * step as usize..][..step as usize];
-                let v = [read(p, x, big), read(p, y, big), read(p, z, big)];
-                if !v.iter().all(|c| c.is_finite()) {
-                    continue;
-                }
-                let f = v.map(|c| c as f32);
-                if !f.iter().all(|c| c.is_finite()) {
-                    continue; // a FLOAT64 beyond f32's range is no real return
-                }
-                points.push(f);
-                if let (Some(col), Some(out)) = (intensity, values.as_mut()) {
-                    out.push(read(p, col, big) as f32);
-                }
-                if let (Some(col), Some(out)) = (ring, rings.as_mut()) {
-                    out.push(read(p, col, big).clamp(0.0, u16::MAX as f64) as u16);
+        // FLOAT32 coordinates (nearly every driver) are read as f32, not
+        // through f64: the generic path costs 1.5× on a 110k-point scan
+        let all_f32 = [x, y, z].iter().all(|c| c.datatype == datatype::FLOAT32);
+        let f32_at = |p: &[u8], c: Column| {
+            let mut a = [0u8; 4];
+            a.copy_from_slice(&p[c.offset..c.offset + 4]);
+            if big {
+                a.reverse();
+            }
+            f32::from_le_bytes(a)
+        };
+        let mut each = |coords: &dyn Fn(&[u8]) -> [f32; 3]| {
+            for r in 0..self.height as usize {
+                let row = &self.data[r * self.row_step as usize..];
+                for c in 0..self.width as usize {
+                    let p = &row[c * step as usize..][..step as usize];
+                    // a FLOAT64 beyond f32's range is no real return either
+                    let f = coords(p);
+                    if !f.iter().all(|c| c.is_finite()) {
+                        continue;
+                    }
+                    points.push(f);
+                    if let (Some(col), Some(out)) = (intensity, values.as_mut()) {
+                        out.push(read(p, col, big) as f32);
+                    }
+                    if let (Some(col), Some(out)) = (ring, rings.as_mut()) {
+                        out.push(read(p, col, big).clamp(0.0, u16::MAX as f64) as u16);
+                    }
                 }
             }
+        };
+        if all_f32 {
+            each(&|p| [f32_at(p, x), f32_at(p, y), f32_at(p, z)]);
+        } else {
+            each(&|p| [read(p, x, big), read(p, y, big), read(p, z, big)].map(|v| v as f32));
         }
         let mut cloud = PointCloud::from_points(points);
         cloud.intensity = values;
