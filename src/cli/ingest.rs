@@ -42,9 +42,9 @@ pub struct IngestArgs {
     /// a check on an Odometry topic).
     #[arg(long, value_parser = parse_frames)]
     pub frames: Option<(String, String)>,
-    /// The LiDAR's pose in the body frame, 12 numbers (row-major 3×4),
-    /// instead of /tf_static's.
-    #[arg(long, num_args = 12, allow_negative_numbers = true)]
+    /// The LiDAR's pose in the body frame, 12 numbers (row-major 3×4,
+    /// spaced or comma-separated as `--prior`), instead of /tf_static's.
+    #[arg(long, num_args = 1..=12, value_delimiter = ',', allow_negative_numbers = true)]
     pub extrinsic: Option<Vec<f64>>,
     /// The longest gap between two poses to interpolate across, in seconds.
     #[arg(long, default_value_t = DEFAULT_MAX_GAP_S)]

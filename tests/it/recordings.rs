@@ -862,3 +862,43 @@ fn pcd_and_ply_folders_meet_their_poses_by_stem_or_order() {
     let idx: Vec<usize> = ds.scans.iter().map(|s| s.0).collect();
     assert_eq!(idx, [0, 2]);
 }
+
+#[test]
+fn the_extrinsic_flag_takes_twelve_numbers_spaced_or_comma_separated() {
+    let bag =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/ros2/reference_lz4.mcap");
+    let run = |extrinsic: &[&str]| {
+        let mut args = vec![
+            bag.to_str().unwrap(),
+            "--map",
+            "m",
+            "--grpc-addr",
+            "127.0.0.1:1",
+        ];
+        args.push("--extrinsic");
+        args.extend_from_slice(extrinsic);
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_placemap"))
+            .arg("ingest")
+            .args(&args)
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        String::from_utf8_lossy(&out.stderr).to_string()
+    };
+    let identity = "1 0 0 0 0 1 0 0 0 0 1 -0.5";
+    // a good extrinsic gets as far as the (absent) server
+    for e in [
+        identity.split(' ').collect::<Vec<_>>(),
+        vec!["1,0,0,0,0,1,0,0,0,0,1,-0.5"],
+    ] {
+        let err = run(&e);
+        assert!(
+            err.contains("unavailable") && !err.contains("extrinsic"),
+            "{e:?}: {err}"
+        );
+    }
+    let err = run(&["1,0,0"]);
+    assert!(err.contains("--extrinsic takes 12 numbers"), "{err}");
+    let err = run(&["2,0,0,0,0,1,0,0,0,0,1,0"]);
+    assert!(err.contains("rotation") || err.contains("invalid"), "{err}");
+}
