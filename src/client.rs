@@ -226,7 +226,8 @@ enum Opened {
     Dataset {
         ds: Box<Dataset>,
         stride: usize,
-        every: Option<f64>,
+        /// Checked once here; each pass starts from a copy.
+        spacing: Spacing,
     },
     Recording(Box<Recording>),
 }
@@ -254,11 +255,10 @@ impl Opened {
                         ds.dir.display()
                     )));
                 }
-                Spacing::new(every)?;
                 Ok(Opened::Dataset {
                     ds: Box::new(ds),
                     stride: stride.max(1),
-                    every,
+                    spacing: Spacing::new(every)?,
                 })
             }
             IngestSource::Recording(spec) => {
@@ -295,8 +295,12 @@ impl Opened {
         mut emit: impl FnMut(std::result::Result<Upload, Skip>) -> bool,
     ) -> Result<()> {
         match self {
-            Opened::Dataset { ds, stride, every } => {
-                let mut spacing = Spacing::new(*every)?;
+            Opened::Dataset {
+                ds,
+                stride,
+                spacing,
+            } => {
+                let mut spacing = spacing.clone();
                 for (frame, path) in ds.scans.iter().step_by(*stride) {
                     let pose = ds.pose(*frame).ok_or_else(|| {
                         Error::InvalidArgument(format!("frame {frame} has no pose"))

@@ -175,13 +175,21 @@ impl Bag {
             .map_err(|e| self.malformed(e.to_string()))?;
         // per channel: wanted?, topic, schema name, messages seen
         let mut channels: HashMap<u16, Option<(String, String, u64)>> = HashMap::new();
-        let mut last: Option<(String, u64)> = None;
+        // the last message handed on, as (channel, index): named only if
+        // the file then breaks, so no topic is copied per message
+        let mut last: Option<(u16, u64)> = None;
         loop {
             let m = match stream.next() {
                 None => return Ok(()),
                 Some(Ok(m)) => m,
                 Some(Err(e)) => {
-                    let after = match &last {
+                    let topic = |id| {
+                        channels
+                            .get(&id)
+                            .and_then(|c| c.as_ref())
+                            .map(|c| c.0.as_str())
+                    };
+                    let after = match last.and_then(|(id, i)| Some((topic(id)?, i))) {
                         Some((topic, i)) => format!("after message {i} of {topic}"),
                         None => "before its first message".into(),
                     };
@@ -220,7 +228,7 @@ impl Bag {
                 log_time: m.header.log_time,
                 data: &m.data,
             })?;
-            last = Some((topic.clone(), index));
+            last = Some((id, index));
             if !go_on {
                 return Ok(());
             }
