@@ -82,7 +82,7 @@ pub async fn connect(remote: &Remote) -> Result<Client> {
     let mut endpoint = Endpoint::from_shared(url.clone())
         .map_err(|e| Error::InvalidArgument(format!("address {addr:?}: {e}")))?;
     if tls {
-        crate::server::tls::install_provider();
+        crate::crypto::install_provider();
         let mut config = tonic::transport::ClientTlsConfig::new();
         config = match &remote.tls_ca {
             Some(ca) => config.ca_certificate(tonic::transport::Certificate::from_pem(

@@ -28,6 +28,7 @@ pub mod bench;
 pub mod cli;
 pub mod client;
 pub mod cloud;
+pub mod crypto;
 pub mod dataset;
 pub mod descriptor;
 pub mod digest;

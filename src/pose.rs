@@ -93,6 +93,29 @@ impl Pose {
         Pose::from_matrix(&kitti_matrix(v))
     }
 
+    /// A pose from KITTI's 12 numbers (r11 r12 r13 t1 … r33 t3), checked
+    /// as [`Pose::try_from_kitti`] checks them: the one reader of a pose
+    /// that REST, gRPC and the CLI's flags all use. `what` names the pose
+    /// in errors (`prior`, `--extrinsic`, `keyframe 3`).
+    pub fn from_numbers(m: &[f64], what: &str) -> Result<Pose> {
+        let m: &[f64; 12] = m.try_into().map_err(|_| {
+            Error::InvalidArgument(format!(
+                "{what} takes 12 numbers (r11,r12,r13,t1,…,r33,t3), got {}",
+                m.len()
+            ))
+        })?;
+        Pose::try_from_kitti(m).map_err(|e| match e {
+            Error::InvalidArgument(why) => Error::InvalidArgument(format!("{what}: {why}")),
+            e => e,
+        })
+    }
+
+    /// As [`Pose::from_numbers`], from text: 12 numbers separated by
+    /// commas, spaces or both.
+    pub fn parse_numbers(text: &str, what: &str) -> Result<Pose> {
+        Pose::from_numbers(&numbers(text, what)?, what)
+    }
+
     /// As [`Pose::from_kitti`], for numbers from outside (a request, a
     /// file): finite, a rotation block within 1e-3 of a rotation, and a
     /// translation under 10 000 km.
@@ -475,6 +498,20 @@ pub fn write_identity_calib(path: &Path) -> Result<()> {
     let id = "1 0 0 0 0 1 0 0 0 0 1 0";
     let s = format!("P0: {id}\nP1: {id}\nP2: {id}\nP3: {id}\nTr: {id}\n");
     std::fs::write(path, s).map_err(|e| Error::io(path, e))
+}
+
+/// The numbers of a pose written as text, separated by commas, spaces or
+/// both, as they were written (a client passes them on unchanged).
+pub fn numbers(text: &str, what: &str) -> Result<Vec<f64>> {
+    text.split(|c: char| c == ',' || c.is_whitespace())
+        .filter(|v| !v.is_empty())
+        .map(|v| v.parse::<f64>())
+        .collect::<std::result::Result<Vec<f64>, _>>()
+        .map_err(|_| {
+            Error::InvalidArgument(format!(
+                "{what} {text:?}: 12 numbers, comma- or space-separated"
+            ))
+        })
 }
 
 #[cfg(test)]

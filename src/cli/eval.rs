@@ -190,8 +190,9 @@ pub struct PlaceRecognitionArgs {
     #[arg(long)]
     pub seq: Option<String>,
     /// The handcrafted global descriptor: ring (RING: yaw- and
-    /// translation-invariant) or scan-context.
-    #[arg(long, value_enum, default_value = "scan-context")]
+    /// translation-invariant; the server's default, so that "the default"
+    /// measures what the server runs) or scan-context.
+    #[arg(long, value_enum, default_value = "ring")]
     pub descriptor: DescriptorKind,
     /// How Scan Context treats the ground: keep, drop (P_G > 0.5), weight (× (1 − P_G)).
     #[arg(long, value_enum, default_value = "keep")]

@@ -124,16 +124,9 @@ impl IngestArgs {
                 self.max_gap
             )));
         }
-        let extrinsic = match &self.extrinsic {
-            None => None,
-            Some(v) => {
-                let m: [f64; 12] = v
-                    .as_slice()
-                    .try_into()
-                    .map_err(|_| Error::InvalidArgument("--extrinsic takes 12 numbers".into()))?;
-                Some(Pose::try_from_kitti(&m)?)
-            }
-        };
+        let extrinsic = (self.extrinsic.as_deref())
+            .map(|m| Pose::from_numbers(m, "--extrinsic"))
+            .transpose()?;
         let poses = match (&self.poses, &self.pose_topic) {
             (Some(p), _) => PoseSource::File {
                 poses: p.clone(),

@@ -187,7 +187,8 @@ pub enum Command {
         map: String,
         #[arg(long, default_value_t = 5)]
         k: u32,
-        /// A prior LiDAR pose in the map frame: 12 comma-separated numbers.
+        /// A prior LiDAR pose in the map frame: 12 numbers, comma- or
+        /// space-separated.
         #[arg(long)]
         prior: Option<String>,
         /// The prior's radius (m).
@@ -358,20 +359,12 @@ pub fn run(cli: Cli) -> Result<()> {
             server,
             json,
         } => {
-            let prior = match prior {
+            let prior = match prior.as_deref() {
                 None => None,
                 Some(p) => {
-                    let m = p
-                        .split(',')
-                        .map(|v| v.trim().parse::<f64>())
-                        .collect::<std::result::Result<Vec<f64>, _>>()
-                        .ok()
-                        .filter(|m| m.len() == 12)
-                        .ok_or_else(|| {
-                            Error::InvalidArgument(format!(
-                                "--prior {p:?}: 12 comma-separated numbers"
-                            ))
-                        })?;
+                    // checked here, sent as written
+                    let m = crate::pose::numbers(p, "--prior")?;
+                    crate::pose::Pose::from_numbers(&m, "--prior")?;
                     Some((crate::server::grpc::pb::Pose { m }, radius))
                 }
             };

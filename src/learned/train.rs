@@ -35,9 +35,9 @@ use crate::error::{Error, Result};
 use crate::features::{PointTree, farthest_point_sampling};
 use crate::ground::{GroundConfig, GroundProbability};
 use crate::pose::Pose;
-use crate::relocalize::Weighting;
 use crate::report::progress_bar;
 use crate::rng::Rng;
+use crate::uot::Weighting;
 use crate::uot::{Iterations, UnbalancedSinkhorn, cosine_cost};
 use crate::voxel::voxel_downsample_carrying;
 

@@ -44,17 +44,7 @@ use crate::store::{KeyframeMeta, KeyframeRecord};
 use crate::uot::{Engine, Iterations, UnbalancedSinkhorn};
 use weights::{CorrespondenceWeights, Hypothesis, SparsePlan, VERIFY_POINTS};
 
-/// Which correspondence weights to use (the ablation of the paper).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum Weighting {
-    /// LCDNet: the plan as it is.
-    Uniform,
-    /// Ground probability only.
-    Ground,
-    /// Ground plus geometric consistency, re-estimated EM style.
-    Nfc,
-}
+pub use crate::uot::Weighting;
 
 /// Every knob of the relocalizer.
 #[derive(Debug, Clone)]
@@ -96,30 +86,72 @@ pub struct RelocalizerConfig {
 impl RelocalizerConfig {
     /// What the solving half of a relocalization (UOT, weights, EM,
     /// Kabsch, ICP) depends on, as a key: two requests may share one
-    /// batched solve only if their keys are equal. Everything but the
-    /// ground model, which only `prepare` uses, and with a learned model
-    /// by its digest.
-    pub fn solver_key(&self) -> String {
-        format!(
-            "{:?}|{}|{:?}|{}|{:?}|{:?}|{}|{}|{}|{}|{}|{:?}|{}|{}|{:?}|{}|{:?}",
-            self.voxel,
-            self.keypoints,
-            self.fpfh,
-            self.upright_context,
-            self.uot,
-            self.weighting,
-            self.em_rounds,
-            self.seeds,
-            self.seed_trials,
-            self.sigma,
-            self.sigma_decay,
-            self.icp,
-            self.icp_source,
-            self.icp_candidates,
-            self.dtype,
-            self.upright,
-            self.learned.as_ref().map(|m| m.digest.as_str()),
-        )
+    /// batched solve only if their keys are equal. Every field is named
+    /// here, none behind `..`, so a new setting does not compile until it
+    /// is keyed or said to be preparation's alone (as the ground model is).
+    /// It replaced a `format!` over 17 fields, where a forgotten one would
+    /// have let requests with different solvers share a batch.
+    pub fn solver_key(&self) -> SolverKey {
+        let RelocalizerConfig {
+            voxel,
+            keypoints,
+            fpfh,
+            upright_context,
+            uot,
+            weighting,
+            em_rounds,
+            seeds,
+            seed_trials,
+            sigma,
+            sigma_decay,
+            icp,
+            icp_source,
+            icp_candidates,
+            ground: _,
+            dtype,
+            upright,
+            learned,
+        } = self;
+        let Fpfh {
+            normal_radius,
+            feature_radius,
+            max_nn,
+        } = *fpfh;
+        let UnbalancedSinkhorn {
+            lambda,
+            rho,
+            iterations,
+        } = *uot;
+        let iterations = match iterations {
+            Iterations::Fixed(n) => (n, None),
+            Iterations::Tolerance { tol, max } => (max, Some(Bits::from(tol))),
+        };
+        let IcpConfig {
+            max_distance,
+            max_iterations,
+            epsilon,
+            inlier_distance,
+        } = *icp;
+        SolverKey {
+            voxel: (*voxel).into(),
+            keypoints: *keypoints,
+            fpfh: (normal_radius.into(), feature_radius.into(), max_nn),
+            upright_context: *upright_context,
+            uot: (lambda.into(), rho.into(), iterations),
+            weighting: *weighting,
+            em: (*em_rounds, *seeds, *seed_trials),
+            sigma: ((*sigma).into(), (*sigma_decay).into()),
+            icp: (
+                max_distance.into(),
+                max_iterations,
+                epsilon.into(),
+                inlier_distance.into(),
+            ),
+            icp_points: (*icp_source, *icp_candidates),
+            dtype: format!("{dtype:?}"),
+            upright: *upright,
+            model: learned.as_ref().map(|m| m.digest.clone()),
+        }
     }
 
     /// This configuration with `model`'s features, its keypoint count and
@@ -166,6 +198,43 @@ impl Default for RelocalizerConfig {
             learned: None,
         }
     }
+}
+
+/// A float by its bits, so that a key of floats can be `Eq` and `Hash`:
+/// two settings are one solver only if they are the same number.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct Bits(u64);
+
+impl From<f32> for Bits {
+    fn from(v: f32) -> Bits {
+        Bits(v.to_bits().into())
+    }
+}
+
+impl From<f64> for Bits {
+    fn from(v: f64) -> Bits {
+        Bits(v.to_bits())
+    }
+}
+
+/// [`RelocalizerConfig::solver_key`]: the settings a batched solve shares.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct SolverKey {
+    voxel: Bits,
+    keypoints: usize,
+    fpfh: (Bits, Bits, usize),
+    upright_context: bool,
+    uot: (Bits, Bits, (usize, Option<Bits>)),
+    weighting: Weighting,
+    em: (usize, usize, usize),
+    sigma: (Bits, Bits),
+    icp: (Bits, usize, Bits, Bits),
+    icp_points: (usize, usize),
+    /// burn's `DType` is neither `Hash` nor `Eq`; its name is both.
+    dtype: String,
+    upright: bool,
+    /// A learned model by its digest.
+    model: Option<String>,
 }
 
 /// A scan ready for matching: what the map stores for every keyframe.

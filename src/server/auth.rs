@@ -7,7 +7,7 @@
 use serde::{Deserialize, Serialize};
 
 /// `[auth]` in the config file.
-#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct AuthConfig {
     /// Keys that may do everything.

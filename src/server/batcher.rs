@@ -20,10 +20,10 @@ use tokio::sync::oneshot;
 
 use super::metrics::Metrics;
 use crate::error::{Error, Result};
-use crate::service::{MapService, RelocalizeRequest, Relocalized};
+use crate::service::{MapService, Relocalization, Relocalized};
 
 /// Batching knobs (`[batch]` in the config file).
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct BatchConfig {
     /// How long the first request of a batch waits for company (ms).
@@ -51,7 +51,7 @@ impl Default for BatchConfig {
 }
 
 struct Job {
-    request: RelocalizeRequest,
+    request: Relocalization,
     queued: Instant,
     reply: oneshot::Sender<Result<Relocalized>>,
 }
@@ -63,7 +63,7 @@ pub struct Batcher {
 
 /// What a worker runs a batch with: the service's
 /// [`MapService::relocalize_batch`], or a stand-in in the tests.
-pub type Solve = dyn Fn(Vec<RelocalizeRequest>) -> Vec<Result<Relocalized>> + Send + Sync;
+pub type Solve = dyn Fn(Vec<Relocalization>) -> Vec<Result<Relocalized>> + Send + Sync;
 
 /// Counts a worker alive from its start to its end, however it ends.
 struct Alive(Arc<Metrics>);
@@ -125,7 +125,7 @@ impl Batcher {
     }
 
     /// Queues one request and waits for its answer.
-    pub async fn relocalize(&self, request: RelocalizeRequest) -> Result<Relocalized> {
+    pub async fn relocalize(&self, request: Relocalization) -> Result<Relocalized> {
         let (reply, answer) = oneshot::channel();
         let job = Job {
             request,
@@ -218,8 +218,8 @@ fn worker(
 mod tests {
     use super::*;
 
-    fn request(map: &str) -> RelocalizeRequest {
-        RelocalizeRequest {
+    fn request(map: &str) -> Relocalization {
+        Relocalization {
             map: map.into(),
             cloud: crate::cloud::PointCloud::from_points(vec![[1.0, 0.0, 0.0]]),
             k: None,
@@ -230,7 +230,7 @@ mod tests {
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn a_panicking_batch_leaves_the_workers_alive() {
         let metrics = Arc::new(Metrics::default());
-        let solve: Arc<Solve> = Arc::new(|requests: Vec<RelocalizeRequest>| {
+        let solve: Arc<Solve> = Arc::new(|requests: Vec<Relocalization>| {
             if requests.iter().any(|r| r.map == "panic") {
                 panic!("a stand-in fault");
             }

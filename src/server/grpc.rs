@@ -5,16 +5,15 @@ use std::future::Future;
 use std::sync::Arc;
 use std::time::Instant;
 
-use tokio::task::JoinSet;
 use tonic::{Code, Request, Response, Status, Streaming};
 
 use super::auth::{AuthConfig, Denied, grpc_access};
-use super::{App, RelocalizeParams, Scan};
+use super::{App, UploadItem};
 use crate::descriptor::DescriptorKind;
 use crate::error::{Error, Result};
 use crate::io::Format;
 use crate::pose::Pose;
-use crate::service::{self, Paging, Prior};
+use crate::service::{self, Paging, Prior, Relocalization, ScanBytes};
 
 /// The generated messages, server and client.
 pub mod pb {
@@ -59,14 +58,7 @@ fn size_status(s: Status) -> Status {
 
 fn pose_of(p: Option<&pb::Pose>, what: &str) -> Result<Pose> {
     let p = p.ok_or_else(|| Error::InvalidArgument(format!("{what}: a pose is required")))?;
-    let m: [f64; 12] =
-        p.m.as_slice().try_into().map_err(|_| {
-            Error::InvalidArgument(format!("{what}: 12 numbers, got {}", p.m.len()))
-        })?;
-    Pose::try_from_kitti(&m).map_err(|e| match e {
-        Error::InvalidArgument(why) => Error::InvalidArgument(format!("{what}: {why}")),
-        e => e,
-    })
+    Pose::from_numbers(&p.m, what)
 }
 
 fn pb_pose(m: [f64; 12]) -> pb::Pose {
@@ -75,9 +67,9 @@ fn pb_pose(m: [f64; 12]) -> pb::Pose {
 
 /// A scan message, unread: its bytes are parsed under a permit, off the
 /// runtime ([`App::run`]).
-fn scan_of(s: Option<pb::Scan>) -> Result<Scan> {
+fn scan_of(s: Option<pb::Scan>) -> Result<ScanBytes> {
     let s = s.ok_or_else(|| Error::InvalidArgument("a scan is required".into()))?;
-    Ok(Scan {
+    Ok(ScanBytes {
         format: Format::from_media(&s.format)?,
         bytes: s.data.into(),
     })
@@ -93,8 +85,8 @@ fn unset_if_zero<T: Default + PartialEq>(v: T) -> Option<T> {
 /// the wire message in one place (public for the protobuf fuzz target).
 /// A radius of 0 is unset (the service's default); a negative or
 /// non-finite one is refused by the service, as REST's is.
-pub fn relocalize_request(r: pb::RelocalizeRequest) -> Result<(Scan, RelocalizeParams)> {
-    let scan = scan_of(r.scan)?;
+pub fn relocalize_request(r: pb::RelocalizeRequest) -> Result<Relocalization<ScanBytes>> {
+    let cloud = scan_of(r.scan)?;
     let prior = match &r.prior {
         None => None,
         Some(p) => Some(Prior {
@@ -102,16 +94,16 @@ pub fn relocalize_request(r: pb::RelocalizeRequest) -> Result<(Scan, RelocalizeP
             radius: unset_if_zero(p.radius),
         }),
     };
-    let params = RelocalizeParams {
+    Ok(Relocalization {
         map: r.map,
+        cloud,
         k: unset_if_zero(r.k as usize),
         prior,
-    };
-    Ok((scan, params))
+    })
 }
 
 /// The `n`th keyframe of an upload stream, checked: its scan and pose.
-pub fn keyframe_upload(kf: pb::KeyframeUpload, n: usize) -> Result<(Scan, Pose, f64)> {
+pub fn keyframe_upload(kf: pb::KeyframeUpload, n: usize) -> Result<UploadItem> {
     let pose = pose_of(kf.pose.as_ref(), &format!("keyframe {n}"))?;
     let scan =
         scan_of(kf.scan).map_err(|e| Error::InvalidArgument(format!("keyframe {n}: {e}")))?;
@@ -119,7 +111,7 @@ pub fn keyframe_upload(kf: pb::KeyframeUpload, n: usize) -> Result<(Scan, Pose, 
 }
 
 /// A query's scan and k, checked.
-pub fn query_request(r: pb::QueryRequest) -> Result<(String, Scan, Option<usize>)> {
+pub fn query_request(r: pb::QueryRequest) -> Result<(String, ScanBytes, Option<usize>)> {
     Ok((r.map, scan_of(r.scan)?, unset_if_zero(r.k as usize)))
 }
 
@@ -389,10 +381,10 @@ impl Placemap for GrpcService {
     ) -> std::result::Result<Response<pb::RelocalizeResponse>, Status> {
         let r = r.into_inner();
         self.observed("Relocalize", async {
-            let (scan, params) = relocalize_request(r).map_err(|e| status_of(&e))?;
+            let request = relocalize_request(r).map_err(|e| status_of(&e))?;
             let a = self
                 .app
-                .relocalize(scan, params)
+                .relocalize(request)
                 .await
                 .map_err(|e| status_of(&e))?;
             let t = &a.timings_ms;
@@ -427,14 +419,13 @@ impl Placemap for GrpcService {
 }
 
 impl GrpcService {
-    /// One upload stream: the start, then keyframes prepared a few at a
-    /// time and each acknowledged durable; a clean end completes the
-    /// session. Any error leaves the session incomplete (never indexed).
+    /// One upload stream: its first message starts it, the rest are its
+    /// keyframes, translated here and driven by [`App::upload`].
     async fn upload(
         &self,
         mut stream: Streaming<pb::UploadSessionRequest>,
     ) -> std::result::Result<pb::UploadSummary, Status> {
-        let t = Instant::now();
+        use futures_util::StreamExt;
         let first = stream
             .message()
             .await
@@ -447,86 +438,31 @@ impl GrpcService {
                 "the first message of an upload must be `start`",
             ));
         };
-        let s = self.app.service.clone();
-        let (map, source) = (start.map.clone(), start.source.clone());
-        // an upload's every step queues for a permit rather than failing:
-        // a mapping job's stream pushes back instead
-        let session = self
-            .app
-            .run_queued(move || s.start_session(&map, &source))
-            .await
-            .map_err(|e| status_of(&e))?;
-        let limit = self.app.config.upload_concurrency.max(1);
-        let mut running: JoinSet<Result<u64>> = JoinSet::new();
-        let mut ids: Vec<u64> = Vec::new();
-        let mut n = 0usize;
-        let fail = |e: Error| status_of(&e);
-        let joined = |done: std::result::Result<Result<u64>, tokio::task::JoinError>| {
-            done.map_err(|e| Error::Internal(format!("an upload task failed: {e}")))
-                .and_then(|r| r)
-                .map_err(fail)
-        };
-        while let Some(msg) = stream.message().await.map_err(size_status)? {
+        let keyframes = stream.enumerate().map(|(n, msg)| {
+            let msg = msg.map_err(size_status)?;
             let Some(Item::Keyframe(kf)) = msg.item else {
                 return Err(Status::invalid_argument(format!(
                     "message {}: only keyframes may follow the start",
                     n + 1
                 )));
             };
-            let (scan, pose, time) = keyframe_upload(kf, n).map_err(fail)?;
-            while running.len() >= limit {
-                if let Some(done) = running.join_next().await {
-                    joined(done)?;
-                }
-            }
-            // the id is taken here, in stream order, however long each
-            // keyframe then takes to prepare; off the runtime, since a
-            // database's id is a round trip (sled's comes from memory)
-            let service = self.app.service.clone();
-            let slot = tokio::task::spawn_blocking(move || service.reserve_keyframe())
-                .await
-                .map_err(|e| fail(Error::Internal(format!("reserving a keyframe id: {e}"))))?
-                .map_err(fail)?;
-            ids.push(slot.id());
-            let (app, map, session) = (self.app.clone(), start.map.clone(), session.id);
-            running.spawn(async move {
-                let s = app.service.clone();
-                let added = app
-                    .run_queued(move || {
-                        let cloud = s.read_scan(scan.format, &scan.bytes)?;
-                        s.add_keyframe_in(slot, &map, session, &cloud, pose, time)
-                    })
-                    .await
-                    .map_err(|e| match e {
-                        e @ (Error::InvalidArgument(_)
-                        | Error::Malformed { .. }
-                        | Error::Unsupported { .. }) => {
-                            Error::InvalidArgument(format!("keyframe {n}: {e}"))
-                        }
-                        e => e,
-                    })?;
-                app.metrics.keyframe_ingested();
-                Ok(added.id)
-            });
-            n += 1;
-        }
-        while let Some(done) = running.join_next().await {
-            joined(done)?;
-        }
-        let s = self.app.service.clone();
-        let (map, id) = (start.map.clone(), session.id);
-        // queued, not refused: the stream's keyframes are in, and a busy
-        // server must not throw the upload away at its last step
+            keyframe_upload(kf, n).map_err(|e| status_of(&e))
+        });
         let done = self
             .app
-            .run_queued(move || s.complete_session(&map, id))
-            .await
-            .map_err(fail)?;
+            .upload(start.map, start.source, Box::pin(keyframes))
+            .await?;
         Ok(pb::UploadSummary {
-            session: Some(pb_session(&start.map, done.into())),
-            keyframes: ids,
-            seconds: t.elapsed().as_secs_f64(),
+            session: Some(pb_session(&done.map, done.session)),
+            keyframes: done.keyframes,
+            seconds: done.seconds,
         })
+    }
+}
+
+impl From<Error> for Status {
+    fn from(e: Error) -> Status {
+        status_of(&e)
     }
 }
 

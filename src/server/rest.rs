@@ -20,14 +20,14 @@ use axum::routing::{get, post};
 use serde::{Deserialize, Serialize};
 use utoipa::{OpenApi, ToSchema};
 
-use super::{App, RelocalizeParams, Scan};
+use super::App;
 use crate::descriptor::DescriptorKind;
 use crate::error::Error;
 use crate::io::Format;
 use crate::pose::Pose;
 use crate::service::{
     Candidate, KeyframeEntry, KeyframeSummary, MapSummary, MapTracks, Paging as PageRequest, Prior,
-    QueryRecord, Relocalized, Session,
+    QueryRecord, Relocalization, Relocalized, ScanBytes, Session,
 };
 
 type AppState = Arc<App>;
@@ -108,7 +108,7 @@ async fn blocking<T: Send + 'static>(
 /// own content type or file name says the format). Other text parts come
 /// back as fields, so a form may carry `pose` and `time` too. The bytes
 /// are parsed under a permit, off the runtime ([`App::run`]).
-async fn scan_of(req: Request) -> Result<(Scan, HashMap<String, String>), Problem> {
+async fn scan_of(req: Request) -> Result<(ScanBytes, HashMap<String, String>), Problem> {
     let kind = req
         .headers()
         .get(header::CONTENT_TYPE)
@@ -135,7 +135,7 @@ async fn scan_of(req: Request) -> Result<(Scan, HashMap<String, String>), Proble
                     .bytes()
                     .await
                     .map_err(|e| bad(format!("multipart: {e}")))?;
-                scan = Some(Scan { format, bytes });
+                scan = Some(ScanBytes { format, bytes });
             } else {
                 let text = part
                     .text()
@@ -151,7 +151,7 @@ async fn scan_of(req: Request) -> Result<(Scan, HashMap<String, String>), Proble
     let bytes = Bytes::from_request(req, &())
         .await
         .map_err(|e| Problem(e.status(), format!("body: {e}")))?;
-    Ok((Scan { format, bytes }, HashMap::new()))
+    Ok((ScanBytes { format, bytes }, HashMap::new()))
 }
 
 /// A count from the query string, if given.
@@ -165,19 +165,15 @@ fn count_of(q: &HashMap<String, String>, key: &str) -> Result<Option<usize>, Pro
 }
 
 /// KITTI's 12 numbers, from `r11,r12,...,t3`.
-fn pose_of(raw: &str) -> Result<Pose, Problem> {
-    let v: Vec<f64> = raw
-        .split(',')
-        .map(|x| x.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .map_err(|_| bad(format!("pose {raw:?}: 12 comma-separated numbers")))?;
-    let m: [f64; 12] = v
-        .try_into()
-        .map_err(|_| bad(format!("pose {raw:?}: 12 comma-separated numbers")))?;
-    Ok(Pose::try_from_kitti(&m)?)
+fn pose_of(raw: &str, what: &str) -> Result<Pose, Problem> {
+    Ok(Pose::parse_numbers(raw, what)?)
 }
 
+/// Every JSON body refuses fields it does not know, naming them and the
+/// fields it takes: a typo, or a newer client's field, must not be
+/// dropped in silence (`{"frame": "odometry"}` once answered 200).
 #[derive(Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
 pub struct NewMap {
     name: String,
     /// `hdl64` (default) or `os1-128`.
@@ -188,6 +184,7 @@ pub struct NewMap {
 }
 
 #[derive(Deserialize, Default, ToSchema)]
+#[serde(deny_unknown_fields)]
 pub struct NewSession {
     #[serde(default)]
     source: String,
@@ -341,6 +338,8 @@ pub fn router(app: AppState) -> Router {
         .route("/v1/maps/{map}/tracks", get(tracks))
         .route("/v1/queries", get(queries))
         .merge(super::dashboard::routes())
+        .fallback(|| async { Problem(StatusCode::NOT_FOUND, "no such route".into()) })
+        .layer(middleware::from_fn(rejections_as_problems))
         .layer(middleware::from_fn_with_state(app.clone(), authorize))
         .layer(middleware::from_fn_with_state(app.clone(), observe))
         .layer(DefaultBodyLimit::max(app.config.max_message_bytes))
@@ -377,6 +376,44 @@ async fn authorize(State(app): State<AppState>, req: Request, next: Next) -> Res
     }
 }
 
+/// Every error answer is a problem document, the extractors' rejections
+/// too: a query string that does not parse, a path segment that is not a
+/// number, a body over the limit and a method a route does not take are
+/// answered by axum in plain text, and `GET /v1/queries?limit=99…9` once
+/// came back as `text/plain` "Failed to deserialize query string". One
+/// layer turns each into RFC 9457's form, its status and text kept, so a
+/// future extractor is covered without a wrapper of its own.
+async fn rejections_as_problems(req: Request, next: Next) -> Response {
+    let res = next.run(req).await;
+    let is_problem = res
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .is_some_and(|v| v.as_bytes().starts_with(b"application/problem+json"));
+    if !(res.status().is_client_error() || res.status().is_server_error()) || is_problem {
+        return res;
+    }
+    let (parts, body) = res.into_parts();
+    let text = axum::body::to_bytes(body, 64 << 10)
+        .await
+        .unwrap_or_default();
+    let mut detail = String::from_utf8_lossy(&text).trim().to_string();
+    if detail.is_empty() {
+        detail = parts
+            .status
+            .canonical_reason()
+            .unwrap_or("error")
+            .to_string();
+    }
+    let mut problem = Problem(parts.status, detail).into_response();
+    // keep what the answer said beside its body (Allow on a 405)
+    for (name, value) in &parts.headers {
+        if name != header::CONTENT_TYPE && name != header::CONTENT_LENGTH {
+            problem.headers_mut().insert(name.clone(), value.clone());
+        }
+    }
+    problem
+}
+
 /// Counts and times every request, by its route template.
 async fn observe(State(app): State<AppState>, req: Request, next: Next) -> Response {
     let t = Instant::now();
@@ -411,7 +448,7 @@ async fn readyz(State(app): State<AppState>) -> Reply {
 #[utoipa::path(get, path = "/metrics", responses((status = 200, body = String, content_type = "text/plain")))]
 async fn metrics(State(app): State<AppState>) -> Response {
     (
-        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+        [(header::CONTENT_TYPE, super::metrics::CONTENT_TYPE)],
         app.metrics.render(&app.service),
     )
         .into_response()
@@ -517,28 +554,25 @@ async fn add_keyframe(
 ) -> Reply {
     let (scan, form) = scan_of(req).await?;
     q.extend(form);
-    let pose =
-        pose_of(q.get("pose").ok_or_else(|| {
-            bad("pose=r11,r12,r13,t1,r21,r22,r23,t2,r31,r32,r33,t3 is required")
-        })?)?;
+    let pose = q
+        .get("pose")
+        .ok_or_else(|| bad("pose=r11,r12,r13,t1,r21,r22,r23,t2,r31,r32,r33,t3 is required"))?;
+    let pose = pose_of(pose, "pose")?;
     let time: f64 = match q.get("time") {
         None => 0.0,
         Some(t) => t.parse().map_err(|_| bad(format!("time = {t:?}")))?,
     };
     let s = app.service.clone();
-    let (id, digest) = blocking(&app, move || {
-        let slot = s.reserve_keyframe()?;
-        let cloud = s.read_scan(scan.format, &scan.bytes)?;
-        let added = s.add_keyframe_in(slot, &map, session, &cloud, pose, time)?;
-        Ok((added.id, added.digest))
+    let added = blocking(&app, move || {
+        s.add_keyframe_scan(&map, session, &scan, pose, time)
     })
     .await?;
     app.metrics.keyframe_ingested();
     Ok((
         StatusCode::CREATED,
         Json(KeyframeCreated {
-            keyframe: id,
-            digest,
+            keyframe: added.id,
+            digest: added.digest,
         }),
     )
         .into_response())
@@ -633,16 +667,21 @@ async fn relocalize(
     let prior = match q.get("prior") {
         None => None,
         Some(p) => Some(Prior {
-            pose: pose_of(p)?,
+            pose: pose_of(p, "prior")?,
             radius: q
                 .get("radius")
                 .map(|r| r.parse::<f64>().map_err(|_| bad(format!("radius = {r:?}"))))
                 .transpose()?,
         }),
     };
-    let (scan, _) = scan_of(req).await?;
-    let params = RelocalizeParams { map, k, prior };
-    let answer: Relocalized = app.relocalize(scan, params).await?;
+    let (cloud, _) = scan_of(req).await?;
+    let request = Relocalization {
+        map,
+        cloud,
+        k,
+        prior,
+    };
+    let answer: Relocalized = app.relocalize(request).await?;
     Ok(Json(answer).into_response())
 }
 

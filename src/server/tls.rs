@@ -20,12 +20,14 @@ use crate::error::{Error, Result};
 /// connections cannot hold accept slots.
 const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
 
-#[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct TlsConfig {
     /// The certificate chain, leaf first (PEM).
+    #[schema(value_type = Option<String>)]
     pub cert: Option<PathBuf>,
     /// Its private key (PEM: PKCS#8, PKCS#1 or SEC1).
+    #[schema(value_type = Option<String>)]
     pub key: Option<PathBuf>,
 }
 
@@ -37,20 +39,7 @@ pub struct Identity {
     key_pem: Vec<u8>,
 }
 
-/// The one crypto provider, for every config built here. ring, not
-/// aws-lc-rs: it builds with no C toolchain beyond cc and no cmake. rustls
-/// marks it deprecated for lacking post-quantum key exchange; the classic
-/// suites it has are what every gRPC and HTTP client speaks today.
-#[allow(deprecated)]
-pub fn provider() -> Arc<rustls::crypto::CryptoProvider> {
-    Arc::new(rustls::crypto::ring::default_provider())
-}
-
-/// tonic builds its own rustls configs from the process default; make it
-/// ours (a second call is a no-op).
-pub fn install_provider() {
-    let _ = Arc::unwrap_or_clone(provider()).install_default();
-}
+pub use crate::crypto::{install_provider, provider};
 
 fn read(path: &Path) -> Result<Vec<u8>> {
     std::fs::read(path).map_err(|e| Error::io(path, e))

@@ -3,7 +3,7 @@
 use super::params::Retrieval;
 
 /// The service's own limits (the transports add theirs).
-#[derive(Debug, Clone, serde::Deserialize, serde::Serialize)]
+#[derive(Debug, Clone, serde::Deserialize, serde::Serialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct ServiceConfig {
     /// Points a scan may have.
@@ -24,6 +24,7 @@ pub struct ServiceConfig {
     /// With a model, what maps created from now on retrieve by: `ring`
     /// (the default) or `scan-context` (that descriptor's retrieval, the
     /// model's features for the pose), or `netvlad` (the model's own).
+    #[schema(inline)]
     pub retrieval: Retrieval,
     /// Glob patterns of the maps this server serves (`eu-*`, `depot-?`):
     /// replica groups over one database can split maps by region, each

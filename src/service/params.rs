@@ -5,12 +5,23 @@
 use crate::descriptor::{DescriptorKind, RING_KEY, RingConfig, SC_KEY, ScanContextConfig};
 use crate::error::{Error, Result};
 use crate::ground::GroundConfig;
-use crate::relocalize::RelocalizerConfig;
+use crate::learned::LearnedModel;
+use crate::relocalize::{Relocalizer, RelocalizerConfig, SolverKey};
 use crate::sensor::SensorPreset;
 use crate::store::MapRecord;
 
 /// What a learned map retrieves candidates by.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Default,
+    serde::Serialize,
+    serde::Deserialize,
+    utoipa::ToSchema,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum Retrieval {
     /// The model's NetVLAD descriptor (the model in place of both).
@@ -192,5 +203,42 @@ impl MapParams {
             upright_context: self.upright_context,
             ..base.clone()
         })
+    }
+
+    /// The relocalizer of a map of this schema: its sensor's ground model,
+    /// its stored voxel and keypoints, and its model when this server runs
+    /// it (`model`); why not, when the map was built with another one.
+    pub fn solver(
+        &self,
+        record: &MapRecord,
+        base: &RelocalizerConfig,
+        model: Option<&std::sync::Arc<LearnedModel>>,
+    ) -> std::result::Result<(std::sync::Arc<Relocalizer>, SolverKey), String> {
+        let config = self
+            .relocalizer_config(&record.sensor, base)
+            .map_err(|e| e.to_string())?;
+        let made = |config: RelocalizerConfig| {
+            let key = config.solver_key();
+            (std::sync::Arc::new(Relocalizer::new(config)), key)
+        };
+        let Some(want) = &self.model else {
+            return Ok(made(config));
+        };
+        match model.filter(|m| m.digest == want.digest) {
+            Some(model) => Ok(made(RelocalizerConfig {
+                keypoints: self.keypoints,
+                ..config.with_model(model.clone())
+            })),
+            None => Err(format!(
+                "map {:?} was built with the model {} ({}); this server runs {}",
+                record.name,
+                want.source,
+                want.digest,
+                model.map_or("none".to_string(), |m| format!(
+                    "{} ({})",
+                    m.source, m.digest
+                ))
+            )),
+        }
     }
 }

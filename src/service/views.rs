@@ -107,6 +107,16 @@ pub struct KeyframeAdded {
     pub digest: String,
 }
 
+/// An upload stream's end: its session, completed, and the keyframe ids
+/// it took, in stream order.
+#[derive(Debug, Clone)]
+pub struct UploadSummary {
+    pub map: String,
+    pub session: Session,
+    pub keyframes: Vec<u64>,
+    pub seconds: f64,
+}
+
 /// A keyframe in a session listing.
 #[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct KeyframeEntry {

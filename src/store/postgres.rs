@@ -70,7 +70,7 @@ const CHANNEL: &str = "placemap_changes";
 const QUERY_LOG_CAP: i64 = 10_000;
 
 /// `[store]`: where the maps are kept.
-#[derive(Debug, Clone, serde::Deserialize, serde::Serialize)]
+#[derive(Debug, Clone, serde::Deserialize, serde::Serialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct StoreConfig {
     /// `postgres://USER[:PASSWORD]@HOST:PORT/DB[?sslmode=require]`: the
@@ -89,6 +89,7 @@ pub struct StoreConfig {
     pub connect_timeout_ms: u64,
     /// A PEM file of CA certificates for TLS to the database, beside the
     /// system's roots (`sslmode=require` in the URL turns TLS on).
+    #[schema(value_type = Option<String>)]
     pub ca_file: Option<std::path::PathBuf>,
     /// How long a starting server waits for the database to answer (s),
     /// retrying with backoff, before it gives up: a replica and its
@@ -208,7 +209,7 @@ fn tls(config: &StoreConfig) -> Result<tokio_postgres_rustls::MakeRustlsConnect>
                 .map_err(|e| Error::malformed(f, "PEM", e.to_string()))?;
         }
     }
-    let tls = rustls::ClientConfig::builder_with_provider(crate::server::tls::provider())
+    let tls = rustls::ClientConfig::builder_with_provider(crate::crypto::provider())
         .with_safe_default_protocol_versions()
         .map_err(|e| Error::Internal(format!("TLS to the database: {e}")))?
         .with_root_certificates(roots)

@@ -58,6 +58,23 @@ impl Engine {
     }
 }
 
+/// Which correspondence weights multiply the plan, C′ = W ∘ C (the
+/// paper's ablation). Here, below both the relocalizer that applies W
+/// and the training that learns under it, so neither reaches up to the
+/// other for it.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Weighting {
+    /// LCDNet: the plan as it is.
+    Uniform,
+    /// Ground probability only.
+    Ground,
+    /// Ground plus geometric consistency, re-estimated EM style.
+    Nfc,
+}
+
 /// How long to iterate.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Iterations {

@@ -16,7 +16,7 @@ use common::Drive;
 use common::server::{Server, kitti_bytes, pose, scan};
 use placemap::pose::Pose;
 use placemap::server::grpc::pb;
-use placemap::service::{MapService, Paging, RelocalizeRequest, ServiceConfig};
+use placemap::service::{MapService, Paging, Relocalization, ServiceConfig};
 
 fn upload(
     map: &str,
@@ -79,10 +79,10 @@ fn a_learned_map_and_a_handcrafted_map_share_a_batch() {
     assert!(learned.params.model.is_some());
     assert!(svc.map("fpfh").unwrap().params.model.is_none());
     let queries = [14usize, 25];
-    let requests = |maps: [&str; 4]| -> Vec<RelocalizeRequest> {
+    let requests = |maps: [&str; 4]| -> Vec<Relocalization> {
         maps.iter()
             .zip(queries.iter().cycle())
-            .map(|(m, &i)| RelocalizeRequest {
+            .map(|(m, &i)| Relocalization {
                 map: m.to_string(),
                 cloud: drive.scan(i).1,
                 k: Some(3),

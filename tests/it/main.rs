@@ -25,6 +25,7 @@ mod real_data;
 mod recordings;
 mod relocalize;
 mod replicas;
+mod rest_contract;
 mod ring;
 mod server;
 mod service;

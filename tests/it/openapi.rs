@@ -59,3 +59,19 @@ fn every_route_is_documented() {
         );
     }
 }
+
+/// `docs/configuration.md` is made from the config's doc comments; like
+/// the OpenAPI document, `UPDATE_OPENAPI=1` rewrites it.
+#[test]
+fn committed_configuration_reference_matches_the_code() {
+    let generated = placemap::server::config::reference();
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("docs/configuration.md");
+    if std::env::var("UPDATE_OPENAPI").is_ok_and(|v| v == "1") {
+        std::fs::write(&path, &generated).unwrap();
+    }
+    let committed = std::fs::read_to_string(&path).unwrap_or_default();
+    assert!(
+        committed == generated,
+        "docs/configuration.md is stale: run UPDATE_OPENAPI=1 cargo test --test it openapi"
+    );
+}

@@ -1,8 +1,9 @@
-//! Relocalization, as the batcher runs it: each request of a batch is
-//! staged on its own (checks, P_G, its keypoints and features, retrieval,
-//! its candidates read from the store), in parallel; then the staged
-//! requests that share a solver ([`RelocalizerConfig::solver_key`]) share
-//! one UOT call, and each gets its pose in the map frame.
+//! Relocalization: a scan's pose in the map frame, as the batcher runs it.
+//! Each request of a batch is staged on its own, in parallel: the front
+//! half ([`super::scan`]), retrieval, and its candidates read from the
+//! store. Then the staged requests that share a solver
+//! ([`RelocalizerConfig::solver_key`]) share one UOT call, and each gets
+//! its pose in the map frame.
 //!
 //! A batch may mix maps: a learned map's features and a handcrafted map's
 //! differ in dimension, and maps may differ in λ, ρ or keypoints, so a
@@ -20,12 +21,12 @@ use rayon::prelude::*;
 use crate::cloud::PointCloud;
 use crate::descriptor::CoarsePose;
 use crate::error::{Error, Result};
-use crate::ground::GroundProbability;
 use crate::pose::Pose;
-use crate::relocalize::{Alignment, PreparedScan, RelocalizeJob, Relocalizer, Timings};
+use crate::relocalize::{Alignment, PreparedScan, RelocalizeJob, Relocalizer, SolverKey, Timings};
 
-use super::MapService;
+use super::scan::{Need, ScanBytes};
 use super::views::{Alternative, Candidate, Relocalized, TimingsMs};
+use super::{Logged, MapService};
 
 /// The prior radius (m) when a prior names none.
 pub const PRIOR_RADIUS: f64 = 25.0;
@@ -51,13 +52,29 @@ impl Prior {
     }
 }
 
-/// One relocalization request, as the batcher queues it.
-pub struct RelocalizeRequest {
+/// One relocalization: a transport hands it on with the scan's bytes
+/// unread (`Relocalization<ScanBytes>`), and the batcher queues it with
+/// the cloud read ([`Relocalization::read`]).
+pub struct Relocalization<S = PointCloud> {
     pub map: String,
-    pub cloud: PointCloud,
+    pub cloud: S,
     /// Candidates registered ([`super::DEFAULT_K`] when None).
     pub k: Option<usize>,
     pub prior: Option<Prior>,
+}
+
+impl Relocalization<ScanBytes> {
+    /// The request with its scan read (under a permit: a body may be
+    /// 64 MiB).
+    pub fn read(self, service: &MapService) -> Result<Relocalization> {
+        let cloud = service.read_scan(self.cloud.format, &self.cloud.bytes)?;
+        Ok(Relocalization {
+            map: self.map,
+            cloud,
+            k: self.k,
+            prior: self.prior,
+        })
+    }
 }
 
 /// A request's share of its group's solve: its alignments and timings.
@@ -73,7 +90,7 @@ struct Staged {
     query: PreparedScan,
     hints: Vec<Option<CoarsePose>>,
     reloc: Arc<Relocalizer>,
-    solver_key: Arc<str>,
+    solver_key: SolverKey,
 }
 
 impl MapService {
@@ -85,7 +102,7 @@ impl MapService {
         cloud: &PointCloud,
         k: Option<usize>,
     ) -> Result<Relocalized> {
-        let req = RelocalizeRequest {
+        let req = Relocalization {
             map: map.to_string(),
             cloud: cloud.clone(),
             k,
@@ -98,12 +115,12 @@ impl MapService {
 
     /// Several relocalizations at once, answers in request order (see the
     /// module doc).
-    pub fn relocalize_batch(&self, requests: Vec<RelocalizeRequest>) -> Vec<Result<Relocalized>> {
+    pub fn relocalize_batch(&self, requests: Vec<Relocalization>) -> Vec<Result<Relocalized>> {
         let batch = requests.len();
         let staged: Vec<Result<Staged>> = requests.par_iter().map(|r| self.stage(r)).collect();
         // groups by solver, in the order they first appear
         let mut groups: Vec<Vec<usize>> = Vec::new();
-        let mut group_of: HashMap<&str, usize> = HashMap::new();
+        let mut group_of: HashMap<&SolverKey, usize> = HashMap::new();
         for (i, s) in staged.iter().enumerate() {
             if let Ok(s) = s {
                 let g = *group_of.entry(&s.solver_key).or_insert_with(|| {
@@ -157,16 +174,21 @@ impl MapService {
                 let out = solved
                     .unwrap_or_else(|| Err(Error::Internal("a request left unsolved".into())))
                     .and_then(|(answers, timings)| s.answer(answers, timings, shared));
-                let best = out.as_ref().ok().map(|r| (r.keyframe, r.confidence));
-                let pose = out.as_ref().ok().map(|r| r.pose);
-                self.log(&req.map, "relocalize", k, best, pose, t0);
+                let logged = match &out {
+                    Ok(r) => Logged {
+                        best: Some((r.keyframe, r.confidence)),
+                        pose: Some(r.pose),
+                    },
+                    Err(_) => Logged::default(),
+                };
+                self.log(&req.map, "relocalize", k, logged, t0);
                 out
             })
             .collect()
     }
 
     /// Retrieval, loading and preparation for one request of a batch.
-    fn stage(&self, r: &RelocalizeRequest) -> Result<Staged> {
+    fn stage(&self, r: &Relocalization) -> Result<Staged> {
         let t0 = Instant::now();
         let mut tm = TimingsMs::default();
         let k = Self::k_of(r.k)?;
@@ -175,21 +197,16 @@ impl MapService {
             .as_ref()
             .map(|p| Ok::<_, Error>((p.pose.0.translation.vector, p.radius()?)))
             .transpose()?;
-        self.check_cloud(&r.cloud)?;
         let setup = self.setup(&r.map)?;
-        let reloc = &setup.reloc;
-        // P_G once, for the descriptor and for the keypoints
+        let mut described = self.describe(&setup, &r.cloud, Need::Registration)?;
+        let (Some(key), Some(query)) = (described.key(&setup), described.prepared.take()) else {
+            return Err(Error::Internal("a relocalization described in part".into()));
+        };
+        tm.prepare_ms = described.prepare_ms;
         let t = Instant::now();
-        let pg = GroundProbability::new(reloc.config.ground.clone())?.estimate(&r.cloud);
-        let ground_ms = t.elapsed().as_secs_f64() * 1e3;
-        // the query's keypoints and features first: a learned map's
-        // descriptor is made from them
-        let t = Instant::now();
-        let query = reloc.prepare_with_ground(&r.cloud, pg.clone())?;
-        tm.prepare_ms = t.elapsed().as_secs_f64() * 1e3;
-        let t = Instant::now();
-        let candidates = self.candidates(&setup, &r.cloud, &pg, k, near, Some(&query))?;
-        tm.retrieval_ms = ground_ms + t.elapsed().as_secs_f64() * 1e3;
+        let candidates = setup.retrieve(key, k, near)?;
+        tm.retrieval_ms =
+            described.ground_ms + described.describe_ms + t.elapsed().as_secs_f64() * 1e3;
         if candidates.is_empty() {
             return Err(Error::NotFound(match near {
                 None => format!("map {:?} has no indexed keyframes", r.map),

@@ -1,0 +1,185 @@
+//! One map's state, as every operation shares it: its record and schema,
+//! its relocalizer, and its place index behind its own lock.
+
+use std::collections::HashSet;
+use std::sync::{Arc, Mutex, RwLock};
+
+use crate::error::Result;
+use crate::learned::LearnedModel;
+use crate::relocalize::{Relocalizer, RelocalizerConfig, SolverKey};
+use crate::store::{MapRecord, Store};
+
+use super::places::{self, MapIndex, QueryKey};
+use super::{Candidate, MapParams, MapSummary};
+
+/// One map's state.
+pub(super) struct MapEntry {
+    pub(super) record: MapRecord,
+    pub(super) params: MapParams,
+    /// What prepares this map's scans and solves its plans, and its
+    /// [`SolverKey`], made once; why not, when the map's model is not the
+    /// one loaded.
+    solver: std::result::Result<(Arc<Relocalizer>, SolverKey), String>,
+    /// Queries read it; a completing session writes it briefly.
+    pub(super) index: RwLock<MapIndex>,
+    /// Sessions completing on this map, one at a time.
+    completing: Mutex<()>,
+}
+
+/// A map's parts that a request works with.
+pub struct MapSetup {
+    entry: Arc<MapEntry>,
+    pub reloc: Arc<Relocalizer>,
+    /// Requests with equal keys share a solve.
+    pub solver_key: SolverKey,
+}
+
+impl MapSetup {
+    /// `entry`'s parts, or why its relocalizer could not be made.
+    pub(super) fn of(entry: Arc<MapEntry>) -> std::result::Result<MapSetup, String> {
+        let (reloc, solver_key) = entry.solver.clone()?;
+        Ok(MapSetup {
+            entry,
+            reloc,
+            solver_key,
+        })
+    }
+
+    pub fn map_id(&self) -> u64 {
+        self.entry.record.id
+    }
+
+    pub fn params(&self) -> &MapParams {
+        &self.entry.params
+    }
+
+    /// Whether the map looks places up by its model's descriptor.
+    pub fn learned_retrieval(&self) -> bool {
+        self.reloc.config.learned.is_some() && self.params().learned_retrieval()
+    }
+
+    /// The top `k` indexed keyframes for `key`, among those within
+    /// `near`'s radius when there is one. Nothing under the index's lock
+    /// may run on the compute pool: see [`MapIndex::describe`].
+    pub fn retrieve(
+        &self,
+        key: QueryKey,
+        k: usize,
+        near: Option<(nalgebra::Vector3<f64>, f64)>,
+    ) -> Result<Vec<Candidate>> {
+        let index = read(&self.entry.index);
+        let found = index.query(key, k, near)?;
+        Ok(found
+            .into_iter()
+            .filter_map(|c| {
+                let (session, pose) = index.placed(c.id)?;
+                Some(Candidate {
+                    keyframe: c.id,
+                    session,
+                    score: c.distance as f64,
+                    pose: pose.to_kitti(),
+                    coarse_pose: c.coarse,
+                })
+            })
+            .collect())
+    }
+}
+
+/// A lock's guard, poisoned or not: a panic elsewhere poisons the lock, not
+/// the data, so the server keeps serving.
+pub(super) fn read<T>(l: &RwLock<T>) -> std::sync::RwLockReadGuard<'_, T> {
+    l.read().unwrap_or_else(|e| e.into_inner())
+}
+
+pub(super) fn write<T>(l: &RwLock<T>) -> std::sync::RwLockWriteGuard<'_, T> {
+    l.write().unwrap_or_else(|e| e.into_inner())
+}
+
+impl MapEntry {
+    /// A map's state with an empty index, its relocalizer made on `base`
+    /// with `model` (the server's, if it runs one).
+    pub(super) fn new(
+        record: MapRecord,
+        base: &RelocalizerConfig,
+        model: Option<&Arc<LearnedModel>>,
+    ) -> Result<MapEntry> {
+        let params = MapParams::of(&record)?;
+        let solver = params.solver(&record, base, model);
+        Ok(MapEntry {
+            index: RwLock::new(MapIndex::new(&params)),
+            completing: Mutex::new(()),
+            solver,
+            params,
+            record,
+        })
+    }
+
+    /// As [`MapEntry::new`], its index rebuilt from its complete
+    /// sessions' placed records.
+    pub(super) fn load(
+        store: &dyn Store,
+        record: MapRecord,
+        base: &RelocalizerConfig,
+        model: Option<&Arc<LearnedModel>>,
+    ) -> Result<MapEntry> {
+        let complete: HashSet<u64> = (store.sessions(record.id)?.into_iter())
+            .filter(|s| s.complete)
+            .map(|s| s.id)
+            .collect();
+        let entry = MapEntry::new(record, base, model)?;
+        {
+            let mut index = write(&entry.index);
+            for kf in store.placed(entry.record.id)? {
+                if complete.contains(&kf.session) {
+                    index.push(kf)?;
+                }
+            }
+        }
+        entry.build_tree(true);
+        Ok(entry)
+    }
+
+    /// Puts a complete session's keyframes into the index (those not
+    /// there yet: the session may have been indexed by the other path, a
+    /// replica's own completion or the change feed), one session at a
+    /// time a map. The small placed records (pose, descriptor), never the
+    /// full keyframes: a 1514-keyframe session once decoded 820 MB here at
+    /// once, and the process kept it.
+    pub(super) fn index_session(&self, store: &dyn Store, session: u64) -> Result<()> {
+        let _one = self.completing.lock().unwrap_or_else(|e| e.into_inner());
+        let placed = store.session_placed(self.record.id, session)?;
+        {
+            let mut index = write(&self.index);
+            for kf in placed {
+                if !index.contains(kf.id) {
+                    index.push(kf)?;
+                }
+            }
+        }
+        self.build_tree(false);
+        Ok(())
+    }
+
+    /// Builds the tree with no lock held and swaps it in: all of the
+    /// buffer (`all`, at open), or once the buffer has outgrown the tree.
+    fn build_tree(&self, all: bool) {
+        let job = read(&self.index).tree_job(all);
+        if let Some(built) = job.and_then(places::PendingTree::build) {
+            write(&self.index).install(built);
+        }
+    }
+
+    pub(super) fn indexed(&self) -> usize {
+        read(&self.index).len()
+    }
+
+    pub(super) fn summary(&self) -> MapSummary {
+        MapSummary {
+            name: self.record.name.clone(),
+            sensor: self.record.sensor.clone(),
+            created: self.record.created,
+            indexed_keyframes: self.indexed(),
+            params: self.params.clone(),
+        }
+    }
+}

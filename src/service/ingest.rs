@@ -1,0 +1,204 @@
+//! Ingest: a session opened on a map, keyframes added to it (each through
+//! the front half, then stored durably), and its completion, which puts
+//! them in the map's index.
+//!
+//! An upload stream is an [`Upload`]: both transports drive this one API.
+//! REST's calls are its steps one request at a time; gRPC's stream runs
+//! them through [`crate::server::App::upload`], which adds only what is
+//! the server's (permits, how many keyframes prepare at once). The order
+//! rule lives here: a keyframe's id is taken when it arrives, in stream
+//! order, however long it then takes to prepare, so that tracks and
+//! listings go in id order and an upload's 3rd scan never lands after
+//! its 4th.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use crate::cloud::PointCloud;
+use crate::error::{Error, Result};
+use crate::pose::Pose;
+use crate::store::{KeyframeMeta, SessionRecord};
+
+use super::scan::{Need, ScanBytes};
+use super::{KeyframeAdded, MapService, UploadSummary};
+
+/// An id for a keyframe, taken before its work starts (see the module
+/// doc).
+#[derive(Debug)]
+pub struct KeyframeSlot(u64);
+
+impl KeyframeSlot {
+    pub fn id(&self) -> u64 {
+        self.0
+    }
+}
+
+impl MapService {
+    pub fn start_session(&self, map: &str, source: &str) -> Result<SessionRecord> {
+        let id = self.entry(map)?.record.id;
+        let n = self.store.sessions(id)?.len();
+        if n >= self.max_sessions {
+            return Err(Error::Exhausted(format!(
+                "map {map:?} has {n} sessions, the most allowed (service.max_sessions)"
+            )));
+        }
+        self.store.create_session(id, source)
+    }
+
+    /// The next keyframe id, in the order asked for.
+    pub fn reserve_keyframe(&self) -> Result<KeyframeSlot> {
+        Ok(KeyframeSlot(self.store.next_id()?))
+    }
+
+    /// Adds a scan with its LiDAR pose in the map frame to an open session;
+    /// returns the keyframe id once it is durable.
+    pub fn add_keyframe(
+        &self,
+        map: &str,
+        session: u64,
+        cloud: &PointCloud,
+        pose: Pose,
+        time: f64,
+    ) -> Result<KeyframeAdded> {
+        let slot = self.reserve_keyframe()?;
+        self.add_keyframe_in(slot, map, session, cloud, pose, time)
+    }
+
+    /// As [`MapService::add_keyframe`], from a scan's bytes.
+    pub fn add_keyframe_scan(
+        &self,
+        map: &str,
+        session: u64,
+        scan: &ScanBytes,
+        pose: Pose,
+        time: f64,
+    ) -> Result<KeyframeAdded> {
+        let slot = self.reserve_keyframe()?;
+        let cloud = self.read_scan(scan.format, &scan.bytes)?;
+        self.add_keyframe_in(slot, map, session, &cloud, pose, time)
+    }
+
+    /// As [`MapService::add_keyframe`], under an id reserved in stream order.
+    pub fn add_keyframe_in(
+        &self,
+        slot: KeyframeSlot,
+        map: &str,
+        session: u64,
+        cloud: &PointCloud,
+        pose: Pose,
+        time: f64,
+    ) -> Result<KeyframeAdded> {
+        let setup = self.setup(map)?;
+        let described = self.describe(&setup, cloud, Need::Keyframe)?;
+        let (Some(descriptor), Some(prepared)) = (described.handcrafted, described.prepared) else {
+            return Err(Error::Internal("a keyframe described in part".into()));
+        };
+        let meta = KeyframeMeta {
+            id: slot.0,
+            map: setup.map_id(),
+            session,
+            pose,
+            time,
+        };
+        let global = described.learned.unwrap_or_default();
+        let kf = prepared.to_keyframe(meta, descriptor.stored(), global);
+        let (_, digest) = self.store.add_keyframe(&kf)?;
+        Ok(KeyframeAdded { id: kf.id, digest })
+    }
+
+    /// Completes a session: its keyframes enter the map's index. The
+    /// session is marked in the store's transaction (a racing add either
+    /// lands before it, counted and indexed, or is refused); the inserts
+    /// hold the map's own lock briefly, and a tree rebuild holds none.
+    pub fn complete_session(&self, map: &str, session: u64) -> Result<SessionRecord> {
+        let entry = self.entry(map)?;
+        let s = self.store.complete_session(entry.record.id, session)?;
+        entry.index_session(self.store.as_ref(), session)?;
+        Ok(s)
+    }
+
+    /// Opens an upload stream: a new session on `map`.
+    pub fn start_upload(self: &Arc<Self>, map: &str, source: &str) -> Result<Upload> {
+        let session = self.start_session(map, source)?;
+        Ok(Upload {
+            service: self.clone(),
+            map: map.to_string(),
+            session: session.id,
+            ids: Vec::new(),
+            started: Instant::now(),
+        })
+    }
+}
+
+/// One upload stream: its session, and the keyframe ids it took, in
+/// stream order. Dropped unfinished, its session stays incomplete and is
+/// never indexed.
+pub struct Upload {
+    service: Arc<MapService>,
+    map: String,
+    session: u64,
+    ids: Vec<u64>,
+    started: Instant,
+}
+
+impl Upload {
+    /// The stream's next keyframe, its id taken now (a database round
+    /// trip: call it off the async runtime).
+    pub fn next_keyframe(&mut self) -> Result<UploadKeyframe> {
+        let slot = self.service.reserve_keyframe()?;
+        self.ids.push(slot.id());
+        Ok(UploadKeyframe {
+            service: self.service.clone(),
+            map: self.map.clone(),
+            session: self.session,
+            n: self.ids.len() - 1,
+            slot,
+        })
+    }
+
+    /// How many keyframes the stream has sent so far.
+    pub fn sent(&self) -> usize {
+        self.ids.len()
+    }
+
+    /// The end of the stream, every keyframe durable: the session
+    /// completes.
+    pub fn finish(self) -> Result<UploadSummary> {
+        let done = self.service.complete_session(&self.map, self.session)?;
+        Ok(UploadSummary {
+            map: self.map,
+            session: done.into(),
+            keyframes: self.ids,
+            seconds: self.started.elapsed().as_secs_f64(),
+        })
+    }
+}
+
+/// The `n`th keyframe of an upload, its id taken.
+pub struct UploadKeyframe {
+    service: Arc<MapService>,
+    map: String,
+    session: u64,
+    n: usize,
+    slot: KeyframeSlot,
+}
+
+impl UploadKeyframe {
+    /// Reads, prepares and stores the keyframe; a fault of the request is
+    /// named by its place in the stream.
+    pub fn add(self, scan: &ScanBytes, pose: Pose, time: f64) -> Result<KeyframeAdded> {
+        let s = &self.service;
+        s.read_scan(scan.format, &scan.bytes)
+            .and_then(|cloud| {
+                s.add_keyframe_in(self.slot, &self.map, self.session, &cloud, pose, time)
+            })
+            .map_err(|e| match e {
+                e @ (Error::InvalidArgument(_)
+                | Error::Malformed { .. }
+                | Error::Unsupported { .. }) => {
+                    Error::InvalidArgument(format!("keyframe {}: {e}", self.n))
+                }
+                e => e,
+            })
+    }
+}

@@ -1,0 +1,181 @@
+//! What dashboards and operators read: maps, sessions, keyframes (with
+//! their digests, verified against the bytes on request), tracks, the
+//! query log, and the store's health. Nothing here prepares a scan, so
+//! none of it needs the map's model.
+
+use crate::error::Result;
+use crate::store::{SessionRecord, StoreHealth};
+
+use super::entry::read;
+use super::places::MapIndex;
+use super::tracks::{self, MapTracks};
+use super::{
+    KeyframeEntry, KeyframeSummary, MapService, MapSummary, Page, Paging, QueryRecord, Session,
+};
+
+impl MapService {
+    pub fn maps(&self) -> Vec<MapSummary> {
+        let mut v: Vec<MapSummary> = read(&self.maps).values().map(|m| m.summary()).collect();
+        v.sort_by(|a, b| a.name.cmp(&b.name));
+        v
+    }
+
+    pub fn map(&self, name: &str) -> Result<MapSummary> {
+        let entry = self.entry(name)?;
+        Ok(entry.summary())
+    }
+
+    /// A page of maps by name, after `cursor` (a name).
+    pub fn maps_page(&self, paging: &Paging) -> Result<Page<MapSummary>> {
+        let limit = paging.limit()?;
+        let after = paging.cursor.as_deref();
+        let maps = self.maps();
+        let rest = maps
+            .into_iter()
+            .filter(|m| after.is_none_or(|c| m.name.as_str() > c));
+        Ok(Page::cut(rest, limit, |m| m.name.clone()))
+    }
+
+    /// A page of a map's sessions by id, after `cursor` (an id).
+    pub fn sessions_page(&self, map: &str, paging: &Paging) -> Result<Page<Session>> {
+        let (limit, after) = (paging.limit()?, paging.cursor_id()?);
+        let sessions = self.store.sessions(self.entry(map)?.record.id)?;
+        let rest = sessions
+            .into_iter()
+            .filter(|s| after.is_none_or(|a| s.id > a))
+            .map(Session::from);
+        Ok(Page::cut(rest, limit, |s| s.id.to_string()))
+    }
+
+    /// One keyframe, without its bulk arrays; its payload is read once.
+    pub fn keyframe(&self, map: &str, id: u64) -> Result<KeyframeSummary> {
+        self.keyframe_with(map, id, false)
+    }
+
+    /// As [`MapService::keyframe`]; with `verify`, its digest is hashed
+    /// from the bytes as they are read now, and `verified` says whether
+    /// they still have the digest written with them. Needs no model: it
+    /// reads stored fields only.
+    pub fn keyframe_with(&self, map: &str, id: u64, verify: bool) -> Result<KeyframeSummary> {
+        let entry = self.entry(map)?;
+        let map_id = entry.record.id;
+        let placed = self.store.placed_one(map_id, id)?;
+        let (kf, now) = if verify {
+            let (kf, d) = self.store.keyframe_and_digest(map_id, id)?;
+            (kf, Some(d))
+        } else {
+            (self.store.keyframe(map_id, id)?, None)
+        };
+        let (digest, verified) = self.digest_of(map_id, id, placed.digest, now)?;
+        let pg = &kf.ground_prob;
+        Ok(KeyframeSummary {
+            id: kf.id,
+            session: kf.session,
+            pose: kf.pose,
+            time: kf.time,
+            keypoints: kf.keypoints.len(),
+            cloud_points: kf.cloud.len(),
+            feature_dim: kf.dim,
+            ring_key: MapIndex::key_of(&entry.params, &kf),
+            mean_ground_probability: pg.iter().map(|&v| v as f64).sum::<f64>()
+                / pg.len().max(1) as f64,
+            digest,
+            verified,
+            indexed: read(&entry.index).contains(id),
+        })
+    }
+
+    /// The digest to show and, when `now` is the bytes' digest as read
+    /// now, whether it is the one stored with them. A keyframe written
+    /// before digests were stored (and not migrated: its payload was
+    /// missing then) is hashed from its bytes.
+    fn digest_of(
+        &self,
+        map_id: u64,
+        id: u64,
+        stored: Option<String>,
+        now: Option<String>,
+    ) -> Result<(String, Option<bool>)> {
+        Ok(match (stored, now) {
+            (Some(s), Some(n)) => {
+                let same = s == n;
+                (n, Some(same))
+            }
+            (Some(s), None) => (s, None),
+            // nothing was written to compare against
+            (None, Some(n)) => (n, None),
+            (None, None) => (self.store.keyframe_digest(map_id, id)?, None),
+        })
+    }
+
+    /// A page of a session's keyframes in their stream order, after
+    /// `cursor` (an id): their times and stored digests from the small
+    /// placed records, the payloads read only with `verify`.
+    pub fn session_keyframes(
+        &self,
+        map: &str,
+        session: u64,
+        paging: &Paging,
+        verify: bool,
+    ) -> Result<Page<KeyframeEntry>> {
+        let (limit, after) = (paging.limit()?, paging.cursor_id()?);
+        let entry = self.entry(map)?;
+        let map_id = entry.record.id;
+        self.store.session(map_id, session)?;
+        let ids = self.store.session_keyframes(map_id, session)?;
+        let rest = ids.into_iter().filter(|&id| after.is_none_or(|a| id > a));
+        Page::cut(rest, limit, |id| id.to_string()).try_map(|id| {
+            let kf = self.store.placed_one(map_id, id)?;
+            let now = if verify {
+                Some(self.store.keyframe_digest(map_id, id)?)
+            } else {
+                None
+            };
+            let (digest, verified) = self.digest_of(map_id, id, kf.digest, now)?;
+            Ok(KeyframeEntry {
+                id,
+                time: kf.time,
+                digest,
+                verified,
+                indexed: read(&entry.index).contains(id),
+            })
+        })
+    }
+
+    /// Every session's keyframe positions, at most `max_points` in all
+    /// ([`TRACK_POINTS`] when none).
+    pub fn tracks(&self, map: &str, max_points: Option<usize>) -> Result<MapTracks> {
+        let id = self.entry(map)?.record.id;
+        tracks::tracks(self.store.as_ref(), id, map, max_points)
+    }
+
+    /// The store's disk: free bytes, the reserve, and whether writes go
+    /// (None for a database, whose disk is not ours to watch).
+    pub fn space(&self) -> Option<crate::store::space::SpaceState> {
+        self.store.space()
+    }
+
+    /// The store's backend, reachability, pool and cache.
+    pub fn store_health(&self) -> StoreHealth {
+        self.store.health()
+    }
+
+    /// Indexed keyframes over all maps, and maps.
+    pub fn sizes(&self) -> (usize, usize) {
+        let maps = read(&self.maps);
+        let indexed = maps.values().map(|m| m.indexed()).sum();
+        (indexed, maps.len())
+    }
+
+    pub fn sessions(&self, map: &str) -> Result<Vec<SessionRecord>> {
+        self.store.sessions(self.entry(map)?.record.id)
+    }
+
+    /// The dashboard's query history, newest first, before cursor (a
+    /// `seq`).
+    pub fn queries(&self, paging: &Paging) -> Result<Page<QueryRecord>> {
+        let (limit, before) = (paging.limit()?, paging.cursor_id()?);
+        let items = self.store.queries(before, limit + 1)?;
+        Ok(Page::cut(items, limit, |q| q.seq.to_string()).map(QueryRecord::from))
+    }
+}

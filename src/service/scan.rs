@@ -1,0 +1,126 @@
+//! The front half of every operation, once: a scan's bytes → its cloud,
+//! checked → P_G → the map's handcrafted descriptor and, where the
+//! operation needs them, the prepared scan (keypoints and features) and
+//! the learned descriptor made from those features.
+//!
+//! Ingest, query and relocalization each used to assemble this by hand,
+//! and the learned branch a fourth time; the three copies had already
+//! drifted in which of them computed P_G twice. What differs between the
+//! operations is only *how much* of the front half they need ([`Need`]),
+//! so that is the one thing they say.
+
+use std::time::Instant;
+
+use bytes::Bytes;
+
+use crate::cloud::PointCloud;
+use crate::error::Result;
+use crate::ground::GroundProbability;
+use crate::io::{Format, read_cloud_bytes};
+use crate::relocalize::PreparedScan;
+
+use super::places::{Handcrafted, MapIndex, QueryKey};
+use super::{MapService, MapSetup};
+
+/// A scan as it came over the wire: its format and bytes, unread. The
+/// bytes (up to 64 MiB) are parsed off the async runtime, under a permit.
+pub struct ScanBytes {
+    pub format: Format,
+    pub bytes: Bytes,
+}
+
+/// How much of the front half an operation needs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Need {
+    /// A query: what the map's index is looked up by, and no more (a
+    /// learned map's key is made from features, so those too).
+    Retrieval,
+    /// A relocalization: the key and the prepared scan.
+    Registration,
+    /// A keyframe: everything the store keeps, the handcrafted descriptor
+    /// even on a map that retrieves by the learned one.
+    Keyframe,
+}
+
+/// A scan through the front half.
+pub struct Described {
+    /// The map's handcrafted descriptor (absent for a query on a map that
+    /// retrieves by the learned one).
+    pub handcrafted: Option<Handcrafted>,
+    /// Keypoints, features, their P_G and ICP's target.
+    pub prepared: Option<PreparedScan>,
+    /// The learned global descriptor, when the map runs a model and the
+    /// operation needs it.
+    pub learned: Option<Vec<f32>>,
+    /// Milliseconds spent on P_G, on the descriptors, and on preparing.
+    pub ground_ms: f64,
+    pub describe_ms: f64,
+    pub prepare_ms: f64,
+}
+
+impl Described {
+    /// What the map's index is looked up by.
+    pub fn key(&mut self, setup: &MapSetup) -> Option<QueryKey> {
+        if setup.learned_retrieval() {
+            self.learned.take().map(QueryKey::Learned)
+        } else {
+            self.handcrafted.take().map(QueryKey::Handcrafted)
+        }
+    }
+}
+
+impl MapService {
+    /// A scan's bytes read within `service.max_points`: the limit goes into
+    /// the reader, which checks the header's claim before it allocates.
+    pub fn read_scan(&self, format: Format, bytes: &[u8]) -> Result<PointCloud> {
+        read_cloud_bytes(format, bytes, self.max_points)
+    }
+
+    /// The front half for `setup`'s map: P_G once, then what `need` asks.
+    pub fn describe(&self, setup: &MapSetup, cloud: &PointCloud, need: Need) -> Result<Described> {
+        self.check_cloud(cloud)?;
+        let reloc = &setup.reloc;
+        let learned_key = setup.learned_retrieval();
+        let t = Instant::now();
+        let pg = GroundProbability::new(reloc.config.ground.clone())?.estimate(cloud);
+        let ground_ms = ms(t);
+        let t = Instant::now();
+        let handcrafted = (need == Need::Keyframe || !learned_key)
+            .then(|| MapIndex::describe(setup.params(), cloud, &pg));
+        let mut describe_ms = ms(t);
+        let t = Instant::now();
+        let prepared = match need {
+            Need::Retrieval if !learned_key => None,
+            _ => Some(reloc.prepare_with_ground(cloud, pg)?),
+        };
+        let prepare_ms = ms(t);
+        let t = Instant::now();
+        let learned = match (&reloc.config.learned, &prepared) {
+            (Some(m), Some(p)) if need == Need::Keyframe || learned_key => {
+                Some(m.global_from_features(&p.features)?)
+            }
+            _ => None,
+        };
+        describe_ms += ms(t);
+        Ok(Described {
+            handcrafted,
+            prepared,
+            learned,
+            ground_ms,
+            describe_ms,
+            prepare_ms,
+        })
+    }
+
+    /// A scan within `service.max_points`, its points finite.
+    fn check_cloud(&self, cloud: &PointCloud) -> Result<()> {
+        if cloud.len() > self.max_points {
+            return Err(crate::io::too_many_points(cloud.len(), self.max_points));
+        }
+        cloud.validate()
+    }
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
