@@ -556,6 +556,33 @@ mod tests {
     }
 
     #[test]
+    fn the_one_pose_parser_takes_commas_or_spaces_and_names_the_pose() {
+        let m = Pose::parse_numbers("1,0,0,2, 0,1,0,3  0 0 1 4", "prior")
+            .unwrap()
+            .to_kitti();
+        assert_eq!([m[3], m[7], m[11]], [2.0, 3.0, 4.0]);
+        assert_eq!(numbers(" 1 ,2\t3 ", "x").unwrap(), [1.0, 2.0, 3.0]);
+        let short = Pose::parse_numbers("1,0,0,2", "--extrinsic")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            short.contains("--extrinsic takes 12 numbers") && short.contains("got 4"),
+            "{short}"
+        );
+        let text = Pose::parse_numbers("1,0,x", "pose")
+            .unwrap_err()
+            .to_string();
+        assert!(text.contains("pose \"1,0,x\""), "{text}");
+        let zeros = Pose::from_numbers(&[0.0; 12], "keyframe 3")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            zeros.starts_with("invalid argument: keyframe 3: pose: the 3×3 block"),
+            "{zeros}"
+        );
+    }
+
+    #[test]
     fn kitti_round_trip() {
         let q = UnitQuaternion::from_euler_angles(0.1, -0.2, 1.3);
         let p = Pose::from_parts(Vector3::new(1.0, -2.0, 3.5), q);
