@@ -166,7 +166,7 @@ impl Default for ScanContextConfig {
 
 impl ScanContextConfig {
     /// What maps are made with: heights weighted by 1 − P_G, which is what
-    /// makes the ring-key stage work (the README's place-recognition table).
+    /// makes the ring-key stage work (`docs/benchmarks.md`'s place-recognition table).
     pub fn for_maps() -> ScanContextConfig {
         ScanContextConfig {
             ground: GroundMode::Weight,

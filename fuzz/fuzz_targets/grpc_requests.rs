@@ -19,8 +19,8 @@ fuzz_target!(|data: &[u8]| {
     match which % 4 {
         0 => {
             if let Ok(r) = pb::RelocalizeRequest::decode(body)
-                && let Ok((scan, req)) = relocalize_request(r)
-                && let Ok(cloud) = read_cloud_bytes(scan.format, &scan.bytes, MAX_POINTS)
+                && let Ok(req) = relocalize_request(r)
+                && let Ok(cloud) = read_cloud_bytes(req.cloud.format, &req.cloud.bytes, MAX_POINTS)
             {
                 assert!(!cloud.is_empty() && cloud.len() <= MAX_POINTS);
                 if let Some(p) = req.prior {

@@ -1,7 +1,9 @@
 //! The server: two thin transports, gRPC ([`grpc`]) and REST ([`rest`]),
-//! over one [`MapService`], with the relocalization [`batcher`] between
-//! them and the CPU. CPU-heavy calls (ground, features, UOT) run off the
-//! async runtime, so slow queries never hold up health checks.
+//! over one [`MapService`] through [`App`] (the permits, uploads and
+//! relocalizations both share), with the relocalization [`batcher`]
+//! between them and the CPU; [`config`] is what it can be told, and this
+//! file starts it and stops it. CPU-heavy calls (ground, features, UOT)
+//! run off the async runtime, so slow queries never hold up health checks.
 
 mod app;
 pub mod auth;

@@ -30,7 +30,7 @@ pub enum Retrieval {
     ScanContext,
     /// RING's, with the model's local features for the pose: the default,
     /// since the learned descriptor is far behind the handcrafted ones on
-    /// the README's tables (0.06 AP on sim 08's reverse loops), while its
+    /// `docs/benchmarks.md`'s tables (0.06 AP on sim 08's reverse loops), while its
     /// features register as well as FPFH.
     #[default]
     Ring,

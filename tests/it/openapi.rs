@@ -4,17 +4,25 @@
 
 use std::path::PathBuf;
 
-#[test]
-fn committed_openapi_matches_the_code() {
-    let generated = placemap::server::rest::openapi_json();
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("proto/openapi.json");
+/// A generated file is committed as the code makes it; `UPDATE_OPENAPI=1`
+/// rewrites it.
+fn committed_as_generated(file: &str, generated: &str) {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(file);
     if std::env::var("UPDATE_OPENAPI").is_ok_and(|v| v == "1") {
-        std::fs::write(&path, &generated).unwrap();
+        std::fs::write(&path, generated).unwrap();
     }
     let committed = std::fs::read_to_string(&path).unwrap_or_default();
     assert!(
         committed == generated,
-        "proto/openapi.json is stale: run UPDATE_OPENAPI=1 cargo test --test it openapi"
+        "{file} is stale: run UPDATE_OPENAPI=1 cargo test --test it openapi"
+    );
+}
+
+#[test]
+fn committed_openapi_matches_the_code() {
+    committed_as_generated(
+        "proto/openapi.json",
+        &placemap::server::rest::openapi_json(),
     );
 }
 
@@ -60,18 +68,11 @@ fn every_route_is_documented() {
     }
 }
 
-/// `docs/configuration.md` is made from the config's doc comments; like
-/// the OpenAPI document, `UPDATE_OPENAPI=1` rewrites it.
+/// `docs/configuration.md` is made from the config's doc comments.
 #[test]
 fn committed_configuration_reference_matches_the_code() {
-    let generated = placemap::server::config::reference();
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("docs/configuration.md");
-    if std::env::var("UPDATE_OPENAPI").is_ok_and(|v| v == "1") {
-        std::fs::write(&path, &generated).unwrap();
-    }
-    let committed = std::fs::read_to_string(&path).unwrap_or_default();
-    assert!(
-        committed == generated,
-        "docs/configuration.md is stale: run UPDATE_OPENAPI=1 cargo test --test it openapi"
+    committed_as_generated(
+        "docs/configuration.md",
+        &placemap::server::config::reference(),
     );
 }
