@@ -202,8 +202,17 @@ impl ServerConfig {
             figment = figment.merge(Serialized::default(key, value));
         }
         figment.extract().map_err(|e| {
-            let at = file.map_or_else(|| "the environment".into(), |f| f.display().to_string());
-            Error::InvalidArgument(format!("configuration ({at}): {e}"))
+            // the last layer that set the key is the one at fault: the
+            // variable when it is set, else the file
+            let key = e.path.join(".");
+            let from = match ENV
+                .iter()
+                .find(|(name, k, _)| *k == key && env(name).is_some())
+            {
+                Some((name, _, _)) => name.to_string(),
+                None => file.map_or_else(|| "the defaults".into(), |f| f.display().to_string()),
+            };
+            Error::InvalidArgument(format!("configuration: {from}: {key}: {}", e.kind))
         })
     }
 
@@ -409,7 +418,18 @@ mod tests {
         assert_eq!(c.service.maps, ["eu-*", "depot-?"]);
         let bad = |k: &str| (k == "PLACEMAP_RETRIEVAL").then(|| "sift".to_string());
         let e = ServerConfig::load(None, bad).unwrap_err().to_string();
-        assert!(e.contains("retrieval"), "{e}");
+        assert!(e.contains("PLACEMAP_RETRIEVAL: service.retrieval"), "{e}");
+        assert!(e.contains("sift") && e.contains("scan-context"), "{e}");
+        // a bad key in the file is named with the file
+        let file = dir.path().join("placemap.toml");
+        std::fs::write(&file, "[batch]\nmax_bach = 3\n").unwrap();
+        let e = ServerConfig::load(Some(&file), |_| None)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("placemap.toml: batch.max_bach") && e.contains("max_batch"),
+            "{e}"
+        );
         // every variable's key is a documented key of the config: its row
         // in the reference names the variable
         let reference = reference();
