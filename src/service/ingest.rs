@@ -2,11 +2,12 @@
 //! the front half, then stored durably), and its completion, which puts
 //! them in the map's index.
 //!
-//! An upload stream is an [`Upload`]: both transports drive this one API.
-//! REST's calls are its steps one request at a time; gRPC's stream runs
-//! them through [`crate::server::App::upload`], which adds only what is
-//! the server's (permits, how many keyframes prepare at once). The order
-//! rule lives here: a keyframe's id is taken when it arrives, in stream
+//! Both transports drive the same steps. REST takes one a request
+//! ([`MapService::start_session`], [`MapService::add_keyframe_scan`],
+//! [`MapService::complete_session`]); a gRPC stream is an [`Upload`],
+//! run by [`crate::server::App::upload`], which adds only what is the
+//! server's (permits, how many keyframes prepare at once) and no longer
+//! lives in the transport. The order rule lives here: a keyframe's id is taken when it arrives, in stream
 //! order, however long it then takes to prepare, so that tracks and
 //! listings go in id order and an upload's 3rd scan never lands after
 //! its 4th.

@@ -4,10 +4,11 @@
 //! the learned descriptor made from those features.
 //!
 //! Ingest, query and relocalization each used to assemble this by hand,
-//! and the learned branch a fourth time; the three copies had already
-//! drifted in which of them computed P_G twice. What differs between the
+//! and retrieval held a fourth copy for learned maps, which prepared the
+//! scan itself when its caller had not. What differs between the
 //! operations is only *how much* of the front half they need ([`Need`]),
-//! so that is the one thing they say.
+//! so that is the one thing they say, and a new step of the front half
+//! (a sensor's own P_G, say) is added here once.
 
 use std::time::Instant;
 
