@@ -90,7 +90,7 @@ impl MapService {
         time: f64,
     ) -> Result<KeyframeAdded> {
         let setup = self.setup(map)?;
-        let described = self.describe(&setup, cloud, Need::Keyframe)?;
+        let described = self.describe(&setup, self.check(cloud)?, Need::Keyframe)?;
         let (Some(descriptor), Some(prepared)) = (described.handcrafted, described.prepared) else {
             return Err(Error::Internal("a keyframe described in part".into()));
         };

@@ -16,6 +16,7 @@ impl MapService {
     pub fn query(&self, map: &str, cloud: &PointCloud, k: Option<usize>) -> Result<Vec<Candidate>> {
         let t = Instant::now();
         let k = Self::k_of(k)?;
+        let cloud = self.check(cloud)?;
         let setup = self.setup(map)?;
         let mut described = self.describe(&setup, cloud, Need::Retrieval)?;
         let key = described

@@ -197,8 +197,9 @@ impl MapService {
             .as_ref()
             .map(|p| Ok::<_, Error>((p.pose.0.translation.vector, p.radius()?)))
             .transpose()?;
+        let cloud = self.check(&r.cloud)?;
         let setup = self.setup(&r.map)?;
-        let mut described = self.describe(&setup, &r.cloud, Need::Registration)?;
+        let mut described = self.describe(&setup, cloud, Need::Registration)?;
         let (Some(key), Some(query)) = (described.key(&setup), described.prepared.take()) else {
             return Err(Error::Internal("a relocalization described in part".into()));
         };

@@ -30,6 +30,13 @@ pub struct ScanBytes {
     pub bytes: Bytes,
 }
 
+/// A scan checked against the service's limits: the only way into
+/// [`MapService::describe`], so no operation can skip the check, and each
+/// still checks where its errors have always come (a query checks the
+/// scan before it looks the map up, an upload after).
+#[derive(Clone, Copy)]
+pub struct Checked<'a>(&'a PointCloud);
+
 /// How much of the front half an operation needs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Need {
@@ -78,8 +85,8 @@ impl MapService {
     }
 
     /// The front half for `setup`'s map: P_G once, then what `need` asks.
-    pub fn describe(&self, setup: &MapSetup, cloud: &PointCloud, need: Need) -> Result<Described> {
-        self.check_cloud(cloud)?;
+    pub fn describe(&self, setup: &MapSetup, cloud: Checked, need: Need) -> Result<Described> {
+        let Checked(cloud) = cloud;
         let reloc = &setup.reloc;
         let learned_key = setup.learned_retrieval();
         let t = Instant::now();
@@ -114,11 +121,12 @@ impl MapService {
     }
 
     /// A scan within `service.max_points`, its points finite.
-    fn check_cloud(&self, cloud: &PointCloud) -> Result<()> {
+    pub fn check<'a>(&self, cloud: &'a PointCloud) -> Result<Checked<'a>> {
         if cloud.len() > self.max_points {
             return Err(crate::io::too_many_points(cloud.len(), self.max_points));
         }
-        cloud.validate()
+        cloud.validate()?;
+        Ok(Checked(cloud))
     }
 }
 
