@@ -155,16 +155,13 @@ impl App {
                     joined(done)?;
                 }
             }
-            // off the runtime: a database's id is a round trip (sled's
-            // comes from memory)
-            let (back, next) = tokio::task::spawn_blocking(move || {
-                let next = upload.next_keyframe();
-                (upload, next)
-            })
-            .await
-            .map_err(|e| Error::Internal(format!("reserving a keyframe id: {e}")))?;
-            upload = back;
-            let keyframe = next?;
+            // the id is taken here, in stream order; off the runtime, since
+            // a database's id is a round trip (sled's comes from memory)
+            let s = self.service.clone();
+            let slot = tokio::task::spawn_blocking(move || s.reserve_keyframe())
+                .await
+                .map_err(|e| Error::Internal(format!("reserving a keyframe id: {e}")))??;
+            let keyframe = upload.keyframe(slot);
             let app = self.clone();
             running.spawn(async move {
                 app.run_queued(move || keyframe.add(&scan, pose, time))

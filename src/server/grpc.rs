@@ -154,7 +154,7 @@ impl GrpcService {
         &self,
         f: impl FnOnce() -> Result<T> + Send + 'static,
     ) -> std::result::Result<T, Status> {
-        self.app.run(f).await.map_err(|e| status_of(&e))
+        self.app.run(f).await.map_err(Status::from)
     }
 
     /// Counts and times one call.
@@ -187,7 +187,7 @@ impl Placemap for GrpcService {
             let s = self.app.service.clone();
             let descriptor = match r.descriptor.as_str() {
                 "" => None,
-                d => Some(DescriptorKind::parse(d).map_err(|e| status_of(&e))?),
+                d => Some(DescriptorKind::parse(d)?),
             };
             let sensor = unset_if_zero(r.sensor);
             Ok(pb_map(
@@ -204,11 +204,7 @@ impl Placemap for GrpcService {
     ) -> std::result::Result<Response<pb::ListMapsResponse>, Status> {
         let r = r.into_inner();
         self.observed("ListMaps", async {
-            let page = self
-                .app
-                .service
-                .maps_page(&paging(r.limit, &r.cursor))
-                .map_err(|e| status_of(&e))?;
+            let page = self.app.service.maps_page(&paging(r.limit, &r.cursor))?;
             Ok(pb::ListMapsResponse {
                 maps: page.items.into_iter().map(pb_map).collect(),
                 next_cursor: page.next_cursor.unwrap_or_default(),
@@ -223,9 +219,7 @@ impl Placemap for GrpcService {
     ) -> std::result::Result<Response<pb::Map>, Status> {
         let r = r.into_inner();
         self.observed("GetMap", async {
-            Ok(pb_map(
-                self.app.service.map(&r.name).map_err(|e| status_of(&e))?,
-            ))
+            Ok(pb_map(self.app.service.map(&r.name)?))
         })
         .await
     }
@@ -346,7 +340,7 @@ impl Placemap for GrpcService {
     ) -> std::result::Result<Response<pb::QueryResponse>, Status> {
         let r = r.into_inner();
         self.observed("Query", async {
-            let (map, scan, k) = query_request(r).map_err(|e| status_of(&e))?;
+            let (map, scan, k) = query_request(r)?;
             let s = self.app.service.clone();
             let found = self
                 .blocking(move || {
@@ -381,12 +375,8 @@ impl Placemap for GrpcService {
     ) -> std::result::Result<Response<pb::RelocalizeResponse>, Status> {
         let r = r.into_inner();
         self.observed("Relocalize", async {
-            let request = relocalize_request(r).map_err(|e| status_of(&e))?;
-            let a = self
-                .app
-                .relocalize(request)
-                .await
-                .map_err(|e| status_of(&e))?;
+            let request = relocalize_request(r)?;
+            let a = self.app.relocalize(request).await?;
             let t = &a.timings_ms;
             Ok(pb::RelocalizeResponse {
                 pose: Some(pb_pose(a.pose)),
@@ -446,7 +436,7 @@ impl GrpcService {
                     n + 1
                 )));
             };
-            keyframe_upload(kf, n).map_err(|e| status_of(&e))
+            keyframe_upload(kf, n).map_err(Status::from)
         });
         let done = self
             .app

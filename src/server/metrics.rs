@@ -151,19 +151,7 @@ impl Metrics {
     pub fn inflight(&self, started: bool) {
         if started {
             let now = self.inflight.inc() + 1;
-            // the peak only rises; a racing pair may both try, max wins
-            let mut peak = self.inflight_peak.get();
-            while now > peak {
-                match self.inflight_peak.inner().compare_exchange(
-                    peak,
-                    now,
-                    std::sync::atomic::Ordering::Relaxed,
-                    std::sync::atomic::Ordering::Relaxed,
-                ) {
-                    Ok(_) => break,
-                    Err(seen) => peak = seen,
-                }
-            }
+            (self.inflight_peak.inner()).fetch_max(now, std::sync::atomic::Ordering::Relaxed);
         } else {
             self.inflight.dec();
         }

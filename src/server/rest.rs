@@ -164,11 +164,6 @@ fn count_of(q: &HashMap<String, String>, key: &str) -> Result<Option<usize>, Pro
         .transpose()
 }
 
-/// KITTI's 12 numbers, from `r11,r12,...,t3`.
-fn pose_of(raw: &str, what: &str) -> Result<Pose, Problem> {
-    Ok(Pose::parse_numbers(raw, what)?)
-}
-
 /// Every JSON body refuses fields it does not know, naming them and the
 /// fields it takes: a typo, or a newer client's field, must not be
 /// dropped in silence (`{"frame": "odometry"}` once answered 200).
@@ -557,7 +552,7 @@ async fn add_keyframe(
     let pose = q
         .get("pose")
         .ok_or_else(|| bad("pose=r11,r12,r13,t1,r21,r22,r23,t2,r31,r32,r33,t3 is required"))?;
-    let pose = pose_of(pose, "pose")?;
+    let pose = Pose::parse_numbers(pose, "pose")?;
     let time: f64 = match q.get("time") {
         None => 0.0,
         Some(t) => t.parse().map_err(|_| bad(format!("time = {t:?}")))?,
@@ -667,7 +662,7 @@ async fn relocalize(
     let prior = match q.get("prior") {
         None => None,
         Some(p) => Some(Prior {
-            pose: pose_of(p, "prior")?,
+            pose: Pose::parse_numbers(p, "prior")?,
             radius: q
                 .get("radius")
                 .map(|r| r.parse::<f64>().map_err(|_| bad(format!("radius = {r:?}"))))

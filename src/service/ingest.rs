@@ -65,7 +65,8 @@ impl MapService {
         self.add_keyframe_in(slot, map, session, cloud, pose, time)
     }
 
-    /// As [`MapService::add_keyframe`], from a scan's bytes.
+    /// As [`MapService::add_keyframe`], from a scan's bytes (REST's
+    /// keyframe call).
     pub fn add_keyframe_scan(
         &self,
         map: &str,
@@ -75,6 +76,19 @@ impl MapService {
         time: f64,
     ) -> Result<KeyframeAdded> {
         let slot = self.reserve_keyframe()?;
+        self.add_scan_in(slot, map, session, scan, pose, time)
+    }
+
+    /// A scan's bytes read, then added under `slot`.
+    fn add_scan_in(
+        &self,
+        slot: KeyframeSlot,
+        map: &str,
+        session: u64,
+        scan: &ScanBytes,
+        pose: Pose,
+        time: f64,
+    ) -> Result<KeyframeAdded> {
         let cloud = self.read_scan(scan.format, &scan.bytes)?;
         self.add_keyframe_in(slot, map, session, &cloud, pose, time)
     }
@@ -143,23 +157,18 @@ pub struct Upload {
 }
 
 impl Upload {
-    /// The stream's next keyframe, its id taken now (a database round
-    /// trip: call it off the async runtime).
-    pub fn next_keyframe(&mut self) -> Result<UploadKeyframe> {
-        let slot = self.service.reserve_keyframe()?;
+    /// The stream's next keyframe under `slot`, an id reserved when the
+    /// keyframe arrived ([`MapService::reserve_keyframe`], a database round
+    /// trip: off the async runtime).
+    pub fn keyframe(&mut self, slot: KeyframeSlot) -> UploadKeyframe {
         self.ids.push(slot.id());
-        Ok(UploadKeyframe {
+        UploadKeyframe {
             service: self.service.clone(),
             map: self.map.clone(),
             session: self.session,
             n: self.ids.len() - 1,
             slot,
-        })
-    }
-
-    /// How many keyframes the stream has sent so far.
-    pub fn sent(&self) -> usize {
-        self.ids.len()
+        }
     }
 
     /// The end of the stream, every keyframe durable: the session
@@ -188,11 +197,8 @@ impl UploadKeyframe {
     /// Reads, prepares and stores the keyframe; a fault of the request is
     /// named by its place in the stream.
     pub fn add(self, scan: &ScanBytes, pose: Pose, time: f64) -> Result<KeyframeAdded> {
-        let s = &self.service;
-        s.read_scan(scan.format, &scan.bytes)
-            .and_then(|cloud| {
-                s.add_keyframe_in(self.slot, &self.map, self.session, &cloud, pose, time)
-            })
+        (self.service)
+            .add_scan_in(self.slot, &self.map, self.session, scan, pose, time)
             .map_err(|e| match e {
                 e @ (Error::InvalidArgument(_)
                 | Error::Malformed { .. }
