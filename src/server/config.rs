@@ -244,8 +244,7 @@ impl ServerConfig {
 pub fn reference() -> String {
     use utoipa::PartialSchema;
     use utoipa::openapi::{RefOr, Schema};
-    let defaults =
-        toml::Value::try_from(ServerConfig::default()).unwrap_or(toml::Value::Boolean(false));
+    let defaults = toml::Value::try_from(ServerConfig::default()).ok();
     let mut out = String::from(
         "# Configuration\n\n\
          What `placemap serve` can be told, key by key. It is made from the doc comments of \
@@ -262,7 +261,8 @@ pub fn reference() -> String {
     };
     // (the section's name, what it is, its keys)
     type Section<'a> = (String, String, Vec<(String, &'a Schema)>);
-    let mut sections: Vec<Section> = vec![(String::new(), "The top level.".into(), Vec::new())];
+    let about = top.description.clone().unwrap_or_default();
+    let mut sections: Vec<Section> = vec![(String::new(), about, Vec::new())];
     for (name, prop) in &top.properties {
         let RefOr::T(schema) = prop else { continue };
         match table(schema) {
@@ -300,9 +300,8 @@ pub fn reference() -> String {
             } else {
                 format!("{section}.{key}")
             };
-            let default = path
-                .split('.')
-                .try_fold(&defaults, |v, k| v.get(k))
+            let default = (defaults.as_ref())
+                .and_then(|d| path.split('.').try_fold(d, |v, k| v.get(k)))
                 .map_or_else(|| "unset".to_string(), |v| format!("`{v}`"));
             let env = ENV
                 .iter()
