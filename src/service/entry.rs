@@ -19,7 +19,7 @@ pub(super) struct MapEntry {
     /// What prepares this map's scans and solves its plans, and its
     /// [`SolverKey`], made once; why not, when the map's model is not the
     /// one loaded.
-    solver: std::result::Result<(Arc<Relocalizer>, SolverKey), String>,
+    solver: std::result::Result<(Arc<Relocalizer>, Arc<SolverKey>), String>,
     /// Queries read it; a completing session writes it briefly.
     pub(super) index: RwLock<MapIndex>,
     /// Sessions completing on this map, one at a time.
@@ -30,8 +30,9 @@ pub(super) struct MapEntry {
 pub struct MapSetup {
     entry: Arc<MapEntry>,
     pub reloc: Arc<Relocalizer>,
-    /// Requests with equal keys share a solve.
-    pub solver_key: SolverKey,
+    /// Requests with equal keys share a solve (shared: a request holds
+    /// its map's key, not a copy).
+    pub solver_key: Arc<SolverKey>,
 }
 
 impl MapSetup {

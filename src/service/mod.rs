@@ -55,7 +55,7 @@ pub use entry::MapSetup;
 pub use ingest::{KeyframeSlot, Upload};
 pub use params::{DescriptorParams, MapParams, ModelRef, Retrieval};
 pub use relocalize::{PRIOR_RADIUS, Prior, Relocalization};
-pub use scan::{Checked, Described, Need, ScanBytes};
+pub use scan::ScanBytes;
 pub use tracks::{MAX_TRACK_POINTS, MapTracks, TRACK_POINTS, Track};
 pub use views::{
     Alternative, Candidate, KeyframeAdded, KeyframeEntry, KeyframeSummary, MAX_PAGE, MapSummary,

@@ -213,12 +213,12 @@ impl MapParams {
         record: &MapRecord,
         base: &RelocalizerConfig,
         model: Option<&std::sync::Arc<LearnedModel>>,
-    ) -> std::result::Result<(std::sync::Arc<Relocalizer>, SolverKey), String> {
+    ) -> std::result::Result<(std::sync::Arc<Relocalizer>, std::sync::Arc<SolverKey>), String> {
         let config = self
             .relocalizer_config(&record.sensor, base)
             .map_err(|e| e.to_string())?;
         let made = |config: RelocalizerConfig| {
-            let key = config.solver_key();
+            let key = std::sync::Arc::new(config.solver_key());
             (std::sync::Arc::new(Relocalizer::new(config)), key)
         };
         let Some(want) = &self.model else {

@@ -90,7 +90,7 @@ struct Staged {
     query: PreparedScan,
     hints: Vec<Option<CoarsePose>>,
     reloc: Arc<Relocalizer>,
-    solver_key: SolverKey,
+    solver_key: Arc<SolverKey>,
 }
 
 impl MapService {
