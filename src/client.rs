@@ -165,6 +165,9 @@ pub enum IngestSource {
         stride: usize,
         /// A keyframe every so many metres travelled.
         every: Option<f64>,
+        /// The scans' poses from this file instead of the folder's
+        /// `poses.txt` (a drive's odometry, say).
+        poses: Option<PathBuf>,
     },
     /// A ROS 2 bag (MCAP).
     Recording(RecordingSpec),
@@ -178,6 +181,11 @@ pub struct IngestArgs<'a> {
     /// The map's descriptor if it is created (the server's default if none).
     pub descriptor: Option<crate::descriptor::DescriptorKind>,
     pub remote: &'a Remote,
+    /// The frame the poses are in.
+    pub frame: crate::store::Frame,
+    /// After the upload, wait for an odometry session's anchoring and
+    /// report it.
+    pub wait: bool,
     pub progress: bool,
     pub json: bool,
 }
@@ -195,6 +203,37 @@ pub struct IngestReport {
     pub scans: u64,
     /// Scans not sent, by reason.
     pub skipped: Skipped,
+    /// `map` or `odometry`.
+    pub frame: crate::store::Frame,
+    /// An odometry session's anchoring, as the server last reported it
+    /// (its end with `--wait`).
+    pub anchor: Option<AnchorReport>,
+}
+
+/// An odometry session's anchoring, as `GetSession` reports it.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct AnchorReport {
+    pub state: String,
+    pub loop_closures: u32,
+    pub inter_session: u32,
+    pub intra_session: u32,
+    pub map_from_session: Option<Vec<f64>>,
+    pub reason: Option<String>,
+    pub seconds: f64,
+}
+
+impl From<pb::Anchor> for AnchorReport {
+    fn from(a: pb::Anchor) -> AnchorReport {
+        AnchorReport {
+            state: a.state,
+            loop_closures: a.loop_closures,
+            inter_session: a.inter_session,
+            intra_session: a.intra_session,
+            map_from_session: a.map_from_session.map(|p| p.m),
+            reason: (!a.reason.is_empty()).then_some(a.reason),
+            seconds: a.seconds,
+        }
+    }
 }
 
 /// `placemap ingest`: [`upload_dataset`], printed.
@@ -217,6 +256,19 @@ pub fn ingest(a: IngestArgs<'_>) -> Result<()> {
             "session {} of map {:?}: {} keyframes in {:.1} s ({:.1}/s), complete: {}{skipped}",
             r.session, r.map, r.keyframes, r.seconds, r.keyframes_per_second, r.complete
         );
+        if let Some(a) = &r.anchor {
+            println!(
+                "anchor: {} ({} loop closures kept: {} to the map, {} within the session; {:.1} s)",
+                a.state, a.loop_closures, a.inter_session, a.intra_session, a.seconds
+            );
+            if let Some(why) = &a.reason {
+                println!("  reason: {why}");
+            }
+            if let Some(m) = &a.map_from_session {
+                let m: Vec<String> = m.iter().map(|x| format!("{x:.4}")).collect();
+                println!("  map_from_session: {}", m.join(" "));
+            }
+        }
     }
     Ok(())
 }
@@ -247,8 +299,12 @@ impl Opened {
                 seq,
                 stride,
                 every,
+                poses,
             } => {
-                let ds = Dataset::open(&path, seq.as_deref())?;
+                let mut ds = Dataset::open(&path, seq.as_deref())?;
+                if let Some(p) = &poses {
+                    ds = ds.with_poses(p)?;
+                }
                 if ds.trajectory.is_none() {
                     return Err(Error::InvalidArgument(format!(
                         "{}: no poses; ingest needs every scan's pose",
@@ -368,6 +424,10 @@ pub async fn upload_dataset(a: IngestArgs<'_>) -> Result<IngestReport> {
         item: Some(pb::upload_session_request::Item::Start(pb::SessionStart {
             map: a.map.to_string(),
             source: opened.label(),
+            frame: match a.frame {
+                crate::store::Frame::Map => pb::Frame::Map,
+                crate::store::Frame::Odometry => pb::Frame::Odometry,
+            } as i32,
         })),
     };
     let bar2 = bar.clone();
@@ -413,6 +473,7 @@ pub async fn upload_dataset(a: IngestArgs<'_>) -> Result<IngestReport> {
         Some(m) => futures_util::stream::iter(Some(m)).left_stream(),
         None => futures_util::stream::pending().right_stream(),
     });
+    let mut asking = client.clone();
     let mut call = Box::pin(client.upload_session(stream));
     let mut early = None;
     let read = tokio::select! {
@@ -445,6 +506,28 @@ pub async fn upload_dataset(a: IngestArgs<'_>) -> Result<IngestReport> {
             summary.keyframes.len()
         )));
     }
+    let mut anchor = session.anchor.clone();
+    if a.wait && anchor.is_some() {
+        // the anchoring runs in the background: ask until it has ended
+        loop {
+            let now = asking
+                .get_session(pb::GetSessionRequest {
+                    map: a.map.to_string(),
+                    id: session.id,
+                })
+                .await
+                .map_err(error_of)?
+                .into_inner();
+            anchor = now.anchor;
+            if anchor
+                .as_ref()
+                .is_none_or(|x| x.state != "pending" && x.state != "running")
+            {
+                break;
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(500)).await;
+        }
+    }
     Ok(IngestReport {
         map: a.map.to_string(),
         session: session.id,
@@ -454,6 +537,8 @@ pub async fn upload_dataset(a: IngestArgs<'_>) -> Result<IngestReport> {
         keyframes_per_second: summary.keyframes.len() as f64 / secs.max(1e-9),
         scans,
         skipped,
+        frame: a.frame,
+        anchor: anchor.map(AnchorReport::from),
     })
 }
 

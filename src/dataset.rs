@@ -17,6 +17,11 @@ use crate::error::{Error, Result};
 use crate::io::read_cloud;
 use crate::pose::{Pose, Trajectory, read_calib_tr};
 
+/// A dataset's odometry poses beside its `poses.txt` (what `simulate
+/// --odometry-drift` writes): a drive's own dead reckoning, in its own
+/// frame, one pose a frame.
+pub const ODOMETRY_FILE: &str = "odometry.txt";
+
 /// One scan with its ground-truth pose.
 #[derive(Debug, Clone)]
 pub struct Frame {
@@ -125,6 +130,26 @@ impl Dataset {
             trajectory,
             calib,
         })
+    }
+
+    /// The same dataset with its poses read from `path` (KITTI or TUM, in
+    /// the LiDAR frame, one a frame) instead of `poses.txt`: a drive's
+    /// odometry, say ([`ODOMETRY_FILE`]). Its times stay.
+    pub fn with_poses(mut self, path: &Path) -> Result<Dataset> {
+        let mut poses = Trajectory::read(path, None)?;
+        let frames = self.scans.last().map_or(0, |(i, _)| i + 1);
+        if poses.len() < frames {
+            return Err(Error::malformed(
+                path,
+                "pose file",
+                format!("{} poses for {frames} frames", poses.len()),
+            ));
+        }
+        if poses.times.is_none() {
+            poses.times = self.trajectory.as_ref().and_then(|t| t.times.clone());
+        }
+        self.trajectory = Some(poses);
+        Ok(self)
     }
 
     /// Number of scans on disk.

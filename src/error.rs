@@ -35,6 +35,10 @@ pub enum Error {
     /// A name that is already taken.
     #[error("already exists: {0}")]
     AlreadyExists(String),
+    /// The request does not fit the resource's state now (anchoring a
+    /// map-frame session, or one whose run is in progress).
+    #[error("conflict: {0}")]
+    Conflict(String),
     /// A limit was hit: a queue, a quota or the disk.
     #[error("resource exhausted: {0}")]
     Exhausted(String),
@@ -100,6 +104,7 @@ impl Error {
             Error::InvalidArgument(m) => Error::InvalidArgument(m.clone()),
             Error::NotFound(m) => Error::NotFound(m.clone()),
             Error::AlreadyExists(m) => Error::AlreadyExists(m.clone()),
+            Error::Conflict(m) => Error::Conflict(m.clone()),
             Error::Exhausted(m) => Error::Exhausted(m.clone()),
             Error::StorageFull(m) => Error::StorageFull(m.clone()),
             Error::Unavailable(m) => Error::Unavailable(m.clone()),

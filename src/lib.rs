@@ -24,6 +24,7 @@
 //! trajectories, [`stats`] and [`render`] for looking at scans, and [`cli`]
 //! for the `placemap` command.
 
+pub mod anchor;
 pub mod bench;
 pub mod cli;
 pub mod client;

@@ -181,6 +181,7 @@ fn simulated(c: &LoadConfig, out: &Path, start: usize, stride: usize) -> Result<
             frames: (start, None),
             moving_cars: true,
             overview: None,
+            odometry_drift: None,
         };
         let r = simulate_dataset(&job, false)?;
         eprintln!(
@@ -277,11 +278,14 @@ fn setup(c: &LoadConfig) -> Result<Setup> {
             seq: None,
             stride: 1,
             every: None,
+            poses: None,
         },
         map: "bench",
         sensor: "hdl64",
         descriptor: None,
         remote: &Remote::new(server.grpc.clone()),
+        frame: crate::store::Frame::Map,
+        wait: false,
         progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
         json: false,
     }))?;
@@ -723,6 +727,7 @@ pub async fn mixed(remotes: &[Remote], pid: u32, c: &MixedConfig) -> Result<Mixe
                             item: Some(Item::Start(pb::SessionStart {
                                 map: map.clone(),
                                 source: format!("load client {w}"),
+                                frame: pb::Frame::Map as i32,
                             })),
                         }];
                         for j in 0..2 {

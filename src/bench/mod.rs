@@ -78,6 +78,27 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Anchoring: a drive in its own drifting frame anchored onto a map
+    /// of the same place by the server's own code, in process: keyframes
+    /// a second, the stage times, and the ATE it ended with. Simulates
+    /// MulRan KAIST01 (the map) and KAIST02 (the drive) along their real
+    /// trajectories into WORK first, unless there already.
+    Anchor {
+        #[arg(long, default_value = "../shared/data/mulran/kaist01_poses.txt")]
+        map_trajectory: PathBuf,
+        #[arg(long, default_value = "../shared/data/mulran/kaist02_poses.txt")]
+        trajectory: PathBuf,
+        /// Every K-th pose (8: 1029 map and 1118 drive keyframes).
+        #[arg(long, default_value_t = 8)]
+        stride: usize,
+        /// The drive's odometry drift (% of the distance).
+        #[arg(long, default_value_t = 1.5)]
+        drift: f64,
+        #[arg(long, default_value = "placemap-bench/anchor")]
+        work: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
     /// The start-up index rebuild over a store of N full-size keyframes.
     Rebuild {
         #[arg(long, default_value_t = 10_000)]
@@ -268,6 +289,14 @@ pub fn run(which: BenchCommand) -> Result<()> {
             store,
             json,
         } => rebuild::bench_rebuild(keyframes, &store, json),
+        BenchCommand::Anchor {
+            map_trajectory,
+            trajectory,
+            stride,
+            drift,
+            work,
+            json,
+        } => bench_anchor(&map_trajectory, &trajectory, stride, drift, &work, json),
         BenchCommand::Load {
             clients,
             seconds,
@@ -362,4 +391,65 @@ pub fn run(which: BenchCommand) -> Result<()> {
             json,
         } => scans::bench_simulate(&trajectory, calib.as_deref(), sensor, scans, json),
     }
+}
+
+/// `placemap bench anchor`.
+fn bench_anchor(
+    map_trajectory: &std::path::Path,
+    trajectory: &std::path::Path,
+    stride: usize,
+    drift: f64,
+    work: &std::path::Path,
+    json: bool,
+) -> Result<()> {
+    use crate::sim::{LidarModel, SensorPreset, SimulateJob, simulate_dataset};
+    let (map_dir, drive_dir) = (work.join("00"), work.join("01"));
+    if !drive_dir.join(crate::dataset::ODOMETRY_FILE).is_file() {
+        let r = simulate_dataset(
+            &SimulateJob {
+                trajectory: map_trajectory.to_path_buf(),
+                sessions: vec![trajectory.to_path_buf()],
+                calib: None,
+                out: work.to_path_buf(),
+                sensor: LidarModel::preset(SensorPreset::Hdl64),
+                seed: 0,
+                stride,
+                frames: (0, None),
+                moving_cars: true,
+                overview: None,
+                odometry_drift: Some((drift, 1)),
+            },
+            false,
+        )?;
+        eprintln!("simulated {} scans into {}", r.frames, work.display());
+    }
+    let map = crate::dataset::Dataset::open(&map_dir, None)?;
+    let drive = crate::dataset::Dataset::open(&drive_dir, None)?;
+    let r = crate::eval::anchoring::evaluate(
+        Some(&map),
+        &drive,
+        None,
+        &crate::eval::anchoring::AnchoringConfig::default(),
+        std::io::IsTerminal::is_terminal(&std::io::stderr()) && !json,
+    )?;
+    if json {
+        crate::report::print_json(&serde_json::json!(r));
+        return Ok(());
+    }
+    let stages = r.stages.unwrap_or_default();
+    println!(
+        "{} keyframes anchored onto {} in {:.1} s: {:.1} keyframes/s ({:?})",
+        r.session_keyframes, r.map_keyframes, r.anchor_seconds, r.keyframes_per_second, r.state
+    );
+    println!(
+        "stages: closures {:.1} s, solve {:.1} s, write and index {:.1} s",
+        stages.closures, stages.solve, stages.write
+    );
+    if let Some(a) = r.after_map_frame {
+        println!(
+            "ATE in the map frame: RMSE {:.3} m, max {:.3} m, worst rotation {:.2}° (raw odometry, aligned: RMSE {:.1} m)",
+            a.rmse_m, a.max_m, a.max_rotation_deg, r.before_aligned.rmse_m
+        );
+    }
+    Ok(())
 }

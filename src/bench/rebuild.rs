@@ -31,7 +31,7 @@ pub fn bench_rebuild(n: usize, store: &Path, json_out: bool) -> Result<()> {
         let base = sc.describe(&cloud, Some(&pg));
         let s = SledStore::open(store)?;
         let map = s.create_map("bench", "hdl64", "")?;
-        let session = s.create_session(map.id, "bench rebuild")?;
+        let session = s.create_session(map.id, "bench rebuild", crate::store::Frame::Map)?;
         let t = std::time::Instant::now();
         let bar = crate::report::progress_bar(n as u64, true);
         let mut rng = crate::rng::Rng::new(3);

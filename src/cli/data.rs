@@ -57,6 +57,15 @@ pub struct SimulateArgs {
     /// frame to this PNG.
     #[arg(long)]
     pub overview: Option<PathBuf>,
+    /// Also write `odometry.txt` beside `poses.txt` (which stays the
+    /// truth): dead reckoning from the true increments with yaw, tilt and
+    /// scale errors, drifting about PCT % of the distance, starting at the
+    /// identity. Each session drifts its own way.
+    #[arg(long, value_name = "PCT")]
+    pub odometry_drift: Option<f64>,
+    /// The drift's seed (its biases' signs and random walk).
+    #[arg(long, default_value_t = 0, requires = "odometry_drift")]
+    pub drift_seed: u64,
     #[arg(long)]
     pub json: bool,
 }
@@ -78,7 +87,15 @@ pub fn simulate(a: SimulateArgs, tty: bool) -> Result<()> {
         frames: a.frames.unwrap_or((0, None)),
         moving_cars: !a.no_moving_cars,
         overview: a.overview.clone(),
+        odometry_drift: a.odometry_drift.map(|pct| (pct, a.drift_seed)),
     };
+    if let Some(pct) = a.odometry_drift
+        && !(pct.is_finite() && (0.0..=20.0).contains(&pct))
+    {
+        return Err(Error::InvalidArgument(format!(
+            "--odometry-drift {pct}: a percentage of the distance, 0 to 20"
+        )));
+    }
     let r = simulate_dataset(&job, tty)?;
     let mut bags = Vec::new();
     if let Some(mcap) = &a.mcap {

@@ -30,6 +30,30 @@ pub enum EvalCommand {
     /// service, another's scans relocalized with no prior (recall@1/5,
     /// success, accuracy, ms a query).
     CrossSession(CrossSessionArgs),
+    /// A drive uploaded in its own odometry frame (`odometry.txt`, as
+    /// `simulate --odometry-drift` writes), anchored onto a map (or onto
+    /// nothing, its first keyframe becoming the map frame) by the server's
+    /// own code: ATE before and after, closures kept, rejected and false,
+    /// seconds.
+    Anchoring(AnchoringArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct AnchoringArgs {
+    /// The map's session, uploaded in the map frame with its poses.
+    #[arg(long)]
+    pub map: Option<PathBuf>,
+    /// The drive: a sequence folder with `odometry.txt` beside its
+    /// `poses.txt` (the truth).
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// Held-out scans of the same drive (other frames of it, simulated in
+    /// the same world, `poses.txt` their truth), relocalized once it is
+    /// anchored.
+    #[arg(long)]
+    pub queries: Option<PathBuf>,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -247,7 +271,76 @@ pub fn run(which: EvalCommand, tty: bool) -> Result<()> {
         EvalCommand::PlaceRecognition(a) => eval_place_recognition(a, tty),
         EvalCommand::Registration(a) => eval_registration(a, tty),
         EvalCommand::CrossSession(a) => eval_cross_session(a, tty),
+        EvalCommand::Anchoring(a) => eval_anchoring(a, tty),
     }
+}
+
+fn eval_anchoring(a: AnchoringArgs, progress: bool) -> Result<()> {
+    use crate::eval::anchoring::{AnchoringConfig, evaluate};
+    let map = a
+        .map
+        .as_deref()
+        .map(|m| Dataset::open(m, None))
+        .transpose()?;
+    let ds = Dataset::open(&a.dataset, None)?;
+    let queries = a
+        .queries
+        .as_deref()
+        .map(|q| Dataset::open(q, None))
+        .transpose()?;
+    let cfg = AnchoringConfig::default();
+    let r = evaluate(
+        map.as_ref(),
+        &ds,
+        queries.as_ref(),
+        &cfg,
+        progress && !a.json,
+    )?;
+    if a.json {
+        print_json(&json!(r));
+        return Ok(());
+    }
+    let ate = |x: Option<crate::eval::anchoring::Ate>| {
+        x.map_or("—".to_string(), |x| {
+            format!(
+                "{:.3} / {:.3} m, {:.2}°",
+                x.rmse_m, x.max_m, x.max_rotation_deg
+            )
+        })
+    };
+    println!(
+        "{} keyframes onto {} map keyframes: {:?}",
+        r.session_keyframes, r.map_keyframes, r.state
+    );
+    if let Some(why) = &r.reason {
+        println!("reason        {why}");
+    }
+    println!(
+        "before        {} (rigidly aligned; RMSE / max, worst rotation)",
+        ate(Some(r.before_aligned))
+    );
+    println!("after, map    {}", ate(r.after_map_frame));
+    println!("after, fit    {}", ate(r.after_aligned));
+    println!(
+        "closures      inter {} kept, {} rejected; intra {} kept, {} rejected; {} kept are false",
+        r.closures_inter_kept,
+        r.closures_inter_rejected,
+        r.closures_intra_kept,
+        r.closures_intra_rejected,
+        r.closures_false_kept
+    );
+    println!(
+        "anchoring     {:.1} s ({:.1} keyframes/s)",
+        r.anchor_seconds, r.keyframes_per_second
+    );
+    if r.held_out > 0 {
+        println!(
+            "held out      {} scans, {:.1} % within 1° and 0.3 m",
+            r.held_out,
+            100.0 * r.held_out_accurate
+        );
+    }
+    Ok(())
 }
 
 fn eval_cross_session(a: CrossSessionArgs, progress: bool) -> Result<()> {

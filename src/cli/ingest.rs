@@ -27,10 +27,21 @@ pub struct IngestArgs {
     /// The bag's PointCloud2 topic (its only one if not given).
     #[arg(long)]
     pub topic: Option<String>,
-    /// The poses of a bag's scans from a TUM file, or a KITTI file with
-    /// its times (`--times`, or `times.txt` beside it).
+    /// The poses of the scans: for a folder, a KITTI or TUM file in the
+    /// LiDAR frame, one pose a scan, instead of its `poses.txt` (a drive's
+    /// odometry, say); for a bag, a TUM file, or a KITTI file with its
+    /// times (`--times`, or `times.txt` beside it).
     #[arg(long, conflicts_with = "pose_topic")]
     pub poses: Option<PathBuf>,
+    /// The frame of the poses: `map` (the default: already in the map
+    /// frame) or `odometry` (the drive's own, which the server anchors
+    /// into the map frame when the upload completes).
+    #[arg(long, default_value = "map")]
+    pub frame: String,
+    /// Wait for an odometry session's anchoring and print its result
+    /// (with --json, in the report's `anchor`).
+    #[arg(long)]
+    pub wait: bool,
     /// A KITTI pose file's times, one a line.
     #[arg(long, requires = "poses")]
     pub times: Option<PathBuf>,
@@ -93,7 +104,7 @@ impl IngestArgs {
         if !is_bag(&self.dataset) {
             let bag_only = [
                 ("--topic", self.topic.is_some()),
-                ("--poses", self.poses.is_some()),
+                ("--times", self.times.is_some()),
                 ("--pose-topic", self.pose_topic.is_some()),
                 ("--frames", self.frames.is_some()),
                 ("--extrinsic", self.extrinsic.is_some()),
@@ -110,6 +121,7 @@ impl IngestArgs {
                 seq: self.seq.clone(),
                 stride: self.stride,
                 every: self.every,
+                poses: self.poses.clone(),
             });
         }
         if self.stride != 1 || self.seq.is_some() {
@@ -157,6 +169,8 @@ pub fn ingest(a: IngestArgs, tty: bool) -> Result<()> {
         sensor: &a.sensor,
         descriptor: a.descriptor,
         remote: &remote,
+        frame: crate::store::Frame::parse(&a.frame)?,
+        wait: a.wait,
         progress: tty && !a.json,
         json: a.json,
     })

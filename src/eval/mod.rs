@@ -6,6 +6,7 @@
 //! - [`cross_session`]: the server's own path, one session's scans
 //!   relocalized in a map made of another.
 
+pub mod anchoring;
 pub mod cross_session;
 pub mod metrics;
 pub mod place_recognition;

@@ -524,6 +524,31 @@ impl Relocalizer {
         out.sort_by(|a, b| b.confidence.total_cmp(&a.confidence));
         out
     }
+    /// Steps 6–7 alone, for a pose already roughly known (a loop
+    /// closure's candidate, seeded by the global descriptor's coarse pose):
+    /// ICP of the query onto one keyframe from `initial` (query frame →
+    /// keyframe frame), and its confidence. A fraction of a relocalization's
+    /// cost, and enough where the descriptor has the heading.
+    pub fn refine_from(
+        &self,
+        query: &PreparedScan,
+        keyframe: &PreparedScan,
+        initial: Pose,
+    ) -> Alignment {
+        let source = icp_source(query, self.config.icp_source);
+        let icp = keyframe.icp.align(&source, initial, &self.config.icp);
+        let inlier = self.config.icp.inlier_distance as f64;
+        Alignment {
+            candidate: 0,
+            pose: icp.pose,
+            uot_pose: initial,
+            fitness: icp.fitness,
+            rmse: icp.rmse,
+            correspondences: 0.0,
+            confidence: confidence(icp.fitness, icp.rmse, inlier),
+            refined: true,
+        }
+    }
 }
 
 /// ICP's source: at most `max` of the query's voxels, evenly strided

@@ -33,6 +33,7 @@ impl App {
             &config.service,
         )?);
         service.follow();
+        service.start_anchoring()?;
         tracing::info!(
             store = %service.store_health().backend,
             keyframes = service.opened.1,
@@ -135,12 +136,13 @@ impl App {
         self: &Arc<Self>,
         map: String,
         source: String,
+        frame: crate::store::Frame,
         mut keyframes: impl futures_util::Stream<Item = std::result::Result<UploadItem, E>> + Unpin,
     ) -> std::result::Result<UploadSummary, E> {
         use futures_util::StreamExt;
         let s = self.service.clone();
         let mut upload = self
-            .run_queued(move || s.start_upload(&map, &source))
+            .run_queued(move || s.start_upload_in(&map, &source, frame))
             .await?;
         let limit = self.config.upload_concurrency.max(1);
         let mut running: JoinSet<Result<()>> = JoinSet::new();

@@ -14,6 +14,7 @@ use crate::error::{Error, Result};
 use crate::io::Format;
 use crate::pose::Pose;
 use crate::service::{self, Paging, Prior, Relocalization, ScanBytes};
+use crate::store::Frame;
 
 /// The generated messages, server and client.
 pub mod pb {
@@ -34,6 +35,7 @@ pub fn status_of(e: &Error) -> Status {
         }
         Error::NotFound(_) => Code::NotFound,
         Error::AlreadyExists(_) => Code::AlreadyExists,
+        Error::Conflict(_) => Code::FailedPrecondition,
         Error::Exhausted(_) | Error::StorageFull(_) => Code::ResourceExhausted,
         Error::Unavailable(_) => Code::Unavailable,
         Error::DeadlineExceeded(_) => Code::DeadlineExceeded,
@@ -126,6 +128,10 @@ fn pb_map(m: service::MapSummary) -> pb::Map {
 }
 
 fn pb_session(map: &str, s: service::Session) -> pb::Session {
+    let frame = match s.frame {
+        Frame::Map => pb::Frame::Map,
+        Frame::Odometry => pb::Frame::Odometry,
+    };
     pb::Session {
         id: s.id,
         map: map.to_string(),
@@ -133,6 +139,31 @@ fn pb_session(map: &str, s: service::Session) -> pb::Session {
         created: s.created,
         keyframes: s.keyframes,
         complete: s.complete,
+        frame: frame as i32,
+        anchor: s.anchor.map(|a| pb::Anchor {
+            state: serde_json::to_value(a.state)
+                .ok()
+                .and_then(|v| v.as_str().map(str::to_string))
+                .unwrap_or_default(),
+            loop_closures: a.loop_closures,
+            inter_session: a.inter_session,
+            intra_session: a.intra_session,
+            map_from_session: a.map_from_session.map(|m| pb::Pose { m: m.to_vec() }),
+            reason: a.reason.unwrap_or_default(),
+            seconds: a.seconds,
+            runs: a.runs,
+        }),
+    }
+}
+
+/// A start message's frame, or INVALID_ARGUMENT naming the allowed ones.
+fn frame_of(frame: i32) -> Result<Frame> {
+    match pb::Frame::try_from(frame) {
+        Ok(pb::Frame::Map) => Ok(Frame::Map),
+        Ok(pb::Frame::Odometry) => Ok(Frame::Odometry),
+        Err(_) => Err(Error::InvalidArgument(format!(
+            "frame {frame}: one of FRAME_MAP (0), FRAME_ODOMETRY (1)"
+        ))),
     }
 }
 
@@ -261,6 +292,66 @@ impl Placemap for GrpcService {
                     .items
                     .into_iter()
                     .map(|s| pb_session(&r.map, s))
+                    .collect(),
+                next_cursor: page.next_cursor.unwrap_or_default(),
+            })
+        })
+        .await
+    }
+
+    async fn get_session(
+        &self,
+        r: Request<pb::GetSessionRequest>,
+    ) -> std::result::Result<Response<pb::Session>, Status> {
+        let r = r.into_inner();
+        self.observed("GetSession", async {
+            let s = self.app.service.clone();
+            let map = r.map.clone();
+            let found = self.blocking(move || s.session(&map, r.id)).await?;
+            Ok(pb_session(&r.map, found.into()))
+        })
+        .await
+    }
+
+    async fn anchor_session(
+        &self,
+        r: Request<pb::AnchorSessionRequest>,
+    ) -> std::result::Result<Response<pb::Session>, Status> {
+        let r = r.into_inner();
+        self.observed("AnchorSession", async {
+            let s = self.app.service.clone();
+            let map = r.map.clone();
+            let queued = self.blocking(move || s.request_anchor(&map, r.id)).await?;
+            Ok(pb_session(&r.map, queued.into()))
+        })
+        .await
+    }
+
+    async fn list_loop_closures(
+        &self,
+        r: Request<pb::ListLoopClosuresRequest>,
+    ) -> std::result::Result<Response<pb::ListLoopClosuresResponse>, Status> {
+        let r = r.into_inner();
+        self.observed("ListLoopClosures", async {
+            let s = self.app.service.clone();
+            let session = (r.session != 0).then_some(r.session);
+            let page = self
+                .blocking(move || s.loop_closures(&r.map, session, &paging(r.limit, &r.cursor)))
+                .await?;
+            Ok(pb::ListLoopClosuresResponse {
+                loop_closures: page
+                    .items
+                    .into_iter()
+                    .map(|c| pb::LoopClosure {
+                        from: c.from,
+                        to: c.to,
+                        kind: c.kind,
+                        relative: Some(pb::Pose {
+                            m: c.relative.to_vec(),
+                        }),
+                        confidence: c.confidence,
+                        kept: c.kept,
+                    })
                     .collect(),
                 next_cursor: page.next_cursor.unwrap_or_default(),
             })
@@ -438,9 +529,10 @@ impl GrpcService {
             };
             keyframe_upload(kf, n).map_err(Status::from)
         });
+        let frame = frame_of(start.frame)?;
         let done = self
             .app
-            .upload(start.map, start.source, Box::pin(keyframes))
+            .upload(start.map, start.source, frame, Box::pin(keyframes))
             .await?;
         Ok(pb::UploadSummary {
             session: Some(pb_session(&done.map, done.session)),

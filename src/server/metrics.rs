@@ -301,5 +301,61 @@ fn scrape(service: &MapService) -> Registry {
             lag_ms as f64 / 1e3,
         );
     }
+    anchoring(&mut r, service);
     r
+}
+
+/// Anchoring's metrics: its queue, each run's seconds, the closures found.
+fn anchoring(r: &mut Registry, service: &MapService) {
+    use std::sync::atomic::Ordering;
+    let stats = &service.anchor_stats;
+    r.register(
+        "placemap_anchor_queue",
+        "Odometry sessions waiting to be anchored (at the worker's last look)",
+        ConstGauge::new(stats.queued.load(Ordering::Relaxed) as u64),
+    );
+    // re-observed each scrape from every run's seconds (8 bytes a run):
+    // the service keeps no Prometheus types
+    let seconds = Histogram::new(ANCHOR_SECONDS);
+    for s in stats
+        .seconds
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .iter()
+    {
+        seconds.observe(*s);
+    }
+    r.register(
+        "placemap_anchor_seconds",
+        "How long each anchoring run took",
+        seconds,
+    );
+    let closures = Family::<Closures, Counter>::default();
+    for (slot, kind, kept) in [
+        (0, "inter", "true"),
+        (1, "inter", "false"),
+        (2, "intra", "true"),
+        (3, "intra", "false"),
+    ] {
+        closures
+            .get_or_create(&Closures {
+                kind: kind.into(),
+                kept: kept.into(),
+            })
+            .inc_by(stats.closures[slot].load(Ordering::Relaxed));
+    }
+    r.register(
+        "placemap_loop_closures",
+        "Loop closures anchoring verified, by kind (inter-session or intra) and whether kept",
+        closures,
+    );
+}
+
+/// Anchoring runs' buckets (seconds): a short session to a city drive.
+const ANCHOR_SECONDS: [f64; 10] = [0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 180.0, 600.0, 1800.0];
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct Closures {
+    kind: String,
+    kept: String,
 }

@@ -52,7 +52,7 @@ pub fn status_of(e: &Error) -> StatusCode {
         Error::InvalidArgument(_) | Error::Malformed { .. } => StatusCode::BAD_REQUEST,
         Error::Unsupported { .. } => StatusCode::UNSUPPORTED_MEDIA_TYPE,
         Error::NotFound(_) => StatusCode::NOT_FOUND,
-        Error::AlreadyExists(_) => StatusCode::CONFLICT,
+        Error::AlreadyExists(_) | Error::Conflict(_) => StatusCode::CONFLICT,
         Error::Exhausted(_) => StatusCode::TOO_MANY_REQUESTS,
         Error::StorageFull(_) => StatusCode::INSUFFICIENT_STORAGE,
         Error::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
@@ -183,6 +183,23 @@ pub struct NewMap {
 pub struct NewSession {
     #[serde(default)]
     source: String,
+    /// `map` (the poses are in the map frame, the default) or `odometry`
+    /// (the drive's own frame: anchored when the session completes).
+    frame: Option<String>,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct LoopClosuresPage {
+    loop_closures: Vec<crate::service::LoopClosure>,
+    next_cursor: Option<String>,
+}
+
+/// The loop-closure listing's parameters.
+#[derive(Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct ClosuresOf {
+    /// Only this session's (every odometry session's when absent).
+    session: Option<u64>,
 }
 
 #[derive(Serialize, ToSchema)]
@@ -286,6 +303,9 @@ pub struct Verify {
         delete_map,
         create_session,
         list_sessions,
+        get_session,
+        anchor_session,
+        list_loop_closures,
         add_keyframe,
         list_keyframes,
         complete_session,
@@ -319,6 +339,12 @@ pub fn router(app: AppState) -> Router {
             "/v1/maps/{map}/sessions",
             post(create_session).get(list_sessions),
         )
+        .route("/v1/maps/{map}/sessions/{session}", get(get_session))
+        .route(
+            "/v1/maps/{map}/sessions/{session}/anchor",
+            post(anchor_session),
+        )
+        .route("/v1/maps/{map}/loop-closures", get(list_loop_closures))
         .route(
             "/v1/maps/{map}/sessions/{session}/keyframes",
             post(add_keyframe).get(list_keyframes),
@@ -504,8 +530,9 @@ async fn create_session(
     } else {
         serde_json::from_slice(&body).map_err(|e| bad(format!("session body: {e}")))?
     };
+    let frame = crate::store::Frame::named(new.frame.as_deref())?;
     let s = app.service.clone();
-    let session = blocking(&app, move || s.start_session(&map, &new.source)).await?;
+    let session = blocking(&app, move || s.start_session_in(&map, &new.source, frame)).await?;
     Ok((
         StatusCode::CREATED,
         Json(SessionCreated {
@@ -513,6 +540,53 @@ async fn create_session(
         }),
     )
         .into_response())
+}
+
+/// One session: its frame and, for an odometry session, its anchoring.
+#[utoipa::path(get, path = "/v1/maps/{map}/sessions/{session}", params(("map" = String, Path, description = "map name"), ("session" = u64, Path, description = "session id")),
+    responses((status = 200, body = Session), (status = 404, body = ProblemDoc, content_type = "application/problem+json")))]
+async fn get_session(
+    State(app): State<AppState>,
+    UrlPath((map, session)): UrlPath<(String, u64)>,
+) -> Reply {
+    let s = app.service.clone();
+    let found = blocking(&app, move || s.session(&map, session)).await?;
+    Ok(Json(Session::from(found)).into_response())
+}
+
+/// Anchors an unanchored (or failed) odometry session again, in the
+/// background: answered at once with the session, its anchor pending.
+#[utoipa::path(post, path = "/v1/maps/{map}/sessions/{session}/anchor", params(("map" = String, Path, description = "map name"), ("session" = u64, Path, description = "session id")),
+    responses((status = 202, body = Session), (status = 404, body = ProblemDoc, content_type = "application/problem+json"),
+              (status = 409, body = ProblemDoc, content_type = "application/problem+json", description = "a map-frame session, one still uploading, one anchored already, or one being anchored")))]
+async fn anchor_session(
+    State(app): State<AppState>,
+    UrlPath((map, session)): UrlPath<(String, u64)>,
+) -> Reply {
+    let s = app.service.clone();
+    let queued = blocking(&app, move || s.request_anchor(&map, session)).await?;
+    Ok((StatusCode::ACCEPTED, Json(Session::from(queued))).into_response())
+}
+
+/// The loop closures anchoring found, kept or not, by session.
+#[utoipa::path(get, path = "/v1/maps/{map}/loop-closures", params(("map" = String, Path, description = "map name"), ClosuresOf, Paging),
+    responses((status = 200, body = LoopClosuresPage), (status = 404, body = ProblemDoc, content_type = "application/problem+json")))]
+async fn list_loop_closures(
+    State(app): State<AppState>,
+    UrlPath(map): UrlPath<String>,
+    Query(of): Query<ClosuresOf>,
+    Query(p): Query<Paging>,
+) -> Reply {
+    let s = app.service.clone();
+    let page = blocking(&app, move || {
+        s.loop_closures(&map, of.session, &p.request())
+    })
+    .await?;
+    Ok(Json(LoopClosuresPage {
+        loop_closures: page.items,
+        next_cursor: page.next_cursor,
+    })
+    .into_response())
 }
 
 #[utoipa::path(get, path = "/v1/maps/{map}/sessions", params(("map" = String, Path, description = "map name"), Paging),

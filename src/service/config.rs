@@ -30,6 +30,9 @@ pub struct ServiceConfig {
     /// replica groups over one database can split maps by region, each
     /// holding only its own indexes. Empty serves every map.
     pub maps: Vec<String>,
+    /// Anchoring of sessions uploaded in their own odometry frame.
+    #[schema(inline)]
+    pub anchor: crate::anchor::AnchorConfig,
 }
 
 impl Default for ServiceConfig {
@@ -42,6 +45,7 @@ impl Default for ServiceConfig {
             model: None,
             retrieval: Retrieval::default(),
             maps: Vec::new(),
+            anchor: crate::anchor::AnchorConfig::default(),
         }
     }
 }

@@ -124,7 +124,7 @@ impl MapEntry {
         model: Option<&Arc<LearnedModel>>,
     ) -> Result<MapEntry> {
         let complete: HashSet<u64> = (store.sessions(record.id)?.into_iter())
-            .filter(|s| s.complete)
+            .filter(|s| s.indexable())
             .map(|s| s.id)
             .collect();
         let entry = MapEntry::new(record, base, model)?;
@@ -148,6 +148,10 @@ impl MapEntry {
     /// once, and the process kept it.
     pub(super) fn index_session(&self, store: &dyn Store, session: u64) -> Result<()> {
         let _one = self.completing.lock().unwrap_or_else(|e| e.into_inner());
+        // an odometry session waits for its anchoring
+        if !store.session(self.record.id, session)?.indexable() {
+            return Ok(());
+        }
         let placed = store.session_placed(self.record.id, session)?;
         {
             let mut index = write(&self.index);

@@ -100,10 +100,18 @@ impl MapService {
                 drop(maps);
                 self.store.evict_map(change.map);
             }
-            (ChangeKind::SessionCompleted(session), Some(entry)) => {
+            (
+                ChangeKind::SessionCompleted(session) | ChangeKind::SessionAnchored(session),
+                Some(entry),
+            ) => {
                 entry.index_session(self.store.as_ref(), session)?;
             }
-            (ChangeKind::MapCreated | ChangeKind::SessionCompleted(_), None) => {
+            (
+                ChangeKind::MapCreated
+                | ChangeKind::SessionCompleted(_)
+                | ChangeKind::SessionAnchored(_),
+                None,
+            ) => {
                 let record = match self.store.map(&change.map_name) {
                     Ok(r) if r.id == change.map => r,
                     // gone again, or made again: a later change says so

@@ -18,7 +18,7 @@ use std::time::Instant;
 use crate::cloud::PointCloud;
 use crate::error::{Error, Result};
 use crate::pose::Pose;
-use crate::store::{KeyframeMeta, SessionRecord};
+use crate::store::{Frame, KeyframeMeta, SessionRecord};
 
 use super::scan::{Need, ScanBytes};
 use super::{KeyframeAdded, MapService, UploadSummary};
@@ -36,6 +36,12 @@ impl KeyframeSlot {
 
 impl MapService {
     pub fn start_session(&self, map: &str, source: &str) -> Result<SessionRecord> {
+        self.start_session_in(map, source, Frame::Map)
+    }
+
+    /// A new session whose poses come in `frame`: the map's, or the
+    /// drive's own odometry (anchored when it completes).
+    pub fn start_session_in(&self, map: &str, source: &str, frame: Frame) -> Result<SessionRecord> {
         let id = self.entry(map)?.record.id;
         let n = self.store.sessions(id)?.len();
         if n >= self.max_sessions {
@@ -43,7 +49,7 @@ impl MapService {
                 "map {map:?} has {n} sessions, the most allowed (service.max_sessions)"
             )));
         }
-        self.store.create_session(id, source)
+        self.store.create_session(id, source, frame)
     }
 
     /// The next keyframe id, in the order asked for.
@@ -125,16 +131,36 @@ impl MapService {
     /// session is marked in the store's transaction (a racing add either
     /// lands before it, counted and indexed, or is refused); the inserts
     /// hold the map's own lock briefly, and a tree rebuild holds none.
+    ///
+    /// An odometry session's increments are checked first (a broken pose
+    /// file is refused, naming the keyframe); it is then left `pending`
+    /// for the anchoring worker, which indexes it once anchored.
     pub fn complete_session(&self, map: &str, session: u64) -> Result<SessionRecord> {
         let entry = self.entry(map)?;
+        let before = self.store.session(entry.record.id, session)?;
+        super::anchor::check_upload(self.store.as_ref(), entry.record.id, &before, &self.anchor)?;
         let s = self.store.complete_session(entry.record.id, session)?;
-        entry.index_session(self.store.as_ref(), session)?;
+        if s.indexable() {
+            entry.index_session(self.store.as_ref(), session)?;
+        } else {
+            self.anchor_bell.ring();
+        }
         Ok(s)
     }
 
     /// Opens an upload stream: a new session on `map`.
     pub fn start_upload(self: &Arc<Self>, map: &str, source: &str) -> Result<Upload> {
-        let session = self.start_session(map, source)?;
+        self.start_upload_in(map, source, Frame::Map)
+    }
+
+    /// As [`MapService::start_upload`], its poses in `frame`.
+    pub fn start_upload_in(
+        self: &Arc<Self>,
+        map: &str,
+        source: &str,
+        frame: Frame,
+    ) -> Result<Upload> {
+        let session = self.start_session_in(map, source, frame)?;
         Ok(Upload {
             service: self.clone(),
             map: map.to_string(),

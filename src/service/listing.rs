@@ -3,14 +3,15 @@
 //! query log, and the store's health. Nothing here prepares a scan, so
 //! none of it needs the map's model.
 
-use crate::error::Result;
-use crate::store::{SessionRecord, StoreHealth};
+use crate::error::{Error, Result};
+use crate::store::{AnchorState, LoopClosureRecord, PlacedRecord, SessionRecord, StoreHealth};
 
 use super::entry::read;
 use super::places::MapIndex;
 use super::tracks::{self, MapTracks};
 use super::{
-    KeyframeEntry, KeyframeSummary, MapService, MapSummary, Page, Paging, QueryRecord, Session,
+    KeyframeEntry, KeyframeSummary, LoopClosure, MapService, MapSummary, Page, Paging, QueryRecord,
+    Session,
 };
 
 impl MapService {
@@ -121,7 +122,11 @@ impl MapService {
         let (limit, after) = (paging.limit()?, paging.cursor_id()?);
         let entry = self.entry(map)?;
         let map_id = entry.record.id;
-        self.store.session(map_id, session)?;
+        let s = self.store.session(map_id, session)?;
+        let in_map_frame = s
+            .anchor
+            .as_ref()
+            .is_none_or(|a| a.state == AnchorState::Anchored);
         let ids = self.store.session_keyframes(map_id, session)?;
         let rest = ids.into_iter().filter(|&id| after.is_none_or(|a| id > a));
         Page::cut(rest, limit, |id| id.to_string()).try_map(|id| {
@@ -138,8 +143,63 @@ impl MapService {
                 digest,
                 verified,
                 indexed: read(&entry.index).contains(id),
+                pose: in_map_frame.then_some(kf.pose),
+                odometry_pose: kf.odometry,
             })
         })
+    }
+
+    /// One session, with its frame and anchoring.
+    pub fn session(&self, map: &str, session: u64) -> Result<SessionRecord> {
+        self.store.session(self.entry(map)?.record.id, session)
+    }
+
+    /// A session's placed keyframes (poses, odometry poses, times), in
+    /// order: what evaluation reads back after anchoring.
+    pub fn session_placed(&self, map: &str, session: u64) -> Result<Vec<PlacedRecord>> {
+        let id = self.entry(map)?.record.id;
+        self.store.session(id, session)?;
+        self.store.session_placed(id, session)
+    }
+
+    /// A page of the loop closures anchoring found, of one session or of
+    /// every session of the map, ordered by (session, from, to), after
+    /// `cursor` (`SESSION:FROM:TO` of the last item).
+    pub fn loop_closures(
+        &self,
+        map: &str,
+        session: Option<u64>,
+        paging: &Paging,
+    ) -> Result<Page<LoopClosure>> {
+        let limit = paging.limit()?;
+        let id = self.entry(map)?.record.id;
+        let sessions: Vec<u64> = match session {
+            Some(s) => vec![self.store.session(id, s)?.id],
+            None => (self.store.sessions(id)?.into_iter())
+                .filter(|s| s.anchor.is_some())
+                .map(|s| s.id)
+                .collect(),
+        };
+        let after = match paging.cursor.as_deref() {
+            None => None,
+            Some(c) => Some(parse_closure_cursor(c)?),
+        };
+        let mut all: Vec<(u64, LoopClosureRecord)> = Vec::new();
+        for s in sessions {
+            if after.is_some_and(|(a, _, _)| s < a) {
+                continue;
+            }
+            let mut cs = self.store.loop_closures(id, s)?.0;
+            cs.sort_by_key(|c| (c.from, c.to));
+            all.extend(cs.into_iter().map(|c| (s, c)));
+        }
+        let rest = all
+            .into_iter()
+            .filter(|(s, c)| after.is_none_or(|a| (*s, c.from, c.to) > a));
+        Ok(
+            Page::cut(rest, limit, |(s, c)| format!("{s}:{}:{}", c.from, c.to))
+                .map(|(_, c)| LoopClosure::from(c)),
+        )
     }
 
     /// Every session's keyframe positions, at most `max_points` in all
@@ -177,5 +237,15 @@ impl MapService {
         let (limit, before) = (paging.limit()?, paging.cursor_id()?);
         let items = self.store.queries(before, limit + 1)?;
         Ok(Page::cut(items, limit, |q| q.seq.to_string()).map(QueryRecord::from))
+    }
+}
+
+/// A loop-closure listing's cursor: `SESSION:FROM:TO`.
+fn parse_closure_cursor(c: &str) -> Result<(u64, u64, u64)> {
+    let bad = || Error::InvalidArgument(format!("cursor {c:?}: not one this listing gave"));
+    let mut parts = c.split(':').map(|p| p.parse::<u64>().map_err(|_| bad()));
+    match (parts.next(), parts.next(), parts.next(), parts.next()) {
+        (Some(a), Some(b), Some(d), None) => Ok((a?, b?, d?)),
+        _ => Err(bad()),
     }
 }

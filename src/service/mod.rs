@@ -11,6 +11,8 @@
 //! - [`relocalize`]: the pose in the map frame, a batch at a time;
 //! - [`listing`]: what dashboards read (maps, sessions, keyframes, tracks,
 //!   the query log);
+//! - [`anchor`]: an odometry-frame session put into the map frame by its
+//!   loop closures and a pose graph, in the background;
 //! - [`follow`]: a replica keeping up with a shared store;
 //! - this file: the registry of maps and the state they share.
 //!
@@ -25,6 +27,7 @@
 //! keyframes enter its index only when their session completes, so a
 //! broken upload is never half-indexed.
 
+pub mod anchor;
 pub mod config;
 mod entry;
 pub mod follow;
@@ -58,8 +61,9 @@ pub use relocalize::{PRIOR_RADIUS, Prior, Relocalization};
 pub use scan::ScanBytes;
 pub use tracks::{MAX_TRACK_POINTS, MapTracks, TRACK_POINTS, Track};
 pub use views::{
-    Alternative, Candidate, KeyframeAdded, KeyframeEntry, KeyframeSummary, MAX_PAGE, MapSummary,
-    Page, Paging, QueryRecord, Relocalized, Session, TimingsMs, UploadSummary,
+    Alternative, Anchor, Candidate, KeyframeAdded, KeyframeEntry, KeyframeSummary, LoopClosure,
+    MAX_PAGE, MapSummary, Page, Paging, QueryRecord, Relocalized, Session, TimingsMs,
+    UploadSummary,
 };
 
 use entry::{MapEntry, read};
@@ -94,6 +98,10 @@ pub struct MapService {
     retrieval: Retrieval,
     max_points: usize,
     max_sessions: usize,
+    /// Anchoring's settings, its worker's bell and what it has done.
+    anchor: crate::anchor::AnchorConfig,
+    anchor_bell: Arc<anchor::Bell>,
+    pub anchor_stats: anchor::AnchorStats,
     /// How long the index rebuild at open took (ms), and over how many.
     pub opened: (f64, usize),
 }
@@ -160,6 +168,9 @@ impl MapService {
             retrieval: config.retrieval,
             max_points: config.max_points,
             max_sessions: config.max_sessions,
+            anchor: config.anchor.clone(),
+            anchor_bell: Arc::new(anchor::Bell::default()),
+            anchor_stats: anchor::AnchorStats::default(),
             opened: (0.0, 0),
         };
         let mut maps = HashMap::new();

@@ -225,14 +225,37 @@ impl MapIndex {
             }
         });
         let exclude = far.as_ref().map(|f| f as &(dyn Fn(u64) -> bool + Sync));
+        self.query_with(key, k, exclude, exclude.is_some())
+    }
+
+    /// As [`MapIndex::query`], leaving out the ids `exclude` says, through
+    /// the tree (a session's own keyframes near in time, for its loop
+    /// closures: most of them are allowed, so a search of everything
+    /// would be wasted).
+    pub fn query_excluding(
+        &self,
+        key: QueryKey,
+        k: usize,
+        exclude: &(dyn Fn(u64) -> bool + Sync),
+    ) -> Result<Vec<Neighbour>> {
+        self.query_with(key, k, Some(exclude), false)
+    }
+
+    fn query_with(
+        &self,
+        key: QueryKey,
+        k: usize,
+        exclude: Option<&(dyn Fn(u64) -> bool + Sync)>,
+        brute_force: bool,
+    ) -> Result<Vec<Neighbour>> {
         match (&self.places, key) {
             (Places::ScanContext(i), QueryKey::Handcrafted(Handcrafted::ScanContext(d))) => {
                 let wide = (k * SC_CANDIDATES_A_RESULT).max(10);
-                Ok(verified(i, &d, k, (wide, k), exclude))
+                Ok(verified(i, &d, k, (wide, k), exclude, brute_force))
             }
             (Places::Ring(i), QueryKey::Handcrafted(Handcrafted::Ring(d))) => {
                 let knobs = (ring::KEY_CANDIDATES, ring::VERIFIED);
-                Ok(verified(i, &d, k, knobs, exclude))
+                Ok(verified(i, &d, k, knobs, exclude, brute_force))
             }
             (Places::Learned(i), QueryKey::Learned(q)) => Ok(i.query(
                 &LearnedDescriptor(q),
@@ -251,19 +274,37 @@ impl MapIndex {
 
 /// The top-k of a handcrafted index by the verified distance, with their
 /// coarse poses: `candidates` from the key, re-ranked by the exact
-/// distance, the best `verify` of those verified. Exhaustive when
-/// `exclude` is set (a prior's radius leaves few).
+/// distance, the best `verify` of those verified; or every allowed entry
+/// ranked (`brute_force`: a prior's radius leaves few).
 fn verified<G: DescriptorMetric, const K: usize>(
     index: &PlaceIndex<G, K>,
     query: &G::Descriptor,
     k: usize,
     (candidates, verify): (usize, usize),
     exclude: Option<&(dyn Fn(u64) -> bool + Sync)>,
+    brute_force: bool,
 ) -> Vec<Neighbour> {
     let opts = QueryOptions {
         k,
         candidates: candidates.max(k),
         exclude,
     };
-    index.query_verified(query, opts, exclude.is_some(), verify.max(k))
+    index.query_verified(query, opts, brute_force, verify.max(k))
+}
+
+impl QueryKey {
+    /// What a stored keyframe is looked up by, as a map of `params`
+    /// indexes it (`learned`: by its model's descriptor): the query key
+    /// of a keyframe that closes a loop.
+    pub fn of_placed(params: &MapParams, learned: bool, kf: &PlacedRecord) -> Result<QueryKey> {
+        if learned {
+            return Ok(QueryKey::Learned(kf.global.clone()));
+        }
+        Ok(QueryKey::Handcrafted(match &params.descriptor {
+            DescriptorParams::ScanContext(_) => Handcrafted::ScanContext(kf.descriptor.clone()),
+            DescriptorParams::Ring(_) => Handcrafted::Ring(kf.ring.clone().ok_or_else(|| {
+                Error::Store(format!("keyframe {} of a RING map has no RING", kf.id))
+            })?),
+        }))
+    }
 }

@@ -7,7 +7,9 @@ use serde::Serialize;
 
 use crate::descriptor::CoarsePose;
 use crate::error::{Error, Result};
-use crate::store::{QueryLogEntry, SessionRecord};
+use crate::store::{
+    AnchorRecord, AnchorState, Frame, LoopClosureRecord, QueryLogEntry, SessionRecord,
+};
 
 use super::params::MapParams;
 
@@ -128,6 +130,12 @@ pub struct KeyframeEntry {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub verified: Option<bool>,
     pub indexed: bool,
+    /// The map-frame pose, KITTI's 12 numbers: the optimized one for an
+    /// anchored odometry session; null before it is anchored.
+    pub pose: Option<[f64; 12]>,
+    /// The pose as uploaded, for odometry sessions only.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub odometry_pose: Option<[f64; 12]>,
 }
 
 /// A map and its size.
@@ -156,6 +164,44 @@ pub struct Session {
     /// Set when the upload said it was done. Keyframes of an incomplete
     /// session are stored but not indexed.
     pub complete: bool,
+    /// The frame its poses were uploaded in.
+    pub frame: Frame,
+    /// An odometry session's anchoring; null for a map-frame session.
+    pub anchor: Option<Anchor>,
+}
+
+/// Where an odometry session's anchoring stands.
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct Anchor {
+    pub state: AnchorState,
+    /// Closures kept: to the map, to the session's own keyframes, and both.
+    pub loop_closures: u32,
+    pub inter_session: u32,
+    pub intra_session: u32,
+    /// The session frame in the map frame (KITTI's 12 numbers: the rigid
+    /// fit of its odometry onto its optimized poses), once anchored.
+    pub map_from_session: Option<[f64; 12]>,
+    /// Why it is unanchored or failed.
+    pub reason: Option<String>,
+    /// The last run's duration.
+    pub seconds: f64,
+    /// Runs started.
+    pub runs: u32,
+}
+
+impl From<AnchorRecord> for Anchor {
+    fn from(a: AnchorRecord) -> Anchor {
+        Anchor {
+            state: a.state,
+            loop_closures: a.inter_session + a.intra_session,
+            inter_session: a.inter_session,
+            intra_session: a.intra_session,
+            map_from_session: a.map_from_session,
+            reason: a.reason,
+            seconds: a.seconds,
+            runs: a.runs,
+        }
+    }
 }
 
 impl From<SessionRecord> for Session {
@@ -163,10 +209,40 @@ impl From<SessionRecord> for Session {
         Session {
             id: s.id,
             map: s.map,
+            frame: s.frame(),
             source: s.source,
             created: s.created,
             keyframes: s.keyframes,
             complete: s.complete,
+            anchor: s.anchor.map(Anchor::from),
+        }
+    }
+}
+
+/// One loop closure an anchoring found.
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct LoopClosure {
+    /// The session's keyframe, and the keyframe it was registered onto.
+    pub from: u64,
+    pub to: u64,
+    /// `inter` (to the map) or `intra` (the session's own loop).
+    pub kind: String,
+    /// `from`'s frame → `to`'s frame, KITTI's 12 numbers.
+    pub relative: [f64; 12],
+    pub confidence: f64,
+    /// Whether the consensus and the pose graph kept it.
+    pub kept: bool,
+}
+
+impl From<LoopClosureRecord> for LoopClosure {
+    fn from(c: LoopClosureRecord) -> LoopClosure {
+        LoopClosure {
+            from: c.from,
+            to: c.to,
+            kind: if c.inter_session { "inter" } else { "intra" }.into(),
+            relative: c.relative,
+            confidence: c.confidence,
+            kept: c.kept,
         }
     }
 }

@@ -10,6 +10,7 @@
 //! - [`sensor`]: beam layouts and noise;
 //! - this module: one scan, and a whole dataset on disk.
 
+pub mod drift;
 pub mod noise;
 pub mod raycast;
 pub mod sensor;
@@ -21,7 +22,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use rayon::prelude::*;
 
 use crate::cloud::PointCloud;
-use crate::dataset::write_times;
+use crate::dataset::{ODOMETRY_FILE, write_times};
 use crate::error::{Error, Result};
 use crate::io::write_kitti_bin;
 use crate::pose::{Pose, Trajectory, read_calib_tr, write_identity_calib};
@@ -314,6 +315,9 @@ pub struct SimulateJob {
     /// Also render a top-down view of the world (±60 m) around the first
     /// frame, turned to its heading, to this PNG.
     pub overview: Option<PathBuf>,
+    /// Also write `odometry.txt`: dead reckoning drifting by this share
+    /// of the distance (percent), with this seed (see [`drift`]).
+    pub odometry_drift: Option<(f64, u64)>,
 }
 
 /// What `simulate` did.
@@ -468,6 +472,20 @@ fn write_session(
         times: Some(selected.iter().map(|&i| traj.time(i)).collect()),
     };
     out.write_kitti(&out_dir.join("poses.txt"))?;
+    let drift = match job.odometry_drift {
+        Some((pct, seed)) => {
+            // each session drifts its own way
+            let odometry = drift::dead_reckoning(&out.poses, pct, seed ^ session.frame_offset);
+            let (metres, share) = drift::end_drift(&out.poses, &odometry);
+            Trajectory {
+                poses: odometry,
+                times: out.times.clone(),
+            }
+            .write_kitti(&out_dir.join(ODOMETRY_FILE))?;
+            serde_json::json!({"percent": pct, "seed": seed, "end_m": metres, "end_share": share})
+        }
+        None => serde_json::Value::Null,
+    };
     write_identity_calib(&out_dir.join("calib.txt"))?;
     write_times(
         &out_dir.join("times.txt"),
@@ -487,6 +505,7 @@ fn write_session(
         "moving_cars": job.moving_cars,
         "time_offset_s": session.time_offset,
         "max_height_adjustment_m": max_lift,
+        "odometry_drift": drift,
         "report": {"frames": selected.len(), "points": points, "scans_s": scans_s},
     });
     write_json(&out_dir.join("sim.json"), &meta)?;

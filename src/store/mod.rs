@@ -29,7 +29,8 @@ pub mod space;
 pub use self::postgres::{PgStore, StoreConfig};
 pub use self::sled::{DEFAULT_CACHE, SledStore, payloads_dir, schema_version};
 pub use records::{
-    KeyframeMeta, KeyframeRecord, MapRecord, PlacedRecord, QueryLogEntry, Record, SessionRecord,
+    AnchorRecord, AnchorState, Frame, KeyframeMeta, KeyframeRecord, LoopClosureRecord,
+    LoopClosures, MapRecord, PlacedRecord, QueryLogEntry, Record, SessionRecord,
 };
 
 pub(crate) use self::sled::POINTER_LEN;
@@ -73,6 +74,9 @@ pub enum ChangeKind {
     MapCreated,
     /// This session's keyframes may now be indexed.
     SessionCompleted(u64),
+    /// This odometry session's optimized poses are written, and its
+    /// keyframes may now be indexed.
+    SessionAnchored(u64),
     MapDeleted,
 }
 
@@ -111,7 +115,9 @@ pub trait Store: Send + Sync {
     /// Deletes a map with its sessions and keyframes.
     fn delete_map(&self, name: &str) -> Result<MapRecord>;
 
-    fn create_session(&self, map: u64, source: &str) -> Result<SessionRecord>;
+    /// A new, open session; an odometry-frame one starts with its anchor
+    /// pending.
+    fn create_session(&self, map: u64, source: &str, frame: Frame) -> Result<SessionRecord>;
     fn session(&self, map: u64, id: u64) -> Result<SessionRecord>;
     /// A map's sessions, oldest first.
     fn sessions(&self, map: u64) -> Result<Vec<SessionRecord>>;
@@ -128,6 +134,37 @@ pub trait Store: Send + Sync {
     /// Marks a session complete (its keyframes may then be indexed), in a
     /// transaction on the session's record like [`Store::add_keyframe`]'s.
     fn complete_session(&self, map: u64, id: u64) -> Result<SessionRecord>;
+
+    /// Sets an odometry session's anchor record (its state as the worker
+    /// moves it), in a transaction on the session's record. A map-frame
+    /// session has none to set: an error.
+    fn set_anchor(&self, map: u64, id: u64, anchor: &AnchorRecord) -> Result<SessionRecord>;
+
+    /// Writes an anchoring's result in one transaction: the session's
+    /// anchor record, its closures, and, when `poses` are given, each
+    /// keyframe's new map-frame pose (its uploaded pose stays as its
+    /// `odometry`). A crash leaves all of it or none; an anchored result
+    /// is a [`ChangeKind::SessionAnchored`] for other replicas.
+    fn finish_anchor(
+        &self,
+        map: u64,
+        id: u64,
+        anchor: &AnchorRecord,
+        poses: &[(u64, [f64; 12])],
+        closures: &LoopClosures,
+    ) -> Result<SessionRecord>;
+
+    /// The closures a session's last anchoring found (none before one).
+    fn loop_closures(&self, map: u64, session: u64) -> Result<LoopClosures>;
+
+    /// Claims the right to anchor `session` among every process on this
+    /// store, for as long as the returned guard lives; None when another
+    /// holds it. A process that dies loses its claims (PostgreSQL: a
+    /// session advisory lock on its own connection). One process alone
+    /// (sled) always gets it: its anchoring worker is the only one.
+    fn claim_anchoring(&self, _session: u64) -> Result<Option<Box<dyn Claim>>> {
+        Ok(Some(Box::new(())))
+    }
 
     /// A keyframe's stored bytes: its session (8 bytes, big-endian) ‖ its
     /// encoded record. Both backends store exactly these, so a digest
@@ -205,6 +242,26 @@ pub trait Store: Send + Sync {
     fn keyframe_digest(&self, map: u64, id: u64) -> Result<String> {
         Ok(digest(&self.keyframe_bytes(map, id)?))
     }
+}
+
+/// A claim on work that only one process may do at a time (see
+/// [`Store::claim_anchoring`]); released when dropped.
+pub trait Claim: Send {}
+
+impl Claim for () {}
+
+/// The placed record a keyframe of `session` is stored with: an odometry
+/// session's keyframe keeps its uploaded pose as its `odometry` as well.
+pub fn placed_for(
+    kf: &KeyframeRecord,
+    session: &SessionRecord,
+    digest: Option<String>,
+) -> PlacedRecord {
+    let mut placed = kf.placed(digest);
+    if session.frame() == Frame::Odometry {
+        placed.odometry = Some(kf.pose);
+    }
+    placed
 }
 
 /// The bytes a keyframe is stored as: its session ‖ its encoded record.

@@ -40,19 +40,35 @@ use tokio_postgres::error::SqlState;
 
 use super::cache::PayloadCache;
 use super::records::{
-    KeyframeRecord, MapRecord, PlacedRecord, QueryLogEntry, Record, SessionRecord,
+    AnchorRecord, Frame, KeyframeRecord, LoopClosures, MapRecord, PlacedRecord, QueryLogEntry,
+    Record, SessionRecord,
 };
-use super::{Change, ChangeKind, Store, StoreHealth, check_map_name, keyframe_value, now, space};
+use super::{
+    Change, ChangeKind, Claim, Store, StoreHealth, check_map_name, keyframe_value, now, placed_for,
+    space,
+};
 use crate::digest::digest;
 use crate::error::{Error, Result};
 
 /// The schema steps, oldest first: `migrations/postgres/NNNN_name.sql`.
 /// (`tests/it/conformance.rs` checks this list against the folder.)
-pub const MIGRATIONS: &[(u32, &str, &str)] = &[(
-    1,
-    "initial",
-    include_str!("../../migrations/postgres/0001_initial.sql"),
-)];
+pub const MIGRATIONS: &[(u32, &str, &str)] = &[
+    (
+        1,
+        "initial",
+        include_str!("../../migrations/postgres/0001_initial.sql"),
+    ),
+    (
+        2,
+        "anchoring",
+        include_str!("../../migrations/postgres/0002_anchoring.sql"),
+    ),
+];
+
+/// The advisory lock class under which a replica claims a session's
+/// anchoring (the two-key form: this class, and the session id's low 32
+/// bits; a collision only makes two sessions wait for each other).
+const ANCHOR_LOCK_CLASS: i32 = 0x0A4C;
 
 /// The schema this build writes.
 pub fn pg_schema_version() -> u32 {
@@ -257,24 +273,26 @@ fn map_row(r: &tokio_postgres::Row) -> MapRecord {
     }
 }
 
-fn session_row(r: &tokio_postgres::Row) -> SessionRecord {
-    SessionRecord {
+fn session_row(r: &tokio_postgres::Row) -> Result<SessionRecord> {
+    let anchor: Option<Vec<u8>> = r.get("anchor");
+    Ok(SessionRecord {
         id: r.get::<_, i64>("id") as u64,
         map: r.get::<_, i64>("map") as u64,
         source: r.get("source"),
         created: r.get("created"),
         keyframes: r.get::<_, i64>("keyframes") as u64,
         complete: r.get("complete"),
-    }
+        anchor: anchor.map(|a| AnchorRecord::decode(&a)).transpose()?,
+    })
 }
 
-const SESSION_COLUMNS: &str = "map, id, source, created, keyframes, complete";
+const SESSION_COLUMNS: &str = "map, id, source, created, keyframes, complete, anchor";
 
 /// An add's statements, prepared once a connection (each is a round trip
 /// fewer on every keyframe).
 const COUNT_KEYFRAME: &str = "UPDATE sessions SET keyframes = keyframes + 1 \
      WHERE map = $1 AND id = $2 AND NOT complete \
-     RETURNING map, id, source, created, keyframes, complete";
+     RETURNING map, id, source, created, keyframes, complete, anchor";
 const INSERT_KEYFRAME: &str =
     "INSERT INTO keyframes (map, id, session, placed) VALUES ($1, $2, $3, $4)";
 const INSERT_PAYLOAD: &str =
@@ -405,7 +423,36 @@ async fn listen(
     }
 }
 
+/// A claim held by a connection of its own (see
+/// [`Store::claim_anchoring`]).
+struct PgClaim(#[allow(dead_code)] deadpool_postgres::ClientWrapper);
+
+impl Claim for PgClaim {}
+
 impl PgStore {
+    /// Why an anchor update matched no row: no such session, or one in
+    /// the map frame.
+    async fn why_no_anchor(
+        &self,
+        c: &impl deadpool_postgres::GenericClient,
+        map: u64,
+        id: u64,
+    ) -> Error {
+        match c
+            .query_opt(
+                "SELECT 1 FROM sessions WHERE map = $1 AND id = $2",
+                &[&(map as i64), &(id as i64)],
+            )
+            .await
+        {
+            Ok(Some(_)) => Error::Conflict(format!(
+                "session {id} is in the map frame: it has no anchoring"
+            )),
+            Ok(None) => Error::NotFound(format!("session {id}")),
+            Err(e) => db_error(e),
+        }
+    }
+
     /// Connects, migrates (or refuses a newer schema), and starts the
     /// LISTEN connection. Fails when the database does not answer: a
     /// replica that cannot reach it at start has nothing to serve.
@@ -626,23 +673,26 @@ impl Store for PgStore {
         Ok(rec)
     }
 
-    fn create_session(&self, map: u64, source: &str) -> Result<SessionRecord> {
+    fn create_session(&self, map: u64, source: &str, frame: Frame) -> Result<SessionRecord> {
+        let anchor = (frame == Frame::Odometry)
+            .then(|| AnchorRecord::pending().encode())
+            .transpose()?;
         self.run(async {
             let c = self.write.get().await.map_err(pool_error)?;
             let row = c
                 .query_one(
                     &format!(
-                        "INSERT INTO sessions (map, id, source, created) \
-                         VALUES ($1, nextval('placemap_ids'), $2, $3) RETURNING {SESSION_COLUMNS}"
+                        "INSERT INTO sessions (map, id, source, created, anchor) \
+                         VALUES ($1, nextval('placemap_ids'), $2, $3, $4) RETURNING {SESSION_COLUMNS}"
                     ),
-                    &[&(map as i64), &source, &now()],
+                    &[&(map as i64), &source, &now(), &anchor],
                 )
                 .await
                 .map_err(|e| match e.code() {
                     Some(&SqlState::FOREIGN_KEY_VIOLATION) => Error::NotFound(format!("map {map}")),
                     _ => db_error(e),
                 })?;
-            Ok(session_row(&row))
+            session_row(&row)
         })
     }
 
@@ -656,14 +706,14 @@ impl Store for PgStore {
             .await
             .map_err(db_error)?
             .map(|r| session_row(&r))
-            .ok_or_else(|| Error::NotFound(format!("session {id}")))
+            .ok_or_else(|| Error::NotFound(format!("session {id}")))?
         })
     }
 
     fn sessions(&self, map: u64) -> Result<Vec<SessionRecord>> {
         self.run(async {
             let c = self.write.get().await.map_err(pool_error)?;
-            Ok(c.query(
+            c.query(
                 &format!("SELECT {SESSION_COLUMNS} FROM sessions WHERE map = $1 ORDER BY id"),
                 &[&(map as i64)],
             )
@@ -671,7 +721,7 @@ impl Store for PgStore {
             .map_err(db_error)?
             .iter()
             .map(session_row)
-            .collect())
+            .collect()
         })
     }
 
@@ -690,7 +740,6 @@ impl Store for PgStore {
     fn add_keyframe(&self, kf: &KeyframeRecord) -> Result<(SessionRecord, String)> {
         let value = keyframe_value(kf)?;
         let stored = digest(&value);
-        let placed = kf.placed(Some(stored.clone())).encode()?;
         let (map, session, id) = (kf.map as i64, kf.session as i64, kf.id as i64);
         let s = self.run(async {
             let mut c = self.write.get().await.map_err(pool_error)?;
@@ -718,6 +767,8 @@ impl Store for PgStore {
                     None => Error::NotFound(format!("session {session}")),
                 });
             };
+            let s = session_row(&row)?;
+            let placed = placed_for(kf, &s, Some(stored.clone())).encode()?;
             let st = tx.prepare_cached(INSERT_KEYFRAME).await.map_err(db_error)?;
             tx.execute(&st, &[&map, &id, &session, &placed])
                 .await
@@ -727,7 +778,7 @@ impl Store for PgStore {
                 .await
                 .map_err(db_error)?;
             tx.commit().await.map_err(db_error)?;
-            Ok(session_row(&row))
+            Ok(s)
         })?;
         Ok((s, stored))
     }
@@ -756,7 +807,153 @@ impl Store for PgStore {
                 .await
                 .map_err(db_error)?;
             tx.commit().await.map_err(db_error)?;
-            Ok(session_row(&row))
+            session_row(&row)
+        })
+    }
+
+    fn set_anchor(&self, map: u64, id: u64, anchor: &AnchorRecord) -> Result<SessionRecord> {
+        let value = anchor.encode()?;
+        self.run(async {
+            let c = self.write.get().await.map_err(pool_error)?;
+            let row = c
+                .query_opt(
+                    &format!(
+                        "UPDATE sessions SET anchor = $3 \
+                         WHERE map = $1 AND id = $2 AND anchor IS NOT NULL \
+                         RETURNING {SESSION_COLUMNS}"
+                    ),
+                    &[&(map as i64), &(id as i64), &value],
+                )
+                .await
+                .map_err(db_error)?;
+            match row {
+                Some(r) => session_row(&r),
+                None => Err(self.why_no_anchor(&c, map, id).await),
+            }
+        })
+    }
+
+    fn finish_anchor(
+        &self,
+        map: u64,
+        id: u64,
+        anchor: &AnchorRecord,
+        poses: &[(u64, [f64; 12])],
+        closures: &LoopClosures,
+    ) -> Result<SessionRecord> {
+        let value = anchor.encode()?;
+        let closures = closures.encode()?;
+        let anchored = anchor.state == super::AnchorState::Anchored;
+        self.run(async {
+            let mut c = self.write.get().await.map_err(pool_error)?;
+            let tx = c.transaction().await.map_err(db_error)?;
+            let row = tx
+                .query_opt(
+                    &format!(
+                        "UPDATE sessions SET anchor = $3 \
+                         WHERE map = $1 AND id = $2 AND anchor IS NOT NULL \
+                         RETURNING {SESSION_COLUMNS}"
+                    ),
+                    &[&(map as i64), &(id as i64), &value],
+                )
+                .await
+                .map_err(db_error)?;
+            let Some(row) = row else {
+                return Err(self.why_no_anchor(&tx, map, id).await);
+            };
+            // the placed records, read and rewritten under this transaction
+            let ids: Vec<i64> = poses.iter().map(|p| p.0 as i64).collect();
+            let rows = tx
+                .query(
+                    "SELECT id, placed FROM keyframes WHERE map = $1 AND session = $2 \
+                     AND id = ANY($3) FOR UPDATE",
+                    &[&(map as i64), &(id as i64), &ids],
+                )
+                .await
+                .map_err(db_error)?;
+            let mut by_id = std::collections::HashMap::with_capacity(rows.len());
+            for r in &rows {
+                by_id.insert(r.get::<_, i64>(0) as u64, PlacedRecord::decode(r.get(1))?);
+            }
+            let (mut new_ids, mut new_placed) = (Vec::new(), Vec::new());
+            for &(kf, pose) in poses {
+                let mut p = by_id.remove(&kf).ok_or_else(|| {
+                    Error::Internal(format!("keyframe {kf} is not of session {id}"))
+                })?;
+                p.odometry = p.odometry.or(Some(p.pose));
+                p.pose = pose;
+                new_ids.push(kf as i64);
+                new_placed.push(p.encode()?);
+            }
+            tx.execute(
+                "UPDATE keyframes k SET placed = u.placed \
+                 FROM unnest($2::bigint[], $3::bytea[]) AS u(id, placed) \
+                 WHERE k.map = $1 AND k.id = u.id",
+                &[&(map as i64), &new_ids, &new_placed],
+            )
+            .await
+            .map_err(db_error)?;
+            tx.execute(
+                "INSERT INTO loop_closures (map, session, closures) VALUES ($1, $2, $3) \
+                 ON CONFLICT (map, session) DO UPDATE SET closures = excluded.closures",
+                &[&(map as i64), &(id as i64), &closures],
+            )
+            .await
+            .map_err(db_error)?;
+            if anchored {
+                let name: String = tx
+                    .query_one("SELECT name FROM maps WHERE id = $1", &[&(map as i64)])
+                    .await
+                    .map_err(db_error)?
+                    .get(0);
+                record_change(&tx, "session_anchored", map, &name, Some(id))
+                    .await
+                    .map_err(db_error)?;
+            }
+            tx.commit().await.map_err(db_error)?;
+            session_row(&row)
+        })
+    }
+
+    fn loop_closures(&self, map: u64, session: u64) -> Result<LoopClosures> {
+        self.run(async {
+            let c = self.write.get().await.map_err(pool_error)?;
+            let row = c
+                .query_opt(
+                    "SELECT closures FROM loop_closures WHERE map = $1 AND session = $2",
+                    &[&(map as i64), &(session as i64)],
+                )
+                .await
+                .map_err(db_error)?;
+            match row {
+                Some(r) => LoopClosures::decode(r.get(0)),
+                None => Ok(LoopClosures(Vec::new())),
+            }
+        })
+    }
+
+    /// A session advisory lock on a connection of its own, taken out of
+    /// the pool: the claim lives as long as that connection, so a replica
+    /// that dies (or loses the database) frees it, and another replica's
+    /// worker takes the session over.
+    fn claim_anchoring(&self, session: u64) -> Result<Option<Box<dyn Claim>>> {
+        self.run(async {
+            let c = self.write.get().await.map_err(pool_error)?;
+            let got: bool = c
+                .query_one(
+                    "SELECT pg_try_advisory_lock($1, $2)",
+                    &[&ANCHOR_LOCK_CLASS, &(session as u32 as i32)],
+                )
+                .await
+                .map_err(db_error)?
+                .get(0);
+            if !got {
+                return Ok(None);
+            }
+            // detached from the pool: dropping it closes the connection,
+            // and PostgreSQL releases the lock with it
+            let client = deadpool_postgres::Object::take(c);
+            Ok(Some(Box::new(PgClaim(client)) as Box<dyn Claim>))
         })
     }
 
@@ -950,6 +1147,7 @@ impl Store for PgStore {
                         ("map_created", _) => ChangeKind::MapCreated,
                         ("map_deleted", _) => ChangeKind::MapDeleted,
                         ("session_completed", Some(s)) => ChangeKind::SessionCompleted(s as u64),
+                        ("session_anchored", Some(s)) => ChangeKind::SessionAnchored(s as u64),
                         (k, _) => {
                             return Err(Error::Store(format!(
                                 "a change of a kind this build does not know: {k:?}"

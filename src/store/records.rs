@@ -80,11 +80,164 @@ pub struct SessionRecord {
     /// Set when the upload said it was done. Keyframes of an incomplete
     /// session are stored but not indexed.
     pub complete: bool,
+    /// An odometry-frame session's anchoring; None for a session uploaded
+    /// in the map frame. New in version 2.
+    pub anchor: Option<AnchorRecord>,
 }
 
 impl Record for SessionRecord {
-    const VERSION: u16 = 1;
+    const VERSION: u16 = 2;
     const KIND: &'static str = "session";
+
+    fn decode_older(version: u16, rest: &[u8]) -> Option<Result<Self>> {
+        decode_with_empty_tail(version, rest)
+    }
+}
+
+impl SessionRecord {
+    /// The frame its poses were uploaded in.
+    pub fn frame(&self) -> Frame {
+        match self.anchor {
+            None => Frame::Map,
+            Some(_) => Frame::Odometry,
+        }
+    }
+
+    /// Whether its keyframes belong in the index: complete, and in the
+    /// map frame (uploaded so, or anchored).
+    pub fn indexable(&self) -> bool {
+        self.complete
+            && self
+                .anchor
+                .as_ref()
+                .is_none_or(|a| a.state == AnchorState::Anchored)
+    }
+}
+
+/// The frame a session's poses come in.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum Frame {
+    /// Every pose already in the map frame (trusted as it is).
+    #[default]
+    Map,
+    /// The drive's own odometry: anchored into the map frame when the
+    /// session completes.
+    Odometry,
+}
+
+impl Frame {
+    /// The frame named `name`, or an error naming the allowed ones.
+    pub fn parse(name: &str) -> Result<Frame> {
+        match name {
+            "map" => Ok(Frame::Map),
+            "odometry" => Ok(Frame::Odometry),
+            other => Err(Error::InvalidArgument(format!(
+                "frame {other:?}: one of \"map\", \"odometry\""
+            ))),
+        }
+    }
+
+    /// As [`Frame::parse`]; none named is the map frame.
+    pub fn named(name: Option<&str>) -> Result<Frame> {
+        name.map_or(Ok(Frame::default()), Frame::parse)
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Frame::Map => "map",
+            Frame::Odometry => "odometry",
+        }
+    }
+}
+
+/// Where an odometry session's anchoring stands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum AnchorState {
+    /// Waiting for its upload to complete, or for the anchoring worker.
+    Pending,
+    /// Being anchored (a crash leaves it so; it runs again at the next
+    /// start, or on another replica once this one's lease is gone).
+    Running,
+    /// In the map frame: its optimized poses stored, its keyframes indexed.
+    Anchored,
+    /// Too few consistent closures to the map: stored, listed, never
+    /// indexed; `POST …/anchor` tries again.
+    Unanchored,
+    /// Our fault (a solver or store error), with the reason.
+    Failed,
+}
+
+impl AnchorState {
+    /// Whether the worker still owes this session a run.
+    pub fn owed(self) -> bool {
+        matches!(self, AnchorState::Pending | AnchorState::Running)
+    }
+}
+
+/// An odometry session's anchoring: its state and what the last run found.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AnchorRecord {
+    pub state: AnchorState,
+    /// Closures kept, inter-session (to the map) and intra-session (the
+    /// session's own loops).
+    pub inter_session: u32,
+    pub intra_session: u32,
+    /// The session frame in the map frame, KITTI's 12 numbers, once known.
+    pub map_from_session: Option<[f64; 12]>,
+    /// Why it is unanchored or failed.
+    pub reason: Option<String>,
+    /// The last run's duration (s).
+    pub seconds: f64,
+    /// Unix seconds of the last change of state.
+    pub updated: f64,
+    /// Runs started (a crash mid-run shows as a second).
+    pub runs: u32,
+}
+
+impl Record for AnchorRecord {
+    const VERSION: u16 = 1;
+    const KIND: &'static str = "anchor record";
+}
+
+impl AnchorRecord {
+    pub fn pending() -> AnchorRecord {
+        AnchorRecord {
+            state: AnchorState::Pending,
+            inter_session: 0,
+            intra_session: 0,
+            map_from_session: None,
+            reason: None,
+            seconds: 0.0,
+            updated: crate::store::now(),
+            runs: 0,
+        }
+    }
+}
+
+/// One loop closure anchoring found, kept or not.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LoopClosureRecord {
+    /// The session's keyframe, and the keyframe it was registered onto.
+    pub from: u64,
+    pub to: u64,
+    /// `to` is the map's (inter-session) or the session's own.
+    pub inter_session: bool,
+    /// `from`'s frame → `to`'s frame, KITTI's 12 numbers.
+    pub relative: [f64; 12],
+    pub confidence: f64,
+    /// Whether the consensus and the pose graph kept it.
+    pub kept: bool,
+}
+
+/// A session's closures, stored as one value beside the session.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LoopClosures(pub Vec<LoopClosureRecord>);
+
+impl Record for LoopClosures {
+    const VERSION: u16 = 1;
+    const KIND: &'static str = "loop closures";
 }
 
 /// A keyframe: everything the relocalizer needs, precomputed.
@@ -118,7 +271,7 @@ pub struct KeyframeRecord {
 
 /// An older version of a record that later versions extended only by
 /// trailing fields that start empty: version 2 added a `Vec`, versions 3
-/// and 4 an `Option`. postcard writes a struct as its fields in order, and both an
+/// to 5 an `Option`. postcard writes a struct as its fields in order, and both an
 /// empty `Vec` and a `None` as a single zero, so the old bytes plus one
 /// zero a version are the new encoding.
 fn decode_with_empty_tail<T: Record>(version: u16, rest: &[u8]) -> Option<Result<T>> {
@@ -159,10 +312,14 @@ pub struct PlacedRecord {
     /// page of 1000 once read 540 MB). None for keyframes written before
     /// version 4; their digest is computed from the bytes.
     pub digest: Option<String>,
+    /// The pose as uploaded, for a keyframe of an odometry session (whose
+    /// `pose` becomes the optimized map-frame one when it is anchored).
+    /// New in version 5.
+    pub odometry: Option<[f64; 12]>,
 }
 
 impl Record for PlacedRecord {
-    const VERSION: u16 = 4;
+    const VERSION: u16 = 5;
     const KIND: &'static str = "placed keyframe";
 
     fn decode_older(version: u16, rest: &[u8]) -> Option<Result<Self>> {
@@ -197,6 +354,7 @@ impl KeyframeRecord {
             global: self.global.clone(),
             ring: self.ring.clone(),
             digest,
+            odometry: None,
         }
     }
 

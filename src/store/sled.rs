@@ -17,9 +17,10 @@ use sled::Transactional;
 use sled::transaction::{ConflictableTransactionError, TransactionError};
 
 use super::records::{
-    KeyframeRecord, MapRecord, PlacedRecord, QueryLogEntry, Record, SessionRecord,
+    AnchorRecord, Frame, KeyframeRecord, LoopClosures, MapRecord, PlacedRecord, QueryLogEntry,
+    Record, SessionRecord,
 };
-use super::{Store, StoreHealth, blobs, check_map_name, keyframe_value, now, space};
+use super::{Store, StoreHealth, blobs, check_map_name, keyframe_value, now, placed_for, space};
 use crate::digest::digest;
 use crate::error::{Error, Result};
 
@@ -48,6 +49,8 @@ pub struct SledStore {
     session_keyframes: sled::Tree,
     /// Keyframe id, session, pose and descriptor: what a rebuild reads.
     placed: sled::Tree,
+    /// A session's loop closures, one value by map ‖ session.
+    loop_closures: sled::Tree,
     query_log: sled::Tree,
     /// Entries the query log keeps; older ones are dropped.
     pub query_log_cap: usize,
@@ -82,6 +85,32 @@ fn key3(a: u64, b: u64, c: u64) -> [u8; 24] {
     k[..16].copy_from_slice(&key2(a, b));
     k[16..].copy_from_slice(&c.to_be_bytes());
     k
+}
+
+/// A session's record inside a transaction.
+fn session_in(
+    sessions: &sled::transaction::TransactionalTree,
+    key: &[u8; 16],
+    id: u64,
+) -> std::result::Result<SessionRecord, ConflictableTransactionError<Error>> {
+    let raw = sessions.get(key)?.ok_or_else(|| {
+        ConflictableTransactionError::Abort(Error::NotFound(format!("session {id}")))
+    })?;
+    SessionRecord::decode(&raw).map_err(ConflictableTransactionError::Abort)
+}
+
+/// A session's anchor replaced, refused on a map-frame session.
+fn set_anchor_of(
+    s: &mut SessionRecord,
+    anchor: &AnchorRecord,
+) -> std::result::Result<(), ConflictableTransactionError<Error>> {
+    if s.anchor.is_none() {
+        return Err(ConflictableTransactionError::Abort(Error::Conflict(
+            format!("session {} is in the map frame: it has no anchoring", s.id),
+        )));
+    }
+    s.anchor = Some(anchor.clone());
+    Ok(())
 }
 
 fn tx_error(e: TransactionError<Error>) -> Error {
@@ -172,6 +201,7 @@ impl SledStore {
             keyframes,
             session_keyframes: db.open_tree("session_keyframes")?,
             placed: db.open_tree("placed")?,
+            loop_closures: db.open_tree("loop_closures")?,
             query_log,
             meta,
             db,
@@ -277,6 +307,7 @@ impl Store for SledStore {
                 &self.keyframes,
                 &self.session_keyframes,
                 &self.placed,
+                &self.loop_closures,
             ] {
                 let mut batch = sled::Batch::default();
                 for k in tree.scan_prefix(prefix).keys() {
@@ -292,7 +323,7 @@ impl Store for SledStore {
         self.space.note(delete())
     }
 
-    fn create_session(&self, map: u64, source: &str) -> Result<SessionRecord> {
+    fn create_session(&self, map: u64, source: &str, frame: Frame) -> Result<SessionRecord> {
         self.space.write(|| {
             let rec = SessionRecord {
                 id: self.db.generate_id()?,
@@ -301,6 +332,7 @@ impl Store for SledStore {
                 created: now(),
                 keyframes: 0,
                 complete: false,
+                anchor: (frame == Frame::Odometry).then(AnchorRecord::pending),
             };
             self.sessions.insert(key2(map, rec.id), rec.encode()?)?;
             self.flush()?;
@@ -343,7 +375,6 @@ impl Store for SledStore {
                 self.blobs.put(kf.map, kf.id, &value)?;
                 value.truncate(POINTER_LEN);
             }
-            let placed_value = kf.placed(Some(stored.clone())).encode()?;
             let skey = key2(kf.map, kf.session);
             let trees = (
                 &self.sessions,
@@ -368,6 +399,9 @@ impl Store for SledStore {
                     }
                     s.keyframes += 1;
                     let enc = s.encode().map_err(ConflictableTransactionError::Abort)?;
+                    let placed_value = placed_for(kf, &s, Some(stored.clone()))
+                        .encode()
+                        .map_err(ConflictableTransactionError::Abort)?;
                     sessions.insert(&skey, enc)?;
                     keyframes.insert(&key2(kf.map, kf.id), value.as_slice())?;
                     if self.version >= 2 {
@@ -419,6 +453,76 @@ impl Store for SledStore {
             self.flush()?;
             Ok(s)
         })
+    }
+
+    fn set_anchor(&self, map: u64, id: u64, anchor: &AnchorRecord) -> Result<SessionRecord> {
+        self.space.write(|| {
+            let key = key2(map, id);
+            let s = self
+                .sessions
+                .transaction(|sessions| {
+                    let mut s = session_in(sessions, &key, id)?;
+                    set_anchor_of(&mut s, anchor)?;
+                    let enc = s.encode().map_err(ConflictableTransactionError::Abort)?;
+                    sessions.insert(&key, enc)?;
+                    Ok(s)
+                })
+                .map_err(tx_error)?;
+            self.flush()?;
+            Ok(s)
+        })
+    }
+
+    fn finish_anchor(
+        &self,
+        map: u64,
+        id: u64,
+        anchor: &AnchorRecord,
+        poses: &[(u64, [f64; 12])],
+        closures: &LoopClosures,
+    ) -> Result<SessionRecord> {
+        self.space.write(|| {
+            // read before the transaction, rewritten inside it: the
+            // session's keyframes change no more once it is complete
+            let mut placed_now = Vec::with_capacity(poses.len());
+            for &(kf, pose) in poses {
+                let mut p = self.placed_one(map, kf)?;
+                if p.session != id {
+                    return Err(Error::Internal(format!(
+                        "keyframe {kf} is of session {}, not {id}",
+                        p.session
+                    )));
+                }
+                p.odometry = p.odometry.or(Some(p.pose));
+                p.pose = pose;
+                placed_now.push((key2(map, kf), p.encode()?));
+            }
+            let closures = closures.encode()?;
+            let key = key2(map, id);
+            let trees = (&self.sessions, &self.placed, &self.loop_closures);
+            let s = trees
+                .transaction(|(sessions, placed, loops)| {
+                    let mut s = session_in(sessions, &key, id)?;
+                    set_anchor_of(&mut s, anchor)?;
+                    for (k, v) in &placed_now {
+                        placed.insert(k, v.as_slice())?;
+                    }
+                    loops.insert(&key, closures.as_slice())?;
+                    let enc = s.encode().map_err(ConflictableTransactionError::Abort)?;
+                    sessions.insert(&key, enc)?;
+                    Ok(s)
+                })
+                .map_err(tx_error)?;
+            self.flush()?;
+            Ok(s)
+        })
+    }
+
+    fn loop_closures(&self, map: u64, session: u64) -> Result<LoopClosures> {
+        match self.loop_closures.get(key2(map, session))? {
+            Some(v) => LoopClosures::decode(&v),
+            None => Ok(LoopClosures(Vec::new())),
+        }
     }
 
     /// A keyframe's stored bytes: its session ‖ its encoded record, from

@@ -27,6 +27,7 @@ fn upload(
         item: Some(Item::Start(pb::SessionStart {
             map: map.into(),
             source: "tests/it/concurrency.rs".into(),
+            frame: 0,
         })),
     }];
     for (p, cloud, t) in frames {

@@ -13,7 +13,10 @@ use placemap::error::Error;
 use placemap::pose::Pose;
 use placemap::service::{MapService, Paging, ServiceConfig};
 use placemap::sim::{LidarModel, SensorPreset, Simulator};
-use placemap::store::{KeyframeRecord, PgStore, QueryLogEntry, SledStore, Store, StoreConfig};
+use placemap::store::{
+    AnchorRecord, AnchorState, Frame, KeyframeRecord, LoopClosureRecord, LoopClosures, PgStore,
+    QueryLogEntry, SledStore, Store, StoreConfig,
+};
 
 /// One store to run a case on. sled lets one handle at a time open its
 /// folder, so a case drops its handle before it asks for another.
@@ -92,6 +95,8 @@ conformance!(
     an_incomplete_session_is_never_indexed,
     the_query_log_pages_newest_first,
     service_maps_serves_only_the_maps_its_globs_match,
+    an_anchoring_result_is_written_at_once_and_survives_a_reopen,
+    an_odometry_session_is_anchored_onto_the_map_and_answers_in_it,
 );
 
 fn pose_error(a: &[f64; 12], b: &Pose) -> (f64, f64) {
@@ -130,7 +135,7 @@ fn maps_sessions_and_keyframes_survive_a_reopen(b: &Backend) {
             store.create_map("a/b", "hdl64", ""),
             Err(Error::InvalidArgument(_))
         ));
-        let s = store.create_session(map.id, "test").unwrap();
+        let s = store.create_session(map.id, "test", Frame::Map).unwrap();
         let mut ids = Vec::new();
         for k in 0..3 {
             let kf = keyframe(store.as_ref(), map.id, s.id, k);
@@ -297,7 +302,7 @@ fn a_session_completing_while_keyframes_arrive_counts_every_one(b: &Backend) {
         ring: None,
     };
     for trial in 0..30 {
-        let s = store.create_session(map.id, "race").unwrap();
+        let s = store.create_session(map.id, "race", Frame::Map).unwrap();
         let adders: Vec<_> = (0..3)
             .map(|_| {
                 let store = store.clone();
@@ -484,4 +489,258 @@ fn service_maps_serves_only_the_maps_its_globs_match(b: &Backend) {
         Err(Error::InvalidArgument(_))
     ));
     eu.create_map("eu-paris", "hdl64").unwrap();
+}
+
+fn an_anchoring_result_is_written_at_once_and_survives_a_reopen(b: &Backend) {
+    let (map, odo, flat, ids) = {
+        let store = b.store();
+        let map = store.create_map("m", "hdl64", "").unwrap();
+        let flat = store
+            .create_session(map.id, "map frame", Frame::Map)
+            .unwrap();
+        assert!(flat.anchor.is_none());
+        let odo = store
+            .create_session(map.id, "drive", Frame::Odometry)
+            .unwrap();
+        assert_eq!(odo.frame(), Frame::Odometry);
+        assert_eq!(odo.anchor.as_ref().unwrap().state, AnchorState::Pending);
+        let mut ids = Vec::new();
+        for k in 0..3 {
+            let kf = keyframe(store.as_ref(), map.id, odo.id, k);
+            ids.push(kf.id);
+            store.add_keyframe(&kf).unwrap();
+            // an odometry session's keyframe keeps its uploaded pose
+            let placed = store.placed_one(map.id, kf.id).unwrap();
+            assert_eq!(placed.odometry, Some(kf.pose));
+        }
+        let kf = keyframe(store.as_ref(), map.id, flat.id, 0);
+        store.add_keyframe(&kf).unwrap();
+        assert_eq!(store.placed_one(map.id, kf.id).unwrap().odometry, None);
+        // a complete odometry session is not indexable until anchored
+        let done = store.complete_session(map.id, odo.id).unwrap();
+        assert!(done.complete && !done.indexable());
+        // a map-frame session has no anchoring to set
+        assert!(matches!(
+            store.set_anchor(map.id, flat.id, &AnchorRecord::pending()),
+            Err(Error::Conflict(_))
+        ));
+        assert!(matches!(
+            store.set_anchor(map.id, 999_999, &AnchorRecord::pending()),
+            Err(Error::NotFound(_))
+        ));
+        let running = AnchorRecord {
+            state: AnchorState::Running,
+            runs: 1,
+            ..AnchorRecord::pending()
+        };
+        assert_eq!(
+            store.set_anchor(map.id, odo.id, &running).unwrap().anchor,
+            Some(running.clone())
+        );
+        (map.id, odo.id, flat.id, ids)
+    };
+    let store = b.store();
+    assert_eq!(
+        store.session(map, odo).unwrap().anchor.unwrap().state,
+        AnchorState::Running
+    );
+    assert!(store.loop_closures(map, odo).unwrap().0.is_empty());
+    let moved = |k: u64| -> [f64; 12] {
+        [
+            1.0,
+            0.0,
+            0.0,
+            100.0 + k as f64,
+            0.0,
+            1.0,
+            0.0,
+            5.0,
+            0.0,
+            0.0,
+            1.0,
+            0.0,
+        ]
+    };
+    let poses: Vec<(u64, [f64; 12])> = ids
+        .iter()
+        .enumerate()
+        .map(|(k, &id)| (id, moved(k as u64)))
+        .collect();
+    let closures = LoopClosures(vec![LoopClosureRecord {
+        from: ids[2],
+        to: ids[0],
+        inter_session: false,
+        relative: moved(0),
+        confidence: 0.8,
+        kept: true,
+    }]);
+    let anchored = AnchorRecord {
+        state: AnchorState::Anchored,
+        inter_session: 0,
+        intra_session: 1,
+        map_from_session: Some(moved(0)),
+        reason: None,
+        seconds: 1.5,
+        updated: 0.0,
+        runs: 1,
+    };
+    // a pose of a keyframe of another session is refused, and nothing is written
+    assert!(
+        store
+            .finish_anchor(
+                map,
+                odo,
+                &anchored,
+                &[(poses[0].0, moved(0)), (ids[0] + 10_000, moved(1))],
+                &closures
+            )
+            .is_err()
+    );
+    assert_eq!(store.placed_one(map, ids[0]).unwrap().pose[3], 0.0);
+    assert_eq!(
+        store.session(map, odo).unwrap().anchor.unwrap().state,
+        AnchorState::Running
+    );
+    let done = store
+        .finish_anchor(map, odo, &anchored, &poses, &closures)
+        .unwrap();
+    assert!(done.indexable());
+    drop(store);
+    let store = b.store();
+    let s = store.session(map, odo).unwrap();
+    assert_eq!(s.anchor, Some(anchored));
+    assert_eq!(store.loop_closures(map, odo).unwrap(), closures);
+    for (k, &id) in ids.iter().enumerate() {
+        let p = store.placed_one(map, id).unwrap();
+        assert_eq!(p.pose, moved(k as u64));
+        // the uploaded pose stays beside the optimized one
+        assert_eq!(p.odometry.unwrap()[3], k as f64);
+    }
+    assert_eq!(store.session(map, flat).unwrap().anchor, None);
+    // the closures go with their map
+    store.delete_map("m").unwrap();
+    assert!(store.loop_closures(map, odo).unwrap().0.is_empty());
+}
+
+/// A drive of simulated KITTI 00 in its own drifting frame, anchored onto
+/// a map-frame session of the same streets by the service's own worker
+/// step: its keyframes end where the truth is, and a scan between them
+/// relocalizes in the map frame.
+fn an_odometry_session_is_anchored_onto_the_map_and_answers_in_it(b: &Backend) {
+    let Some(drive) = common::Drive::new() else {
+        return;
+    };
+    let t = &drive.traj;
+    let scan = |i: usize| drive.scan(i);
+    let svc = b.service();
+    svc.create_map("m", "hdl64").unwrap();
+    let s = svc.start_session("m", "map").unwrap();
+    for i in (0..=300).step_by(10) {
+        let (pose, cloud) = scan(i);
+        svc.add_keyframe("m", s.id, &cloud, pose, t.time(i))
+            .unwrap();
+    }
+    svc.complete_session("m", s.id).unwrap();
+    let indexed = svc.map("m").unwrap().indexed_keyframes;
+    // the drive: between the map's keyframes, in its own frame (which
+    // starts at the identity, some 80 m from the map's), drifting 2 %
+    let frames: Vec<usize> = (105..=405).step_by(10).collect();
+    let truth: Vec<Pose> = frames.iter().map(|&i| scan(i).0).collect();
+    let odometry = placemap::sim::drift::dead_reckoning(&truth, 2.0, 7);
+    let d = svc.start_session_in("m", "drive", Frame::Odometry).unwrap();
+    for (k, &i) in frames.iter().enumerate() {
+        let (_, cloud) = scan(i);
+        svc.add_keyframe("m", d.id, &cloud, odometry[k], t.time(i))
+            .unwrap();
+    }
+    let done = svc.complete_session("m", d.id).unwrap();
+    assert_eq!(done.anchor.as_ref().unwrap().state, AnchorState::Pending);
+    // not indexed before it is anchored
+    assert_eq!(svc.map("m").unwrap().indexed_keyframes, indexed);
+    let page = Paging::new(Some(1000), None);
+    let listed = svc.session_keyframes("m", d.id, &page, false).unwrap();
+    assert!(
+        listed
+            .items
+            .iter()
+            .all(|k| k.pose.is_none() && k.odometry_pose.is_some())
+    );
+    // a map-frame session has nothing to anchor; a pending one is queued
+    assert!(matches!(
+        svc.request_anchor("m", s.id),
+        Err(Error::Conflict(_))
+    ));
+    assert!(svc.request_anchor("m", d.id).is_ok());
+    assert_eq!(svc.anchor_owed().unwrap(), 1);
+    let a = svc.session("m", d.id).unwrap().anchor.unwrap();
+    assert_eq!(a.state, AnchorState::Anchored, "{a:?}");
+    assert!(a.inter_session >= 5, "{a:?}");
+    assert!(matches!(
+        svc.request_anchor("m", d.id),
+        Err(Error::Conflict(_))
+    ));
+    assert_eq!(
+        svc.map("m").unwrap().indexed_keyframes,
+        indexed + frames.len()
+    );
+    let listed = svc.session_keyframes("m", d.id, &page, false).unwrap();
+    let worst = listed
+        .items
+        .iter()
+        .zip(&truth)
+        .map(|(k, t)| (Pose::from_kitti(&k.pose.unwrap()).translation() - t.translation()).norm())
+        .fold(0.0, f64::max);
+    assert!(
+        worst < 0.5,
+        "the anchored poses are up to {worst} m from the truth"
+    );
+    let raw = odometry
+        .iter()
+        .zip(&truth)
+        .map(|(o, t)| (o.translation() - t.translation()).norm())
+        .fold(0.0, f64::max);
+    assert!(
+        raw > 10.0,
+        "the odometry should be far from the map frame: {raw}"
+    );
+    let closures = svc.loop_closures("m", Some(d.id), &page).unwrap();
+    assert!(closures.items.iter().any(|c| c.kept && c.kind == "inter"));
+    // a one-keyframe session cannot be anchored, and says why
+    let one = svc.start_session_in("m", "one", Frame::Odometry).unwrap();
+    let (_, cloud) = scan(250);
+    svc.add_keyframe("m", one.id, &cloud, Pose::identity(), 0.0)
+        .unwrap();
+    svc.complete_session("m", one.id).unwrap();
+    svc.anchor_owed().unwrap();
+    let a = svc.session("m", one.id).unwrap().anchor.unwrap();
+    assert_eq!(a.state, AnchorState::Unanchored);
+    assert!(a.reason.unwrap().contains("1 keyframe"));
+    // a jump in the odometry is refused at completion, naming the keyframe
+    let jumpy = svc.start_session_in("m", "jumpy", Frame::Odometry).unwrap();
+    for (k, x) in [0.0, 5.0, 80.0].iter().enumerate() {
+        let (_, cloud) = scan(200 + 10 * k);
+        let pose = Pose::from_parts(
+            nalgebra::Vector3::new(*x, 0.0, 0.0),
+            nalgebra::UnitQuaternion::identity(),
+        );
+        svc.add_keyframe("m", jumpy.id, &cloud, pose, k as f64)
+            .unwrap();
+    }
+    let err = svc.complete_session("m", jumpy.id).unwrap_err();
+    assert!(
+        matches!(err, Error::InvalidArgument(_)) && err.to_string().contains("keyframe 2"),
+        "{err}"
+    );
+    assert!(!svc.session("m", jumpy.id).unwrap().complete);
+    // a restart rebuilds the index with the anchored session, not the others
+    drop(svc);
+    let svc = b.service();
+    assert_eq!(
+        svc.map("m").unwrap().indexed_keyframes,
+        indexed + frames.len()
+    );
+    let (truth_q, q) = scan(300);
+    let r = svc.relocalize("m", &q, Some(3)).unwrap();
+    let (rot, te) = pose_error(&r.pose, &truth_q);
+    assert!(rot < 1.0 && te < 0.3, "{rot}° {te} m");
 }

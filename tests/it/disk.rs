@@ -135,6 +135,7 @@ async fn upload_one(
             item: Some(Item::Start(pb::SessionStart {
                 map: map.into(),
                 source: "tests/it/disk.rs".into(),
+                frame: 0,
             })),
         },
         pb::UploadSessionRequest {

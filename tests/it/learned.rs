@@ -27,6 +27,7 @@ fn tiny_dataset(dir: &Path) -> std::path::PathBuf {
             frames: (0, None),
             moving_cars: false,
             overview: None,
+            odometry_drift: None,
         },
         false,
     )

@@ -8,6 +8,7 @@
 
 mod common;
 
+mod anchoring;
 mod auth;
 mod cli;
 mod concurrency;

@@ -26,6 +26,7 @@ fn a_reverse_loop_is_recognised() {
             frames: (0, None),
             moving_cars: true,
             overview: None,
+            odometry_drift: None,
         },
         false,
     )

@@ -12,7 +12,7 @@ use crate::common::{Drive, pose_error};
 use crate::server::small_map;
 
 use placemap::error::Error;
-use placemap::store::{PgStore, Store, StoreConfig};
+use placemap::store::{Frame, PgStore, Store, StoreConfig};
 
 fn config(url: &str) -> StoreConfig {
     StoreConfig {
@@ -455,7 +455,7 @@ fn reads_go_to_the_read_replica_and_fall_back_to_the_primary() {
     })
     .unwrap();
     let map = store.create_map("m", "hdl64", "").unwrap();
-    let s = store.create_session(map.id, "test").unwrap();
+    let s = store.create_session(map.id, "test", Frame::Map).unwrap();
     let mut acked = Vec::new();
     for k in 0..3 {
         let kf = crate::store::keyframe(&store, map.id, s.id, k);

@@ -51,16 +51,11 @@ fn unknown_fields_are_refused_and_every_rejection_is_a_problem_document() {
     assert_eq!(r.status, 201, "{}", String::from_utf8_lossy(&r.body));
 
     // POST /v1/maps/{map}/sessions: a newer client's field is not dropped
-    let r = server.http(
-        "POST",
-        "/v1/maps/m/sessions",
-        json,
-        br#"{"frame": "odometry"}"#,
-    );
+    let r = server.http("POST", "/v1/maps/m/sessions", json, br#"{"colour": "red"}"#);
     let (status, detail) = problem(&r);
     assert_eq!(status, 400);
     assert!(
-        detail.contains("frame") && detail.contains("source"),
+        detail.contains("colour") && detail.contains("source") && detail.contains("frame"),
         "{detail}"
     );
     assert_eq!(

@@ -137,6 +137,7 @@ fn two_sessions(
             frames: (0, None),
             moving_cars: true,
             overview: None,
+            odometry_drift: None,
         },
         false,
     )
@@ -295,6 +296,7 @@ async fn a_ring_map_over_both_transports_relocalizes_a_reverse_revisit() {
         item: Some(Item::Start(pb::SessionStart {
             map: "grpc".into(),
             source: "tests/it/ring.rs".into(),
+            frame: 0,
         })),
     }];
     for &i in &frames {

@@ -24,6 +24,7 @@ pub fn upload_messages(
         item: Some(Item::Start(pb::SessionStart {
             map: map.into(),
             source: "tests/it/server.rs".into(),
+            frame: 0,
         })),
     }];
     for &i in frames {
@@ -928,6 +929,7 @@ async fn limits_answer_with_their_status() {
         item: Some(pb::upload_session_request::Item::Start(pb::SessionStart {
             map: "m".into(),
             source: String::new(),
+            frame: 0,
         })),
     };
     let refused = g

@@ -31,6 +31,7 @@ fn job(
         frames,
         moving_cars: true,
         overview: None,
+        odometry_drift: None,
     }
 }
 

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use placemap::cloud::PointCloud;
 use placemap::descriptor::{GlobalDescriptor, ScanContext};
 use placemap::error::Error;
-use placemap::store::{KeyframeRecord, QueryLogEntry, SledStore, Store, schema_version};
+use placemap::store::{Frame, KeyframeRecord, QueryLogEntry, SledStore, Store, schema_version};
 
 /// A small keyframe made by the project's own code.
 pub fn keyframe(store: &dyn Store, map: u64, session: u64, k: u64) -> KeyframeRecord {
@@ -162,7 +162,9 @@ fn a_schema_1_store_migrates_and_keeps_its_data() {
         assert!(file.metadata().unwrap().len() > 1000, "{}", file.display());
     }
     // and new keyframes go into both
-    let s = store.create_session(map.id, "after the migration").unwrap();
+    let s = store
+        .create_session(map.id, "after the migration", Frame::Map)
+        .unwrap();
     let kf = keyframe(&store, map.id, s.id, 7);
     let (_, digest) = store.add_keyframe(&kf).unwrap();
     assert_eq!(store.session_keyframes(map.id, s.id).unwrap(), [kf.id]);
@@ -183,7 +185,7 @@ fn make_the_schema_1_fixture() {
     let store = SledStore::open_at_version(&path, 1).unwrap();
     assert_eq!(store.version().unwrap(), 1);
     let map = store.create_map("fixture", "hdl64", "").unwrap();
-    let s = store.create_session(map.id, "fixture").unwrap();
+    let s = store.create_session(map.id, "fixture", Frame::Map).unwrap();
     for k in 0..3 {
         store
             .add_keyframe(&keyframe(&store, map.id, s.id, k))
@@ -204,7 +206,7 @@ fn child_writes_keyframes_until_killed() {
     use std::io::Write;
     let store = SledStore::open(Path::new(&dir)).unwrap();
     let map = store.create_map("crash", "hdl64", "").unwrap();
-    let s = store.create_session(map.id, "child").unwrap();
+    let s = store.create_session(map.id, "child", Frame::Map).unwrap();
     let mut out = std::io::stdout().lock();
     for k in 0.. {
         let kf = keyframe(&store, map.id, s.id, k);
@@ -281,7 +283,9 @@ fn a_stored_keyframe_relocalizes_as_the_scan_it_came_from() {
     let (map, kf_id) = {
         let store = SledStore::open(dir.path()).unwrap();
         let map = store.create_map("real", "hdl64", "").unwrap();
-        let s = store.create_session(map.id, "kitti 00").unwrap();
+        let s = store
+            .create_session(map.id, "kitti 00", Frame::Map)
+            .unwrap();
         let meta = KeyframeMeta {
             id: store.next_id().unwrap(),
             map: map.id,
@@ -356,7 +360,7 @@ fn payload_files_are_named_by_records_and_orphans_are_swept() {
     let (map, ids) = {
         let store = SledStore::open(dir.path()).unwrap();
         let m = store.create_map("m", "hdl64", "").unwrap();
-        let s = store.create_session(m.id, "t").unwrap();
+        let s = store.create_session(m.id, "t", Frame::Map).unwrap();
         let mut ids = Vec::new();
         for k in 0..3 {
             let kf = keyframe(&store, m.id, s.id, k);
