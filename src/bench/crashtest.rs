@@ -9,7 +9,13 @@
 //! - a session acknowledged complete is complete; one never asked to
 //!   complete is not;
 //! - the index equals the store: a keyframe is indexed exactly when its
-//!   session is complete, and the map's index holds all of those;
+//!   session is indexable (complete, and in the map frame or anchored),
+//!   and the map's index holds all of those;
+//! - anchoring (two sessions in five are odometry sessions; a restart
+//!   runs what a kill left owed at once, so kills land mid-run): an anchored session's keyframes all have
+//!   their optimized pose beside their uploaded one, never part of them;
+//!   after the last clean start every owed session is anchored again
+//!   (none left pending or running, none failed);
 //! - everything present at the first start (a fixture) stays as it was.
 //!
 //! With `--store postgres://…` the killed server is one replica over that
@@ -59,6 +65,9 @@ pub struct CrashReport {
     pub durable_unacknowledged: usize,
     pub sessions: usize,
     pub sessions_completed: usize,
+    /// Odometry sessions at the end, anchored and unanchored.
+    pub anchored: usize,
+    pub unanchored: usize,
     pub checks: usize,
     pub violations: Vec<String>,
     pub restart_ms_max: f64,
@@ -109,6 +118,26 @@ struct Snapshot {
     keyframes: Vec<(String, u64, u64, f64, String, bool)>,
     sessions: Vec<(String, u64, bool, u64)>,
     indexed: HashMap<String, u64>,
+    /// Odometry sessions: id → (anchor state, keyframes with both poses,
+    /// keyframes with only the uploaded one).
+    anchors: HashMap<u64, (String, u64, u64)>,
+}
+
+impl Snapshot {
+    /// Whether a session's keyframes belong in the index.
+    fn indexable(&self, session: u64) -> bool {
+        let complete = self.sessions.iter().any(|s| s.1 == session && s.2);
+        complete && self.anchors.get(&session).is_none_or(|a| a.0 == "anchored")
+    }
+
+    /// Odometry sessions still owed a run.
+    fn owed(&self) -> usize {
+        let complete: HashSet<u64> = self.sessions.iter().filter(|s| s.2).map(|s| s.1).collect();
+        self.anchors
+            .iter()
+            .filter(|(id, a)| complete.contains(id) && (a.0 == "pending" || a.0 == "running"))
+            .count()
+    }
 }
 
 fn pages(addr: SocketAddr, path: &str, field: &str) -> Result<Vec<serde_json::Value>> {
@@ -134,12 +163,13 @@ fn pages(addr: SocketAddr, path: &str, field: &str) -> Result<Vec<serde_json::Va
 }
 
 impl Snapshot {
-    /// The keyframes of `map`'s complete sessions: what its index must hold.
+    /// The keyframes of `map`'s indexable sessions: what its index must
+    /// hold.
     fn complete_keyframes(&self, map: &str) -> u64 {
         let complete: HashSet<u64> = self
             .sessions
             .iter()
-            .filter(|s| s.0 == map && s.2)
+            .filter(|s| s.0 == map && self.indexable(s.1))
             .map(|s| s.1)
             .collect();
         self.keyframes
@@ -167,6 +197,7 @@ fn snapshot(addr: SocketAddr) -> Result<Snapshot> {
         keyframes: Vec::new(),
         sessions: Vec::new(),
         indexed: indexed(addr)?,
+        anchors: HashMap::new(),
     };
     for name in snap.indexed.keys() {
         for s in pages(addr, &format!("/v1/maps/{name}/sessions"), "sessions")? {
@@ -178,10 +209,21 @@ fn snapshot(addr: SocketAddr) -> Result<Snapshot> {
                 complete,
                 s["keyframes"].as_u64().unwrap_or(0),
             ));
+            if let Some(state) = s["anchor"]["state"].as_str() {
+                snap.anchors.insert(id, (state.to_string(), 0, 0));
+            }
             // verify: each digest hashed from the bytes as they are now,
             // not the one stored beside them
             let path = format!("/v1/maps/{name}/sessions/{id}/keyframes?verify=true");
+            let anchor = s["anchor"]["state"].as_str().map(str::to_string);
             for k in pages(addr, &path, "keyframes")? {
+                if let Some(state) = &anchor {
+                    let a = snap.anchors.entry(id).or_insert((state.clone(), 0, 0));
+                    match (k["pose"].is_array(), k["odometry_pose"].is_array()) {
+                        (true, true) => a.1 += 1,
+                        _ => a.2 += 1,
+                    }
+                }
                 let mut digest = k["digest"].as_str().unwrap_or_default().to_string();
                 if k["verified"].as_bool() != Some(true) {
                     digest.push_str(" (not the digest written with it)");
@@ -244,11 +286,29 @@ fn check(snap: &Snapshot, ledger: &Ledger, report: &mut CrashReport) {
                 bad(format!("duplicate keyframe {id}: time {time} stored twice"));
             }
         }
-        let want = complete.get(session).copied().unwrap_or(false);
+        let want = snap.indexable(*session);
         if *indexed != want {
             bad(format!(
-                "keyframe {id}: indexed {indexed} but its session {session} complete {want}"
+                "keyframe {id}: indexed {indexed} but its session {session} is {}indexable (complete {:?}, anchor {:?})",
+                if want { "" } else { "not " },
+                complete.get(session),
+                snap.anchors.get(session).map(|a| &a.0)
             ));
+        }
+    }
+    for (id, (state, both, one)) in &snap.anchors {
+        if state == "anchored" && *one > 0 {
+            bad(format!(
+                "session {id} is anchored, and {one} of its keyframes have no optimized pose"
+            ));
+        }
+        if state != "anchored" && *both > 0 {
+            bad(format!(
+                "session {id} is {state}, and {both} of its keyframes have a map-frame pose"
+            ));
+        }
+        if state == "failed" {
+            bad(format!("session {id}'s anchoring failed"));
         }
     }
     for (map, id, is_complete, count) in &snap.sessions {
@@ -284,16 +344,19 @@ fn rest_addr(s: &Spawned) -> Result<SocketAddr> {
 }
 
 /// The replica beside the killed one must index what the store says its
-/// complete sessions hold (the restarted replica's snapshot, checked
-/// against the ledger) within 3 s: it follows the change feed.
-fn check_beside(addr: SocketAddr, store: &Snapshot, report: &mut CrashReport) -> Result<()> {
-    let want: HashMap<&String, u64> = store
-        .indexed
-        .keys()
-        .map(|m| (m, store.complete_keyframes(m)))
-        .collect();
+/// indexable sessions hold (as the restarted replica lists them, its
+/// snapshot checked against the ledger) within a few seconds: it follows
+/// the change feed. The store is listed again each try, since an
+/// anchoring may finish on either replica meanwhile.
+fn check_beside(addr: SocketAddr, main: SocketAddr, report: &mut CrashReport) -> Result<()> {
     let t = Instant::now();
     loop {
+        let store = snapshot(main)?;
+        let want: HashMap<&String, u64> = store
+            .indexed
+            .keys()
+            .map(|m| (m, store.complete_keyframes(m)))
+            .collect();
         let seen = indexed(addr)?;
         let differs: Vec<String> = want
             .iter()
@@ -303,14 +366,14 @@ fn check_beside(addr: SocketAddr, store: &Snapshot, report: &mut CrashReport) ->
         if differs.is_empty() {
             return Ok(());
         }
-        if t.elapsed() > Duration::from_secs(3) {
+        if t.elapsed() > Duration::from_secs(6) {
             report.violations.push(format!(
-                "the replica beside indexes otherwise than the store after 3 s: {}",
+                "the replica beside indexes otherwise than the store after 6 s: {}",
                 differs.join(", ")
             ));
             return Ok(());
         }
-        std::thread::sleep(Duration::from_millis(50));
+        std::thread::sleep(Duration::from_millis(100));
     }
 }
 
@@ -333,18 +396,33 @@ fn client(
     stop: Arc<AtomicBool>,
 ) {
     while !stop.load(Ordering::Relaxed) {
-        let Ok(r) = http(addr, "POST", &format!("/v1/maps/{MAP}/sessions"), None, b"") else {
+        // two sessions in five come in their own odometry frame; a restart anchors what a kill left owed at once,
+        // so the kills at start-up land mid-anchoring too
+        let odometry = rng.range(0.0, 1.0) < 0.4;
+        let body: &[u8] = if odometry {
+            br#"{"frame": "odometry"}"#
+        } else {
+            b""
+        };
+        let ct = odometry.then_some("application/json");
+        let Ok(r) = http(addr, "POST", &format!("/v1/maps/{MAP}/sessions"), ct, body) else {
             return;
         };
         let Some(session) = r.json().ok().and_then(|v| v["session"].as_u64()) else {
             return;
         };
         lock(&ledger).sessions.insert(session);
-        let n = 1 + (rng.range(0.0, 4.0) as usize);
-        for _ in 0..n {
+        let n = if odometry {
+            2 + (rng.range(0.0, 2.0) as usize)
+        } else {
+            1 + (rng.range(0.0, 4.0) as usize)
+        };
+        for k in 0..n {
             let t = next_time.fetch_add(1, Ordering::Relaxed);
             let scan = &scans[(t as usize) % scans.len()];
-            let pose = format!("1,0,0,{t},0,1,0,0,0,0,1,0");
+            // an odometry session's increments stay within the limits
+            let x = if odometry { k as u64 } else { t };
+            let pose = format!("1,0,0,{x},0,1,0,0,0,0,1,0");
             let path = format!("/v1/maps/{MAP}/sessions/{session}/keyframes?pose={pose}&time={t}");
             lock(&ledger).sent_times.insert(t);
             let Ok(r) = http(addr, "POST", &path, Some("application/octet-stream"), scan) else {
@@ -433,7 +511,7 @@ pub fn run(c: &CrashConfig) -> Result<CrashReport> {
         let addr = rest_addr(&server)?;
         let snap = snapshot(addr)?;
         if let Some((_, b)) = &beside {
-            check_beside(*b, &snap, &mut report)?;
+            check_beside(*b, addr, &mut report)?;
         }
         {
             let mut l = lock(&ledger);
@@ -481,12 +559,30 @@ pub fn run(c: &CrashConfig) -> Result<CrashReport> {
         }
         report.kills += 1;
     }
-    // the last word: a clean start, the invariants, a clean stop
+    // the last word: a clean start, the owed anchoring done again, the
+    // invariants, a clean stop
     let mut server = spawn(&c.exe, &c.data, &env)?;
     let addr = rest_addr(&server)?;
-    let snap = snapshot(addr)?;
+    let t = Instant::now();
+    let mut snap = snapshot(addr)?;
+    while snap.owed() > 0 && t.elapsed() < Duration::from_secs(120) {
+        std::thread::sleep(Duration::from_millis(250));
+        snap = snapshot(addr)?;
+    }
+    if snap.owed() > 0 {
+        report.violations.push(format!(
+            "{} odometry sessions still wait to be anchored 120 s after the last start",
+            snap.owed()
+        ));
+    }
+    report.anchored = snap.anchors.values().filter(|a| a.0 == "anchored").count();
+    report.unanchored = snap
+        .anchors
+        .values()
+        .filter(|a| a.0 == "unanchored")
+        .count();
     if let Some((_, b)) = &beside {
-        check_beside(*b, &snap, &mut report)?;
+        check_beside(*b, addr, &mut report)?;
     }
     let l = lock(&ledger);
     check(&snap, &l, &mut report);
@@ -528,7 +624,7 @@ pub fn command(config: CrashConfig, json: bool) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&r).unwrap_or_default());
     } else {
         println!(
-            "{} kills ({} at start-up), {} checks: {} keyframes acknowledged, {} more durable unacknowledged, {} sessions ({} completed); longest restart {:.0} ms; {:.0} s",
+            "{} kills ({} at start-up), {} checks: {} keyframes acknowledged, {} more durable unacknowledged, {} sessions ({} completed; odometry sessions at the end: {} anchored, {} unanchored); longest restart {:.0} ms; {:.0} s",
             r.kills,
             r.kills_at_startup,
             r.checks,
@@ -536,6 +632,8 @@ pub fn command(config: CrashConfig, json: bool) -> Result<()> {
             r.durable_unacknowledged,
             r.sessions,
             r.sessions_completed,
+            r.anchored,
+            r.unanchored,
             r.restart_ms_max,
             r.seconds
         );
@@ -592,16 +690,27 @@ mod tests {
             )
         };
         let good = Snapshot {
-            keyframes: vec![kf(1, 10, 1.0, "a", true), kf(2, 11, 2.0, "b", false)],
-            sessions: vec![(MAP.into(), 1, true, 1), (MAP.into(), 2, false, 1)],
+            keyframes: vec![
+                kf(1, 10, 1.0, "a", true),
+                kf(2, 11, 2.0, "b", false),
+                kf(3, 13, 3.0, "d", false),
+            ],
+            sessions: vec![
+                (MAP.into(), 1, true, 1),
+                (MAP.into(), 2, false, 1),
+                (MAP.into(), 3, true, 1),
+            ],
             indexed: HashMap::from([(MAP.to_string(), 1)]),
+            // session 3: an odometry session, complete, not yet anchored
+            anchors: HashMap::from([(3, ("pending".to_string(), 0, 1))]),
         };
         let mut ledger = Ledger::default();
         ledger.acked.insert(10, (1, "a".into()));
         ledger.acked.insert(11, (2, "b".into()));
+        ledger.acked.insert(13, (3, "d".into()));
         ledger.sent_times.extend([1, 2, 3]);
-        ledger.completed.insert(1);
-        ledger.asked_complete.insert(1);
+        ledger.completed.extend([1, 3]);
+        ledger.asked_complete.extend([1, 3]);
         let run = |snap: &Snapshot, ledger: &Ledger| {
             let mut r = CrashReport::default();
             check(snap, ledger, &mut r);
@@ -613,6 +722,7 @@ mod tests {
                 keyframes: good.keyframes.clone(),
                 sessions: good.sessions.clone(),
                 indexed: good.indexed.clone(),
+                anchors: good.anchors.clone(),
             };
             f(&mut s);
             run(&s, &ledger).join("; ")
@@ -625,6 +735,24 @@ mod tests {
         assert!(damaged(&|s| s.sessions[1].2 = true).contains("no client asked"));
         assert!(damaged(&|s| s.keyframes[1].5 = true).contains("indexed true"));
         assert!(damaged(&|s| s.sessions[0].3 = 5).contains("counts 5"));
+        // an odometry session indexed before it is anchored
+        assert!(damaged(&|s| s.keyframes[2].5 = true).contains("not indexable"));
+        // anchored with some keyframes still at their uploaded poses only
+        assert!(
+            damaged(&|s| {
+                s.anchors.insert(3, ("anchored".into(), 0, 1));
+                s.keyframes[2].5 = true;
+                s.indexed.insert(MAP.into(), 2);
+            })
+            .contains("have no optimized pose")
+        );
+        assert!(
+            damaged(&|s| {
+                s.anchors.insert(3, ("failed".into(), 0, 1));
+            })
+            .contains("failed")
+        );
+        assert_eq!(good.owed(), 1);
         assert!(
             damaged(&|s| {
                 s.indexed.insert(MAP.into(), 2);

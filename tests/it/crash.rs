@@ -39,6 +39,8 @@ fn crash(from: Option<PathBuf>, store: Option<String>, seed: u64) -> Option<Cras
         "too little was written to test: {r:?}"
     );
     assert!(r.sessions_completed > 0, "{r:?}");
+    // odometry sessions went through anchoring, kills and all
+    assert!(r.anchored + r.unanchored > 0, "{r:?}");
     Some(r)
 }
 
