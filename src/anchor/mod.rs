@@ -48,11 +48,18 @@ pub use closures::{Closure, Target};
 pub struct AnchorConfig {
     /// Mutually consistent inter-session closures needed to anchor.
     pub min_closures: usize,
-    /// The longest increment between two keyframes a session may have
-    /// (metres, and degrees): more is a broken pose file.
+    /// The longest step between two keyframes a session may have (m):
+    /// more is a broken pose file, and the session is refused at
+    /// completion.
     pub max_step_m: f64,
+    /// The largest turn between two keyframes a session may have
+    /// (degrees), refused the same way.
     pub max_step_deg: f64,
-    /// A verified closure's least confidence (ICP's, in [0, 1]).
+    /// A verified closure's least confidence (ICP's, in [0, 1]). Low on
+    /// purpose: across sensors ICP's inlier share is small even when the
+    /// pose is right (an OS1-128 scan on HDL-64 keyframes: 0.07–0.36, the
+    /// pose within 5 cm), and the consensus, not the confidence, is what
+    /// turns wrong closures away.
     pub min_confidence: f64,
     /// Intra-session candidates lie at least this far apart in time (s).
     pub intra_gap_s: f64,
@@ -69,7 +76,7 @@ impl Default for AnchorConfig {
             min_closures: 5,
             max_step_m: 20.0,
             max_step_deg: 45.0,
-            min_confidence: 0.5,
+            min_confidence: 0.1,
             intra_gap_s: 30.0,
             candidates: 2,
             drift: 0.05,

@@ -266,23 +266,7 @@ pub fn reference() -> String {
     for (name, prop) in &top.properties {
         let RefOr::T(schema) = prop else { continue };
         match table(schema) {
-            Some(o) => {
-                // the field's doc comment, else its struct's
-                let about = match schema {
-                    Schema::OneOf(w) => w.description.clone(),
-                    _ => None,
-                };
-                let about = about.or_else(|| o.description.clone()).unwrap_or_default();
-                let keys = o
-                    .properties
-                    .iter()
-                    .filter_map(|(k, p)| match p {
-                        RefOr::T(s) => Some((k.clone(), s)),
-                        RefOr::Ref(_) => None,
-                    })
-                    .collect();
-                sections.push((name.clone(), about, keys));
-            }
+            Some(o) => sections_of(name.clone(), schema, o, &mut sections),
             None => sections[0].2.push((name.clone(), schema)),
         }
     }
@@ -320,6 +304,33 @@ pub fn reference() -> String {
         }
     }
     out
+}
+
+/// The (section, what it is, keys) of a table of the config, and of each
+/// table inside it after it (`[service]`, then `[service.anchor]`).
+#[allow(clippy::type_complexity)]
+fn sections_of<'a>(
+    name: String,
+    schema: &'a utoipa::openapi::Schema,
+    o: &'a utoipa::openapi::schema::Object,
+    sections: &mut Vec<(String, String, Vec<(String, &'a utoipa::openapi::Schema)>)>,
+) {
+    use utoipa::openapi::{RefOr, Schema};
+    // the field's doc comment, else its struct's
+    let about = match schema {
+        Schema::OneOf(w) => w.description.clone(),
+        _ => None,
+    };
+    let about = about.or_else(|| o.description.clone()).unwrap_or_default();
+    let at = sections.len();
+    sections.push((name.clone(), about, Vec::new()));
+    for (k, p) in &o.properties {
+        let RefOr::T(s) = p else { continue };
+        match table(s) {
+            Some(inner) => sections_of(format!("{name}.{k}"), s, inner, sections),
+            None => sections[at].2.push((k.clone(), s)),
+        }
+    }
 }
 
 /// A nested table of the config: utoipa inlines it as a one-of of its one

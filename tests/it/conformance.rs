@@ -705,6 +705,13 @@ fn an_odometry_session_is_anchored_onto_the_map_and_answers_in_it(b: &Backend) {
     );
     let closures = svc.loop_closures("m", Some(d.id), &page).unwrap();
     assert!(closures.items.iter().any(|c| c.kept && c.kind == "inter"));
+    // the dashboard's tracks: the optimized track, the raw odometry
+    // beside it, the kept closures
+    let tracks = svc.tracks("m", None).unwrap();
+    let drawn = tracks.tracks.iter().find(|t| t.session == d.id).unwrap();
+    assert_eq!(drawn.points.len(), frames.len());
+    assert_eq!(drawn.odometry.len(), frames.len());
+    assert!(!drawn.closures.is_empty());
     // a one-keyframe session cannot be anchored, and says why
     let one = svc.start_session_in("m", "one", Frame::Odometry).unwrap();
     let (_, cloud) = scan(250);
@@ -714,6 +721,10 @@ fn an_odometry_session_is_anchored_onto_the_map_and_answers_in_it(b: &Backend) {
     svc.anchor_owed().unwrap();
     let a = svc.session("m", one.id).unwrap().anchor.unwrap();
     assert_eq!(a.state, AnchorState::Unanchored);
+    // not in the map frame: listed, never drawn
+    let tracks = svc.tracks("m", None).unwrap();
+    let undrawn = tracks.tracks.iter().find(|t| t.session == one.id).unwrap();
+    assert!(undrawn.points.is_empty() && undrawn.keyframes == 1);
     assert!(a.reason.unwrap().contains("1 keyframe"));
     // a jump in the odometry is refused at completion, naming the keyframe
     let jumpy = svc.start_session_in("m", "jumpy", Frame::Odometry).unwrap();

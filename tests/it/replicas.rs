@@ -498,3 +498,78 @@ fn reads_go_to_the_read_replica_and_fall_back_to_the_primary() {
     standby.pause();
     reads("the standby down");
 }
+
+/// An odometry session uploaded through one replica is anchored by
+/// exactly one of the two (their workers both see it owed; the advisory
+/// lock lets one run it), and both index it after.
+#[test]
+fn an_odometry_session_is_anchored_once_and_indexed_by_every_replica() {
+    let (Some(url), Some(drive)) = (database(), Drive::new()) else {
+        return;
+    };
+    let (a, _da) = replica(&url, &[]);
+    let (b, _db) = replica(&url, &[]);
+    let json = Some("application/json");
+    assert_eq!(
+        a.http("POST", "/v1/maps", json, br#"{"name": "odo"}"#)
+            .status,
+        201
+    );
+    let frames: Vec<usize> = (0..60).step_by(10).collect();
+    let truth: Vec<placemap::Pose> = frames.iter().map(|&i| drive.scan(i).0).collect();
+    let odometry = placemap::sim::drift::dead_reckoning(&truth, 2.0, 5);
+    let s = a
+        .http(
+            "POST",
+            "/v1/maps/odo/sessions",
+            json,
+            br#"{"frame": "odometry"}"#,
+        )
+        .json()
+        .unwrap()["session"]
+        .as_u64()
+        .unwrap();
+    for (k, &i) in frames.iter().enumerate() {
+        let (_, cloud) = drive.scan(i);
+        let path = format!(
+            "/v1/maps/odo/sessions/{s}/keyframes?pose={}&time={k}",
+            pose_param(&odometry[k])
+        );
+        assert_eq!(a.post_scan(&path, &kitti_bytes(&cloud)).status, 201);
+    }
+    let done = a.http(
+        "POST",
+        &format!("/v1/maps/odo/sessions/{s}/complete"),
+        None,
+        b"",
+    );
+    assert_eq!(done.status, 200);
+    let t = Instant::now();
+    let session = loop {
+        let v = b
+            .http("GET", &format!("/v1/maps/odo/sessions/{s}"), None, b"")
+            .json()
+            .unwrap();
+        let state = v["anchor"]["state"].as_str().unwrap().to_string();
+        if state != "pending" && state != "running" {
+            break v;
+        }
+        assert!(t.elapsed() < Duration::from_secs(120), "{v}");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert_eq!(session["anchor"]["state"], "anchored", "{session}");
+    // one run, by one replica: the other found it done under its claim
+    assert_eq!(session["anchor"]["runs"], 1, "{session}");
+    let indexed = |server: &Server| {
+        server
+            .http("GET", "/v1/maps/odo", None, b"")
+            .json()
+            .unwrap()["indexed_keyframes"]
+            .as_u64()
+            .unwrap()
+    };
+    within_2s("A indexes the anchored session", || indexed(&a) == 6);
+    within_2s("B indexes the anchored session", || indexed(&b) == 6);
+    a.stop();
+    b.stop();
+}

@@ -165,6 +165,18 @@ function drawPlot() {
     const line = el("svg:polyline", { class: "track", "data-session": String(track.session), points: pts, stroke: c });
     line.appendChild(el("svg:title", {}, "session " + track.session + " · " + track.keyframes + " keyframes" + (track.complete ? "" : " · open")));
     layers.tracks.appendChild(line);
+    // an anchored drive: its raw odometry, faded, beside the optimized
+    // track, and its kept loop closures as thin lines
+    if (track.odometry && track.odometry.length) {
+      const raw = track.odometry.map((p) => px(p[1]).toFixed(1) + "," + py(p[2]).toFixed(1)).join(" ");
+      const o = el("svg:polyline", { class: "track odometry", "data-session": String(track.session), points: raw, stroke: c });
+      o.appendChild(el("svg:title", {}, "session " + track.session + " · its uploaded odometry, moved by map_from_session"));
+      layers.tracks.appendChild(o);
+    }
+    for (const k of track.closures || []) {
+      layers.tracks.appendChild(el("svg:line", { class: "closure", "data-session": String(track.session),
+        x1: px(k[0]).toFixed(1), y1: py(k[1]).toFixed(1), x2: px(k[2]).toFixed(1), y2: py(k[3]).toFixed(1) }));
+    }
     for (const p of track.points) {
       where.set(p[0], p);
       const dot = el("svg:circle", { class: "keyframe", "data-id": String(p[0]), cx: px(p[1]).toFixed(1), cy: py(p[2]).toFixed(1), r: radius });
