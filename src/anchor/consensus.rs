@@ -9,10 +9,15 @@
 //! closures near each other along the drive can be compared tightly.
 //!
 //! The inter-session consensus is the largest set found greedily: the
-//! closure that agrees with the most others seeds it, then each closure,
-//! most agreeing first, joins if it agrees with every member. Wrong
-//! closures (a look-alike street, another world) agree with nothing, so
-//! they neither seed it nor join it.
+//! closure that the most others support seeds it, then each closure, most
+//! supported first, joins if it agrees with every member. Support is local
+//! (closures of other keyframes within 150 m of driving that agree): a
+//! pair a kilometre apart is allowed so much drift that agreeing says
+//! little, and two candidates of one keyframe are one piece of evidence.
+//! A first version counted every agreeing pair, and a drive from another
+//! world gathered 11 "consistent" false closures out of 1313 (three short
+//! of the default 5 after the graph); wrong closures (a look-alike
+//! street, another world) rarely support each other locally.
 
 use crate::pose::Pose;
 
@@ -69,8 +74,18 @@ fn inter_agree(
     )
 }
 
+/// How far apart along the drive two closures may be and still support
+/// each other (m): farther, the drift allowed makes agreement cheap, so a
+/// far pair may only not contradict.
+const SUPPORT_M: f64 = 150.0;
+
 /// Step 3: the indices of the largest set of mutually agreeing
-/// inter-session closures (greedy; see the module doc).
+/// inter-session closures (greedy; see the module doc). A closure's
+/// support is the closures of *other* keyframes within [`SUPPORT_M`] of
+/// driving that agree with it (two candidates of one keyframe are one
+/// piece of evidence, and far pairs agree too easily to count); a member
+/// left without support in the set is dropped. The set's size is then the
+/// number of its distinct keyframes.
 pub fn inter_session(
     odometry: &[Pose],
     path: &[f64],
@@ -81,11 +96,16 @@ pub fn inter_session(
         .filter(|&i| closures[i].is_inter())
         .collect();
     let agree = |i: usize, j: usize| inter_agree(odometry, path, &closures[i], &closures[j], cfg);
+    let supports = |i: usize, j: usize| {
+        closures[i].from != closures[j].from
+            && (path[closures[i].from] - path[closures[j].from]).abs() <= SUPPORT_M
+            && agree(i, j)
+    };
     let mut degree: Vec<(usize, usize)> = inter
         .iter()
-        .map(|&i| (inter.iter().filter(|&&j| j != i && agree(i, j)).count(), i))
+        .map(|&i| (inter.iter().filter(|&&j| supports(i, j)).count(), i))
         .collect();
-    // most agreeing first; the more confident, then the earlier, on ties
+    // most supported first; the more confident, then the earlier, on ties
     degree.sort_by(|a, b| {
         b.0.cmp(&a.0)
             .then(
@@ -104,8 +124,26 @@ pub fn inter_session(
             kept.push(i);
         }
     }
+    // every member supported by another member
+    loop {
+        let before = kept.len();
+        let snapshot = kept.clone();
+        kept.retain(|&i| snapshot.iter().any(|&j| supports(i, j)));
+        if kept.len() == before {
+            break;
+        }
+    }
     kept.sort_unstable();
     kept
+}
+
+/// The distinct session keyframes among `closures[set]`: the evidence a
+/// set of closures is.
+pub fn keyframes_of(closures: &[Closure], set: &[usize]) -> usize {
+    let mut from: Vec<usize> = set.iter().map(|&i| closures[i].from).collect();
+    from.sort_unstable();
+    from.dedup();
+    from.len()
 }
 
 /// Whether two intra-session closures agree: going round the loop they

@@ -46,7 +46,8 @@ pub use closures::{Closure, Target};
 #[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct AnchorConfig {
-    /// Mutually consistent inter-session closures needed to anchor.
+    /// Session keyframes with mutually consistent closures to the map
+    /// needed to anchor (two candidates of one keyframe count once).
     pub min_closures: usize,
     /// The longest step between two keyframes a session may have (m):
     /// more is a broken pose file, and the session is refused at
@@ -153,15 +154,16 @@ pub fn solve(
     let path = consensus::path_lengths(odometry);
     // 3: the closures that agree
     let inter = consensus::inter_session(odometry, &path, &closures, cfg);
-    if !empty_map && inter.len() < cfg.min_closures {
+    let evidence = consensus::keyframes_of(&closures, &inter);
+    if !empty_map && evidence < cfg.min_closures {
         let found = closures.iter().filter(|c| c.is_inter()).count();
         return Ok(unanchored(
             format!(
-                "{} mutually consistent loop closures to the map ({found} verified), \
-                 fewer than the {} needed (anchor.min_closures): the session may not \
-                 overlap the map, or overlap it too little; upload more of the drive \
-                 or anchor it again once the map has grown",
-                inter.len(),
+                "{evidence} keyframes with mutually consistent loop closures to the map \
+                 ({found} closures verified), fewer than the {} needed \
+                 (anchor.min_closures): the session may not overlap the map, or overlap \
+                 it too little; upload more of the drive or anchor it again once the map \
+                 has grown",
                 cfg.min_closures
             ),
             closures,
@@ -195,17 +197,15 @@ pub fn solve(
             (inter.contains(&i) || intra.contains(&i)) && closures::agrees(c, &poses, 1.0, 3.0)
         })
         .collect();
-    let kept_inter = closures
-        .iter()
-        .zip(&kept)
-        .filter(|(c, k)| **k && c.is_inter())
-        .count();
-    if !empty_map && kept_inter < cfg.min_closures {
+    let kept_inter: Vec<usize> = (0..closures.len())
+        .filter(|&i| kept[i] && closures[i].is_inter())
+        .collect();
+    let kept_evidence = consensus::keyframes_of(&closures, &kept_inter);
+    if !empty_map && kept_evidence < cfg.min_closures {
         return Ok(unanchored(
             format!(
-                "the pose graph kept {kept_inter} of {} consistent loop closures to the map, \
-                 fewer than the {} needed (anchor.min_closures)",
-                inter.len(),
+                "the pose graph kept closures to the map at {kept_evidence} of the {evidence} \
+                 consistent keyframes, fewer than the {} needed (anchor.min_closures)",
                 cfg.min_closures
             ),
             closures,

@@ -161,3 +161,38 @@ fn an_increment_that_jumps_is_named() {
     assert!(err.to_string().contains("keyframe 7"), "{err}");
     assert!(check_increments(&block()[..29], &AnchorConfig::default()).is_ok());
 }
+
+#[test]
+fn closures_to_random_places_do_not_anchor() {
+    // a drive that is not in the map: every verified closure puts its
+    // keyframe somewhere random on a 1 km campus, at a random heading
+    let truth = block();
+    let odometry = dead_reckoning(&truth, 1.0, 4);
+    let mut rng = crate::rng::Rng::new(9);
+    let closures: Vec<Closure> = (0..truth.len())
+        .flat_map(|k| [k, k])
+        .map(|k| Closure {
+            from: k,
+            target: Target::Map {
+                keyframe: 5000 + k as u64,
+                pose: Pose::from_parts(
+                    Vector3::new(
+                        rng.range(0.0, 1000.0) as f64,
+                        rng.range(0.0, 1000.0) as f64,
+                        0.0,
+                    ),
+                    UnitQuaternion::from_euler_angles(0.0, 0.0, rng.range(-3.14, 3.14) as f64),
+                ),
+            },
+            relative: Pose::identity(),
+            confidence: 0.3,
+        })
+        .collect();
+    let solved = solve(&odometry, closures, false, &AnchorConfig::default()).unwrap();
+    assert!(
+        matches!(solved.outcome, Outcome::Unanchored { .. }),
+        "{:?}",
+        solved.outcome
+    );
+    assert!(solved.closures.iter().all(|(_, k)| !k));
+}

@@ -322,12 +322,13 @@ fn eval_anchoring(a: AnchoringArgs, progress: bool) -> Result<()> {
     println!("after, map    {}", ate(r.after_map_frame));
     println!("after, fit    {}", ate(r.after_aligned));
     println!(
-        "closures      inter {} kept, {} rejected; intra {} kept, {} rejected; {} kept are false",
+        "closures      inter {} kept, {} rejected; intra {} kept, {} rejected; {} kept are false ({} false verified)",
         r.closures_inter_kept,
         r.closures_inter_rejected,
         r.closures_intra_kept,
         r.closures_intra_rejected,
-        r.closures_false_kept
+        r.closures_false_kept,
+        r.closures_false_verified
     );
     println!(
         "anchoring     {:.1} s ({:.1} keyframes/s)",

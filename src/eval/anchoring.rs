@@ -70,6 +70,9 @@ pub struct AnchoringReport {
     /// Kept closures that put their keyframe more than `false_m` from
     /// its true place.
     pub closures_false_kept: usize,
+    /// Verified closures that were false, kept or not (what the consensus
+    /// and the graph had to turn away).
+    pub closures_false_verified: usize,
     pub anchor_seconds: f64,
     pub keyframes_per_second: f64,
     /// Where the anchoring's time went.
@@ -219,22 +222,19 @@ pub fn evaluate(
             .filter(|c| (c.kind == "inter") == inter && c.kept == kept)
             .count()
     };
-    let false_kept = all
-        .iter()
-        .filter(|c| c.kept)
-        .filter(|c| {
-            let to = map_truth.get(&c.to).or_else(|| truth_of_session.get(&c.to));
-            let from = truth_of_session.get(&c.from);
-            match (to, from) {
-                (Some(to), Some(from)) => {
-                    ((*to * Pose::from_kitti(&c.relative)).translation() - from.translation())
-                        .norm()
-                        > cfg.false_m
-                }
-                _ => true,
+    let is_false = |c: &&crate::service::LoopClosure| {
+        let to = map_truth.get(&c.to).or_else(|| truth_of_session.get(&c.to));
+        let from = truth_of_session.get(&c.from);
+        match (to, from) {
+            (Some(to), Some(from)) => {
+                ((*to * Pose::from_kitti(&c.relative)).translation() - from.translation()).norm()
+                    > cfg.false_m
             }
-        })
-        .count();
+            _ => true,
+        }
+    };
+    let false_kept = all.iter().filter(|c| c.kept).filter(is_false).count();
+    let false_verified = all.iter().filter(is_false).count();
     // the held-out scans, relocalized with no prior
     let (mut held_out, mut accurate) = (0usize, 0usize);
     if let (true, Some(q)) = (anchored, queries) {
@@ -270,6 +270,7 @@ pub fn evaluate(
         closures_intra_kept: count(false, true),
         closures_intra_rejected: count(false, false),
         closures_false_kept: false_kept,
+        closures_false_verified: false_verified,
         anchor_seconds,
         stages: *service
             .anchor_stats
