@@ -181,7 +181,11 @@ fn closures_to_random_places_do_not_anchor() {
                         rng.range(0.0, 1000.0) as f64,
                         0.0,
                     ),
-                    UnitQuaternion::from_euler_angles(0.0, 0.0, rng.range(-3.14, 3.14) as f64),
+                    UnitQuaternion::from_euler_angles(
+                        0.0,
+                        0.0,
+                        rng.range(-std::f32::consts::PI, std::f32::consts::PI) as f64,
+                    ),
                 ),
             },
             relative: Pose::identity(),
