@@ -232,6 +232,72 @@ fn an_odometry_drive_is_anchored_in_the_background_and_reported() {
             202
         );
     }
+    // the same over gRPC: the session, the closures, the refusals
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        use placemap::server::grpc::pb;
+        let mut client = server.grpc().await;
+        let got = client
+            .get_session(pb::GetSessionRequest {
+                map: "m".into(),
+                id: first,
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(got.frame, pb::Frame::Odometry as i32);
+        assert_eq!(got.anchor.as_ref().unwrap().state, "anchored");
+        assert_eq!(got.anchor.unwrap().map_from_session.unwrap().m.len(), 12);
+        let flat_pb = client
+            .get_session(pb::GetSessionRequest {
+                map: "m".into(),
+                id: flat,
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert!(flat_pb.anchor.is_none());
+        let refused = client
+            .anchor_session(pb::AnchorSessionRequest {
+                map: "m".into(),
+                id: flat,
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(
+            refused.code(),
+            tonic::Code::FailedPrecondition,
+            "{refused:?}"
+        );
+        let listed = client
+            .list_loop_closures(pb::ListLoopClosuresRequest {
+                map: "m".into(),
+                session: second,
+                limit: 3,
+                cursor: String::new(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert!(!listed.loop_closures.is_empty() && listed.loop_closures.len() <= 3);
+        // an unknown frame in a stream's start
+        let start = pb::UploadSessionRequest {
+            item: Some(pb::upload_session_request::Item::Start(pb::SessionStart {
+                map: "m".into(),
+                source: "t".into(),
+                frame: 7,
+            })),
+        };
+        let bad = client
+            .upload_session(tokio_stream::iter(vec![start]))
+            .await
+            .unwrap_err();
+        assert_eq!(bad.code(), tonic::Code::InvalidArgument, "{bad:?}");
+        assert!(bad.message().contains("FRAME_ODOMETRY"), "{bad:?}");
+    });
     // the metrics count the runs and the closures
     let text = String::from_utf8(server.http("GET", "/metrics", None, b"").body).unwrap();
     assert!(
