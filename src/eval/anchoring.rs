@@ -18,7 +18,6 @@ use crate::dataset::{Dataset, ODOMETRY_FILE};
 use crate::error::{Error, Result};
 use crate::pose::Pose;
 use crate::report::progress_bar;
-use crate::service::{MapService, ServiceConfig};
 use crate::store::{AnchorState, Frame};
 
 /// What to evaluate.
@@ -83,13 +82,6 @@ pub struct AnchoringReport {
     pub config: AnchoringConfig,
 }
 
-fn truth(ds: &Dataset) -> Result<Vec<Pose>> {
-    let traj = ds.trajectory.as_ref().ok_or_else(|| {
-        Error::InvalidArgument(format!("{}: no poses, so no truth", ds.dir.display()))
-    })?;
-    Ok(ds.scans.iter().map(|(i, _)| traj.poses[*i]).collect())
-}
-
 /// The errors of `poses` against `truth`, as they stand (`align` false)
 /// or after the rigid transform that fits them best.
 pub fn ate(poses: &[Pose], truth: &[Pose], align: bool) -> Ate {
@@ -123,24 +115,14 @@ pub fn evaluate(
     progress: bool,
 ) -> Result<AnchoringReport> {
     let odometry_file = dataset.dir.join(ODOMETRY_FILE);
-    let drive_truth = truth(dataset)?;
+    let drive_truth = super::truth(dataset)?;
     let drive = dataset.clone().with_poses(&odometry_file)?;
-    let store = tempfile::Builder::new()
-        .prefix("placemap-eval-")
-        .tempdir()
-        .map_err(|e| Error::io(&std::env::temp_dir(), e))?;
-    let service = MapService::open_with(
-        store.path(),
-        &ServiceConfig {
-            min_free_mib: 0,
-            ..Default::default()
-        },
-    )?;
+    let (_store, service) = super::throwaway_service(None)?;
     service.create_map_with("eval", Some("hdl64"), None)?;
     let mut map_keyframes = 0;
     let mut map_truth = std::collections::HashMap::new();
     if let Some(m) = map {
-        let poses = truth(m)?;
+        let poses = super::truth(m)?;
         let s = service.start_session("eval", &m.dir.display().to_string())?;
         let bar = progress_bar(m.len() as u64, progress);
         bar.set_message("mapping");
@@ -238,7 +220,7 @@ pub fn evaluate(
     // the held-out scans, relocalized with no prior
     let (mut held_out, mut accurate) = (0usize, 0usize);
     if let (true, Some(q)) = (anchored, queries) {
-        let q_truth = truth(q)?;
+        let q_truth = super::truth(q)?;
         let bar = progress_bar(q.len() as u64, progress);
         bar.set_message("relocalizing held-out scans");
         for (k, truth_k) in q_truth.iter().enumerate() {

@@ -14,11 +14,10 @@ use serde::Serialize;
 
 use crate::dataset::Dataset;
 use crate::descriptor::DescriptorKind;
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::math::wrap_deg;
 use crate::pose::Pose;
 use crate::report::progress_bar;
-use crate::service::{MapService, ServiceConfig};
 
 /// What to evaluate.
 #[derive(Debug, Clone, Serialize)]
@@ -111,28 +110,8 @@ pub fn evaluate(
     cfg: &CrossSessionConfig,
     progress: bool,
 ) -> Result<CrossSessionReport> {
-    let poses = |ds: &Dataset| -> Result<Vec<Pose>> {
-        let traj = ds.trajectory.as_ref().ok_or_else(|| {
-            Error::InvalidArgument(format!(
-                "{}: no poses, so no ground truth",
-                ds.dir.display()
-            ))
-        })?;
-        Ok(ds.scans.iter().map(|(i, _)| traj.poses[*i]).collect())
-    };
-    let (map_poses, query_poses) = (poses(map)?, poses(queries)?);
-    let store = tempfile::Builder::new()
-        .prefix("placemap-eval-")
-        .tempdir()
-        .map_err(|e| Error::io(&std::env::temp_dir(), e))?;
-    let service = MapService::open_with(
-        store.path(),
-        &ServiceConfig {
-            min_free_mib: 0,
-            model: cfg.model.clone(),
-            ..Default::default()
-        },
-    )?;
+    let (map_poses, query_poses) = (super::truth(map)?, super::truth(queries)?);
+    let (_store, service) = super::throwaway_service(cfg.model.clone())?;
     let made = service.create_map_with("eval", Some("hdl64"), cfg.descriptor)?;
     let session = service.start_session("eval", &map.dir.display().to_string())?;
     let bar = progress_bar(map.len() as u64, progress);

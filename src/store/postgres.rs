@@ -293,6 +293,11 @@ const SESSION_COLUMNS: &str = "map, id, source, created, keyframes, complete, an
 const COUNT_KEYFRAME: &str = "UPDATE sessions SET keyframes = keyframes + 1 \
      WHERE map = $1 AND id = $2 AND NOT complete \
      RETURNING map, id, source, created, keyframes, complete, anchor";
+/// An odometry session's anchor record replaced (no row: a map-frame
+/// session, or none).
+const SET_ANCHOR: &str = "UPDATE sessions SET anchor = $3 \
+     WHERE map = $1 AND id = $2 AND anchor IS NOT NULL \
+     RETURNING map, id, source, created, keyframes, complete, anchor";
 const INSERT_KEYFRAME: &str =
     "INSERT INTO keyframes (map, id, session, placed) VALUES ($1, $2, $3, $4)";
 const INSERT_PAYLOAD: &str =
@@ -816,14 +821,7 @@ impl Store for PgStore {
         self.run(async {
             let c = self.write.get().await.map_err(pool_error)?;
             let row = c
-                .query_opt(
-                    &format!(
-                        "UPDATE sessions SET anchor = $3 \
-                         WHERE map = $1 AND id = $2 AND anchor IS NOT NULL \
-                         RETURNING {SESSION_COLUMNS}"
-                    ),
-                    &[&(map as i64), &(id as i64), &value],
-                )
+                .query_opt(SET_ANCHOR, &[&(map as i64), &(id as i64), &value])
                 .await
                 .map_err(db_error)?;
             match row {
@@ -848,14 +846,7 @@ impl Store for PgStore {
             let mut c = self.write.get().await.map_err(pool_error)?;
             let tx = c.transaction().await.map_err(db_error)?;
             let row = tx
-                .query_opt(
-                    &format!(
-                        "UPDATE sessions SET anchor = $3 \
-                         WHERE map = $1 AND id = $2 AND anchor IS NOT NULL \
-                         RETURNING {SESSION_COLUMNS}"
-                    ),
-                    &[&(map as i64), &(id as i64), &value],
-                )
+                .query_opt(SET_ANCHOR, &[&(map as i64), &(id as i64), &value])
                 .await
                 .map_err(db_error)?;
             let Some(row) = row else {
