@@ -176,8 +176,7 @@ pub fn solve(
         odometry,
         inter: inter
             .iter()
-            .map(|&i| (closures[i].from, closures[i].map_pose_of_from()))
-            .filter_map(|(k, p)| p.map(|p| (k, p)))
+            .filter_map(|&i| Some((closures[i].from, closures[i].map_pose_of_from()?)))
             .collect(),
         intra: intra
             .iter()

@@ -123,69 +123,47 @@ pub fn evaluate(
     let mut map_truth = std::collections::HashMap::new();
     if let Some(m) = map {
         let poses = super::truth(m)?;
-        let s = service.start_session("eval", &m.dir.display().to_string())?;
-        let bar = progress_bar(m.len() as u64, progress);
-        bar.set_message("mapping");
-        for (k, &pose) in poses.iter().enumerate() {
-            let frame = m.load(k)?;
-            let added = service.add_keyframe(
-                "eval",
-                s.id,
-                &frame.cloud,
-                pose,
-                frame.time.unwrap_or(k as f64),
-            )?;
-            map_truth.insert(added.id, pose);
-            bar.inc(1);
-        }
-        service.complete_session("eval", s.id)?;
-        bar.finish_and_clear();
+        let (_, ids) = super::upload_session(
+            &service,
+            "eval",
+            m,
+            &poses,
+            Frame::Map,
+            ("mapping", progress),
+        )?;
+        map_truth.extend(ids.into_iter().zip(poses));
         map_keyframes = m.len();
     }
-    let s =
-        service.start_session_in("eval", &dataset.dir.display().to_string(), Frame::Odometry)?;
-    let bar = progress_bar(dataset.len() as u64, progress);
-    bar.set_message("uploading in the odometry frame");
-    let (mut uploaded, mut session_truth, mut odometry) = (Vec::new(), Vec::new(), Vec::new());
-    for (k, truth_k) in drive_truth.iter().enumerate() {
-        bar.inc(1);
-        let frame = drive.load(k)?;
-        let pose = frame
-            .pose
-            .ok_or_else(|| Error::InvalidArgument(format!("scan {k}: no odometry pose")))?;
-        let added = service.add_keyframe(
-            "eval",
-            s.id,
-            &frame.cloud,
-            pose,
-            frame.time.unwrap_or(k as f64),
-        )?;
-        uploaded.push(added.id);
-        session_truth.push(*truth_k);
-        odometry.push(pose);
-    }
-    bar.finish_and_clear();
-    service.complete_session("eval", s.id)?;
+    // the drive's own poses: its odometry file's
+    let odometry = super::truth(&drive)?;
+    let (id, uploaded) = super::upload_session(
+        &service,
+        "eval",
+        &drive,
+        &odometry,
+        Frame::Odometry,
+        ("uploading in the odometry frame", progress),
+    )?;
     let t = std::time::Instant::now();
     service.anchor_owed()?;
     let anchor_seconds = t.elapsed().as_secs_f64();
-    let session = service.session("eval", s.id)?;
-    let anchor = session
+    let anchor = service
+        .session("eval", id)?
         .anchor
         .clone()
         .ok_or_else(|| Error::Internal("an odometry session without an anchor".into()))?;
-    let placed = service.session_placed("eval", s.id)?;
+    let placed = service.session_placed("eval", id)?;
     let optimized: Vec<Pose> = placed.iter().map(|p| p.map_pose()).collect();
     let anchored = anchor.state == AnchorState::Anchored;
     let truth_of_session: std::collections::HashMap<u64, Pose> = uploaded
         .iter()
         .copied()
-        .zip(session_truth.iter().copied())
+        .zip(drive_truth.iter().copied())
         .collect();
     // closures, judged against the truth
     let closures = service.loop_closures(
         "eval",
-        Some(s.id),
+        Some(id),
         &crate::service::Paging::new(Some(crate::service::MAX_PAGE), None),
     )?;
     let mut all = closures.items;
@@ -193,7 +171,7 @@ pub fn evaluate(
     while let Some(c) = cursor {
         let page = service.loop_closures(
             "eval",
-            Some(s.id),
+            Some(id),
             &crate::service::Paging::new(Some(crate::service::MAX_PAGE), Some(&c)),
         )?;
         all.extend(page.items);
@@ -243,10 +221,9 @@ pub fn evaluate(
         session_keyframes: uploaded.len(),
         state: anchor.state,
         reason: anchor.reason,
-        before_aligned: ate(&odometry, &session_truth, true),
-        after_map_frame: (anchored && map.is_some())
-            .then(|| ate(&optimized, &session_truth, false)),
-        after_aligned: anchored.then(|| ate(&optimized, &session_truth, true)),
+        before_aligned: ate(&odometry, &drive_truth, true),
+        after_map_frame: (anchored && map.is_some()).then(|| ate(&optimized, &drive_truth, false)),
+        after_aligned: anchored.then(|| ate(&optimized, &drive_truth, true)),
         closures_inter_kept: count(true, true),
         closures_inter_rejected: count(true, false),
         closures_intra_kept: count(false, true),

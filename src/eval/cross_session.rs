@@ -113,18 +113,15 @@ pub fn evaluate(
     let (map_poses, query_poses) = (super::truth(map)?, super::truth(queries)?);
     let (_store, service) = super::throwaway_service(cfg.model.clone())?;
     let made = service.create_map_with("eval", Some("hdl64"), cfg.descriptor)?;
-    let session = service.start_session("eval", &map.dir.display().to_string())?;
-    let bar = progress_bar(map.len() as u64, progress);
-    bar.set_message("mapping");
     let t = std::time::Instant::now();
-    for (k, &pose) in map_poses.iter().enumerate() {
-        let frame = map.load(k)?;
-        let time = frame.time.unwrap_or(k as f64);
-        service.add_keyframe("eval", session.id, &frame.cloud, pose, time)?;
-        bar.inc(1);
-    }
-    service.complete_session("eval", session.id)?;
-    bar.finish_and_clear();
+    super::upload_session(
+        &service,
+        "eval",
+        map,
+        &map_poses,
+        crate::store::Frame::Map,
+        ("mapping", progress),
+    )?;
     let map_keyframes_per_s = map.len() as f64 / t.elapsed().as_secs_f64().max(1e-9);
 
     // the queries that have a keyframe near them (and, if asked, face the

@@ -48,3 +48,33 @@ pub fn throwaway_service(model: Option<String>) -> Result<(tempfile::TempDir, Ma
     )?;
     Ok((store, service))
 }
+
+/// Uploads every scan of `ds` with its pose of `poses` (one a scan) into
+/// `session` of the map `map`, in `frame`, and completes it: the keyframe
+/// ids, in scan order. The progress bar says `what`.
+pub fn upload_session(
+    service: &MapService,
+    map: &str,
+    ds: &Dataset,
+    poses: &[Pose],
+    frame: crate::store::Frame,
+    (what, progress): (&str, bool),
+) -> Result<(u64, Vec<u64>)> {
+    let session = service.start_session_in(map, &ds.dir.display().to_string(), frame)?;
+    let bar = crate::report::progress_bar(ds.len() as u64, progress);
+    bar.set_message(what.to_string());
+    let mut ids = Vec::with_capacity(ds.len());
+    for (k, &pose) in poses.iter().enumerate() {
+        let frame = ds.load(k)?;
+        let time = frame.time.unwrap_or(k as f64);
+        ids.push(
+            service
+                .add_keyframe(map, session.id, &frame.cloud, pose, time)?
+                .id,
+        );
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    service.complete_session(map, session.id)?;
+    Ok((session.id, ids))
+}

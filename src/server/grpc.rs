@@ -141,10 +141,7 @@ fn pb_session(map: &str, s: service::Session) -> pb::Session {
         complete: s.complete,
         frame: frame as i32,
         anchor: s.anchor.map(|a| pb::Anchor {
-            state: serde_json::to_value(a.state)
-                .ok()
-                .and_then(|v| v.as_str().map(str::to_string))
-                .unwrap_or_default(),
+            state: a.state.name().to_string(),
             loop_closures: a.loop_closures,
             inter_session: a.inter_session,
             intra_session: a.intra_session,

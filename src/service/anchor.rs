@@ -46,9 +46,6 @@ use super::{MapService, MapSetup};
 pub struct AnchorStats {
     /// Sessions owed a run at the last look.
     pub queued: AtomicUsize,
-    /// Runs finished, and their seconds (sum, in ms), by outcome.
-    pub runs: AtomicU64,
-    pub run_ms: AtomicU64,
     /// Closures found: [inter kept, inter rejected, intra kept, intra
     /// rejected].
     pub closures: [AtomicU64; 4],
@@ -132,8 +129,11 @@ impl MapService {
     }
 
     /// The anchoring worker: a thread that anchors every owed session,
-    /// then waits for a ring (a completion, a request) or a few seconds
-    /// (another replica's completion, or its claim gone with it). It
+    /// then waits for a ring (a completion, a request) or, over a shared
+    /// store or after a failed look, a few seconds (another replica's
+    /// completion, its claim gone with it, the store back). One process
+    /// alone has nothing to find between rings, so it does not poll: it
+    /// only wakes each minute to notice that the service is gone. It
     /// holds the service weakly and ends with it, as the follower does.
     /// At start it finds what a crash left `pending` or `running`.
     pub fn start_anchoring(self: &Arc<Self>) -> Result<std::thread::JoinHandle<()>> {
@@ -147,19 +147,17 @@ impl MapService {
                     let Some(service) = weak.upgrade() else {
                         return;
                     };
+                    let mut poll = service.store.shared();
                     if let Err(e) = service.anchor_owed() {
                         tracing::warn!(error = %e, "anchoring: the owed sessions wait");
+                        poll = true;
                     }
                     drop(service);
-                    bell.wait(&mut seen, Duration::from_secs(3));
+                    let wait = if poll { 3 } else { 60 };
+                    bell.wait(&mut seen, Duration::from_secs(wait));
                 }
             })
             .map_err(|e| Error::Internal(format!("the anchoring thread: {e}")))
-    }
-
-    /// Rings the anchoring worker (a test's, or a shutdown's).
-    pub fn wake_anchoring(&self) {
-        self.anchor_bell.ring();
     }
 
     /// Anchors every complete session that is owed a run (pending, or
@@ -217,17 +215,12 @@ impl MapService {
         tracing::info!(map = %entry.record.name, session = id, keyframes = s.keyframes, "anchoring");
         let result = self.run_anchoring(entry, id, &running, t);
         let seconds = t.elapsed().as_secs_f64();
-        self.anchor_stats.runs.fetch_add(1, Ordering::Relaxed);
-        (self.anchor_stats.run_ms).fetch_add((seconds * 1e3) as u64, Ordering::Relaxed);
         {
             let mut all = self
                 .anchor_stats
                 .seconds
                 .lock()
                 .unwrap_or_else(|e| e.into_inner());
-            if all.len() >= 1000 {
-                all.remove(0);
-            }
             all.push(seconds);
         }
         match result {
@@ -274,10 +267,7 @@ impl MapService {
         let map = entry.record.id;
         let setup = MapSetup::of(entry.clone()).map_err(Error::Unavailable)?;
         let placed = self.store.session_placed(map, id)?;
-        let odometry: Vec<Pose> = placed
-            .iter()
-            .map(|p| Pose::from_kitti(&p.odometry.unwrap_or(p.pose)))
-            .collect();
+        let odometry: Vec<Pose> = placed.iter().map(PlacedRecord::uploaded_pose).collect();
         let empty_map = entry.indexed() == 0;
         let mut stages = StageSeconds::default();
         let t_stage = Instant::now();
@@ -515,7 +505,7 @@ pub(super) fn check_upload(
     let odometry: Vec<Pose> = store
         .session_placed(map, s.id)?
         .iter()
-        .map(|p| Pose::from_kitti(&p.odometry.unwrap_or(p.pose)))
+        .map(PlacedRecord::uploaded_pose)
         .collect();
     anchor::check_increments(&odometry, cfg)
 }

@@ -140,7 +140,8 @@ impl MapEntry {
         Ok(entry)
     }
 
-    /// Puts a complete session's keyframes into the index (those not
+    /// Puts an indexable session's keyframes into the index (the caller
+    /// knows it is: see [`crate::store::SessionRecord::indexable`]; those not
     /// there yet: the session may have been indexed by the other path, a
     /// replica's own completion or the change feed), one session at a
     /// time a map. The small placed records (pose, descriptor), never the
@@ -148,10 +149,6 @@ impl MapEntry {
     /// once, and the process kept it.
     pub(super) fn index_session(&self, store: &dyn Store, session: u64) -> Result<()> {
         let _one = self.completing.lock().unwrap_or_else(|e| e.into_inner());
-        // an odometry session waits for its anchoring
-        if !store.session(self.record.id, session)?.indexable() {
-            return Ok(());
-        }
         let placed = store.session_placed(self.record.id, session)?;
         {
             let mut index = write(&self.index);

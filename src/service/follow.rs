@@ -104,7 +104,10 @@ impl MapService {
                 ChangeKind::SessionCompleted(session) | ChangeKind::SessionAnchored(session),
                 Some(entry),
             ) => {
-                entry.index_session(self.store.as_ref(), session)?;
+                // a completed odometry session waits for its anchoring
+                if self.store.session(change.map, session)?.indexable() {
+                    entry.index_session(self.store.as_ref(), session)?;
+                }
             }
             (
                 ChangeKind::MapCreated

@@ -871,8 +871,7 @@ impl Store for PgStore {
                 let mut p = by_id.remove(&kf).ok_or_else(|| {
                     Error::Internal(format!("keyframe {kf} is not of session {id}"))
                 })?;
-                p.odometry = p.odometry.or(Some(p.pose));
-                p.pose = pose;
+                p.anchor_at(pose);
                 new_ids.push(kf as i64);
                 new_placed.push(p.encode()?);
             }

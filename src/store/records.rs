@@ -142,13 +142,6 @@ impl Frame {
     pub fn named(name: Option<&str>) -> Result<Frame> {
         name.map_or(Ok(Frame::default()), Frame::parse)
     }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Frame::Map => "map",
-            Frame::Odometry => "odometry",
-        }
-    }
 }
 
 /// Where an odometry session's anchoring stands.
@@ -170,6 +163,17 @@ pub enum AnchorState {
 }
 
 impl AnchorState {
+    /// As JSON writes it (`pending`, …), for gRPC's string.
+    pub fn name(self) -> &'static str {
+        match self {
+            AnchorState::Pending => "pending",
+            AnchorState::Running => "running",
+            AnchorState::Anchored => "anchored",
+            AnchorState::Unanchored => "unanchored",
+            AnchorState::Failed => "failed",
+        }
+    }
+
     /// Whether the worker still owes this session a run.
     pub fn owed(self) -> bool {
         matches!(self, AnchorState::Pending | AnchorState::Running)
@@ -330,6 +334,18 @@ impl Record for PlacedRecord {
 impl PlacedRecord {
     pub fn map_pose(&self) -> Pose {
         Pose::from_kitti(&self.pose)
+    }
+
+    /// The pose as uploaded: an odometry session's own, else the map's.
+    pub fn uploaded_pose(&self) -> Pose {
+        Pose::from_kitti(&self.odometry.unwrap_or(self.pose))
+    }
+
+    /// Moved to its anchored map-frame `pose`, the uploaded one kept as
+    /// `odometry` (what both stores' `finish_anchor` write).
+    pub fn anchor_at(&mut self, pose: [f64; 12]) {
+        self.odometry = self.odometry.or(Some(self.pose));
+        self.pose = pose;
     }
 }
 

@@ -384,14 +384,7 @@ impl Store for SledStore {
             );
             let session = trees
                 .transaction(|(sessions, keyframes, index, placed)| {
-                    let raw = sessions.get(skey)?.ok_or_else(|| {
-                        ConflictableTransactionError::Abort(Error::NotFound(format!(
-                            "session {}",
-                            kf.session
-                        )))
-                    })?;
-                    let mut s =
-                        SessionRecord::decode(&raw).map_err(ConflictableTransactionError::Abort)?;
+                    let mut s = session_in(sessions, &skey, kf.session)?;
                     if s.complete {
                         return Err(ConflictableTransactionError::Abort(Error::InvalidArgument(
                             format!("session {} is complete: start a new one", s.id),
@@ -437,13 +430,7 @@ impl Store for SledStore {
             let s = self
                 .sessions
                 .transaction(|sessions| {
-                    let raw = sessions.get(key)?.ok_or_else(|| {
-                        ConflictableTransactionError::Abort(Error::NotFound(format!(
-                            "session {id}"
-                        )))
-                    })?;
-                    let mut s =
-                        SessionRecord::decode(&raw).map_err(ConflictableTransactionError::Abort)?;
+                    let mut s = session_in(sessions, &key, id)?;
                     s.complete = true;
                     let enc = s.encode().map_err(ConflictableTransactionError::Abort)?;
                     sessions.insert(&key, enc)?;
@@ -493,8 +480,7 @@ impl Store for SledStore {
                         p.session
                     )));
                 }
-                p.odometry = p.odometry.or(Some(p.pose));
-                p.pose = pose;
+                p.anchor_at(pose);
                 placed_now.push((key2(map, kf), p.encode()?));
             }
             let closures = closures.encode()?;

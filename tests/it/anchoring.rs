@@ -91,12 +91,25 @@ fn an_odometry_drive_is_anchored_in_the_background_and_reported() {
     let s = anchored(&server, "m", first);
     assert_eq!(s["anchor"]["state"], "anchored", "{s}");
     assert!(s["anchor"]["map_from_session"].as_array().unwrap().len() == 12);
-    let kfs = json_of(&server.http(
-        "GET",
-        &format!("/v1/maps/m/sessions/{first}/keyframes"),
-        None,
-        b"",
-    ));
+    // the state is written a moment before the index takes the keyframes
+    let t = Instant::now();
+    let kfs = loop {
+        let kfs = json_of(&server.http(
+            "GET",
+            &format!("/v1/maps/m/sessions/{first}/keyframes"),
+            None,
+            b"",
+        ));
+        let all = kfs["keyframes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|k| k["indexed"] == true);
+        if all || t.elapsed() > Duration::from_secs(10) {
+            break kfs;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
     let items = kfs["keyframes"].as_array().unwrap();
     assert_eq!(items.len(), frames.len());
     assert!(
