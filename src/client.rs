@@ -14,6 +14,7 @@ use crate::error::{Error, Result};
 use crate::io::Format;
 use crate::pose::Pose;
 use crate::recording::{Recording, RecordingSpec, Skip, Skipped, Spacing, Step};
+use crate::sensor::SensorPreset;
 use crate::server::grpc::pb;
 use pb::placemap_client::PlacemapClient;
 
@@ -553,7 +554,13 @@ fn pose_line(p: Option<&pb::Pose>) -> String {
 }
 
 /// `placemap query`: the top-k candidates for a scan.
-pub fn query(scan: &Path, map: &str, k: u32, remote: &Remote, json_out: bool) -> Result<()> {
+pub fn query(
+    scan: &Path,
+    map: &str,
+    (k, sensor): (u32, Option<SensorPreset>),
+    remote: &Remote,
+    json_out: bool,
+) -> Result<()> {
     let scan = scan_file(scan)?;
     let rt = runtime()?;
     rt.block_on(async {
@@ -564,6 +571,7 @@ pub fn query(scan: &Path, map: &str, k: u32, remote: &Remote, json_out: bool) ->
                 map: map.to_string(),
                 scan: Some(scan),
                 k,
+                sensor: sensor.map(|s| s.name().to_string()).unwrap_or_default(),
             })
             .await
             .map_err(error_of)?
@@ -578,7 +586,10 @@ pub fn query(scan: &Path, map: &str, k: u32, remote: &Remote, json_out: bool) ->
                            "pose": c.pose.as_ref().map(|p| p.m.clone())})
                 })
                 .collect();
-            println!("{}", json!({ "candidates": c, "ms": ms }));
+            println!(
+                "{}",
+                json!({ "candidates": c, "sensor": r.sensor.as_ref().map(seen_json), "ms": ms })
+            );
         } else {
             println!(
                 "{:>10} {:>8} {:>7}  pose (KITTI 12)",
@@ -593,9 +604,36 @@ pub fn query(scan: &Path, map: &str, k: u32, remote: &Remote, json_out: bool) ->
                     pose_line(c.pose.as_ref())
                 );
             }
-            println!("({ms:.1} ms)");
+            println!("({ms:.1} ms; {})", seen_line(r.sensor.as_ref()));
         }
         Ok(())
+    })
+}
+
+/// What the server says saw a scan, as `--json` prints it.
+fn seen_json(s: &pb::SensorSeen) -> serde_json::Value {
+    json!({
+        "sensor": s.sensor, "inferred": s.inferred, "beams": s.beams,
+        "horizontal_fov_deg": s.horizontal_fov_deg, "azimuth_centre_deg": s.azimuth_centre_deg,
+        "vertical_fov_deg": [s.vertical_top_deg, s.vertical_bottom_deg], "partial": s.partial,
+    })
+}
+
+/// The same, on one line.
+fn seen_line(s: Option<&pb::SensorSeen>) -> String {
+    s.map_or("sensor unknown".to_string(), |s| {
+        format!(
+            "sensor {} ({}; {} beams, {:.0}° wide{})",
+            s.sensor,
+            if s.inferred { "inferred" } else { "named" },
+            s.beams,
+            s.horizontal_fov_deg,
+            if s.partial {
+                ", compared over its sector"
+            } else {
+                ""
+            }
+        )
     })
 }
 
@@ -603,7 +641,7 @@ pub fn query(scan: &Path, map: &str, k: u32, remote: &Remote, json_out: bool) ->
 pub fn relocalize(
     scan: &Path,
     map: &str,
-    k: u32,
+    (k, sensor): (u32, Option<SensorPreset>),
     prior: Option<(pb::Pose, f64)>,
     remote: &Remote,
     json_out: bool,
@@ -622,6 +660,7 @@ pub fn relocalize(
                     pose: Some(pose),
                     radius,
                 }),
+                sensor: sensor.map(|s| s.name().to_string()).unwrap_or_default(),
             })
             .await
             .map_err(error_of)?
@@ -650,6 +689,7 @@ pub fn relocalize(
                         "icp_ms": tm.icp_ms, "queue_ms": tm.queue_ms, "total_ms": tm.total_ms,
                         "batch_size": tm.batch_size,
                     },
+                    "sensor": r.sensor.as_ref().map(seen_json),
                     "ms": ms,
                 })
             );
@@ -657,6 +697,7 @@ pub fn relocalize(
             println!("pose        {}", pose_line(r.pose.as_ref()));
             println!("confidence  {:.3}", r.confidence);
             println!("keyframe    {}", r.keyframe);
+            println!("seen by     {}", seen_line(r.sensor.as_ref()));
             for a in &r.alternatives {
                 println!("  also      keyframe {} confidence {:.3}", a.keyframe, a.confidence);
             }

@@ -10,6 +10,7 @@
 //! match also gives x/y; the learned NetVLAD implements the same trait.
 
 pub mod ring;
+pub mod sector;
 
 use serde::{Deserialize, Serialize};
 

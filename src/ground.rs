@@ -116,15 +116,22 @@ impl Default for GroundConfig {
 }
 
 impl GroundConfig {
-    /// The preset for a sensor: KITTI's HDL-64 defaults, or an OS1-128 with
-    /// a shorter blind zone and wider first sectors.
+    /// The preset for a sensor: KITTI's HDL-64 defaults; the others with
+    /// their shorter blind zone; the sparse ones (16 and 32 beams) with
+    /// fewer points to a patch, since a patch between two of their rings
+    /// holds a quarter of what an HDL-64's does.
     pub fn preset(sensor: SensorPreset) -> GroundConfig {
+        let near = GroundConfig {
+            min_range: 1.0,
+            max_range: 80.0,
+            ..GroundConfig::default()
+        };
         match sensor {
             SensorPreset::Hdl64 => GroundConfig::default(),
-            SensorPreset::Os1_128 => GroundConfig {
-                min_range: 1.0,
-                max_range: 80.0,
-                ..GroundConfig::default()
+            SensorPreset::Os1_128 | SensorPreset::At128 => near,
+            SensorPreset::Os1_32 | SensorPreset::Vlp16 => GroundConfig {
+                num_min_pts: 5,
+                ..near
             },
         }
     }

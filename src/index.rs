@@ -293,6 +293,45 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
         out
     }
 
+    /// The top `k` allowed entries by a score of the caller's (a partial
+    /// view's masked distance, [`crate::descriptor::sector`]): every
+    /// allowed entry when `key` is None, else the `n` nearest by it.
+    pub fn rank_by(
+        &self,
+        key: Option<&[f32]>,
+        n: usize,
+        exclude: Option<&(dyn Fn(u64) -> bool + Sync)>,
+        k: usize,
+        score: impl Fn(&G::Descriptor) -> (f32, Option<f32>),
+    ) -> Vec<Neighbour> {
+        let positions: Vec<usize> = match key.and_then(|q| <[f32; K]>::try_from(q).ok()) {
+            Some(q) if !self.exhaustive => self
+                .key_candidates(&q, n.max(k), exclude)
+                .into_iter()
+                .map(|(p, _)| p)
+                .collect(),
+            _ => (0..self.entries.len())
+                .filter(|&p| exclude.is_none_or(|f| !f(self.entries[p].id)))
+                .collect(),
+        };
+        let mut out: Vec<Neighbour> = positions
+            .into_iter()
+            .map(|p| {
+                let e = &self.entries[p];
+                let (distance, yaw) = score(&e.descriptor);
+                Neighbour {
+                    id: e.id,
+                    distance,
+                    yaw,
+                    coarse: None,
+                }
+            })
+            .collect();
+        out.sort_by(|a, b| a.distance.total_cmp(&b.distance).then(a.id.cmp(&b.id)));
+        out.truncate(k);
+        out
+    }
+
     /// Two-stage search: key candidates re-ranked by the full distance.
     pub fn query(&self, query: &G::Descriptor, opts: QueryOptions<'_>) -> Vec<Neighbour> {
         if self.exhaustive {

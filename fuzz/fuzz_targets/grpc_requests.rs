@@ -30,7 +30,7 @@ fuzz_target!(|data: &[u8]| {
         }
         1 => {
             if let Ok(r) = pb::QueryRequest::decode(body)
-                && let Ok((_, scan, _)) = query_request(r)
+                && let Ok((_, scan, _, _)) = query_request(r)
             {
                 let _ = read_cloud_bytes(scan.format, &scan.bytes, MAX_POINTS);
             }

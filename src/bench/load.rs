@@ -467,6 +467,7 @@ fn query_request(scan: &[u8], k: u32) -> pb::QueryRequest {
             format: String::new(),
         }),
         k,
+        sensor: String::new(),
     }
 }
 
@@ -504,6 +505,7 @@ async fn relocalize_load(
                         }),
                         k,
                         prior: None,
+                        sensor: String::new(),
                     })
                     .await
                     .map_err(error_of)?
@@ -707,6 +709,7 @@ pub async fn mixed(remotes: &[Remote], pid: u32, c: &MixedConfig) -> Result<Mixe
                                 format: String::new(),
                             }),
                             k,
+                            sensor: String::new(),
                         })
                         .await
                         .map(|_| ()),
@@ -719,6 +722,7 @@ pub async fn mixed(remotes: &[Remote], pid: u32, c: &MixedConfig) -> Result<Mixe
                             }),
                             k,
                             prior: None,
+                            sensor: String::new(),
                         })
                         .await
                         .map(|_| ()),

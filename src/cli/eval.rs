@@ -78,6 +78,14 @@ pub struct CrossSessionArgs {
     /// `serve --model` would run.
     #[arg(long)]
     pub model: Option<String>,
+    /// Each query as this LiDAR would have seen it: its horizontal field
+    /// of view (at128: the 120° ahead) and every n-th beam (os1-32, vlp16).
+    /// The server is not told: it infers the sensor from the scan.
+    #[arg(long, value_enum)]
+    pub query_sensor: Option<SensorPreset>,
+    /// At most this many queries, evenly spread over those that qualify.
+    #[arg(long)]
+    pub max_queries: Option<usize>,
     /// Draw the map's track and the queries coloured by outcome.
     #[arg(long)]
     pub plot: Option<PathBuf>,
@@ -250,6 +258,11 @@ pub struct PlaceRecognitionArgs {
     /// A TOML file of RING parameters (`RingConfig`; defaults for the rest).
     #[arg(long)]
     pub ring_config: Option<PathBuf>,
+    /// Each query as this LiDAR would have seen it (at128: the 120°
+    /// ahead; os1-32, vlp16: every n-th beam), searched over the azimuths
+    /// it saw; the database keeps the whole scans. Skips Protocol 2.
+    #[arg(long, value_enum)]
+    pub query_sensor: Option<SensorPreset>,
     /// Plot both PR curves to this PNG.
     #[arg(long)]
     pub plot: Option<PathBuf>,
@@ -353,6 +366,8 @@ fn eval_cross_session(a: CrossSessionArgs, progress: bool) -> Result<()> {
         k: a.k,
         reverse_only: a.reverse_only,
         model: a.model.clone(),
+        query_sensor: a.query_sensor,
+        max_queries: a.max_queries,
         ..Default::default()
     };
     let mut r = evaluate(&map, &queries, &cfg, progress && !a.json)?;
@@ -391,13 +406,14 @@ fn eval_cross_session(a: CrossSessionArgs, progress: bool) -> Result<()> {
         return Ok(());
     }
     println!(
-        "| map | queries | descriptor | map keyframes | queries | R@1 | R@5 | success (5°, 2 m) | accurate (1°, 0.3 m) | ms a query |"
+        "| map | queries | seen by | descriptor | map keyframes | queries | R@1 | R@5 | success (5°, 2 m) | accurate (1°, 0.3 m) | ms a query | top failed confidence |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     println!(
-        "| {} | {} | {} | {} | {} | {:.3} | {:.3} | {:.1} % | {:.1} % | {:.0} |",
+        "| {} | {} | {} | {} | {} | {} | {:.3} | {:.3} | {:.1} % | {:.1} % | {:.0} | {:.2} |",
         r.map,
         r.queries_dir,
+        a.query_sensor.map_or("as simulated", |s| s.name()),
         r.descriptor,
         r.map_keyframes,
         r.queries,
@@ -405,7 +421,8 @@ fn eval_cross_session(a: CrossSessionArgs, progress: bool) -> Result<()> {
         r.recall_at_5,
         100.0 * r.success_rate,
         100.0 * r.accurate_rate,
-        r.ms_per_query
+        r.ms_per_query,
+        r.max_failed_confidence
     );
     Ok(())
 }
@@ -438,6 +455,7 @@ fn eval_place_recognition(a: PlaceRecognitionArgs, progress: bool) -> Result<()>
             DescriptorKind::Ring => crate::descriptor::ring::VERIFIED,
         }),
         skip_protocol2: a.skip_protocol2,
+        query_sensor: a.query_sensor,
         ..Default::default()
     };
     let r = match &a.model {

@@ -175,6 +175,9 @@ pub enum Command {
         map: String,
         #[arg(long, default_value_t = 5)]
         k: u32,
+        /// The LiDAR that saw the scan; the server infers it when absent.
+        #[arg(long, value_enum)]
+        sensor: Option<SensorPreset>,
         #[command(flatten)]
         server: ServerAddr,
         #[arg(long)]
@@ -187,6 +190,9 @@ pub enum Command {
         map: String,
         #[arg(long, default_value_t = 5)]
         k: u32,
+        /// The LiDAR that saw the scan; the server infers it when absent.
+        #[arg(long, value_enum)]
+        sensor: Option<SensorPreset>,
         /// A prior LiDAR pose in the map frame: 12 numbers, comma- or
         /// space-separated.
         #[arg(long)]
@@ -347,13 +353,15 @@ pub fn run(cli: Cli) -> Result<()> {
             scan,
             map,
             k,
+            sensor,
             server,
             json,
-        } => crate::client::query(&scan, &map, k, &server.remote(), json),
+        } => crate::client::query(&scan, &map, (k, sensor), &server.remote(), json),
         Command::Relocalize {
             scan,
             map,
             k,
+            sensor,
             prior,
             radius,
             server,
@@ -368,7 +376,7 @@ pub fn run(cli: Cli) -> Result<()> {
                     Some((crate::server::grpc::pb::Pose { m }, radius))
                 }
             };
-            crate::client::relocalize(&scan, &map, k, prior, &server.remote(), json)
+            crate::client::relocalize(&scan, &map, (k, sensor), prior, &server.remote(), json)
         }
         Command::Train(a) => eval::train(a, tty),
         Command::Eval { which } => eval::run(which, tty),

@@ -156,7 +156,7 @@ fn real_ends(bins: &mut [Complex<f32>], n: usize) {
 }
 
 /// Whether cell `k` of a packed image is occupied.
-fn occupied(bev: &[u8], k: usize) -> bool {
+pub(super) fn occupied(bev: &[u8], k: usize) -> bool {
     bev.get(k / 8).is_some_and(|b| b & (1 << (k % 8)) != 0)
 }
 
@@ -167,6 +167,9 @@ struct Plans {
     angles_inv: Arc<dyn ComplexToReal<f32>>,
     grid_fwd: Arc<dyn Fft<f32>>,
     grid_inv: Arc<dyn Fft<f32>>,
+    /// Each cell's polar bin and each bin's cells ([`super::sector`]),
+    /// made the first time a partial query needs them.
+    polar: std::sync::OnceLock<(Vec<u16>, Vec<f32>)>,
 }
 
 /// The RING descriptor.
@@ -200,6 +203,7 @@ impl Ring {
             angles_inv: real.plan_fft_inverse(config.angles),
             grid_fwd: complex.plan_fft_forward(config.cells),
             grid_inv: complex.plan_fft_inverse(config.cells),
+            polar: std::sync::OnceLock::new(),
         };
         Ring {
             config,
@@ -275,8 +279,13 @@ impl Ring {
         (bits, centroids)
     }
 
+    /// The polar table's cache (see [`super::sector`]).
+    pub(super) fn polar_cache(&self) -> &std::sync::OnceLock<(Vec<u16>, Vec<f32>)> {
+        &self.plans.polar
+    }
+
     /// A cell's centre (m).
-    fn centre(&self, ix: usize, iy: usize) -> (f32, f32) {
+    pub(super) fn centre(&self, ix: usize, iy: usize) -> (f32, f32) {
         let cell = self.config.cell();
         (
             (ix as f32 + 0.5) * cell - self.config.range,
@@ -287,7 +296,7 @@ impl Ring {
     /// The translation-invariant spectrum of the sinogram of the occupied
     /// cells (unit mass each, at its centroid), log-compressed,
     /// frequency-major.
-    fn spectrum(&self, centroids: &[[f32; 2]]) -> Vec<f32> {
+    pub(super) fn spectrum(&self, centroids: &[[f32; 2]]) -> Vec<f32> {
         let c = &self.config;
         let (n, na, nf) = (c.cells, c.angles, c.frequencies);
         let cell = c.cell();
@@ -444,7 +453,7 @@ impl Ring {
     /// The best angular shift: its correlation, and the yaw mod π it means
     /// (radians, query frame → candidate frame), both refined between bins
     /// by a parabola through the peak and its neighbours.
-    fn best_shift(&self, q: &RingDescriptor, c: &RingDescriptor) -> (f32, f32) {
+    pub(super) fn best_shift(&self, q: &RingDescriptor, c: &RingDescriptor) -> (f32, f32) {
         let corr = self.correlation(q, c);
         let na = corr.len();
         let Some((s, &peak)) = corr.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)) else {
@@ -466,7 +475,7 @@ impl Ring {
 
     /// The query's image turned by `yaw` about the sensor (bilinear), in
     /// the candidate's orientation.
-    fn turned(&self, bev: &[u8], yaw: f32) -> Vec<Complex<f32>> {
+    pub(super) fn turned(&self, bev: &[u8], yaw: f32) -> Vec<Complex<f32>> {
         let n = self.config.cells;
         let cell = self.config.cell();
         let (s, co) = yaw.sin_cos();
@@ -514,7 +523,7 @@ impl Ring {
         }
     }
 
-    fn spectrum2(&self, bev: &[u8]) -> Vec<Complex<f32>> {
+    pub(super) fn spectrum2(&self, bev: &[u8]) -> Vec<Complex<f32>> {
         let n = self.config.cells;
         let mut g: Vec<Complex<f32>> = (0..n * n)
             .map(|k| Complex::new(occupied(bev, k) as u8 as f32, 0.0))
@@ -526,7 +535,11 @@ impl Ring {
     /// Phase correlation of the turned query image against the candidate's
     /// spectrum: the shift t (m) with candidate(x) ≈ turned query(x − t),
     /// and the peak's height (the share of the energy that agrees).
-    fn phase_correlate(&self, turned: Vec<Complex<f32>>, cand: &[Complex<f32>]) -> ([f32; 2], f32) {
+    pub(super) fn phase_correlate(
+        &self,
+        turned: Vec<Complex<f32>>,
+        cand: &[Complex<f32>],
+    ) -> ([f32; 2], f32) {
         let n = self.config.cells;
         let mut q = turned;
         self.fft2(&mut q, &self.plans.grid_fwd);

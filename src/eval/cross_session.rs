@@ -18,6 +18,8 @@ use crate::error::Result;
 use crate::math::wrap_deg;
 use crate::pose::Pose;
 use crate::report::progress_bar;
+use crate::sensor::SensorPreset;
+use crate::sensor::view::view;
 
 /// What to evaluate.
 #[derive(Debug, Clone, Serialize)]
@@ -38,6 +40,12 @@ pub struct CrossSessionConfig {
     pub accurate: (f64, f64),
     /// A server model (`placemap train`'s OUT, or `default`).
     pub model: Option<String>,
+    /// Each query as this sensor would have seen it
+    /// ([`crate::sensor::view::view`]): its field of view, every n-th beam.
+    /// The server is not told; it infers the sensor from the scan.
+    pub query_sensor: Option<SensorPreset>,
+    /// At most this many queries, evenly spread over those that qualify.
+    pub max_queries: Option<usize>,
 }
 
 impl Default for CrossSessionConfig {
@@ -51,6 +59,8 @@ impl Default for CrossSessionConfig {
             success: (5.0, 2.0),
             accurate: (1.0, 0.3),
             model: None,
+            query_sensor: None,
+            max_queries: None,
         }
     }
 }
@@ -78,6 +88,9 @@ pub struct QueryResult {
     /// The best candidate's distance to the query's true position (m).
     pub best_candidate_m: f64,
     pub ms: f64,
+    /// The sensor the server inferred, and the view's width (degrees).
+    pub sensor: Option<String>,
+    pub horizontal_fov_deg: f32,
 }
 
 /// The results (the JSON of `--json`).
@@ -94,6 +107,13 @@ pub struct CrossSessionReport {
     pub success_rate: f64,
     pub accurate_rate: f64,
     pub ms_per_query: f64,
+    /// The most confident failed answer's confidence (0 with none): a
+    /// wrong answer should not come back sure of itself.
+    pub max_failed_confidence: f64,
+    /// The least confident relocalized answer's confidence.
+    pub min_success_confidence: f64,
+    /// How often the server inferred each sensor.
+    pub inferred_sensors: std::collections::BTreeMap<String, usize>,
     /// Building the map: keyframes a second, through the service.
     pub map_keyframes_per_s: f64,
     pub config: CrossSessionConfig,
@@ -140,18 +160,26 @@ pub fn evaluate(
             })
         })
         .collect();
+    let picked: Vec<usize> = match cfg.max_queries {
+        Some(m) if m < picked.len() => (0..m).map(|i| picked[i * picked.len() / m]).collect(),
+        _ => picked,
+    };
     let bar = progress_bar(picked.len() as u64, progress);
     bar.set_message("relocalizing");
     let mut results = Vec::with_capacity(picked.len());
     let (mut hit1, mut hit5) = (0usize, 0usize);
     for &q in &picked {
         let frame = queries.load(q)?;
+        let cloud = match cfg.query_sensor {
+            Some(s) => view(&frame.cloud, s),
+            None => frame.cloud,
+        };
         let truth = query_poses[q];
         let at = truth.translation();
         let t = std::time::Instant::now();
-        let answer = service.relocalize("eval", &frame.cloud, Some(cfg.k));
+        let answer = service.relocalize("eval", &cloud, Some(cfg.k));
         let ms = t.elapsed().as_secs_f64() * 1e3;
-        let found = service.query("eval", &frame.cloud, Some(cfg.k.max(5)))?;
+        let found = service.query("eval", &cloud, Some(cfg.k.max(5)))?;
         let dist =
             |c: &crate::service::Candidate| (Pose::from_kitti(&c.pose).translation() - at).norm();
         let best_candidate_m = found.first().map_or(f64::INFINITY, dist);
@@ -186,6 +214,11 @@ pub fn evaluate(
             confidence,
             best_candidate_m,
             ms,
+            sensor: answer
+                .as_ref()
+                .ok()
+                .map(|r| r.sensor.sensor.name().to_string()),
+            horizontal_fov_deg: answer.as_ref().map_or(0.0, |r| r.sensor.horizontal_fov_deg),
         });
         bar.inc(1);
     }
@@ -204,6 +237,23 @@ pub fn evaluate(
         success_rate: frac(count(&[Outcome::Accurate, Outcome::Success])),
         accurate_rate: frac(count(&[Outcome::Accurate])),
         ms_per_query: results.iter().map(|r| r.ms).sum::<f64>() / n.max(1) as f64,
+        max_failed_confidence: results
+            .iter()
+            .filter(|r| r.outcome == Outcome::Failed)
+            .map(|r| r.confidence)
+            .fold(0.0, f64::max),
+        min_success_confidence: results
+            .iter()
+            .filter(|r| r.outcome != Outcome::Failed)
+            .map(|r| r.confidence)
+            .fold(1.0, f64::min),
+        inferred_sensors: results.iter().filter_map(|r| r.sensor.clone()).fold(
+            Default::default(),
+            |mut m, s| {
+                *m.entry(s).or_default() += 1;
+                m
+            },
+        ),
         map_keyframes_per_s,
         config: cfg.clone(),
         track: map_poses

@@ -17,6 +17,7 @@ use super::metrics::{
 use crate::dataset::Dataset;
 use std::sync::Arc;
 
+use crate::descriptor::sector::SectorSearch;
 use crate::descriptor::{
     DescriptorKind, GlobalDescriptor, GroundMode, RING_KEY, Ring, RingConfig, SC_KEY, ScanContext,
     ScanContextConfig,
@@ -27,6 +28,8 @@ use crate::index::{PlaceIndex, QueryOptions};
 use crate::learned::{LearnedModel, NetVlad};
 use crate::pose::revisit_frames;
 use crate::report::progress_bar;
+use crate::sensor::SensorPreset;
+use crate::sensor::view::{AzimuthMask, view};
 use crate::stats::percentile;
 
 /// What to evaluate.
@@ -53,6 +56,11 @@ pub struct PlaceRecognitionConfig {
     pub first_query: usize,
     /// Skip Protocol 2 (all pairs), which is quadratic in the frames.
     pub skip_protocol2: bool,
+    /// Each query as this sensor would have seen it, searched over the
+    /// azimuths it saw as the server searches (the database keeps the
+    /// whole scans). Protocol 2 is skipped then: it ranks every pair by
+    /// the whole descriptor.
+    pub query_sensor: Option<SensorPreset>,
 }
 
 impl Default for PlaceRecognitionConfig {
@@ -69,6 +77,7 @@ impl Default for PlaceRecognitionConfig {
             min_gap: 50,
             first_query: 100,
             skip_protocol2: false,
+            query_sensor: None,
         }
     }
 }
@@ -155,7 +164,7 @@ const UNVERIFIED: f32 = 10.0;
 /// The learned descriptor's length.
 const LEARNED_KEY: usize = 256;
 
-fn evaluate_with<G: GlobalDescriptor + Clone, const K: usize>(
+fn evaluate_with<G: GlobalDescriptor + SectorSearch + Clone, const K: usize>(
     ds: &Dataset,
     cfg: &PlaceRecognitionConfig,
     sc: G,
@@ -189,6 +198,12 @@ fn evaluate_with<G: GlobalDescriptor + Clone, const K: usize>(
     bar.set_message("describing");
     let (mut ground_s, mut desc_s) = (0.0, 0.0);
     let mut descs: Vec<G::Descriptor> = Vec::with_capacity(n);
+    // the queries' own, as their sensor saw them
+    let mut views: Vec<(G::Descriptor, AzimuthMask)> = Vec::new();
+    let mut query_ground = cfg
+        .query_sensor
+        .map(|s| GroundProbability::new(GroundConfig::preset(s)))
+        .transpose()?;
     for k in 0..n {
         let frame = ds.load(k)?;
         let t = Instant::now();
@@ -197,6 +212,11 @@ fn evaluate_with<G: GlobalDescriptor + Clone, const K: usize>(
         let t = Instant::now();
         descs.push(sc.describe(&frame.cloud, pg.as_deref()));
         desc_s += t.elapsed().as_secs_f64();
+        if let (Some(s), Some(g)) = (cfg.query_sensor, query_ground.as_mut()) {
+            let seen = view(&frame.cloud, s);
+            let pg = need_ground.then(|| g.estimate(&seen));
+            views.push((sc.describe(&seen, pg.as_deref()), AzimuthMask::of(&seen)));
+        }
         bar.inc(1);
     }
     bar.finish_and_clear();
@@ -225,7 +245,13 @@ fn evaluate_with<G: GlobalDescriptor + Clone, const K: usize>(
             exclude: None,
         };
         let t = Instant::now();
-        let top = index.query_verified(&descs[i], opts, cfg.brute_force, cfg.verify);
+        let top = match views.get(i) {
+            Some((q, mask)) if !mask.is_full() => {
+                G::sector_search(&index, q, *mask, 5, None, cfg.brute_force)
+            }
+            Some((q, _)) => index.query_verified(q, opts, cfg.brute_force, cfg.verify),
+            None => index.query_verified(&descs[i], opts, cfg.brute_force, cfg.verify),
+        };
         query_ms.push(t.elapsed().as_secs_f64() * 1e3);
         let Some(best) = top.first() else { continue };
         let has_loop = revisits.contains(&i);
@@ -243,7 +269,7 @@ fn evaluate_with<G: GlobalDescriptor + Clone, const K: usize>(
     let curve1 = protocol1_curve(&queries);
 
     // 4. Protocol 2: every pair.
-    let (protocol2_ap, curve2, pairs) = if cfg.skip_protocol2 {
+    let (protocol2_ap, curve2, pairs) = if cfg.skip_protocol2 || cfg.query_sensor.is_some() {
         (None, Vec::new(), 0)
     } else {
         let bar = progress_bar((n - cfg.first_query) as u64, progress);

@@ -212,6 +212,9 @@ pub struct LearnedDescriptor(pub Vec<f32>);
 #[derive(Debug, Clone)]
 pub struct NetVlad(pub Arc<LearnedModel>);
 
+/// No sector form: a partial view ranks its whole descriptor.
+impl crate::descriptor::sector::SectorSearch for NetVlad {}
+
 impl DescriptorMetric for NetVlad {
     type Descriptor = LearnedDescriptor;
 

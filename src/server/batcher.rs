@@ -224,6 +224,7 @@ mod tests {
             cloud: crate::cloud::PointCloud::from_points(vec![[1.0, 0.0, 0.0]]),
             k: None,
             prior: None,
+            sensor: None,
         }
     }
 

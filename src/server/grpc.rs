@@ -13,6 +13,7 @@ use crate::descriptor::DescriptorKind;
 use crate::error::{Error, Result};
 use crate::io::Format;
 use crate::pose::Pose;
+use crate::sensor::SensorPreset;
 use crate::service::{self, Paging, Prior, Relocalization, ScanBytes};
 use crate::store::Frame;
 
@@ -101,7 +102,28 @@ pub fn relocalize_request(r: pb::RelocalizeRequest) -> Result<Relocalization<Sca
         cloud,
         k: unset_if_zero(r.k as usize),
         prior,
+        sensor: sensor_of(&r.sensor)?,
     })
+}
+
+/// A request's sensor: empty is unset (the scan tells).
+fn sensor_of(name: &str) -> Result<Option<SensorPreset>> {
+    (!name.is_empty())
+        .then(|| SensorPreset::named(name))
+        .transpose()
+}
+
+fn pb_seen(s: service::SensorSeen) -> pb::SensorSeen {
+    pb::SensorSeen {
+        sensor: s.sensor.name().to_string(),
+        inferred: s.inferred,
+        beams: s.beams as u32,
+        horizontal_fov_deg: s.horizontal_fov_deg,
+        azimuth_centre_deg: s.azimuth_centre_deg,
+        vertical_top_deg: s.vertical_fov_deg[0],
+        vertical_bottom_deg: s.vertical_fov_deg[1],
+        partial: s.partial,
+    }
 }
 
 /// The `n`th keyframe of an upload stream, checked: its scan and pose.
@@ -112,10 +134,18 @@ pub fn keyframe_upload(kf: pb::KeyframeUpload, n: usize) -> Result<UploadItem> {
     Ok((scan, pose, kf.time))
 }
 
-/// A query's scan and k, checked.
-pub fn query_request(r: pb::QueryRequest) -> Result<(String, ScanBytes, Option<usize>)> {
-    Ok((r.map, scan_of(r.scan)?, unset_if_zero(r.k as usize)))
+/// A query's scan, k and sensor, checked.
+pub fn query_request(r: pb::QueryRequest) -> Result<QueryParts> {
+    Ok((
+        r.map,
+        scan_of(r.scan)?,
+        unset_if_zero(r.k as usize),
+        sensor_of(&r.sensor)?,
+    ))
 }
+
+/// A query's map, scan, k and sensor.
+pub type QueryParts = (String, ScanBytes, Option<usize>, Option<SensorPreset>);
 
 fn pb_map(m: service::MapSummary) -> pb::Map {
     pb::Map {
@@ -428,15 +458,16 @@ impl Placemap for GrpcService {
     ) -> std::result::Result<Response<pb::QueryResponse>, Status> {
         let r = r.into_inner();
         self.observed("Query", async {
-            let (map, scan, k) = query_request(r)?;
+            let (map, scan, k, sensor) = query_request(r)?;
             let s = self.app.service.clone();
-            let found = self
+            let (found, seen) = self
                 .blocking(move || {
                     let cloud = s.read_scan(scan.format, &scan.bytes)?;
-                    s.query(&map, &cloud, k)
+                    s.query_seen(&map, &cloud, k, sensor)
                 })
                 .await?;
             Ok(pb::QueryResponse {
+                sensor: Some(pb_seen(seen)),
                 candidates: found
                     .into_iter()
                     .map(|c| pb::Candidate {
@@ -467,6 +498,7 @@ impl Placemap for GrpcService {
             let a = self.app.relocalize(request).await?;
             let t = &a.timings_ms;
             Ok(pb::RelocalizeResponse {
+                sensor: Some(pb_seen(a.sensor.clone())),
                 pose: Some(pb_pose(a.pose)),
                 confidence: a.confidence,
                 keyframe: a.keyframe,

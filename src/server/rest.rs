@@ -25,9 +25,10 @@ use crate::descriptor::DescriptorKind;
 use crate::error::Error;
 use crate::io::Format;
 use crate::pose::Pose;
+use crate::sensor::SensorPreset;
 use crate::service::{
     Candidate, KeyframeEntry, KeyframeSummary, MapSummary, MapTracks, Paging as PageRequest, Prior,
-    QueryRecord, Relocalization, Relocalized, ScanBytes, Session,
+    QueryRecord, Relocalization, Relocalized, ScanBytes, SensorSeen, Session,
 };
 
 type AppState = Arc<App>;
@@ -171,7 +172,7 @@ fn count_of(q: &HashMap<String, String>, key: &str) -> Result<Option<usize>, Pro
 #[serde(deny_unknown_fields)]
 pub struct NewMap {
     name: String,
-    /// `hdl64` (default) or `os1-128`.
+    /// `hdl64` (default), `os1-128`, `os1-32`, `vlp16` or `at128`.
     sensor: Option<String>,
     /// The global descriptor: `ring` or `scan-context` (the server's
     /// default, ring, when absent).
@@ -241,6 +242,14 @@ pub struct KeyframesPage {
 #[derive(Serialize, ToSchema)]
 pub struct QueryAnswer {
     candidates: Vec<Candidate>,
+    /// What saw the scan: the sensor `?sensor=` named, or what the server
+    /// inferred from the scan.
+    sensor: SensorSeen,
+}
+
+/// `?sensor=`: the LiDAR that saw a query's scan, when the request names it.
+fn sensor_of(q: &HashMap<String, String>) -> std::result::Result<Option<SensorPreset>, Error> {
+    q.get("sensor").map(|s| SensorPreset::named(s)).transpose()
 }
 
 /// A scan file's bytes, as the request body.
@@ -693,7 +702,8 @@ async fn get_keyframe(
 }
 
 /// The top-k places for a scan.
-#[utoipa::path(post, path = "/v1/maps/{map}/query", params(("map" = String, Path, description = "map name"), ("k" = Option<usize>, Query, description = "1 to 100, default 5")),
+#[utoipa::path(post, path = "/v1/maps/{map}/query", params(("map" = String, Path, description = "map name"), ("k" = Option<usize>, Query, description = "1 to 100, default 5"),
+           ("sensor" = Option<String>, Query, description = "the LiDAR that saw the scan: hdl64, os1-128, os1-32, vlp16 or at128; inferred from the scan when absent")),
     request_body(description = "The scan: a KITTI .bin, PCD or PLY file's bytes, or a form with a `scan` part", content(
         (ScanBody = "application/octet-stream"), (ScanBody = "application/x-pcd"),
         (ScanBody = "application/x-ply"), (ScanForm = "multipart/form-data"))),
@@ -705,14 +715,15 @@ async fn query(
     req: Request,
 ) -> Reply {
     let k = count_of(&q, "k")?;
+    let sensor = sensor_of(&q)?;
     let (scan, _) = scan_of(req).await?;
     let s = app.service.clone();
-    let found = blocking(&app, move || {
+    let (candidates, sensor) = blocking(&app, move || {
         let cloud = s.read_scan(scan.format, &scan.bytes)?;
-        s.query(&map, &cloud, k)
+        s.query_seen(&map, &cloud, k, sensor)
     })
     .await?;
-    Ok(Json(QueryAnswer { candidates: found }).into_response())
+    Ok(Json(QueryAnswer { candidates, sensor }).into_response())
 }
 
 /// The scan's 6-DoF pose in the map frame, with a confidence. An optional
@@ -720,7 +731,8 @@ async fn query(
 #[utoipa::path(post, path = "/v1/maps/{map}/relocalize",
     params(("map" = String, Path, description = "map name"), ("k" = Option<usize>, Query, description = "1 to 100, default 5"),
            ("prior" = Option<String>, Query, description = "prior LiDAR pose in the map frame, 12 numbers"),
-           ("radius" = Option<f64>, Query, description = "prior radius (m), default 25")),
+           ("radius" = Option<f64>, Query, description = "prior radius (m), default 25"),
+           ("sensor" = Option<String>, Query, description = "the LiDAR that saw the scan: hdl64, os1-128, os1-32, vlp16 or at128; inferred from the scan when absent")),
     request_body(description = "The scan: a KITTI .bin, PCD or PLY file's bytes, or a form with a `scan` part", content(
         (ScanBody = "application/octet-stream"), (ScanBody = "application/x-pcd"),
         (ScanBody = "application/x-ply"), (ScanForm = "multipart/form-data"))),
@@ -743,12 +755,14 @@ async fn relocalize(
                 .transpose()?,
         }),
     };
+    let sensor = sensor_of(&q)?;
     let (cloud, _) = scan_of(req).await?;
     let request = Relocalization {
         map,
         cloud,
         k,
         prior,
+        sensor,
     };
     let answer: Relocalized = app.relocalize(request).await?;
     Ok(Json(answer).into_response())

@@ -54,6 +54,11 @@ impl MapSetup {
         &self.entry.params
     }
 
+    /// The sensor the map's keyframes come from, by its stored name.
+    pub fn sensor(&self) -> &str {
+        &self.entry.record.sensor
+    }
+
     /// Whether the map looks places up by its model's descriptor.
     pub fn learned_retrieval(&self) -> bool {
         self.reloc.config.learned.is_some() && self.params().learned_retrieval()

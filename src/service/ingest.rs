@@ -110,7 +110,8 @@ impl MapService {
         time: f64,
     ) -> Result<KeyframeAdded> {
         let setup = self.setup(map)?;
-        let described = self.describe(&setup, self.check(cloud)?, Need::Keyframe)?;
+        let sensor = crate::sensor::SensorPreset::named(setup.sensor()).ok();
+        let described = self.describe(&setup, self.check(cloud)?, Need::Keyframe, sensor)?;
         let (Some(descriptor), Some(prepared)) = (described.handcrafted, described.prepared) else {
             return Err(Error::Internal("a keyframe described in part".into()));
         };

@@ -62,7 +62,7 @@ pub use scan::ScanBytes;
 pub use tracks::{MAX_TRACK_POINTS, MapTracks, TRACK_POINTS, Track};
 pub use views::{
     Alternative, Anchor, Candidate, KeyframeAdded, KeyframeEntry, KeyframeSummary, LoopClosure,
-    MAX_PAGE, MapSummary, Page, Paging, QueryRecord, Relocalized, Session, TimingsMs,
+    MAX_PAGE, MapSummary, Page, Paging, QueryRecord, Relocalized, SensorSeen, Session, TimingsMs,
     UploadSummary,
 };
 

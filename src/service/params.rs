@@ -181,7 +181,7 @@ impl MapParams {
     }
 }
 
-/// A sensor by the name maps store (`hdl64`, `os1-128`).
+/// A sensor by the name maps store (`SensorPreset::NAMES`).
 pub fn sensor_named(name: &str) -> Result<SensorPreset> {
     SensorPreset::named(name)
 }

@@ -8,6 +8,7 @@ use std::collections::HashMap;
 
 use crate::cloud::PointCloud;
 use crate::descriptor::ring;
+use crate::descriptor::sector::SectorSearch;
 use crate::descriptor::{
     DescriptorMetric, GlobalDescriptor, RING_KEY, Ring, RingDescriptor, SC_KEY, ScanContext,
     ScanContextDescriptor,
@@ -16,6 +17,7 @@ use crate::error::{Error, Result};
 use crate::index::{Neighbour, PlaceIndex, QueryOptions, TreeJob};
 use crate::learned::{LearnedDescriptor, LearnedMetric};
 use crate::pose::Pose;
+use crate::sensor::view::AzimuthMask;
 use crate::store::PlacedRecord;
 
 use super::params::{DescriptorParams, MapParams};
@@ -54,6 +56,9 @@ impl Handcrafted {
 /// taken (see [`MapIndex::describe`]).
 pub enum QueryKey {
     Handcrafted(Handcrafted),
+    /// A partial view's handcrafted descriptor and the azimuths it saw:
+    /// compared over those alone ([`crate::descriptor::sector`]).
+    Partial(Handcrafted, AzimuthMask),
     /// The learned descriptor of the scan's features.
     Learned(Vec<f32>),
 }
@@ -256,6 +261,12 @@ impl MapIndex {
             (Places::Ring(i), QueryKey::Handcrafted(Handcrafted::Ring(d))) => {
                 let knobs = (ring::KEY_CANDIDATES, ring::VERIFIED);
                 Ok(verified(i, &d, k, knobs, exclude, brute_force))
+            }
+            (Places::ScanContext(i), QueryKey::Partial(Handcrafted::ScanContext(d), mask)) => Ok(
+                ScanContext::sector_search(i, &d, mask, k, exclude, brute_force),
+            ),
+            (Places::Ring(i), QueryKey::Partial(Handcrafted::Ring(d), mask)) => {
+                Ok(Ring::sector_search(i, &d, mask, k, exclude, brute_force))
             }
             (Places::Learned(i), QueryKey::Learned(q)) => Ok(i.query(
                 &LearnedDescriptor(q),

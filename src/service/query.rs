@@ -7,25 +7,40 @@ use std::time::Instant;
 
 use crate::cloud::PointCloud;
 use crate::error::{Error, Result};
+use crate::sensor::SensorPreset;
 
 use super::scan::Need;
+use super::views::SensorSeen;
 use super::{Candidate, Logged, MapService};
 
 impl MapService {
-    /// The top-k keyframes for a scan ([`super::DEFAULT_K`] when none).
+    /// The top-k keyframes for a scan ([`super::DEFAULT_K`] when none),
+    /// its sensor inferred from the scan.
     pub fn query(&self, map: &str, cloud: &PointCloud, k: Option<usize>) -> Result<Vec<Candidate>> {
+        Ok(self.query_seen(map, cloud, k, None)?.0)
+    }
+
+    /// As [`MapService::query`], by the sensor the request names (None:
+    /// the scan tells), with what saw the scan.
+    pub fn query_seen(
+        &self,
+        map: &str,
+        cloud: &PointCloud,
+        k: Option<usize>,
+        sensor: Option<SensorPreset>,
+    ) -> Result<(Vec<Candidate>, SensorSeen)> {
         let t = Instant::now();
         let k = Self::k_of(k)?;
         let cloud = self.check(cloud)?;
         let setup = self.setup(map)?;
-        let mut described = self.describe(&setup, cloud, Need::Retrieval)?;
+        let mut described = self.describe(&setup, cloud, Need::Retrieval, sensor)?;
         let key = described
             .key(&setup)
             .ok_or_else(|| Error::Internal("a query described without its key".into()))?;
         let found = setup.retrieve(key, k, None)?;
         let best = found.first().map(|c| (c.keyframe, c.score));
         self.log(map, "query", k, Logged { best, pose: None }, t);
-        Ok(found)
+        Ok((found, described.seen))
     }
 }
 

@@ -23,9 +23,10 @@ use crate::descriptor::CoarsePose;
 use crate::error::{Error, Result};
 use crate::pose::Pose;
 use crate::relocalize::{Alignment, PreparedScan, RelocalizeJob, Relocalizer, SolverKey, Timings};
+use crate::sensor::SensorPreset;
 
 use super::scan::{Need, ScanBytes};
-use super::views::{Alternative, Candidate, Relocalized, TimingsMs};
+use super::views::{Alternative, Candidate, Relocalized, SensorSeen, TimingsMs};
 use super::{Logged, MapService};
 
 /// The prior radius (m) when a prior names none.
@@ -61,6 +62,8 @@ pub struct Relocalization<S = PointCloud> {
     /// Candidates registered ([`super::DEFAULT_K`] when None).
     pub k: Option<usize>,
     pub prior: Option<Prior>,
+    /// The sensor that saw the scan; None lets the scan tell.
+    pub sensor: Option<SensorPreset>,
 }
 
 impl Relocalization<ScanBytes> {
@@ -73,6 +76,7 @@ impl Relocalization<ScanBytes> {
             cloud,
             k: self.k,
             prior: self.prior,
+            sensor: self.sensor,
         })
     }
 }
@@ -91,6 +95,7 @@ struct Staged {
     hints: Vec<Option<CoarsePose>>,
     reloc: Arc<Relocalizer>,
     solver_key: Arc<SolverKey>,
+    seen: SensorSeen,
 }
 
 impl MapService {
@@ -107,6 +112,7 @@ impl MapService {
             cloud: cloud.clone(),
             k,
             prior: None,
+            sensor: None,
         };
         self.relocalize_batch(vec![req])
             .pop()
@@ -199,7 +205,7 @@ impl MapService {
             .transpose()?;
         let cloud = self.check(&r.cloud)?;
         let setup = self.setup(&r.map)?;
-        let mut described = self.describe(&setup, cloud, Need::Registration)?;
+        let mut described = self.describe(&setup, cloud, Need::Registration, r.sensor)?;
         let (Some(key), Some(query)) = (described.key(&setup), described.prepared.take()) else {
             return Err(Error::Internal("a relocalization described in part".into()));
         };
@@ -252,6 +258,7 @@ impl MapService {
             hints,
             reloc: setup.reloc.clone(),
             solver_key: setup.solver_key.clone(),
+            seen: described.seen,
         })
     }
 }
@@ -269,6 +276,7 @@ impl Staged {
             t0,
             mut tm,
             candidates,
+            seen,
             ..
         } = self;
         let Timings {
@@ -301,6 +309,7 @@ impl Staged {
                 })
                 .collect(),
             timings_ms: tm,
+            sensor: seen,
         })
     }
 }

@@ -16,11 +16,14 @@ use bytes::Bytes;
 
 use crate::cloud::PointCloud;
 use crate::error::Result;
-use crate::ground::GroundProbability;
+use crate::ground::{GroundConfig, GroundProbability};
 use crate::io::{Format, read_cloud_bytes};
 use crate::relocalize::PreparedScan;
+use crate::sensor::SensorPreset;
+use crate::sensor::view::{AzimuthMask, coverage_of};
 
 use super::places::{Handcrafted, MapIndex, QueryKey};
+use super::views::SensorSeen;
 use super::{MapService, MapSetup};
 
 /// A scan as it came over the wire: its format and bytes, unread. The
@@ -60,6 +63,9 @@ pub struct Described {
     /// The learned global descriptor, when the map runs a model and the
     /// operation needs it.
     pub learned: Option<Vec<f32>>,
+    /// What saw the scan, and the azimuths it saw.
+    pub seen: SensorSeen,
+    pub mask: AzimuthMask,
     /// Milliseconds spent on P_G, on the descriptors, and on preparing.
     pub ground_ms: f64,
     pub describe_ms: f64,
@@ -67,10 +73,15 @@ pub struct Described {
 }
 
 impl Described {
-    /// What the map's index is looked up by.
+    /// What the map's index is looked up by: a partial view's azimuths
+    /// with its handcrafted descriptor (a learned map ranks the whole
+    /// descriptor).
     pub fn key(&mut self, setup: &MapSetup) -> Option<QueryKey> {
         if setup.learned_retrieval() {
             self.learned.take().map(QueryKey::Learned)
+        } else if self.seen.partial {
+            let mask = self.mask;
+            self.handcrafted.take().map(|h| QueryKey::Partial(h, mask))
         } else {
             self.handcrafted.take().map(QueryKey::Handcrafted)
         }
@@ -84,13 +95,50 @@ impl MapService {
         read_cloud_bytes(format, bytes, self.max_points)
     }
 
-    /// The front half for `setup`'s map: P_G once, then what `need` asks.
-    pub fn describe(&self, setup: &MapSetup, cloud: Checked, need: Need) -> Result<Described> {
+    /// The front half for `setup`'s map: what saw the scan, P_G once,
+    /// then what `need` asks. `sensor` is the request's (a keyframe's is
+    /// its map's); None lets the scan tell.
+    pub fn describe(
+        &self,
+        setup: &MapSetup,
+        cloud: Checked,
+        need: Need,
+        sensor: Option<SensorPreset>,
+    ) -> Result<Described> {
         let Checked(cloud) = cloud;
         let reloc = &setup.reloc;
         let learned_key = setup.learned_retrieval();
         let t = Instant::now();
-        let pg = GroundProbability::new(reloc.config.ground.clone())?.estimate(cloud);
+        let (seen, mask) = sensor_seen(cloud, sensor);
+        // another sensor's scan: its own ground model, and only what the
+        // map's sensor could have seen (its ground model's range, its
+        // beams' elevations and 2° more). An AT128's beams up to +12.9°
+        // and out to 200 m hit façades an HDL-64 (+2°, ~80 m) never sees:
+        // they drew keypoints where the map has none, and ICP counted them
+        // as misfit (a right answer came back at 0.26 of confidence)
+        let other = seen.sensor.name() != setup.sensor();
+        let within;
+        let cloud = match SensorPreset::named(setup.sensor()) {
+            Ok(map_sensor) if other => {
+                let reach = reloc.config.ground.max_range;
+                let (top, bottom) = map_sensor.coverage().vertical_deg;
+                let (top, bottom) = ((top + 2.0).to_radians(), (bottom - 2.0).to_radians());
+                let seen_by_map = |p: &[f32; 3]| {
+                    let r = p[0].hypot(p[1]);
+                    let el = p[2].atan2(r);
+                    r <= reach && (bottom..=top).contains(&el)
+                };
+                within = cloud.select(|i| seen_by_map(&cloud.points[i]));
+                &within
+            }
+            _ => cloud,
+        };
+        let ground = if other {
+            GroundConfig::preset(seen.sensor)
+        } else {
+            reloc.config.ground.clone()
+        };
+        let pg = GroundProbability::new(ground)?.estimate(cloud);
         let ground_ms = ms(t);
         let t = Instant::now();
         let handcrafted = (need == Need::Keyframe || !learned_key)
@@ -114,6 +162,8 @@ impl MapService {
             handcrafted,
             prepared,
             learned,
+            seen,
+            mask,
             ground_ms,
             describe_ms,
             prepare_ms,
@@ -128,6 +178,23 @@ impl MapService {
         cloud.validate()?;
         Ok(Checked(cloud))
     }
+}
+
+/// What saw a scan: the named sensor, or the preset nearest to what the
+/// scan shows; and the azimuths it saw.
+pub fn sensor_seen(cloud: &PointCloud, named: Option<SensorPreset>) -> (SensorSeen, AzimuthMask) {
+    let mask = AzimuthMask::of(cloud);
+    let coverage = coverage_of(cloud);
+    let seen = SensorSeen {
+        sensor: named.unwrap_or_else(|| SensorPreset::nearest(&coverage)),
+        inferred: named.is_none(),
+        beams: coverage.beams,
+        horizontal_fov_deg: coverage.horizontal_fov_deg,
+        azimuth_centre_deg: mask.centre().to_degrees(),
+        vertical_fov_deg: [coverage.vertical_deg.0, coverage.vertical_deg.1],
+        partial: !mask.is_full(),
+    };
+    (seen, mask)
 }
 
 fn ms(t: Instant) -> f64 {

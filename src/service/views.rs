@@ -49,6 +49,32 @@ pub struct Relocalized {
     /// The other candidates, best first, as (keyframe, pose, confidence).
     pub alternatives: Vec<Alternative>,
     pub timings_ms: TimingsMs,
+    /// What saw the scan: the sensor the request named, or what the
+    /// server inferred from the scan.
+    pub sensor: SensorSeen,
+}
+
+/// What saw a query's scan, and how the server treated it.
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct SensorSeen {
+    /// The request's sensor, or the preset nearest to what the scan shows
+    /// (`hdl64`, `os1-128`, `os1-32`, `vlp16`, `at128`): its ground model
+    /// estimated P_G.
+    pub sensor: crate::sensor::SensorPreset,
+    /// True when the request named no sensor and the server inferred it.
+    pub inferred: bool,
+    /// Beams the scan shows (its ring field, or the order of its points;
+    /// 0 when neither tells).
+    pub beams: usize,
+    /// Degrees of azimuth with returns, in 5° bins.
+    pub horizontal_fov_deg: f32,
+    /// The direction the view is centred on (degrees, from +x towards +y).
+    pub azimuth_centre_deg: f32,
+    /// The elevations its points lie between (degrees, top and bottom).
+    pub vertical_fov_deg: [f32; 2],
+    /// True when retrieval compared only the azimuths the scan saw (a
+    /// view short of a full turn).
+    pub partial: bool,
 }
 
 #[derive(Debug, Clone, Serialize, utoipa::ToSchema)]

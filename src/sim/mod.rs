@@ -107,10 +107,20 @@ impl Simulator {
         let t = pose.translation();
         let o = [t.x as f32, t.y as f32, t.z as f32];
         let dynamic = self.world.dynamic_objects(time, o);
-        let columns = azimuth_buckets(&dynamic, o, pose.yaw() as f32, s.azimuth_steps);
-        let (az_sin, az_cos): (Vec<f32>, Vec<f32>) = (0..s.azimuth_steps)
-            .map(|k| (std::f32::consts::TAU * k as f32 / s.azimuth_steps as f32).sin_cos())
-            .unzip();
+        // the cars' buckets cover a full turn at the firing's spacing,
+        // whatever part of it the sensor sees
+        let turn = ((s.azimuth_steps as f32 * 360.0 / s.horizontal_fov_deg.clamp(1.0, 360.0))
+            .round() as usize)
+            .max(1);
+        let columns = azimuth_buckets(&dynamic, o, pose.yaw() as f32, turn);
+        let column: Vec<usize> = (0..s.azimuth_steps)
+            .map(|k| {
+                let a = s.azimuth(k).rem_euclid(std::f32::consts::TAU);
+                ((a / std::f32::consts::TAU * turn as f32).round() as usize) % turn
+            })
+            .collect();
+        let (az_sin, az_cos): (Vec<f32>, Vec<f32>) =
+            (0..s.azimuth_steps).map(|k| s.azimuth(k).sin_cos()).unzip();
         let seed = self.seed;
         let rows: Vec<BeamRow> = s
             .elevations_deg
@@ -136,10 +146,10 @@ impl Simulator {
                         r[2][0] * ds[0] + r[2][1] * ds[1] + r[2][2] * ds[2],
                     ];
                     let passes = |id: u32, porosity: f32| unit(hash(&[h, id as u64])) < porosity;
-                    let Some(hit) = self
-                        .world
-                        .scene
-                        .cast(o, dw, s.max_range, &columns[k], passes)
+                    let Some(hit) =
+                        self.world
+                            .scene
+                            .cast(o, dw, s.max_range, &columns[column[k]], passes)
                     else {
                         continue;
                     };

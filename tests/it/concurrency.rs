@@ -88,6 +88,7 @@ fn a_learned_map_and_a_handcrafted_map_share_a_batch() {
                 cloud: drive.scan(i).1,
                 k: Some(3),
                 prior: None,
+                sensor: None,
             })
             .collect()
     };

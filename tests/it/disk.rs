@@ -77,6 +77,7 @@ async fn reads_work(server: &Server, map: &str, kf: u64, body: &[u8]) {
             map: map.into(),
             scan: scan(body.to_vec()),
             k: 2,
+            sensor: String::new(),
         })
         .await
         .unwrap()

@@ -28,6 +28,7 @@ mod relocalize;
 mod replicas;
 mod rest_contract;
 mod ring;
+mod sensors;
 mod server;
 mod service;
 mod simulator;

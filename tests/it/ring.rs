@@ -378,6 +378,7 @@ async fn a_ring_map_over_both_transports_relocalizes_a_reverse_revisit() {
             map: "grpc".into(),
             scan: scan(body.clone()),
             k: 3,
+            sensor: String::new(),
         })
         .await
         .unwrap()

@@ -169,6 +169,7 @@ async fn upload_query_relocalize_restart() {
             map: "kitti-00".into(),
             scan: scan(body.clone()),
             k: 3,
+            sensor: String::new(),
         })
         .await
         .unwrap()
@@ -198,6 +199,7 @@ async fn upload_query_relocalize_restart() {
             scan: scan(body.clone()),
             k: 5,
             prior: None,
+            sensor: String::new(),
         })
         .await
         .unwrap()
@@ -246,6 +248,7 @@ async fn upload_query_relocalize_restart() {
                 pose: pose(&truth),
                 radius: 20.0,
             }),
+            sensor: String::new(),
         })
         .await
         .unwrap()
@@ -346,6 +349,7 @@ async fn upload_query_relocalize_restart() {
             map: "kitti-00".into(),
             scan: scan(body.clone()),
             k: 3,
+            sensor: String::new(),
         })
         .await
         .unwrap()
@@ -499,6 +503,7 @@ async fn bad_input_gets_its_status_and_the_server_keeps_serving() {
             format: format.into(),
         }),
         k,
+        sensor: String::new(),
     };
     assert_eq!(
         code(g.query(q(vec![], "", "m", 3)).await),
@@ -542,6 +547,7 @@ async fn bad_input_gets_its_status_and_the_server_keeps_serving() {
             scan: scan(good.clone()),
             k: 3,
             prior: None,
+            sensor: String::new(),
         })
         .await;
     assert_eq!(no_map.unwrap_err().code(), Code::NotFound);
@@ -551,6 +557,7 @@ async fn bad_input_gets_its_status_and_the_server_keeps_serving() {
         scan: scan(good.clone()),
         k: 3,
         prior: None,
+        sensor: String::new(),
     });
     req.set_timeout(std::time::Duration::from_millis(1));
     let late = g.relocalize(req).await.unwrap_err();
@@ -582,6 +589,7 @@ async fn bad_input_gets_its_status_and_the_server_keeps_serving() {
                 pose: Some(pb::Pose { m: vec![0.0; 12] }),
                 radius: 0.0,
             }),
+            sensor: String::new(),
         })
         .await
         .unwrap_err();
@@ -744,6 +752,7 @@ async fn concurrent_relocalizations_share_a_batch() {
                 scan: scan(body),
                 k: 3,
                 prior: None,
+                sensor: String::new(),
             })
             .await
             .unwrap()
@@ -960,6 +969,7 @@ async fn limits_answer_with_their_status() {
                     scan: scan(body),
                     k: 3,
                     prior: None,
+                    sensor: String::new(),
                 })
                 .await
             })

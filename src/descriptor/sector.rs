@@ -1,0 +1,486 @@
+//! Retrieval over the observed sector: a partial view (a forward-looking
+//! 120° LiDAR) compared with keyframes that saw the whole turn.
+//!
+//! RING and Scan Context describe a full turn. A 120° view leaves two
+//! thirds of either empty, and a whole-descriptor distance then ranks on
+//! the empty part: before this, the 120° ahead of an HDL-64 found its
+//! place in 58 % of MulRan queries and 42 % of KITTI 08's reverse
+//! revisits. So a partial query is compared only over the azimuths it
+//! saw ([`AzimuthMask`]), in two stages:
+//!
+//! 1. **Sector ranking.** A polar occupancy grid of 20 rings (4 m) × 72
+//!    sectors (5°, the mask's bins), made from the bird's-eye image every
+//!    RING keyframe stores, so that no keyframe stores more. The query's
+//!    seen columns are compared with the candidate's at every shift (the
+//!    mean column cosine over the query's non-empty seen columns, a
+//!    candidate's empty column counting 0): the shift is the yaw.
+//!    RING's own invariant key describes the whole turn, so it cannot
+//!    pick a partial query's candidates: up to [`SECTOR_EXHAUSTIVE`]
+//!    keyframes a partial query ranks them all; past that, the
+//!    [`SECTOR_KEY_CANDIDATES`] nearest by the key.
+//! 2. **Sector verification.** The best [`SECTOR_VERIFIED`] (25) are described
+//!    again through the query's mask, turned by their yaw: a RING of the
+//!    candidate's cells in the query's view. Its correlation with the
+//!    query's RING is the distance, so a partial query's score is RING's
+//!    own (two views of one sector), comparable with a full view's; and
+//!    the coarse pose is a phase correlation against that masked image,
+//!    plus RING's 0.02 a metre of coarse translation, as a full view's
+//!    verification.
+//!
+//! Scan Context needs no second stage: its columns are sectors already,
+//! so a partial query's distance is the mean column cosine over the seen
+//! columns at every shift (the sector-key alignment would align the empty
+//! part), and its ring key is the mean over the seen columns.
+
+use super::ring::{Ring, RingDescriptor, occupied};
+use super::{CoarsePose, DescriptorMetric, ScanContext, ScanContextDescriptor};
+use crate::index::{Neighbour, PlaceIndex, QueryOptions};
+use crate::math::wrap_angle;
+use crate::sensor::view::{AZIMUTH_BINS, AzimuthMask};
+
+/// A partial view's search of a place index, one implementation for the
+/// service and the evaluations. A descriptor with no sector form (the
+/// learned NetVLAD) ranks its whole descriptor.
+pub trait SectorSearch: DescriptorMetric + Sized {
+    /// The top `k` for a query that saw only `mask`, with their coarse
+    /// poses; `brute_force` ranks every allowed entry.
+    fn sector_search<const K: usize>(
+        index: &PlaceIndex<Self, K>,
+        query: &Self::Descriptor,
+        mask: AzimuthMask,
+        k: usize,
+        exclude: Option<&(dyn Fn(u64) -> bool + Sync)>,
+        brute_force: bool,
+    ) -> Vec<Neighbour> {
+        let _ = (mask, brute_force);
+        index.query(
+            query,
+            QueryOptions {
+                k,
+                candidates: k,
+                exclude,
+            },
+        )
+    }
+}
+
+/// Scan Context's key-space candidates a wanted result of a partial view
+/// (at least 40): four times a full view's, the key of a third of a turn
+/// being a rougher guide.
+pub const SC_SECTOR_CANDIDATES_A_RESULT: usize = 8;
+
+impl SectorSearch for ScanContext {
+    fn sector_search<const K: usize>(
+        index: &PlaceIndex<Self, K>,
+        query: &ScanContextDescriptor,
+        mask: AzimuthMask,
+        k: usize,
+        exclude: Option<&(dyn Fn(u64) -> bool + Sync)>,
+        brute_force: bool,
+    ) -> Vec<Neighbour> {
+        let sc = &index.descriptor;
+        let seen = sc.seen_columns(&mask);
+        let key = (!brute_force).then(|| sc.sector_key(query, &seen));
+        let wide = (k * SC_SECTOR_CANDIDATES_A_RESULT).max(40);
+        let mut found = index.rank_by(key.as_deref(), wide, exclude, k, |c| {
+            sc.sector_distance(query, c, &seen)
+        });
+        index.coarse_poses(query, &mut found);
+        found
+    }
+}
+
+impl SectorSearch for Ring {
+    fn sector_search<const K: usize>(
+        index: &PlaceIndex<Self, K>,
+        query: &RingDescriptor,
+        mask: AzimuthMask,
+        k: usize,
+        exclude: Option<&(dyn Fn(u64) -> bool + Sync)>,
+        brute_force: bool,
+    ) -> Vec<Neighbour> {
+        let ring = &index.descriptor;
+        let q = ring.sector_query(query, mask);
+        let key = (!brute_force && index.len() > SECTOR_EXHAUSTIVE).then_some(&query.key[..]);
+        let mut found = index.rank_by(
+            key,
+            SECTOR_KEY_CANDIDATES,
+            exclude,
+            SECTOR_VERIFIED.max(k),
+            |c| {
+                let (d, yaw) = ring.sector_distance(&q, &c.bev);
+                (d, Some(yaw))
+            },
+        );
+        for n in &mut found {
+            if let (Some(c), Some(yaw)) = (index.get(n.id), n.yaw) {
+                let (distance, coarse) = ring.sector_verify(&q, c, yaw);
+                (n.distance, n.yaw, n.coarse) = (distance, Some(coarse.yaw), Some(coarse));
+            }
+        }
+        found.sort_by(|a, b| a.distance.total_cmp(&b.distance).then(a.id.cmp(&b.id)));
+        found.truncate(k);
+        found
+    }
+}
+
+/// Rings of the polar grid (4 m each over RING's 80 m).
+pub const POLAR_RINGS: usize = 20;
+
+/// Candidates a partial query verifies by the masked RING.
+pub const SECTOR_VERIFIED: usize = 25;
+
+/// Up to this many keyframes, a partial query ranks every one (about
+/// 20 µs each).
+pub const SECTOR_EXHAUSTIVE: usize = 8192;
+
+/// Past [`SECTOR_EXHAUSTIVE`], the key-space candidates a partial query
+/// ranks.
+pub const SECTOR_KEY_CANDIDATES: usize = 4096;
+
+/// A partial query, ready to be compared: its RING, its mask and its
+/// polar grid.
+pub struct SectorQuery<'a> {
+    pub ring: &'a RingDescriptor,
+    pub mask: AzimuthMask,
+    polar: Vec<f32>,
+    /// Seen, non-empty columns and their norms.
+    columns: Vec<(usize, f32)>,
+}
+
+impl Ring {
+    /// Each cell's polar bin (sector-major: `sector * POLAR_RINGS +
+    /// ring`), or None outside the disc or within 2 m.
+    fn polar_bin(&self, ix: usize, iy: usize) -> Option<usize> {
+        let (x, y) = self.centre(ix, iy);
+        let r = x.hypot(y);
+        if !(2.0..self.config.range).contains(&r) {
+            return None;
+        }
+        let ring = ((r / self.config.range * POLAR_RINGS as f32) as usize).min(POLAR_RINGS - 1);
+        let a = y.atan2(x).rem_euclid(std::f32::consts::TAU);
+        let sector =
+            ((a / std::f32::consts::TAU * AZIMUTH_BINS as f32) as usize).min(AZIMUTH_BINS - 1);
+        Some(sector * POLAR_RINGS + ring)
+    }
+
+    /// Each cell's polar bin (`u16::MAX` for none) and each bin's cells.
+    fn polar_table(&self) -> &(Vec<u16>, Vec<f32>) {
+        self.polar_cache().get_or_init(|| {
+            let n = self.config.cells;
+            let mut cells = vec![0.0f32; POLAR_RINGS * AZIMUTH_BINS];
+            let bins = (0..n * n)
+                .map(|k| match self.polar_bin(k / n, k % n) {
+                    Some(p) => {
+                        cells[p] += 1.0;
+                        p as u16
+                    }
+                    None => u16::MAX,
+                })
+                .collect();
+            (bins, cells)
+        })
+    }
+
+    /// The polar occupancy grid of a bird's-eye image: the share of each
+    /// bin's cells that are occupied (a bin's cells grow with its radius:
+    /// the share, not the count, so that the far rings do not outweigh
+    /// the near ones).
+    pub fn polar(&self, bev: &[u8]) -> Vec<f32> {
+        let (bins, cells) = self.polar_table();
+        let mut grid = vec![0.0f32; POLAR_RINGS * AZIMUTH_BINS];
+        for (byte, &b) in bev.iter().enumerate() {
+            let mut b = b;
+            while b != 0 {
+                let bit = b.trailing_zeros() as usize;
+                b &= b - 1;
+                if let Some(&p) = bins.get(byte * 8 + bit)
+                    && p != u16::MAX
+                {
+                    grid[p as usize] += 1.0;
+                }
+            }
+        }
+        grid.iter_mut()
+            .zip(cells)
+            .for_each(|(g, c)| *g /= c.max(1.0));
+        grid
+    }
+
+    /// A partial query's comparison state.
+    pub fn sector_query<'a>(&self, ring: &'a RingDescriptor, mask: AzimuthMask) -> SectorQuery<'a> {
+        let polar = self.polar(&ring.bev);
+        let columns = (0..AZIMUTH_BINS)
+            .filter(|&j| mask.has(j))
+            .map(|j| (j, norm(column(&polar, j))))
+            .filter(|&(_, n)| n > 0.0)
+            .collect();
+        SectorQuery {
+            ring,
+            mask,
+            polar,
+            columns,
+        }
+    }
+
+    /// Stage 1: the sector distance to a candidate's image (1 − the mean
+    /// column cosine over the query's seen columns) and the yaw (query →
+    /// candidate) of the best shift.
+    pub fn sector_distance(&self, q: &SectorQuery, bev: &[u8]) -> (f32, f32) {
+        if q.columns.is_empty() {
+            return (1.0, 0.0);
+        }
+        let c = self.polar(bev);
+        let norms: Vec<f32> = (0..AZIMUTH_BINS).map(|j| norm(column(&c, j))).collect();
+        let mut best = (f32::NEG_INFINITY, 0usize);
+        for s in 0..AZIMUTH_BINS {
+            let mut sum = 0.0f32;
+            for &(j, nq) in &q.columns {
+                let k = (j + s) % AZIMUTH_BINS;
+                if norms[k] > 0.0 {
+                    let dot: f32 = column(&q.polar, j)
+                        .iter()
+                        .zip(column(&c, k))
+                        .map(|(a, b)| a * b)
+                        .sum();
+                    sum += dot / (nq * norms[k]);
+                }
+            }
+            if sum > best.0 {
+                best = (sum, s);
+            }
+        }
+        let mean = best.0 / q.columns.len() as f32;
+        let yaw = best.1 as f32 * std::f32::consts::TAU / AZIMUTH_BINS as f32;
+        ((1.0 - mean).clamp(0.0, 1.0), wrap_angle(yaw))
+    }
+
+    /// A candidate seen through the query's mask turned by `yaw` (query →
+    /// candidate): the RING of its cells in the query's view.
+    pub fn through(&self, c: &RingDescriptor, mask: &AzimuthMask, yaw: f32) -> RingDescriptor {
+        let n = self.config.cells;
+        let seen = mask.turned(yaw);
+        let mut bev = vec![0u8; c.bev.len()];
+        let mut centres = Vec::new();
+        for k in 0..n * n {
+            if !occupied(&c.bev, k) {
+                continue;
+            }
+            let (x, y) = self.centre(k / n, k % n);
+            if seen.contains(y.atan2(x)) {
+                bev[k / 8] |= 1 << (k % 8);
+                centres.push([x, y]);
+            }
+        }
+        self.from_parts(self.spectrum(&centres), bev)
+    }
+
+    /// Stage 2: the masked RING's distance and the coarse pose, starting
+    /// from the sector ranking's yaw. RING's correlation gives the yaw mod
+    /// π; the branch nearer the sector's yaw is taken.
+    pub fn sector_verify(
+        &self,
+        q: &SectorQuery,
+        c: &RingDescriptor,
+        sector_yaw: f32,
+    ) -> (f32, CoarsePose) {
+        let seen = self.through(c, &q.mask, sector_yaw);
+        let (distance, yaw) = self.distance(q.ring, &seen);
+        let yaw = yaw.map_or(sector_yaw, |y| {
+            let other = y + std::f32::consts::PI;
+            if wrap_angle(y - sector_yaw).abs() <= wrap_angle(other - sector_yaw).abs() {
+                wrap_angle(y)
+            } else {
+                wrap_angle(other)
+            }
+        });
+        let (t, peak) =
+            self.phase_correlate(self.turned(&q.ring.bev, yaw), &self.spectrum2(&seen.bev));
+        let coarse = CoarsePose {
+            yaw,
+            x: Some(t[0]),
+            y: Some(t[1]),
+            agreement: peak,
+        };
+        (self.verified_distance(distance, Some(&coarse)), coarse)
+    }
+}
+
+/// Column `j` of a sector-major polar grid.
+fn column(grid: &[f32], j: usize) -> &[f32] {
+    &grid[j * POLAR_RINGS..(j + 1) * POLAR_RINGS]
+}
+
+fn norm(v: &[f32]) -> f32 {
+    v.iter().map(|x| x * x).sum::<f32>().sqrt()
+}
+
+impl ScanContext {
+    /// Which of Scan Context's columns a mask saw (their centres).
+    pub fn seen_columns(&self, mask: &AzimuthMask) -> Vec<bool> {
+        let n = self.config.sectors;
+        (0..n)
+            .map(|s| mask.contains((s as f32 + 0.5) * std::f32::consts::TAU / n as f32))
+            .collect()
+    }
+
+    /// A partial query's ring key: each ring's mean over the seen columns.
+    pub fn sector_key(&self, q: &ScanContextDescriptor, seen: &[bool]) -> Vec<f32> {
+        let (nr, ns) = (self.config.rings, self.config.sectors);
+        let cols = seen.iter().filter(|&&s| s).count().max(1) as f32;
+        (0..nr)
+            .map(|r| {
+                (0..ns)
+                    .filter(|&s| seen[s])
+                    .map(|s| q.desc[s * nr + r])
+                    .sum::<f32>()
+                    / cols
+            })
+            .collect()
+    }
+
+    /// A partial query's distance: the mean column cosine over its seen
+    /// columns, at the best of every shift; and that shift's yaw.
+    pub fn sector_distance(
+        &self,
+        q: &ScanContextDescriptor,
+        c: &ScanContextDescriptor,
+        seen: &[bool],
+    ) -> (f32, Option<f32>) {
+        // an unseen column counts as empty, which distance_at skips
+        let mut masked = q.clone();
+        for (norm, &on) in masked.col_norm.iter_mut().zip(seen) {
+            if !on {
+                *norm = 0.0;
+            }
+        }
+        let n = self.config.sectors;
+        let (d, s) = (0..n)
+            .map(|s| (self.distance_at(&masked, c, s), s))
+            .min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)))
+            .unwrap_or((1.0, 0));
+        let yaw = wrap_angle(s as f32 * std::f32::consts::TAU / n as f32);
+        (d, Some(yaw))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cloud::PointCloud;
+    use crate::descriptor::GlobalDescriptor;
+
+    /// Blocks and poles around a crossing, none symmetric.
+    fn town(seed: u64) -> (PointCloud, Vec<f32>) {
+        let mut rng = crate::rng::Rng::new(seed);
+        let mut pts = Vec::new();
+        for _ in 0..60 {
+            let (cx, cy) = (rng.range(-70.0, 70.0), rng.range(-70.0, 70.0));
+            if cx.hypot(cy) < 6.0 {
+                continue;
+            }
+            let (w, d) = (rng.range(1.0, 8.0), rng.range(1.0, 8.0));
+            for i in 0..40 {
+                for k in 0..4 {
+                    let f = i as f32 / 40.0;
+                    pts.push([cx + w * f, cy, -1.0 + k as f32]);
+                    pts.push([cx, cy + d * f, -1.0 + k as f32]);
+                }
+            }
+        }
+        let pg = vec![0.0; pts.len()];
+        (PointCloud::from_points(pts), pg)
+    }
+
+    /// The scan from a sensor turned by `yaw` at `t`, seeing `fov`° ahead.
+    fn seen_from(c: &PointCloud, yaw: f32, t: [f32; 2], fov: f32) -> PointCloud {
+        let (s, co) = yaw.sin_cos();
+        let half = fov.to_radians() / 2.0;
+        PointCloud::from_points(
+            c.points
+                .iter()
+                .map(|p| {
+                    let (x, y) = (p[0] - t[0], p[1] - t[1]);
+                    [co * x + s * y, -s * x + co * y, p[2]]
+                })
+                .filter(|p| p[1].atan2(p[0]).abs() <= half)
+                .collect(),
+        )
+    }
+
+    #[test]
+    fn a_partial_view_finds_its_place_and_heading() {
+        let ring = Ring::default();
+        let places: Vec<RingDescriptor> = (0..8)
+            .map(|s| {
+                let (c, pg) = town(s);
+                ring.describe(&c, Some(&pg))
+            })
+            .collect();
+        let (c, _) = town(3);
+        for (deg, t) in [
+            (0.0f32, [0.0f32, 0.0f32]),
+            (100.0, [1.5, -1.0]),
+            (-150.0, [-1.0, 2.0]),
+        ] {
+            let yaw = deg.to_radians();
+            let view = seen_from(&c, yaw, t, 120.0);
+            let pg = vec![0.0; view.len()];
+            let qd = ring.describe(&view, Some(&pg));
+            let mask = AzimuthMask::of(&view);
+            assert!(!mask.is_full() && mask.fov_deg() <= 130.0);
+            let q = ring.sector_query(&qd, mask);
+            let ranked: Vec<(usize, f32, f32)> = places
+                .iter()
+                .enumerate()
+                .map(|(i, p)| {
+                    let (d, y) = ring.sector_distance(&q, &p.bev);
+                    (i, d, y)
+                })
+                .collect();
+            let best = ranked.iter().min_by(|a, b| a.1.total_cmp(&b.1)).unwrap();
+            assert_eq!(best.0, 3, "{deg}°: {ranked:?}");
+            assert!(
+                wrap_angle(best.2 - yaw).abs() <= 6f32.to_radians(),
+                "{deg}°: yaw {}",
+                best.2.to_degrees()
+            );
+            let (d, pose) = ring.sector_verify(&q, &places[3], best.2);
+            let (other, _) = ring.sector_verify(&q, &places[5], best.2);
+            assert!(d < other, "{deg}°: {d} against {other}");
+            assert!(
+                wrap_angle(pose.yaw - yaw).abs() <= 3f32.to_radians(),
+                "{deg}°: {}",
+                pose.yaw.to_degrees()
+            );
+            let (x, y) = (pose.x.unwrap(), pose.y.unwrap());
+            assert!(
+                (x - t[0]).abs() <= 1.0 && (y - t[1]).abs() <= 1.0,
+                "{deg}°: {x}, {y}"
+            );
+            // as comparable as a full view: the same sector of the same
+            // place is near, as a full turn of it is
+            assert!(d < 0.1, "{deg}°: {d}");
+        }
+    }
+
+    #[test]
+    fn scan_context_compares_the_seen_columns() {
+        let sc = ScanContext::default();
+        let (c, _) = town(1);
+        let full = sc.describe(&c, None);
+        let view = seen_from(&c, 0.7, [0.0, 0.0], 120.0);
+        let q = sc.describe(&view, None);
+        let seen = sc.seen_columns(&AzimuthMask::of(&view));
+        let (d, yaw) = sc.sector_distance(&q, &full, &seen);
+        let other = sc.describe(&town(4).0, None);
+        assert!(d < sc.sector_distance(&q, &other, &seen).0);
+        assert!(
+            wrap_angle(yaw.unwrap() - 0.7).abs() <= 7f32.to_radians(),
+            "{}",
+            yaw.unwrap()
+        );
+        let key = sc.sector_key(&q, &seen);
+        assert_eq!(key.len(), sc.config.rings);
+    }
+}
