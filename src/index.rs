@@ -276,10 +276,20 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
         positions: impl Iterator<Item = usize>,
         k: usize,
     ) -> Vec<Neighbour> {
+        self.scored(positions, k, |d| self.descriptor.distance(query, d))
+    }
+
+    /// The top `k` of `positions` by `score` (distance, yaw), ties by id.
+    fn scored(
+        &self,
+        positions: impl Iterator<Item = usize>,
+        k: usize,
+        score: impl Fn(&G::Descriptor) -> (f32, Option<f32>),
+    ) -> Vec<Neighbour> {
         let mut out: Vec<Neighbour> = positions
             .map(|p| {
                 let e = &self.entries[p];
-                let (distance, yaw) = self.descriptor.distance(query, &e.descriptor);
+                let (distance, yaw) = score(&e.descriptor);
                 Neighbour {
                     id: e.id,
                     distance,
@@ -314,22 +324,7 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
                 .filter(|&p| exclude.is_none_or(|f| !f(self.entries[p].id)))
                 .collect(),
         };
-        let mut out: Vec<Neighbour> = positions
-            .into_iter()
-            .map(|p| {
-                let e = &self.entries[p];
-                let (distance, yaw) = score(&e.descriptor);
-                Neighbour {
-                    id: e.id,
-                    distance,
-                    yaw,
-                    coarse: None,
-                }
-            })
-            .collect();
-        out.sort_by(|a, b| a.distance.total_cmp(&b.distance).then(a.id.cmp(&b.id)));
-        out.truncate(k);
-        out
+        self.scored(positions.into_iter(), k, score)
     }
 
     /// Two-stage search: key candidates re-ranked by the full distance.

@@ -18,7 +18,7 @@
 //!    pick a partial query's candidates: up to [`SECTOR_EXHAUSTIVE`]
 //!    keyframes a partial query ranks them all; past that, the
 //!    [`SECTOR_KEY_CANDIDATES`] nearest by the key.
-//! 2. **Sector verification.** The best [`SECTOR_VERIFIED`] (25) are described
+//! 2. **Sector verification.** The best [`SECTOR_VERIFIED`] (10) are described
 //!    again through the query's mask, turned by their yaw: a RING of the
 //!    candidate's cells in the query's view. Its correlation with the
 //!    query's RING is the distance, so a partial query's score is RING's
@@ -128,7 +128,7 @@ impl SectorSearch for Ring {
 pub const POLAR_RINGS: usize = 20;
 
 /// Candidates a partial query verifies by the masked RING.
-pub const SECTOR_VERIFIED: usize = 25;
+pub const SECTOR_VERIFIED: usize = 10;
 
 /// Up to this many keyframes, a partial query ranks every one (about
 /// 20 µs each).

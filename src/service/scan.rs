@@ -110,26 +110,30 @@ impl MapService {
         let learned_key = setup.learned_retrieval();
         let t = Instant::now();
         let (seen, mask) = sensor_seen(cloud, sensor);
-        // another sensor's scan: its own ground model, and only what the
-        // map's sensor could have seen (its ground model's range, its
-        // beams' elevations and 2° more). An AT128's beams up to +12.9°
-        // and out to 200 m hit façades an HDL-64 (+2°, ~80 m) never sees:
-        // they drew keypoints where the map has none, and ICP counted them
-        // as misfit (a right answer came back at 0.26 of confidence)
+        // another sensor's scan: its own ground model, and only the
+        // elevations the map's sensor could have seen (its beams' and 2°
+        // more). An AT128's beams up to +12.9° hit façades an HDL-64 (up
+        // to +2°) never sees: they drew keypoints where the map has none,
+        // and ICP counted them as misfit (a right answer came back at 0.26
+        // of confidence; 0.60 with them left out). Not by range too: an
+        // HDL-64's view ahead lost a reverse revisit to the π flip when
+        // its points past 80 m were left out
         let other = seen.sensor.name() != setup.sensor();
         let within;
         let cloud = match SensorPreset::named(setup.sensor()) {
             Ok(map_sensor) if other => {
-                let reach = reloc.config.ground.max_range;
                 let (top, bottom) = map_sensor.coverage().vertical_deg;
                 let (top, bottom) = ((top + 2.0).to_radians(), (bottom - 2.0).to_radians());
                 let seen_by_map = |p: &[f32; 3]| {
-                    let r = p[0].hypot(p[1]);
-                    let el = p[2].atan2(r);
-                    r <= reach && (bottom..=top).contains(&el)
+                    let el = p[2].atan2(p[0].hypot(p[1]));
+                    (bottom..=top).contains(&el)
                 };
-                within = cloud.select(|i| seen_by_map(&cloud.points[i]));
-                &within
+                if cloud.points.iter().all(seen_by_map) {
+                    cloud
+                } else {
+                    within = cloud.select(|i| seen_by_map(&cloud.points[i]));
+                    &within
+                }
             }
             _ => cloud,
         };
