@@ -476,12 +476,15 @@ fn eval_place_recognition(a: PlaceRecognitionArgs, progress: bool) -> Result<()>
             .iter()
             .map(|p| (p.recall, p.precision))
             .collect();
+        let seen = a
+            .query_sensor
+            .map_or(String::new(), |s| format!(", queries seen by {}", s.name()));
         let title = match (&a.model, a.descriptor) {
             (Some(_), _) | (None, DescriptorKind::Ring) => {
-                format!("{} on {}", r.descriptor, ds.dir.display())
+                format!("{} on {}{seen}", r.descriptor, ds.dir.display())
             }
             (None, DescriptorKind::ScanContext) => format!(
-                "Scan Context ({:?} ground) on {}",
+                "Scan Context ({:?} ground) on {}{seen}",
                 r.ground,
                 ds.dir.display()
             ),
