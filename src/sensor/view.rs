@@ -130,13 +130,17 @@ impl AzimuthMask {
 /// order of the points (see the module doc). None for a cloud too small
 /// to tell.
 pub fn beams_of(cloud: &PointCloud) -> Option<Vec<u16>> {
+    beams_seen(cloud, &AzimuthMask::of(cloud))
+}
+
+/// As [`beams_of`], with the scan's mask already made.
+fn beams_seen(cloud: &PointCloud, mask: &AzimuthMask) -> Option<Vec<u16>> {
     if let Some(r) = &cloud.ring {
         return Some(r.clone());
     }
     if cloud.len() < 100 {
         return None;
     }
-    let mask = AzimuthMask::of(cloud);
     let centre = mask.centre();
     // a sweep starts over where the azimuth jumps back past its seam: 0
     // (ahead) for a full turn, the view's edge for a partial one, where
@@ -181,7 +185,13 @@ fn count_beams(beams: &[u16]) -> usize {
 /// What a scan covers: its beams, its horizontal field of view, and the
 /// elevations its points lie between (the 1st and 99th percentiles).
 pub fn coverage_of(cloud: &PointCloud) -> Coverage {
-    let beams = beams_of(cloud).map_or(0, |b| count_beams(&b));
+    coverage_seen(cloud, &AzimuthMask::of(cloud))
+}
+
+/// As [`coverage_of`], with the scan's mask already made (the server
+/// makes it once a query: a pass over every point).
+pub fn coverage_seen(cloud: &PointCloud, mask: &AzimuthMask) -> Coverage {
+    let beams = beams_seen(cloud, mask).map_or(0, |b| count_beams(&b));
     let mut el: Vec<f32> = cloud
         .points
         .iter()
@@ -197,7 +207,7 @@ pub fn coverage_of(cloud: &PointCloud) -> Coverage {
     };
     Coverage {
         beams,
-        horizontal_fov_deg: AzimuthMask::of(cloud).fov_deg(),
+        horizontal_fov_deg: mask.fov_deg(),
         vertical_deg: (at(0.99), at(0.01)),
     }
 }
