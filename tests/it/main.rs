@@ -12,6 +12,7 @@ mod anchoring;
 mod auth;
 mod cli;
 mod concurrency;
+mod compact;
 mod conformance;
 mod crash;
 mod dashboard;
