@@ -4,6 +4,8 @@
 //! A step must be safe to run again: a crash between a step and the version
 //! it records re-runs that step at the next start.
 
+#[path = "0007_compact_keyframes.rs"]
+mod compact_keyframes;
 #[path = "0005_descriptor_kind.rs"]
 mod descriptor_kind;
 #[path = "0001_initial.rs"]
@@ -40,5 +42,10 @@ pub const STEPS: &[Step] = &[
         6,
         "placed keyframes carry their digests",
         placed_digests::up,
+    ),
+    (
+        7,
+        "keyframes in the compact encoding",
+        compact_keyframes::up,
     ),
 ];

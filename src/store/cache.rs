@@ -6,9 +6,12 @@
 //! of `bench load`'s map); a fleet driving
 //! the same roads asks for the same few again and again, and each miss is
 //! a round trip carrying half a megabyte.
-//! Payloads never change once written (a keyframe is immutable; a map's
-//! deletion evicts its own), so a cached one is never stale. While the
-//! database is away, what is cached still serves.
+//! Payloads change once at most: a keyframe is immutable, save that
+//! schema 3's re-encoding rewrites an old payload compactly (the same
+//! keyframe in other bytes; the replica that re-encodes forgets its
+//! copies, and another's old copy still decodes to that keyframe). A map's
+//! deletion evicts its own. While the database is away, what is cached
+//! still serves.
 
 use std::sync::Arc;
 use std::sync::Mutex;
@@ -75,6 +78,14 @@ impl PayloadCache {
         }
     }
 
+    /// Forgets one payload (re-encoded: its bytes are new).
+    pub fn forget(&self, map: u64, id: u64) {
+        let mut inner = self.lock();
+        if let Some(v) = inner.lru.pop(&(map, id)) {
+            inner.bytes -= v.len() as u64;
+        }
+    }
+
     /// Forgets a deleted map's payloads.
     pub fn evict_map(&self, map: u64) {
         let mut inner = self.lock();
@@ -118,10 +129,14 @@ mod tests {
         assert_eq!(c.stats().0, 200);
         c.put(9, 9, Arc::new(vec![0; 251]));
         assert!(c.get(9, 9).is_none(), "larger than the budget: not kept");
+        c.forget(2, 3);
+        assert!(c.get(2, 3).is_none());
+        assert_eq!(c.stats().0, 100);
+        c.put(2, 3, Arc::new(vec![0; 100]));
         c.evict_map(1);
         assert!(c.get(1, 1).is_none());
         assert_eq!(c.stats().0, 100);
         let (_, cap, hits, misses) = c.stats();
-        assert_eq!((cap, hits, misses), (250, 3, 3));
+        assert_eq!((cap, hits, misses), (250, 3, 4));
     }
 }

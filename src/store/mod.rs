@@ -21,6 +21,7 @@
 
 pub mod blobs;
 pub mod cache;
+pub mod compact;
 pub mod postgres;
 pub mod records;
 pub mod sled;
@@ -269,6 +270,41 @@ pub fn keyframe_value(kf: &KeyframeRecord) -> Result<Vec<u8>> {
     let mut value = kf.session.to_be_bytes().to_vec();
     value.extend(kf.encode()?);
     Ok(value)
+}
+
+/// As [`keyframe_value`], in the encoding a sled store of `schema` writes:
+/// record version 3 before schema 7 (how old stores are made for tests
+/// and the crash harness).
+pub fn keyframe_value_at(kf: &KeyframeRecord, schema: u32) -> Result<Vec<u8>> {
+    if schema >= COMPACT_SCHEMA {
+        return keyframe_value(kf);
+    }
+    let mut value = kf.session.to_be_bytes().to_vec();
+    value.extend(kf.encode_postcard()?);
+    Ok(value)
+}
+
+/// The sled schema from which keyframes are stored compactly.
+pub const COMPACT_SCHEMA: u32 = 7;
+
+/// The record version of a keyframe's stored bytes, read without decoding
+/// it (what the re-encoding steps skip by).
+pub fn keyframe_version(value: &[u8]) -> Result<u16> {
+    let record = value
+        .get(8..)
+        .ok_or_else(|| Error::Store("a keyframe value shorter than its prefix".into()))?;
+    postcard::take_from_bytes::<u16>(record)
+        .map(|(v, _)| v)
+        .map_err(|e| Error::Store(format!("a keyframe without a version: {e}")))
+}
+
+/// A keyframe's stored bytes in the compact encoding, if they were older
+/// (`None` for bytes already compact): both stores' re-encoding step.
+pub fn reencoded(value: &[u8]) -> Result<Option<Vec<u8>>> {
+    if keyframe_version(value)? >= KeyframeRecord::VERSION {
+        return Ok(None);
+    }
+    keyframe_value(&decode_keyframe(value)?).map(Some)
 }
 
 /// A keyframe from its stored bytes (see [`keyframe_value`]).

@@ -63,6 +63,11 @@ pub const MIGRATIONS: &[(u32, &str, &str)] = &[
         "anchoring",
         include_str!("../../migrations/postgres/0002_anchoring.sql"),
     ),
+    (
+        3,
+        "compact keyframes",
+        include_str!("../../migrations/postgres/0003_compact_keyframes.sql"),
+    ),
 ];
 
 /// The advisory lock class under which a replica claims a session's
@@ -78,6 +83,14 @@ pub fn pg_schema_version() -> u32 {
 /// The advisory lock migrations run under ("placemap" in ASCII): two
 /// replicas starting together on an empty database take turns.
 const MIGRATION_LOCK: i64 = 0x706c_6163_656d_6170;
+
+/// The advisory lock the payloads' re-encoding runs under (schema 3's
+/// data step, [`PgStore::reencode`]): one replica re-encodes, the others
+/// serve meanwhile, reading both encodings.
+const REENCODE_LOCK: i64 = 0x706c_6163_656d_6134;
+
+/// Payloads re-encoded a transaction: some 25 MB read and 3 written.
+const REENCODE_BATCH: i64 = 50;
 
 /// The channel session completions and map changes are announced on.
 const CHANNEL: &str = "placemap_changes";
@@ -458,6 +471,152 @@ impl PgStore {
         }
     }
 
+    /// Re-encodes every payload written before the compact encoding
+    /// (record version 4), and moves each placed record's digest with it:
+    /// schema 3's data step, which SQL cannot do. A batch a transaction,
+    /// with the cursor in `reencode`, so a replica killed meanwhile loses
+    /// nothing and the next start resumes at the first batch not
+    /// committed. Runs at start-up on the replica that takes
+    /// [`REENCODE_LOCK`] (it is ready once done); one that finds the lock
+    /// taken starts at once. Returns how many payloads it re-encoded.
+    pub fn reencode(&self) -> Result<u64> {
+        self.run(async {
+            let mut c = self.write.get().await.map_err(pool_error)?;
+            let done: bool = c
+                .query_one("SELECT done FROM reencode", &[])
+                .await
+                .map_err(db_error)?
+                .get(0);
+            if done {
+                return Ok(0);
+            }
+            let locked: bool = c
+                .query_one("SELECT pg_try_advisory_lock($1)", &[&REENCODE_LOCK])
+                .await
+                .map_err(db_error)?
+                .get(0);
+            if !locked {
+                tracing::info!("another replica is re-encoding the payloads");
+                return Ok(0);
+            }
+            let result = self.reencode_locked(&mut c).await;
+            // a failed unlock goes with the connection
+            let _ = c
+                .execute("SELECT pg_advisory_unlock($1)", &[&REENCODE_LOCK])
+                .await;
+            result
+        })
+    }
+
+    async fn reencode_locked(&self, c: &mut deadpool_postgres::Object) -> Result<u64> {
+        let total: i64 = c
+            .query_one("SELECT count(*) FROM payloads", &[])
+            .await
+            .map_err(db_error)?
+            .get(0);
+        let (t0, mut said) = (std::time::Instant::now(), std::time::Instant::now());
+        let (mut seen, mut encoded) = (0u64, 0u64);
+        loop {
+            let tx = c.transaction().await.map_err(db_error)?;
+            let cursor = tx
+                .query_one("SELECT map, id, done FROM reencode FOR UPDATE", &[])
+                .await
+                .map_err(db_error)?;
+            let (map, id, done): (i64, i64, bool) = (cursor.get(0), cursor.get(1), cursor.get(2));
+            if done {
+                break;
+            }
+            let rows = tx
+                .query(
+                    "SELECT map, id, digest, bytes FROM payloads WHERE (map, id) > ($1, $2) \
+                     ORDER BY map, id LIMIT $3",
+                    &[&map, &id, &REENCODE_BATCH],
+                )
+                .await
+                .map_err(db_error)?;
+            let Some(last) = rows.last() else {
+                tx.execute("UPDATE reencode SET done = true", &[])
+                    .await
+                    .map_err(db_error)?;
+                tx.commit().await.map_err(db_error)?;
+                break;
+            };
+            let last: (i64, i64) = (last.get(0), last.get(1));
+            let mut touched = Vec::new();
+            for row in &rows {
+                let (m, i, old_digest, bytes): (i64, i64, String, Vec<u8>) =
+                    (row.get(0), row.get(1), row.get(2), row.get(3));
+                let value = match super::reencoded(&bytes) {
+                    Ok(Some(value)) => value,
+                    Ok(None) => continue,
+                    Err(e) => {
+                        // it stays as it is: reads and `verify` report it
+                        tracing::warn!(map = m, id = i, error = %e, "a payload that cannot be re-encoded");
+                        continue;
+                    }
+                };
+                let new_digest = digest(&value);
+                tx.execute(
+                    "UPDATE payloads SET bytes = $3, digest = $4 WHERE map = $1 AND id = $2",
+                    &[&m, &i, &value, &new_digest],
+                )
+                .await
+                .map_err(db_error)?;
+                let placed = tx
+                    .query_opt(
+                        "SELECT placed FROM keyframes WHERE map = $1 AND id = $2 FOR UPDATE",
+                        &[&m, &i],
+                    )
+                    .await
+                    .map_err(db_error)?;
+                if let Some(placed) = placed {
+                    let mut p = PlacedRecord::decode(placed.get(0))?;
+                    // a digest that did not match the old bytes stays, so
+                    // that `verify` still reports what it would have
+                    if p.digest.as_deref() == Some(old_digest.as_str()) {
+                        p.digest = Some(new_digest);
+                        tx.execute(
+                            "UPDATE keyframes SET placed = $3 WHERE map = $1 AND id = $2",
+                            &[&m, &i, &p.encode()?],
+                        )
+                        .await
+                        .map_err(db_error)?;
+                    }
+                }
+                touched.push((m as u64, i as u64));
+            }
+            tx.execute("UPDATE reencode SET map = $1, id = $2", &[&last.0, &last.1])
+                .await
+                .map_err(db_error)?;
+            tx.commit().await.map_err(db_error)?;
+            // this replica's cached copies are the old bytes
+            for (m, i) in &touched {
+                self.cache.forget(*m, *i);
+            }
+            seen += rows.len() as u64;
+            encoded += touched.len() as u64;
+            if said.elapsed() >= Duration::from_secs(5) {
+                said = std::time::Instant::now();
+                let rate = seen as f64 / t0.elapsed().as_secs_f64();
+                tracing::info!(
+                    done = seen,
+                    of = total,
+                    encoded,
+                    per_second = rate.round(),
+                    eta_s = ((total as f64 - seen as f64).max(0.0) / rate).round(),
+                    "re-encoding payloads compactly"
+                );
+            }
+        }
+        tracing::info!(
+            payloads = seen,
+            encoded,
+            seconds = t0.elapsed().as_secs_f64(),
+            "payloads re-encoded compactly"
+        );
+        Ok(encoded)
+    }
+
     /// Connects, migrates (or refuses a newer schema), and starts the
     /// LISTEN connection. Fails when the database does not answer: a
     /// replica that cannot reach it at start has nothing to serve.
@@ -516,6 +675,7 @@ impl PgStore {
             }
         }
         store.rt().spawn(listen(write_config, tls, wake));
+        store.reencode()?;
         tracing::info!(store = %store.described, schema = pg_schema_version(), "database ready");
         Ok(store)
     }

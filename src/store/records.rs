@@ -279,20 +279,62 @@ pub struct KeyframeRecord {
 /// empty `Vec` and a `None` as a single zero, so the old bytes plus one
 /// zero a version are the new encoding.
 fn decode_with_empty_tail<T: Record>(version: u16, rest: &[u8]) -> Option<Result<T>> {
-    (1..T::VERSION).contains(&version).then(|| {
+    decode_with_empty_tail_to(version, rest, T::VERSION)
+}
+
+/// As [`decode_with_empty_tail`], up to the postcard layout of version
+/// `to` (a record whose later versions changed encoding: the keyframe).
+fn decode_with_empty_tail_to<T: Record>(version: u16, rest: &[u8], to: u16) -> Option<Result<T>> {
+    (1..=to).contains(&version).then(|| {
         let mut bytes = rest.to_vec();
-        bytes.extend(std::iter::repeat_n(0, (T::VERSION - version) as usize));
+        bytes.extend(std::iter::repeat_n(0, (to - version) as usize));
         postcard::from_bytes(&bytes)
             .map_err(|e| Error::Store(format!("a damaged {} (version {version}): {e}", T::KIND)))
     })
 }
 
+/// The last keyframe version written as postcard of the record itself
+/// (every f32 as it was: some 490 KiB). Version 4 is the compact
+/// encoding ([`super::compact`]).
+pub const KEYFRAME_POSTCARD_VERSION: u16 = 3;
+
 impl Record for KeyframeRecord {
-    const VERSION: u16 = 3;
+    const VERSION: u16 = 4;
     const KIND: &'static str = "keyframe";
 
+    fn encode(&self) -> Result<Vec<u8>> {
+        let mut out = postcard::to_stdvec(&Self::VERSION)
+            .map_err(|e| Error::Store(format!("encoding a keyframe: {e}")))?;
+        out.extend(super::compact::encode(self)?);
+        Ok(out)
+    }
+
     fn decode_older(version: u16, rest: &[u8]) -> Option<Result<Self>> {
-        decode_with_empty_tail(version, rest)
+        decode_with_empty_tail_to(version, rest, KEYFRAME_POSTCARD_VERSION)
+    }
+
+    fn decode(bytes: &[u8]) -> Result<Self> {
+        let (version, rest): (u16, &[u8]) = postcard::take_from_bytes(bytes)
+            .map_err(|e| Error::Store(format!("a keyframe without a version: {e}")))?;
+        match version {
+            Self::VERSION => super::compact::decode(rest),
+            v => Self::decode_older(v, rest).unwrap_or_else(|| {
+                Err(Error::Store(format!(
+                    "a keyframe of encoding version {v}; this build reads 1 to {}",
+                    Self::VERSION
+                )))
+            }),
+        }
+    }
+}
+
+impl KeyframeRecord {
+    /// The record as builds before the compact encoding wrote it (version
+    /// 3): what a store opened at an older schema writes, so that tests
+    /// and the crash harness can make old stores.
+    pub fn encode_postcard(&self) -> Result<Vec<u8>> {
+        postcard::to_stdvec(&(KEYFRAME_POSTCARD_VERSION, self))
+            .map_err(|e| Error::Store(format!("encoding a keyframe: {e}")))
     }
 }
 

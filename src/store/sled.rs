@@ -20,7 +20,7 @@ use super::records::{
     AnchorRecord, Frame, KeyframeRecord, LoopClosures, MapRecord, PlacedRecord, QueryLogEntry,
     Record, SessionRecord,
 };
-use super::{Store, StoreHealth, blobs, check_map_name, keyframe_value, now, placed_for, space};
+use super::{Store, StoreHealth, blobs, check_map_name, keyframe_value_at, now, placed_for, space};
 use crate::digest::digest;
 use crate::error::{Error, Result};
 
@@ -367,7 +367,7 @@ impl Store for SledStore {
     /// (hashed here, from the bytes in hand, rather than read back).
     fn add_keyframe(&self, kf: &KeyframeRecord) -> Result<(SessionRecord, String)> {
         self.space.write(|| {
-            let mut value = keyframe_value(kf)?;
+            let mut value = keyframe_value_at(kf, self.version)?;
             let stored = digest(&value);
             // the payload is durable before the record that names it
             let payload = self.version >= 4;

@@ -50,19 +50,6 @@ fn fixture_v1() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/store_v1")
 }
 
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let e = e.unwrap();
-        let dest = to.join(e.file_name());
-        if e.file_type().unwrap().is_dir() {
-            copy_dir(&e.path(), &dest);
-        } else {
-            std::fs::copy(e.path(), dest).unwrap();
-        }
-    }
-}
-
 /// The cap is sled's own knob; the paging of both is in `conformance.rs`.
 #[test]
 fn the_query_log_is_bounded_and_pages_newest_first() {
@@ -114,16 +101,35 @@ fn a_schema_1_store_migrates_and_keeps_its_data() {
     // the committed fixture was written by this code at schema 1 (see
     // `make_the_schema_1_fixture`); work on a copy, so it stays as it was
     let dir = tempfile::tempdir().unwrap();
-    copy_dir(&fixture_v1(), dir.path());
-    // the digests as schema 1 stored them, before any migration
-    let before: Vec<String> = {
+    common::copy_dir(&fixture_v1(), dir.path());
+    // the digests and keyframes as schema 1 stored them, before any
+    // migration
+    let (before, old_kfs): (Vec<String>, Vec<_>) = {
         let old = SledStore::open_at_version(dir.path(), 1).unwrap();
         let m = old.map("fixture").unwrap();
         let ids: Vec<u64> = old.keyframes(m.id).map(|k| k.unwrap().id).collect();
         ids.iter()
-            .map(|&id| old.keyframe_digest(m.id, id).unwrap())
-            .collect()
+            .map(|&id| {
+                (
+                    old.keyframe_digest(m.id, id).unwrap(),
+                    old.keyframe(m.id, id).unwrap(),
+                )
+            })
+            .unzip()
     };
+    // migration 4 moved each payload to a file, byte for byte (a copy
+    // taken as far as schema 6, before the re-encoding)
+    {
+        let six = tempfile::tempdir().unwrap();
+        common::copy_dir(&fixture_v1(), six.path());
+        let store = SledStore::open_at_version(six.path(), 6).unwrap();
+        let m = store.map("fixture").unwrap();
+        let at_six: Vec<String> = store
+            .keyframes(m.id)
+            .map(|k| store.keyframe_digest(m.id, k.unwrap().id).unwrap())
+            .collect();
+        assert_eq!(before, at_six);
+    }
     let store = SledStore::open(dir.path()).unwrap();
     assert_eq!(store.version().unwrap(), schema_version());
     let map = store.map("fixture").unwrap();
@@ -149,17 +155,24 @@ fn a_schema_1_store_migrates_and_keeps_its_data() {
         })
         .collect();
     assert_eq!(placed, full);
-    // migration 4 moved each payload to a file, byte for byte
-    let after: Vec<String> = kfs
-        .iter()
-        .map(|&id| store.keyframe_digest(map.id, id).unwrap())
-        .collect();
-    assert_eq!(before, after);
-    for &id in &kfs {
+    // and migration 7 re-encoded each compactly: the same keyframe, on
+    // the encoding's grids
+    for (&id, old) in kfs.iter().zip(&old_kfs) {
         let file = placemap::store::payloads_dir(dir.path())
             .join(format!("{:016x}", map.id))
             .join(format!("{id:016x}"));
-        assert!(file.metadata().unwrap().len() > 1000, "{}", file.display());
+        let bytes = std::fs::read(&file).unwrap();
+        assert_eq!(placemap::store::keyframe_version(&bytes).unwrap(), 4);
+        let new = store.keyframe(map.id, id).unwrap();
+        assert_eq!(
+            (new.id, new.session, new.pose, new.time, new.dim),
+            (old.id, old.session, old.pose, old.time, old.dim)
+        );
+        assert_eq!(
+            (new.keypoints.len(), new.features.len(), new.cloud.len()),
+            (old.keypoints.len(), old.features.len(), old.cloud.len())
+        );
+        assert_eq!(new.descriptor, old.descriptor);
     }
     // and new keyframes go into both
     let s = store
@@ -302,13 +315,14 @@ fn a_stored_keyframe_relocalizes_as_the_scan_it_came_from() {
     let back = PreparedScan::from_keyframe(&store.keyframe(map, kf_id).unwrap()).unwrap();
     let (direct, _) = reloc.relocalize(&qa, &[&tb]).unwrap();
     let (stored, _) = reloc.relocalize(&qa, &[&back]).unwrap();
-    // the same answer, but for the order rayon sums ICP's normal equations in
-    let (a, b) = (direct[0].pose.to_kitti(), stored[0].pose.to_kitti());
-    assert!(
-        a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-5),
-        "{a:?} vs {b:?}"
-    );
-    assert!((direct[0].confidence - stored[0].confidence).abs() < 1e-4);
+    // the same answer, within what the compact encoding's grids move it
+    // (1 cm points, 5-bit features, octahedral normals)
+    let (dr, dt) = common::pose_error(&stored[0].pose.to_kitti(), &direct[0].pose);
+    let dc = (direct[0].confidence - stored[0].confidence).abs();
+    eprintln!("stored against direct: {dt:.4} m, {dr:.4}°, confidence {dc:.4}");
+    // (measured: 0.4 mm, 0.0006°, 0.0001)
+    assert!(dt < 0.01 && dr < 0.05, "{dt} m, {dr}°");
+    assert!(dc < 0.01, "confidence moved {dc}");
     assert!(stored[0].confidence > 0.5);
 }
 
@@ -365,7 +379,11 @@ fn payload_files_are_named_by_records_and_orphans_are_swept() {
         for k in 0..3 {
             let kf = keyframe(&store, m.id, s.id, k);
             store.add_keyframe(&kf).unwrap();
-            assert_eq!(store.keyframe(m.id, kf.id).unwrap(), kf);
+            // back as the compact encoding keeps it, to the bit
+            let kept =
+                placemap::store::decode_keyframe(&placemap::store::keyframe_value(&kf).unwrap())
+                    .unwrap();
+            assert_eq!(store.keyframe(m.id, kf.id).unwrap(), kept);
             ids.push(kf.id);
         }
         // a completed session cannot take more, and leaves no file behind
@@ -394,7 +412,7 @@ fn maps_from_before_ring_keep_scan_context_and_answer() {
     use placemap::descriptor::DescriptorKind;
     use placemap::service::{DescriptorParams, MapService};
     let dir = tempfile::tempdir().unwrap();
-    copy_dir(&fixture_v1(), dir.path());
+    common::copy_dir(&fixture_v1(), dir.path());
     {
         // a map as schema 4 stored it: Scan Context's table, no `kind`
         let old = SledStore::open_at_version(dir.path(), 4).unwrap();

@@ -1,0 +1,671 @@
+//! The compact keyframe encoding (record version 4, from schema 7): a
+//! real HDL-64 keyframe in 86 KiB on disk where version 3 took 486
+//! (`placemap bench encoding`).
+//!
+//! Version 3 was `postcard(KeyframeRecord)`: every feature, coordinate,
+//! normal and P_G an f32, so a keyframe of 1024 keypoints and some 10 000
+//! ICP points was half a megabyte, 470 GB at a city's million keyframes.
+//! Each array is now held at a resolution finer than what reads it can
+//! tell apart, then zstd'd (the figures behind each choice are in
+//! `docs/benchmarks.md`, "A city on one replica"):
+//!
+//! - **features**: each row on a grid of its own, [`FEATURE_LEVELS`] steps
+//!   either side of zero up to the row's largest magnitude, its scale an
+//!   f16. The rows are centred and unit-normalised, so a step is a few
+//!   hundredths of a unit, and the cost `1 − cos` moves by less than what
+//!   separates a match from the next candidate (28 KB for 1024 × 58;
+//!   one affine byte grid per keyframe took 35, per-row bytes 36).
+//! - **the ICP cloud**: [`POINT_STEP`] integers, sorted along a Z-order
+//!   curve of 0.5 m cells, each point stored as its difference from the
+//!   one before, zigzag varints: neighbours on the curve are neighbours
+//!   in space, so the differences are a byte or two where a 16-bit
+//!   coordinate is always two (30 KB for 9 700 points; 5 mm steps took
+//!   35, planar 16-bit integers 5.4 bytes a point). ICP matches against a k-d tree, so the
+//!   order of its target is free.
+//! - **normals**: octahedral, a byte each of two coordinates (within about
+//!   1°; point-to-plane ICP weighs residuals by them), in the cloud's
+//!   order, each as its difference from the one before (16 KB; the codes
+//!   themselves took 18).
+//! - **keypoints**: they are cloud points (farthest-point samples of the
+//!   same voxels), so each is its index in the sorted cloud; a keypoint
+//!   that is not one (a record made elsewhere) sends the whole set as
+//!   points of their own.
+//! - **P_G**: a byte (NFC's weight is `1 − P_G`: steps of 0.004).
+//! - **the descriptors** as they were, f32: the index is built from them,
+//!   so place recognition reads exactly what it read before. zstd'd apart
+//!   from the bulk, so that they can be read alone.
+//!
+//! Decoding gives back the same [`KeyframeRecord`], its values on those
+//! grids: everything after the store sees f32 as before.
+
+use half::f16;
+use serde::{Deserialize, Serialize};
+
+use super::records::KeyframeRecord;
+use crate::descriptor::{RingDescriptor, ScanContextDescriptor};
+use crate::error::{Error, Result};
+
+/// zstd's level: 3 (its default) took the payload to within 2 % of 19's,
+/// at a fifth of the encode time.
+const LEVEL: i32 = 3;
+
+/// Steps either side of zero a feature takes (5 bits; what it costs the
+/// registration is measured on the benchmarks page, "A city on one
+/// replica").
+pub const FEATURE_LEVELS: f32 = 15.0;
+
+/// The grid of the cloud and the keypoints (m): 1 cm, a fiftieth of the
+/// 0.5 m voxels whose centroids they are (a real pair relocalized against
+/// its target so stored moved 0.4 mm and 0.0006°).
+pub const POINT_STEP: f32 = 0.01;
+
+/// The Z-order curve's cell (m).
+const CELL: f32 = 0.5;
+
+/// A version 4 keyframe, as postcard writes it after the version.
+#[derive(Serialize, Deserialize)]
+struct Compact {
+    id: u64,
+    map: u64,
+    session: u64,
+    pose: [f64; 12],
+    time: f64,
+    dim: u32,
+    /// zstd(postcard(Descriptors)).
+    descriptors: Vec<u8>,
+    /// zstd(postcard(Bulk)).
+    bulk: Vec<u8>,
+}
+
+#[derive(Serialize, Deserialize)]
+struct Descriptors {
+    descriptor: ScanContextDescriptor,
+    global: Vec<f32>,
+    ring: Option<RingDescriptor>,
+}
+
+#[derive(Serialize, Deserialize)]
+struct Bulk {
+    /// The cloud in Z order ([`Points`]).
+    cloud: Points,
+    /// Two bytes a point ([`octahedral`]), in the cloud's stored order,
+    /// each the difference from the point before ([`normal_deltas`]).
+    normals: Vec<u8>,
+    keypoints: Keypoints,
+    features: Rows,
+    /// A byte a keypoint: round(255 · P_G).
+    ground_prob: Vec<u8>,
+}
+
+/// Points on the [`POINT_STEP`] grid, each the zigzag varint difference of
+/// its three integers from the point before.
+#[derive(Serialize, Deserialize)]
+struct Points {
+    count: u32,
+    deltas: Vec<u8>,
+}
+
+#[derive(Serialize, Deserialize)]
+enum Keypoints {
+    /// Varint indices into the stored cloud.
+    InCloud(Vec<u8>),
+    /// Points of their own, in their order.
+    Own(Points),
+}
+
+/// Rows of `dim` values, each row's values `q · scale` with `|q| ≤`
+/// [`FEATURE_LEVELS`].
+#[derive(Serialize, Deserialize)]
+struct Rows {
+    /// f16 bits, a row each.
+    scales: Vec<u16>,
+    /// i8 codes, row-major.
+    codes: Vec<u8>,
+}
+
+fn bad(what: &str, e: impl std::fmt::Display) -> Error {
+    Error::Store(format!("a damaged compact keyframe ({what}): {e}"))
+}
+
+fn zstd_of(value: &impl Serialize, what: &str) -> Result<Vec<u8>> {
+    let raw = postcard::to_stdvec(value).map_err(|e| bad(what, e))?;
+    zstd::bulk::compress(&raw, LEVEL).map_err(|e| Error::Internal(format!("zstd ({what}): {e}")))
+}
+
+fn unzstd<T: serde::de::DeserializeOwned>(bytes: &[u8], what: &str) -> Result<T> {
+    // the decoded size is in zstd's frame header; a damaged one is refused
+    // rather than trusted with an allocation
+    let size = zstd::zstd_safe::get_frame_content_size(bytes)
+        .ok()
+        .flatten()
+        .filter(|&n| n <= MAX_SECTION)
+        .ok_or_else(|| bad(what, "no plausible size in its frame"))?;
+    let raw = zstd::bulk::decompress(bytes, size as usize).map_err(|e| bad(what, e))?;
+    postcard::from_bytes(&raw).map_err(|e| bad(what, e))
+}
+
+/// The largest section decoded (a keyframe of 64 MiB's scan is far less).
+const MAX_SECTION: u64 = 256 << 20;
+
+fn push_varint(out: &mut Vec<u8>, mut v: u32) {
+    while v >= 0x80 {
+        out.push((v as u8) | 0x80);
+        v >>= 7;
+    }
+    out.push(v as u8);
+}
+
+/// The varint at `at`, and where the next one starts.
+fn read_varint(bytes: &[u8], mut at: usize) -> Result<(u32, usize)> {
+    let mut v = 0u32;
+    for shift in (0..35).step_by(7) {
+        let b = *bytes
+            .get(at)
+            .ok_or_else(|| bad("varints", "they end inside one"))?;
+        at += 1;
+        v |= u32::from(b & 0x7f).checked_shl(shift).unwrap_or(0);
+        if b & 0x80 == 0 {
+            return Ok((v, at));
+        }
+    }
+    Err(bad("varints", "one longer than 5 bytes"))
+}
+
+fn zigzag(v: i32) -> u32 {
+    ((v << 1) ^ (v >> 31)) as u32
+}
+
+fn unzigzag(u: u32) -> i32 {
+    ((u >> 1) as i32) ^ -((u & 1) as i32)
+}
+
+/// A coordinate on the [`POINT_STEP`] grid (±10 000 km fit an i32; what
+/// does not, or is not finite, is clamped: a keyframe's points lie within
+/// its sensor's range).
+fn grid(v: f32) -> i32 {
+    let q = (f64::from(v) / f64::from(POINT_STEP)).round();
+    if q.is_nan() {
+        0
+    } else {
+        q.clamp(f64::from(i32::MIN / 2), f64::from(i32::MAX / 2)) as i32
+    }
+}
+
+/// 21 bits of `v`, spread to every third bit.
+fn spread(v: u64) -> u64 {
+    let mut x = v & 0x1f_ffff;
+    x = (x | x << 32) & 0x1f00000000ffff;
+    x = (x | x << 16) & 0x1f0000ff0000ff;
+    x = (x | x << 8) & 0x100f00f00f00f00f;
+    x = (x | x << 4) & 0x10c30c30c30c30c3;
+    (x | x << 2) & 0x1249249249249249
+}
+
+/// A point's place on the Z-order curve of [`CELL`] cells.
+fn z_order(q: [i32; 3]) -> u64 {
+    let per_cell = (CELL / POINT_STEP) as i64;
+    let cell =
+        |v: i32| (i64::from(v).div_euclid(per_cell) + (1 << 20)).clamp(0, (1 << 21) - 1) as u64;
+    spread(cell(q[0])) | spread(cell(q[1])) << 1 | spread(cell(q[2])) << 2
+}
+
+impl Points {
+    fn of(grid_points: impl Iterator<Item = [i32; 3]>) -> Points {
+        let mut deltas = Vec::new();
+        let (mut last, mut count) = ([0i32; 3], 0u32);
+        for q in grid_points {
+            for k in 0..3 {
+                push_varint(&mut deltas, zigzag(q[k].wrapping_sub(last[k])));
+            }
+            last = q;
+            count += 1;
+        }
+        Points { count, deltas }
+    }
+
+    fn points(&self) -> Result<Vec<[f32; 3]>> {
+        // every point is at least three bytes: a count past that is damage
+        if self.count as usize > self.deltas.len() / 3 {
+            return Err(bad("points", "more points than bytes"));
+        }
+        let mut out = Vec::with_capacity(self.count as usize);
+        let (mut q, mut at) = ([0i32; 3], 0);
+        for _ in 0..self.count {
+            for v in &mut q {
+                let (u, next) = read_varint(&self.deltas, at)?;
+                *v = v.wrapping_add(unzigzag(u));
+                at = next;
+            }
+            out.push(q.map(|v| (f64::from(v) * f64::from(POINT_STEP)) as f32));
+        }
+        if at != self.deltas.len() {
+            return Err(bad("points", "bytes past the last point"));
+        }
+        Ok(out)
+    }
+}
+
+impl Rows {
+    fn of(values: &[f32], dim: usize) -> Rows {
+        let dim = dim.max(1);
+        let mut scales = Vec::with_capacity(values.len() / dim);
+        let mut codes = Vec::with_capacity(values.len());
+        for row in values.chunks(dim) {
+            let far = row
+                .iter()
+                .fold(0f32, |m, v| if v.is_finite() { m.max(v.abs()) } else { m });
+            // the scale is rounded to f16 first, and the codes made
+            // against the rounded one, so that decoding meets them
+            let scale = f16::from_f32(far / FEATURE_LEVELS);
+            let s = scale.to_f32();
+            scales.push(scale.to_bits());
+            codes.extend(row.iter().map(|v| {
+                let q = if s > 0.0 && v.is_finite() {
+                    (v / s).round()
+                } else {
+                    0.0
+                };
+                q.clamp(-FEATURE_LEVELS, FEATURE_LEVELS) as i8 as u8
+            }));
+        }
+        Rows { scales, codes }
+    }
+
+    fn values(&self, dim: usize) -> Result<Vec<f32>> {
+        if self.codes.len() != self.scales.len() * dim {
+            return Err(bad("features", "codes and scales disagree"));
+        }
+        Ok(self
+            .codes
+            .chunks(dim.max(1))
+            .zip(&self.scales)
+            .flat_map(|(row, &s)| {
+                let s = f16::from_bits(s).to_f32();
+                row.iter().map(move |&q| f32::from(q as i8) * s)
+            })
+            .collect())
+    }
+}
+
+/// A unit normal in two bytes: projected onto the octahedron |x|+|y|+|z|
+/// = 1, its lower half folded over the upper, the two coordinates left in
+/// [−1, 1] a byte each. Unlike two angles it spends its 65 536 codes
+/// evenly over the sphere.
+pub fn octahedral(n: [f32; 3]) -> [u8; 2] {
+    let l1 = n[0].abs() + n[1].abs() + n[2].abs();
+    if !(l1 > 0.0 && l1.is_finite()) {
+        return [128, 128];
+    }
+    let (mut u, mut v) = (n[0] / l1, n[1] / l1);
+    if n[2] < 0.0 {
+        (u, v) = ((1.0 - v.abs()).copysign(u), (1.0 - u.abs()).copysign(v));
+    }
+    let byte = |c: f32| ((c * 0.5 + 0.5) * 255.0).round().clamp(0.0, 255.0) as u8;
+    [byte(u), byte(v)]
+}
+
+/// The unit normal of [`octahedral`]'s two bytes.
+pub fn from_octahedral(q: [u8; 2]) -> [f32; 3] {
+    let c = |b: u8| f32::from(b) / 255.0 * 2.0 - 1.0;
+    let (mut u, mut v) = (c(q[0]), c(q[1]));
+    let z = 1.0 - u.abs() - v.abs();
+    if z < 0.0 {
+        (u, v) = ((1.0 - v.abs()).copysign(u), (1.0 - u.abs()).copysign(v));
+    }
+    let norm = (u * u + v * v + z * z).sqrt();
+    [u / norm, v / norm, z / norm]
+}
+
+/// Octahedral codes as each one's difference from the one before
+/// (wrapping bytes): neighbours on the curve lie on one surface, so the
+/// differences are mostly near zero, where the codes themselves are not.
+fn normal_deltas(codes: impl Iterator<Item = [u8; 2]>) -> Vec<u8> {
+    let mut last = [0u8; 2];
+    let mut out = Vec::new();
+    for q in codes {
+        out.push(q[0].wrapping_sub(last[0]));
+        out.push(q[1].wrapping_sub(last[1]));
+        last = q;
+    }
+    out
+}
+
+/// The normals of [`normal_deltas`]' bytes.
+fn normals_of(deltas: &[u8]) -> Vec<[f32; 3]> {
+    let mut last = [0u8; 2];
+    deltas
+        .chunks_exact(2)
+        .map(|d| {
+            last = [last[0].wrapping_add(d[0]), last[1].wrapping_add(d[1])];
+            from_octahedral(last)
+        })
+        .collect()
+}
+
+/// The cloud's stored order (Z order, ties by position then by index, so
+/// that one cloud always encodes to the same bytes), with its grid points.
+fn stored_order(cloud: &[[f32; 3]]) -> (Vec<usize>, Vec<[i32; 3]>) {
+    let grid_points: Vec<[i32; 3]> = cloud.iter().map(|p| p.map(grid)).collect();
+    let mut order: Vec<usize> = (0..cloud.len()).collect();
+    order.sort_by_key(|&i| (z_order(grid_points[i]), grid_points[i], i));
+    (order, grid_points)
+}
+
+/// Each keypoint as its index in the stored cloud, if every one is a
+/// cloud point.
+fn keypoints_in_cloud(
+    keypoints: &[[f32; 3]],
+    cloud: &[[f32; 3]],
+    order: &[usize],
+) -> Option<Vec<u8>> {
+    let bits = |p: &[f32; 3]| p.map(f32::to_bits);
+    let mut at = std::collections::HashMap::with_capacity(cloud.len());
+    for (stored, &i) in order.iter().enumerate() {
+        at.entry(bits(&cloud[i])).or_insert(stored as u32);
+    }
+    let mut out = Vec::with_capacity(keypoints.len() * 2);
+    for k in keypoints {
+        push_varint(&mut out, *at.get(&bits(k))?);
+    }
+    Some(out)
+}
+
+/// A keyframe in the compact encoding, after its version.
+pub fn encode(kf: &KeyframeRecord) -> Result<Vec<u8>> {
+    let descriptors = Descriptors {
+        descriptor: kf.descriptor.clone(),
+        global: kf.global.clone(),
+        ring: kf.ring.clone(),
+    };
+    let (order, grid_points) = stored_order(&kf.cloud);
+    let normal = |i: usize| kf.normals.get(i).copied().unwrap_or([0.0; 3]);
+    if kf.normals.len() != kf.cloud.len() {
+        return Err(Error::InvalidArgument(format!(
+            "keyframe {}: {} normals for {} points",
+            kf.id,
+            kf.normals.len(),
+            kf.cloud.len()
+        )));
+    }
+    let keypoints = match keypoints_in_cloud(&kf.keypoints, &kf.cloud, &order) {
+        Some(indices) => Keypoints::InCloud(indices),
+        None => Keypoints::Own(Points::of(kf.keypoints.iter().map(|p| p.map(grid)))),
+    };
+    let bulk = Bulk {
+        cloud: Points::of(order.iter().map(|&i| grid_points[i])),
+        normals: normal_deltas(order.iter().map(|&i| octahedral(normal(i)))),
+        keypoints,
+        features: Rows::of(&kf.features, kf.dim as usize),
+        ground_prob: kf
+            .ground_prob
+            .iter()
+            .map(|p| (p.clamp(0.0, 1.0) * 255.0).round() as u8)
+            .collect(),
+    };
+    let compact = Compact {
+        id: kf.id,
+        map: kf.map,
+        session: kf.session,
+        pose: kf.pose,
+        time: kf.time,
+        dim: kf.dim,
+        descriptors: zstd_of(&descriptors, "descriptors")?,
+        bulk: zstd_of(&bulk, "bulk")?,
+    };
+    postcard::to_stdvec(&compact).map_err(|e| bad("record", e))
+}
+
+/// Where a keyframe's compact bytes go: each part of it zstd'd alone, in
+/// bytes (for `bench encoding`; together they come to a little more than
+/// [`encode`]'s one frame).
+pub fn breakdown(kf: &KeyframeRecord) -> Result<Vec<(&'static str, usize)>> {
+    let bytes = encode(kf)?;
+    let c: Compact = postcard::from_bytes(&bytes).map_err(|e| bad("record", e))?;
+    let b: Bulk = unzstd(&c.bulk, "bulk")?;
+    let alone = |v: &dyn Fn() -> Result<Vec<u8>>| -> Result<usize> { Ok(v()?.len()) };
+    Ok(vec![
+        ("descriptors", c.descriptors.len()),
+        ("cloud", alone(&|| zstd_of(&b.cloud, "cloud"))?),
+        ("normals", alone(&|| zstd_of(&b.normals, "normals"))?),
+        ("keypoints", alone(&|| zstd_of(&b.keypoints, "keypoints"))?),
+        ("features", alone(&|| zstd_of(&b.features, "features"))?),
+        ("p_g", alone(&|| zstd_of(&b.ground_prob, "p_g"))?),
+        ("total", bytes.len()),
+    ])
+}
+
+/// A keyframe from [`encode`]'s bytes.
+pub fn decode(bytes: &[u8]) -> Result<KeyframeRecord> {
+    let c: Compact = postcard::from_bytes(bytes).map_err(|e| bad("record", e))?;
+    let d: Descriptors = unzstd(&c.descriptors, "descriptors")?;
+    let b: Bulk = unzstd(&c.bulk, "bulk")?;
+    let cloud = b.cloud.points()?;
+    if b.normals.len() != 2 * cloud.len() {
+        return Err(bad("normals", "not two bytes a point"));
+    }
+    let keypoints = match &b.keypoints {
+        Keypoints::Own(points) => points.points()?,
+        Keypoints::InCloud(indices) => {
+            let mut out = Vec::with_capacity(indices.len() / 2);
+            let mut at = 0;
+            while at < indices.len() {
+                let (i, next) = read_varint(indices, at)?;
+                at = next;
+                out.push(
+                    *cloud
+                        .get(i as usize)
+                        .ok_or_else(|| bad("keypoints", "an index past the cloud"))?,
+                );
+            }
+            out
+        }
+    };
+    Ok(KeyframeRecord {
+        id: c.id,
+        map: c.map,
+        session: c.session,
+        pose: c.pose,
+        time: c.time,
+        descriptor: d.descriptor,
+        keypoints,
+        features: b.features.values(c.dim as usize)?,
+        dim: c.dim,
+        ground_prob: b
+            .ground_prob
+            .iter()
+            .map(|&q| f32::from(q) / 255.0)
+            .collect(),
+        normals: normals_of(&b.normals),
+        cloud,
+        global: d.global,
+        ring: d.ring,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::Rng;
+
+    #[test]
+    fn normals_come_back_within_a_degree() {
+        let mut rng = Rng::new(4);
+        let mut worst = 1f32;
+        for _ in 0..20_000 {
+            let v = [
+                rng.range(-1.0, 1.0),
+                rng.range(-1.0, 1.0),
+                rng.range(-1.0, 1.0),
+            ];
+            let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+            if n < 1e-3 {
+                continue;
+            }
+            let u = [v[0] / n, v[1] / n, v[2] / n];
+            let w = from_octahedral(octahedral(u));
+            worst = worst.min(u[0] * w[0] + u[1] * w[1] + u[2] * w[2]);
+        }
+        // cos 1.2°
+        assert!(worst > 0.99978, "worst cosine {worst}");
+        for axis in [[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]] {
+            let w = from_octahedral(octahedral(axis));
+            let dot: f32 = axis.iter().zip(w).map(|(a, b)| a * b).sum();
+            assert!(dot > 0.9999, "{axis:?} → {w:?}");
+        }
+    }
+
+    fn keyframe(rng: &mut Rng, points: usize, keys: usize, dim: usize) -> KeyframeRecord {
+        let cloud: Vec<[f32; 3]> = (0..points)
+            .map(|_| {
+                [
+                    rng.range(-80.0, 80.0),
+                    rng.range(-80.0, 80.0),
+                    rng.range(-3.0, 10.0),
+                ]
+            })
+            .collect();
+        let normals = (0..points)
+            .map(|_| {
+                let v = [rng.range(-1.0, 1.0), rng.range(-1.0, 1.0), 1.0f32];
+                let n = (v[0] * v[0] + v[1] * v[1] + 1.0).sqrt();
+                v.map(|c| c / n)
+            })
+            .collect();
+        // keypoints as the pipeline draws them: cloud points
+        let keypoints = (0..keys).map(|k| cloud[(k * 7) % points]).collect();
+        let features = (0..keys * dim).map(|_| rng.range(-0.5, 0.5)).collect();
+        KeyframeRecord {
+            id: 1,
+            map: 2,
+            session: 3,
+            pose: [0.5; 12],
+            time: 0.5,
+            descriptor: Default::default(),
+            keypoints,
+            features,
+            dim: dim as u32,
+            ground_prob: (0..keys).map(|k| k as f32 / keys as f32).collect(),
+            cloud,
+            normals,
+            global: vec![0.25; 4],
+            ring: None,
+        }
+    }
+
+    #[test]
+    fn a_keyframe_comes_back_on_its_grids() {
+        let mut rng = Rng::new(9);
+        let kf = keyframe(&mut rng, 3000, 256, 58);
+        let back = decode(&encode(&kf).unwrap()).unwrap();
+        assert_eq!(
+            (
+                back.id,
+                back.map,
+                back.session,
+                back.dim,
+                back.pose,
+                back.time
+            ),
+            (1, 2, 3, 58, kf.pose, kf.time)
+        );
+        assert_eq!(back.global, kf.global);
+        // the cloud comes back reordered: match each point to its original
+        // through the normals' order-free twin, the nearest grid point
+        let key = |p: &[f32; 3]| p.map(grid);
+        let mut original = std::collections::HashMap::new();
+        for (p, n) in kf.cloud.iter().zip(&kf.normals) {
+            original.insert(key(p), (*p, *n));
+        }
+        assert_eq!(back.cloud.len(), kf.cloud.len());
+        for (p, n) in back.cloud.iter().zip(&back.normals) {
+            let (q, m) = original[&key(p)];
+            for k in 0..3 {
+                assert!(
+                    (p[k] - q[k]).abs() <= 0.5 * POINT_STEP + 1e-4,
+                    "{p:?} {q:?}"
+                );
+            }
+            let dot: f32 = n.iter().zip(m).map(|(a, b)| a * b).sum();
+            assert!(dot > 0.9997);
+        }
+        // keypoints keep their order, each on the grid of its original,
+        // and stay cloud points
+        assert!(back.keypoints.iter().all(|k| back.cloud.contains(k)));
+        for (a, b) in kf.keypoints.iter().zip(&back.keypoints) {
+            assert_eq!(key(a), key(b));
+        }
+        for (row, back_row) in kf.features.chunks(58).zip(back.features.chunks(58)) {
+            let far = row.iter().fold(0f32, |m, v| m.max(v.abs()));
+            for (a, b) in row.iter().zip(back_row) {
+                assert!((a - b).abs() <= 0.52 * far / FEATURE_LEVELS + 1e-6);
+            }
+        }
+        for (a, b) in kf.ground_prob.iter().zip(&back.ground_prob) {
+            assert!((a - b).abs() <= 0.5 / 255.0 + 1e-6);
+        }
+    }
+
+    #[test]
+    fn keypoints_off_the_cloud_and_odd_arrays_survive() {
+        let mut rng = Rng::new(5);
+        let mut kf = keyframe(&mut rng, 50, 10, 3);
+        kf.keypoints[3] = [1000.0, -2000.0, 0.001];
+        let back = decode(&encode(&kf).unwrap()).unwrap();
+        assert_eq!(back.keypoints[3], [1000.0, -2000.0, 0.0]);
+        // a constant row, a zero row, an empty keyframe
+        kf.features[..3].copy_from_slice(&[0.25; 3]);
+        kf.features[3..6].copy_from_slice(&[0.0; 3]);
+        let back = decode(&encode(&kf).unwrap()).unwrap();
+        assert!(back.features[..3].iter().all(|v| (v - 0.25).abs() < 1e-3));
+        assert_eq!(back.features[3..6], [0.0; 3]);
+        let empty = KeyframeRecord {
+            keypoints: vec![],
+            features: vec![],
+            ground_prob: vec![],
+            cloud: vec![],
+            normals: vec![],
+            ..kf.clone()
+        };
+        let back = decode(&encode(&empty).unwrap()).unwrap();
+        assert!(back.cloud.is_empty() && back.keypoints.is_empty());
+        // normals that do not match the cloud are refused, not guessed
+        let mut odd = kf;
+        odd.normals.pop();
+        assert!(encode(&odd).is_err());
+    }
+
+    #[test]
+    fn varints_and_zigzag_round_trip() {
+        let mut out = Vec::new();
+        let values = [0u32, 1, 127, 128, 300, 1 << 21, u32::MAX];
+        values.iter().for_each(|&v| push_varint(&mut out, v));
+        let mut at = 0;
+        for &v in &values {
+            let (got, next) = read_varint(&out, at).unwrap();
+            assert_eq!(got, v);
+            at = next;
+        }
+        assert!(read_varint(&out, at).is_err());
+        for v in [0, 1, -1, 12345, -12345, i32::MAX / 2, i32::MIN / 2] {
+            assert_eq!(unzigzag(zigzag(v)), v);
+        }
+        // the curve keeps a cell's points together
+        assert_eq!(z_order([0, 0, 0]), z_order([99, 99, 99]));
+        assert_ne!(z_order([0, 0, 0]), z_order([100, 0, 0]));
+    }
+
+    #[test]
+    fn damaged_bytes_are_an_error_not_a_panic() {
+        let mut rng = Rng::new(3);
+        let kf = keyframe(&mut rng, 40, 8, 4);
+        let bytes = encode(&kf).unwrap();
+        for cut in [1, bytes.len() / 2, bytes.len() - 1] {
+            assert!(decode(&bytes[..cut]).is_err());
+        }
+        for at in (0..bytes.len()).step_by(7) {
+            let mut flipped = bytes.clone();
+            flipped[at] ^= 0xff;
+            let _ = decode(&flipped);
+        }
+    }
+}
