@@ -49,6 +49,10 @@ pub struct CrashConfig {
     /// dropped at the first start), with a replica beside the one killed.
     pub store: Option<String>,
     pub kills: usize,
+    /// Of the kills, how many to aim at the compact re-encoding (schema
+    /// 7's step) of an older `from` store: each start killed once the step
+    /// has begun, until one gets through it.
+    pub migration_kills: usize,
     pub clients: usize,
     pub seed: u64,
     /// Scans the clients send (KITTI `.bin` bytes), round robin.
@@ -60,6 +64,11 @@ pub struct CrashReport {
     pub kills: usize,
     /// Of those, while starting (rebuild or migration).
     pub kills_at_startup: usize,
+    /// Of those, while re-encoding the keyframes compactly.
+    pub kills_migrating: usize,
+    /// Keyframes present at the first clean start (a fixture's), each
+    /// verified against its digest then and at every later check.
+    pub baseline_keyframes: usize,
     pub acknowledged_keyframes: usize,
     /// Stored though the kill came before the answer: allowed, counted.
     pub durable_unacknowledged: usize,
@@ -139,6 +148,9 @@ impl Snapshot {
             .count()
     }
 }
+
+/// Marks a listed digest that is not the one written with the bytes.
+const DIGEST_MISMATCH: &str = " (not the digest written with it)";
 
 fn pages(addr: SocketAddr, path: &str, field: &str) -> Result<Vec<serde_json::Value>> {
     let mut out = Vec::new();
@@ -226,7 +238,7 @@ fn snapshot(addr: SocketAddr) -> Result<Snapshot> {
                 }
                 let mut digest = k["digest"].as_str().unwrap_or_default().to_string();
                 if k["verified"].as_bool() != Some(true) {
-                    digest.push_str(" (not the digest written with it)");
+                    digest.push_str(DIGEST_MISMATCH);
                 }
                 snap.keyframes.push((
                     name.clone(),
@@ -265,6 +277,9 @@ fn check(snap: &Snapshot, ledger: &Ledger, report: &mut CrashReport) {
         }
     }
     for (id, digest) in &ledger.baseline {
+        if digest.ends_with(DIGEST_MISMATCH) {
+            bad(format!("keyframe {id} of the first start{digest}"));
+        }
         match stored.get(id) {
             Some(k) if &k.4 == digest => {}
             _ => bad(format!(
@@ -487,7 +502,21 @@ pub fn run(c: &CrashConfig) -> Result<CrashReport> {
         None => None,
     };
     let mut first = true;
+    let mut aimed = c.migration_kills;
     while report.kills < c.kills {
+        if aimed > 0 && c.from.is_some() {
+            let killed = kill_while_reencoding(c, &env, &mut rng)?;
+            if killed {
+                report.kills += 1;
+                report.kills_at_startup += 1;
+                report.kills_migrating += 1;
+                aimed -= 1;
+                first = false;
+                continue;
+            }
+            // it got through the step: nothing left to aim at
+            aimed = 0;
+        }
         // a kill during start-up (migrations at the first, index rebuilds
         // later) one time in four, and always first
         if first || rng.range(0.0, 1.0) < 0.25 {
@@ -522,6 +551,7 @@ pub fn run(c: &CrashConfig) -> Result<CrashReport> {
                     .filter(|k| k.0 != MAP)
                     .map(|k| (k.2, k.4.clone()))
                     .collect();
+                report.baseline_keyframes = l.baseline.len();
             }
             check(&snap, &l, &mut report);
         }
@@ -601,6 +631,54 @@ pub fn run(c: &CrashConfig) -> Result<CrashReport> {
     report.sessions_completed = l.completed.len();
     report.seconds = t0.elapsed().as_secs_f64();
     Ok(report)
+}
+
+/// One start of an older store, killed a random 0–300 ms after its
+/// compact re-encoding began (the step logs its start and its progress);
+/// false, unkilled but stopped, when the start got through the step
+/// (or had none to run) before the kill.
+fn kill_while_reencoding(c: &CrashConfig, env: &[(String, String)], rng: &mut Rng) -> Result<bool> {
+    use std::io::BufRead;
+    let mut child = serve_command(&c.exe, &c.data)
+        .envs(env.iter().map(|(k, v)| (k, v)))
+        .env("RUST_LOG", "info")
+        .env("NO_COLOR", "1")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .map_err(|e| Error::Unavailable(format!("starting the server: {e}")))?;
+    // the step's start on stderr; ready (its addresses on stdout) or an
+    // exit before it means there was nothing to kill
+    let (tx, rx) = std::sync::mpsc::channel::<bool>();
+    let stderr = child.stderr.take();
+    let stdout = child.stdout.take();
+    let said = tx.clone();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stderr?).lines() {
+            let line = line.ok()?;
+            if line.contains("keyframes in the compact encoding") {
+                let _ = said.send(true);
+            }
+        }
+        Some(())
+    });
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stdout?).lines() {
+            if line.ok()?.starts_with("placemap gRPC on ") {
+                let _ = tx.send(false);
+            }
+        }
+        let _ = tx.send(false);
+        Some(())
+    });
+    let migrating = rx.recv_timeout(Duration::from_secs(60)).unwrap_or(false);
+    if migrating {
+        std::thread::sleep(Duration::from_millis(rng.range(0.0, 300.0) as u64));
+    }
+    // a start that got through is stopped here too: the loop starts its own
+    let _ = child.kill();
+    let _ = child.wait();
+    Ok(migrating)
 }
 
 fn copy_dir(from: &Path, to: &Path) -> Result<()> {

@@ -155,6 +155,11 @@ pub enum Command {
         /// Start from a copy of this store (e.g. an older schema's).
         #[arg(long)]
         from: Option<PathBuf>,
+        /// Of the kills, how many land inside the compact re-encoding of
+        /// an older `--from` store (a start killed 0–300 ms after the step
+        /// begins, until one gets through it).
+        #[arg(long, default_value_t = 0)]
+        migration_kills: usize,
         /// The store the server uses (made afresh).
         #[arg(long, default_value = "placemap-crashtest")]
         data: PathBuf,
@@ -331,6 +336,7 @@ pub fn run(cli: Cli) -> Result<()> {
             seed,
             scans,
             from,
+            migration_kills,
             data,
             store,
             json,
@@ -342,6 +348,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 from,
                 store,
                 kills,
+                migration_kills,
                 clients,
                 seed,
                 scans: crate::bench::crashtest::crashtest_scans(&scans)?,
