@@ -3,6 +3,7 @@
 //! not the server: nothing here runs inside it.
 
 pub mod crashtest;
+pub mod encoding;
 pub mod index;
 pub mod load;
 pub mod rebuild;
@@ -96,6 +97,20 @@ pub enum BenchCommand {
         drift: f64,
         #[arg(long, default_value = "placemap-bench/anchor")]
         work: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// A keyframe's bytes on disk in the old and the compact encoding,
+    /// where the compact one's go, and its decode time (each scan of a
+    /// folder a keyframe, uploaded through the service).
+    Encoding {
+        #[arg(long, default_value = "../shared/data/kitti/00/velodyne")]
+        scans: PathBuf,
+        #[arg(long, default_value = "hdl64")]
+        sensor: String,
+        /// Decode passes over every keyframe (the best is kept).
+        #[arg(long, default_value_t = 5)]
+        repeat: usize,
         #[arg(long)]
         json: bool,
     },
@@ -289,6 +304,12 @@ pub fn run(which: BenchCommand) -> Result<()> {
             store,
             json,
         } => rebuild::bench_rebuild(keyframes, &store, json),
+        BenchCommand::Encoding {
+            scans,
+            sensor,
+            repeat,
+            json,
+        } => encoding::bench_encoding(&scans, &sensor, repeat, json),
         BenchCommand::Anchor {
             map_trajectory,
             trajectory,

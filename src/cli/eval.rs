@@ -115,6 +115,10 @@ pub struct RegistrationArgs {
     /// Use Scan Context's yaw as a second starting pose.
     #[arg(long)]
     pub yaw_hint: bool,
+    /// Match against each target as the store keeps it (encoded and
+    /// decoded, as a relocalization reads a map keyframe), not as prepared.
+    #[arg(long)]
+    pub stored: bool,
     /// Consensus seeds for NFC's EM rounds, one or more (comma-separated)
     /// for the ablation; 0 starts EM from the Kabsch pose alone, as the paper.
     #[arg(long, value_delimiter = ',', default_value = "3")]
@@ -673,6 +677,7 @@ fn eval_registration(a: RegistrationArgs, progress: bool) -> Result<()> {
             max_pairs: a.max_pairs,
             perturb: a.perturb,
             yaw_hint: a.yaw_hint,
+            stored: a.stored,
             ..Default::default()
         };
         let mut r = evaluate(&ds, &cfg, progress)?;

@@ -22,6 +22,20 @@ use crate::pose::Pose;
 use crate::relocalize::{PreparedScan, Relocalizer, RelocalizerConfig, Weighting};
 use crate::report::progress_bar;
 
+/// A prepared target through the store's encoding and back.
+fn as_stored(p: &PreparedScan, frame: usize) -> Result<PreparedScan> {
+    let meta = crate::store::records::KeyframeMeta {
+        id: frame as u64,
+        map: 0,
+        session: 0,
+        pose: Pose::identity(),
+        time: 0.0,
+    };
+    let kf = p.to_keyframe(meta, (Default::default(), None), Vec::new());
+    let back = crate::store::decode_keyframe(&crate::store::keyframe_value(&kf)?)?;
+    PreparedScan::from_keyframe(&back)
+}
+
 /// What to evaluate.
 #[derive(Debug, Clone)]
 pub struct RegistrationConfig {
@@ -37,6 +51,9 @@ pub struct RegistrationConfig {
     pub revisit_radius: f64,
     pub min_gap: usize,
     pub first_query: usize,
+    /// Match against each target as the store gives it back (its record
+    /// encoded and decoded: the compact encoding's grids), not as prepared.
+    pub stored: bool,
 }
 
 impl Default for RegistrationConfig {
@@ -50,6 +67,7 @@ impl Default for RegistrationConfig {
             revisit_radius: 4.0,
             min_gap: 50,
             first_query: 100,
+            stored: false,
         }
     }
 }
@@ -85,6 +103,8 @@ pub struct RegistrationReport {
     pub seeds: usize,
     /// Whether the gravity-aware context stood beside FPFH.
     pub upright_context: bool,
+    /// The targets as the store gives them back (`--stored`).
+    pub stored: bool,
     pub pairs: usize,
     pub success_rate: f64,
     /// Mean geodesic rotation error over successful pairs (degrees).
@@ -181,7 +201,11 @@ pub fn evaluate(
     let mut target_clouds = std::collections::HashMap::new();
     for &k in &targets {
         let f = ds.load(k)?;
-        prepared.insert(k, reloc.prepare(&f.cloud, &mut ground)?);
+        let mut p = reloc.prepare(&f.cloud, &mut ground)?;
+        if cfg.stored {
+            p = as_stored(&p, k)?;
+        }
+        prepared.insert(k, p);
         if cfg.yaw_hint {
             target_clouds.insert(k, f.cloud);
         }
@@ -254,7 +278,9 @@ pub fn evaluate(
         bar.inc(1);
     }
     bar.finish_and_clear();
-    Ok(summarise(ds, &cfg.relocalizer, results))
+    let mut report = summarise(ds, &cfg.relocalizer, results);
+    report.stored = cfg.stored;
+    Ok(report)
 }
 
 fn summarise(ds: &Dataset, rc: &RelocalizerConfig, results: Vec<PairResult>) -> RegistrationReport {
@@ -283,6 +309,7 @@ fn summarise(ds: &Dataset, rc: &RelocalizerConfig, results: Vec<PairResult>) -> 
             0
         },
         upright_context: rc.upright_context,
+        stored: false,
         pairs: results.len(),
         success_rate: ok.len() as f64 / n,
         rme_deg: mean(&ok, &|r| r.rotation_error_deg),
