@@ -2,7 +2,8 @@
 //! moments while several clients stream keyframes into it, and at start-up
 //! (index rebuild, migrations); after every kill it is restarted and the
 //! store checked against what the clients were told (qdrant's crasher,
-//! sled's crash tests). The invariants:
+//! sled's crash tests); `--migration-kills` aims kills inside an older
+//! store's compact re-encoding. The invariants:
 //!
 //! - every acknowledged keyframe is there, byte-identical (its digest);
 //! - no phantom keyframes (each stored one was sent) and no duplicates;
@@ -204,7 +205,64 @@ fn indexed(addr: SocketAddr) -> Result<HashMap<String, u64>> {
         .collect())
 }
 
+/// Each map's sessions as listed: (map, id, complete, keyframes, anchor
+/// state).
+fn session_states(
+    addr: SocketAddr,
+    maps: &[String],
+) -> Result<Vec<(String, u64, bool, u64, String)>> {
+    let mut out = Vec::new();
+    for name in maps {
+        for s in pages(addr, &format!("/v1/maps/{name}/sessions"), "sessions")? {
+            out.push((
+                name.clone(),
+                s["id"].as_u64().unwrap_or(0),
+                s["complete"].as_bool().unwrap_or(false),
+                s["keyframes"].as_u64().unwrap_or(0),
+                s["anchor"]["state"]
+                    .as_str()
+                    .unwrap_or_default()
+                    .to_string(),
+            ));
+        }
+    }
+    Ok(out)
+}
+
+/// A snapshot that no anchoring run ended in the middle of: its sessions
+/// are listed before their keyframes, so a run that ends between the two
+/// (a restart's owed run, or the replica beside) shows keyframes indexed
+/// under a session still `running`. Such a snapshot is taken again.
 fn snapshot(addr: SocketAddr) -> Result<Snapshot> {
+    let mut tries = 0;
+    loop {
+        let snap = snapshot_once(addr)?;
+        let mut maps: Vec<String> = snap.indexed.keys().cloned().collect();
+        maps.sort();
+        let mut before = session_states(addr, &maps)?;
+        let mut during: Vec<(String, u64, bool, u64, String)> = snap
+            .sessions
+            .iter()
+            .map(|(m, id, complete, n)| {
+                let state = snap
+                    .anchors
+                    .get(id)
+                    .map(|a| a.0.clone())
+                    .unwrap_or_default();
+                (m.clone(), *id, *complete, *n, state)
+            })
+            .collect();
+        before.sort();
+        during.sort();
+        tries += 1;
+        if before == during || tries >= 20 {
+            return Ok(snap);
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn snapshot_once(addr: SocketAddr) -> Result<Snapshot> {
     let mut snap = Snapshot {
         keyframes: Vec::new(),
         sessions: Vec::new(),

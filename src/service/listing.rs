@@ -62,8 +62,20 @@ impl MapService {
         let map_id = entry.record.id;
         let placed = self.store.placed_one(map_id, id)?;
         let (kf, now) = if verify {
-            let (kf, d) = self.store.keyframe_and_digest(map_id, id)?;
-            (kf, Some(d))
+            let bytes = self.store.keyframe_bytes(map_id, id)?;
+            let d = crate::digest::digest(&bytes);
+            match crate::store::decode_keyframe(&bytes) {
+                Ok(kf) => (kf, Some(d)),
+                // damaged past decoding (the compact encoding's zstd
+                // frames notice what f32s did not): what verify is asked
+                // for, so the answer is `verified: false`, with what the
+                // placed record knows and no arrays
+                Err(e) if placed.digest.as_deref() != Some(d.as_str()) => {
+                    tracing::warn!(map_id, id, error = %e, "a keyframe's payload does not decode");
+                    (unreadable(map_id, &placed), Some(d))
+                }
+                Err(e) => return Err(e),
+            }
         } else {
             (self.store.keyframe(map_id, id)?, None)
         };
@@ -247,5 +259,26 @@ fn parse_closure_cursor(c: &str) -> Result<(u64, u64, u64)> {
     match (parts.next(), parts.next(), parts.next(), parts.next()) {
         (Some(a), Some(b), Some(d), None) => Ok((a?, b?, d?)),
         _ => Err(bad()),
+    }
+}
+
+/// A keyframe whose payload does not decode, as far as its placed record
+/// tells: its place and descriptors, no keypoints, features or cloud.
+fn unreadable(map: u64, p: &PlacedRecord) -> crate::store::records::KeyframeRecord {
+    crate::store::records::KeyframeRecord {
+        id: p.id,
+        map,
+        session: p.session,
+        pose: p.pose,
+        time: p.time,
+        descriptor: p.descriptor.clone(),
+        keypoints: Vec::new(),
+        features: Vec::new(),
+        dim: 0,
+        ground_prob: Vec::new(),
+        cloud: Vec::new(),
+        normals: Vec::new(),
+        global: p.global.clone(),
+        ring: p.ring.clone(),
     }
 }

@@ -203,7 +203,7 @@ fn spread(v: u64) -> u64 {
 
 /// A point's place on the Z-order curve of [`CELL`] cells.
 fn z_order(q: [i32; 3]) -> u64 {
-    let per_cell = (CELL / POINT_STEP) as i64;
+    let per_cell = (CELL / POINT_STEP).round() as i64;
     let cell =
         |v: i32| (i64::from(v).div_euclid(per_cell) + (1 << 20)).clamp(0, (1 << 21) - 1) as u64;
     spread(cell(q[0])) | spread(cell(q[1])) << 1 | spread(cell(q[2])) << 2
@@ -650,8 +650,11 @@ mod tests {
             assert_eq!(unzigzag(zigzag(v)), v);
         }
         // the curve keeps a cell's points together
-        assert_eq!(z_order([0, 0, 0]), z_order([99, 99, 99]));
-        assert_ne!(z_order([0, 0, 0]), z_order([100, 0, 0]));
+        let per_cell = (CELL / POINT_STEP).round() as i32;
+        let last = per_cell - 1;
+        assert_eq!(z_order([0, 0, 0]), z_order([last, last, last]));
+        assert_ne!(z_order([0, 0, 0]), z_order([per_cell, 0, 0]));
+        assert_ne!(z_order([0, 0, 0]), z_order([-1, 0, 0]));
     }
 
     #[test]

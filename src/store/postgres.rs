@@ -65,7 +65,7 @@ pub const MIGRATIONS: &[(u32, &str, &str)] = &[
     ),
     (
         3,
-        "compact keyframes",
+        "compact_keyframes",
         include_str!("../../migrations/postgres/0003_compact_keyframes.sql"),
     ),
 ];

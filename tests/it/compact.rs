@@ -154,7 +154,8 @@ fn a_schema_6_store_migrates_compactly_and_answers_as_it_did() {
     for ((path, was), (_, now)) in old.iter().zip(&new) {
         let bytes = std::fs::read(path).unwrap();
         assert_eq!(placemap::store::keyframe_version(&bytes).unwrap(), 4);
-        assert!(now * 5 < *was, "{}: {was} → {now} bytes", path.display());
+        eprintln!("{}: {was} → {now} bytes", path.display());
+        assert!(now * 6 < *was, "{}: {was} → {now} bytes", path.display());
     }
     // listings' digests moved with the bytes
     for (map, _, _) in MAPS {
@@ -172,7 +173,7 @@ fn a_schema_6_store_migrates_compactly_and_answers_as_it_did() {
     drop(svc);
     // a second start finds nothing to do and changes nothing
     let sizes = payload_files(dir.path());
-    let svc = MapService::open(dir.path()).unwrap();
+    let svc = common::reopen(|| MapService::open(dir.path()));
     assert_eq!(payload_files(dir.path()), sizes);
     assert_answers_hold(&before, &answers(&svc, drive));
 }
@@ -282,7 +283,7 @@ fn a_postgres_store_at_schema_2_reencodes_from_its_cursor_and_answers_as_it_did(
     )))
     .unwrap();
     sql(
-        "INSERT INTO placemap_schema (version, name) VALUES (3, 'compact keyframes')",
+        "INSERT INTO placemap_schema (version, name) VALUES (3, 'compact_keyframes')",
         &[],
     );
     sql(

@@ -130,7 +130,7 @@ fn a_schema_1_store_migrates_and_keeps_its_data() {
             .collect();
         assert_eq!(before, at_six);
     }
-    let store = SledStore::open(dir.path()).unwrap();
+    let store = common::reopen(|| SledStore::open(dir.path()));
     assert_eq!(store.version().unwrap(), schema_version());
     let map = store.map("fixture").unwrap();
     let sessions = store.sessions(map.id).unwrap();
@@ -311,7 +311,7 @@ fn a_stored_keyframe_relocalizes_as_the_scan_it_came_from() {
         store.add_keyframe(&kf).unwrap();
         (map.id, kf.id)
     };
-    let store = SledStore::open(dir.path()).unwrap();
+    let store = common::reopen(|| SledStore::open(dir.path()));
     let back = PreparedScan::from_keyframe(&store.keyframe(map, kf_id).unwrap()).unwrap();
     let (direct, _) = reloc.relocalize(&qa, &[&tb]).unwrap();
     let (stored, _) = reloc.relocalize(&qa, &[&back]).unwrap();
@@ -397,7 +397,7 @@ fn payload_files_are_named_by_records_and_orphans_are_swept() {
     std::fs::write(files.join(format!("{:016x}", 999_999)), b"orphan").unwrap();
     std::fs::write(files.join("00000000000003e7.tmp"), b"half").unwrap();
     std::fs::remove_file(files.join(format!("{:016x}", ids[2]))).unwrap();
-    let store = SledStore::open(dir.path()).unwrap();
+    let store = common::reopen(|| SledStore::open(dir.path()));
     assert_eq!(std::fs::read_dir(&files).unwrap().count(), 2);
     assert!(store.keyframe(map, ids[0]).is_ok());
     let e = store.keyframe(map, ids[2]).unwrap_err().to_string();
@@ -422,7 +422,7 @@ fn maps_from_before_ring_keep_scan_context_and_answer() {
                       ground = \"weight\"\n";
         old.create_map("tabled", "hdl64", params).unwrap();
     }
-    let svc = MapService::open(dir.path()).unwrap();
+    let svc = common::reopen(|| MapService::open(dir.path()));
     for name in ["fixture", "tabled"] {
         let m = svc.map(name).unwrap();
         assert_eq!(
@@ -433,13 +433,13 @@ fn maps_from_before_ring_keep_scan_context_and_answer() {
     }
     // migration 5 wrote the kind into the stored parameters
     drop(svc);
-    let store = SledStore::open(dir.path()).unwrap();
+    let store = common::reopen(|| SledStore::open(dir.path()));
     let stored = store.map("tabled").unwrap().params;
     assert!(stored.contains("kind = \"scan-context\""), "{stored}");
     assert!(store.map("fixture").unwrap().params.is_empty());
     drop(store);
     // the fixture's map still answers a query, by Scan Context
-    let svc = MapService::open(dir.path()).unwrap();
+    let svc = common::reopen(|| MapService::open(dir.path()));
     let m = svc.map("fixture").unwrap();
     assert_eq!(m.indexed_keyframes, 3);
     assert!(matches!(

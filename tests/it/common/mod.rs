@@ -161,3 +161,22 @@ pub fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
         }
     }
 }
+
+/// Opens `f` again until it stops failing on sled's folder lock: sled lets
+/// go of it when its flusher thread ends, a moment after the last handle
+/// is dropped (a reopen at once failed under load).
+pub fn reopen<T, E: std::fmt::Display>(mut f: impl FnMut() -> Result<T, E>) -> T {
+    let t = std::time::Instant::now();
+    loop {
+        match f() {
+            Ok(v) => return v,
+            Err(e)
+                if e.to_string().contains("could not acquire lock")
+                    && t.elapsed() < std::time::Duration::from_secs(5) =>
+            {
+                std::thread::sleep(std::time::Duration::from_millis(20))
+            }
+            Err(e) => panic!("reopening: {e}"),
+        }
+    }
+}
