@@ -12,17 +12,12 @@
 //! between a payload and its placed record leaves behind; so the step
 //! resumes where it stopped, and the progress it logs counts from there.
 
-use std::time::{Duration, Instant};
-
 use crate::store::blobs::Blobs;
 use crate::store::records::{PlacedRecord, Record};
 
 /// Keyframes a batch: re-encoded together, their placed records
 /// rewritten in one flush.
 const BATCH: usize = 64;
-
-/// How often the step says how far it is.
-const EVERY: Duration = Duration::from_secs(5);
 
 /// One keyframe's outcome.
 struct Done {
@@ -68,9 +63,8 @@ pub fn up(db: &sled::Db, store: &std::path::Path) -> sled::Result<()> {
     let blobs = Blobs::open(&crate::store::payloads_dir(store)).map_err(bad)?;
     let keyframes = db.open_tree("keyframes")?;
     let placed = db.open_tree("placed")?;
-    let total = keyframes.len();
-    let (t0, mut said) = (Instant::now(), Instant::now());
-    let (mut seen, mut encoded, mut moved) = (0usize, 0usize, 0usize);
+    let mut progress = crate::store::Reencoding::new(keyframes.len() as u64);
+    let mut moved = 0;
     let mut iter = keyframes.iter();
     loop {
         // a batch of pointers, re-encoded on every core (decoding and
@@ -89,7 +83,6 @@ pub fn up(db: &sled::Db, store: &std::path::Path) -> sled::Result<()> {
         if taken == 0 {
             break;
         }
-        seen += taken;
         let word = |k: &[u8], r: std::ops::Range<usize>| {
             u64::from_be_bytes(k[r].try_into().unwrap_or([0; 8]))
         };
@@ -111,7 +104,6 @@ pub fn up(db: &sled::Db, store: &std::path::Path) -> sled::Result<()> {
             .collect();
         let mut batch = sled::Batch::default();
         for d in &done {
-            encoded += usize::from(d.encoded);
             let Some(raw) = placed.get(&d.key)? else {
                 continue;
             };
@@ -133,25 +125,8 @@ pub fn up(db: &sled::Db, store: &std::path::Path) -> sled::Result<()> {
         }
         placed.apply_batch(batch)?;
         db.flush()?;
-        if said.elapsed() >= EVERY {
-            said = Instant::now();
-            let rate = seen as f64 / t0.elapsed().as_secs_f64();
-            tracing::info!(
-                done = seen,
-                of = total,
-                encoded,
-                per_second = rate.round(),
-                eta_s = ((total.saturating_sub(seen)) as f64 / rate).round(),
-                "re-encoding keyframes compactly"
-            );
-        }
+        progress.add(taken, done.iter().filter(|d| d.encoded).count() as u64);
     }
-    tracing::info!(
-        keyframes = seen,
-        encoded,
-        digests_moved = moved,
-        seconds = t0.elapsed().as_secs_f64(),
-        "keyframes re-encoded compactly"
-    );
+    progress.finish(moved);
     Ok(())
 }

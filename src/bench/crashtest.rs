@@ -205,12 +205,11 @@ fn indexed(addr: SocketAddr) -> Result<HashMap<String, u64>> {
         .collect())
 }
 
-/// Each map's sessions as listed: (map, id, complete, keyframes, anchor
-/// state).
-fn session_states(
-    addr: SocketAddr,
-    maps: &[String],
-) -> Result<Vec<(String, u64, bool, u64, String)>> {
+/// A session as listed: (map, id, complete, keyframes, anchor state).
+type SessionState = (String, u64, bool, u64, String);
+
+/// Each map's sessions as listed.
+fn session_states(addr: SocketAddr, maps: &[String]) -> Result<Vec<SessionState>> {
     let mut out = Vec::new();
     for name in maps {
         for s in pages(addr, &format!("/v1/maps/{name}/sessions"), "sessions")? {
@@ -240,7 +239,7 @@ fn snapshot(addr: SocketAddr) -> Result<Snapshot> {
         let mut maps: Vec<String> = snap.indexed.keys().cloned().collect();
         maps.sort();
         let mut before = session_states(addr, &maps)?;
-        let mut during: Vec<(String, u64, bool, u64, String)> = snap
+        let mut during: Vec<SessionState> = snap
             .sessions
             .iter()
             .map(|(m, id, complete, n)| {

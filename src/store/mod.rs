@@ -307,6 +307,59 @@ pub fn reencoded(value: &[u8]) -> Result<Option<Vec<u8>>> {
     keyframe_value(&decode_keyframe(value)?).map(Some)
 }
 
+/// The progress both stores' re-encoding logs: done, of, per second and
+/// ETA every 5 s, and a last line when it ends.
+pub struct Reencoding {
+    total: u64,
+    t0: std::time::Instant,
+    said: std::time::Instant,
+    /// Keyframes looked at, and re-encoded, so far.
+    pub seen: u64,
+    pub encoded: u64,
+}
+
+impl Reencoding {
+    pub fn new(total: u64) -> Reencoding {
+        let now = std::time::Instant::now();
+        Reencoding {
+            total,
+            t0: now,
+            said: now,
+            seen: 0,
+            encoded: 0,
+        }
+    }
+
+    /// Counts a batch, and says how far it is when 5 s have passed.
+    pub fn add(&mut self, seen: u64, encoded: u64) {
+        self.seen += seen;
+        self.encoded += encoded;
+        if self.said.elapsed() >= std::time::Duration::from_secs(5) {
+            self.said = std::time::Instant::now();
+            let rate = self.seen as f64 / self.t0.elapsed().as_secs_f64();
+            tracing::info!(
+                done = self.seen,
+                of = self.total,
+                encoded = self.encoded,
+                per_second = rate.round(),
+                eta_s = (self.total.saturating_sub(self.seen) as f64 / rate).round(),
+                "re-encoding keyframes compactly"
+            );
+        }
+    }
+
+    /// The last line: how many, and how long.
+    pub fn finish(&self, digests_moved: u64) {
+        tracing::info!(
+            keyframes = self.seen,
+            encoded = self.encoded,
+            digests_moved,
+            seconds = self.t0.elapsed().as_secs_f64(),
+            "keyframes re-encoded compactly"
+        );
+    }
+}
+
 /// A keyframe from its stored bytes (see [`keyframe_value`]).
 pub fn decode_keyframe(value: &[u8]) -> Result<KeyframeRecord> {
     if value.len() < 8 {

@@ -514,8 +514,8 @@ impl PgStore {
             .await
             .map_err(db_error)?
             .get(0);
-        let (t0, mut said) = (std::time::Instant::now(), std::time::Instant::now());
-        let (mut seen, mut encoded) = (0u64, 0u64);
+        let mut progress = super::Reencoding::new(total as u64);
+        let mut moved = 0;
         loop {
             let tx = c.transaction().await.map_err(db_error)?;
             let cursor = tx
@@ -575,6 +575,7 @@ impl PgStore {
                     // that `verify` still reports what it would have
                     if p.digest.as_deref() == Some(old_digest.as_str()) {
                         p.digest = Some(new_digest);
+                        moved += 1;
                         tx.execute(
                             "UPDATE keyframes SET placed = $3 WHERE map = $1 AND id = $2",
                             &[&m, &i, &p.encode()?],
@@ -593,28 +594,10 @@ impl PgStore {
             for (m, i) in &touched {
                 self.cache.forget(*m, *i);
             }
-            seen += rows.len() as u64;
-            encoded += touched.len() as u64;
-            if said.elapsed() >= Duration::from_secs(5) {
-                said = std::time::Instant::now();
-                let rate = seen as f64 / t0.elapsed().as_secs_f64();
-                tracing::info!(
-                    done = seen,
-                    of = total,
-                    encoded,
-                    per_second = rate.round(),
-                    eta_s = ((total as f64 - seen as f64).max(0.0) / rate).round(),
-                    "re-encoding payloads compactly"
-                );
-            }
+            progress.add(rows.len() as u64, touched.len() as u64);
         }
-        tracing::info!(
-            payloads = seen,
-            encoded,
-            seconds = t0.elapsed().as_secs_f64(),
-            "payloads re-encoded compactly"
-        );
-        Ok(encoded)
+        progress.finish(moved);
+        Ok(progress.encoded)
     }
 
     /// Connects, migrates (or refuses a newer schema), and starts the

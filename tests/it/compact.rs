@@ -62,16 +62,7 @@ fn make_the_schema_6_fixture() {
     let path = fixture_v6();
     let _ = std::fs::remove_dir_all(&path);
     let svc = MapService::open(&path).unwrap();
-    for (map, kind, frames) in MAPS {
-        svc.create_map_with(map, Some("hdl64"), Some(kind)).unwrap();
-        let s = svc.start_session(map, "fixture").unwrap();
-        for i in frames {
-            let (pose, cloud) = drive.scan(i);
-            svc.add_keyframe(map, s.id, &cloud, pose, i as f64 * 0.1)
-                .unwrap();
-        }
-        svc.complete_session(map, s.id).unwrap();
-    }
+    build_maps(&svc, drive);
     let a = answers(&svc, drive);
     drop(svc);
     std::fs::write(
@@ -178,7 +169,7 @@ fn a_schema_6_store_migrates_compactly_and_answers_as_it_did() {
     assert_answers_hold(&before, &answers(&svc, drive));
 }
 
-/// Builds the fixture's maps on a service (as `make_the_schema_6_fixture`).
+/// Builds the fixture's maps on a service.
 fn build_maps(svc: &MapService, drive: &common::Drive) {
     for (map, kind, frames) in MAPS {
         svc.create_map_with(map, Some("hdl64"), Some(kind)).unwrap();
@@ -234,6 +225,26 @@ fn a_postgres_store_at_schema_2_reencodes_from_its_cursor_and_answers_as_it_did(
     let sql = |q: &str, p: &[&(dyn tokio_postgres::types::ToSql + Sync)]| {
         rt.block_on(client.query(q, p)).unwrap()
     };
+    // a payload's bytes replaced, and its placed record's digest with them
+    let put = |m: i64, i: i64, bytes: &Vec<u8>| {
+        let d = placemap::digest::digest(bytes);
+        sql(
+            "UPDATE payloads SET bytes = $3, digest = $4 WHERE map = $1 AND id = $2",
+            &[&m, &i, bytes, &d],
+        );
+        let placed: Vec<u8> = sql(
+            "SELECT placed FROM keyframes WHERE map = $1 AND id = $2",
+            &[&m, &i],
+        )[0]
+        .get(0);
+        let mut p = PlacedRecord::decode(&placed).unwrap();
+        p.digest = Some(d.clone());
+        sql(
+            "UPDATE keyframes SET placed = $3 WHERE map = $1 AND id = $2",
+            &[&m, &i, &p.encode().unwrap()],
+        );
+        d
+    };
     // back to schema 2: every payload in version 3, each placed record's
     // digest the old bytes'
     let rows = sql("SELECT map, id, bytes FROM payloads ORDER BY map, id", &[]);
@@ -244,22 +255,7 @@ fn a_postgres_store_at_schema_2_reencodes_from_its_cursor_and_answers_as_it_did(
         let kf = placemap::store::decode_keyframe(&bytes).unwrap();
         let old = placemap::store::keyframe_value_at(&kf, 6).unwrap();
         assert_eq!(placemap::store::keyframe_version(&old).unwrap(), 3);
-        let d = placemap::digest::digest(&old);
-        sql(
-            "UPDATE payloads SET bytes = $3, digest = $4 WHERE map = $1 AND id = $2",
-            &[&m, &i, &old, &d],
-        );
-        let placed: Vec<u8> = sql(
-            "SELECT placed FROM keyframes WHERE map = $1 AND id = $2",
-            &[&m, &i],
-        )[0]
-        .get(0);
-        let mut p = PlacedRecord::decode(&placed).unwrap();
-        p.digest = Some(d);
-        sql(
-            "UPDATE keyframes SET placed = $3 WHERE map = $1 AND id = $2",
-            &[&m, &i, &p.encode().unwrap()],
-        );
+        put(m, i, &old);
         keys.push((m, i, old.len()));
     }
     assert_eq!(keys.len(), 6);
@@ -277,7 +273,6 @@ fn a_postgres_store_at_schema_2_reencodes_from_its_cursor_and_answers_as_it_did(
     )[0]
     .get(0);
     let fresh = placemap::store::reencoded(&bytes).unwrap().unwrap();
-    let fresh_digest = placemap::digest::digest(&fresh);
     rt.block_on(client.batch_execute(include_str!(
         "../../migrations/postgres/0003_compact_keyframes.sql"
     )))
@@ -286,21 +281,7 @@ fn a_postgres_store_at_schema_2_reencodes_from_its_cursor_and_answers_as_it_did(
         "INSERT INTO placemap_schema (version, name) VALUES (3, 'compact_keyframes')",
         &[],
     );
-    sql(
-        "UPDATE payloads SET bytes = $3, digest = $4 WHERE map = $1 AND id = $2",
-        &[&m0, &i0, &fresh, &fresh_digest],
-    );
-    let placed: Vec<u8> = sql(
-        "SELECT placed FROM keyframes WHERE map = $1 AND id = $2",
-        &[&m0, &i0],
-    )[0]
-    .get(0);
-    let mut p = PlacedRecord::decode(&placed).unwrap();
-    p.digest = Some(fresh_digest.clone());
-    sql(
-        "UPDATE keyframes SET placed = $3 WHERE map = $1 AND id = $2",
-        &[&m0, &i0, &p.encode().unwrap()],
-    );
+    let fresh_digest = put(m0, i0, &fresh);
     sql("UPDATE reencode SET map = $1, id = $2", &[&m0, &i0]);
 
     // the next start re-encodes the other five, and only them
