@@ -17,7 +17,9 @@
 //! typed error (507 / 503), never a hang.
 //!
 //! The store holds data and knows no algorithm: it never decodes a
-//! descriptor or looks at a point.
+//! descriptor or matches a point. It does choose how a keyframe's arrays
+//! are kept ([`compact`]: grids, orders and zstd, no pipeline stage), and
+//! gives back exactly what that encoding keeps, on both backends alike.
 
 pub mod blobs;
 pub mod cache;
