@@ -387,6 +387,16 @@ pub fn encode(kf: &KeyframeRecord) -> Result<Vec<u8>> {
             kf.cloud.len()
         )));
     }
+    let dim = kf.dim as usize;
+    if (dim == 0 && !kf.features.is_empty()) || (dim > 0 && !kf.features.len().is_multiple_of(dim))
+    {
+        // what decoding would refuse is refused before it is acknowledged
+        return Err(Error::InvalidArgument(format!(
+            "keyframe {}: {} features are not rows of {dim}",
+            kf.id,
+            kf.features.len()
+        )));
+    }
     let keypoints = match keypoints_in_cloud(&kf.keypoints, &kf.cloud, &order) {
         Some(indices) => Keypoints::InCloud(indices),
         None => Keypoints::Own(Points::of(kf.keypoints.iter().map(|p| p.map(grid)))),
@@ -629,9 +639,12 @@ mod tests {
         let back = decode(&encode(&empty).unwrap()).unwrap();
         assert!(back.cloud.is_empty() && back.keypoints.is_empty());
         // normals that do not match the cloud are refused, not guessed
-        let mut odd = kf;
+        let mut odd = kf.clone();
         odd.normals.pop();
         assert!(encode(&odd).is_err());
+        let mut ragged = kf;
+        ragged.features.pop();
+        assert!(encode(&ragged).is_err());
     }
 
     #[test]
