@@ -19,42 +19,38 @@ use crate::store::records::{PlacedRecord, Record};
 /// rewritten in one flush.
 const BATCH: usize = 64;
 
-/// One keyframe's outcome.
+/// One payload's outcome.
 struct Done {
     key: sled::IVec,
-    /// Re-encoded by this run.
-    encoded: bool,
     /// The payload's digest now.
     digest: String,
     /// The old bytes' digest, when this run re-encoded them.
     old: Option<String>,
 }
 
-/// Re-encodes one payload (if it is older), durably; what its placed
-/// record needs: (new digest, the old bytes' digest when this run changed
-/// them). None: no payload, or one that cannot be re-encoded.
-fn one(
-    blobs: &Blobs,
-    map: u64,
-    id: u64,
-) -> crate::error::Result<Option<(String, Option<String>, bool)>> {
+/// Re-encodes one payload (if it is older), durably. None: no payload,
+/// or one that cannot be re-encoded.
+fn one(blobs: &Blobs, key: sled::IVec) -> crate::error::Result<Option<Done>> {
+    let word = |r: std::ops::Range<usize>| u64::from_be_bytes(key[r].try_into().unwrap_or([0; 8]));
+    let (map, id) = (word(0..8), word(8..16));
     // a missing payload stays missing: reads and `verify` report it
     let Some(bytes) = blobs.get(map, id)? else {
         return Ok(None);
     };
-    match crate::store::reencoded(&bytes) {
+    let (digest, old) = match crate::store::reencoded(&bytes) {
         Ok(Some(fresh)) => {
             blobs.put(map, id, &fresh)?;
             let old = crate::digest::digest(&bytes);
-            Ok(Some((crate::digest::digest(&fresh), Some(old), true)))
+            (crate::digest::digest(&fresh), Some(old))
         }
-        Ok(None) => Ok(Some((crate::digest::digest(&bytes), None, false))),
+        Ok(None) => (crate::digest::digest(&bytes), None),
         Err(e) => {
             // it stays as it is: reads and `verify` report it as before
             tracing::warn!(map, id, error = %e, "a payload that cannot be re-encoded");
-            Ok(None)
+            return Ok(None);
         }
-    }
+    };
+    Ok(Some(Done { key, digest, old }))
 }
 
 pub fn up(db: &sled::Db, store: &std::path::Path) -> sled::Result<()> {
@@ -83,20 +79,9 @@ pub fn up(db: &sled::Db, store: &std::path::Path) -> sled::Result<()> {
         if taken == 0 {
             break;
         }
-        let word = |k: &[u8], r: std::ops::Range<usize>| {
-            u64::from_be_bytes(k[r].try_into().unwrap_or([0; 8]))
-        };
         let done: Vec<Done> = chunk
             .into_par_iter()
-            .map(|key| {
-                let (map, id) = (word(&key, 0..8), word(&key, 8..16));
-                Ok(one(&blobs, map, id)?.map(|(digest, old, encoded)| Done {
-                    key,
-                    encoded,
-                    digest,
-                    old,
-                }))
-            })
+            .map(|key| one(&blobs, key))
             .collect::<crate::error::Result<Vec<Option<Done>>>>()
             .map_err(bad)?
             .into_iter()
@@ -108,24 +93,17 @@ pub fn up(db: &sled::Db, store: &std::path::Path) -> sled::Result<()> {
                 continue;
             };
             let mut p = PlacedRecord::decode(&raw).map_err(bad)?;
-            // a payload found already compact was re-encoded before a
-            // crash, and its placed record may still name the old bytes:
-            // its digest moves. One re-encoded now moves only from the old
-            // bytes' digest: a digest that did not match them stays, so
-            // that `verify` still reports the damage it would have.
-            let moves = match &d.old {
-                Some(old) => p.digest.as_deref() == Some(old.as_str()),
-                None => true,
-            };
-            if moves && p.digest.as_deref() != Some(d.digest.as_str()) {
-                p.digest = Some(d.digest.clone());
+            if crate::store::move_digest(&mut p, &d.digest, d.old.as_deref()) {
                 batch.insert(&d.key[..], p.encode().map_err(bad)?);
                 moved += 1;
             }
         }
         placed.apply_batch(batch)?;
         db.flush()?;
-        progress.add(taken, done.iter().filter(|d| d.encoded).count() as u64);
+        progress.add(
+            taken,
+            done.iter().filter(|d| d.old.is_some()).count() as u64,
+        );
     }
     progress.finish(moved);
     Ok(())

@@ -231,12 +231,6 @@ pub trait Store: Send + Sync {
         decode_keyframe(&self.keyframe_bytes(map, id)?)
     }
 
-    /// A keyframe and the digest of its stored bytes, read once.
-    fn keyframe_and_digest(&self, map: u64, id: u64) -> Result<(KeyframeRecord, String)> {
-        let bytes = self.keyframe_bytes(map, id)?;
-        Ok((decode_keyframe(&bytes)?, digest(&bytes)))
-    }
-
     /// A fingerprint of a keyframe's stored bytes (FNV-1a, 64 bits, hex),
     /// hashed from the bytes as they are now: what a client compares to
     /// tell that a keyframe is byte-identical to the one it was
@@ -307,6 +301,21 @@ pub fn reencoded(value: &[u8]) -> Result<Option<Vec<u8>>> {
         return Ok(None);
     }
     keyframe_value(&decode_keyframe(value)?).map(Some)
+}
+
+/// Points a placed record at its payload's re-encoded bytes, both stores'
+/// one rule: with `old` (the bytes this run replaced), only from the old
+/// bytes' digest, so that a keyframe already damaged still fails `verify`;
+/// without (a payload found already compact, re-encoded before a crash
+/// whose placed record may still name the old bytes), from any. Whether
+/// it moved.
+pub fn move_digest(p: &mut PlacedRecord, now: &str, old: Option<&str>) -> bool {
+    let from_old = old.is_none_or(|o| p.digest.as_deref() == Some(o));
+    let moves = from_old && p.digest.as_deref() != Some(now);
+    if moves {
+        p.digest = Some(now.to_string());
+    }
+    moves
 }
 
 /// The progress both stores' re-encoding logs: done, of, per second and

@@ -571,10 +571,7 @@ impl PgStore {
                     .map_err(db_error)?;
                 if let Some(placed) = placed {
                     let mut p = PlacedRecord::decode(placed.get(0))?;
-                    // a digest that did not match the old bytes stays, so
-                    // that `verify` still reports what it would have
-                    if p.digest.as_deref() == Some(old_digest.as_str()) {
-                        p.digest = Some(new_digest);
+                    if super::move_digest(&mut p, &new_digest, Some(&old_digest)) {
                         moved += 1;
                         tx.execute(
                             "UPDATE keyframes SET placed = $3 WHERE map = $1 AND id = $2",
