@@ -9,6 +9,7 @@
 //! estimate. [`ring`] (RING) is the roto-translation-invariant one, whose
 //! match also gives x/y; the learned NetVLAD implements the same trait.
 
+pub mod code;
 pub mod ring;
 pub mod sector;
 
@@ -45,6 +46,23 @@ pub struct CoarsePose {
 pub trait DescriptorMetric: Send + Sync {
     /// The per-scan descriptor.
     type Descriptor: Clone + Send + Sync;
+    /// What the place index keeps of a descriptor in memory: the
+    /// descriptor itself, or (RING) a compact code of it, ranked first,
+    /// whose exact original the store keeps (see [`crate::index`]).
+    type Code: Send + Sync;
+    /// The code the index keeps of `d`.
+    fn code(&self, d: Self::Descriptor) -> Self::Code;
+    /// The descriptor inside a code that is the descriptor itself; None
+    /// for a lossy code, whose exact descriptor is read from the store.
+    fn exact<'a>(&self, code: &'a Self::Code) -> Option<&'a Self::Descriptor>;
+    /// [`DescriptorMetric::distance`] to a code: the same, for a code
+    /// that is the descriptor.
+    fn code_distance(&self, query: &Self::Descriptor, code: &Self::Code) -> (f32, Option<f32>);
+    /// How many of the code's best a query ranks again by the exact
+    /// distance (0: the code is exact).
+    fn rescored(&self) -> usize {
+        0
+    }
     /// The rotation-invariant key the index searches.
     fn key<'a>(&self, d: &'a Self::Descriptor) -> &'a [f32];
     /// Distance in [0, 1] (0: identical) and, when the descriptor knows it,
@@ -266,6 +284,23 @@ impl ScanContext {
 
 impl DescriptorMetric for ScanContext {
     type Descriptor = ScanContextDescriptor;
+    type Code = ScanContextDescriptor;
+
+    fn code(&self, d: ScanContextDescriptor) -> ScanContextDescriptor {
+        d
+    }
+
+    fn exact<'a>(&self, code: &'a ScanContextDescriptor) -> Option<&'a ScanContextDescriptor> {
+        Some(code)
+    }
+
+    fn code_distance(
+        &self,
+        q: &ScanContextDescriptor,
+        c: &ScanContextDescriptor,
+    ) -> (f32, Option<f32>) {
+        self.distance(q, c)
+    }
 
     fn key<'a>(&self, d: &'a ScanContextDescriptor) -> &'a [f32] {
         &d.ring_key

@@ -23,7 +23,17 @@
 //! Learned descriptors (NetVLAD, 256-d) get the same index without a
 //! tree ([`PlaceIndex::exhaustive`]): past twenty-odd dimensions a k-d
 //! tree visits most of its leaves anyway, so every query ranks all.
+//!
+//! What an entry holds is its descriptor's [`DescriptorMetric::Code`]:
+//! the descriptor itself (Scan Context, NetVLAD), or RING's compact code
+//! ([`crate::descriptor::code`]), an eighth of its size, because a
+//! city's million RINGs would not fit a replica's memory. A lossy code
+//! ranks first; the best [`DescriptorMetric::rescored`] are then ranked
+//! by the exact distance, their descriptors read through a [`Fetch`]
+//! (the store's copy in the server, the evaluation's own list), and the
+//! coarse poses come from those exact descriptors.
 
+use std::borrow::Cow;
 use std::collections::HashMap;
 use std::num::NonZero;
 
@@ -67,17 +77,20 @@ impl Default for QueryOptions<'_> {
     }
 }
 
-struct Entry<D> {
+struct Entry<C> {
     id: u64,
-    descriptor: D,
+    code: C,
 }
+
+/// Where a lossy code's exact descriptor is read from, by keyframe id.
+pub type Fetch<'a, D> = &'a (dyn Fn(u64) -> Result<D> + Sync);
 
 /// An incremental two-stage index over descriptors with `K`-d keys.
 pub struct PlaceIndex<G: DescriptorMetric, const K: usize> {
     pub descriptor: G,
     /// No tree: every query ranks every entry.
     exhaustive: bool,
-    entries: Vec<Entry<G::Descriptor>>,
+    entries: Vec<Entry<G::Code>>,
     keys: Vec<[f32; K]>,
     by_id: HashMap<u64, usize>,
     tree: Option<ImmutableKdTree<f32, K>>,
@@ -151,8 +164,22 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
         self.by_id.contains_key(&id)
     }
 
-    pub fn get(&self, id: u64) -> Option<&G::Descriptor> {
-        self.by_id.get(&id).map(|&i| &self.entries[i].descriptor)
+    /// An entry's code.
+    pub fn get(&self, id: u64) -> Option<&G::Code> {
+        self.by_id.get(&id).map(|&i| &self.entries[i].code)
+    }
+
+    /// An entry's exact descriptor: its code, when that is the
+    /// descriptor, else `fetch`'s.
+    pub fn exact(
+        &self,
+        id: u64,
+        fetch: Fetch<'_, G::Descriptor>,
+    ) -> Result<Cow<'_, G::Descriptor>> {
+        match self.get(id).and_then(|c| self.descriptor.exact(c)) {
+            Some(d) => Ok(Cow::Borrowed(d)),
+            None => fetch(id).map(Cow::Owned),
+        }
     }
 
     /// Ids in insertion order.
@@ -191,7 +218,8 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
             )));
         }
         self.by_id.insert(id, self.entries.len());
-        self.entries.push(Entry { id, descriptor });
+        let code = self.descriptor.code(descriptor);
+        self.entries.push(Entry { id, code });
         self.keys.push(key);
         Ok(())
     }
@@ -276,7 +304,7 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
         positions: impl Iterator<Item = usize>,
         k: usize,
     ) -> Vec<Neighbour> {
-        self.scored(positions, k, |d| self.descriptor.distance(query, d))
+        self.scored(positions, k, |c| self.descriptor.code_distance(query, c))
     }
 
     /// The top `k` of `positions` by `score` (distance, yaw), ties by id.
@@ -284,12 +312,12 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
         &self,
         positions: impl Iterator<Item = usize>,
         k: usize,
-        score: impl Fn(&G::Descriptor) -> (f32, Option<f32>),
+        score: impl Fn(&G::Code) -> (f32, Option<f32>),
     ) -> Vec<Neighbour> {
         let mut out: Vec<Neighbour> = positions
             .map(|p| {
                 let e = &self.entries[p];
-                let (distance, yaw) = score(&e.descriptor);
+                let (distance, yaw) = score(&e.code);
                 Neighbour {
                     id: e.id,
                     distance,
@@ -312,7 +340,7 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
         n: usize,
         exclude: Option<&(dyn Fn(u64) -> bool + Sync)>,
         k: usize,
-        score: impl Fn(&G::Descriptor) -> (f32, Option<f32>),
+        score: impl Fn(&G::Code) -> (f32, Option<f32>),
     ) -> Vec<Neighbour> {
         let positions: Vec<usize> = match key.and_then(|q| <[f32; K]>::try_from(q).ok()) {
             Some(q) if !self.exhaustive => self
@@ -327,7 +355,8 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
         self.scored(positions.into_iter(), k, score)
     }
 
-    /// Two-stage search: key candidates re-ranked by the full distance.
+    /// Two-stage search: key candidates re-ranked by the code's distance
+    /// (the full distance, where the code is the descriptor).
     pub fn query(&self, query: &G::Descriptor, opts: QueryOptions<'_>) -> Vec<Neighbour> {
         if self.exhaustive {
             return self.query_brute_force(query, opts);
@@ -348,28 +377,56 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
     /// under its map's read lock, where parallel work could deadlock (see
     /// `service::places::MapIndex::describe`); a relocalization batch is
     /// parallel over its requests already.
-    pub fn coarse_poses(&self, query: &G::Descriptor, found: &mut [Neighbour]) {
-        found.iter_mut().for_each(|c| {
-            if let (Some(d), Some(yaw)) = (self.get(c.id), c.yaw) {
-                c.coarse = Some(self.descriptor.coarse_pose(query, d, yaw));
+    pub fn coarse_poses(
+        &self,
+        query: &G::Descriptor,
+        found: &mut [Neighbour],
+        fetch: Fetch<'_, G::Descriptor>,
+    ) -> Result<()> {
+        for c in found.iter_mut() {
+            if let Some(yaw) = c.yaw {
+                let d = self.exact(c.id, fetch)?;
+                c.coarse = Some(self.descriptor.coarse_pose(query, &d, yaw));
             }
-        });
+        }
+        Ok(())
+    }
+
+    /// Ranks `found` again by the exact distance, when the code is lossy.
+    pub fn rescore(
+        &self,
+        query: &G::Descriptor,
+        found: &mut [Neighbour],
+        fetch: Fetch<'_, G::Descriptor>,
+    ) -> Result<()> {
+        if self.descriptor.rescored() == 0 {
+            return Ok(());
+        }
+        for c in found.iter_mut() {
+            let d = self.exact(c.id, fetch)?;
+            (c.distance, c.yaw) = self.descriptor.distance(query, &d);
+        }
+        found.sort_by(|a, b| a.distance.total_cmp(&b.distance).then(a.id.cmp(&b.id)));
+        Ok(())
     }
 
     /// As [`PlaceIndex::query`] or, with `brute_force`, against every
-    /// entry; then the best `verify` re-ranked by the descriptor's
-    /// verified distance ([`GlobalDescriptor::verified_distance`]), their
-    /// coarse poses found on the way.
+    /// entry; a lossy code's best [`DescriptorMetric::rescored`] ranked
+    /// again by the exact distance; then the best `verify` re-ranked by
+    /// the descriptor's verified distance
+    /// ([`DescriptorMetric::verified_distance`]), their coarse poses found
+    /// on the way.
     pub fn query_verified(
         &self,
         query: &G::Descriptor,
         opts: QueryOptions<'_>,
         brute_force: bool,
         verify: usize,
-    ) -> Vec<Neighbour> {
+        fetch: Fetch<'_, G::Descriptor>,
+    ) -> Result<Vec<Neighbour>> {
         let k = opts.k;
         let wide = QueryOptions {
-            k: k.max(verify),
+            k: k.max(verify).max(self.descriptor.rescored()),
             ..opts
         };
         let mut found = if brute_force {
@@ -377,7 +434,9 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
         } else {
             self.query(query, wide)
         };
-        self.coarse_poses(query, &mut found);
+        self.rescore(query, &mut found, fetch)?;
+        found.truncate(k.max(verify));
+        self.coarse_poses(query, &mut found, fetch)?;
         for c in &mut found {
             c.distance = self
                 .descriptor
@@ -385,11 +444,12 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
         }
         found.sort_by(|a, b| a.distance.total_cmp(&b.distance).then(a.id.cmp(&b.id)));
         found.truncate(k);
-        found
+        Ok(found)
     }
 
-    /// The full distance against every allowed entry: slow, exact, for
-    /// checking the two-stage search.
+    /// The code's distance against every allowed entry (slow): for a
+    /// prior's radius, which leaves few, and for checking the two-stage
+    /// search.
     pub fn query_brute_force(
         &self,
         query: &G::Descriptor,

@@ -101,7 +101,7 @@ pub fn bench_index<G: GlobalDescriptor + Clone, const K: usize>(
     name: &str,
     descriptor: G,
     (scans, sizes, queries): (&Path, &[usize], usize),
-    synth: impl Fn(&G, &[G::Descriptor], &mut crate::rng::Rng) -> G::Descriptor,
+    synth: impl Fn(&G, &[G::Descriptor], &mut crate::rng::Rng) -> G::Descriptor + Sync,
     (opts, verify): (QueryOptions<'_>, usize),
     as_json: bool,
 ) -> Result<()> {
@@ -124,25 +124,42 @@ pub fn bench_index<G: GlobalDescriptor + Clone, const K: usize>(
     desc_ms.sort_by(f64::total_cmp);
     let mut rng = crate::rng::Rng::new(42);
     let mut rows = Vec::new();
+    // keyframe `id`'s descriptor, the same each time it is asked for: a
+    // lossy code's exact descriptor is made again, as the server reads
+    // it from its store, so that the process holds only the index
+    let make = |id: u64| synth(&descriptor, &seeds, &mut crate::rng::Rng::new(id ^ 0x5eed));
+    let fetched = std::sync::atomic::AtomicU64::new(0);
+    let fetch = |id: u64| {
+        let t = std::time::Instant::now();
+        let d = make(id);
+        let ns = t.elapsed().as_nanos() as u64;
+        fetched.fetch_add(ns, std::sync::atomic::Ordering::Relaxed);
+        Ok(d)
+    };
+    let own = || super::load::rss_mib(std::process::id()).unwrap_or(0.0);
     let mut index: PlaceIndex<G, K> = PlaceIndex::new(descriptor.clone());
+    let empty = own();
     for &size in sizes {
         while index.len() < size {
-            let d = synth(&descriptor, &seeds, &mut rng);
-            index.insert(index.len() as u64, d)?;
+            let id = index.len() as u64;
+            index.insert(id, make(id))?;
         }
         let t = std::time::Instant::now();
         index.rebuild();
         let rebuild_ms = t.elapsed().as_secs_f64() * 1e3;
+        let held = (own() - empty) * (1 << 20) as f64 / size.max(1) as f64;
         let mut ms = Vec::new();
         for _ in 0..queries {
             let q = synth(&descriptor, &seeds, &mut rng);
+            fetched.store(0, std::sync::atomic::Ordering::Relaxed);
             let t = std::time::Instant::now();
-            std::hint::black_box(index.query_verified(&q, opts, false, verify));
-            ms.push(t.elapsed().as_secs_f64() * 1e3);
+            std::hint::black_box(index.query_verified(&q, opts, false, verify, &fetch)?);
+            let making = fetched.load(std::sync::atomic::Ordering::Relaxed) as f64 / 1e6;
+            ms.push(t.elapsed().as_secs_f64() * 1e3 - making);
         }
         ms.sort_by(f64::total_cmp);
         let pick = |q: f64| percentile(&ms, q);
-        rows.push(json!({"keyframes": size, "query_ms_p50": pick(0.5), "query_ms_p99": pick(0.99), "rebuild_ms": rebuild_ms}));
+        rows.push(json!({"keyframes": size, "query_ms_p50": pick(0.5), "query_ms_p99": pick(0.99), "rebuild_ms": rebuild_ms, "resident_bytes_per_keyframe": held}));
     }
     let pick = |q: f64| percentile(&desc_ms, q);
     let v = json!({"descriptor": name, "descriptor_ms_p50": pick(0.5), "descriptor_ms_p99": pick(0.99), "scans": clouds.len(), "key_candidates": opts.candidates, "verified": verify, "queries": rows});
@@ -160,15 +177,25 @@ pub fn bench_index<G: GlobalDescriptor + Clone, const K: usize>(
         "queries: {} key candidates re-ranked, the best {verify} verified",
         opts.candidates
     );
-    println!("| keyframes | query p50 ms | query p99 ms | tree rebuild ms |");
-    println!("|---|---|---|---|");
+    if descriptor.rescored() > 0 {
+        println!(
+            "the best {} by the compact code ranked again exactly; the time to make their \
+             exact descriptors (the server reads them from its store) is left out",
+            descriptor.rescored()
+        );
+    }
+    println!(
+        "| keyframes | query p50 ms | query p99 ms | tree rebuild ms | resident bytes a keyframe |"
+    );
+    println!("|---|---|---|---|---|");
     for r in &rows {
         println!(
-            "| {} | {:.3} | {:.3} | {:.1} |",
+            "| {} | {:.3} | {:.3} | {:.1} | {:.0} |",
             r["keyframes"],
             r["query_ms_p50"].as_f64().unwrap_or(0.0),
             r["query_ms_p99"].as_f64().unwrap_or(0.0),
-            r["rebuild_ms"].as_f64().unwrap_or(0.0)
+            r["rebuild_ms"].as_f64().unwrap_or(0.0),
+            r["resident_bytes_per_keyframe"].as_f64().unwrap_or(0.0)
         );
     }
     Ok(())

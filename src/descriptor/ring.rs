@@ -108,6 +108,11 @@ impl Default for RingConfig {
 /// revisits that the correlation finds, at 500 none).
 pub const KEY_CANDIDATES: usize = 500;
 
+/// The best candidates by the code's correlation ([`super::code`]) that
+/// are ranked again by the exact one, their descriptors read from the
+/// store.
+pub const RESCORED: usize = 20;
+
 /// The best candidates by correlation that are verified by their coarse
 /// pose (a phase correlation each, about 1 ms).
 pub const VERIFIED: usize = 5;
@@ -422,22 +427,36 @@ impl Ring {
     /// shift s (query angle θ against candidate angle θ + s), by FFT along
     /// θ: the descriptors hold their DFTs, so it is one inverse FFT.
     pub fn correlation(&self, q: &RingDescriptor, c: &RingDescriptor) -> Vec<f32> {
+        let bins = self.plans.angles_inv.make_input_vec().len();
+        if c.angular.len() != self.config.frequencies * bins * 2 {
+            return vec![-1.0; self.config.angles];
+        }
+        self.correlate(q, bins, |i| Complex::new(c.angular[i], c.angular[i + 1]))
+    }
+
+    /// The correlation against a candidate given bin by bin: `candidate(i)`
+    /// is the bin whose re is `angular[i]`, for the first `bins` bins of
+    /// each frequency (the rest count as zero: a code that keeps only the
+    /// low harmonics, [`super::code`]).
+    pub(super) fn correlate(
+        &self,
+        q: &RingDescriptor,
+        bins: usize,
+        candidate: impl Fn(usize) -> Complex<f32>,
+    ) -> Vec<f32> {
         let (na, nf) = (self.config.angles, self.config.frequencies);
         let p = &self.plans;
         let mut acc = p.angles_inv.make_input_vec();
-        let len = nf * acc.len() * 2;
-        if q.angular.len() != len || c.angular.len() != len {
+        let row = acc.len();
+        if q.angular.len() != nf * row * 2 {
             return vec![-1.0; na];
         }
         // Σ over frequencies of conj(Q_f) · C_f, bin by bin
-        for (k, a) in acc.iter_mut().enumerate() {
+        for (k, a) in acc.iter_mut().enumerate().take(bins) {
             for f in 0..nf {
-                let i = (f * (len / nf / 2) + k) * 2;
-                let (x, y) = (
-                    Complex::new(q.angular[i], q.angular[i + 1]),
-                    Complex::new(c.angular[i], c.angular[i + 1]),
-                );
-                *a += x.conj() * y;
+                let i = (f * row + k) * 2;
+                let x = Complex::new(q.angular[i], q.angular[i + 1]);
+                *a += x.conj() * candidate(i);
             }
         }
         real_ends(&mut acc, na);
@@ -450,11 +469,20 @@ impl Ring {
         corr
     }
 
+    /// Complex bins a frequency of the angular DFT (`angles / 2 + 1`).
+    pub(super) fn angular_bins(&self) -> usize {
+        self.config.angles / 2 + 1
+    }
+
     /// The best angular shift: its correlation, and the yaw mod π it means
     /// (radians, query frame → candidate frame), both refined between bins
     /// by a parabola through the peak and its neighbours.
     pub(super) fn best_shift(&self, q: &RingDescriptor, c: &RingDescriptor) -> (f32, f32) {
-        let corr = self.correlation(q, c);
+        Self::peak(&self.correlation(q, c))
+    }
+
+    /// [`Ring::best_shift`] of a correlation.
+    pub(super) fn peak(corr: &[f32]) -> (f32, f32) {
         let na = corr.len();
         let Some((s, &peak)) = corr.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)) else {
             return (-1.0, 0.0);
@@ -471,6 +499,11 @@ impl Ring {
         // should not make a scan look less like itself
         let top = (peak - 0.25 * (l - r) * off).min(1.0);
         (top, yaw)
+    }
+
+    /// A correlation peak as a distance in [0, 1].
+    pub(super) fn peak_distance((peak, yaw): (f32, f32)) -> (f32, Option<f32>) {
+        (((1.0 - peak) * 0.5).clamp(0.0, 1.0), Some(yaw))
     }
 
     /// The query's image turned by `yaw` about the sensor (bilinear), in
@@ -593,6 +626,23 @@ impl Ring {
 
 impl DescriptorMetric for Ring {
     type Descriptor = RingDescriptor;
+    type Code = super::code::RingCode;
+
+    fn code(&self, d: RingDescriptor) -> super::code::RingCode {
+        super::code::RingCode::of(self, &d)
+    }
+
+    fn exact<'a>(&self, _code: &'a super::code::RingCode) -> Option<&'a RingDescriptor> {
+        None
+    }
+
+    fn code_distance(&self, q: &RingDescriptor, c: &super::code::RingCode) -> (f32, Option<f32>) {
+        c.distance(self, q)
+    }
+
+    fn rescored(&self) -> usize {
+        RESCORED
+    }
 
     /// The correlation's distance plus `translation_weight` a metre of
     /// coarse translation: of two keyframes down one street, which look
@@ -609,8 +659,7 @@ impl DescriptorMetric for Ring {
     }
 
     fn distance(&self, q: &RingDescriptor, c: &RingDescriptor) -> (f32, Option<f32>) {
-        let (peak, yaw) = self.best_shift(q, c);
-        (((1.0 - peak) * 0.5).clamp(0.0, 1.0), Some(yaw))
+        Self::peak_distance(self.best_shift(q, c))
     }
 
     /// Resolves the yaw's π ambiguity and finds x/y: the query's image

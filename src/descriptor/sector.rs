@@ -34,7 +34,8 @@
 
 use super::ring::{Ring, RingDescriptor, occupied};
 use super::{CoarsePose, DescriptorMetric, ScanContext, ScanContextDescriptor};
-use crate::index::{Neighbour, PlaceIndex, QueryOptions};
+use crate::error::Result;
+use crate::index::{Fetch, Neighbour, PlaceIndex, QueryOptions};
 use crate::math::wrap_angle;
 use crate::sensor::view::{AZIMUTH_BINS, AzimuthMask};
 
@@ -43,24 +44,25 @@ use crate::sensor::view::{AZIMUTH_BINS, AzimuthMask};
 /// learned NetVLAD) ranks its whole descriptor.
 pub trait SectorSearch: DescriptorMetric + Sized {
     /// The top `k` for a query that saw only `mask`, with their coarse
-    /// poses; `brute_force` ranks every allowed entry.
+    /// poses; `brute_force` ranks every allowed entry; `fetch` reads the
+    /// exact descriptors behind a lossy code.
     fn sector_search<const K: usize>(
         index: &PlaceIndex<Self, K>,
         query: &Self::Descriptor,
-        mask: AzimuthMask,
-        k: usize,
+        (mask, k): (AzimuthMask, usize),
         exclude: Option<&(dyn Fn(u64) -> bool + Sync)>,
         brute_force: bool,
-    ) -> Vec<Neighbour> {
-        let _ = (mask, brute_force);
-        index.query(
+        fetch: Fetch<'_, Self::Descriptor>,
+    ) -> Result<Vec<Neighbour>> {
+        let _ = (mask, brute_force, fetch);
+        Ok(index.query(
             query,
             QueryOptions {
                 k,
                 candidates: k,
                 exclude,
             },
-        )
+        ))
     }
 }
 
@@ -73,11 +75,11 @@ impl SectorSearch for ScanContext {
     fn sector_search<const K: usize>(
         index: &PlaceIndex<Self, K>,
         query: &ScanContextDescriptor,
-        mask: AzimuthMask,
-        k: usize,
+        (mask, k): (AzimuthMask, usize),
         exclude: Option<&(dyn Fn(u64) -> bool + Sync)>,
         brute_force: bool,
-    ) -> Vec<Neighbour> {
+        fetch: Fetch<'_, ScanContextDescriptor>,
+    ) -> Result<Vec<Neighbour>> {
         let sc = &index.descriptor;
         let seen = sc.seen_columns(&mask);
         let key = (!brute_force).then(|| sc.sector_key(query, &seen));
@@ -85,8 +87,8 @@ impl SectorSearch for ScanContext {
         let mut found = index.rank_by(key.as_deref(), wide, exclude, k, |c| {
             sc.sector_distance(query, c, &seen)
         });
-        index.coarse_poses(query, &mut found);
-        found
+        index.coarse_poses(query, &mut found, fetch)?;
+        Ok(found)
     }
 }
 
@@ -94,11 +96,11 @@ impl SectorSearch for Ring {
     fn sector_search<const K: usize>(
         index: &PlaceIndex<Self, K>,
         query: &RingDescriptor,
-        mask: AzimuthMask,
-        k: usize,
+        (mask, k): (AzimuthMask, usize),
         exclude: Option<&(dyn Fn(u64) -> bool + Sync)>,
         brute_force: bool,
-    ) -> Vec<Neighbour> {
+        fetch: Fetch<'_, RingDescriptor>,
+    ) -> Result<Vec<Neighbour>> {
         let ring = &index.descriptor;
         let q = ring.sector_query(query, mask);
         let key = (!brute_force && index.len() > SECTOR_EXHAUSTIVE).then_some(&query.key[..]);
@@ -108,19 +110,20 @@ impl SectorSearch for Ring {
             exclude,
             SECTOR_VERIFIED.max(k),
             |c| {
-                let (d, yaw) = ring.sector_distance(&q, &c.bev);
+                let (d, yaw) = ring.sector_distance(&q, &c.polar(ring));
                 (d, Some(yaw))
             },
         );
         for n in &mut found {
-            if let (Some(c), Some(yaw)) = (index.get(n.id), n.yaw) {
-                let (distance, coarse) = ring.sector_verify(&q, c, yaw);
+            if let Some(yaw) = n.yaw {
+                let c = index.exact(n.id, fetch)?;
+                let (distance, coarse) = ring.sector_verify(&q, &c, yaw);
                 (n.distance, n.yaw, n.coarse) = (distance, Some(coarse.yaw), Some(coarse));
             }
         }
         found.sort_by(|a, b| a.distance.total_cmp(&b.distance).then(a.id.cmp(&b.id)));
         found.truncate(k);
-        found
+        Ok(found)
     }
 }
 
@@ -223,15 +226,14 @@ impl Ring {
         }
     }
 
-    /// Stage 1: the sector distance to a candidate's image (1 − the mean
-    /// column cosine over the query's seen columns) and the yaw (query →
-    /// candidate) of the best shift.
-    pub fn sector_distance(&self, q: &SectorQuery, bev: &[u8]) -> (f32, f32) {
-        if q.columns.is_empty() {
+    /// Stage 1: the sector distance to a candidate's polar grid (1 − the
+    /// mean column cosine over the query's seen columns) and the yaw
+    /// (query → candidate) of the best shift.
+    pub fn sector_distance(&self, q: &SectorQuery, c: &[f32]) -> (f32, f32) {
+        if q.columns.is_empty() || c.len() != q.polar.len() {
             return (1.0, 0.0);
         }
-        let c = self.polar(bev);
-        let norms: Vec<f32> = (0..AZIMUTH_BINS).map(|j| norm(column(&c, j))).collect();
+        let norms: Vec<f32> = (0..AZIMUTH_BINS).map(|j| norm(column(c, j))).collect();
         let mut best = (f32::NEG_INFINITY, 0usize);
         for s in 0..AZIMUTH_BINS {
             let mut sum = 0.0f32;
@@ -240,7 +242,7 @@ impl Ring {
                 if norms[k] > 0.0 {
                     let dot: f32 = column(&q.polar, j)
                         .iter()
-                        .zip(column(&c, k))
+                        .zip(column(c, k))
                         .map(|(a, b)| a * b)
                         .sum();
                     sum += dot / (nq * norms[k]);
@@ -434,7 +436,9 @@ mod tests {
                 .iter()
                 .enumerate()
                 .map(|(i, p)| {
-                    let (d, y) = ring.sector_distance(&q, &p.bev);
+                    // as the index ranks: by the code's 4-bit polar grid
+                    let polar = crate::descriptor::code::RingCode::of(&ring, p).polar(&ring);
+                    let (d, y) = ring.sector_distance(&q, &polar);
                     (i, d, y)
                 })
                 .collect();

@@ -244,13 +244,21 @@ fn evaluate_with<G: GlobalDescriptor + SectorSearch + Clone, const K: usize>(
             candidates: cfg.candidates,
             exclude: None,
         };
+        // a lossy code's exact descriptors, as the server reads them from
+        // its store
+        let fetch = |id: u64| {
+            descs
+                .get(id as usize)
+                .cloned()
+                .ok_or_else(|| Error::Internal(format!("frame {id} is not in the evaluation")))
+        };
         let t = Instant::now();
         let top = match views.get(i) {
             Some((q, mask)) if !mask.is_full() => {
-                G::sector_search(&index, q, *mask, 5, None, cfg.brute_force)
+                G::sector_search(&index, q, (*mask, 5), None, cfg.brute_force, &fetch)?
             }
-            Some((q, _)) => index.query_verified(q, opts, cfg.brute_force, cfg.verify),
-            None => index.query_verified(&descs[i], opts, cfg.brute_force, cfg.verify),
+            Some((q, _)) => index.query_verified(q, opts, cfg.brute_force, cfg.verify, &fetch)?,
+            None => index.query_verified(&descs[i], opts, cfg.brute_force, cfg.verify, &fetch)?,
         };
         query_ms.push(t.elapsed().as_secs_f64() * 1e3);
         let Some(best) = top.first() else { continue };

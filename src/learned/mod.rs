@@ -217,6 +217,19 @@ impl crate::descriptor::sector::SectorSearch for NetVlad {}
 
 impl DescriptorMetric for NetVlad {
     type Descriptor = LearnedDescriptor;
+    type Code = LearnedDescriptor;
+
+    fn code(&self, d: LearnedDescriptor) -> LearnedDescriptor {
+        d
+    }
+
+    fn exact<'a>(&self, code: &'a LearnedDescriptor) -> Option<&'a LearnedDescriptor> {
+        Some(code)
+    }
+
+    fn code_distance(&self, q: &LearnedDescriptor, c: &LearnedDescriptor) -> (f32, Option<f32>) {
+        self.distance(q, c)
+    }
 
     fn key<'a>(&self, d: &'a LearnedDescriptor) -> &'a [f32] {
         LearnedMetric.key(d)
@@ -234,6 +247,19 @@ pub struct LearnedMetric;
 
 impl DescriptorMetric for LearnedMetric {
     type Descriptor = LearnedDescriptor;
+    type Code = LearnedDescriptor;
+
+    fn code(&self, d: LearnedDescriptor) -> LearnedDescriptor {
+        d
+    }
+
+    fn exact<'a>(&self, code: &'a LearnedDescriptor) -> Option<&'a LearnedDescriptor> {
+        Some(code)
+    }
+
+    fn code_distance(&self, q: &LearnedDescriptor, c: &LearnedDescriptor) -> (f32, Option<f32>) {
+        self.distance(q, c)
+    }
 
     /// The descriptor itself (the index holds it without a tree).
     fn key<'a>(&self, d: &'a LearnedDescriptor) -> &'a [f32] {

@@ -265,7 +265,7 @@ impl MapService {
         t: Instant,
     ) -> Result<SessionRecord> {
         let map = entry.record.id;
-        let setup = MapSetup::of(entry.clone()).map_err(Error::Unavailable)?;
+        let setup = MapSetup::of(entry.clone(), self.store.clone()).map_err(Error::Unavailable)?;
         let placed = self.store.session_placed(map, id)?;
         let odometry: Vec<Pose> = placed.iter().map(PlacedRecord::uploaded_pose).collect();
         let empty_map = entry.indexed() == 0;
@@ -405,7 +405,7 @@ impl MapService {
                     })
                 };
                 let key = QueryKey::of_placed(params, learned, me)?;
-                for c in own.query_excluding(key, 1, &near_in_time)? {
+                for c in own.query_excluding(key, 1, &near_in_time, &|id| setup.descriptors(id))? {
                     if let Some(&j) = at.get(&c.id) {
                         verify(c.id, c.coarse, Target::Session(j))?;
                     }

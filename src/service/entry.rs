@@ -33,17 +33,29 @@ pub struct MapSetup {
     /// Requests with equal keys share a solve (shared: a request holds
     /// its map's key, not a copy).
     pub solver_key: Arc<SolverKey>,
+    /// Where the exact descriptors behind the index's codes are read.
+    store: Arc<dyn Store>,
 }
 
 impl MapSetup {
     /// `entry`'s parts, or why its relocalizer could not be made.
-    pub(super) fn of(entry: Arc<MapEntry>) -> std::result::Result<MapSetup, String> {
+    pub(super) fn of(
+        entry: Arc<MapEntry>,
+        store: Arc<dyn Store>,
+    ) -> std::result::Result<MapSetup, String> {
         let (reloc, solver_key) = entry.solver.clone()?;
         Ok(MapSetup {
             entry,
             reloc,
             solver_key,
+            store,
         })
+    }
+
+    /// A keyframe's exact descriptors, from the store (see
+    /// [`crate::descriptor::code`]).
+    pub fn descriptors(&self, id: u64) -> Result<crate::store::compact::Descriptors> {
+        self.store.descriptors(self.map_id(), id)
     }
 
     pub fn map_id(&self) -> u64 {
@@ -74,7 +86,7 @@ impl MapSetup {
         near: Option<(nalgebra::Vector3<f64>, f64)>,
     ) -> Result<Vec<Candidate>> {
         let index = read(&self.entry.index);
-        let found = index.query(key, k, near)?;
+        let found = index.query(key, (k, near), &|id| self.descriptors(id))?;
         Ok(found
             .into_iter()
             .filter_map(|c| {

@@ -223,7 +223,7 @@ impl MapService {
 
     /// A map's state and relocalizer, for work that prepares scans.
     pub fn setup(&self, map: &str) -> Result<MapSetup> {
-        MapSetup::of(self.entry(map)?).map_err(Error::Unavailable)
+        MapSetup::of(self.entry(map)?, self.store.clone()).map_err(Error::Unavailable)
     }
 
     /// A query's or relocalization's k, checked ([`DEFAULT_K`] when none).

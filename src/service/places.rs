@@ -14,11 +14,12 @@ use crate::descriptor::{
     ScanContextDescriptor,
 };
 use crate::error::{Error, Result};
-use crate::index::{Neighbour, PlaceIndex, QueryOptions, TreeJob};
+use crate::index::{Fetch, Neighbour, PlaceIndex, QueryOptions, TreeJob};
 use crate::learned::{LearnedDescriptor, LearnedMetric};
 use crate::pose::Pose;
 use crate::sensor::view::AzimuthMask;
 use crate::store::PlacedRecord;
+use crate::store::compact::Descriptors;
 
 use super::params::{DescriptorParams, MapParams};
 
@@ -215,12 +216,14 @@ impl MapIndex {
 
     /// The `k` nearest by the verified distance, among the keyframes
     /// within `radius` of `near` when a prior gives them (searched
-    /// exhaustively then: a radius leaves few).
+    /// exhaustively then: a radius leaves few). `fetch` reads a
+    /// keyframe's exact descriptors (the store's), for the few its
+    /// compact code ranks best.
     pub fn query(
         &self,
         key: QueryKey,
-        k: usize,
-        near: Option<(nalgebra::Vector3<f64>, f64)>,
+        (k, near): (usize, Option<(nalgebra::Vector3<f64>, f64)>),
+        fetch: Fetch<'_, Descriptors>,
     ) -> Result<Vec<Neighbour>> {
         let far = near.map(|(at, radius)| {
             move |id: u64| {
@@ -230,7 +233,7 @@ impl MapIndex {
             }
         });
         let exclude = far.as_ref().map(|f| f as &(dyn Fn(u64) -> bool + Sync));
-        self.query_with(key, k, exclude, exclude.is_some())
+        self.query_with(key, k, (exclude, exclude.is_some()), fetch)
     }
 
     /// As [`MapIndex::query`], leaving out the ids `exclude` says, through
@@ -242,31 +245,38 @@ impl MapIndex {
         key: QueryKey,
         k: usize,
         exclude: &(dyn Fn(u64) -> bool + Sync),
+        fetch: Fetch<'_, Descriptors>,
     ) -> Result<Vec<Neighbour>> {
-        self.query_with(key, k, Some(exclude), false)
+        self.query_with(key, k, (Some(exclude), false), fetch)
     }
 
     fn query_with(
         &self,
         key: QueryKey,
         k: usize,
-        exclude: Option<&(dyn Fn(u64) -> bool + Sync)>,
-        brute_force: bool,
+        (exclude, brute_force): (Option<&(dyn Fn(u64) -> bool + Sync)>, bool),
+        fetch: Fetch<'_, Descriptors>,
     ) -> Result<Vec<Neighbour>> {
+        let sc = |id: u64| fetch(id).map(|d| d.descriptor);
+        let ring = |id: u64| {
+            fetch(id)?
+                .ring
+                .ok_or_else(|| Error::Store(format!("keyframe {id} of a RING map has no RING")))
+        };
         match (&self.places, key) {
             (Places::ScanContext(i), QueryKey::Handcrafted(Handcrafted::ScanContext(d))) => {
                 let wide = (k * SC_CANDIDATES_A_RESULT).max(10);
-                Ok(verified(i, &d, k, (wide, k), exclude, brute_force))
+                verified(i, &d, (k, wide, k), (exclude, brute_force), &sc)
             }
             (Places::Ring(i), QueryKey::Handcrafted(Handcrafted::Ring(d))) => {
-                let knobs = (ring::KEY_CANDIDATES, ring::VERIFIED);
-                Ok(verified(i, &d, k, knobs, exclude, brute_force))
+                let knobs = (k, ring::KEY_CANDIDATES, ring::VERIFIED);
+                verified(i, &d, knobs, (exclude, brute_force), &ring)
             }
-            (Places::ScanContext(i), QueryKey::Partial(Handcrafted::ScanContext(d), mask)) => Ok(
-                ScanContext::sector_search(i, &d, mask, k, exclude, brute_force),
-            ),
+            (Places::ScanContext(i), QueryKey::Partial(Handcrafted::ScanContext(d), mask)) => {
+                ScanContext::sector_search(i, &d, (mask, k), exclude, brute_force, &sc)
+            }
             (Places::Ring(i), QueryKey::Partial(Handcrafted::Ring(d), mask)) => {
-                Ok(Ring::sector_search(i, &d, mask, k, exclude, brute_force))
+                Ring::sector_search(i, &d, (mask, k), exclude, brute_force, &ring)
             }
             (Places::Learned(i), QueryKey::Learned(q)) => Ok(i.query(
                 &LearnedDescriptor(q),
@@ -290,17 +300,16 @@ impl MapIndex {
 fn verified<G: DescriptorMetric, const K: usize>(
     index: &PlaceIndex<G, K>,
     query: &G::Descriptor,
-    k: usize,
-    (candidates, verify): (usize, usize),
-    exclude: Option<&(dyn Fn(u64) -> bool + Sync)>,
-    brute_force: bool,
-) -> Vec<Neighbour> {
+    (k, candidates, verify): (usize, usize, usize),
+    (exclude, brute_force): (Option<&(dyn Fn(u64) -> bool + Sync)>, bool),
+    fetch: Fetch<'_, G::Descriptor>,
+) -> Result<Vec<Neighbour>> {
     let opts = QueryOptions {
         k,
         candidates: candidates.max(k),
         exclude,
     };
-    index.query_verified(query, opts, brute_force, verify.max(k))
+    index.query_verified(query, opts, brute_force, verify.max(k), fetch)
 }
 
 impl QueryKey {

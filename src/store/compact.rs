@@ -77,11 +77,13 @@ struct Compact {
     bulk: Vec<u8>,
 }
 
+/// A keyframe's global descriptors, their own zstd section, so that a
+/// query can read them without the bulk ([`descriptors`]).
 #[derive(Serialize, Deserialize)]
-struct Descriptors {
-    descriptor: ScanContextDescriptor,
-    global: Vec<f32>,
-    ring: Option<RingDescriptor>,
+pub struct Descriptors {
+    pub descriptor: ScanContextDescriptor,
+    pub global: Vec<f32>,
+    pub ring: Option<RingDescriptor>,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -444,6 +446,13 @@ pub fn breakdown(kf: &KeyframeRecord) -> Result<Vec<(&'static str, usize)>> {
     ])
 }
 
+/// The global descriptors from [`encode`]'s bytes, the bulk left
+/// compressed (a tenth of a full decode).
+pub fn descriptors(bytes: &[u8]) -> Result<Descriptors> {
+    let c: Compact = postcard::from_bytes(bytes).map_err(|e| bad("record", e))?;
+    unzstd(&c.descriptors, "descriptors")
+}
+
 /// A keyframe from [`encode`]'s bytes.
 pub fn decode(bytes: &[u8]) -> Result<KeyframeRecord> {
     let c: Compact = postcard::from_bytes(bytes).map_err(|e| bad("record", e))?;
@@ -613,6 +622,27 @@ mod tests {
         for (a, b) in kf.ground_prob.iter().zip(&back.ground_prob) {
             assert!((a - b).abs() <= 0.5 / 255.0 + 1e-6);
         }
+    }
+
+    #[test]
+    fn the_descriptors_read_alone_are_the_keyframes() {
+        use crate::descriptor::{GlobalDescriptor, Ring};
+        let mut rng = Rng::new(4);
+        let mut kf = keyframe(&mut rng, 2000, 64, 8);
+        let cloud = crate::cloud::PointCloud::from_points(kf.cloud.clone());
+        kf.ring = Some(Ring::default().describe(&cloud, None));
+        kf.descriptor.ring_key = vec![0.5; 20];
+        // a compact value, and an old one a re-encoding has not reached
+        for schema in [crate::store::COMPACT_SCHEMA, 6] {
+            let value = crate::store::keyframe_value_at(&kf, schema).unwrap();
+            let d = crate::store::decode_descriptors(&value).unwrap();
+            assert_eq!(d.ring, kf.ring, "schema {schema}");
+            assert_eq!(
+                (d.descriptor, d.global),
+                (kf.descriptor.clone(), kf.global.clone())
+            );
+        }
+        assert!(crate::store::decode_descriptors(&[0; 4]).is_err());
     }
 
     #[test]

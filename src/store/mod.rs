@@ -231,6 +231,12 @@ pub trait Store: Send + Sync {
         decode_keyframe(&self.keyframe_bytes(map, id)?)
     }
 
+    /// A keyframe's global descriptors alone: what a query reads for the
+    /// few candidates the index's compact codes rank best.
+    fn descriptors(&self, map: u64, id: u64) -> Result<compact::Descriptors> {
+        decode_descriptors(&self.keyframe_bytes(map, id)?)
+    }
+
     /// A fingerprint of a keyframe's stored bytes (FNV-1a, 64 bits, hex),
     /// hashed from the bytes as they are now: what a client compares to
     /// tell that a keyframe is byte-identical to the one it was
@@ -286,10 +292,7 @@ pub const COMPACT_SCHEMA: u32 = 7;
 /// The record version of a keyframe's stored bytes, read without decoding
 /// it (what the re-encoding steps skip by).
 pub fn keyframe_version(value: &[u8]) -> Result<u16> {
-    let record = value
-        .get(8..)
-        .ok_or_else(|| Error::Store("a keyframe value shorter than its prefix".into()))?;
-    postcard::take_from_bytes::<u16>(record)
+    postcard::take_from_bytes::<u16>(unprefixed(value)?)
         .map(|(v, _)| v)
         .map_err(|e| Error::Store(format!("a keyframe without a version: {e}")))
 }
@@ -373,10 +376,34 @@ impl Reencoding {
 
 /// A keyframe from its stored bytes (see [`keyframe_value`]).
 pub fn decode_keyframe(value: &[u8]) -> Result<KeyframeRecord> {
-    if value.len() < 8 {
-        return Err(Error::Store(
-            "a keyframe value shorter than its prefix".into(),
-        ));
+    KeyframeRecord::decode(unprefixed(value)?)
+}
+
+/// A stored keyframe value without its session prefix.
+fn unprefixed(value: &[u8]) -> Result<&[u8]> {
+    value
+        .get(8..)
+        .ok_or_else(|| Error::Store("a keyframe value shorter than its prefix".into()))
+}
+
+/// A stored keyframe value's global descriptors: from their own section
+/// of a compact record, else (versions 1–3, before a re-encoding has
+/// reached them) from the whole record.
+pub fn decode_descriptors(value: &[u8]) -> Result<compact::Descriptors> {
+    let bytes = unprefixed(value)?;
+    match keyframe_version(value)? {
+        KeyframeRecord::VERSION => {
+            let (_, rest): (u16, &[u8]) = postcard::take_from_bytes(bytes)
+                .map_err(|e| Error::Store(format!("a keyframe without a version: {e}")))?;
+            compact::descriptors(rest)
+        }
+        _ => {
+            let kf = KeyframeRecord::decode(bytes)?;
+            Ok(compact::Descriptors {
+                descriptor: kf.descriptor,
+                global: kf.global,
+                ring: kf.ring,
+            })
+        }
     }
-    KeyframeRecord::decode(&value[8..])
 }

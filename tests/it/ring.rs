@@ -156,12 +156,15 @@ fn recall_at_1(map: &Dataset, queries: &Dataset, radius: f64) -> (f64, usize) {
         PlaceIndex::new(ring.clone());
     let pos =
         |ds: &Dataset, k: usize| ds.trajectory.as_ref().unwrap().poses[ds.scans[k].0].translation();
+    // the exact descriptors behind the index's codes, as the store keeps them
+    let mut exact = Vec::new();
     for k in 0..map.len() {
         let c = map.load(k).unwrap().cloud;
-        index
-            .insert(k as u64, ring.describe(&c, Some(&ground(&c))))
-            .unwrap();
+        let d = ring.describe(&c, Some(&ground(&c)));
+        exact.push(d.clone());
+        index.insert(k as u64, d).unwrap();
     }
+    let fetch = |id: u64| Ok(exact[id as usize].clone());
     index.rebuild();
     let (mut hits, mut n) = (0, 0);
     for q in 0..queries.len() {
@@ -176,7 +179,15 @@ fn recall_at_1(map: &Dataset, queries: &Dataset, radius: f64) -> (f64, usize) {
             candidates: placemap::descriptor::ring::KEY_CANDIDATES,
             exclude: None,
         };
-        let top = index.query_verified(&d, opts, false, placemap::descriptor::ring::VERIFIED);
+        let top = index
+            .query_verified(
+                &d,
+                opts,
+                false,
+                placemap::descriptor::ring::VERIFIED,
+                &fetch,
+            )
+            .unwrap();
         n += 1;
         hits += top
             .first()
