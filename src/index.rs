@@ -200,12 +200,19 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
     /// Adds a keyframe's descriptor to the buffer, never rebuilding: the
     /// caller runs [`PlaceIndex::tree_job`] when it holds no lock.
     pub fn push(&mut self, id: u64, descriptor: G::Descriptor) -> Result<()> {
+        let key = self.descriptor.key(&descriptor).to_vec();
+        let code = self.descriptor.code(descriptor);
+        self.push_code(id, &key, code)
+    }
+
+    /// As [`PlaceIndex::push`], from a code made before (the one a placed
+    /// record keeps) and its descriptor's key.
+    pub fn push_code(&mut self, id: u64, key: &[f32], code: G::Code) -> Result<()> {
         if self.by_id.contains_key(&id) {
             return Err(Error::InvalidArgument(format!(
                 "keyframe {id} is already indexed"
             )));
         }
-        let key = self.descriptor.key(&descriptor);
         let key: [f32; K] = key.try_into().map_err(|_| {
             Error::InvalidArgument(format!(
                 "descriptor key has {} values, the index takes {K}",
@@ -218,7 +225,6 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
             )));
         }
         self.by_id.insert(id, self.entries.len());
-        let code = self.descriptor.code(descriptor);
         self.entries.push(Entry { id, code });
         self.keys.push(key);
         Ok(())

@@ -98,6 +98,19 @@ impl RingCode {
         }
     }
 
+    /// Its bytes, as the store keeps them in the placed record.
+    pub fn bytes(&self) -> &[u8] {
+        &self.bytes
+    }
+
+    /// A code from the bytes [`RingCode::bytes`] gave, for a RING of the
+    /// same configuration; None when their length says otherwise.
+    pub fn from_bytes(ring: &Ring, bytes: &[u8]) -> Option<RingCode> {
+        (bytes.len() == Layout::of(ring).len).then(|| RingCode {
+            bytes: bytes.into(),
+        })
+    }
+
     /// Bytes it holds (its allocation).
     pub fn len(&self) -> usize {
         self.bytes.len()

@@ -273,6 +273,7 @@ impl PreparedScan {
             normals: self.icp.normals.clone(),
             global,
             ring,
+            index_code: None,
         }
     }
 

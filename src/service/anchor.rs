@@ -388,7 +388,8 @@ impl MapService {
                     Ok(())
                 };
                 if !empty_map {
-                    let key = QueryKey::of_placed(params, learned, me)?;
+                    let key =
+                        QueryKey::of_placed(params, learned, me, &|id| setup.descriptors(id))?;
                     for c in setup.retrieve(key, cfg.candidates, None)? {
                         let target = Target::Map {
                             keyframe: c.keyframe,
@@ -404,7 +405,7 @@ impl MapService {
                         j >= k || (placed[j].time - me.time).abs() < cfg.intra_gap_s
                     })
                 };
-                let key = QueryKey::of_placed(params, learned, me)?;
+                let key = QueryKey::of_placed(params, learned, me, &|id| setup.descriptors(id))?;
                 for c in own.query_excluding(key, 1, &near_in_time, &|id| setup.descriptors(id))? {
                     if let Some(&j) = at.get(&c.id) {
                         verify(c.id, c.coarse, Target::Session(j))?;

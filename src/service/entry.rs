@@ -12,6 +12,9 @@ use crate::store::{MapRecord, Store};
 use super::places::{self, MapIndex, QueryKey};
 use super::{Candidate, MapParams, MapSummary};
 
+/// Placed records given their index codes in one transaction.
+const KEEP_CODES_BATCH: usize = 512;
+
 /// One map's state.
 pub(super) struct MapEntry {
     pub(super) record: MapRecord,
@@ -50,6 +53,12 @@ impl MapSetup {
             solver_key,
             store,
         })
+    }
+
+    /// What the map's index will keep of a keyframe being added, for its
+    /// placed record ([`MapIndex::code_of`]).
+    pub fn index_code(&self, kf: &crate::store::KeyframeRecord) -> Option<crate::store::IndexCode> {
+        read(&self.entry.index).code_of(kf)
     }
 
     /// A keyframe's exact descriptors, from the store (see
@@ -145,16 +154,41 @@ impl MapEntry {
             .map(|s| s.id)
             .collect();
         let entry = MapEntry::new(record, base, model)?;
+        let mut made = Vec::new();
         {
             let mut index = write(&entry.index);
             for kf in store.placed(entry.record.id)? {
                 if complete.contains(&kf.session) {
-                    index.push(kf)?;
+                    let id = kf.id;
+                    if let Some(code) = index.push(kf)? {
+                        made.push((id, code));
+                    }
                 }
             }
         }
         entry.build_tree(true);
+        entry.keep_codes(store, &made);
         Ok(entry)
+    }
+
+    /// Writes the index codes made for placed records written before they
+    /// kept them (version 5 and older, see [`crate::store::IndexCode`]), a
+    /// batch a transaction, so that the next start reads 1.4 KB a RING
+    /// keyframe where it read 10.6 KB. Not writing them loses nothing but
+    /// that: a failure is logged, and the next start tries again.
+    fn keep_codes(&self, store: &dyn Store, made: &[(u64, crate::store::IndexCode)]) {
+        if made.is_empty() {
+            return;
+        }
+        let t = std::time::Instant::now();
+        for batch in made.chunks(KEEP_CODES_BATCH) {
+            if let Err(e) = store.put_index_codes(self.record.id, batch) {
+                tracing::warn!(map = %self.record.name, "keeping index codes: {e}");
+                return;
+            }
+        }
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        tracing::info!(map = %self.record.name, keyframes = made.len(), ms, "index codes kept in the placed records");
     }
 
     /// Puts an indexable session's keyframes into the index (the caller

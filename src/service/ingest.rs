@@ -123,7 +123,8 @@ impl MapService {
             time,
         };
         let global = described.learned.unwrap_or_default();
-        let kf = prepared.to_keyframe(meta, descriptor.stored(), global);
+        let mut kf = prepared.to_keyframe(meta, descriptor.stored(), global);
+        kf.index_code = setup.index_code(&kf);
         let (_, digest) = self.store.add_keyframe(&kf)?;
         Ok(KeyframeAdded { id: kf.id, digest })
     }

@@ -280,5 +280,6 @@ fn unreadable(map: u64, p: &PlacedRecord) -> crate::store::records::KeyframeReco
         normals: Vec::new(),
         global: p.global.clone(),
         ring: p.ring.clone(),
+        index_code: p.code.clone(),
     }
 }

@@ -7,6 +7,7 @@
 use std::collections::HashMap;
 
 use crate::cloud::PointCloud;
+use crate::descriptor::code::RingCode;
 use crate::descriptor::ring;
 use crate::descriptor::sector::SectorSearch;
 use crate::descriptor::{
@@ -18,8 +19,8 @@ use crate::index::{Fetch, Neighbour, PlaceIndex, QueryOptions, TreeJob};
 use crate::learned::{LearnedDescriptor, LearnedMetric};
 use crate::pose::Pose;
 use crate::sensor::view::AzimuthMask;
-use crate::store::PlacedRecord;
 use crate::store::compact::Descriptors;
+use crate::store::{IndexCode, KeyframeRecord, PlacedRecord};
 
 use super::params::{DescriptorParams, MapParams};
 
@@ -153,20 +154,42 @@ impl MapIndex {
     }
 
     /// Buffers a keyframe (no tree rebuild: see [`MapIndex::tree_job`]).
-    /// One already indexed is skipped.
-    pub fn push(&mut self, kf: PlacedRecord) -> Result<()> {
+    /// One already indexed is skipped. A RING map's keyframe is indexed by
+    /// the code its placed record keeps; one written before codes were
+    /// kept is coded here, and the code comes back for the store to keep
+    /// ([`crate::store::Store::put_index_codes`]).
+    pub fn push(&mut self, kf: PlacedRecord) -> Result<Option<IndexCode>> {
         if self.contains(kf.id) {
-            return Ok(());
+            return Ok(None);
         }
         let (id, at) = (kf.id, (kf.session, kf.map_pose()));
+        let mut made = None;
         match &mut self.places {
             Places::ScanContext(i) => i.push(id, kf.descriptor)?,
-            Places::Ring(i) => {
-                let ring = kf.ring.ok_or_else(|| {
-                    Error::Store(format!("keyframe {id} of a RING map has no RING"))
-                })?;
-                i.push(id, ring)?
-            }
+            Places::Ring(i) => match (kf.code, kf.ring) {
+                (Some(c), _) => {
+                    let code = RingCode::from_bytes(&i.descriptor, &c.bytes).ok_or_else(|| {
+                        Error::Store(format!(
+                            "keyframe {id}: an index code of {} bytes, not this map's RING's",
+                            c.bytes.len()
+                        ))
+                    })?;
+                    i.push_code(id, &c.key, code)?
+                }
+                (None, Some(ring)) => {
+                    let code = IndexCode {
+                        key: ring.key.clone(),
+                        bytes: RingCode::of(&i.descriptor, &ring).bytes().to_vec(),
+                    };
+                    i.push(id, ring)?;
+                    made = Some(code);
+                }
+                (None, None) => {
+                    return Err(Error::Store(format!(
+                        "keyframe {id} of a RING map has no RING"
+                    )));
+                }
+            },
             Places::Learned(i) => {
                 if kf.global.len() != LEARNED_KEY || kf.global.iter().any(|x| !x.is_finite()) {
                     return Err(Error::Store(format!(
@@ -178,7 +201,20 @@ impl MapIndex {
             }
         }
         self.placed.insert(id, at);
-        Ok(())
+        Ok(made)
+    }
+
+    /// What the index will keep of a keyframe being added, for its placed
+    /// record: a RING map's compact code (None for the other kinds, whose
+    /// placed records keep their descriptors).
+    pub fn code_of(&self, kf: &KeyframeRecord) -> Option<IndexCode> {
+        match (&self.places, &kf.ring) {
+            (Places::Ring(i), Some(ring)) => Some(IndexCode {
+                key: ring.key.clone(),
+                bytes: RingCode::of(&i.descriptor, ring).bytes().to_vec(),
+            }),
+            _ => None,
+        }
     }
 
     /// The keys of a tree to build off the lock, when the buffer has
@@ -208,9 +244,10 @@ impl MapIndex {
             DescriptorParams::ScanContext(c) => {
                 ScanContext::new(c.clone()).key(&kf.descriptor).to_vec()
             }
-            DescriptorParams::Ring(_) => {
-                kf.ring.as_ref().map(|r| r.key.clone()).unwrap_or_default()
-            }
+            DescriptorParams::Ring(_) => (kf.ring.as_ref().map(|r| &r.key))
+                .or(kf.index_code.as_ref().map(|c| &c.key))
+                .cloned()
+                .unwrap_or_default(),
         }
     }
 
@@ -315,16 +352,28 @@ fn verified<G: DescriptorMetric, const K: usize>(
 impl QueryKey {
     /// What a stored keyframe is looked up by, as a map of `params`
     /// indexes it (`learned`: by its model's descriptor): the query key
-    /// of a keyframe that closes a loop.
-    pub fn of_placed(params: &MapParams, learned: bool, kf: &PlacedRecord) -> Result<QueryKey> {
+    /// of a keyframe that closes a loop. A RING is read through `fetch`
+    /// (the payload's) when the placed record keeps only its code.
+    pub fn of_placed(
+        params: &MapParams,
+        learned: bool,
+        kf: &PlacedRecord,
+        fetch: Fetch<'_, Descriptors>,
+    ) -> Result<QueryKey> {
         if learned {
             return Ok(QueryKey::Learned(kf.global.clone()));
         }
         Ok(QueryKey::Handcrafted(match &params.descriptor {
             DescriptorParams::ScanContext(_) => Handcrafted::ScanContext(kf.descriptor.clone()),
-            DescriptorParams::Ring(_) => Handcrafted::Ring(kf.ring.clone().ok_or_else(|| {
-                Error::Store(format!("keyframe {} of a RING map has no RING", kf.id))
-            })?),
+            DescriptorParams::Ring(_) => {
+                let ring = match &kf.ring {
+                    Some(r) => Some(r.clone()),
+                    None => fetch(kf.id)?.ring,
+                };
+                Handcrafted::Ring(ring.ok_or_else(|| {
+                    Error::Store(format!("keyframe {} of a RING map has no RING", kf.id))
+                })?)
+            }
         }))
     }
 }

@@ -498,6 +498,7 @@ pub fn decode(bytes: &[u8]) -> Result<KeyframeRecord> {
         cloud,
         global: d.global,
         ring: d.ring,
+        index_code: None,
     })
 }
 
@@ -568,6 +569,7 @@ mod tests {
             normals,
             global: vec![0.25; 4],
             ring: None,
+            index_code: None,
         }
     }
 

@@ -32,7 +32,7 @@ pub mod space;
 pub use self::postgres::{PgStore, StoreConfig};
 pub use self::sled::{DEFAULT_CACHE, SledStore, payloads_dir, schema_version};
 pub use records::{
-    AnchorRecord, AnchorState, Frame, KeyframeMeta, KeyframeRecord, LoopClosureRecord,
+    AnchorRecord, AnchorState, Frame, IndexCode, KeyframeMeta, KeyframeRecord, LoopClosureRecord,
     LoopClosures, MapRecord, PlacedRecord, QueryLogEntry, Record, SessionRecord,
 };
 
@@ -181,6 +181,13 @@ pub trait Store: Send + Sync {
     fn placed_one(&self, map: u64, id: u64) -> Result<PlacedRecord>;
     /// The ids of a session's keyframes, in order.
     fn session_keyframes(&self, map: u64, session: u64) -> Result<Vec<u64>>;
+    /// Gives placed records written before version 6 the index codes the
+    /// service made of them, each in place of its RING (the payload keeps
+    /// the exact one), in one transaction; a keyframe gone meanwhile is
+    /// skipped. Read, changed and written under the transaction, so that
+    /// another replica's change to the same records (an anchoring, a
+    /// re-encoding's digest) is kept.
+    fn put_index_codes(&self, map: u64, codes: &[(u64, IndexCode)]) -> Result<()>;
     /// A session's placed keyframes, in order (what indexing it reads).
     fn session_placed(&self, map: u64, session: u64) -> Result<Vec<PlacedRecord>> {
         self.session_keyframes(map, session)?

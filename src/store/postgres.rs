@@ -1107,6 +1107,44 @@ impl Store for PgStore {
         Ok(bytes)
     }
 
+    fn put_index_codes(&self, map: u64, codes: &[(u64, super::IndexCode)]) -> Result<()> {
+        self.run(async {
+            let mut c = self.write.get().await.map_err(pool_error)?;
+            let tx = c.transaction().await.map_err(db_error)?;
+            let ids: Vec<i64> = codes.iter().map(|c| c.0 as i64).collect();
+            let rows = tx
+                .query(
+                    "SELECT id, placed FROM keyframes WHERE map = $1 AND id = ANY($2) FOR UPDATE",
+                    &[&(map as i64), &ids],
+                )
+                .await
+                .map_err(db_error)?;
+            let mut by_id = std::collections::HashMap::with_capacity(rows.len());
+            for r in &rows {
+                by_id.insert(r.get::<_, i64>(0) as u64, PlacedRecord::decode(r.get(1))?);
+            }
+            let (mut new_ids, mut new_placed) = (Vec::new(), Vec::new());
+            for (id, code) in codes {
+                let Some(mut p) = by_id.remove(id) else {
+                    continue;
+                };
+                p.code = Some(code.clone());
+                p.ring = None;
+                new_ids.push(*id as i64);
+                new_placed.push(p.encode()?);
+            }
+            tx.execute(
+                "UPDATE keyframes k SET placed = u.placed \
+                 FROM unnest($2::bigint[], $3::bytea[]) AS u(id, placed) \
+                 WHERE k.map = $1 AND k.id = u.id",
+                &[&(map as i64), &new_ids, &new_placed],
+            )
+            .await
+            .map_err(db_error)?;
+            tx.commit().await.map_err(db_error)
+        })
+    }
+
     fn placed(&self, map: u64) -> Result<Vec<PlacedRecord>> {
         self.run(async {
             let c = self.write.get().await.map_err(pool_error)?;

@@ -271,6 +271,22 @@ pub struct KeyframeRecord {
     /// RING, for maps that retrieve by it (their `descriptor` is then
     /// empty). New in version 3.
     pub ring: Option<RingDescriptor>,
+    /// What the place index keeps of this keyframe, made by the service
+    /// as it adds the keyframe: not part of the payload, but written into
+    /// the placed record in place of the descriptor it codes.
+    #[serde(skip)]
+    pub index_code: Option<IndexCode>,
+}
+
+/// What a map's place index keeps of a keyframe in memory, as the service
+/// made it (RING's compact code, [`crate::descriptor::code`]), and the
+/// invariant key it is searched by: opaque bytes to the store, kept in
+/// the placed record so that an index rebuild reads 1.4 KB a keyframe,
+/// not the 10.6 KB of the RING it codes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct IndexCode {
+    pub key: Vec<f32>,
+    pub bytes: Vec<u8>,
 }
 
 /// An older version of a record that later versions extended only by
@@ -362,10 +378,15 @@ pub struct PlacedRecord {
     /// `pose` becomes the optimized map-frame one when it is anchored).
     /// New in version 5.
     pub odometry: Option<[f64; 12]>,
+    /// What the index keeps of the keyframe ([`IndexCode`]); `ring` is
+    /// then None, the exact RING being in the payload. New in version 6;
+    /// an older record gets its code when a server first indexes it
+    /// ([`crate::store::Store::put_index_codes`]).
+    pub code: Option<IndexCode>,
 }
 
 impl Record for PlacedRecord {
-    const VERSION: u16 = 5;
+    const VERSION: u16 = 6;
     const KIND: &'static str = "placed keyframe";
 
     fn decode_older(version: u16, rest: &[u8]) -> Option<Result<Self>> {
@@ -401,7 +422,8 @@ pub struct KeyframeMeta {
 }
 
 impl KeyframeRecord {
-    /// Its entry in the `placed` tree, with its stored bytes' digest.
+    /// Its entry in the `placed` tree, with its stored bytes' digest: its
+    /// index code in place of the RING it codes, when it has one.
     pub fn placed(&self, digest: Option<String>) -> PlacedRecord {
         PlacedRecord {
             id: self.id,
@@ -410,9 +432,13 @@ impl KeyframeRecord {
             time: self.time,
             descriptor: self.descriptor.clone(),
             global: self.global.clone(),
-            ring: self.ring.clone(),
+            ring: match self.index_code {
+                Some(_) => None,
+                None => self.ring.clone(),
+            },
             digest,
             odometry: None,
+            code: self.index_code.clone(),
         }
     }
 

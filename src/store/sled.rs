@@ -528,6 +528,27 @@ impl Store for SledStore {
         Ok(bytes.into())
     }
 
+    fn put_index_codes(&self, map: u64, codes: &[(u64, super::IndexCode)]) -> Result<()> {
+        self.space.write(|| {
+            self.placed
+                .transaction(|placed| {
+                    for (id, code) in codes {
+                        let key = key2(map, *id);
+                        let Some(v) = placed.get(key)? else { continue };
+                        let mut p = PlacedRecord::decode(&v)
+                            .map_err(ConflictableTransactionError::Abort)?;
+                        p.code = Some(code.clone());
+                        p.ring = None;
+                        let enc = p.encode().map_err(ConflictableTransactionError::Abort)?;
+                        placed.insert(&key, enc)?;
+                    }
+                    Ok(())
+                })
+                .map_err(tx_error)?;
+            self.flush()
+        })
+    }
+
     /// One placed keyframe (pose, time, descriptor: no bulk).
     fn placed_one(&self, map: u64, id: u64) -> Result<PlacedRecord> {
         let v = self

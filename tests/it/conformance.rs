@@ -97,7 +97,89 @@ conformance!(
     service_maps_serves_only_the_maps_its_globs_match,
     an_anchoring_result_is_written_at_once_and_survives_a_reopen,
     an_odometry_session_is_anchored_onto_the_map_and_answers_in_it,
+    placed_records_keep_index_codes_and_older_ones_are_given_theirs,
 );
+
+/// A RING map's placed records keep the index's compact code, not the
+/// RING (the payload keeps that); records written before codes get theirs
+/// when a server first indexes them, and answer as before.
+fn placed_records_keep_index_codes_and_older_ones_are_given_theirs(b: &Backend) {
+    let (map, new) = {
+        let svc = b.service();
+        svc.create_map("codes", "hdl64").unwrap();
+        let s = svc.start_session("codes", "new").unwrap().id;
+        let new: Vec<u64> = (1..=3)
+            .map(|k| {
+                let cloud = small_cloud(k);
+                svc.add_keyframe("codes", s, &cloud, Pose::identity(), k as f64)
+                    .unwrap()
+                    .id
+            })
+            .collect();
+        svc.complete_session("codes", s).unwrap();
+        (svc.setup("codes").unwrap().map_id(), new)
+    };
+    // the same keyframes as an older build stored them: the placed record
+    // with its RING and no code
+    let (old, digests) = {
+        let store = b.store();
+        let older = store.create_session(map, "old", Frame::Map).unwrap().id;
+        let old: Vec<u64> = new
+            .iter()
+            .map(|&id| {
+                let mut kf = store.keyframe(map, id).unwrap();
+                (kf.id, kf.session, kf.index_code) = (store.next_id().unwrap(), older, None);
+                store.add_keyframe(&kf).unwrap();
+                kf.id
+            })
+            .collect();
+        store.complete_session(map, older).unwrap();
+        let mut digests = Vec::new();
+        for p in store.placed(map).unwrap() {
+            let fresh = new.contains(&p.id);
+            assert_eq!(
+                (p.code.is_some(), p.ring.is_none()),
+                (fresh, fresh),
+                "{}",
+                p.id
+            );
+            digests.push((p.id, p.digest));
+        }
+        (old, digests)
+    };
+    // a restart indexes the old ones from their RINGs and keeps their
+    // codes; each scan answers with its keyframe and its twin, at 0
+    {
+        let svc = b.service();
+        assert_eq!(svc.map("codes").unwrap().indexed_keyframes, 6);
+        for (k, (n, o)) in new.iter().zip(&old).enumerate() {
+            let found = svc
+                .query("codes", &small_cloud(k as u64 + 1), Some(2))
+                .unwrap();
+            let mut ids: Vec<u64> = found.iter().map(|c| c.keyframe).collect();
+            ids.sort();
+            assert_eq!(ids, [*n, *o]);
+            assert!(found.iter().all(|c| c.score < 1e-3), "{found:?}");
+        }
+    }
+    let store = b.store();
+    let placed: std::collections::HashMap<u64, _> = (store.placed(map).unwrap().into_iter())
+        .map(|p| (p.id, p))
+        .collect();
+    for (n, o) in new.iter().zip(&old) {
+        let (n, o) = (&placed[n], &placed[o]);
+        assert!(o.ring.is_none() && o.code.is_some());
+        assert_eq!(
+            o.code, n.code,
+            "the code made at start-up is the one made at ingest"
+        );
+    }
+    let now: Vec<_> = digests
+        .iter()
+        .map(|(id, _)| (*id, placed[id].digest.clone()))
+        .collect();
+    assert_eq!(now, digests, "keeping the codes moved no digest");
+}
 
 fn pose_error(a: &[f64; 12], b: &Pose) -> (f64, f64) {
     let e = b.inverse() * Pose::from_kitti(a);
@@ -300,6 +382,7 @@ fn a_session_completing_while_keyframes_arrive_counts_every_one(b: &Backend) {
         normals: vec![[0.0, 0.0, 1.0]],
         global: Vec::new(),
         ring: None,
+        index_code: None,
     };
     for trial in 0..30 {
         let s = store.create_session(map.id, "race", Frame::Map).unwrap();

@@ -3,7 +3,7 @@
 //!
 //! The first test sets the free-space reserve above what the disk has,
 //! which exercises the real statvfs check anywhere. The second fills a
-//! real 48 MiB tmpfs, first down to the reserve and then, with the reserve
+//! real 32 MiB tmpfs, first down to the reserve and then, with the reserve
 //! off, into ENOSPC itself; it needs root and `mount` (it skips without).
 
 use crate::common;
@@ -272,7 +272,7 @@ fn fill(server: &Server, session: u64, body: &[u8]) -> (Vec<(u64, String)>, comm
             j["digest"].as_str().unwrap().to_string(),
         ));
     }
-    panic!("400 keyframes fitted in a 48 MiB disk");
+    panic!("400 keyframes fitted in a 32 MiB disk");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -280,7 +280,9 @@ async fn a_really_full_disk_refuses_writes_keeps_reads_and_loses_nothing_acknowl
     let Some(data) = common::shared_data() else {
         return;
     };
-    let Some(disk) = Tmpfs::mount(48) else {
+    // small enough that a few hundred compact keyframes fill it (placed
+    // records of 1.4 KB and payloads of some 90 KB since schema 7)
+    let Some(disk) = Tmpfs::mount(32) else {
         return;
     };
     let body = scan_bytes(&data);
@@ -341,7 +343,7 @@ async fn a_really_full_disk_refuses_writes_keeps_reads_and_loses_nothing_acknowl
 
     // 3. the operator grows the disk; every acknowledged keyframe is
     // there, byte for byte
-    disk.grow(96);
+    disk.grow(64);
     let server = Server::start(&store, &[("PLACEMAP_MIN_FREE_MIB", "8")]);
     for (session, acked) in [(s, &acked), (s2, &more)] {
         let listed = server

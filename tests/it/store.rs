@@ -43,6 +43,7 @@ pub fn keyframe(store: &dyn Store, map: u64, session: u64, k: u64) -> KeyframeRe
         normals: vec![[0.0, 0.0, 1.0]; 50],
         global: vec![0.5; 4],
         ring: None,
+        index_code: None,
     }
 }
 
