@@ -2,7 +2,7 @@
 //!
 //! A RING is 10.6 KB (its angular DFTs as f32, 7.4 KB; its bird's-eye
 //! image, 3.2 KB), and a city's million keyframes held so would be
-//! 11 GB a replica. The index keeps a code instead, about 1.3 KB, and
+//! 11 GB a replica. The index keeps a code instead, 1260 bytes, and
 //! ranks by it; the store keeps the exact RING in the keyframe's payload
 //! (its descriptors section, decoded apart from the bulk), and a query
 //! reads it back for the few the code ranks best: [`super::ring::RESCORED`]
@@ -21,6 +21,21 @@
 //!   many to read from the store.
 //!
 //! The invariant key stays f32 beside it, in the index's k-d tree.
+//!
+//! Choices, measured with `placemap eval place-recognition --descriptor
+//! ring --skip-protocol2` on simulated KITTI 08 (seed 0, 4071 frames, 330
+//! revisits; Protocol 1 AP / R@1), against 0.98716 / 0.97879 with every
+//! RING in memory:
+//! - **16 harmonics**: 0.98716 / 0.97879; **8**: 0.98720 / 0.97879, at
+//!   half the bytes. The exact re-rank of the best 20 makes up for what
+//!   the low-pass blurs.
+//! - **Normalised over the harmonics kept** (the correlation divided by
+//!   both sides' low-passed energy, so that a keyframe is at 0 from
+//!   itself, as with the exact one): 0.98726 / 0.97879. Without it, a
+//!   keyframe with its energy in the low harmonics looked nearer.
+//! - **The polar grid at 4 bits** (f32 before): the 120° view ahead
+//!   (`--query-sensor at128`) went from 0.87014 / 0.94242 to 0.86985 /
+//!   0.93939, one query of 330.
 
 use half::f16;
 use rustfft::num_complex::Complex;

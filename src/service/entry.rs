@@ -173,7 +173,7 @@ impl MapEntry {
 
     /// Writes the index codes made for placed records written before they
     /// kept them (version 5 and older, see [`crate::store::IndexCode`]), a
-    /// batch a transaction, so that the next start reads 1.4 KB a RING
+    /// batch a transaction, so that the next start reads about 1.5 KB a RING
     /// keyframe where it read 10.6 KB. Not writing them loses nothing but
     /// that: a failure is logged, and the next start tries again.
     fn keep_codes(&self, store: &dyn Store, made: &[(u64, crate::store::IndexCode)]) {

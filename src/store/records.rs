@@ -281,7 +281,7 @@ pub struct KeyframeRecord {
 /// What a map's place index keeps of a keyframe in memory, as the service
 /// made it (RING's compact code, [`crate::descriptor::code`]), and the
 /// invariant key it is searched by: opaque bytes to the store, kept in
-/// the placed record so that an index rebuild reads 1.4 KB a keyframe,
+/// the placed record so that an index rebuild reads about 1.5 KB a keyframe,
 /// not the 10.6 KB of the RING it codes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct IndexCode {
