@@ -398,24 +398,6 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
         Ok(())
     }
 
-    /// Ranks `found` again by the exact distance, when the code is lossy.
-    pub fn rescore(
-        &self,
-        query: &G::Descriptor,
-        found: &mut [Neighbour],
-        fetch: Fetch<'_, G::Descriptor>,
-    ) -> Result<()> {
-        if self.descriptor.rescored() == 0 {
-            return Ok(());
-        }
-        for c in found.iter_mut() {
-            let d = self.exact(c.id, fetch)?;
-            (c.distance, c.yaw) = self.descriptor.distance(query, &d);
-        }
-        found.sort_by(|a, b| a.distance.total_cmp(&b.distance).then(a.id.cmp(&b.id)));
-        Ok(())
-    }
-
     /// As [`PlaceIndex::query`] or, with `brute_force`, against every
     /// entry; a lossy code's best [`DescriptorMetric::rescored`] ranked
     /// again by the exact distance; then the best `verify` re-ranked by
@@ -440,14 +422,38 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
         } else {
             self.query(query, wide)
         };
-        self.rescore(query, &mut found, fetch)?;
-        found.truncate(k.max(verify));
-        self.coarse_poses(query, &mut found, fetch)?;
-        for c in &mut found {
-            c.distance = self
-                .descriptor
-                .verified_distance(c.distance, c.coarse.as_ref());
+        // each exact descriptor read once: for the re-rank (a lossy code)
+        // and for the coarse pose
+        let lossy = self.descriptor.rescored() > 0;
+        if !lossy {
+            found.truncate(k.max(verify));
         }
+        let mut exact = Vec::with_capacity(found.len());
+        for mut c in found {
+            let d = self.exact(c.id, fetch)?;
+            if lossy {
+                (c.distance, c.yaw) = self.descriptor.distance(query, &d);
+            }
+            exact.push((c, d));
+        }
+        exact.sort_by(|a, b| {
+            a.0.distance
+                .total_cmp(&b.0.distance)
+                .then(a.0.id.cmp(&b.0.id))
+        });
+        exact.truncate(k.max(verify));
+        let mut found: Vec<Neighbour> = exact
+            .into_iter()
+            .map(|(mut c, d)| {
+                if let Some(yaw) = c.yaw {
+                    c.coarse = Some(self.descriptor.coarse_pose(query, &d, yaw));
+                }
+                c.distance = self
+                    .descriptor
+                    .verified_distance(c.distance, c.coarse.as_ref());
+                c
+            })
+            .collect();
         found.sort_by(|a, b| a.distance.total_cmp(&b.distance).then(a.id.cmp(&b.id)));
         found.truncate(k);
         Ok(found)
