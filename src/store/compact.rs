@@ -447,7 +447,8 @@ pub fn breakdown(kf: &KeyframeRecord) -> Result<Vec<(&'static str, usize)>> {
 }
 
 /// The global descriptors from [`encode`]'s bytes, the bulk left
-/// compressed (a tenth of a full decode).
+/// compressed: on the real KITTI keyframes of `bench encoding`, 7.7 KB
+/// of zstd of a keyframe's 86 KiB.
 pub fn descriptors(bytes: &[u8]) -> Result<Descriptors> {
     let c: Compact = postcard::from_bytes(bytes).map_err(|e| bad("record", e))?;
     unzstd(&c.descriptors, "descriptors")
