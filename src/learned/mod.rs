@@ -215,20 +215,21 @@ pub struct NetVlad(pub Arc<LearnedModel>);
 /// No sector form: a partial view ranks its whole descriptor.
 impl crate::descriptor::sector::SectorSearch for NetVlad {}
 
+/// [`LearnedMetric`]'s, through it.
 impl DescriptorMetric for NetVlad {
     type Descriptor = LearnedDescriptor;
     type Code = LearnedDescriptor;
 
     fn code(&self, d: LearnedDescriptor) -> LearnedDescriptor {
-        d
+        LearnedMetric.code(d)
     }
 
     fn exact<'a>(&self, code: &'a LearnedDescriptor) -> Option<&'a LearnedDescriptor> {
-        Some(code)
+        LearnedMetric.exact(code)
     }
 
     fn code_distance(&self, q: &LearnedDescriptor, c: &LearnedDescriptor) -> (f32, Option<f32>) {
-        self.distance(q, c)
+        LearnedMetric.code_distance(q, c)
     }
 
     fn key<'a>(&self, d: &'a LearnedDescriptor) -> &'a [f32] {

@@ -348,6 +348,37 @@ async fn record_change(
 
 /// Brings the database's schema up to this build's, in one transaction
 /// under [`MIGRATION_LOCK`]; refuses a newer one.
+/// Placed records rewritten in a transaction, each as `(id, record)`, in
+/// one statement (an anchoring's poses, the index codes).
+async fn put_placed(
+    tx: &deadpool_postgres::Transaction<'_>,
+    map: u64,
+    records: &[(u64, PlacedRecord)],
+) -> Result<()> {
+    let ids: Vec<i64> = records.iter().map(|r| r.0 as i64).collect();
+    let placed = (records.iter().map(|r| r.1.encode())).collect::<Result<Vec<_>>>()?;
+    tx.execute(
+        "UPDATE keyframes k SET placed = u.placed \
+         FROM unnest($2::bigint[], $3::bytea[]) AS u(id, placed) \
+         WHERE k.map = $1 AND k.id = u.id",
+        &[&(map as i64), &ids, &placed],
+    )
+    .await
+    .map_err(db_error)?;
+    Ok(())
+}
+
+/// The placed records of rows (`id`, `placed`), by id.
+fn placed_by_id(
+    rows: &[tokio_postgres::Row],
+) -> Result<std::collections::HashMap<u64, PlacedRecord>> {
+    let mut by_id = std::collections::HashMap::with_capacity(rows.len());
+    for r in rows {
+        by_id.insert(r.get::<_, i64>(0) as u64, PlacedRecord::decode(r.get(1))?);
+    }
+    Ok(by_id)
+}
+
 async fn migrate(client: &mut deadpool_postgres::Object, described: &str) -> Result<()> {
     let tx = client.transaction().await.map_err(db_error)?;
     tx.execute("SELECT pg_advisory_xact_lock($1)", &[&MIGRATION_LOCK])
@@ -1002,27 +1033,16 @@ impl Store for PgStore {
                 )
                 .await
                 .map_err(db_error)?;
-            let mut by_id = std::collections::HashMap::with_capacity(rows.len());
-            for r in &rows {
-                by_id.insert(r.get::<_, i64>(0) as u64, PlacedRecord::decode(r.get(1))?);
-            }
-            let (mut new_ids, mut new_placed) = (Vec::new(), Vec::new());
+            let mut by_id = placed_by_id(&rows)?;
+            let mut changed = Vec::with_capacity(poses.len());
             for &(kf, pose) in poses {
                 let mut p = by_id.remove(&kf).ok_or_else(|| {
                     Error::Internal(format!("keyframe {kf} is not of session {id}"))
                 })?;
                 p.anchor_at(pose);
-                new_ids.push(kf as i64);
-                new_placed.push(p.encode()?);
+                changed.push((kf, p));
             }
-            tx.execute(
-                "UPDATE keyframes k SET placed = u.placed \
-                 FROM unnest($2::bigint[], $3::bytea[]) AS u(id, placed) \
-                 WHERE k.map = $1 AND k.id = u.id",
-                &[&(map as i64), &new_ids, &new_placed],
-            )
-            .await
-            .map_err(db_error)?;
+            put_placed(&tx, map, &changed).await?;
             tx.execute(
                 "INSERT INTO loop_closures (map, session, closures) VALUES ($1, $2, $3) \
                  ON CONFLICT (map, session) DO UPDATE SET closures = excluded.closures",
@@ -1119,28 +1139,17 @@ impl Store for PgStore {
                 )
                 .await
                 .map_err(db_error)?;
-            let mut by_id = std::collections::HashMap::with_capacity(rows.len());
-            for r in &rows {
-                by_id.insert(r.get::<_, i64>(0) as u64, PlacedRecord::decode(r.get(1))?);
-            }
-            let (mut new_ids, mut new_placed) = (Vec::new(), Vec::new());
+            let mut by_id = placed_by_id(&rows)?;
+            let mut changed = Vec::with_capacity(codes.len());
             for (id, code) in codes {
                 let Some(mut p) = by_id.remove(id) else {
                     continue;
                 };
                 p.code = Some(code.clone());
                 p.ring = None;
-                new_ids.push(*id as i64);
-                new_placed.push(p.encode()?);
+                changed.push((*id, p));
             }
-            tx.execute(
-                "UPDATE keyframes k SET placed = u.placed \
-                 FROM unnest($2::bigint[], $3::bytea[]) AS u(id, placed) \
-                 WHERE k.map = $1 AND k.id = u.id",
-                &[&(map as i64), &new_ids, &new_placed],
-            )
-            .await
-            .map_err(db_error)?;
+            put_placed(&tx, map, &changed).await?;
             tx.commit().await.map_err(db_error)
         })
     }
