@@ -3,7 +3,8 @@
 //!
 //! First stage: a k-d tree (kiddo) over the rotation-invariant keys returns
 //! a few candidates (10 by default). Second stage: the full descriptor
-//! distance re-ranks them into the top-k.
+//! distance re-ranks them into the top-k (RING's: its code's first, then
+//! the exact one's for the best few; see below).
 //!
 //! Uploads arrive while queries run, so the index is incremental: new
 //! keyframes go to a small brute-force buffer, searched linearly next to

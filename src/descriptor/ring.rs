@@ -22,8 +22,9 @@
 //!    the bird's-eye images turned by each ([`Ring::coarse_pose`]).
 //! 5. Retrieval: the spectrum's mean over θ, per frequency, does not change
 //!    with yaw either, so it is the fully invariant key the k-d tree holds;
-//!    the exact correlation re-ranks the tree's candidates, and the best
-//!    few are verified by their coarse pose
+//!    the correlation re-ranks the tree's candidates (that of the index's
+//!    compact code, [`super::code`], then the exact one for the best
+//!    [`RESCORED`]), and the best few are verified by their coarse pose
 //!    ([`GlobalDescriptor::verified_distance`]): a translation-invariant
 //!    score cannot tell the keyframe 2 m away from the one 8 m down the
 //!    same street, and the coarse translation can.
@@ -103,9 +104,10 @@ impl Default for RingConfig {
     }
 }
 
-/// Key-space candidates the exact correlation re-ranks a query (its cost
-/// is some 4 µs a candidate; at 50 the key missed 5 of 108 sim 08
-/// revisits that the correlation finds, at 500 none).
+/// Key-space candidates the correlation re-ranks a query (measured with
+/// the exact one, some 4 µs a candidate; at 50 the key missed 5 of 108
+/// sim 08 revisits that the correlation finds, at 500 none; the index
+/// ranks them by its compact code's now, [`super::code`]).
 pub const KEY_CANDIDATES: usize = 500;
 
 /// The best candidates by the code's correlation ([`super::code`]) that
