@@ -68,6 +68,13 @@ pub struct QueryOptions<'a> {
     pub exclude: Option<&'a (dyn Fn(u64) -> bool + Sync)>,
 }
 
+impl Neighbour {
+    /// Nearest first, ties by id: every ranking's order.
+    pub fn nearest_first(a: &Neighbour, b: &Neighbour) -> std::cmp::Ordering {
+        a.distance.total_cmp(&b.distance).then(a.id.cmp(&b.id))
+    }
+}
+
 impl Default for QueryOptions<'_> {
     fn default() -> Self {
         QueryOptions {
@@ -333,7 +340,7 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
                 }
             })
             .collect();
-        out.sort_by(|a, b| a.distance.total_cmp(&b.distance).then(a.id.cmp(&b.id)));
+        out.sort_by(Neighbour::nearest_first);
         out.truncate(k);
         out
     }
@@ -391,12 +398,19 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
         fetch: Fetch<'_, G::Descriptor>,
     ) -> Result<()> {
         for c in found.iter_mut() {
-            if let Some(yaw) = c.yaw {
+            if c.yaw.is_some() {
                 let d = self.exact(c.id, fetch)?;
-                c.coarse = Some(self.descriptor.coarse_pose(query, &d, yaw));
+                self.coarse_pose(query, c, &d);
             }
         }
         Ok(())
+    }
+
+    /// A candidate's coarse pose from its exact descriptor, at its yaw.
+    fn coarse_pose(&self, query: &G::Descriptor, c: &mut Neighbour, d: &G::Descriptor) {
+        if let Some(yaw) = c.yaw {
+            c.coarse = Some(self.descriptor.coarse_pose(query, d, yaw));
+        }
     }
 
     /// As [`PlaceIndex::query`] or, with `brute_force`, against every
@@ -437,25 +451,19 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
             }
             exact.push((c, d));
         }
-        exact.sort_by(|a, b| {
-            a.0.distance
-                .total_cmp(&b.0.distance)
-                .then(a.0.id.cmp(&b.0.id))
-        });
+        exact.sort_by(|a, b| Neighbour::nearest_first(&a.0, &b.0));
         exact.truncate(k.max(verify));
         let mut found: Vec<Neighbour> = exact
             .into_iter()
             .map(|(mut c, d)| {
-                if let Some(yaw) = c.yaw {
-                    c.coarse = Some(self.descriptor.coarse_pose(query, &d, yaw));
-                }
+                self.coarse_pose(query, &mut c, &d);
                 c.distance = self
                     .descriptor
                     .verified_distance(c.distance, c.coarse.as_ref());
                 c
             })
             .collect();
-        found.sort_by(|a, b| a.distance.total_cmp(&b.distance).then(a.id.cmp(&b.id)));
+        found.sort_by(Neighbour::nearest_first);
         found.truncate(k);
         Ok(found)
     }

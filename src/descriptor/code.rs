@@ -152,7 +152,7 @@ impl RingCode {
             let v = |b: u8| b as i8 as f32 * steps[f];
             Complex::new(v(self.bytes[at]), v(self.bytes[at + 1]))
         };
-        let corr = ring.correlate(q, l.harmonics, bin);
+        let mut corr = ring.correlate(q, l.harmonics, bin);
         // normalised over the harmonics kept, as the exact correlation is
         // over all of them: a keyframe is then at distance 0 from itself
         let query = |i: usize| Complex::new(q.angular[i], q.angular[i + 1]);
@@ -160,7 +160,7 @@ impl RingCode {
         if norm <= 0.0 {
             return (1.0, None);
         }
-        let corr: Vec<f32> = corr.iter().map(|v| v / norm).collect();
+        corr.iter_mut().for_each(|v| *v /= norm);
         Ring::peak_distance(Ring::peak(&corr))
     }
 

@@ -429,7 +429,7 @@ impl Ring {
     /// shift s (query angle θ against candidate angle θ + s), by FFT along
     /// θ: the descriptors hold their DFTs, so it is one inverse FFT.
     pub fn correlation(&self, q: &RingDescriptor, c: &RingDescriptor) -> Vec<f32> {
-        let bins = self.plans.angles_inv.make_input_vec().len();
+        let bins = self.angular_bins();
         if c.angular.len() != self.config.frequencies * bins * 2 {
             return vec![-1.0; self.config.angles];
         }

@@ -121,7 +121,7 @@ impl SectorSearch for Ring {
                 (n.distance, n.yaw, n.coarse) = (distance, Some(coarse.yaw), Some(coarse));
             }
         }
-        found.sort_by(|a, b| a.distance.total_cmp(&b.distance).then(a.id.cmp(&b.id)));
+        found.sort_by(Neighbour::nearest_first);
         found.truncate(k);
         Ok(found)
     }

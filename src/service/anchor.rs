@@ -387,10 +387,10 @@ impl MapService {
                     }
                     Ok(())
                 };
+                // made once: a RING map's reads the keyframe's payload
+                let key = QueryKey::of_placed(params, learned, me, &|id| setup.descriptors(id))?;
                 if !empty_map {
-                    let key =
-                        QueryKey::of_placed(params, learned, me, &|id| setup.descriptors(id))?;
-                    for c in setup.retrieve(key, cfg.candidates, None)? {
+                    for c in setup.retrieve(key.clone(), cfg.candidates, None)? {
                         let target = Target::Map {
                             keyframe: c.keyframe,
                             pose: Pose::from_kitti(&c.pose),
@@ -405,7 +405,6 @@ impl MapService {
                         j >= k || (placed[j].time - me.time).abs() < cfg.intra_gap_s
                     })
                 };
-                let key = QueryKey::of_placed(params, learned, me, &|id| setup.descriptors(id))?;
                 for c in own.query_excluding(key, 1, &near_in_time, &|id| setup.descriptors(id))? {
                     if let Some(&j) = at.get(&c.id) {
                         verify(c.id, c.coarse, Target::Session(j))?;

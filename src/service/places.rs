@@ -39,6 +39,7 @@ enum Places {
 }
 
 /// A scan's handcrafted descriptor, the kind its map indexes.
+#[derive(Clone)]
 pub enum Handcrafted {
     ScanContext(ScanContextDescriptor),
     Ring(RingDescriptor),
@@ -56,6 +57,7 @@ impl Handcrafted {
 
 /// What a query is looked up by: described before the index's lock is
 /// taken (see [`MapIndex::describe`]).
+#[derive(Clone)]
 pub enum QueryKey {
     Handcrafted(Handcrafted),
     /// A partial view's handcrafted descriptor and the azimuths it saw:
@@ -177,12 +179,9 @@ impl MapIndex {
                     i.push_code(id, &c.key, code)?
                 }
                 (None, Some(ring)) => {
-                    let code = IndexCode {
-                        key: ring.key.clone(),
-                        bytes: RingCode::of(&i.descriptor, &ring).bytes().to_vec(),
-                    };
-                    i.push(id, ring)?;
-                    made = Some(code);
+                    let (code, kept) = ring_code(&i.descriptor, &ring);
+                    i.push_code(id, &ring.key, code)?;
+                    made = Some(kept);
                 }
                 (None, None) => {
                     return Err(Error::Store(format!(
@@ -209,10 +208,7 @@ impl MapIndex {
     /// placed records keep their descriptors).
     pub fn code_of(&self, kf: &KeyframeRecord) -> Option<IndexCode> {
         match (&self.places, &kf.ring) {
-            (Places::Ring(i), Some(ring)) => Some(IndexCode {
-                key: ring.key.clone(),
-                bytes: RingCode::of(&i.descriptor, ring).bytes().to_vec(),
-            }),
+            (Places::Ring(i), Some(ring)) => Some(ring_code(&i.descriptor, ring).1),
             _ => None,
         }
     }
@@ -328,6 +324,17 @@ impl MapIndex {
             )),
         }
     }
+}
+
+/// A RING's compact code, made once: as the index keeps it, and as the
+/// placed record keeps it (with the key it is searched by).
+fn ring_code(ring: &Ring, d: &RingDescriptor) -> (RingCode, IndexCode) {
+    let code = RingCode::of(ring, d);
+    let kept = IndexCode {
+        key: d.key.clone(),
+        bytes: code.bytes().to_vec(),
+    };
+    (code, kept)
 }
 
 /// The top-k of a handcrafted index by the verified distance, with their

@@ -398,12 +398,10 @@ fn unprefixed(value: &[u8]) -> Result<&[u8]> {
 /// reached them) from the whole record.
 pub fn decode_descriptors(value: &[u8]) -> Result<compact::Descriptors> {
     let bytes = unprefixed(value)?;
-    match keyframe_version(value)? {
-        KeyframeRecord::VERSION => {
-            let (_, rest): (u16, &[u8]) = postcard::take_from_bytes(bytes)
-                .map_err(|e| Error::Store(format!("a keyframe without a version: {e}")))?;
-            compact::descriptors(rest)
-        }
+    let (version, rest): (u16, &[u8]) = postcard::take_from_bytes(bytes)
+        .map_err(|e| Error::Store(format!("a keyframe without a version: {e}")))?;
+    match version {
+        KeyframeRecord::VERSION => compact::descriptors(rest),
         _ => {
             let kf = KeyframeRecord::decode(bytes)?;
             Ok(compact::Descriptors {

@@ -346,8 +346,6 @@ async fn record_change(
     Ok(())
 }
 
-/// Brings the database's schema up to this build's, in one transaction
-/// under [`MIGRATION_LOCK`]; refuses a newer one.
 /// Placed records rewritten in a transaction, each as `(id, record)`, in
 /// one statement (an anchoring's poses, the index codes).
 async fn put_placed(
@@ -379,6 +377,8 @@ fn placed_by_id(
     Ok(by_id)
 }
 
+/// Brings the database's schema up to this build's, in one transaction
+/// under [`MIGRATION_LOCK`]; refuses a newer one.
 async fn migrate(client: &mut deadpool_postgres::Object, described: &str) -> Result<()> {
     let tx = client.transaction().await.map_err(db_error)?;
     tx.execute("SELECT pg_advisory_xact_lock($1)", &[&MIGRATION_LOCK])
@@ -1145,8 +1145,7 @@ impl Store for PgStore {
                 let Some(mut p) = by_id.remove(id) else {
                     continue;
                 };
-                p.code = Some(code.clone());
-                p.ring = None;
+                p.keep_code(code.clone());
                 changed.push((*id, p));
             }
             put_placed(&tx, map, &changed).await?;

@@ -404,6 +404,15 @@ impl PlacedRecord {
         Pose::from_kitti(&self.odometry.unwrap_or(self.pose))
     }
 
+    /// Keeps the index's code in place of the RING it codes (the payload
+    /// keeps the exact one): what a new record is written with, and what
+    /// both stores' [`crate::store::Store::put_index_codes`] give an older
+    /// one.
+    pub fn keep_code(&mut self, code: IndexCode) {
+        self.code = Some(code);
+        self.ring = None;
+    }
+
     /// Moved to its anchored map-frame `pose`, the uploaded one kept as
     /// `odometry` (what both stores' `finish_anchor` write).
     pub fn anchor_at(&mut self, pose: [f64; 12]) {
@@ -425,21 +434,23 @@ impl KeyframeRecord {
     /// Its entry in the `placed` tree, with its stored bytes' digest: its
     /// index code in place of the RING it codes, when it has one.
     pub fn placed(&self, digest: Option<String>) -> PlacedRecord {
-        PlacedRecord {
+        let mut placed = PlacedRecord {
             id: self.id,
             session: self.session,
             pose: self.pose,
             time: self.time,
             descriptor: self.descriptor.clone(),
             global: self.global.clone(),
-            ring: match self.index_code {
-                Some(_) => None,
-                None => self.ring.clone(),
-            },
+            ring: None,
             digest,
             odometry: None,
-            code: self.index_code.clone(),
+            code: None,
+        };
+        match &self.index_code {
+            Some(code) => placed.keep_code(code.clone()),
+            None => placed.ring = self.ring.clone(),
         }
+        placed
     }
 
     /// The pose in the map frame.

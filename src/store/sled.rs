@@ -537,8 +537,7 @@ impl Store for SledStore {
                         let Some(v) = placed.get(key)? else { continue };
                         let mut p = PlacedRecord::decode(&v)
                             .map_err(ConflictableTransactionError::Abort)?;
-                        p.code = Some(code.clone());
-                        p.ring = None;
+                        p.keep_code(code.clone());
                         let enc = p.encode().map_err(ConflictableTransactionError::Abort)?;
                         placed.insert(&key, enc)?;
                     }
