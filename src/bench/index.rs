@@ -23,24 +23,12 @@ pub fn bench_scan_context(
 ) -> Result<()> {
     use crate::rng::Rng;
     let sc = ScanContext::new(ScanContextConfig::for_maps());
-    // synthetic keyframes: real descriptors, rolled to a random heading,
-    // with bins perturbed, so that keys spread like a large map's
+    // synthetic keyframes: real descriptors at a random heading, perturbed
+    // (`super::synth`), so that keys spread like a large map's
     let synth = |sc: &ScanContext, seeds: &[ScanContextDescriptor], rng: &mut Rng| {
         let base = &seeds[(rng.next_u64() % seeds.len() as u64) as usize];
-        let shift = (rng.next_u64() % 60) as usize;
-        let mut pts = Vec::new();
-        for s in 0..60 {
-            for r in 0..20 {
-                let v = base.desc[((s + shift) % 60) * 20 + r];
-                if v > 0.0 {
-                    let h = (v * rng.range(0.7, 1.3)).max(0.01);
-                    let range = (r as f32 + 0.5) * 4.0;
-                    let a = (s as f32 + 0.5) * std::f32::consts::TAU / 60.0;
-                    pts.push([range * a.cos(), range * a.sin(), h - 1.73]);
-                }
-            }
-        }
-        sc.describe(&PointCloud::from_points(pts), None)
+        let shift = (rng.next_u64() % sc.config.sectors as u64) as usize;
+        super::synth::scan_context_like(sc, base, (false, shift), rng)
     };
     let opts = QueryOptions {
         k: 5,
@@ -61,22 +49,12 @@ pub fn bench_ring(scans: &Path, sizes: &[usize], queries: usize, as_json: bool) 
     use crate::descriptor::{Ring, RingDescriptor, ring};
     use crate::rng::Rng;
     let r = Ring::default();
-    let angles = r.config.angles;
-    // synthetic keyframes: real spectra rolled to a random heading, each
-    // value perturbed, so that keys spread like a large map's; the image
-    // (what a verification costs) is the real one's
+    // synthetic keyframes: real spectra at a random heading, perturbed
+    // (`super::synth`), so that keys spread like a large map's
     let synth = |r: &Ring, seeds: &[RingDescriptor], rng: &mut Rng| {
         let base = &seeds[(rng.next_u64() % seeds.len() as u64) as usize];
-        let base_spectrum = r.spectrum_of(base);
-        let shift = (rng.next_u64() % angles as u64) as usize;
-        let spectrum = (0..base_spectrum.len())
-            .map(|k| {
-                let (f, a) = (k / angles, k % angles);
-                base_spectrum[f * angles + (a + shift) % angles] * rng.range(0.7, 1.3)
-                    + rng.range(-0.005, 0.005)
-            })
-            .collect();
-        r.from_parts(spectrum, base.bev.clone())
+        let shift = (rng.next_u64() % r.config.angles as u64) as usize;
+        super::synth::ring_like(r, base, (false, shift), rng)
     };
     let opts = QueryOptions {
         k: 5,

@@ -54,7 +54,7 @@ pub struct Latency {
     pub per_second: f64,
 }
 
-fn latency(ms: &mut [f64], wall_s: f64) -> Latency {
+pub(super) fn latency(ms: &mut [f64], wall_s: f64) -> Latency {
     let n = ms.len();
     ms.sort_by(f64::total_cmp);
     Latency {
@@ -227,7 +227,9 @@ fn server_env(c: &LoadConfig) -> Vec<(String, String)> {
     env
 }
 
-fn setup(c: &LoadConfig) -> Result<Setup> {
+/// The simulated map (every `stride`-th frame) and the query scans between
+/// its keyframes with their true poses, simulated into `work` unless there.
+pub(super) fn map_and_queries(c: &LoadConfig) -> Result<(Dataset, Vec<(Vec<u8>, Pose)>)> {
     std::fs::create_dir_all(&c.work).map_err(|e| Error::io(&c.work, e))?;
     let map_ds = simulated(
         c,
@@ -249,6 +251,11 @@ fn setup(c: &LoadConfig) -> Result<Setup> {
             Ok((std::fs::read(path).map_err(|e| Error::io(path, e))?, pose))
         })
         .collect::<Result<_>>()?;
+    Ok((map_ds, queries))
+}
+
+fn setup(c: &LoadConfig) -> Result<Setup> {
+    let (map_ds, queries) = map_and_queries(c)?;
     let store = tempfile_dir(&c.work)?;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -417,7 +424,7 @@ fn tempfile_dir(work: &Path) -> Result<PathBuf> {
 
 /// The index rebuild time (ms) the server measured at start, read off
 /// its `/metrics` over a bare HTTP/1.1 GET.
-fn rebuild_ms(rest: &str) -> Option<f64> {
+pub(super) fn rebuild_ms(rest: &str) -> Option<f64> {
     http_get(rest, "/metrics")?
         .1
         .lines()
@@ -434,7 +441,7 @@ fn http_get(rest: &str, path: &str) -> Option<(u16, String)> {
 }
 
 /// A request without a body: the status and the body as text.
-fn bare(rest: &str, method: &str, path: &str) -> Option<(u16, String)> {
+pub(super) fn bare(rest: &str, method: &str, path: &str) -> Option<(u16, String)> {
     let r =
         crate::server::http1::request(rest.parse().ok()?, method, path, Default::default()).ok()?;
     Some((r.status, String::from_utf8_lossy(&r.body).into_owned()))
@@ -459,7 +466,7 @@ fn probe_health(
     (ms, failed)
 }
 
-fn query_request(scan: &[u8], k: u32) -> pb::QueryRequest {
+pub(super) fn query_request(scan: &[u8], k: u32) -> pb::QueryRequest {
     pb::QueryRequest {
         map: "bench".into(),
         scan: Some(pb::Scan {
@@ -472,7 +479,7 @@ fn query_request(scan: &[u8], k: u32) -> pb::QueryRequest {
 }
 
 /// `clients` tasks, each sending `rounds` relocalizations back to back.
-async fn relocalize_load(
+pub(super) async fn relocalize_load(
     client: &Client,
     rest: &str,
     queries: &[(Vec<u8>, Pose)],

@@ -9,7 +9,9 @@ pub mod load;
 pub mod rebuild;
 pub mod recording;
 pub mod reloc;
+pub mod scale;
 pub mod scans;
+pub mod synth;
 pub mod uot;
 
 use std::path::PathBuf;
@@ -111,6 +113,34 @@ pub enum BenchCommand {
         /// Decode passes over every keyframe (the best is kept).
         #[arg(long, default_value_t = 5)]
         repeat: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// A map grown to each size (real simulated keyframes, the rest made
+    /// from them), served by a replica on sled or PostgreSQL: bytes a
+    /// keyframe on disk and in memory, start-up to ready, Query and
+    /// Relocalize p50/p99, and recall@1 of real queries.
+    Scale {
+        /// The sizes to grow the map to, in turn.
+        #[arg(long, value_delimiter = ',', default_value = "10000")]
+        keyframes: Vec<usize>,
+        /// A PostgreSQL URL: the map is kept there (its `bench` map is
+        /// dropped first), not in sled under WORK.
+        #[arg(long)]
+        store: Option<String>,
+        #[arg(long, default_value = "../shared/data/kitti/poses/00.txt")]
+        trajectory: PathBuf,
+        #[arg(long, default_value = "../shared/data/kitti/poses/Tr_00-02.txt")]
+        calib: PathBuf,
+        /// Every K-th frame is a real keyframe (KITTI 00 at 3: 1514).
+        #[arg(long, default_value_t = 3)]
+        stride: usize,
+        #[arg(long, default_value_t = 40)]
+        queries: usize,
+        #[arg(long, default_value_t = 5)]
+        k: u32,
+        #[arg(long, default_value = "placemap-bench")]
+        work: PathBuf,
         #[arg(long)]
         json: bool,
     },
@@ -296,6 +326,42 @@ pub fn run(which: BenchCommand) -> Result<()> {
                 println!("{}", serde_json::to_string_pretty(&r).unwrap_or_default());
             } else {
                 load::print(&r);
+            }
+            Ok(())
+        }
+        BenchCommand::Scale {
+            keyframes,
+            store,
+            trajectory,
+            calib,
+            stride,
+            queries,
+            k,
+            work,
+            json,
+        } => {
+            let config = scale::ScaleConfig {
+                load: load::LoadConfig {
+                    trajectory,
+                    calib: Some(calib),
+                    stride,
+                    queries,
+                    clients: vec![1],
+                    requests: 0,
+                    k,
+                    server_env: Vec::new(),
+                    work,
+                    store,
+                    replicas: 1,
+                },
+                keyframes,
+                k,
+            };
+            let r = scale::run(&config)?;
+            if json {
+                crate::report::print_json(&serde_json::json!(r));
+            } else {
+                scale::print(&r);
             }
             Ok(())
         }

@@ -82,7 +82,7 @@ pub fn bench_rebuild(n: usize, store: &Path, json_out: bool) -> Result<()> {
     Ok(())
 }
 
-fn walk_size(p: &Path) -> u64 {
+pub(super) fn walk_size(p: &Path) -> u64 {
     match std::fs::metadata(p) {
         Ok(m) if m.is_dir() => std::fs::read_dir(p)
             .map(|d| d.flatten().map(|e| walk_size(&e.path())).sum())

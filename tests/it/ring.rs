@@ -428,3 +428,68 @@ async fn a_ring_map_over_both_transports_relocalizes_a_reverse_revisit() {
     let maps = server.http("GET", "/v1/maps/sc", None, b"").json().unwrap();
     assert_eq!(maps["params"]["descriptor"]["kind"], "scan-context");
 }
+
+/// `bench scale`'s made keyframes (`placemap::bench::synth`): a real
+/// keyframe seen in a mirror. Its RING is nearer to the RING of the scan
+/// truly mirrored than to the real scan's, however perturbed; its
+/// keypoints stay points of its cloud (the compact encoding keeps them as
+/// indices), and it is stored in about the real one's bytes.
+#[test]
+fn a_made_keyframe_is_a_real_one_seen_in_a_mirror() {
+    use placemap::bench::synth::{keyframe_like, ring_like};
+    use placemap::descriptor::{ScanContext, ScanContextConfig};
+    use placemap::relocalize::{Relocalizer, RelocalizerConfig};
+    use placemap::store::KeyframeMeta;
+    let Some(data) = common::shared_data() else {
+        return;
+    };
+    let ds = Dataset::open(&data.join("kitti/00"), None).unwrap();
+    let ring = Ring::default();
+    let sc = ScanContext::new(ScanContextConfig::for_maps());
+    let reloc = Relocalizer::new(RelocalizerConfig::default());
+    for k in [0usize, 12] {
+        let cloud = ds.load(k).unwrap().cloud;
+        let pg = ground(&cloud);
+        let d = ring.describe(&cloud, Some(&pg));
+        let mirrored =
+            PointCloud::from_points(cloud.points.iter().map(|p| [p[0], -p[1], p[2]]).collect());
+        let dm = ring.describe(&mirrored, Some(&ground(&mirrored)));
+        let mut rng = placemap::rng::Rng::new(k as u64);
+        let made = ring_like(&ring, &d, (true, 0), &mut rng);
+        let (to_mirror, _) = ring.distance(&made, &dm);
+        let (to_real, _) = ring.distance(&made, &d);
+        assert!(
+            to_mirror < to_real,
+            "scan {k}: the made RING is {to_mirror:.4} from the mirrored scan's, {to_real:.4} from the real one's"
+        );
+        // the whole keyframe
+        let mut g = GroundProbability::new(reloc.config.ground.clone()).unwrap();
+        let prepared = reloc.prepare(&cloud, &mut g).unwrap();
+        let meta = |id| KeyframeMeta {
+            id,
+            map: 1,
+            session: 1,
+            pose: Pose::identity(),
+            time: 0.0,
+        };
+        let base = prepared.to_keyframe(meta(1), (Default::default(), Some(d.clone())), Vec::new());
+        let kf = keyframe_like(&base, meta(2), (&ring, &sc), &mut rng);
+        assert_eq!(kf.keypoints.len(), base.keypoints.len());
+        let cloud_points: std::collections::HashSet<[u32; 3]> =
+            kf.cloud.iter().map(|p| p.map(f32::to_bits)).collect();
+        assert!(
+            kf.keypoints
+                .iter()
+                .all(|p| cloud_points.contains(&p.map(f32::to_bits))),
+            "scan {k}: a made keypoint is not a point of its cloud"
+        );
+        let (a, b) = (
+            placemap::store::keyframe_value(&base).unwrap().len() as f64,
+            placemap::store::keyframe_value(&kf).unwrap().len() as f64,
+        );
+        assert!(
+            (0.8..1.25).contains(&(b / a)),
+            "scan {k}: made {b} bytes, real {a}"
+        );
+    }
+}
