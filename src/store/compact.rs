@@ -1,6 +1,7 @@
 //! The compact keyframe encoding (record version 4, from schema 7): a
-//! real HDL-64 keyframe in 86 KiB on disk where version 3 took 486
-//! (`placemap bench encoding`).
+//! simulated HDL-64 keyframe in 60 KiB on disk where version 3 took 477
+//! (`placemap bench encoding`; a real KITTI one in 69 KiB, where it took
+//! 486).
 //!
 //! Version 3 was `postcard(KeyframeRecord)`: every feature, coordinate,
 //! normal and P_G an f32, so a keyframe of 1024 keypoints and some 10 000
@@ -11,10 +12,13 @@
 //!
 //! - **features**: each row on a grid of its own, [`FEATURE_LEVELS`] steps
 //!   either side of zero up to the row's largest magnitude, its scale an
-//!   f16. The rows are centred and unit-normalised, so a step is a few
-//!   hundredths of a unit, and the cost `1 − cos` moves by less than what
-//!   separates a match from the next candidate (28 KB for 1024 × 58;
-//!   one affine byte grid per keyframe took 35, per-row bytes 36).
+//!   f16. The rows are centred and unit-normalised, and the cost
+//!   `1 − cos` over 58 values moves by less than what separates a match
+//!   from the next candidate: at 3 steps (7 levels, 14 KB for 1024 × 58
+//!   on simulated keyframes) registration through the store kept every
+//!   pair and its errors within 0.001° and 0.5 mm of the 15 steps first
+//!   kept (24 KB); one affine byte grid per keyframe took 35, per-row
+//!   bytes 36.
 //! - **the ICP cloud**: [`POINT_STEP`] integers, sorted along a Z-order
 //!   curve of 0.5 m cells, each point stored as its difference from the
 //!   one before, zigzag varints: neighbours on the curve are neighbours
@@ -22,21 +26,27 @@
 //!   coordinate is always two (30 KB for 9 700 points; 5 mm steps took
 //!   35, planar 16-bit integers 5.4 bytes a point). ICP matches against a k-d tree, so the
 //!   order of its target is free.
-//! - **normals**: octahedral, a byte each of two coordinates (within about
-//!   1°; point-to-plane ICP weighs residuals by them), in the cloud's
-//!   order, each as its difference from the one before (16 KB; the codes
-//!   themselves took 18).
+//! - **normals**: octahedral, 128 levels in a byte for each of two
+//!   coordinates (within 1.9°; point-to-plane ICP weighs residuals by
+//!   them), in the cloud's order, each as its difference from the one
+//!   before (10 KB for 7 000 points; 256 levels took 12, the codes
+//!   themselves 14).
 //! - **keypoints**: they are cloud points (farthest-point samples of the
 //!   same voxels), so each is its index in the sorted cloud; a keypoint
 //!   that is not one (a record made elsewhere) sends the whole set as
 //!   points of their own.
 //! - **P_G**: a byte (NFC's weight is `1 − P_G`: steps of 0.004).
-//! - **the descriptors** as they were, f32: the index is built from them,
-//!   so place recognition reads exactly what it read before. zstd'd apart
-//!   from the bulk, so that they can be read alone.
+//! - **the descriptors**, zstd'd apart from the bulk so that they can be
+//!   read alone: RING's spectra at f16's precision (5.6 KB; f32, 7.6), what a
+//!   query re-ranks its best candidates by (the index holds its own
+//!   code); Scan Context and learned descriptors as they were, f32.
 //!
 //! Decoding gives back the same [`KeyframeRecord`], its values on those
-//! grids: everything after the store sees f32 as before.
+//! grids: everything after the store sees f32 as before. The coarser
+//! features, normals and spectra changed no decoding (a feature's step is
+//! its row's stored scale, a normal's code any byte, a spectrum an f32),
+//! so records written with the finer grids first kept decode as they
+//! were, beside the new ones, under the same version.
 
 use half::f16;
 use serde::{Deserialize, Serialize};
@@ -49,10 +59,11 @@ use crate::error::{Error, Result};
 /// at a fifth of the encode time.
 const LEVEL: i32 = 3;
 
-/// Steps either side of zero a feature takes (5 bits; what it costs the
-/// registration is measured on the benchmarks page, "A city on one
-/// replica").
-pub const FEATURE_LEVELS: f32 = 15.0;
+/// Steps either side of zero a feature takes (7 levels, 3 bits; 15 in the
+/// first compact records, which decode by their own scales all the same;
+/// what it costs the registration is measured on the benchmarks page, "A
+/// city on one replica").
+pub const FEATURE_LEVELS: f32 = 3.0;
 
 /// The grid of the cloud and the keypoints (m): 1 cm, a fiftieth of the
 /// 0.5 m voxels whose centroids they are (a real pair relocalized against
@@ -302,7 +313,10 @@ pub fn octahedral(n: [f32; 3]) -> [u8; 2] {
     if n[2] < 0.0 {
         (u, v) = ((1.0 - v.abs()).copysign(u), (1.0 - u.abs()).copysign(v));
     }
-    let byte = |c: f32| ((c * 0.5 + 0.5) * 255.0).round().clamp(0.0, 255.0) as u8;
+    // 128 levels a coordinate, written as the even bytes (2q / 255 is
+    // q / 127.5: decoding needs no change, and older codes, every byte,
+    // still decode): the deltas then take half the alphabet
+    let byte = |c: f32| (2.0 * ((c * 0.5 + 0.5) * 127.5).round()).clamp(0.0, 255.0) as u8;
     [byte(u), byte(v)]
 }
 
@@ -372,12 +386,25 @@ fn keypoints_in_cloud(
     Some(out)
 }
 
+/// `v` rounded to f16's precision, kept an f32: its 13 low mantissa bits
+/// zero, which zstd then all but drops. RING's exact spectra are what a
+/// query re-ranks its best 20 by (the index ranks by its own code), and a
+/// relative 5e-4 moves their correlations by under 1e-3; read as f32, so
+/// records written before decode as they did.
+fn half_precision(v: f32) -> f32 {
+    f16::from_f32(v).to_f32()
+}
+
 /// A keyframe in the compact encoding, after its version.
 pub fn encode(kf: &KeyframeRecord) -> Result<Vec<u8>> {
     let descriptors = Descriptors {
         descriptor: kf.descriptor.clone(),
         global: kf.global.clone(),
-        ring: kf.ring.clone(),
+        ring: kf.ring.as_ref().map(|r| RingDescriptor {
+            angular: r.angular.iter().copied().map(half_precision).collect(),
+            key: r.key.iter().copied().map(half_precision).collect(),
+            bev: r.bev.clone(),
+        }),
     };
     let (order, grid_points) = stored_order(&kf.cloud);
     let normal = |i: usize| kf.normals.get(i).copied().unwrap_or([0.0; 3]);
@@ -509,7 +536,7 @@ mod tests {
     use crate::rng::Rng;
 
     #[test]
-    fn normals_come_back_within_a_degree() {
+    fn normals_come_back_within_two_degrees() {
         let mut rng = Rng::new(4);
         let mut worst = 1f32;
         for _ in 0..20_000 {
@@ -526,8 +553,8 @@ mod tests {
             let w = from_octahedral(octahedral(u));
             worst = worst.min(u[0] * w[0] + u[1] * w[1] + u[2] * w[2]);
         }
-        // cos 1.2°
-        assert!(worst > 0.99978, "worst cosine {worst}");
+        // cos 1.9° (128 levels a coordinate; at 256 the worst was 1.2°)
+        assert!(worst > 0.99945, "worst cosine {worst}");
         for axis in [[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]] {
             let w = from_octahedral(octahedral(axis));
             let dot: f32 = axis.iter().zip(w).map(|(a, b)| a * b).sum();
@@ -608,7 +635,7 @@ mod tests {
                 );
             }
             let dot: f32 = n.iter().zip(m).map(|(a, b)| a * b).sum();
-            assert!(dot > 0.9997);
+            assert!(dot > 0.99945);
         }
         // keypoints keep their order, each on the grid of its original,
         // and stay cloud points
@@ -639,7 +666,27 @@ mod tests {
         for schema in [crate::store::COMPACT_SCHEMA, 6] {
             let value = crate::store::keyframe_value_at(&kf, schema).unwrap();
             let d = crate::store::decode_descriptors(&value).unwrap();
-            assert_eq!(d.ring, kf.ring, "schema {schema}");
+            // the whole keyframe decoded holds the same RING: f16's
+            // precision in the compact one (within 5e-4 of each value's
+            // size), the f32 itself in the old
+            let whole = crate::store::decode_keyframe(&value).unwrap();
+            assert_eq!(d.ring, whole.ring, "schema {schema}");
+            let (a, b) = (d.ring.as_ref().unwrap(), kf.ring.as_ref().unwrap());
+            assert_eq!(a.bev, b.bev);
+            for (x, y) in a
+                .angular
+                .iter()
+                .chain(&a.key)
+                .zip(b.angular.iter().chain(&b.key))
+            {
+                assert!(
+                    (x - y).abs() <= y.abs() / 1024.0 + 1e-7,
+                    "schema {schema}: {x} for {y}"
+                );
+            }
+            if schema < crate::store::COMPACT_SCHEMA {
+                assert_eq!(d.ring, kf.ring);
+            }
             assert_eq!(
                 (d.descriptor, d.global),
                 (kf.descriptor.clone(), kf.global.clone())
