@@ -29,8 +29,8 @@
 //! - **normals**: octahedral, 128 levels in a byte for each of two
 //!   coordinates (within 1.9°; point-to-plane ICP weighs residuals by
 //!   them), in the cloud's order, each as its difference from the one
-//!   before (10 KB for 7 000 points; 256 levels took 12, the codes
-//!   themselves 14).
+//!   before (13 KB for 9 700 real points, 10 KB for 9 300 simulated;
+//!   256 levels took 16 and 12; the real codes themselves, 18).
 //! - **keypoints**: they are cloud points (farthest-point samples of the
 //!   same voxels), so each is its index in the sorted cloud; a keypoint
 //!   that is not one (a record made elsewhere) sends the whole set as
