@@ -254,6 +254,37 @@ pub(super) fn map_and_queries(c: &LoadConfig) -> Result<(Dataset, Vec<(Vec<u8>, 
     Ok((map_ds, queries))
 }
 
+/// Uploads the simulated map as map `bench` through `grpc`'s ingest, as a
+/// mapping job would (`placemap ingest`'s own upload).
+pub(super) fn upload_map(
+    rt: &tokio::runtime::Runtime,
+    grpc: &str,
+    map: &Dataset,
+) -> Result<crate::client::IngestReport> {
+    let ingest = rt.block_on(upload_dataset(IngestArgs {
+        source: crate::client::IngestSource::Dataset {
+            path: map.dir.clone(),
+            seq: None,
+            stride: 1,
+            every: None,
+            poses: None,
+        },
+        map: "bench",
+        sensor: "hdl64",
+        descriptor: None,
+        remote: &Remote::new(grpc.to_string()),
+        frame: crate::store::Frame::Map,
+        wait: false,
+        progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+        json: false,
+    }))?;
+    eprintln!(
+        "ingested {} keyframes at {:.1}/s",
+        ingest.keyframes, ingest.keyframes_per_second
+    );
+    Ok(ingest)
+}
+
 fn setup(c: &LoadConfig) -> Result<Setup> {
     let (map_ds, queries) = map_and_queries(c)?;
     let store = tempfile_dir(&c.work)?;
@@ -279,27 +310,7 @@ fn setup(c: &LoadConfig) -> Result<Setup> {
             )));
         }
     }
-    let ingest = rt.block_on(upload_dataset(IngestArgs {
-        source: crate::client::IngestSource::Dataset {
-            path: map_ds.dir.clone(),
-            seq: None,
-            stride: 1,
-            every: None,
-            poses: None,
-        },
-        map: "bench",
-        sensor: "hdl64",
-        descriptor: None,
-        remote: &Remote::new(server.grpc.clone()),
-        frame: crate::store::Frame::Map,
-        wait: false,
-        progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
-        json: false,
-    }))?;
-    eprintln!(
-        "ingested {} keyframes at {:.1}/s",
-        ingest.keyframes, ingest.keyframes_per_second
-    );
+    let ingest = upload_map(&rt, &server.grpc, &map_ds)?;
     let mut others = Vec::new();
     let mut catch_up_s = Vec::new();
     for i in 1..c.replicas.max(1) {

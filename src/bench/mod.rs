@@ -21,19 +21,27 @@ use clap::Subcommand;
 use crate::error::{Error, Result};
 use crate::sim::SensorPreset;
 
+/// The drive a benchmark's map is simulated along (`bench serve`, `load`
+/// and `scale`).
+#[derive(Debug, clap::Args)]
+pub struct Drive {
+    #[arg(long, default_value = "../shared/data/kitti/poses/00.txt")]
+    pub trajectory: PathBuf,
+    #[arg(long, default_value = "../shared/data/kitti/poses/Tr_00-02.txt")]
+    pub calib: PathBuf,
+    /// Every K-th frame is a keyframe (KITTI 00 at 3: 1514).
+    #[arg(long, default_value_t = 3)]
+    pub stride: usize,
+}
+
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
     /// The server end to end over loopback: a simulated map streamed in
     /// (keyframes/s), Query p50/p99, and Relocalize under concurrent
     /// clients (p50/p99, req/s, batch sizes, success against the truth).
     Serve {
-        #[arg(long, default_value = "../shared/data/kitti/poses/00.txt")]
-        trajectory: PathBuf,
-        #[arg(long, default_value = "../shared/data/kitti/poses/Tr_00-02.txt")]
-        calib: PathBuf,
-        /// Every K-th frame is a keyframe (KITTI 00 at 3: about 1500).
-        #[arg(long, default_value_t = 3)]
-        stride: usize,
+        #[command(flatten)]
+        drive: Drive,
         #[arg(long, default_value_t = 40)]
         queries: usize,
         /// Concurrent clients, in turn.
@@ -62,12 +70,8 @@ pub enum BenchCommand {
         clients: usize,
         #[arg(long, default_value_t = 60.0)]
         seconds: f64,
-        #[arg(long, default_value = "../shared/data/kitti/poses/00.txt")]
-        trajectory: PathBuf,
-        #[arg(long, default_value = "../shared/data/kitti/poses/Tr_00-02.txt")]
-        calib: PathBuf,
-        #[arg(long, default_value_t = 3)]
-        stride: usize,
+        #[command(flatten)]
+        drive: Drive,
         #[arg(long, default_value = "placemap-bench")]
         work: PathBuf,
         /// A PostgreSQL URL: the servers keep the map there (its `bench`
@@ -128,13 +132,8 @@ pub enum BenchCommand {
         /// dropped first), not in sled under WORK.
         #[arg(long)]
         store: Option<String>,
-        #[arg(long, default_value = "../shared/data/kitti/poses/00.txt")]
-        trajectory: PathBuf,
-        #[arg(long, default_value = "../shared/data/kitti/poses/Tr_00-02.txt")]
-        calib: PathBuf,
-        /// Every K-th frame is a real keyframe (KITTI 00 at 3: 1514).
-        #[arg(long, default_value_t = 3)]
-        stride: usize,
+        #[command(flatten)]
+        drive: Drive,
         #[arg(long, default_value_t = 40)]
         queries: usize,
         #[arg(long, default_value_t = 5)]
@@ -295,9 +294,7 @@ pub(crate) fn parse_range(s: &str) -> std::result::Result<(usize, Option<usize>)
 pub fn run(which: BenchCommand) -> Result<()> {
     match which {
         BenchCommand::Serve {
-            trajectory,
-            calib,
-            stride,
+            drive,
             queries,
             clients,
             requests,
@@ -307,9 +304,9 @@ pub fn run(which: BenchCommand) -> Result<()> {
             json,
         } => {
             let config = load::LoadConfig {
-                trajectory,
-                calib: Some(calib),
-                stride,
+                trajectory: drive.trajectory,
+                calib: Some(drive.calib),
+                stride: drive.stride,
                 queries,
                 clients,
                 requests,
@@ -332,9 +329,7 @@ pub fn run(which: BenchCommand) -> Result<()> {
         BenchCommand::Scale {
             keyframes,
             store,
-            trajectory,
-            calib,
-            stride,
+            drive,
             queries,
             k,
             work,
@@ -342,9 +337,9 @@ pub fn run(which: BenchCommand) -> Result<()> {
         } => {
             let config = scale::ScaleConfig {
                 load: load::LoadConfig {
-                    trajectory,
-                    calib: Some(calib),
-                    stride,
+                    trajectory: drive.trajectory,
+                    calib: Some(drive.calib),
+                    stride: drive.stride,
                     queries,
                     clients: vec![1],
                     requests: 0,
@@ -387,18 +382,16 @@ pub fn run(which: BenchCommand) -> Result<()> {
         BenchCommand::Load {
             clients,
             seconds,
-            trajectory,
-            calib,
-            stride,
+            drive,
             work,
             store,
             replicas,
             json,
         } => {
             let config = load::LoadConfig {
-                trajectory,
-                calib: Some(calib),
-                stride,
+                trajectory: drive.trajectory,
+                calib: Some(drive.calib),
+                stride: drive.stride,
                 queries: 40,
                 clients: vec![clients],
                 requests: 0,

@@ -28,7 +28,7 @@ use std::time::{Duration, Instant};
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::client::{IngestArgs, Remote, connect, error_of, upload_dataset};
+use crate::client::{Remote, connect, error_of};
 use crate::descriptor::{Ring, ScanContext, ScanContextConfig};
 use crate::error::{Error, Result};
 use crate::pose::Pose;
@@ -183,28 +183,7 @@ pub fn run(c: &ScaleConfig) -> Result<ScaleReport> {
     // the real map, through the server
     let real = {
         let s = load::spawn(&exe, &place.data, &place.env())?;
-        let r = rt.block_on(upload_dataset(IngestArgs {
-            source: crate::client::IngestSource::Dataset {
-                path: map_ds.dir.clone(),
-                seq: None,
-                stride: 1,
-                every: None,
-                poses: None,
-            },
-            map: MAP,
-            sensor: "hdl64",
-            descriptor: None,
-            remote: &Remote::new(s.grpc.clone()),
-            frame: Frame::Map,
-            wait: false,
-            progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
-            json: false,
-        }))?;
-        eprintln!(
-            "the real map: {} keyframes ingested at {:.1}/s",
-            r.keyframes, r.keyframes_per_second
-        );
-        r.keyframes
+        load::upload_map(&rt, &s.grpc, &map_ds)?.keyframes
     };
     let mut sizes = vec![real];
     sizes.extend(c.keyframes.iter().copied().filter(|&n| n > real));
