@@ -39,6 +39,7 @@ use std::collections::HashMap;
 use std::num::NonZero;
 
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use rayon::prelude::*;
 
 use crate::descriptor::{CoarsePose, DescriptorMetric};
 use crate::error::{Error, Result};
@@ -438,23 +439,32 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
             self.query(query, wide)
         };
         // each exact descriptor read once: for the re-rank (a lossy code)
-        // and for the coarse pose
+        // and for the coarse pose. The reads go one after another (a rayon
+        // worker blocked on the store would stall the relocalizations'
+        // batches that share the pool); the correlations run on every
+        // core: the 5 verifications (two 160 × 160 phase correlations
+        // each) were most of a query's p99 at 1M keyframes, one after
+        // another (`bench ring`)
         let lossy = self.descriptor.rescored() > 0;
         if !lossy {
             found.truncate(k.max(verify));
         }
-        let mut exact = Vec::with_capacity(found.len());
-        for mut c in found {
-            let d = self.exact(c.id, fetch)?;
-            if lossy {
-                (c.distance, c.yaw) = self.descriptor.distance(query, &d);
-            }
-            exact.push((c, d));
-        }
+        let mut exact = found
+            .into_iter()
+            .map(|c| Ok((self.exact(c.id, fetch)?, c)))
+            .collect::<Result<Vec<_>>>()?
+            .into_par_iter()
+            .map(|(d, mut c)| {
+                if lossy {
+                    (c.distance, c.yaw) = self.descriptor.distance(query, &d);
+                }
+                (c, d)
+            })
+            .collect::<Vec<_>>();
         exact.sort_by(|a, b| Neighbour::nearest_first(&a.0, &b.0));
         exact.truncate(k.max(verify));
         let mut found: Vec<Neighbour> = exact
-            .into_iter()
+            .into_par_iter()
             .map(|(mut c, d)| {
                 self.coarse_pose(query, &mut c, &d);
                 c.distance = self
