@@ -227,9 +227,12 @@ fn server_env(c: &LoadConfig) -> Vec<(String, String)> {
     env
 }
 
+/// Query scans' bytes with their true poses.
+pub(super) type Queries = Vec<(Vec<u8>, Pose)>;
+
 /// The simulated map (every `stride`-th frame) and the query scans between
 /// its keyframes with their true poses, simulated into `work` unless there.
-pub(super) fn map_and_queries(c: &LoadConfig) -> Result<(Dataset, Vec<(Vec<u8>, Pose)>)> {
+pub(super) fn map_and_queries(c: &LoadConfig) -> Result<(Dataset, Queries)> {
     std::fs::create_dir_all(&c.work).map_err(|e| Error::io(&c.work, e))?;
     let map_ds = simulated(
         c,
