@@ -1,5 +1,5 @@
 //! Schema 7: every keyframe payload re-encoded compactly (record version
-//! 4, `src/store/compact.rs`: 86 KiB a real HDL-64 keyframe where version
+//! 4, `src/store/compact.rs`: 69 KiB a real HDL-64 keyframe where version
 //! 3 took 486), and
 //! each placed record's digest moved to the new bytes.
 //!

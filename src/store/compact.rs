@@ -302,8 +302,8 @@ impl Rows {
 
 /// A unit normal in two bytes: projected onto the octahedron |x|+|y|+|z|
 /// = 1, its lower half folded over the upper, the two coordinates left in
-/// [−1, 1] a byte each. Unlike two angles it spends its 65 536 codes
-/// evenly over the sphere.
+/// [−1, 1] a byte each, at 128 levels. Unlike two angles it spends its
+/// codes evenly over the sphere.
 pub fn octahedral(n: [f32; 3]) -> [u8; 2] {
     let l1 = n[0].abs() + n[1].abs() + n[2].abs();
     if !(l1 > 0.0 && l1.is_finite()) {
@@ -474,8 +474,8 @@ pub fn breakdown(kf: &KeyframeRecord) -> Result<Vec<(&'static str, usize)>> {
 }
 
 /// The global descriptors from [`encode`]'s bytes, the bulk left
-/// compressed: on the real KITTI keyframes of `bench encoding`, 7.7 KB
-/// of zstd of a keyframe's 86 KiB.
+/// compressed: on the real KITTI keyframes of `bench encoding`, 5.7 KB
+/// of zstd of a keyframe's 69 KiB.
 pub fn descriptors(bytes: &[u8]) -> Result<Descriptors> {
     let c: Compact = postcard::from_bytes(bytes).map_err(|e| bad("record", e))?;
     unzstd(&c.descriptors, "descriptors")

@@ -104,6 +104,7 @@ conformance!(
 /// RING (the payload keeps that); records written before codes get theirs
 /// when a server first indexes them, and answer as before.
 fn placed_records_keep_index_codes_and_older_ones_are_given_theirs(b: &Backend) {
+    use placemap::descriptor::code::RingCode;
     let (map, new) = {
         let svc = b.service();
         svc.create_map("codes", "hdl64").unwrap();
@@ -120,7 +121,10 @@ fn placed_records_keep_index_codes_and_older_ones_are_given_theirs(b: &Backend) 
         (svc.setup("codes").unwrap().map_id(), new)
     };
     // the same keyframes as an older build stored them: the placed record
-    // with its RING and no code
+    // with its RING and no code. The RING is the payload's, at f16's
+    // precision (an older build's placed record kept the f32 it was made
+    // from, so there the codes come out byte-equal)
+    let mut held = std::collections::HashMap::new();
     let (old, digests) = {
         let store = b.store();
         let older = store.create_session(map, "old", Frame::Map).unwrap().id;
@@ -143,6 +147,9 @@ fn placed_records_keep_index_codes_and_older_ones_are_given_theirs(b: &Backend) 
                 "{}",
                 p.id
             );
+            if let Some(ring) = p.ring {
+                held.insert(p.id, ring);
+            }
             digests.push((p.id, p.digest));
         }
         (old, digests)
@@ -166,13 +173,22 @@ fn placed_records_keep_index_codes_and_older_ones_are_given_theirs(b: &Backend) 
     let placed: std::collections::HashMap<u64, _> = (store.placed(map).unwrap().into_iter())
         .map(|p| (p.id, p))
         .collect();
+    let ring = placemap::descriptor::Ring::default();
     for (n, o) in new.iter().zip(&old) {
-        let (n, o) = (&placed[n], &placed[o]);
+        let (n, o, held) = (&placed[n], &placed[o], &held[o]);
         assert!(o.ring.is_none() && o.code.is_some());
+        let (oc, nc) = (o.code.as_ref().unwrap(), n.code.as_ref().unwrap());
+        let made = RingCode::of(&ring, held);
         assert_eq!(
-            o.code, n.code,
-            "the code made at start-up is the one made at ingest"
+            (&oc.key, oc.bytes.as_slice()),
+            (&held.key, made.bytes()),
+            "the code made at start-up is the code of the RING the record held"
         );
+        // the one made at ingest coded the same RING before its rounding
+        let at_ingest = RingCode::from_bytes(&ring, &nc.bytes).unwrap();
+        let (d, _) = at_ingest.distance(&ring, held);
+        assert!(d < 1e-3, "the ingest code is {d} from the RING held");
+        assert_eq!(nc.bytes.len(), oc.bytes.len());
     }
     let now: Vec<_> = digests
         .iter()

@@ -317,11 +317,12 @@ fn a_stored_keyframe_relocalizes_as_the_scan_it_came_from() {
     let (direct, _) = reloc.relocalize(&qa, &[&tb]).unwrap();
     let (stored, _) = reloc.relocalize(&qa, &[&back]).unwrap();
     // the same answer, within what the compact encoding's grids move it
-    // (1 cm points, 5-bit features, octahedral normals)
+    // (1 cm points, features at 7 levels, octahedral normals)
     let (dr, dt) = common::pose_error(&stored[0].pose.to_kitti(), &direct[0].pose);
     let dc = (direct[0].confidence - stored[0].confidence).abs();
     eprintln!("stored against direct: {dt:.4} m, {dr:.4}°, confidence {dc:.4}");
-    // (measured: 0.4 mm, 0.0006°, 0.0001)
+    // (measured: 0.7 mm, 0.0009°, 0.0001; 0.4 mm and 0.0006° with the
+    // first grids, 5-bit features and 256-level normals)
     assert!(dt < 0.01 && dr < 0.05, "{dt} m, {dr}°");
     assert!(dc < 0.01, "confidence moved {dc}");
     assert!(stored[0].confidence > 0.5);
