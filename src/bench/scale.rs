@@ -130,7 +130,8 @@ impl Place<'_> {
             .unwrap_or_default()
     }
 
-    /// The store's size in bytes.
+    /// The store's size in bytes (PostgreSQL's read over plain TCP: a
+    /// benchmark's database is a local one).
     fn bytes(&self, rt: &tokio::runtime::Runtime) -> Result<u64> {
         let Some(url) = self.url else {
             return Ok(super::rebuild::walk_size(&self.data));
