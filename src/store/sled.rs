@@ -38,6 +38,10 @@ const SCHEMA_KEY: &[u8] = b"schema_version";
 /// reading a few candidates a request fills and keeps.
 pub const DEFAULT_CACHE: u64 = 256 << 20;
 
+/// How long an open waits for a lock this process's closing store may
+/// still hold (see [`SledStore::open_with`]).
+const LOCK_WAIT: std::time::Duration = std::time::Duration::from_secs(2);
+
 /// The open store.
 pub struct SledStore {
     path: PathBuf,
@@ -139,17 +143,36 @@ impl SledStore {
     }
 
     fn open_with(path: &Path, version: u32, cache_bytes: u64) -> Result<SledStore> {
-        let db = sled::Config::new()
-            .path(path)
-            .cache_capacity(cache_bytes)
-            .open()
-            .map_err(|e| match Error::from(e) {
-                Error::StorageFull(why) => Error::StorageFull(format!(
-                    "opening {}: {why}; sled writes as it opens: free some space or grow the disk",
-                    path.display()
-                )),
-                e => Error::Store(format!("{}: {e}", path.display())),
-            })?;
+        let open = || {
+            sled::Config::new()
+                .path(path)
+                .cache_capacity(cache_bytes)
+                .open()
+        };
+        // sled lets go of its file lock when its last thread lets go of
+        // the page cache, a moment after the `Db` is dropped: a store
+        // reopened at once in the same process (a test, once in CI) found
+        // it still held. Another process's lock is still refused, after
+        // `LOCK_WAIT`.
+        let started = std::time::Instant::now();
+        let db = loop {
+            match open() {
+                Err(sled::Error::Io(e))
+                    if e.to_string().contains("could not acquire lock")
+                        && started.elapsed() < LOCK_WAIT =>
+                {
+                    std::thread::sleep(std::time::Duration::from_millis(20))
+                }
+                r => break r,
+            }
+        };
+        let db = db.map_err(|e| match Error::from(e) {
+            Error::StorageFull(why) => Error::StorageFull(format!(
+                "opening {}: {why}; sled writes as it opens: free some space or grow the disk",
+                path.display()
+            )),
+            e => Error::Store(format!("{}: {e}", path.display())),
+        })?;
         let meta = db.open_tree("meta")?;
         let found = meta
             .get(SCHEMA_KEY)?
