@@ -350,7 +350,6 @@ pub fn run(which: BenchCommand) -> Result<()> {
                     replicas: 1,
                 },
                 keyframes,
-                k,
             };
             let r = scale::run(&config)?;
             if json {

@@ -53,12 +53,11 @@ const TILE_M: f64 = 4_000.0;
 const TILES_A_ROW: usize = 25;
 
 pub struct ScaleConfig {
-    /// The drive, queries and store (`store`: a PostgreSQL URL, else sled
-    /// under `work`); the other fields of the load are not used.
+    /// The drive, queries, k and store (`store`: a PostgreSQL URL, else
+    /// sled under `work`); the other fields of the load are not used.
     pub load: LoadConfig,
     /// The sizes to grow to, in turn.
     pub keyframes: Vec<usize>,
-    pub k: u32,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -203,11 +202,13 @@ pub fn run(c: &ScaleConfig) -> Result<ScaleReport> {
             );
             have = n;
         }
-        let mut row = measure(&exe, &place, &rt, &queries, (n, real), c.k)?;
-        row.disk_bytes_per_keyframe =
-            row.store_bytes.saturating_sub(empty_bytes) as f64 / n.max(1) as f64;
-        row.resident_bytes_per_keyframe =
-            (row.rss_mib - empty_rss).max(0.0) * (1 << 20) as f64 / n.max(1) as f64;
+        let row = measure(
+            &exe,
+            &place,
+            (&rt, &queries, c.load.k),
+            (n, real),
+            (empty_bytes, empty_rss),
+        )?;
         eprintln!(
             "{n} keyframes: ready in {:.1} s, {:.1} MiB, recall@1 {:.3}",
             row.ready_s, row.rss_mib, row.recall_at_1
@@ -302,14 +303,14 @@ fn grow(place: &Place, bases: &mut Vec<KeyframeRecord>, from: usize, to: usize) 
     store.flush()
 }
 
-/// A replica started on the store, measured, then stopped.
+/// A replica started on the store, measured against the empty store's
+/// bytes and an empty replica's RSS, then stopped.
 fn measure(
     exe: &Path,
     place: &Place,
-    rt: &tokio::runtime::Runtime,
-    queries: &[(Vec<u8>, Pose)],
+    (rt, queries, k): (&tokio::runtime::Runtime, &[(Vec<u8>, Pose)], u32),
     (n, real): (usize, usize),
-    k: u32,
+    (empty_bytes, empty_rss): (u64, f64),
 ) -> Result<ScaleRow> {
     let store_bytes = place.bytes(rt)?;
     let t = Instant::now();
@@ -364,10 +365,11 @@ fn measure(
     Ok(ScaleRow {
         keyframes: n,
         made: n - real,
-        disk_bytes_per_keyframe: 0.0,
+        disk_bytes_per_keyframe: store_bytes.saturating_sub(empty_bytes) as f64 / n.max(1) as f64,
         store_bytes,
         rss_mib: rss,
-        resident_bytes_per_keyframe: 0.0,
+        resident_bytes_per_keyframe: (rss - empty_rss).max(0.0) * (1 << 20) as f64
+            / n.max(1) as f64,
         ready_s,
         rebuild_ms,
         query,
