@@ -22,10 +22,10 @@ pub fn bench_relocalize(
 ) -> Result<()> {
     let cfg = RelocalizerConfig {
         keypoints,
+        engine: crate::uot::Engine::named(engine)?,
         ..Default::default()
     };
-    let mut reloc = Relocalizer::new(cfg.clone());
-    reloc.engine = crate::uot::Engine::named(engine)?;
+    let reloc = Relocalizer::new(cfg.clone());
     let read = |stem: &str| read_cloud(&scans.join(format!("{stem}.bin")));
     let mut g = GroundProbability::new(cfg.ground.clone())?;
     // the map's side, done once: what a keyframe stores
@@ -71,7 +71,7 @@ pub fn bench_relocalize(
     let cand_name = &candidates[best.candidate];
     if as_json {
         print_json(&json!({
-            "query": query, "candidates": candidates, "keypoints": keypoints, "engine": engine,
+            "query": query, "candidates": candidates, "keypoints": keypoints, "engine": engine, "runs": cfg.engine.describe(),
             "threads": rayon::current_num_threads(), "repeat": rows.len(),
             "stages": stats.iter().map(|(n, min, p50, p90)| json!({"stage": n, "min_ms": min, "p50_ms": p50, "p90_ms": p90})).collect::<Vec<_>>(),
             "best": {"candidate": cand_name, "confidence": best.confidence, "transform": best.pose.to_kitti()},
@@ -79,8 +79,9 @@ pub fn bench_relocalize(
         return Ok(());
     }
     println!(
-        "relocalize {query} against {} candidates, N = {keypoints}, engine {engine}, {} threads, {} runs",
+        "relocalize {query} against {} candidates, N = {keypoints}, engine {engine} ({}), {} threads, {} runs",
         candidates.len(),
+        cfg.engine.describe(),
         rayon::current_num_threads(),
         rows.len()
     );

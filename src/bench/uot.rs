@@ -123,11 +123,20 @@ pub fn bench_uot(
             }
         }
     }
+    let runs: Vec<_> = engines
+        .iter()
+        .map(|(name, e)| json!({"engine": name, "runs": e.describe()}))
+        .collect();
     if as_json {
-        print_json(&json!({"iterations": iterations, "bandwidth_gbps": bw, "rows": rows}));
+        print_json(
+            &json!({"iterations": iterations, "bandwidth_gbps": bw, "engines": runs, "rows": rows}),
+        );
         return Ok(());
     }
     println!("UOT, {iterations} iterations, f32; streaming bandwidth {bw:.1} GB/s");
+    for (name, e) in &engines {
+        println!("engine {name}: {}", e.describe());
+    }
     println!("| engine | B | N = M | ms | GFLOP/s | GB/s (floor traffic) | floor ms | × floor |");
     println!("|---|---|---|---|---|---|---|---|");
     for r in &rows {

@@ -149,8 +149,12 @@ pub struct TrainReport {
 pub fn training_device(name: &str) -> Result<Device> {
     match name {
         "cpu" | "flex" => Ok(Device::flex()),
+        // the adapter the transport solver acquires, or why there is none
+        // (burn alone would panic at the first kernel)
         #[cfg(feature = "wgpu")]
-        "wgpu" | "gpu" => Ok(Device::wgpu(Default::default())),
+        "wgpu" | "gpu" => crate::uot::wgpu_adapter()
+            .map(|_| Device::wgpu(Default::default()))
+            .map_err(|why| Error::Unavailable(format!("device wgpu: {why}"))),
         other => Err(Error::InvalidArgument(format!(
             "device {other:?}: this build trains on cpu{} (burn 0.22's cuda backend \
              cannot build offline)",

@@ -56,6 +56,9 @@ pub struct RelocalizerConfig {
     /// Append [`upright_context`] to FPFH (yaw-invariant, gravity-aware).
     pub upright_context: bool,
     pub uot: UnbalancedSinkhorn,
+    /// Where the plans are computed: the fused CPU kernel by default, or a
+    /// device (`serve --engine wgpu`).
+    pub engine: Engine,
     pub weighting: Weighting,
     /// EM rounds after the first pose (NFC only).
     pub em_rounds: usize,
@@ -98,6 +101,7 @@ impl RelocalizerConfig {
             fpfh,
             upright_context,
             uot,
+            engine,
             weighting,
             em_rounds,
             seeds,
@@ -138,6 +142,7 @@ impl RelocalizerConfig {
             fpfh: (normal_radius.into(), feature_radius.into(), max_nn),
             upright_context: *upright_context,
             uot: (lambda.into(), rho.into(), iterations),
+            engine: engine.name(),
             weighting: *weighting,
             em: (*em_rounds, *seeds, *seed_trials),
             sigma: ((*sigma).into(), (*sigma_decay).into()),
@@ -183,6 +188,7 @@ impl Default for RelocalizerConfig {
                 rho: 1.0,
                 iterations: Iterations::Fixed(5),
             },
+            engine: Engine::Cpu,
             weighting: Weighting::Nfc,
             em_rounds: 2,
             seeds: 3,
@@ -225,6 +231,7 @@ pub struct SolverKey {
     fpfh: (Bits, Bits, usize),
     upright_context: bool,
     uot: (Bits, Bits, (usize, Option<Bits>)),
+    engine: &'static str,
     weighting: Weighting,
     em: (usize, usize, usize),
     sigma: (Bits, Bits),
@@ -347,16 +354,11 @@ pub struct Timings {
 
 pub struct Relocalizer {
     pub config: RelocalizerConfig,
-    /// Where the plans are computed (the fused CPU kernel by default).
-    pub engine: Engine,
 }
 
 impl Relocalizer {
     pub fn new(config: RelocalizerConfig) -> Relocalizer {
-        Relocalizer {
-            config,
-            engine: Engine::Cpu,
-        }
+        Relocalizer { config }
     }
 
     /// Step 2: the UOT plans between each job's query and each of its
@@ -381,7 +383,7 @@ impl Relocalizer {
         let mut rows = self
             .config
             .uot
-            .cosine_plans(&self.engine, &features, d, SparsePlan::keep)?
+            .cosine_plans(&self.config.engine, &features, d, SparsePlan::keep)?
             .into_iter();
         Ok(jobs
             .iter()

@@ -15,48 +15,20 @@
 //! One call solves B problems at once ([B, N, M] tensors): the candidates of
 //! one query, and the queries batched by the server. Problems of unequal
 //! size are padded, and the padding is masked out by giving it zero mass.
-//! Two engines run the same iteration ([`Engine`]): burn tensors, on any
+//! Two engines run the same iteration ([`Engine`], chosen in [`engine`]): burn tensors, on any
 //! device chosen at run time (burn's pure-Rust CPU backend, flex, or a GPU
 //! through the `wgpu` feature), and a fused CPU kernel ([`fused`]) that
 //! does in one pass what burn does in ten, the default on a CPU.
 
+mod engine;
 mod fused;
 mod scratch;
 
-use burn::tensor::{DType, Device, Tensor, TensorData};
+use burn::tensor::{Tensor, TensorData};
+
+pub use engine::{Engine, EngineChoice, cpu_device, wgpu_adapter};
 
 use crate::error::{Error, Result};
-
-/// Where the plans are computed.
-#[derive(Debug, Clone)]
-pub enum Engine {
-    /// The fused kernel on this machine's threads, in f32.
-    Cpu,
-    /// burn tensors on a device, in a dtype (f32 or f64).
-    Tensor(Device, DType),
-}
-
-impl Engine {
-    /// By name: `cpu` (the fused kernel), `flex` (burn's CPU backend, f32),
-    /// `flex-f64`, and `wgpu` where the feature is built.
-    pub fn named(name: &str) -> Result<Engine> {
-        match name {
-            "cpu" => Ok(Engine::Cpu),
-            "flex" => Ok(Engine::Tensor(cpu_device(), DType::F32)),
-            "flex-f64" => Ok(Engine::Tensor(cpu_device(), DType::F64)),
-            #[cfg(feature = "wgpu")]
-            "wgpu" | "gpu" => Ok(Engine::Tensor(Device::wgpu(Default::default()), DType::F32)),
-            other => Err(Error::InvalidArgument(format!(
-                "engine {other:?}: this build knows cpu, flex, flex-f64{}",
-                if cfg!(feature = "wgpu") {
-                    ", wgpu"
-                } else {
-                    " (build with --features wgpu for a GPU)"
-                }
-            ))),
-        }
-    }
-}
 
 /// Which correspondence weights multiply the plan, C′ = W ∘ C (the
 /// paper's ablation). Here, below both the relocalizer that applies W
@@ -109,11 +81,6 @@ pub struct Problem {
 
 /// Log-mass of padding: zero mass without infinities (which would make NaN).
 pub const NO_MASS: f64 = -1e20;
-
-/// The CPU device (burn's flex backend).
-pub fn cpu_device() -> Device {
-    Device::flex()
-}
 
 /// log-sum-exp over `dim`, keeping it (max + exp + sum + log: burn has no
 /// public logsumexp).
