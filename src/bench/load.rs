@@ -92,6 +92,8 @@ pub struct LoadReport {
     pub restart_rebuild_ms: Option<f64>,
     /// From the restart to listening.
     pub restart_s: f64,
+    /// The restarted server's `/readyz`: its maps, workers and engine.
+    pub ready: Option<String>,
     pub query: Latency,
     pub relocalize: Vec<RelocalizeLoad>,
 }
@@ -380,6 +382,7 @@ pub fn run(c: &LoadConfig) -> Result<LoadReport> {
     drop(server);
     let server = spawn(&exe, &store.join("replica-0"), &server_env(c))?;
     let rebuild = rebuild_ms(&server.rest);
+    let ready = bare(&server.rest, "GET", "/readyz").map(|(_, text)| text);
     let report = rt.block_on(async {
         let mut client = connect(&Remote::new(server.grpc.clone())).await?;
         // warm-up, then Query alone
@@ -425,6 +428,7 @@ pub fn run(c: &LoadConfig) -> Result<LoadReport> {
         ingest_seconds: ingest.seconds,
         restart_rebuild_ms: rebuild,
         restart_s,
+        ready,
         query: report.0,
         relocalize: report.1,
     })
@@ -579,6 +583,9 @@ pub fn print(r: &LoadReport) {
         r.restart_rebuild_ms.unwrap_or(f64::NAN),
         r.restart_s
     );
+    if let Some(ready) = &r.ready {
+        println!("{ready}");
+    }
     println!(
         "{:<22} {:>8} {:>8} {:>8} {:>8} {:>8} {:>9} {:>7} {:>6} {:>14}",
         "call",

@@ -56,6 +56,9 @@ pub enum BenchCommand {
         /// Relocalizations a batch may hold (1: no batching), for comparison.
         #[arg(long)]
         max_batch: Option<usize>,
+        /// The server's UOT engine (`serve --engine`): `cpu`, or `wgpu`.
+        #[arg(long)]
+        engine: Option<String>,
         /// Where the simulated scans are kept between runs.
         #[arg(long, default_value = "placemap-bench")]
         work: PathBuf,
@@ -300,9 +303,14 @@ pub fn run(which: BenchCommand) -> Result<()> {
             requests,
             k,
             max_batch,
+            engine,
             work,
             json,
         } => {
+            let server_env = [
+                max_batch.map(|b| ("PLACEMAP_BATCH_MAX".to_string(), b.to_string())),
+                engine.map(|e| ("PLACEMAP_ENGINE".to_string(), e)),
+            ];
             let config = load::LoadConfig {
                 trajectory: drive.trajectory,
                 calib: Some(drive.calib),
@@ -311,9 +319,7 @@ pub fn run(which: BenchCommand) -> Result<()> {
                 clients,
                 requests,
                 k,
-                server_env: max_batch
-                    .map(|b| vec![("PLACEMAP_BATCH_MAX".to_string(), b.to_string())])
-                    .unwrap_or_default(),
+                server_env: server_env.into_iter().flatten().collect(),
                 work,
                 store: None,
                 replicas: 1,

@@ -38,6 +38,12 @@ pub struct ServeArgs {
     /// descriptor in place of FPFH and Scan Context.
     #[arg(long)]
     pub model: Option<String>,
+    /// Where relocalizations' transport plans are computed
+    /// (`service.engine`, `PLACEMAP_ENGINE`): `cpu` (the fused kernel, the
+    /// default) or `wgpu` (a GPU; the CPU, said in `/readyz`, when no
+    /// adapter is found).
+    #[arg(long)]
+    pub engine: Option<String>,
 }
 
 /// `placemap serve`: file, then environment, then flags.
@@ -59,6 +65,9 @@ pub fn serve(a: ServeArgs) -> Result<()> {
     config.insecure |= a.insecure;
     if let Some(m) = a.model {
         config.service.model = Some(m);
+    }
+    if let Some(e) = a.engine {
+        config.service.engine = e;
     }
     if a.print_config {
         let text = toml::to_string_pretty(&config)

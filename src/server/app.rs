@@ -202,8 +202,16 @@ impl App {
         } else {
             ""
         };
+        let engine = &self.service.engine;
+        let uot = match &engine.fallback {
+            None => format!("; UOT on {}", engine.runs),
+            Some(why) => format!(
+                "; UOT on {}, the CPU fallback: {} was asked for ({why})",
+                engine.runs, engine.asked
+            ),
+        };
         Ok(format!(
-            "ready: {maps} maps, {keyframes} indexed keyframes, {workers} relocalization workers{writes}"
+            "ready: {maps} maps, {keyframes} indexed keyframes, {workers} relocalization workers{uot}{writes}"
         ))
     }
 }

@@ -99,7 +99,7 @@ pub enum EnvValue {
 }
 
 /// Every `PLACEMAP_*` variable, the key it sets, and how it is read.
-pub const ENV: [(&str, &str, EnvValue); 25] = [
+pub const ENV: [(&str, &str, EnvValue); 26] = [
     ("PLACEMAP_DATA", "data", EnvValue::Text),
     ("PLACEMAP_GRPC_ADDR", "grpc_addr", EnvValue::Parsed),
     ("PLACEMAP_REST_ADDR", "rest_addr", EnvValue::Parsed),
@@ -144,6 +144,7 @@ pub const ENV: [(&str, &str, EnvValue); 25] = [
     ),
     ("PLACEMAP_MODEL", "service.model", EnvValue::Text),
     ("PLACEMAP_RETRIEVAL", "service.retrieval", EnvValue::Text),
+    ("PLACEMAP_ENGINE", "service.engine", EnvValue::Text),
     (
         "PLACEMAP_BATCH_WINDOW_MS",
         "batch.window_ms",
@@ -253,7 +254,7 @@ pub fn reference() -> String {
          with `UPDATE_OPENAPI=1 cargo test --test it openapi`.\n\n\
          The layers, each overriding the one before: the defaults below, the TOML file of \
          `--config`, the `PLACEMAP_*` variables, then the flags of `placemap serve` (`--data`, \
-         `--store`, `--grpc-addr`, `--rest-addr`, `--insecure`, `--model`). A key the file does \
+         `--store`, `--grpc-addr`, `--rest-addr`, `--insecure`, `--model`, `--engine`). A key the file does \
          not know is an error, as is a value that does not parse; both name the key.\n",
     );
     let RefOr::T(Schema::Object(top)) = ServerConfig::schema() else {

@@ -30,6 +30,11 @@ pub struct ServiceConfig {
     /// replica groups over one database can split maps by region, each
     /// holding only its own indexes. Empty serves every map.
     pub maps: Vec<String>,
+    /// Where relocalizations' transport plans are computed: `cpu` (the
+    /// fused kernel) or `wgpu` (a GPU, in builds with the `wgpu` feature;
+    /// with no adapter the server runs on the CPU and `/readyz` says
+    /// why). `flex` is burn's CPU backend, for comparison.
+    pub engine: String,
     /// Anchoring of sessions uploaded in their own odometry frame.
     #[schema(inline)]
     pub anchor: crate::anchor::AnchorConfig,
@@ -45,6 +50,7 @@ impl Default for ServiceConfig {
             model: None,
             retrieval: Retrieval::default(),
             maps: Vec::new(),
+            engine: "cpu".to_string(),
             anchor: crate::anchor::AnchorConfig::default(),
         }
     }

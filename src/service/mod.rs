@@ -92,6 +92,9 @@ pub struct MapService {
     followed: std::sync::atomic::AtomicU64,
     change_lag_ms: std::sync::atomic::AtomicU64,
     reloc_config: RelocalizerConfig,
+    /// Where the plans are computed (`service.engine`), and why not what
+    /// was asked, when a device was not found.
+    pub engine: crate::uot::EngineChoice,
     /// The model new maps are made with (`service.model`), and what they
     /// retrieve by (`service.retrieval`).
     model: Option<Arc<LearnedModel>>,
@@ -156,6 +159,13 @@ impl MapService {
                     .map_err(|e| Error::InvalidArgument(format!("service.maps {g:?}: {e}")))
             })
             .collect::<Result<Vec<_>>>()?;
+        let engine = crate::uot::Engine::choose(&config.engine)?;
+        match &engine.fallback {
+            Some(why) => {
+                tracing::warn!(asked = %engine.asked, runs = %engine.runs, %why, "UOT engine: falling back to the CPU")
+            }
+            None => tracing::info!(runs = %engine.runs, "UOT engine"),
+        }
         let head = store.change_head()?;
         let mut service = MapService {
             store,
@@ -163,7 +173,11 @@ impl MapService {
             serves,
             followed: head.into(),
             change_lag_ms: 0.into(),
-            reloc_config: RelocalizerConfig::default(),
+            reloc_config: RelocalizerConfig {
+                engine: engine.engine.clone(),
+                ..RelocalizerConfig::default()
+            },
+            engine,
             model,
             retrieval: config.retrieval,
             max_points: config.max_points,
