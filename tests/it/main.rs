@@ -19,6 +19,9 @@ mod dashboard;
 mod deploy;
 mod disk;
 mod formats;
+// the GPU engine: built with `--features wgpu` (as CI builds the tests)
+#[cfg(feature = "wgpu")]
+mod gpu;
 mod ground;
 mod learned;
 mod openapi;

@@ -6,9 +6,9 @@ use burn::tensor::DType;
 use placemap::uot::{Engine, Iterations, Problem, UnbalancedSinkhorn, cpu_device};
 
 /// (name, problem, λ, ρ, POT's plan)
-type Case = (String, Problem, f64, f64, Vec<f64>);
+pub(crate) type Case = (String, Problem, f64, f64, Vec<f64>);
 
-fn cases() -> Option<Vec<Case>> {
+pub(crate) fn cases() -> Option<Vec<Case>> {
     let data = common::shared_data()?;
     let path = data.join("../fixtures/uot_pot_reference.json");
     let v: serde_json::Value = serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap();
@@ -48,7 +48,7 @@ fn cases() -> Option<Vec<Case>> {
     )
 }
 
-fn rel_frobenius(a: &[f64], b: &[f64]) -> f64 {
+pub(crate) fn rel_frobenius(a: &[f64], b: &[f64]) -> f64 {
     let num: f64 = a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum();
     let den: f64 = b.iter().map(|y| y * y).sum();
     (num / den).sqrt()
