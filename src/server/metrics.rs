@@ -44,6 +44,13 @@ struct Backend {
     backend: String,
 }
 
+/// The UOT engine asked for and the one running (`cpu`, `wgpu`).
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct EngineLabels {
+    asked: String,
+    runs: String,
+}
+
 fn latency() -> Histogram {
     Histogram::new(LATENCY)
 }
@@ -236,6 +243,18 @@ fn scrape(service: &MapService) -> Registry {
             space.writable.into(),
         );
     }
+    let engine = Family::<EngineLabels, Gauge>::default();
+    engine
+        .get_or_create(&EngineLabels {
+            asked: service.engine.asked.clone(),
+            runs: service.engine.engine.name().to_string(),
+        })
+        .set(1);
+    r.register(
+        "placemap_uot_engine",
+        "The UOT engine asked for and the one running; they differ on the CPU fallback",
+        engine,
+    );
     let store = service.store_health();
     let reachable = Family::<Backend, Gauge>::default();
     reachable

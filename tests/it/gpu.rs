@@ -249,6 +249,10 @@ fn serve_engine_wgpu_answers_as_the_cpu_and_falls_back_when_no_adapter_is_found(
     let (ready, pose, conf) = ready_and_relocalize(&server, &query);
     assert!(ready.contains("UOT on wgpu"), "{ready}");
     assert!(!ready.contains("fallback"), "{ready}");
+    assert_eq!(
+        server.metric(r#"placemap_uot_engine{asked="wgpu",runs="wgpu"}"#),
+        1.0
+    );
     let truth = common::kitti_lidar_poses(&data, "00").poses[95];
     let (rot, t) = common::pose_error(&pose, &truth);
     assert!(rot < 1.0 && t < 0.3, "off by {rot:.3}°, {t:.3} m");
@@ -285,6 +289,10 @@ fn serve_engine_wgpu_answers_as_the_cpu_and_falls_back_when_no_adapter_is_found(
     assert!(
         ready.contains("UOT on cpu (fused kernel), the CPU fallback: wgpu was asked for"),
         "{ready}"
+    );
+    assert_eq!(
+        server.metric(r#"placemap_uot_engine{asked="wgpu",runs="cpu"}"#),
+        1.0
     );
     // the CPU's answer again, up to the order of its threads' sums
     let (rot, t) = common::pose_error(&pose, &cpu_answer);

@@ -138,6 +138,7 @@ fn metrics_parse_as_prometheus_text_with_the_series_everyone_reads() {
         "placemap_store_min_free_bytes",
         "placemap_store_writable",
         "placemap_store_reachable",
+        "placemap_uot_engine",
     ] {
         assert!(names.contains(name), "{name} is not in /metrics:\n{text}");
     }
