@@ -79,6 +79,11 @@ pub struct Problem {
     pub b: Option<Vec<f64>>,
 }
 
+/// The largest [B, N, M] tensor a device call of [`UnbalancedSinkhorn::cosine_plans`]
+/// makes (bytes): larger batches are solved in groups. 128 MiB is 32
+/// problems of 1024², what `bench uot --batch 32` ran on lavapipe.
+pub const DEVICE_BATCH_BYTES: usize = 128 << 20;
+
 /// Log-mass of padding: zero mass without infinities (which would make NaN).
 pub const NO_MASS: f64 = -1e20;
 
@@ -240,24 +245,44 @@ impl UnbalancedSinkhorn {
                     Tensor::<3>::from_data(TensorData::new(v, shape), opts)
                 };
                 let pack = |f: &[&[f32]], rows: usize| {
-                    let mut out = vec![0.0f32; b * rows * d];
+                    let mut out = vec![0.0f32; f.len() * rows * d];
                     for (k, f) in f.iter().enumerate() {
                         out[k * rows * d..k * rows * d + f.len()].copy_from_slice(f);
                     }
                     out
                 };
-                let cost = cosine_cost(t(pack(&fa, n), [b, n, d]), t(pack(&fb, m), [b, m, d]));
-                let (plan, _) = self.solve_tensors(cost, t(la, [b, n, 1]), t(lb, [b, 1, m]));
-                let dense = plan
-                    .try_into_data()
-                    .map_err(|e| Error::Internal(format!("reading the plan back: {e:?}")))?
-                    .try_into_vec_as::<f32>()
-                    .map_err(|e| Error::Internal(format!("reading the plan back: {e:?}")))?;
-                dense
-                    .par_chunks(m.max(1))
-                    .enumerate()
-                    .map(|(r, row)| keep(row, width(r)))
-                    .collect()
+                // a device's buffers are bounded: lavapipe refused the 608 MB
+                // [B, N, M] of 32 batched requests (`bench serve --engine
+                // wgpu`), so the problems go up in groups of at most
+                // DEVICE_BATCH_BYTES a tensor. They are independent, and
+                // padded alike, so the plans are those of one call
+                let group = (DEVICE_BATCH_BYTES / (n * m * 4).max(1)).max(1);
+                let mut rows = Vec::with_capacity(b * n);
+                for k0 in (0..b).step_by(group) {
+                    let k1 = (k0 + group).min(b);
+                    let bk = k1 - k0;
+                    let cost = cosine_cost(
+                        t(pack(&fa[k0..k1], n), [bk, n, d]),
+                        t(pack(&fb[k0..k1], m), [bk, m, d]),
+                    );
+                    let (plan, _) = self.solve_tensors(
+                        cost,
+                        t(la[k0 * n..k1 * n].to_vec(), [bk, n, 1]),
+                        t(lb[k0 * m..k1 * m].to_vec(), [bk, 1, m]),
+                    );
+                    let dense = plan
+                        .try_into_data()
+                        .map_err(|e| Error::Internal(format!("reading the plan back: {e:?}")))?
+                        .try_into_vec_as::<f32>()
+                        .map_err(|e| Error::Internal(format!("reading the plan back: {e:?}")))?;
+                    rows.par_extend(
+                        dense
+                            .par_chunks(m.max(1))
+                            .enumerate()
+                            .map(|(r, row)| keep(row, width(k0 * n + r))),
+                    );
+                }
+                rows
             }
         };
         // each pair's n padded rows, of which its own come first

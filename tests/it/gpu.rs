@@ -304,3 +304,38 @@ fn serve_engine_wgpu_answers_as_the_cpu_and_falls_back_when_no_adapter_is_found(
     let said = common::server::serve_refuses(dir.path(), &[("PLACEMAP_ENGINE", "tpu")]);
     assert!(said.contains("engine \"tpu\""), "{said}");
 }
+
+#[test]
+fn a_batch_larger_than_a_device_buffer_is_solved_in_groups_as_one() {
+    // 33 problems of 1024 × 1024 are 33 × 4 MiB of plan: more than one
+    // device tensor may hold (`DEVICE_BATCH_BYTES`), so two groups
+    let Some(engine) = wgpu() else { return };
+    let (n, d, b) = (1024, 8, 33);
+    assert!(b * n * n * 4 > placemap::uot::DEVICE_BATCH_BYTES);
+    let mut rng = placemap::rng::Rng::new(5);
+    let unit = |rng: &mut placemap::rng::Rng| {
+        let mut f: Vec<f32> = (0..n * d).map(|_| rng.range(-1.0, 1.0)).collect();
+        for row in f.chunks_mut(d) {
+            let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt();
+            row.iter_mut().for_each(|v| *v /= norm);
+        }
+        f
+    };
+    let query = unit(&mut rng);
+    let maps: Vec<Vec<f32>> = (0..b).map(|_| unit(&mut rng)).collect();
+    let pairs: Vec<(&[f32], &[f32])> = maps.iter().map(|f| (&query[..], &f[..])).collect();
+    let solver = UnbalancedSinkhorn {
+        lambda: 0.05,
+        rho: 1.0,
+        iterations: Iterations::Fixed(5),
+    };
+    let sum = |row: &[f32], m: usize| row[..m].iter().map(|&v| v as f64).sum::<f64>();
+    let want = solver.cosine_plans(&Engine::Cpu, &pairs, d, sum).unwrap();
+    let got = solver.cosine_plans(&engine, &pairs, d, sum).unwrap();
+    assert_eq!(got.len(), b);
+    for (k, (g, w)) in got.iter().zip(&want).enumerate() {
+        assert_eq!(g.len(), n);
+        let e = rel_frobenius(g, w);
+        assert!(e < 1e-4, "problem {k}: row masses off by {e:e}");
+    }
+}
