@@ -26,6 +26,9 @@ export RUST_LOG="${RUST_LOG:-warn}"
 
 if [ "${QUICK:-0}" = 1 ]; then
     batches=1,5 uot_repeat=3 reloc_repeat=3 requests=32 queries=8 stride=12
+    # a software device takes a minute a batch of 32 requests, past the
+    # server's 30 s request deadline
+    export PLACEMAP_REQUEST_TIMEOUT_MS="${PLACEMAP_REQUEST_TIMEOUT_MS:-600000}"
 else
     batches=1,5,32 uot_repeat=7 reloc_repeat=15 requests=256 queries=40 stride=6
 fi
