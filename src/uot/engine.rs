@@ -52,8 +52,9 @@ impl Engine {
             "cpu" => Ok(Engine::Cpu),
             "flex" => Ok(Engine::Tensor(cpu_device(), DType::F32)),
             "flex-f64" => Ok(Engine::Tensor(cpu_device(), DType::F64)),
-            "wgpu" | "gpu" if cfg!(feature = "wgpu") => wgpu_adapter()
-                .map(|_| wgpu_engine())
+            #[cfg(feature = "wgpu")]
+            "wgpu" | "gpu" => wgpu_adapter()
+                .map(|_| Engine::Tensor(Device::wgpu(Default::default()), DType::F32))
                 .map_err(|why| Error::Unavailable(format!("engine wgpu: {why}"))),
             other => Err(Error::InvalidArgument(format!(
                 "engine {other:?}: this build knows cpu, flex, flex-f64{}",
@@ -115,16 +116,6 @@ impl Engine {
 
 fn is_cpu(device: &Device) -> bool {
     *device == cpu_device()
-}
-
-#[cfg(feature = "wgpu")]
-fn wgpu_engine() -> Engine {
-    Engine::Tensor(Device::wgpu(Default::default()), DType::F32)
-}
-
-#[cfg(not(feature = "wgpu"))]
-fn wgpu_engine() -> Engine {
-    Engine::Cpu
 }
 
 /// The wgpu adapter this process computes on, acquired at the first call

@@ -7,7 +7,7 @@
 //! Run them alone with `cargo test --features wgpu --test it gpu::`.
 
 use crate::common;
-use crate::uot::{cases, rel_frobenius};
+use crate::uot::{cases, far_from_balanced, rel_frobenius};
 
 use burn::tensor::DType;
 use common::server::{Server, kitti_bytes, pose_param};
@@ -104,16 +104,8 @@ fn far_from_balanced_masses_stay_finite_on_wgpu() {
     // falls_back_to_the_log_domain_and_still_agrees`): b sums to 1e-12 and
     // λ is small. The tensor engine iterates in the log domain throughout,
     // so on wgpu this holds its LSE and padding masks to the same answer
-    let (n, m) = (40, 30);
-    let mut rng = placemap::rng::Rng::new(99);
-    let p = Problem {
-        n,
-        m,
-        cost: (0..n * m).map(|_| rng.range(0.0, 1.0) as f64).collect(),
-        a: None,
-        b: Some(vec![1e-12 / m as f64; m]),
-    };
     let Some(engine) = wgpu() else { return };
+    let p = far_from_balanced();
     for iterations in [
         Iterations::Fixed(8),
         Iterations::Tolerance {

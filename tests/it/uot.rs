@@ -177,11 +177,10 @@ fn bad_problems_are_refused() {
     assert!(bad.solve(&[p], &Engine::Cpu).is_err());
 }
 
-#[test]
-fn the_fused_kernel_falls_back_to_the_log_domain_and_still_agrees() {
-    // masses far from balanced (a sums to 1, b to 1e-12) and a small λ:
-    // the scaling factors must move by e^±30 and more, so the fused kernel
-    // drops those steps and iterates in the log domain instead
+/// Masses far from balanced (a sums to 1, b to 1e-12), costs in [0, 1):
+/// with a small λ, the fused kernel's log-domain case, and the wgpu
+/// engine's (`gpu.rs`).
+pub(crate) fn far_from_balanced() -> Problem {
     let (n, m) = (40, 30);
     let mut seed = 99u64;
     let mut rnd = move || {
@@ -190,13 +189,21 @@ fn the_fused_kernel_falls_back_to_the_log_domain_and_still_agrees() {
             .wrapping_add(1442695040888963407);
         (seed >> 40) as f64 / (1u64 << 24) as f64
     };
-    let p = Problem {
+    Problem {
         n,
         m,
         cost: (0..n * m).map(|_| rnd()).collect(),
         a: None,
         b: Some(vec![1e-12 / m as f64; m]),
-    };
+    }
+}
+
+#[test]
+fn the_fused_kernel_falls_back_to_the_log_domain_and_still_agrees() {
+    // masses far from balanced (a sums to 1, b to 1e-12) and a small λ:
+    // the scaling factors must move by e^±30 and more, so the fused kernel
+    // drops those steps and iterates in the log domain instead
+    let p = far_from_balanced();
     for iterations in [
         Iterations::Fixed(8),
         Iterations::Tolerance {
