@@ -100,6 +100,14 @@ struct Ledger {
     baseline: BTreeMap<u64, String>,
 }
 
+impl Ledger {
+    /// Writes the clients were told of: keyframes acknowledged and
+    /// sessions acknowledged complete.
+    fn written(&self) -> usize {
+        self.acked.len() + self.completed.len()
+    }
+}
+
 const MAP: &str = "crash";
 
 fn http(
@@ -231,7 +239,9 @@ fn session_states(addr: SocketAddr, maps: &[String]) -> Result<Vec<SessionState>
 /// A snapshot that no anchoring run ended in the middle of: its sessions
 /// are listed before their keyframes, so a run that ends between the two
 /// (a restart's owed run, or the replica beside) shows keyframes indexed
-/// under a session still `running`. Such a snapshot is taken again.
+/// under a session still `running`. Such a snapshot is taken again, as is
+/// one whose sessions' states or maps' indexed counts changed while it
+/// was taken.
 fn snapshot(addr: SocketAddr) -> Result<Snapshot> {
     let mut tries = 0;
     loop {
@@ -253,8 +263,13 @@ fn snapshot(addr: SocketAddr) -> Result<Snapshot> {
             .collect();
         before.sort();
         during.sort();
+        // the maps' indexed counts are read first, so a run that ended
+        // before the sessions were listed shows them anchored over a
+        // count from before (seen under load: "indexes 0 keyframes; its
+        // complete sessions hold 3"); they are read again too
+        let counts = indexed(addr)?;
         tries += 1;
-        if before == during || tries >= 20 {
+        if (before == during && counts == snap.indexed) || tries >= 20 {
             return Ok(snap);
         }
         std::thread::sleep(Duration::from_millis(100));
@@ -638,7 +653,13 @@ pub fn run(c: &CrashConfig) -> Result<CrashReport> {
                 std::thread::spawn(move || client(addr, l, s, r, n, st))
             })
             .collect();
-        std::thread::sleep(Duration::from_millis(rng.range(150.0, 1500.0) as u64));
+        let (upload, written) = (Instant::now(), lock(&ledger).written());
+        let aim = written + 1 + rng.range(0.0, 8.0) as usize;
+        await_writes(&ledger, aim, &workers);
+        // then a random moment within about one write's time, so the kill
+        // lands inside a request as often as between two
+        let per_write = upload.elapsed() / (lock(&ledger).written() - written).max(1) as u32;
+        std::thread::sleep(per_write.mul_f32(rng.range(0.0, 1.0)));
         kill(&mut server);
         stop.store(true, Ordering::Relaxed);
         for w in workers {
@@ -688,6 +709,24 @@ pub fn run(c: &CrashConfig) -> Result<CrashReport> {
     report.sessions_completed = l.completed.len();
     report.seconds = t0.elapsed().as_secs_f64();
     Ok(report)
+}
+
+/// Waits until the clients have been told of `aim` writes in all, or they
+/// have all stopped, or a minute has passed.
+///
+/// The kill comes after so many answers rather than after a random time.
+/// Landing CI once ran this beside the GPU tests, which took both cores:
+/// 150–1500 ms gave three clients 18 keyframes in 14 uploads, too few to
+/// test, where the same seed wrote plenty on an idle machine. Counting
+/// answers makes a slow machine's run longer, not emptier.
+fn await_writes(ledger: &Mutex<Ledger>, aim: usize, workers: &[std::thread::JoinHandle<()>]) {
+    let t = Instant::now();
+    while lock(ledger).written() < aim
+        && !workers.iter().all(|w| w.is_finished())
+        && t.elapsed() < Duration::from_secs(60)
+    {
+        std::thread::sleep(Duration::from_millis(10));
+    }
 }
 
 /// One start of an older store, killed a random 0–300 ms after its
