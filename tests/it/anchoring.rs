@@ -60,7 +60,7 @@ fn an_odometry_drive_is_anchored_in_the_background_and_reported() {
     // the first drive, in its own frame, onto an empty map: it anchors to
     // itself (its first keyframe becomes the map frame)
     let frames: Vec<usize> = (0..80).step_by(10).collect();
-    let truth: Vec<Pose> = frames.iter().map(|&i| drive.scan(i).0).collect();
+    let truth: Vec<Pose> = frames.iter().map(|&i| drive.pose(i)).collect();
     let odometry = placemap::sim::drift::dead_reckoning(&truth, 2.0, 11);
     let r = server.http(
         "POST",
@@ -164,7 +164,7 @@ fn an_odometry_drive_is_anchored_in_the_background_and_reported() {
     let velo = folder.path().join("velodyne");
     std::fs::create_dir_all(&velo).unwrap();
     let frames: Vec<usize> = (5..85).step_by(10).collect();
-    let truth: Vec<Pose> = frames.iter().map(|&i| drive.scan(i).0).collect();
+    let truth: Vec<Pose> = frames.iter().map(|&i| drive.pose(i)).collect();
     let odometry = placemap::sim::drift::dead_reckoning(&truth, 2.0, 12);
     for (k, &i) in frames.iter().enumerate() {
         placemap::io::write_kitti_bin(&velo.join(format!("{k:06}.bin")), &drive.scan(i).1).unwrap();
@@ -223,7 +223,7 @@ fn an_odometry_drive_is_anchored_in_the_background_and_reported() {
                 .iter()
                 .map(|x| x.as_f64().unwrap())
                 .collect();
-            let expect = drive.scan(0).0.inverse() * truth[k];
+            let expect = drive.pose(0).inverse() * truth[k];
             let got = Pose::from_numbers(&p, "pose").unwrap();
             assert!(
                 (got.translation() - expect.translation()).norm() < 0.5,

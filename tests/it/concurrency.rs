@@ -96,7 +96,7 @@ fn a_learned_map_and_a_handcrafted_map_share_a_batch() {
     let answers = svc.relocalize_batch(batch);
     for (n, (a, &i)) in answers.iter().zip(queries.iter().cycle()).enumerate() {
         let a = a.as_ref().unwrap_or_else(|e| panic!("request {n}: {e}"));
-        let (deg, m) = off(&a.pose, &drive.scan(i).0);
+        let (deg, m) = off(&a.pose, &drive.pose(i));
         assert!(
             deg < 1.0 && m < 0.3,
             "request {n}: off by {deg:.2}°, {m:.2} m"

@@ -12,7 +12,6 @@ use crate::store::keyframe;
 use placemap::error::Error;
 use placemap::pose::Pose;
 use placemap::service::{MapService, Paging, ServiceConfig};
-use placemap::sim::{LidarModel, SensorPreset, Simulator};
 use placemap::store::{
     AnchorRecord, AnchorState, Frame, KeyframeRecord, LoopClosureRecord, LoopClosures, PgStore,
     QueryLogEntry, SledStore, Store, StoreConfig,
@@ -293,17 +292,14 @@ fn maps_sessions_and_keyframes_survive_a_reopen(b: &Backend) {
 }
 
 fn ingest_query_relocalize_and_restart(b: &Backend) {
-    let Some(data) = common::shared_data() else {
+    // the binary's one drive: the same world (KITTI 00, HDL-64, seed 0)
+    let Some(drive) = common::Drive::new() else {
         return;
     };
-    let t = common::kitti_lidar_poses(&data, "00");
-    let sim = Simulator::new(&t, LidarModel::preset(SensorPreset::Hdl64), 0, false);
-    let scan = |i: usize| {
-        let pose = sim.render_pose(&t.poses[i]);
-        (pose, sim.scan(&pose, t.time(i), i as u64).cloud)
-    };
+    let t = &drive.traj;
+    let scan = |i: usize| drive.scan(i);
     let held_out = 62;
-    let truth = scan(held_out).0;
+    let truth = drive.pose(held_out);
     let first_answer = {
         let svc = b.service();
         svc.create_map("sim-00", "hdl64").unwrap();
@@ -744,7 +740,7 @@ fn an_odometry_session_is_anchored_onto_the_map_and_answers_in_it(b: &Backend) {
     // the drive: between the map's keyframes, in its own frame (which
     // starts at the identity, some 80 m from the map's), drifting 2 %
     let frames: Vec<usize> = (105..=405).step_by(10).collect();
-    let truth: Vec<Pose> = frames.iter().map(|&i| scan(i).0).collect();
+    let truth: Vec<Pose> = frames.iter().map(|&i| drive.pose(i)).collect();
     let odometry = placemap::sim::drift::dead_reckoning(&truth, 2.0, 7);
     let d = svc.start_session_in("m", "drive", Frame::Odometry).unwrap();
     for (k, &i) in frames.iter().enumerate() {

@@ -74,9 +74,11 @@ fn kills_of_a_replica_lose_nothing_acknowledged() {
 }
 
 /// Kills during schema 7's compact re-encoding of a schema 6 store (record
-/// version 3, as the build before wrote it): 240 keyframes, each start
+/// version 3, as the build before wrote it): 120 keyframes, each start
 /// killed 0–300 ms after the step begins, three times, then the usual
 /// kills. Every old keyframe is there after, its digest the new bytes'.
+/// (It had 240, and writing them was 84 of its 101 s in CI; the first
+/// kill lands in the step either way.)
 #[test]
 fn kills_during_the_compact_reencoding_lose_nothing() {
     use placemap::service::MapService;
@@ -90,7 +92,7 @@ fn kills_during_the_compact_reencoding_lose_nothing() {
     let scans = crashtest_scans(&data.join("kitti/00/velodyne")).unwrap();
     svc.create_map("old", "hdl64").unwrap();
     let mut written = 0;
-    for s in 0..4 {
+    for s in 0..2 {
         let session = svc.start_session("old", "before").unwrap();
         for k in 0..60 {
             let cloud = placemap::io::read_kitti_bin_bytes(

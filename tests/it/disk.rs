@@ -3,7 +3,7 @@
 //!
 //! The first test sets the free-space reserve above what the disk has,
 //! which exercises the real statvfs check anywhere. The second fills a
-//! real 32 MiB tmpfs, first down to the reserve and then, with the reserve
+//! real 12 MiB tmpfs, first down to the reserve and then, with the reserve
 //! off, into ENOSPC itself; it needs root and `mount` (it skips without).
 
 use crate::common;
@@ -272,7 +272,7 @@ fn fill(server: &Server, session: u64, body: &[u8]) -> (Vec<(u64, String)>, comm
             j["digest"].as_str().unwrap().to_string(),
         ));
     }
-    panic!("400 keyframes fitted in a 32 MiB disk");
+    panic!("400 keyframes fitted in a 12 MiB disk");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -280,16 +280,18 @@ async fn a_really_full_disk_refuses_writes_keeps_reads_and_loses_nothing_acknowl
     let Some(data) = common::shared_data() else {
         return;
     };
-    // small enough that a few hundred compact keyframes fill it (placed
-    // records of 1.4 KB and payloads of some 90 KB since schema 7)
-    let Some(disk) = Tmpfs::mount(32) else {
+    // small enough that a hundred compact keyframes fill it (placed
+    // records of 1.4 KB and payloads of some 60 KB since schema 7). At
+    // 32 MiB and an 8 MiB reserve it took some 500 uploads and 230 s, the
+    // longest test in CI by far
+    let Some(disk) = Tmpfs::mount(12) else {
         return;
     };
     let body = scan_bytes(&data);
     let store = disk.0.path().join("store");
 
-    // 1. the reserve (8 MiB) stops the writes before the disk fills
-    let server = Server::start(&store, &[("PLACEMAP_MIN_FREE_MIB", "8")]);
+    // 1. the reserve (4 MiB) stops the writes before the disk fills
+    let server = Server::start(&store, &[("PLACEMAP_MIN_FREE_MIB", "4")]);
     assert_eq!(
         json_post(&server, "/v1/maps", r#"{"name": "m"}"#).status,
         201
@@ -315,7 +317,7 @@ async fn a_really_full_disk_refuses_writes_keeps_reads_and_loses_nothing_acknowl
         String::from_utf8_lossy(&refused.body)
     );
     assert!(acked.len() >= 10, "only {} keyframes fitted", acked.len());
-    eprintln!("the 8 MiB reserve refused keyframe {}", acked.len() + 1);
+    eprintln!("the 4 MiB reserve refused keyframe {}", acked.len() + 1);
     reads_work(&server, "m", kf, &body).await;
     writes_refused(&server, "m", s, &body).await;
     let t = Instant::now();
@@ -343,8 +345,8 @@ async fn a_really_full_disk_refuses_writes_keeps_reads_and_loses_nothing_acknowl
 
     // 3. the operator grows the disk; every acknowledged keyframe is
     // there, byte for byte
-    disk.grow(64);
-    let server = Server::start(&store, &[("PLACEMAP_MIN_FREE_MIB", "8")]);
+    disk.grow(32);
+    let server = Server::start(&store, &[("PLACEMAP_MIN_FREE_MIB", "4")]);
     for (session, acked) in [(s, &acked), (s2, &more)] {
         let listed = server
             .http(

@@ -516,7 +516,7 @@ fn an_odometry_session_is_anchored_once_and_indexed_by_every_replica() {
         201
     );
     let frames: Vec<usize> = (0..60).step_by(10).collect();
-    let truth: Vec<placemap::Pose> = frames.iter().map(|&i| drive.scan(i).0).collect();
+    let truth: Vec<placemap::Pose> = frames.iter().map(|&i| drive.pose(i)).collect();
     let odometry = placemap::sim::drift::dead_reckoning(&truth, 2.0, 5);
     let s = a
         .http(

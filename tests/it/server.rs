@@ -90,7 +90,7 @@ async fn upload_query_relocalize_restart() {
         .unwrap()
         .into_inner();
     assert_eq!(kf.session, session.id);
-    let (rot, te) = pose_error(&kf.pose.unwrap().m, &drive.scan(frames[3]).0);
+    let (rot, te) = pose_error(&kf.pose.unwrap().m, &drive.pose(frames[3]));
     assert!(rot < 1e-6 && te < 1e-6, "stored pose off by {rot}°, {te} m");
     // the default descriptor, RING: its key is one value an offset frequency
     assert_eq!(kf.ring_key.len(), placemap::descriptor::RING_KEY);

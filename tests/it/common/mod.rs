@@ -138,9 +138,15 @@ impl Drive {
             .as_ref()
     }
 
+    /// Frame `i`'s LiDAR pose, without simulating its scan (a scan is
+    /// most of a drive's cost).
+    pub fn pose(&self, i: usize) -> placemap::Pose {
+        self.sim.render_pose(&self.traj.poses[i])
+    }
+
     /// Frame `i`'s LiDAR pose and scan.
     pub fn scan(&self, i: usize) -> (placemap::Pose, placemap::PointCloud) {
-        let pose = self.sim.render_pose(&self.traj.poses[i]);
+        let pose = self.pose(i);
         (
             pose,
             self.sim.scan(&pose, self.traj.time(i), i as u64).cloud,
