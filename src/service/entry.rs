@@ -4,6 +4,8 @@
 use std::collections::HashSet;
 use std::sync::{Arc, Mutex, RwLock};
 
+use parking_lot::RwLock as IndexLock;
+
 use crate::error::Result;
 use crate::learned::LearnedModel;
 use crate::relocalize::{Relocalizer, RelocalizerConfig, SolverKey};
@@ -23,8 +25,9 @@ pub(super) struct MapEntry {
     /// [`SolverKey`], made once; why not, when the map's model is not the
     /// one loaded.
     solver: std::result::Result<(Arc<Relocalizer>, Arc<SolverKey>), String>,
-    /// Queries read it; a completing session writes it briefly.
-    pub(super) index: RwLock<MapIndex>,
+    /// Queries read it; a completing session writes it briefly. Read it
+    /// through [`read_index`] only.
+    pub(super) index: IndexLock<MapIndex>,
     /// Sessions completing on this map, one at a time.
     completing: Mutex<()>,
 }
@@ -58,7 +61,7 @@ impl MapSetup {
     /// What the map's index will keep of a keyframe being added, for its
     /// placed record ([`MapIndex::code_of`]).
     pub fn index_code(&self, kf: &crate::store::KeyframeRecord) -> Option<crate::store::IndexCode> {
-        read(&self.entry.index).code_of(kf)
+        read_index(&self.entry.index).code_of(kf)
     }
 
     /// A keyframe's exact descriptors, from the store (see
@@ -86,15 +89,17 @@ impl MapSetup {
     }
 
     /// The top `k` indexed keyframes for `key`, among those within
-    /// `near`'s radius when there is one. Nothing under the index's lock
-    /// may run on the compute pool: see [`MapIndex::describe`].
+    /// `near`'s radius when there is one. The re-rank and verifications
+    /// run in parallel under the index's read, which is recursive for that
+    /// reason ([`read_index`]); describing the scan, which is long, stays
+    /// out of it ([`MapIndex::describe`]).
     pub fn retrieve(
         &self,
         key: QueryKey,
         k: usize,
         near: Option<(nalgebra::Vector3<f64>, f64)>,
     ) -> Result<Vec<Candidate>> {
-        let index = read(&self.entry.index);
+        let index = read_index(&self.entry.index);
         let found = index.query(key, (k, near), &|id| self.descriptors(id))?;
         Ok(found
             .into_iter()
@@ -122,6 +127,26 @@ pub(super) fn write<T>(l: &RwLock<T>) -> std::sync::RwLockWriteGuard<'_, T> {
     l.write().unwrap_or_else(|e| e.into_inner())
 }
 
+/// The index read, even while a writer waits, when another read holds it.
+///
+/// A thread that holds the read and waits for rayon work (a query's
+/// re-rank and verifications run in parallel, see
+/// [`crate::index::PlaceIndex::query_verified`]) steals other tasks
+/// meanwhile, such as another request's read of the same index. With
+/// std's lock that read queued behind a waiting writer (a session
+/// completing), which waited for the first read: the server's relocalizations
+/// hung past their deadlines (`server::a_short_mixed_load_has_no_errors`,
+/// 16 of 16 clients, once in a full test run). A recursive read cannot
+/// queue behind a writer while a read is held, so that cycle cannot form.
+/// The rejected alternatives: the re-rank one candidate after another
+/// under the lock (it gave a query's p50 −22 % at 10k keyframes, stop 33),
+/// or the index's parts copied out of the lock for the parallel step.
+/// What it costs: a writer waits for a moment with no reader, and a
+/// write is a session's records pushed and a tree swapped in.
+pub(super) fn read_index(l: &IndexLock<MapIndex>) -> parking_lot::RwLockReadGuard<'_, MapIndex> {
+    l.read_recursive()
+}
+
 impl MapEntry {
     /// A map's state with an empty index, its relocalizer made on `base`
     /// with `model` (the server's, if it runs one).
@@ -133,7 +158,7 @@ impl MapEntry {
         let params = MapParams::of(&record)?;
         let solver = params.solver(&record, base, model);
         Ok(MapEntry {
-            index: RwLock::new(MapIndex::new(&params)),
+            index: IndexLock::new(MapIndex::new(&params)),
             completing: Mutex::new(()),
             solver,
             params,
@@ -156,7 +181,7 @@ impl MapEntry {
         let entry = MapEntry::new(record, base, model)?;
         let mut made = Vec::new();
         {
-            let mut index = write(&entry.index);
+            let mut index = entry.index.write();
             for kf in store.placed(entry.record.id)? {
                 if complete.contains(&kf.session) {
                     let id = kf.id;
@@ -202,7 +227,7 @@ impl MapEntry {
         let _one = self.completing.lock().unwrap_or_else(|e| e.into_inner());
         let placed = store.session_placed(self.record.id, session)?;
         {
-            let mut index = write(&self.index);
+            let mut index = self.index.write();
             for kf in placed {
                 if !index.contains(kf.id) {
                     index.push(kf)?;
@@ -216,14 +241,14 @@ impl MapEntry {
     /// Builds the tree with no lock held and swaps it in: all of the
     /// buffer (`all`, at open), or once the buffer has outgrown the tree.
     fn build_tree(&self, all: bool) {
-        let job = read(&self.index).tree_job(all);
+        let job = read_index(&self.index).tree_job(all);
         if let Some(built) = job.and_then(places::PendingTree::build) {
-            write(&self.index).install(built);
+            self.index.write().install(built);
         }
     }
 
     pub(super) fn indexed(&self) -> usize {
-        read(&self.index).len()
+        read_index(&self.index).len()
     }
 
     pub(super) fn summary(&self) -> MapSummary {
@@ -234,5 +259,31 @@ impl MapEntry {
             indexed_keyframes: self.indexed(),
             params: self.params.clone(),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::Duration;
+
+    /// The lock the server once hung on (see [`read_index`]): a second
+    /// read, while a first is held and a writer waits, goes through.
+    #[test]
+    fn an_index_read_does_not_queue_behind_a_waiting_writer() {
+        let params = MapParams::default();
+        let lock = Arc::new(IndexLock::new(MapIndex::new(&params)));
+        let first = read_index(&lock);
+        let l = lock.clone();
+        let writer = std::thread::spawn(move || l.write().len());
+        // long enough for the writer to park on the held read
+        std::thread::sleep(Duration::from_millis(100));
+        let (tx, rx) = std::sync::mpsc::channel();
+        let l = lock.clone();
+        std::thread::spawn(move || tx.send(read_index(&l).len()));
+        let second = rx.recv_timeout(Duration::from_secs(10));
+        assert_eq!(second, Ok(0), "the second read queued behind the writer");
+        drop(first);
+        assert_eq!(writer.join().unwrap(), 0);
     }
 }

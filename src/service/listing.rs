@@ -6,7 +6,7 @@
 use crate::error::{Error, Result};
 use crate::store::{AnchorState, LoopClosureRecord, PlacedRecord, SessionRecord, StoreHealth};
 
-use super::entry::read;
+use super::entry::{read, read_index};
 use super::places::MapIndex;
 use super::tracks::{self, MapTracks};
 use super::{
@@ -94,7 +94,7 @@ impl MapService {
                 / pg.len().max(1) as f64,
             digest,
             verified,
-            indexed: read(&entry.index).contains(id),
+            indexed: read_index(&entry.index).contains(id),
         })
     }
 
@@ -154,7 +154,7 @@ impl MapService {
                 time: kf.time,
                 digest,
                 verified,
-                indexed: read(&entry.index).contains(id),
+                indexed: read_index(&entry.index).contains(id),
                 pose: in_map_frame.then_some(kf.pose),
                 odometry_pose: kf.odometry,
             })

@@ -122,7 +122,9 @@ impl MapIndex {
     /// parts steals other tasks meanwhile, such as another request's
     /// read of the same lock, which then queues behind a waiting writer
     /// (a session completing) that waits for the first read: every
-    /// relocalization of that map hung for good.
+    /// relocalization of that map hung for good. (The index's reads are
+    /// recursive since the same cycle came back through the re-rank: see
+    /// `entry::read_index`.)
     pub fn describe(params: &MapParams, cloud: &PointCloud, pg: &[f32]) -> Handcrafted {
         match &params.descriptor {
             DescriptorParams::ScanContext(c) => {

@@ -48,7 +48,6 @@ impl MapService {
 mod tests {
     use std::sync::Arc;
 
-    use super::super::entry::write;
     use super::*;
 
     #[test]
@@ -67,7 +66,7 @@ mod tests {
         );
         // map a's index held for writing, as a completing session holds it
         let a = svc.entry("a").unwrap();
-        let held = write(&a.index);
+        let held = a.index.write();
         let (tx, rx) = std::sync::mpsc::channel();
         let (s, c) = (svc.clone(), cloud.clone());
         std::thread::spawn(move || {
