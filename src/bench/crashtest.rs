@@ -96,6 +96,8 @@ struct Ledger {
     sessions: HashSet<u64>,
     completed: HashSet<u64>,
     asked_complete: HashSet<u64>,
+    /// Sessions created in their own odometry frame.
+    odometry: HashSet<u64>,
     /// Keyframe id → digest at the first start (the fixture's).
     baseline: BTreeMap<u64, String>,
 }
@@ -105,6 +107,11 @@ impl Ledger {
     /// sessions acknowledged complete.
     fn written(&self) -> usize {
         self.acked.len() + self.completed.len()
+    }
+
+    /// Odometry sessions acknowledged complete: each one owes anchoring.
+    fn odometry_completed(&self) -> usize {
+        self.completed.intersection(&self.odometry).count()
     }
 }
 
@@ -498,7 +505,13 @@ fn client(
         let Some(session) = r.json().ok().and_then(|v| v["session"].as_u64()) else {
             return;
         };
-        lock(&ledger).sessions.insert(session);
+        {
+            let mut l = lock(&ledger);
+            l.sessions.insert(session);
+            if odometry {
+                l.odometry.insert(session);
+            }
+        }
         let n = if odometry {
             2 + (rng.range(0.0, 2.0) as usize)
         } else {
@@ -655,7 +668,13 @@ pub fn run(c: &CrashConfig) -> Result<CrashReport> {
             .collect();
         let (upload, written) = (Instant::now(), lock(&ledger).written());
         let aim = written + 1 + rng.range(0.0, 8.0) as usize;
-        await_writes(&ledger, aim, &workers);
+        // from the middle of the run on, until an odometry session has
+        // completed, its completion too: a session of 2–3 keyframes and a
+        // completion seldom fit in 1–8 writes shared by three clients, and
+        // a run once ended with nothing to anchor (10 sessions complete,
+        // none of them odometry)
+        let anchoring = report.kills >= c.kills / 2 && lock(&ledger).odometry_completed() == 0;
+        await_writes(&ledger, aim, anchoring, &workers);
         // then a random moment within about one write's time, so the kill
         // lands inside a request as often as between two
         let per_write = upload.elapsed() / (lock(&ledger).written() - written).max(1) as u32;
@@ -711,17 +730,24 @@ pub fn run(c: &CrashConfig) -> Result<CrashReport> {
     Ok(report)
 }
 
-/// Waits until the clients have been told of `aim` writes in all, or they
-/// have all stopped, or a minute has passed.
+/// Waits until the clients have been told of `aim` writes in all (and,
+/// with `anchoring`, of an odometry session's completion), or they have
+/// all stopped, or a minute has passed.
 ///
 /// The kill comes after so many answers rather than after a random time.
 /// Landing CI once ran this beside the GPU tests, which took both cores:
 /// 150–1500 ms gave three clients 18 keyframes in 14 uploads, too few to
 /// test, where the same seed wrote plenty on an idle machine. Counting
 /// answers makes a slow machine's run longer, not emptier.
-fn await_writes(ledger: &Mutex<Ledger>, aim: usize, workers: &[std::thread::JoinHandle<()>]) {
+fn await_writes(
+    ledger: &Mutex<Ledger>,
+    aim: usize,
+    anchoring: bool,
+    workers: &[std::thread::JoinHandle<()>],
+) {
     let t = Instant::now();
-    while lock(ledger).written() < aim
+    let short = |l: &Ledger| l.written() < aim || (anchoring && l.odometry_completed() == 0);
+    while short(&lock(ledger))
         && !workers.iter().all(|w| w.is_finished())
         && t.elapsed() < Duration::from_secs(60)
     {
