@@ -46,9 +46,10 @@ pub struct CoarsePose {
 pub trait DescriptorMetric: Send + Sync {
     /// The per-scan descriptor.
     type Descriptor: Clone + Send + Sync;
-    /// What the place index keeps of a descriptor in memory: the
-    /// descriptor itself, or (RING) a compact code of it, ranked first,
-    /// whose exact original the store keeps (see [`crate::index`]).
+    /// What the place index keeps of a descriptor in memory: a compact
+    /// code of it ([`code`]), ranked first, whose exact original the store
+    /// keeps (see [`crate::index`]); or the descriptor itself, which
+    /// [`DescriptorMetric::exact`] then gives back.
     type Code: Send + Sync;
     /// The code the index keeps of `d`.
     fn code(&self, d: Self::Descriptor) -> Self::Code;
@@ -282,24 +283,33 @@ impl ScanContext {
     }
 }
 
+/// Key candidates of a full view a Scan Context query ranks again by the
+/// exact descriptor: every one it asks for by default (see
+/// [`code::ScanContextCode`]).
+pub const SC_RESCORED: usize = 10;
+
 impl DescriptorMetric for ScanContext {
     type Descriptor = ScanContextDescriptor;
-    type Code = ScanContextDescriptor;
+    type Code = code::ScanContextCode;
 
-    fn code(&self, d: ScanContextDescriptor) -> ScanContextDescriptor {
-        d
+    fn code(&self, d: ScanContextDescriptor) -> code::ScanContextCode {
+        code::ScanContextCode::of(&d)
     }
 
-    fn exact<'a>(&self, code: &'a ScanContextDescriptor) -> Option<&'a ScanContextDescriptor> {
-        Some(code)
+    fn exact<'a>(&self, _code: &'a code::ScanContextCode) -> Option<&'a ScanContextDescriptor> {
+        None
     }
 
     fn code_distance(
         &self,
         q: &ScanContextDescriptor,
-        c: &ScanContextDescriptor,
+        c: &code::ScanContextCode,
     ) -> (f32, Option<f32>) {
-        self.distance(q, c)
+        self.distance(q, &c.descriptor(self))
+    }
+
+    fn rescored(&self) -> usize {
+        SC_RESCORED
     }
 
     fn key<'a>(&self, d: &'a ScanContextDescriptor) -> &'a [f32] {
@@ -371,6 +381,16 @@ impl GlobalDescriptor for ScanContext {
                 *v = 0.0;
             }
         }
+        self.from_bins(desc)
+    }
+}
+
+impl ScanContext {
+    /// The descriptor of its bins (`desc`, column-major): the ring and
+    /// sector keys and the column norms follow from them. One way for a
+    /// scan's bins and a compact code's ([`code::ScanContextCode`]).
+    pub fn from_bins(&self, desc: Vec<f32>) -> ScanContextDescriptor {
+        let (nr, ns) = (self.config.rings, self.config.sectors);
         let ring_key = (0..nr)
             .map(|r| (0..ns).map(|s| desc[s * nr + r]).sum::<f32>() / ns as f32)
             .collect();

@@ -25,10 +25,10 @@
 //! tree ([`PlaceIndex::exhaustive`]): past twenty-odd dimensions a k-d
 //! tree visits most of its leaves anyway, so every query ranks all.
 //!
-//! What an entry holds is its descriptor's [`DescriptorMetric::Code`]:
-//! the descriptor itself (Scan Context, NetVLAD), or RING's compact code
-//! ([`crate::descriptor::code`]), an eighth of its size, because a
-//! city's million RINGs would not fit a replica's memory. A lossy code
+//! What an entry holds is its descriptor's [`DescriptorMetric::Code`], a
+//! compact code ([`crate::descriptor::code`]: RING's an eighth of its
+//! size, Scan Context's and NetVLAD's a quarter), because a city's
+//! million descriptors would not fit a replica's memory. A lossy code
 //! ranks first; the best [`DescriptorMetric::rescored`] are then ranked
 //! by the exact distance, their descriptors read through a [`Fetch`]
 //! (the store's copy in the server, the evaluation's own list), and the
@@ -209,33 +209,40 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
     /// Adds a keyframe's descriptor to the buffer, never rebuilding: the
     /// caller runs [`PlaceIndex::tree_job`] when it holds no lock.
     pub fn push(&mut self, id: u64, descriptor: G::Descriptor) -> Result<()> {
-        let key = self.descriptor.key(&descriptor).to_vec();
+        let key = match self.exhaustive {
+            true => Vec::new(),
+            false => self.descriptor.key(&descriptor).to_vec(),
+        };
         let code = self.descriptor.code(descriptor);
         self.push_code(id, &key, code)
     }
 
     /// As [`PlaceIndex::push`], from a code made before (the one a placed
-    /// record keeps) and its descriptor's key.
+    /// record keeps) and its descriptor's key. An exhaustive index has no
+    /// tree to search by keys, so it takes none and keeps none (a learned
+    /// descriptor's key is the descriptor: 1 KB a keyframe).
     pub fn push_code(&mut self, id: u64, key: &[f32], code: G::Code) -> Result<()> {
         if self.by_id.contains_key(&id) {
             return Err(Error::InvalidArgument(format!(
                 "keyframe {id} is already indexed"
             )));
         }
-        let key: [f32; K] = key.try_into().map_err(|_| {
-            Error::InvalidArgument(format!(
-                "descriptor key has {} values, the index takes {K}",
-                key.len()
-            ))
-        })?;
-        if key.iter().any(|v| !v.is_finite()) {
-            return Err(Error::InvalidArgument(format!(
-                "keyframe {id}: non-finite key"
-            )));
+        if !self.exhaustive {
+            let key: [f32; K] = key.try_into().map_err(|_| {
+                Error::InvalidArgument(format!(
+                    "descriptor key has {} values, the index takes {K}",
+                    key.len()
+                ))
+            })?;
+            if key.iter().any(|v| !v.is_finite()) {
+                return Err(Error::InvalidArgument(format!(
+                    "keyframe {id}: non-finite key"
+                )));
+            }
+            self.keys.push(key);
         }
         self.by_id.insert(id, self.entries.len());
         self.entries.push(Entry { id, code });
-        self.keys.push(key);
         Ok(())
     }
 

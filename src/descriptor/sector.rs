@@ -84,10 +84,17 @@ impl SectorSearch for ScanContext {
         let seen = sc.seen_columns(&mask);
         let key = (!brute_force).then(|| sc.sector_key(query, &seen));
         let wide = (k * SC_SECTOR_CANDIDATES_A_RESULT).max(40);
-        let mut found = index.rank_by(key.as_deref(), wide, exclude, k, |c| {
-            sc.sector_distance(query, c, &seen)
+        // ranked by the code, the best of them again by the exact bins
+        let mut found = index.rank_by(key.as_deref(), wide, exclude, k.max(sc.rescored()), |c| {
+            sc.sector_distance(query, &c.descriptor(sc), &seen)
         });
-        index.coarse_poses(query, &mut found, fetch)?;
+        for n in &mut found {
+            let exact = index.exact(n.id, fetch)?;
+            (n.distance, n.yaw) = sc.sector_distance(query, &exact, &seen);
+            n.coarse = n.yaw.map(|yaw| sc.coarse_pose(query, &exact, yaw));
+        }
+        found.sort_by(Neighbour::nearest_first);
+        found.truncate(k);
         Ok(found)
     }
 }

@@ -25,6 +25,7 @@ use burn::tensor::{Bytes, Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
 use crate::cloud::PointCloud;
+use crate::descriptor::code::VectorCode;
 use crate::descriptor::{DescriptorMetric, GlobalDescriptor};
 use crate::error::{Error, Result};
 use crate::features::{LocalFeatures, PointTree, farthest_point_sampling};
@@ -218,18 +219,22 @@ impl crate::descriptor::sector::SectorSearch for NetVlad {}
 /// [`LearnedMetric`]'s, through it.
 impl DescriptorMetric for NetVlad {
     type Descriptor = LearnedDescriptor;
-    type Code = LearnedDescriptor;
+    type Code = VectorCode;
 
-    fn code(&self, d: LearnedDescriptor) -> LearnedDescriptor {
+    fn code(&self, d: LearnedDescriptor) -> VectorCode {
         LearnedMetric.code(d)
     }
 
-    fn exact<'a>(&self, code: &'a LearnedDescriptor) -> Option<&'a LearnedDescriptor> {
+    fn exact<'a>(&self, code: &'a VectorCode) -> Option<&'a LearnedDescriptor> {
         LearnedMetric.exact(code)
     }
 
-    fn code_distance(&self, q: &LearnedDescriptor, c: &LearnedDescriptor) -> (f32, Option<f32>) {
+    fn code_distance(&self, q: &LearnedDescriptor, c: &VectorCode) -> (f32, Option<f32>) {
         LearnedMetric.code_distance(q, c)
+    }
+
+    fn rescored(&self) -> usize {
+        LearnedMetric.rescored()
     }
 
     fn key<'a>(&self, d: &'a LearnedDescriptor) -> &'a [f32] {
@@ -241,28 +246,40 @@ impl DescriptorMetric for NetVlad {
     }
 }
 
+/// How many of the best by the i8 code a learned query ranks again by
+/// the exact descriptor, as [`crate::descriptor::ring::RESCORED`].
+pub const LEARNED_RESCORED: usize = 20;
+
 /// How learned descriptors compare, without the model that makes them:
-/// what a learned map's place index ranks by.
+/// what a learned map's place index ranks by. It keeps each keyframe's
+/// descriptor as a [`VectorCode`] (260 bytes, where the f32 descriptor
+/// and its copy as the key took 2 KB), ranks every one by it, and ranks
+/// the best [`LEARNED_RESCORED`] again by the exact descriptor.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct LearnedMetric;
 
 impl DescriptorMetric for LearnedMetric {
     type Descriptor = LearnedDescriptor;
-    type Code = LearnedDescriptor;
+    type Code = VectorCode;
 
-    fn code(&self, d: LearnedDescriptor) -> LearnedDescriptor {
-        d
+    fn code(&self, d: LearnedDescriptor) -> VectorCode {
+        VectorCode::of(&d.0)
     }
 
-    fn exact<'a>(&self, code: &'a LearnedDescriptor) -> Option<&'a LearnedDescriptor> {
-        Some(code)
+    fn exact<'a>(&self, _code: &'a VectorCode) -> Option<&'a LearnedDescriptor> {
+        None
     }
 
-    fn code_distance(&self, q: &LearnedDescriptor, c: &LearnedDescriptor) -> (f32, Option<f32>) {
-        self.distance(q, c)
+    /// [`descriptor_distance`] by the code's dot product.
+    fn code_distance(&self, q: &LearnedDescriptor, c: &VectorCode) -> (f32, Option<f32>) {
+        (((1.0 - c.dot(&q.0)) / 2.0).clamp(0.0, 1.0), None)
     }
 
-    /// The descriptor itself (the index holds it without a tree).
+    fn rescored(&self) -> usize {
+        LEARNED_RESCORED
+    }
+
+    /// The descriptor itself: its index has no tree, and keeps no key.
     fn key<'a>(&self, d: &'a LearnedDescriptor) -> &'a [f32] {
         &d.0
     }

@@ -7,7 +7,7 @@
 use std::collections::HashMap;
 
 use crate::cloud::PointCloud;
-use crate::descriptor::code::RingCode;
+use crate::descriptor::code::{RingCode, ScanContextCode, VectorCode};
 use crate::descriptor::ring;
 use crate::descriptor::sector::SectorSearch;
 use crate::descriptor::{
@@ -167,50 +167,86 @@ impl MapIndex {
             return Ok(None);
         }
         let (id, at) = (kf.id, (kf.session, kf.map_pose()));
-        let mut made = None;
-        match &mut self.places {
-            Places::ScanContext(i) => i.push(id, kf.descriptor)?,
-            Places::Ring(i) => match (kf.code, kf.ring) {
-                (Some(c), _) => {
-                    let code = RingCode::from_bytes(&i.descriptor, &c.bytes).ok_or_else(|| {
-                        Error::Store(format!(
-                            "keyframe {id}: an index code of {} bytes, not this map's RING's",
-                            c.bytes.len()
-                        ))
-                    })?;
-                    i.push_code(id, &c.key, code)?
-                }
-                (None, Some(ring)) => {
-                    let (code, kept) = ring_code(&i.descriptor, &ring);
-                    i.push_code(id, &ring.key, code)?;
-                    made = Some(kept);
-                }
-                (None, None) => {
-                    return Err(Error::Store(format!(
-                        "keyframe {id} of a RING map has no RING"
-                    )));
-                }
-            },
-            Places::Learned(i) => {
-                if kf.global.len() != LEARNED_KEY || kf.global.iter().any(|x| !x.is_finite()) {
-                    return Err(Error::Store(format!(
-                        "keyframe {id}: a learned descriptor of {} values, not {LEARNED_KEY}",
-                        kf.global.len()
-                    )));
-                }
-                i.push(id, LearnedDescriptor(kf.global))?
+        let bad = |what: &str| Error::Store(format!("keyframe {id}: {what}"));
+        let made = match &mut self.places {
+            Places::ScanContext(i) => {
+                let sc = &i.descriptor;
+                let (code, key, made) = match kf.code {
+                    Some(c) => {
+                        let code = ScanContextCode::from_bytes(sc, &c.bytes)
+                            .ok_or_else(|| bad(&code_size(&c, "Scan Context")))?;
+                        (code, c.key, None)
+                    }
+                    None if kf.descriptor.desc.len() == sc.config.rings * sc.config.sectors => {
+                        let kept = sc_code(&kf.descriptor);
+                        (
+                            ScanContextCode::of(&kf.descriptor),
+                            kept.key.clone(),
+                            Some(kept),
+                        )
+                    }
+                    None => {
+                        return Err(bad("a keyframe of a Scan Context map has no Scan Context"));
+                    }
+                };
+                i.push_code(id, &key, code)?;
+                made
             }
-        }
+            Places::Ring(i) => {
+                let (code, key, made) = match (kf.code, kf.ring) {
+                    (Some(c), _) => {
+                        let code = RingCode::from_bytes(&i.descriptor, &c.bytes)
+                            .ok_or_else(|| bad(&code_size(&c, "RING")))?;
+                        (code, c.key, None)
+                    }
+                    (None, Some(ring)) => {
+                        let (code, kept) = ring_code(&i.descriptor, &ring);
+                        (code, ring.key, Some(kept))
+                    }
+                    (None, None) => return Err(bad("a keyframe of a RING map has no RING")),
+                };
+                i.push_code(id, &key, code)?;
+                made
+            }
+            Places::Learned(i) => {
+                let (code, made) = match kf.code {
+                    Some(c) => {
+                        let code = VectorCode::from_bytes(&c.bytes, LEARNED_KEY)
+                            .ok_or_else(|| bad(&code_size(&c, "learned descriptor")))?;
+                        (code, None)
+                    }
+                    None if kf.global.len() == LEARNED_KEY
+                        && kf.global.iter().all(|x| x.is_finite()) =>
+                    {
+                        let kept = learned_code(&kf.global);
+                        (VectorCode::of(&kf.global), Some(kept))
+                    }
+                    None => {
+                        return Err(bad(&format!(
+                            "a learned descriptor of {} values, not {LEARNED_KEY}",
+                            kf.global.len()
+                        )));
+                    }
+                };
+                i.push_code(id, &[], code)?;
+                made
+            }
+        };
         self.placed.insert(id, at);
         Ok(made)
     }
 
     /// What the index will keep of a keyframe being added, for its placed
-    /// record: a RING map's compact code (None for the other kinds, whose
-    /// placed records keep their descriptors).
+    /// record: the compact code of the descriptor the map retrieves by.
     pub fn code_of(&self, kf: &KeyframeRecord) -> Option<IndexCode> {
         match (&self.places, &kf.ring) {
             (Places::Ring(i), Some(ring)) => Some(ring_code(&i.descriptor, ring).1),
+            (Places::ScanContext(_), _) if !kf.descriptor.desc.is_empty() => {
+                Some(sc_code(&kf.descriptor))
+            }
+            (Places::Learned(_), _) if kf.global.len() == LEARNED_KEY => {
+                Some(learned_code(&kf.global))
+            }
             _ => None,
         }
     }
@@ -313,14 +349,16 @@ impl MapIndex {
             (Places::Ring(i), QueryKey::Partial(Handcrafted::Ring(d), mask)) => {
                 Ring::sector_search(i, &d, (mask, k), exclude, brute_force, &ring)
             }
-            (Places::Learned(i), QueryKey::Learned(q)) => Ok(i.query(
-                &LearnedDescriptor(q),
-                QueryOptions {
-                    k,
-                    candidates: k,
-                    exclude,
-                },
-            )),
+            (Places::Learned(i), QueryKey::Learned(q)) => {
+                let learned = |id: u64| fetch(id).map(|d| LearnedDescriptor(d.global));
+                verified(
+                    i,
+                    &LearnedDescriptor(q),
+                    (k, k, k),
+                    (exclude, true),
+                    &learned,
+                )
+            }
             _ => Err(Error::Internal(
                 "a query described for the other kind of index".into(),
             )),
@@ -337,6 +375,31 @@ fn ring_code(ring: &Ring, d: &RingDescriptor) -> (RingCode, IndexCode) {
         bytes: code.bytes().to_vec(),
     };
     (code, kept)
+}
+
+/// A Scan Context's code as the placed record keeps it, with its ring key.
+fn sc_code(d: &ScanContextDescriptor) -> IndexCode {
+    IndexCode {
+        key: d.ring_key.clone(),
+        bytes: ScanContextCode::of(d).bytes().to_vec(),
+    }
+}
+
+/// A learned descriptor's code as the placed record keeps it: no key, its
+/// index having no tree.
+fn learned_code(global: &[f32]) -> IndexCode {
+    IndexCode {
+        key: Vec::new(),
+        bytes: VectorCode::of(global).bytes().to_vec(),
+    }
+}
+
+/// Why a placed record's code is not this map's.
+fn code_size(c: &IndexCode, of: &str) -> String {
+    format!(
+        "an index code of {} bytes, not this map's {of}'s",
+        c.bytes.len()
+    )
 }
 
 /// The top-k of a handcrafted index by the verified distance, with their
@@ -370,9 +433,15 @@ impl QueryKey {
         fetch: Fetch<'_, Descriptors>,
     ) -> Result<QueryKey> {
         if learned {
-            return Ok(QueryKey::Learned(kf.global.clone()));
+            return Ok(QueryKey::Learned(match kf.global.is_empty() {
+                true => fetch(kf.id)?.global,
+                false => kf.global.clone(),
+            }));
         }
         Ok(QueryKey::Handcrafted(match &params.descriptor {
+            DescriptorParams::ScanContext(_) if kf.descriptor.desc.is_empty() => {
+                Handcrafted::ScanContext(fetch(kf.id)?.descriptor)
+            }
             DescriptorParams::ScanContext(_) => Handcrafted::ScanContext(kf.descriptor.clone()),
             DescriptorParams::Ring(_) => {
                 let ring = match &kf.ring {

@@ -181,9 +181,10 @@ pub trait Store: Send + Sync {
     fn placed_one(&self, map: u64, id: u64) -> Result<PlacedRecord>;
     /// The ids of a session's keyframes, in order.
     fn session_keyframes(&self, map: u64, session: u64) -> Result<Vec<u64>>;
-    /// Gives placed records written before version 6 the index codes the
-    /// service made of them, each in place of its RING (the payload keeps
-    /// the exact one), in one transaction; a keyframe gone meanwhile is
+    /// Gives placed records written without them (before version 6, and
+    /// before 7 for Scan Context and learned maps) the index codes the
+    /// service made of them, each in place of its global descriptors (the
+    /// payload keeps the exact ones), in one transaction; a keyframe gone meanwhile is
     /// skipped. Read, changed and written under the transaction, so that
     /// another replica's change to the same records (an anchoring, a
     /// re-encoding's digest) is kept.

@@ -378,19 +378,26 @@ pub struct PlacedRecord {
     /// `pose` becomes the optimized map-frame one when it is anchored).
     /// New in version 5.
     pub odometry: Option<[f64; 12]>,
-    /// What the index keeps of the keyframe ([`IndexCode`]); `ring` is
-    /// then None, the exact RING being in the payload. New in version 6;
-    /// an older record gets its code when a server first indexes it
+    /// What the index keeps of the keyframe ([`IndexCode`]); `ring`,
+    /// `descriptor` and `global` are then empty, the exact descriptors
+    /// being in the payload. New in version 6, for RING maps; version 7
+    /// keeps the codes of Scan Context and learned maps too, in the same
+    /// layout, and is a version of its own so that a build that reads 6
+    /// refuses such a record rather than index its empty Scan Context.
+    /// An older record gets its code when a server first indexes it
     /// ([`crate::store::Store::put_index_codes`]).
     pub code: Option<IndexCode>,
 }
 
+/// The last placed record version that added a field: 7 is 6's layout.
+const PLACED_LAYOUT_VERSION: u16 = 6;
+
 impl Record for PlacedRecord {
-    const VERSION: u16 = 6;
+    const VERSION: u16 = 7;
     const KIND: &'static str = "placed keyframe";
 
     fn decode_older(version: u16, rest: &[u8]) -> Option<Result<Self>> {
-        decode_with_empty_tail(version, rest)
+        decode_with_empty_tail_to(version, rest, PLACED_LAYOUT_VERSION)
     }
 }
 
@@ -404,13 +411,16 @@ impl PlacedRecord {
         Pose::from_kitti(&self.odometry.unwrap_or(self.pose))
     }
 
-    /// Keeps the index's code in place of the RING it codes (the payload
-    /// keeps the exact one): what a new record is written with, and what
-    /// both stores' [`crate::store::Store::put_index_codes`] give an older
-    /// one.
+    /// Keeps the index's code in place of the global descriptors (the
+    /// payload keeps the exact ones; the code is of the one its map
+    /// retrieves by, and the others no index reads): what a new record is
+    /// written with, and what both stores'
+    /// [`crate::store::Store::put_index_codes`] give an older one.
     pub fn keep_code(&mut self, code: IndexCode) {
         self.code = Some(code);
         self.ring = None;
+        self.descriptor = ScanContextDescriptor::default();
+        self.global = Vec::new();
     }
 
     /// Moved to its anchored map-frame `pose`, the uploaded one kept as

@@ -97,6 +97,7 @@ conformance!(
     an_anchoring_result_is_written_at_once_and_survives_a_reopen,
     an_odometry_session_is_anchored_onto_the_map_and_answers_in_it,
     placed_records_keep_index_codes_and_older_ones_are_given_theirs,
+    scan_context_and_learned_maps_keep_codes_and_older_records_are_given_theirs,
 );
 
 /// A RING map's placed records keep the index's compact code, not the
@@ -194,6 +195,121 @@ fn placed_records_keep_index_codes_and_older_ones_are_given_theirs(b: &Backend) 
         .map(|(id, _)| (*id, placed[id].digest.clone()))
         .collect();
     assert_eq!(now, digests, "keeping the codes moved no digest");
+}
+
+/// Scan Context and learned maps keep their descriptors' compact codes in
+/// their placed records, as RING maps do, and nothing else of the
+/// descriptors (the payload keeps them whole); records written before get
+/// theirs when a server first indexes them. The payload keeps these
+/// descriptors in f32, so the codes made at start-up are the ingest's,
+/// byte for byte.
+fn scan_context_and_learned_maps_keep_codes_and_older_records_are_given_theirs(b: &Backend) {
+    use placemap::descriptor::DescriptorKind;
+    let Some(drive) = common::Drive::new() else {
+        return;
+    };
+    // three places of a real drive: Scan Context cannot tell the small
+    // clouds' random points apart
+    let clouds: Vec<_> = [0usize, 60, 120].map(|i| drive.scan(i).1).into();
+    let model = ServiceConfig {
+        model: Some("default".into()),
+        retrieval: placemap::service::Retrieval::Netvlad,
+        ..Default::default()
+    };
+    for (name, learned) in [("sc", false), ("learned", true)] {
+        let service = || match learned {
+            true => b.service_with(&model),
+            false => b.service(),
+        };
+        let (map, new) = {
+            let svc = service();
+            match learned {
+                true => svc.create_map(name, "hdl64"),
+                false => {
+                    svc.create_map_with(name, Some("hdl64"), Some(DescriptorKind::ScanContext))
+                }
+            }
+            .unwrap();
+            assert_eq!(svc.map(name).unwrap().params.learned_retrieval(), learned);
+            let s = svc.start_session(name, "new").unwrap().id;
+            let new: Vec<u64> = (clouds.iter().enumerate())
+                .map(|(k, cloud)| {
+                    (svc.add_keyframe(name, s, cloud, Pose::identity(), k as f64))
+                        .unwrap()
+                        .id
+                })
+                .collect();
+            svc.complete_session(name, s).unwrap();
+            (svc.setup(name).unwrap().map_id(), new)
+        };
+        let old = {
+            let store = b.store();
+            for p in store.placed(map).unwrap() {
+                let c = p
+                    .code
+                    .as_ref()
+                    .unwrap_or_else(|| panic!("{name} {}: no code", p.id));
+                // i8 values and one f32 step: a quarter of the f32 descriptor
+                let values = if learned { 256 } else { 20 * 60 };
+                assert_eq!(c.bytes.len(), 4 + values, "{name}");
+                assert_eq!(c.key.len(), if learned { 0 } else { 20 }, "{name}");
+                assert!(p.descriptor.desc.is_empty() && p.global.is_empty() && p.ring.is_none());
+            }
+            // the same keyframes as an older build stored them
+            let older = store.create_session(map, "old", Frame::Map).unwrap().id;
+            let old: Vec<u64> = new
+                .iter()
+                .map(|&id| {
+                    let mut kf = store.keyframe(map, id).unwrap();
+                    (kf.id, kf.session, kf.index_code) = (store.next_id().unwrap(), older, None);
+                    store.add_keyframe(&kf).unwrap();
+                    kf.id
+                })
+                .collect();
+            store.complete_session(map, older).unwrap();
+            for p in store.placed(map).unwrap() {
+                if old.contains(&p.id) {
+                    assert!(p.code.is_none());
+                    assert_eq!(p.descriptor.desc.is_empty(), learned, "{name}");
+                    assert_eq!(p.global.is_empty(), !learned, "{name}");
+                }
+            }
+            old
+        };
+        // a restart codes the old ones; each scan finds its keyframe and
+        // its twin first, at 0, and they rank every other one after them
+        {
+            let svc = service();
+            assert_eq!(svc.map(name).unwrap().indexed_keyframes, 6);
+            for (k, (n, o)) in new.iter().zip(&old).enumerate() {
+                let found = svc.query(name, &clouds[k], Some(6)).unwrap();
+                assert_eq!(found.len(), 6, "{name}");
+                let mut ids: Vec<u64> = found[..2].iter().map(|c| c.keyframe).collect();
+                ids.sort();
+                assert_eq!(ids, [*n, *o], "{name}: {found:?}");
+                assert!(
+                    found[..2].iter().all(|c| c.score < 1e-4),
+                    "{name}: {found:?}"
+                );
+                assert!(found[1].score < found[2].score, "{name}: {found:?}");
+            }
+        }
+        let placed: std::collections::HashMap<u64, _> = (b.store().placed(map).unwrap())
+            .into_iter()
+            .map(|p| (p.id, p))
+            .collect();
+        for (n, o) in new.iter().zip(&old) {
+            let (n, o) = (&placed[n], &placed[o]);
+            assert!(
+                o.descriptor.desc.is_empty() && o.global.is_empty(),
+                "{name}"
+            );
+            assert_eq!(
+                o.code, n.code,
+                "{name}: the code made at start-up is the ingest's"
+            );
+        }
+    }
 }
 
 fn pose_error(a: &[f64; 12], b: &Pose) -> (f64, f64) {
