@@ -127,17 +127,7 @@ fn placed_records_keep_index_codes_and_older_ones_are_given_theirs(b: &Backend) 
     let mut held = std::collections::HashMap::new();
     let (old, digests) = {
         let store = b.store();
-        let older = store.create_session(map, "old", Frame::Map).unwrap().id;
-        let old: Vec<u64> = new
-            .iter()
-            .map(|&id| {
-                let mut kf = store.keyframe(map, id).unwrap();
-                (kf.id, kf.session, kf.index_code) = (store.next_id().unwrap(), older, None);
-                store.add_keyframe(&kf).unwrap();
-                kf.id
-            })
-            .collect();
-        store.complete_session(map, older).unwrap();
+        let old = older_copies(&*store, map, &new);
         let mut digests = Vec::new();
         for p in store.placed(map).unwrap() {
             let fresh = new.contains(&p.id);
@@ -195,6 +185,23 @@ fn placed_records_keep_index_codes_and_older_ones_are_given_theirs(b: &Backend) 
         .map(|(id, _)| (*id, placed[id].digest.clone()))
         .collect();
     assert_eq!(now, digests, "keeping the codes moved no digest");
+}
+
+/// Copies of keyframes `new` as an older build stored them, with no index
+/// code, in a complete session of their own; their ids.
+fn older_copies(store: &dyn Store, map: u64, new: &[u64]) -> Vec<u64> {
+    let older = store.create_session(map, "old", Frame::Map).unwrap().id;
+    let old = new
+        .iter()
+        .map(|&id| {
+            let mut kf = store.keyframe(map, id).unwrap();
+            (kf.id, kf.session, kf.index_code) = (store.next_id().unwrap(), older, None);
+            store.add_keyframe(&kf).unwrap();
+            kf.id
+        })
+        .collect();
+    store.complete_session(map, older).unwrap();
+    old
 }
 
 /// Scan Context and learned maps keep their descriptors' compact codes in
@@ -255,18 +262,7 @@ fn scan_context_and_learned_maps_keep_codes_and_older_records_are_given_theirs(b
                 assert_eq!(c.key.len(), if learned { 0 } else { 20 }, "{name}");
                 assert!(p.descriptor.desc.is_empty() && p.global.is_empty() && p.ring.is_none());
             }
-            // the same keyframes as an older build stored them
-            let older = store.create_session(map, "old", Frame::Map).unwrap().id;
-            let old: Vec<u64> = new
-                .iter()
-                .map(|&id| {
-                    let mut kf = store.keyframe(map, id).unwrap();
-                    (kf.id, kf.session, kf.index_code) = (store.next_id().unwrap(), older, None);
-                    store.add_keyframe(&kf).unwrap();
-                    kf.id
-                })
-                .collect();
-            store.complete_session(map, older).unwrap();
+            let old = older_copies(&*store, map, &new);
             for p in store.placed(map).unwrap() {
                 if old.contains(&p.id) {
                     assert!(p.code.is_none());
