@@ -100,7 +100,11 @@ pub struct PlaceIndex<G: DescriptorMetric, const K: usize> {
     /// No tree: every query ranks every entry.
     exhaustive: bool,
     entries: Vec<Entry<G::Code>>,
-    keys: Vec<[f32; K]>,
+    /// The keys of the entries not in the tree (the buffer's): the tree
+    /// keeps its own copy of the rest, which a rebuild reads back
+    /// ([`PlaceIndex::tree_job`]). Every key held here as well cost a
+    /// RING keyframe 120 bytes more.
+    buffered_keys: Vec<[f32; K]>,
     by_id: HashMap<u64, usize>,
     tree: Option<ImmutableKdTree<f32, K>>,
     /// Entries `..tree_len` are in the tree; the rest are the buffer.
@@ -141,7 +145,7 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
             descriptor,
             exhaustive: false,
             entries: Vec::new(),
-            keys: Vec::new(),
+            buffered_keys: Vec::new(),
             by_id: HashMap::new(),
             tree: None,
             tree_len: 0,
@@ -239,7 +243,7 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
                     "keyframe {id}: non-finite key"
                 )));
             }
-            self.keys.push(key);
+            self.buffered_keys.push(key);
         }
         self.by_id.insert(id, self.entries.len());
         self.entries.push(Entry { id, code });
@@ -252,10 +256,16 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
         !self.exhaustive && self.buffered() > (self.tree_len / 8).max(256)
     }
 
-    /// The keys to build a tree over, when there are any not in the tree.
+    /// The keys to build a tree over, when there are any not in the tree:
+    /// the tree's own, by entry position, then the buffer's.
     pub fn tree_job(&self) -> Option<TreeJob<K>> {
-        (!self.exhaustive && self.buffered() > 0).then(|| TreeJob {
-            keys: self.keys.clone(),
+        (!self.exhaustive && self.buffered() > 0).then(|| {
+            let mut keys = vec![[0.0; K]; self.tree_len];
+            for (at, key) in self.tree.iter().flat_map(|t| t.iter()) {
+                keys[at as usize] = key;
+            }
+            keys.extend_from_slice(&self.buffered_keys);
+            TreeJob { keys }
         })
     }
 
@@ -263,7 +273,10 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
     /// append, so a tree over the first `len` keys stays right; one older
     /// than the tree in place is dropped.
     pub fn install(&mut self, built: BuiltTree<K>) {
-        if built.len > self.tree_len && built.len <= self.keys.len() {
+        if built.len > self.tree_len && built.len <= self.entries.len() {
+            // a new buffer of what is left: a drained one would keep its
+            // capacity, which after a start-up's load is every key again
+            self.buffered_keys = self.buffered_keys.split_off(built.len - self.tree_len);
             self.tree = Some(built.tree);
             self.tree_len = built.len;
         }
@@ -313,7 +326,10 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
         found.extend(
             (self.tree_len..self.entries.len())
                 .filter(|&p| allowed(p))
-                .map(|p| (p, Self::key_distance(key, &self.keys[p]))),
+                .map(|p| {
+                    let buffered = &self.buffered_keys[p - self.tree_len];
+                    (p, Self::key_distance(key, buffered))
+                }),
         );
         found.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
         found.truncate(n);
@@ -564,10 +580,16 @@ mod tests {
     fn tree_candidates_equal_linear_key_search() {
         let mut rng = Rng::new(5);
         let mut idx: PlaceIndex<ScanContext, 20> = PlaceIndex::new(ScanContext::default());
+        let mut keys = Vec::new();
         for i in 0..3000 {
-            idx.insert(i, synthetic(&mut rng)).unwrap();
+            let d = synthetic(&mut rng);
+            keys.push(<[f32; 20]>::try_from(d.ring_key.clone()).unwrap());
+            idx.insert(i, d).unwrap();
         }
+        // every rebuild on the way read the tree's keys back, by position
+        assert!(idx.buffered() > 0 && idx.buffered_keys.len() == idx.buffered());
         idx.rebuild();
+        assert!(idx.buffered_keys.is_empty());
         for _ in 0..20 {
             let q = synthetic(&mut rng);
             let key: [f32; 20] = q.ring_key.clone().try_into().unwrap();
@@ -580,7 +602,7 @@ mod tests {
                 .map(|p| {
                     (
                         p,
-                        PlaceIndex::<ScanContext, 20>::key_distance(&key, &idx.keys[p]),
+                        PlaceIndex::<ScanContext, 20>::key_distance(&key, &keys[p]),
                     )
                 })
                 .collect();

@@ -676,6 +676,12 @@ pub fn rss_mib(pid: u32) -> Option<f64> {
     status_mib(pid, "VmRSS:")
 }
 
+/// A process's anonymous resident memory (MiB): its heap and stacks,
+/// without the binary's code pages that VmRSS also counts.
+pub fn rss_anon_mib(pid: u32) -> Option<f64> {
+    status_mib(pid, "RssAnon:")
+}
+
 /// The most a process has held resident since it started (MiB).
 pub fn peak_rss_mib(pid: u32) -> Option<f64> {
     status_mib(pid, "VmHWM:")

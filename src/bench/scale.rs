@@ -73,6 +73,12 @@ pub struct ScaleRow {
     /// empty one's a keyframe.
     pub rss_mib: f64,
     pub resident_bytes_per_keyframe: f64,
+    /// The same of its anonymous memory (RssAnon): VmRSS also counts the
+    /// binary's code pages that loading and serving a map touch, a cost
+    /// of the process, not of its keyframes (0.4–1.1 MiB at 1514
+    /// keyframes: a quarter to three quarters of a KiB a keyframe there).
+    pub anon_mib: f64,
+    pub anon_bytes_per_keyframe: f64,
     /// Launch to `/readyz` answering 200 (s), and the index rebuild
     /// inside it as the server measured it (ms).
     pub ready_s: f64,
@@ -101,6 +107,7 @@ pub struct ScaleReport {
     pub real_keyframes: usize,
     pub queries: usize,
     pub empty_rss_mib: f64,
+    pub empty_anon_mib: f64,
     pub rows: Vec<ScaleRow>,
     /// Seconds spent writing the made keyframes, for each size.
     pub grow_seconds: Vec<f64>,
@@ -178,7 +185,7 @@ pub fn run(c: &ScaleConfig) -> Result<ScaleReport> {
         let s = load::spawn(&exe, &place.data, &place.env())?;
         ready(&s)?;
         std::thread::sleep(Duration::from_secs(2));
-        load::rss_mib(s.child.id()).unwrap_or(0.0)
+        Resident::of(s.child.id())
     };
     // the real map, through the server
     let real = {
@@ -223,7 +230,8 @@ pub fn run(c: &ScaleConfig) -> Result<ScaleReport> {
         },
         real_keyframes: real,
         queries: queries.len(),
-        empty_rss_mib: empty_rss,
+        empty_rss_mib: empty_rss.rss_mib,
+        empty_anon_mib: empty_rss.anon_mib,
         rows,
         grow_seconds,
     })
@@ -303,6 +311,22 @@ fn grow(place: &Place, bases: &mut Vec<KeyframeRecord>, from: usize, to: usize) 
     store.flush()
 }
 
+/// A replica's resident memory: VmRSS, and the anonymous part of it.
+#[derive(Clone, Copy)]
+struct Resident {
+    rss_mib: f64,
+    anon_mib: f64,
+}
+
+impl Resident {
+    fn of(pid: u32) -> Resident {
+        Resident {
+            rss_mib: load::rss_mib(pid).unwrap_or(0.0),
+            anon_mib: load::rss_anon_mib(pid).unwrap_or(0.0),
+        }
+    }
+}
+
 /// A replica started on the store, measured against the empty store's
 /// bytes and an empty replica's RSS, then stopped.
 fn measure(
@@ -310,7 +334,7 @@ fn measure(
     place: &Place,
     (rt, queries, k): (&tokio::runtime::Runtime, &[(Vec<u8>, Pose)], u32),
     (n, real): (usize, usize),
-    (empty_bytes, empty_rss): (u64, f64),
+    (empty_bytes, empty_rss): (u64, Resident),
 ) -> Result<ScaleRow> {
     let store_bytes = place.bytes(rt)?;
     let t = Instant::now();
@@ -318,7 +342,7 @@ fn measure(
     ready(&s)?;
     let ready_s = t.elapsed().as_secs_f64();
     std::thread::sleep(Duration::from_secs(2));
-    let rss = load::rss_mib(s.child.id()).unwrap_or(0.0);
+    let rss = Resident::of(s.child.id());
     let rebuild_ms = load::rebuild_ms(&s.rest);
     let (query, hits, elsewhere, elsewhere_made, reloc) = rt.block_on(async {
         let mut client = connect(&Remote::new(s.grpc.clone())).await?;
@@ -362,14 +386,16 @@ fn measure(
         Ok::<_, Error>((query, hits, elsewhere, elsewhere_made, reloc))
     })?;
     let peak = load::peak_rss_mib(s.child.id()).unwrap_or(0.0);
+    let a_keyframe = |mib: f64| mib.max(0.0) * (1 << 20) as f64 / n.max(1) as f64;
     Ok(ScaleRow {
         keyframes: n,
         made: n - real,
         disk_bytes_per_keyframe: store_bytes.saturating_sub(empty_bytes) as f64 / n.max(1) as f64,
         store_bytes,
-        rss_mib: rss,
-        resident_bytes_per_keyframe: (rss - empty_rss).max(0.0) * (1 << 20) as f64
-            / n.max(1) as f64,
+        rss_mib: rss.rss_mib,
+        resident_bytes_per_keyframe: a_keyframe(rss.rss_mib - empty_rss.rss_mib),
+        anon_mib: rss.anon_mib,
+        anon_bytes_per_keyframe: a_keyframe(rss.anon_mib - empty_rss.anon_mib),
         ready_s,
         rebuild_ms,
         query,
@@ -385,20 +411,21 @@ fn measure(
 /// The report as a table.
 pub fn print(r: &ScaleReport) {
     println!(
-        "bench scale on {}: {} real keyframes (KITTI 00 simulated), the rest made from them; {} real queries between them; an empty replica holds {:.1} MiB",
-        r.store, r.real_keyframes, r.queries, r.empty_rss_mib
+        "bench scale on {}: {} real keyframes (KITTI 00 simulated), the rest made from them; {} real queries between them; an empty replica holds {:.1} MiB ({:.1} anonymous)",
+        r.store, r.real_keyframes, r.queries, r.empty_rss_mib, r.empty_anon_mib
     );
     println!(
-        "| keyframes | disk bytes a keyframe | ready RSS MiB | resident bytes a keyframe | ready s | rebuild ms | Query p50 / p99 ms | Relocalize p50 / p99 ms | relocalized | recall@1 | made among top-k elsewhere (of the map) |"
+        "| keyframes | disk bytes a keyframe | ready RSS MiB | resident bytes a keyframe (anonymous) | ready s | rebuild ms | Query p50 / p99 ms | Relocalize p50 / p99 ms | relocalized | recall@1 | made among top-k elsewhere (of the map) |"
     );
     println!("|---|---|---|---|---|---|---|---|---|---|---|");
     for w in &r.rows {
         println!(
-            "| {} | {:.0} | {:.1} | {:.0} | {:.2} | {:.0} | {:.1} / {:.1} | {:.1} / {:.1} | {:.1} % | {:.3} | {:.1} % ({:.1} %) |",
+            "| {} | {:.0} | {:.1} | {:.0} ({:.0}) | {:.2} | {:.0} | {:.1} / {:.1} | {:.1} / {:.1} | {:.1} % | {:.3} | {:.1} % ({:.1} %) |",
             w.keyframes,
             w.disk_bytes_per_keyframe,
             w.rss_mib,
             w.resident_bytes_per_keyframe,
+            w.anon_bytes_per_keyframe,
             w.ready_s,
             w.rebuild_ms.unwrap_or(f64::NAN),
             w.query.p50_ms,
