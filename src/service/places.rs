@@ -178,12 +178,8 @@ impl MapIndex {
                         (code, c.key, None)
                     }
                     None if kf.descriptor.desc.len() == sc.config.rings * sc.config.sectors => {
-                        let kept = sc_code(&kf.descriptor);
-                        (
-                            ScanContextCode::of(&kf.descriptor),
-                            kept.key.clone(),
-                            Some(kept),
-                        )
+                        let (code, kept) = sc_code(&kf.descriptor);
+                        (code, kept.key.clone(), Some(kept))
                     }
                     None => {
                         return Err(bad("a keyframe of a Scan Context map has no Scan Context"));
@@ -218,8 +214,8 @@ impl MapIndex {
                     None if kf.global.len() == LEARNED_KEY
                         && kf.global.iter().all(|x| x.is_finite()) =>
                     {
-                        let kept = learned_code(&kf.global);
-                        (VectorCode::of(&kf.global), Some(kept))
+                        let (code, kept) = learned_code(&kf.global);
+                        (code, Some(kept))
                     }
                     None => {
                         return Err(bad(&format!(
@@ -242,10 +238,10 @@ impl MapIndex {
         match (&self.places, &kf.ring) {
             (Places::Ring(i), Some(ring)) => Some(ring_code(&i.descriptor, ring).1),
             (Places::ScanContext(_), _) if !kf.descriptor.desc.is_empty() => {
-                Some(sc_code(&kf.descriptor))
+                Some(sc_code(&kf.descriptor).1)
             }
             (Places::Learned(_), _) if kf.global.len() == LEARNED_KEY => {
-                Some(learned_code(&kf.global))
+                Some(learned_code(&kf.global).1)
             }
             _ => None,
         }
@@ -377,21 +373,26 @@ fn ring_code(ring: &Ring, d: &RingDescriptor) -> (RingCode, IndexCode) {
     (code, kept)
 }
 
-/// A Scan Context's code as the placed record keeps it, with its ring key.
-fn sc_code(d: &ScanContextDescriptor) -> IndexCode {
-    IndexCode {
+/// A Scan Context's code, made once: as the index keeps it, and as the
+/// placed record keeps it, with its ring key.
+fn sc_code(d: &ScanContextDescriptor) -> (ScanContextCode, IndexCode) {
+    let code = ScanContextCode::of(d);
+    let kept = IndexCode {
         key: d.ring_key.clone(),
-        bytes: ScanContextCode::of(d).bytes().to_vec(),
-    }
+        bytes: code.bytes().to_vec(),
+    };
+    (code, kept)
 }
 
-/// A learned descriptor's code as the placed record keeps it: no key, its
-/// index having no tree.
-fn learned_code(global: &[f32]) -> IndexCode {
-    IndexCode {
+/// A learned descriptor's code, made once, as the index and the placed
+/// record keep it: no key, its index having no tree.
+fn learned_code(global: &[f32]) -> (VectorCode, IndexCode) {
+    let code = VectorCode::of(global);
+    let kept = IndexCode {
         key: Vec::new(),
-        bytes: VectorCode::of(global).bytes().to_vec(),
-    }
+        bytes: code.bytes().to_vec(),
+    };
+    (code, kept)
 }
 
 /// Why a placed record's code is not this map's.
