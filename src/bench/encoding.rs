@@ -71,6 +71,33 @@ pub fn bench_encoding(scans: &Path, sensor: &str, repeat: usize, json_out: bool)
         Ok(best)
     };
     let (d3, d4) = (time(&v3)?, time(&v4)?);
+    // encode times (what ingest pays a keyframe), best of `repeat` passes
+    // as the decodes are. A decoded cloud is in the stored (Z) order,
+    // which a sort passes over at once; ingest hands over the voxel grid's
+    // hash order, so each cloud is shuffled first (its normals with it)
+    let decoded: Vec<KeyframeRecord> = v4
+        .iter()
+        .map(|b| {
+            let mut kf: KeyframeRecord = decode_keyframe(b)?;
+            let mut rng = crate::rng::Rng::new(kf.id);
+            for i in (1..kf.cloud.len()).rev() {
+                let j = (rng.next_u64() % (i as u64 + 1)) as usize;
+                kf.cloud.swap(i, j);
+                if kf.normals.len() == kf.cloud.len() {
+                    kf.normals.swap(i, j);
+                }
+            }
+            Ok(kf)
+        })
+        .collect::<Result<_>>()?;
+    let mut encode_ms = f64::INFINITY;
+    for _ in 0..repeat.max(1) {
+        let t = Instant::now();
+        for kf in &decoded {
+            std::hint::black_box(compact::encode(kf)?);
+        }
+        encode_ms = encode_ms.min(t.elapsed().as_secs_f64() * 1e3 / n);
+    }
     let t = Instant::now();
     for b in &v3 {
         std::hint::black_box(crate::store::reencoded(b)?);
@@ -89,6 +116,7 @@ pub fn bench_encoding(scans: &Path, sensor: &str, repeat: usize, json_out: bool)
                 "v4_parts_bytes": parts.iter().map(|p| (p.0.to_string(), json!(p.1))).collect::<serde_json::Map<_, _>>(),
                 "decode_ms": {"v3": d3, "v4": d4},
                 "reencode_ms": reencode_ms,
+                "encode_ms": {"v4": encode_ms},
             })
         );
     } else {
@@ -111,6 +139,7 @@ pub fn bench_encoding(scans: &Path, sensor: &str, repeat: usize, json_out: bool)
             b4 / 1024.0,
             b3 / b4
         );
+        println!("encoding version 4 (ingest's work): {encode_ms:.2} ms a keyframe");
         println!("re-encoding (v3 → v4, the migration's work): {reencode_ms:.1} ms a keyframe");
         println!("version 4's bytes, each part zstd'd alone:");
         for (name, bytes) in &parts {

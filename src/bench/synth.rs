@@ -127,7 +127,7 @@ pub fn keyframe_like(
         .map(|d| ring_like(ring, d, (true, 0), rng));
     // keypoints are cloud points (the compact encoding keeps indices):
     // each follows its point
-    let at: std::collections::HashMap<[u32; 3], usize> = base
+    let at: std::collections::HashMap<[u32; 3], usize, foldhash::fast::FixedState> = base
         .cloud
         .iter()
         .enumerate()

@@ -362,8 +362,18 @@ fn normals_of(deltas: &[u8]) -> Vec<[f32; 3]> {
 /// that one cloud always encodes to the same bytes), with its grid points.
 fn stored_order(cloud: &[[f32; 3]]) -> (Vec<usize>, Vec<[i32; 3]>) {
     let grid_points: Vec<[i32; 3]> = cloud.iter().map(|p| p.map(grid)).collect();
-    let mut order: Vec<usize> = (0..cloud.len()).collect();
-    order.sort_by_key(|&i| (z_order(grid_points[i]), grid_points[i], i));
+    // each key made once: `sort_by_key` made two a comparison, and the Z
+    // order's bit spreading in them was 44 % of `bench scale`'s writing
+    // (made keyframes are mirrored clouds, out of order as ingest's voxel
+    // clouds are). The index makes every key distinct, so an unstable sort
+    // gives the one order
+    let mut keyed: Vec<(u64, [i32; 3], usize)> = grid_points
+        .iter()
+        .enumerate()
+        .map(|(i, &q)| (z_order(q), q, i))
+        .collect();
+    keyed.sort_unstable();
+    let order = keyed.into_iter().map(|(_, _, i)| i).collect();
     (order, grid_points)
 }
 
@@ -375,7 +385,10 @@ fn keypoints_in_cloud(
     order: &[usize],
 ) -> Option<Vec<u8>> {
     let bits = |p: &[f32; 3]| p.map(f32::to_bits);
-    let mut at = std::collections::HashMap::with_capacity(cloud.len());
+    let mut at = std::collections::HashMap::with_capacity_and_hasher(
+        cloud.len(),
+        foldhash::fast::FixedState::default(),
+    );
     for (stored, &i) in order.iter().enumerate() {
         at.entry(bits(&cloud[i])).or_insert(stored as u32);
     }
@@ -748,6 +761,39 @@ mod tests {
         assert_eq!(z_order([0, 0, 0]), z_order([last, last, last]));
         assert_ne!(z_order([0, 0, 0]), z_order([per_cell, 0, 0]));
         assert_ne!(z_order([0, 0, 0]), z_order([-1, 0, 0]));
+    }
+
+    #[test]
+    fn the_stored_order_is_by_cell_then_position_then_index() {
+        // points in several cells, some in one cell, some on one grid
+        // point (twins, which only their index tells apart)
+        let mut rng = Rng::new(9);
+        let mut cloud: Vec<[f32; 3]> = (0..3000)
+            .map(|_| {
+                [
+                    rng.range(-3.0, 3.0),
+                    rng.range(-3.0, 3.0),
+                    rng.range(-1.0, 1.0),
+                ]
+            })
+            .collect();
+        cloud.extend_from_within(100..400);
+        let (order, grid_points) = stored_order(&cloud);
+        let mut seen = order.clone();
+        seen.sort_unstable();
+        assert_eq!(seen, (0..cloud.len()).collect::<Vec<_>>());
+        let key = |i: usize| (z_order(grid_points[i]), grid_points[i], i);
+        for w in order.windows(2) {
+            assert!(
+                key(w[0]) < key(w[1]),
+                "{:?} before {:?}",
+                key(w[0]),
+                key(w[1])
+            );
+        }
+        // a twin comes right after its original
+        let at = |i: usize| order.iter().position(|&j| j == i).unwrap();
+        assert_eq!(at(3000), at(100) + 1);
     }
 
     #[test]
