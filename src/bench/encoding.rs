@@ -38,7 +38,7 @@ pub fn bench_encoding(scans: &Path, sensor: &str, repeat: usize, json_out: bool)
     }
     let store = SledStore::open(dir.path())?;
     let map = store.map("bench")?;
-    let (mut v3, mut v4) = (Vec::new(), Vec::new());
+    let (mut v3, mut v4, mut decoded) = (Vec::new(), Vec::new(), Vec::new());
     let mut parts: Vec<(&'static str, f64)> = Vec::new();
     let mut points = 0usize;
     for p in store.placed(map.id)? {
@@ -53,6 +53,7 @@ pub fn bench_encoding(scans: &Path, sensor: &str, repeat: usize, json_out: bool)
             }
         }
         v4.push(bytes.to_vec());
+        decoded.push(shuffled(kf));
     }
     let n = v4.len().max(1) as f64;
     parts.iter_mut().for_each(|p| p.1 /= n);
@@ -72,24 +73,8 @@ pub fn bench_encoding(scans: &Path, sensor: &str, repeat: usize, json_out: bool)
     };
     let (d3, d4) = (time(&v3)?, time(&v4)?);
     // encode times (what ingest pays a keyframe), best of `repeat` passes
-    // as the decodes are. A decoded cloud is in the stored (Z) order,
-    // which a sort passes over at once; ingest hands over the voxel grid's
-    // hash order, so each cloud is shuffled first (its normals with it)
-    let decoded: Vec<KeyframeRecord> = v4
-        .iter()
-        .map(|b| {
-            let mut kf: KeyframeRecord = decode_keyframe(b)?;
-            let mut rng = crate::rng::Rng::new(kf.id);
-            for i in (1..kf.cloud.len()).rev() {
-                let j = (rng.next_u64() % (i as u64 + 1)) as usize;
-                kf.cloud.swap(i, j);
-                if kf.normals.len() == kf.cloud.len() {
-                    kf.normals.swap(i, j);
-                }
-            }
-            Ok(kf)
-        })
-        .collect::<Result<_>>()?;
+    // as the decodes are, over the keyframes decoded above, each cloud
+    // shuffled (see [`shuffled`])
     let mut encode_ms = f64::INFINITY;
     for _ in 0..repeat.max(1) {
         let t = Instant::now();
@@ -147,4 +132,20 @@ pub fn bench_encoding(scans: &Path, sensor: &str, repeat: usize, json_out: bool)
         }
     }
     Ok(())
+}
+
+/// `kf` with its cloud (and its normals with it) in a random order. A
+/// decoded cloud is in the stored (Z) order, which a sort passes over at
+/// once; ingest hands over the voxel grid's hash order, which it does not.
+fn shuffled(mut kf: KeyframeRecord) -> KeyframeRecord {
+    let mut rng = crate::rng::Rng::new(kf.id);
+    let normals = kf.normals.len() == kf.cloud.len();
+    for i in (1..kf.cloud.len()).rev() {
+        let j = (rng.next_u64() % (i as u64 + 1)) as usize;
+        kf.cloud.swap(i, j);
+        if normals {
+            kf.normals.swap(i, j);
+        }
+    }
+    kf
 }
