@@ -6,12 +6,14 @@ use std::path::Path;
 use serde_json::json;
 
 use crate::cloud::PointCloud;
+use crate::descriptor::sector::SectorSearch;
 use crate::descriptor::{GlobalDescriptor, ScanContext, ScanContextConfig, ScanContextDescriptor};
 use crate::error::Result;
 use crate::ground::{GroundConfig, GroundProbability};
 use crate::index::{PlaceIndex, QueryOptions};
 use crate::io::{read_cloud, scan_files};
 use crate::report::print_json;
+use crate::sensor::view::AzimuthMask;
 use crate::sim::SensorPreset;
 use crate::stats::percentile;
 
@@ -71,11 +73,18 @@ pub fn bench_ring(scans: &Path, sizes: &[usize], queries: usize, as_json: bool) 
     )
 }
 
+/// Partial views a query is also timed as: the 120° ahead of a
+/// forward-looking LiDAR, and a full turn but for a 60° gap (a scan
+/// blocked to one side; `bench scale`'s slowest query is one).
+const PARTIAL_VIEWS_DEG: [f32; 2] = [120.0, 300.0];
+
 /// A global descriptor's time a real scan (P_G given, as the server has
 /// it), then query time at each database size of synthetic keyframes,
 /// as the server queries: key candidates, the exact re-rank, and the best
-/// `verify` verified by their coarse pose.
-pub fn bench_index<G: GlobalDescriptor + Clone, const K: usize>(
+/// `verify` verified by their coarse pose; and the same queries as
+/// partial views ([`PARTIAL_VIEWS_DEG`], centred ahead), searched over
+/// the sector they saw as the server searches them.
+pub fn bench_index<G: GlobalDescriptor + SectorSearch + Clone, const K: usize>(
     name: &str,
     descriptor: G,
     (scans, sizes, queries): (&Path, &[usize], usize),
@@ -127,17 +136,42 @@ pub fn bench_index<G: GlobalDescriptor + Clone, const K: usize>(
         let rebuild_ms = t.elapsed().as_secs_f64() * 1e3;
         let held = (own() - empty) * (1 << 20) as f64 / size.max(1) as f64;
         let mut ms = Vec::new();
-        for _ in 0..queries {
-            let q = synth(&descriptor, &seeds, &mut rng);
+        let mut partial_ms = vec![Vec::new(); PARTIAL_VIEWS_DEG.len()];
+        // the time to make the exact descriptors fetched is left out
+        let timed = |run: &mut dyn FnMut() -> Result<()>| -> Result<f64> {
             fetched.store(0, std::sync::atomic::Ordering::Relaxed);
             let t = std::time::Instant::now();
-            std::hint::black_box(index.query_verified(&q, opts, false, verify, &fetch)?);
+            run()?;
             let making = fetched.load(std::sync::atomic::Ordering::Relaxed) as f64 / 1e6;
-            ms.push(t.elapsed().as_secs_f64() * 1e3 - making);
+            Ok(t.elapsed().as_secs_f64() * 1e3 - making)
+        };
+        for _ in 0..queries {
+            let q = synth(&descriptor, &seeds, &mut rng);
+            ms.push(timed(&mut || {
+                std::hint::black_box(index.query_verified(&q, opts, false, verify, &fetch)?);
+                Ok(())
+            })?);
+            for (deg, times) in PARTIAL_VIEWS_DEG.iter().zip(&mut partial_ms) {
+                let half = deg.to_radians() / 2.0;
+                let mask = AzimuthMask::sector(-half, half);
+                times.push(timed(&mut || {
+                    let found = G::sector_search(&index, &q, (mask, opts.k), None, false, &fetch)?;
+                    std::hint::black_box(found);
+                    Ok(())
+                })?);
+            }
         }
         ms.sort_by(f64::total_cmp);
         let pick = |q: f64| percentile(&ms, q);
-        rows.push(json!({"keyframes": size, "query_ms_p50": pick(0.5), "query_ms_p99": pick(0.99), "rebuild_ms": rebuild_ms, "resident_bytes_per_keyframe": held}));
+        let partial: Vec<_> = PARTIAL_VIEWS_DEG
+            .iter()
+            .zip(&mut partial_ms)
+            .map(|(deg, times)| {
+                times.sort_by(f64::total_cmp);
+                json!({"fov_deg": deg, "query_ms_p50": percentile(times, 0.5), "query_ms_p99": percentile(times, 0.99)})
+            })
+            .collect();
+        rows.push(json!({"keyframes": size, "query_ms_p50": pick(0.5), "query_ms_p99": pick(0.99), "partial": partial, "rebuild_ms": rebuild_ms, "resident_bytes_per_keyframe": held}));
     }
     let pick = |q: f64| percentile(&desc_ms, q);
     let v = json!({"descriptor": name, "descriptor_ms_p50": pick(0.5), "descriptor_ms_p99": pick(0.99), "scans": clouds.len(), "key_candidates": opts.candidates, "verified": verify, "queries": rows});
@@ -163,17 +197,41 @@ pub fn bench_index<G: GlobalDescriptor + Clone, const K: usize>(
         );
     }
     println!(
-        "| keyframes | query p50 ms | query p99 ms | tree rebuild ms | resident bytes a keyframe |"
+        "partial views (centred ahead, searched over the sector they saw): {}",
+        PARTIAL_VIEWS_DEG.map(|d| format!("{d}°")).join(", ")
     );
-    println!("|---|---|---|---|---|");
+    let views: String = PARTIAL_VIEWS_DEG
+        .iter()
+        .map(|d| format!(" {d}° p50 / p99 ms |"))
+        .collect();
+    println!(
+        "| keyframes | query p50 ms | query p99 ms |{views} tree rebuild ms | resident bytes a keyframe |"
+    );
+    println!(
+        "|---|---|---|{}---|---|",
+        "---|".repeat(PARTIAL_VIEWS_DEG.len())
+    );
+    let ms = |v: &serde_json::Value| v.as_f64().unwrap_or(0.0);
     for r in &rows {
+        let partial: String = r["partial"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .map(|p| {
+                format!(
+                    " {:.3} / {:.3} |",
+                    ms(&p["query_ms_p50"]),
+                    ms(&p["query_ms_p99"])
+                )
+            })
+            .collect();
         println!(
-            "| {} | {:.3} | {:.3} | {:.1} | {:.0} |",
+            "| {} | {:.3} | {:.3} |{partial} {:.1} | {:.0} |",
             r["keyframes"],
-            r["query_ms_p50"].as_f64().unwrap_or(0.0),
-            r["query_ms_p99"].as_f64().unwrap_or(0.0),
-            r["rebuild_ms"].as_f64().unwrap_or(0.0),
-            r["resident_bytes_per_keyframe"].as_f64().unwrap_or(0.0)
+            ms(&r["query_ms_p50"]),
+            ms(&r["query_ms_p99"]),
+            ms(&r["rebuild_ms"]),
+            ms(&r["resident_bytes_per_keyframe"])
         );
     }
     Ok(())
