@@ -185,12 +185,18 @@ impl RingCode {
     /// its 4-bit levels.
     pub fn polar(&self, ring: &Ring) -> Vec<f32> {
         let l = Layout::of(ring);
-        (0..POLAR_RINGS * AZIMUTH_BINS)
-            .map(|i| {
-                let b = self.bytes.get(l.polar + i / 2).copied().unwrap_or(0);
-                f32::from((b >> (4 * (i % 2))) & 0xf) / POLAR_LEVELS
-            })
-            .collect()
+        let cells = POLAR_RINGS * AZIMUTH_BINS;
+        let level: [f32; 16] = std::array::from_fn(|v| v as f32 / POLAR_LEVELS);
+        // two cells a byte, the low nibble first; a short code reads zeros
+        let bytes = self.bytes.get(l.polar..).unwrap_or_default();
+        let mut grid: Vec<f32> = bytes
+            .iter()
+            .take(cells.div_ceil(2))
+            .flat_map(|&b| [level[usize::from(b & 0xf)], level[usize::from(b >> 4)]])
+            .take(cells)
+            .collect();
+        grid.resize(cells, 0.0);
+        grid
     }
 }
 

@@ -36,7 +36,7 @@ use super::ring::{Ring, RingDescriptor, occupied};
 use super::{CoarsePose, DescriptorMetric, ScanContext, ScanContextDescriptor};
 use crate::error::Result;
 use crate::index::{Fetch, Neighbour, PlaceIndex, QueryOptions};
-use crate::math::wrap_angle;
+use crate::math::{with_avx2, wrap_angle};
 use crate::sensor::view::{AZIMUTH_BINS, AzimuthMask};
 
 /// A partial view's search of a place index, one implementation for the
@@ -149,13 +149,16 @@ pub const SECTOR_EXHAUSTIVE: usize = 8192;
 pub const SECTOR_KEY_CANDIDATES: usize = 4096;
 
 /// A partial query, ready to be compared: its RING, its mask and its
-/// polar grid.
+/// polar grid's seen, non-empty columns, each of unit norm.
 pub struct SectorQuery<'a> {
     pub ring: &'a RingDescriptor,
     pub mask: AzimuthMask,
-    polar: Vec<f32>,
-    /// Seen, non-empty columns and their norms.
-    columns: Vec<(usize, f32)>,
+    /// Seen, non-empty columns.
+    columns: usize,
+    /// Their non-zero cells, divided by their column's norm, each with
+    /// where its ring's candidate row starts at its column (see
+    /// [`Ring::sector_distance`]).
+    cells: Vec<(usize, f32)>,
 }
 
 impl Ring {
@@ -220,16 +223,25 @@ impl Ring {
     /// A partial query's comparison state.
     pub fn sector_query<'a>(&self, ring: &'a RingDescriptor, mask: AzimuthMask) -> SectorQuery<'a> {
         let polar = self.polar(&ring.bev);
-        let columns = (0..AZIMUTH_BINS)
-            .filter(|&j| mask.has(j))
-            .map(|j| (j, norm(column(&polar, j))))
-            .filter(|&(_, n)| n > 0.0)
-            .collect();
+        let (mut columns, mut cells) = (0, Vec::new());
+        for j in (0..AZIMUTH_BINS).filter(|&j| mask.has(j)) {
+            let col = column(&polar, j);
+            let n = norm(col);
+            if n > 0.0 {
+                columns += 1;
+                let at = |r: usize| r * 2 * AZIMUTH_BINS + j;
+                cells.extend(
+                    (0..POLAR_RINGS)
+                        .filter(|&r| col[r] > 0.0)
+                        .map(|r| (at(r), col[r] / n)),
+                );
+            }
+        }
         SectorQuery {
             ring,
             mask,
-            polar,
             columns,
+            cells,
         }
     }
 
@@ -237,29 +249,35 @@ impl Ring {
     /// mean column cosine over the query's seen columns) and the yaw
     /// (query → candidate) of the best shift.
     pub fn sector_distance(&self, q: &SectorQuery, c: &[f32]) -> (f32, f32) {
-        if q.columns.is_empty() || c.len() != q.polar.len() {
+        const TWICE: usize = 2 * AZIMUTH_BINS;
+        if q.columns == 0 || c.len() != POLAR_RINGS * AZIMUTH_BINS {
             return (1.0, 0.0);
         }
-        let norms: Vec<f32> = (0..AZIMUTH_BINS).map(|j| norm(column(c, j))).collect();
-        let mut best = (f32::NEG_INFINITY, 0usize);
-        for s in 0..AZIMUTH_BINS {
-            let mut sum = 0.0f32;
-            for &(j, nq) in &q.columns {
-                let k = (j + s) % AZIMUTH_BINS;
-                if norms[k] > 0.0 {
-                    let dot: f32 = column(&q.polar, j)
-                        .iter()
-                        .zip(column(c, k))
-                        .map(|(a, b)| a * b)
-                        .sum();
-                    sum += dot / (nq * norms[k]);
+        // the candidate ring-major, its columns of unit norm (an empty one
+        // zero) and the turn written twice: ring r's columns from j on are
+        // then one slice, and every shift's sum gains a query cell's term
+        // in one pass over it (a loop that vectorises, where a column at a
+        // time was 72 % of a partial query's time at 10k keyframes)
+        let mut rings = vec![0.0f32; POLAR_RINGS * TWICE];
+        for k in 0..AZIMUTH_BINS {
+            let col = column(c, k);
+            let n = norm(col);
+            if n > 0.0 {
+                let inv = 1.0 / n;
+                for (r, &v) in col.iter().enumerate() {
+                    rings[r * TWICE + k] = v * inv;
+                    rings[r * TWICE + AZIMUTH_BINS + k] = v * inv;
                 }
             }
+        }
+        let sums = with_avx2(|| shift_sums(&q.cells, &rings));
+        let mut best = (f32::NEG_INFINITY, 0usize);
+        for (s, &sum) in sums.iter().enumerate() {
             if sum > best.0 {
                 best = (sum, s);
             }
         }
-        let mean = best.0 / q.columns.len() as f32;
+        let mean = best.0 / q.columns as f32;
         let yaw = best.1 as f32 * std::f32::consts::TAU / AZIMUTH_BINS as f32;
         ((1.0 - mean).clamp(0.0, 1.0), wrap_angle(yaw))
     }
@@ -313,6 +331,22 @@ impl Ring {
         };
         (self.verified_distance(distance, Some(&coarse)), coarse)
     }
+}
+
+/// Every shift's sum of the query's cells times the candidate's there
+/// (`rings` ring-major, its turn written twice, so that the row of a
+/// cell's ring from the cell's column on is one slice of it).
+#[inline(always)]
+fn shift_sums(cells: &[(usize, f32)], rings: &[f32]) -> [f32; AZIMUTH_BINS] {
+    let mut sums = [0.0f32; AZIMUTH_BINS];
+    for &(from, w) in cells {
+        if let Some(row) = rings.get(from..from + AZIMUTH_BINS) {
+            for (sum, &v) in sums.iter_mut().zip(row) {
+                *sum += w * v;
+            }
+        }
+    }
+    sums
 }
 
 /// Column `j` of a sector-major polar grid.
@@ -472,6 +506,89 @@ mod tests {
             // as comparable as a full view: the same sector of the same
             // place is near, as a full turn of it is
             assert!(d < 0.1, "{deg}°: {d}");
+        }
+    }
+
+    /// The sector distance as defined: at each shift, the mean over the
+    /// query's seen, non-empty columns of their cosine with the
+    /// candidate's, an empty candidate column counting 0.
+    fn sector_distance_by_columns(
+        ring: &Ring,
+        q: &RingDescriptor,
+        mask: AzimuthMask,
+        c: &[f32],
+    ) -> (f32, usize) {
+        let qp = ring.polar(&q.bev);
+        let cols: Vec<usize> = (0..AZIMUTH_BINS)
+            .filter(|&j| mask.has(j) && norm(column(&qp, j)) > 0.0)
+            .collect();
+        let mut best = (f32::NEG_INFINITY, 0);
+        for s in 0..AZIMUTH_BINS {
+            let mut sum = 0.0f64;
+            for &j in &cols {
+                let (a, b) = (column(&qp, j), column(c, (j + s) % AZIMUTH_BINS));
+                if norm(b) > 0.0 {
+                    let dot: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+                    sum += (dot / (norm(a) * norm(b))) as f64;
+                }
+            }
+            let mean = (sum / cols.len() as f64) as f32;
+            if mean > best.0 {
+                best = (mean, s);
+            }
+        }
+        ((1.0 - best.0).clamp(0.0, 1.0), best.1)
+    }
+
+    #[test]
+    fn the_sector_distance_is_the_mean_column_cosine_at_the_best_shift() {
+        let ring = Ring::default();
+        let (c, _) = town(2);
+        let candidates: Vec<Vec<f32>> = (0..6)
+            .map(|s| {
+                let (c, pg) = town(10 + s);
+                crate::descriptor::code::RingCode::of(&ring, &ring.describe(&c, Some(&pg)))
+                    .polar(&ring)
+            })
+            .collect();
+        // ahead, across the join of the turn (bins 66..71 and 0..5), one
+        // with holes, a full turn but for 60°, and a full turn
+        let bins_seen = |bins: &[usize]| {
+            let pts = bins
+                .iter()
+                .flat_map(|&k| {
+                    let a = (k as f32 + 0.5) * std::f32::consts::TAU / AZIMUTH_BINS as f32;
+                    (0..10).map(move |i| [10.0 * a.cos(), 10.0 * a.sin(), i as f32 * 0.1])
+                })
+                .collect();
+            AzimuthMask::of(&PointCloud::from_points(pts))
+        };
+        let holed: Vec<usize> = (5..35).filter(|k| ![12, 13, 20].contains(k)).collect();
+        let masks = [
+            AzimuthMask::sector(-1.0, 1.0),
+            AzimuthMask::sector(-0.5, 0.5),
+            bins_seen(&holed),
+            AzimuthMask::sector(0.6, 0.6 + 300f32.to_radians()),
+            AzimuthMask::full(),
+        ];
+        assert_eq!(masks[2].bins(), 27);
+        for (m, mask) in masks.into_iter().enumerate() {
+            let view = seen_from(&c, 0.4 * m as f32, [0.5, -0.5], 360.0);
+            let qd = ring.describe(&view, Some(&vec![0.0; view.len()]));
+            let q = ring.sector_query(&qd, mask);
+            for (i, cand) in candidates.iter().enumerate() {
+                let (d, yaw) = ring.sector_distance(&q, cand);
+                let (want, shift) = sector_distance_by_columns(&ring, &qd, mask, cand);
+                assert!(
+                    (d - want).abs() < 1e-5,
+                    "mask {m}, candidate {i}: {d} against {want}"
+                );
+                let at = shift as f32 * std::f32::consts::TAU / AZIMUTH_BINS as f32;
+                assert!(
+                    wrap_angle(yaw - at).abs() < 1e-4,
+                    "mask {m}, candidate {i}: yaw {yaw} against shift {shift}"
+                );
+            }
         }
     }
 
