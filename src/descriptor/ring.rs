@@ -179,6 +179,34 @@ struct Plans {
     polar: std::sync::OnceLock<(Vec<u16>, Vec<f32>)>,
 }
 
+/// [`Ring::spectrum`]'s Radon transform: each centroid's unit mass split
+/// linearly between the two offset bins nearest its projection on every
+/// direction, into that direction's row of `n` bins.
+#[inline(always)]
+fn splat(
+    sino: &mut [f32],
+    n: usize,
+    centroids: &[[f32; 2]],
+    dirs: &[(f32, f32)],
+    (range, cell): (f32, f32),
+) {
+    for &[x, y] in centroids {
+        for (a, &(co, s)) in dirs.iter().enumerate() {
+            let rho = (x * co + y * s + range) / cell - 0.5;
+            let lo = rho.floor();
+            let w = rho - lo;
+            let lo = lo as isize;
+            let row = &mut sino[a * n..(a + 1) * n];
+            if lo >= 0 && (lo as usize) < n {
+                row[lo as usize] += 1.0 - w;
+            }
+            if lo + 1 >= 0 && ((lo + 1) as usize) < n {
+                row[(lo + 1) as usize] += w;
+            }
+        }
+    }
+}
+
 /// The RING descriptor.
 #[derive(Clone)]
 pub struct Ring {
@@ -322,22 +350,10 @@ impl Ring {
             .collect();
         // the Radon transform by splatting each occupied cell onto every
         // angle's offset axis, split linearly between the two nearest bins
+        // (under `with_avx2`, where `floor` is one instruction and not a
+        // libm call: the same sums)
         let mut sino = vec![0.0f32; fine * n];
-        for &[x, y] in centroids {
-            for (a, &(co, s)) in dirs.iter().enumerate() {
-                let rho = (x * co + y * s + c.range) / cell - 0.5;
-                let lo = rho.floor();
-                let w = rho - lo;
-                let lo = lo as isize;
-                let row = &mut sino[a * n..(a + 1) * n];
-                if lo >= 0 && (lo as usize) < n {
-                    row[lo as usize] += 1.0 - w;
-                }
-                if lo + 1 >= 0 && ((lo + 1) as usize) < n {
-                    row[(lo + 1) as usize] += w;
-                }
-            }
-        }
+        crate::math::with_avx2(|| splat(&mut sino, n, centroids, &dirs, (c.range, cell)));
         let mut out = vec![0.0f32; nf * na];
         let mut spec = self.plans.offsets.make_output_vec();
         let mut scratch = self.plans.offsets.make_scratch_vec();
