@@ -694,9 +694,15 @@ impl DescriptorMetric for Ring {
             };
         }
         let cand = self.spectrum2(&c.bev);
+        // the image turned by yaw + π is the one turned by yaw with both
+        // axes reversed (the grid's cell centres are symmetric about the
+        // sensor), so it is read backwards, not resampled: the turn was
+        // a quarter of a full view's verification
+        let turned = self.turned(&q.bev, yaw);
+        let flipped: Vec<Complex<f32>> = turned.iter().rev().copied().collect();
         let mut best: Option<CoarsePose> = None;
-        for y in [yaw, yaw + std::f32::consts::PI] {
-            let (t, peak) = self.phase_correlate(self.turned(&q.bev, y), &cand);
+        for (y, image) in [(yaw, turned), (yaw + std::f32::consts::PI, flipped)] {
+            let (t, peak) = self.phase_correlate(image, &cand);
             if best.as_ref().is_none_or(|b| peak > b.agreement) {
                 best = Some(CoarsePose {
                     yaw: crate::math::wrap_angle(y),
@@ -772,6 +778,22 @@ mod tests {
                 })
                 .collect(),
         )
+    }
+
+    #[test]
+    fn an_image_turned_half_a_turn_more_is_the_same_read_backwards() {
+        let ring = Ring::default();
+        let (street, pg) = street();
+        let d = ring.describe(&street, Some(&pg));
+        for deg in [0.0f32, 13.0, 97.5, -141.0] {
+            let yaw = deg.to_radians();
+            let turned = ring.turned(&d.bev, yaw);
+            let half = ring.turned(&d.bev, yaw + std::f32::consts::PI);
+            assert!(turned.iter().any(|v| v.re > 0.0));
+            for (a, b) in half.iter().zip(turned.iter().rev()) {
+                assert!((a - b).norm() < 1e-4, "{deg}°: {a} against {b}");
+            }
+        }
     }
 
     #[test]
