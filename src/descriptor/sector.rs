@@ -141,7 +141,8 @@ pub const POLAR_RINGS: usize = 20;
 pub const SECTOR_VERIFIED: usize = 10;
 
 /// Up to this many keyframes, a partial query ranks every one (about
-/// 20 µs each).
+/// 5 µs each in a debug build since the ranking is one pass, most of it
+/// reading the candidate's grid; 20–40 µs before).
 pub const SECTOR_EXHAUSTIVE: usize = 8192;
 
 /// Past [`SECTOR_EXHAUSTIVE`], the key-space candidates a partial query
