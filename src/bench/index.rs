@@ -137,6 +137,10 @@ pub fn bench_index<G: GlobalDescriptor + SectorSearch + Clone, const K: usize>(
         let held = (own() - empty) * (1 << 20) as f64 / size.max(1) as f64;
         let mut ms = Vec::new();
         let mut partial_ms = vec![Vec::new(); PARTIAL_VIEWS_DEG.len()];
+        let masks = PARTIAL_VIEWS_DEG.map(|deg| {
+            let half = deg.to_radians() / 2.0;
+            AzimuthMask::sector(-half, half)
+        });
         // the time to make the exact descriptors fetched is left out
         let timed = |run: &mut dyn FnMut() -> Result<()>| -> Result<f64> {
             fetched.store(0, std::sync::atomic::Ordering::Relaxed);
@@ -151,9 +155,7 @@ pub fn bench_index<G: GlobalDescriptor + SectorSearch + Clone, const K: usize>(
                 std::hint::black_box(index.query_verified(&q, opts, false, verify, &fetch)?);
                 Ok(())
             })?);
-            for (deg, times) in PARTIAL_VIEWS_DEG.iter().zip(&mut partial_ms) {
-                let half = deg.to_radians() / 2.0;
-                let mask = AzimuthMask::sector(-half, half);
+            for (&mask, times) in masks.iter().zip(&mut partial_ms) {
                 times.push(timed(&mut || {
                     let found = G::sector_search(&index, &q, (mask, opts.k), None, false, &fetch)?;
                     std::hint::black_box(found);
@@ -211,7 +213,7 @@ pub fn bench_index<G: GlobalDescriptor + SectorSearch + Clone, const K: usize>(
         "|---|---|---|{}---|---|",
         "---|".repeat(PARTIAL_VIEWS_DEG.len())
     );
-    let ms = |v: &serde_json::Value| v.as_f64().unwrap_or(0.0);
+    let num = |v: &serde_json::Value| v.as_f64().unwrap_or(0.0);
     for r in &rows {
         let partial: String = r["partial"]
             .as_array()
@@ -220,18 +222,18 @@ pub fn bench_index<G: GlobalDescriptor + SectorSearch + Clone, const K: usize>(
             .map(|p| {
                 format!(
                     " {:.3} / {:.3} |",
-                    ms(&p["query_ms_p50"]),
-                    ms(&p["query_ms_p99"])
+                    num(&p["query_ms_p50"]),
+                    num(&p["query_ms_p99"])
                 )
             })
             .collect();
         println!(
             "| {} | {:.3} | {:.3} |{partial} {:.1} | {:.0} |",
             r["keyframes"],
-            ms(&r["query_ms_p50"]),
-            ms(&r["query_ms_p99"]),
-            ms(&r["rebuild_ms"]),
-            ms(&r["resident_bytes_per_keyframe"])
+            num(&r["query_ms_p50"]),
+            num(&r["query_ms_p99"]),
+            num(&r["rebuild_ms"]),
+            num(&r["resident_bytes_per_keyframe"])
         );
     }
     Ok(())
