@@ -132,7 +132,7 @@ pub fn bench_index<G: GlobalDescriptor + SectorSearch + Clone, const K: usize>(
             index.insert(id, make(id))?;
         }
         let t = std::time::Instant::now();
-        index.rebuild();
+        index.fit_keys();
         let rebuild_ms = t.elapsed().as_secs_f64() * 1e3;
         let held = (own() - empty) * (1 << 20) as f64 / size.max(1) as f64;
         let mut ms = Vec::new();
@@ -207,7 +207,7 @@ pub fn bench_index<G: GlobalDescriptor + SectorSearch + Clone, const K: usize>(
         .map(|d| format!(" {d}° p50 / p99 ms |"))
         .collect();
     println!(
-        "| keyframes | query p50 ms | query p99 ms |{views} tree rebuild ms | resident bytes a keyframe |"
+        "| keyframes | query p50 ms | query p99 ms |{views} key fit ms | resident bytes a keyframe |"
     );
     println!(
         "|---|---|---|{}---|---|",

@@ -38,7 +38,7 @@ use crate::store::{
 };
 
 use super::entry::MapEntry;
-use super::places::{MapIndex, PendingTree, QueryKey};
+use super::places::{MapIndex, QueryKey};
 use super::{MapService, MapSetup};
 
 /// What the anchoring worker has done, for `/metrics`.
@@ -436,9 +436,7 @@ fn session_index(params: &super::MapParams, placed: &[PlacedRecord]) -> Result<M
     for p in placed {
         index.push(p.clone())?;
     }
-    if let Some(built) = index.tree_job(true).and_then(PendingTree::build) {
-        index.install(built);
-    }
+    index.fit_keys();
     Ok(index)
 }
 

@@ -11,7 +11,7 @@ use crate::learned::LearnedModel;
 use crate::relocalize::{Relocalizer, RelocalizerConfig, SolverKey};
 use crate::store::{MapRecord, Store};
 
-use super::places::{self, MapIndex, QueryKey};
+use super::places::{MapIndex, QueryKey};
 use super::{Candidate, MapParams, MapSummary};
 
 /// Placed records given their index codes in one transaction.
@@ -190,8 +190,8 @@ impl MapEntry {
                     }
                 }
             }
+            index.fit_keys();
         }
-        entry.build_tree(true);
         entry.keep_codes(store, &made);
         Ok(entry)
     }
@@ -234,17 +234,7 @@ impl MapEntry {
                 }
             }
         }
-        self.build_tree(false);
         Ok(())
-    }
-
-    /// Builds the tree with no lock held and swaps it in: all of the
-    /// buffer (`all`, at open), or once the buffer has outgrown the tree.
-    fn build_tree(&self, all: bool) {
-        let job = read_index(&self.index).tree_job(all);
-        if let Some(built) = job.and_then(places::PendingTree::build) {
-            self.index.write().install(built);
-        }
     }
 
     pub(super) fn indexed(&self) -> usize {

@@ -15,7 +15,7 @@ use crate::descriptor::{
     ScanContextDescriptor,
 };
 use crate::error::{Error, Result};
-use crate::index::{Fetch, Neighbour, PlaceIndex, QueryOptions, TreeJob};
+use crate::index::{Fetch, Neighbour, PlaceIndex, QueryOptions};
 use crate::learned::{LearnedDescriptor, LearnedMetric};
 use crate::pose::Pose;
 use crate::sensor::view::AzimuthMask;
@@ -65,27 +65,6 @@ pub enum QueryKey {
     Partial(Handcrafted, AzimuthMask),
     /// The learned descriptor of the scan's features.
     Learned(Vec<f32>),
-}
-
-/// A tree to build with no lock held (see [`crate::index`]).
-pub enum PendingTree {
-    ScanContext(TreeJob<SC_KEY>),
-    Ring(TreeJob<RING_KEY>),
-}
-
-/// A tree built from a [`PendingTree`], to install.
-pub enum BuiltTree {
-    ScanContext(crate::index::BuiltTree<SC_KEY>),
-    Ring(crate::index::BuiltTree<RING_KEY>),
-}
-
-impl PendingTree {
-    pub fn build(self) -> Option<BuiltTree> {
-        match self {
-            PendingTree::ScanContext(j) => j.build().map(BuiltTree::ScanContext),
-            PendingTree::Ring(j) => j.build().map(BuiltTree::Ring),
-        }
-    }
 }
 
 /// One map's index and the map poses of its keyframes.
@@ -157,7 +136,7 @@ impl MapIndex {
         self.placed.get(&id).copied()
     }
 
-    /// Buffers a keyframe (no tree rebuild: see [`MapIndex::tree_job`]).
+    /// Indexes a keyframe.
     /// One already indexed is skipped. A RING map's keyframe is indexed by
     /// the code its placed record keeps; one written before codes were
     /// kept is coded here, and the code comes back for the store to keep
@@ -247,23 +226,12 @@ impl MapIndex {
         }
     }
 
-    /// The keys of a tree to build off the lock, when the buffer has
-    /// anything (`all`) or has outgrown the tree.
-    pub fn tree_job(&self, all: bool) -> Option<PendingTree> {
-        match &self.places {
-            Places::ScanContext(i) if all || i.needs_rebuild() => {
-                i.tree_job().map(PendingTree::ScanContext)
-            }
-            Places::Ring(i) if all || i.needs_rebuild() => i.tree_job().map(PendingTree::Ring),
-            _ => None,
-        }
-    }
-
-    pub fn install(&mut self, built: BuiltTree) {
-        match (&mut self.places, built) {
-            (Places::ScanContext(i), BuiltTree::ScanContext(t)) => i.install(t),
-            (Places::Ring(i), BuiltTree::Ring(t)) => i.install(t),
-            _ => {}
+    /// Fits the key codes to the keys held ([`PlaceIndex::fit_keys`]).
+    pub fn fit_keys(&mut self) {
+        match &mut self.places {
+            Places::ScanContext(i) => i.fit_keys(),
+            Places::Ring(i) => i.fit_keys(),
+            Places::Learned(_) => {}
         }
     }
 

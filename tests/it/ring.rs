@@ -165,7 +165,6 @@ fn recall_at_1(map: &Dataset, queries: &Dataset, radius: f64) -> (f64, usize) {
         index.insert(k as u64, d).unwrap();
     }
     let fetch = |id: u64| Ok(exact[id as usize].clone());
-    index.rebuild();
     let (mut hits, mut n) = (0, 0);
     for q in 0..queries.len() {
         let at = pos(queries, q);

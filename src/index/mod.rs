@@ -1,29 +1,19 @@
 //! The place index: global descriptors of every keyframe, searchable while
 //! uploads keep arriving.
 //!
-//! First stage: a k-d tree (kiddo) over the rotation-invariant keys returns
-//! a few candidates (10 by default). Second stage: the full descriptor
-//! distance re-ranks them into the top-k (RING's: its code's first, then
-//! the exact one's for the best few; see below).
+//! First stage: the keyframes nearest the query by their rotation-invariant
+//! keys, found exactly by one pass over byte codes of every key
+//! ([`keys`], which says why not the k-d tree that did it before). Second
+//! stage: the full descriptor distance re-ranks them into the top-k
+//! (RING's: its code's first, then the exact one's for the best few; see
+//! below).
 //!
-//! Uploads arrive while queries run, so the index is incremental: new
-//! keyframes go to a small brute-force buffer, searched linearly next to
-//! the tree, and the tree is rebuilt from scratch once the buffer outgrows
-//! an eighth of the tree (at least 256 entries). We chose this over kiddo's
-//! mutable tree because ring keys of a street repeat exactly (empty outer
-//! rings are all zeros), and a mutable tree cannot split a bucket of equal
-//! values; an immutable tree built over everything has no such limit, and
-//! rebuilding costs little (milliseconds at 100k entries) amortised over
-//! the inserts that caused it. A server builds it off the request path
-//! and off every lock: [`PlaceIndex::push`] only buffers,
-//! [`PlaceIndex::tree_job`] copies the keys out, [`TreeJob::build`] runs
-//! with no lock held, and [`PlaceIndex::install`] swaps the tree in (a
-//! session of 1514 keyframes once held the server's one write lock
-//! through its inserts and the rebuild, and every map's queries waited).
+//! Uploads arrive while queries run, so the index is incremental: a new
+//! keyframe's key is coded as it arrives, and nothing is rebuilt.
 //!
-//! Learned descriptors (NetVLAD, 256-d) get the same index without a
-//! tree ([`PlaceIndex::exhaustive`]): past twenty-odd dimensions a k-d
-//! tree visits most of its leaves anyway, so every query ranks all.
+//! Learned descriptors (NetVLAD, 256-d) get the same index without keys
+//! ([`PlaceIndex::exhaustive`]): their key would be the descriptor, so
+//! every query ranks all.
 //!
 //! What an entry holds is its descriptor's [`DescriptorMetric::Code`], a
 //! compact code ([`crate::descriptor::code`]: RING's an eighth of its
@@ -36,13 +26,13 @@
 
 use std::borrow::Cow;
 use std::collections::HashMap;
-use std::num::NonZero;
 
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
 
 use crate::descriptor::{CoarsePose, DescriptorMetric};
 use crate::error::{Error, Result};
+
+pub mod keys;
 
 /// One retrieval result: a keyframe near the query in descriptor space
 /// (the service makes it a [`crate::service::Candidate`] with its pose).
@@ -97,46 +87,12 @@ pub type Fetch<'a, D> = &'a (dyn Fn(u64) -> Result<D> + Sync);
 /// An incremental two-stage index over descriptors with `K`-d keys.
 pub struct PlaceIndex<G: DescriptorMetric, const K: usize> {
     pub descriptor: G,
-    /// No tree: every query ranks every entry.
+    /// No keys: every query ranks every entry.
     exhaustive: bool,
     entries: Vec<Entry<G::Code>>,
-    /// The keys of the entries not in the tree (the buffer's): the tree
-    /// keeps its own copy of the rest, which a rebuild reads back
-    /// ([`PlaceIndex::tree_job`]). Every key held here as well cost a
-    /// RING keyframe 120 bytes more.
-    buffered_keys: Vec<[f32; K]>,
+    /// The entries' keys, by position (none when exhaustive).
+    keys: keys::KeyScan<K>,
     by_id: HashMap<u64, usize>,
-    tree: Option<ImmutableKdTree<f32, K>>,
-    /// Entries `..tree_len` are in the tree; the rest are the buffer.
-    tree_len: usize,
-}
-
-/// A k-d tree over the first `len` keys, built off the index's lock.
-pub struct BuiltTree<const K: usize> {
-    tree: ImmutableKdTree<f32, K>,
-    len: usize,
-}
-
-/// The keys a tree is to be built over, copied out of the index.
-pub struct TreeJob<const K: usize> {
-    keys: Vec<[f32; K]>,
-}
-
-impl<const K: usize> TreeJob<K> {
-    /// Builds the tree (milliseconds at 100k keys); None only past 2^32
-    /// entries, where the index goes on from its buffer.
-    pub fn build(self) -> Option<BuiltTree<K>> {
-        match ImmutableKdTree::<f32, K>::new_from_slice(&self.keys) {
-            Ok(tree) => Some(BuiltTree {
-                tree,
-                len: self.keys.len(),
-            }),
-            Err(e) => {
-                tracing::error!("k-d tree rebuild failed: {e}");
-                None
-            }
-        }
-    }
 }
 
 impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
@@ -145,14 +101,12 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
             descriptor,
             exhaustive: false,
             entries: Vec::new(),
-            buffered_keys: Vec::new(),
+            keys: keys::KeyScan::default(),
             by_id: HashMap::new(),
-            tree: None,
-            tree_len: 0,
         }
     }
 
-    /// An index without a tree (see the module doc).
+    /// An index without keys (see the module doc).
     pub fn exhaustive(descriptor: G) -> Self {
         PlaceIndex {
             exhaustive: true,
@@ -166,11 +120,6 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
 
     pub fn is_empty(&self) -> bool {
         self.entries.is_empty()
-    }
-
-    /// Entries not yet in the tree.
-    pub fn buffered(&self) -> usize {
-        self.entries.len() - self.tree_len
     }
 
     pub fn contains(&self, id: u64) -> bool {
@@ -200,19 +149,8 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
         self.entries.iter().map(|e| e.id)
     }
 
-    /// Adds a keyframe's descriptor, rebuilding the tree in place once the
-    /// buffer outgrows it. Ids are unique.
+    /// Adds a keyframe's descriptor. Ids are unique.
     pub fn insert(&mut self, id: u64, descriptor: G::Descriptor) -> Result<()> {
-        self.push(id, descriptor)?;
-        if self.needs_rebuild() {
-            self.rebuild();
-        }
-        Ok(())
-    }
-
-    /// Adds a keyframe's descriptor to the buffer, never rebuilding: the
-    /// caller runs [`PlaceIndex::tree_job`] when it holds no lock.
-    pub fn push(&mut self, id: u64, descriptor: G::Descriptor) -> Result<()> {
         let key = match self.exhaustive {
             true => Vec::new(),
             false => self.descriptor.key(&descriptor).to_vec(),
@@ -221,9 +159,9 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
         self.push_code(id, &key, code)
     }
 
-    /// As [`PlaceIndex::push`], from a code made before (the one a placed
-    /// record keeps) and its descriptor's key. An exhaustive index has no
-    /// tree to search by keys, so it takes none and keeps none (a learned
+    /// As [`PlaceIndex::insert`], from a code made before (the one a placed
+    /// record keeps) and its descriptor's key. An exhaustive index
+    /// searches no keys, so it takes none and keeps none (a learned
     /// descriptor's key is the descriptor: 1 KB a keyframe).
     pub fn push_code(&mut self, id: u64, key: &[f32], code: G::Code) -> Result<()> {
         if self.by_id.contains_key(&id) {
@@ -243,54 +181,18 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
                     "keyframe {id}: non-finite key"
                 )));
             }
-            self.buffered_keys.push(key);
+            self.keys.push(key);
         }
         self.by_id.insert(id, self.entries.len());
         self.entries.push(Entry { id, code });
         Ok(())
     }
 
-    /// Whether the buffer has outgrown an eighth of the tree (at least
-    /// 256 entries).
-    pub fn needs_rebuild(&self) -> bool {
-        !self.exhaustive && self.buffered() > (self.tree_len / 8).max(256)
-    }
-
-    /// The keys to build a tree over, when there are any not in the tree:
-    /// the tree's own, by entry position, then the buffer's.
-    pub fn tree_job(&self) -> Option<TreeJob<K>> {
-        (!self.exhaustive && self.buffered() > 0).then(|| {
-            let mut keys = vec![[0.0; K]; self.tree_len];
-            for (at, key) in self.tree.iter().flat_map(|t| t.iter()) {
-                keys[at as usize] = key;
-            }
-            keys.extend_from_slice(&self.buffered_keys);
-            TreeJob { keys }
-        })
-    }
-
-    /// Swaps in a tree built by [`TreeJob::build`]. Entries only ever
-    /// append, so a tree over the first `len` keys stays right; one older
-    /// than the tree in place is dropped.
-    pub fn install(&mut self, built: BuiltTree<K>) {
-        if built.len > self.tree_len && built.len <= self.entries.len() {
-            // a new buffer of what is left: a drained one would keep its
-            // capacity, which after a start-up's load is every key again
-            self.buffered_keys = self.buffered_keys.split_off(built.len - self.tree_len);
-            self.tree = Some(built.tree);
-            self.tree_len = built.len;
-        }
-    }
-
-    /// Rebuilds the tree over every entry, emptying the buffer.
-    pub fn rebuild(&mut self) {
-        if let Some(built) = self.tree_job().and_then(TreeJob::build) {
-            self.install(built);
-        }
-    }
-
-    fn key_distance(a: &[f32; K], b: &[f32; K]) -> f32 {
-        a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
+    /// Fits the key codes' grids to the keys held (see [`keys`]): once a
+    /// start-up's keyframes are in, for codes nearer their keys, so that
+    /// fewer are rescored.
+    pub fn fit_keys(&mut self) {
+        self.keys.fit();
     }
 
     /// First stage: the `n` allowed entries nearest in key space
@@ -301,39 +203,9 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
         n: usize,
         exclude: Option<&(dyn Fn(u64) -> bool + Sync)>,
     ) -> Vec<(usize, f32)> {
-        let allowed = |pos: usize| exclude.is_none_or(|f| !f(self.entries[pos].id));
-        let mut found: Vec<(usize, f32)> = Vec::with_capacity(2 * n);
-        if let Some(tree) = &self.tree {
-            let mut ask = n;
-            while let Some(m) = NonZero::new(ask.min(self.tree_len)) {
-                let res = tree
-                    .query(key)
-                    .nearest_n::<SquaredEuclidean<f32>>(m)
-                    .execute();
-                found.clear();
-                found.extend(
-                    res.iter()
-                        .map(|r| (r.item as usize, r.distance))
-                        .filter(|&(p, _)| allowed(p)),
-                );
-                if found.len() >= n || ask >= self.tree_len {
-                    break;
-                }
-                ask *= 4;
-            }
-            found.truncate(n);
-        }
-        found.extend(
-            (self.tree_len..self.entries.len())
-                .filter(|&p| allowed(p))
-                .map(|p| {
-                    let buffered = &self.buffered_keys[p - self.tree_len];
-                    (p, Self::key_distance(key, buffered))
-                }),
-        );
-        found.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
-        found.truncate(n);
-        found
+        self.keys.nearest(key, n, |pos| {
+            exclude.is_none_or(|f| !f(self.entries[pos].id))
+        })
     }
 
     fn rank(
@@ -533,18 +405,13 @@ mod tests {
     }
 
     #[test]
-    fn tree_buffer_and_brute_force_agree() {
+    fn two_stages_and_brute_force_agree() {
         let mut rng = Rng::new(1);
         let mut idx: PlaceIndex<ScanContext, 20> = PlaceIndex::new(ScanContext::default());
         let descs: Vec<_> = (0..1500).map(|_| synthetic(&mut rng)).collect();
         for (i, d) in descs.iter().enumerate() {
             idx.insert(i as u64, d.clone()).unwrap();
         }
-        assert!(
-            idx.buffered() > 0 && idx.buffered() < 1500,
-            "buffer {}",
-            idx.buffered()
-        );
         assert!(idx.insert(3, descs[3].clone()).is_err());
         for q in [0usize, 700, 1499] {
             let opts = QueryOptions {
@@ -577,7 +444,7 @@ mod tests {
     }
 
     #[test]
-    fn tree_candidates_equal_linear_key_search() {
+    fn key_candidates_equal_linear_key_search() {
         let mut rng = Rng::new(5);
         let mut idx: PlaceIndex<ScanContext, 20> = PlaceIndex::new(ScanContext::default());
         let mut keys = Vec::new();
@@ -586,29 +453,21 @@ mod tests {
             keys.push(<[f32; 20]>::try_from(d.ring_key.clone()).unwrap());
             idx.insert(i, d).unwrap();
         }
-        // every rebuild on the way read the tree's keys back, by position
-        assert!(idx.buffered() > 0 && idx.buffered_keys.len() == idx.buffered());
-        idx.rebuild();
-        assert!(idx.buffered_keys.is_empty());
+        idx.fit_keys();
         for _ in 0..20 {
             let q = synthetic(&mut rng);
             let key: [f32; 20] = q.ring_key.clone().try_into().unwrap();
-            let tree: Vec<usize> = idx
+            let found: Vec<usize> = idx
                 .key_candidates(&key, 10, None)
                 .iter()
                 .map(|c| c.0)
                 .collect();
             let mut all: Vec<(usize, f32)> = (0..idx.len())
-                .map(|p| {
-                    (
-                        p,
-                        PlaceIndex::<ScanContext, 20>::key_distance(&key, &keys[p]),
-                    )
-                })
+                .map(|p| (p, keys::key_distance(&key, &keys[p])))
                 .collect();
             all.sort_by(|a, b| a.1.total_cmp(&b.1));
             let linear: Vec<usize> = all[..10].iter().map(|c| c.0).collect();
-            assert_eq!(tree, linear);
+            assert_eq!(found, linear);
         }
     }
 
@@ -622,8 +481,7 @@ mod tests {
         for i in 0..2000 {
             idx.insert(i, d.clone()).unwrap();
         }
-        idx.rebuild();
-        assert_eq!(idx.buffered(), 0);
+        idx.fit_keys();
         assert_eq!(idx.query(&d, QueryOptions::default()).len(), 5);
     }
 }
