@@ -526,7 +526,7 @@ impl Ring {
 
     /// The query's image turned by `yaw` about the sensor (bilinear), in
     /// the candidate's orientation.
-    pub(super) fn turned(&self, bev: &[u8], yaw: f32) -> Vec<Complex<f32>> {
+    pub(super) fn turned(&self, bev: &[u8], yaw: f32) -> Vec<f32> {
         let n = self.config.cells;
         let cell = self.config.cell();
         let (s, co) = yaw.sin_cos();
@@ -537,7 +537,7 @@ impl Ring {
                 occupied(bev, ix as usize * n + iy as usize) as u8 as f32
             }
         };
-        let mut out = vec![Complex::new(0.0, 0.0); n * n];
+        let mut out = vec![0.0; n * n];
         for ix in 0..n {
             for iy in 0..n {
                 let (x, y) = self.centre(ix, iy);
@@ -548,11 +548,10 @@ impl Ring {
                 let (x0, y0) = (fx.floor(), fy.floor());
                 let (wx, wy) = (fx - x0, fy - y0);
                 let (x0, y0) = (x0 as isize, y0 as isize);
-                let v = value(x0, y0) * (1.0 - wx) * (1.0 - wy)
+                out[ix * n + iy] = value(x0, y0) * (1.0 - wx) * (1.0 - wy)
                     + value(x0 + 1, y0) * wx * (1.0 - wy)
                     + value(x0, y0 + 1) * (1.0 - wx) * wy
                     + value(x0 + 1, y0 + 1) * wx * wy;
-                out[ix * n + iy] = Complex::new(v, 0.0);
             }
         }
         out
@@ -574,42 +573,84 @@ impl Ring {
         }
     }
 
-    pub(super) fn spectrum2(&self, bev: &[u8]) -> Vec<Complex<f32>> {
+    /// The spectra of two real n × n images from one complex FFT: of
+    /// z = a + i·b, A[k] = (Z[k] + conj Z[−k]) / 2 and
+    /// B[k] = (Z[k] − conj Z[−k]) / 2i.
+    fn spectra2(&self, a: &[f32], b: &[f32]) -> (Vec<Complex<f32>>, Vec<Complex<f32>>) {
         let n = self.config.cells;
-        let mut g: Vec<Complex<f32>> = (0..n * n)
-            .map(|k| Complex::new(occupied(bev, k) as u8 as f32, 0.0))
-            .collect();
-        self.fft2(&mut g, &self.plans.grid_fwd);
-        g
+        let mut z: Vec<Complex<f32>> = a.iter().zip(b).map(|(&a, &b)| Complex::new(a, b)).collect();
+        self.fft2(&mut z, &self.plans.grid_fwd);
+        let (mut sa, mut sb) = (Vec::with_capacity(n * n), Vec::with_capacity(n * n));
+        for k1 in 0..n {
+            let m1 = (n - k1) % n;
+            for k2 in 0..n {
+                let (zk, zm) = (z[k1 * n + k2], z[m1 * n + (n - k2) % n].conj());
+                let d = zk - zm;
+                sa.push((zk + zm) * 0.5);
+                sb.push(Complex::new(d.im * 0.5, -d.re * 0.5));
+            }
+        }
+        (sa, sb)
     }
 
-    /// Phase correlation of the turned query image against the candidate's
-    /// spectrum: the shift t (m) with candidate(x) ≈ turned query(x − t),
-    /// and the peak's height (the share of the energy that agrees).
+    /// Phase correlation of the turned query image against the
+    /// candidate's: the shift t (m) with candidate(x) ≈ turned query(x −
+    /// t), and the peak's height (the share of the energy that agrees);
+    /// with `reversed`, the same of the turned image read backwards
+    /// beside it.
+    ///
+    /// Both images are real, so one complex FFT gives both spectra
+    /// ([`Ring::spectra2`]); a real image read backwards (both axes) has
+    /// the spectrum e^{2πi(k₁+k₂)/n}·conj X[k], so it needs none; and the
+    /// two correlations, real, are one inverse FFT's real and imaginary
+    /// parts. Two 2-D FFTs, where the five of each image's own made a
+    /// verification's phase correlations half its time.
     pub(super) fn phase_correlate(
         &self,
-        turned: Vec<Complex<f32>>,
-        cand: &[Complex<f32>],
-    ) -> ([f32; 2], f32) {
+        turned: &[f32],
+        cand: &[u8],
+        reversed: bool,
+    ) -> [([f32; 2], f32); 2] {
         let n = self.config.cells;
-        let mut q = turned;
-        self.fft2(&mut q, &self.plans.grid_fwd);
-        let mut r: Vec<Complex<f32>> = cand
-            .iter()
-            .zip(&q)
-            .map(|(c, q)| {
-                let x = c * q.conj();
-                let m = x.norm();
-                if m > 1e-6 {
-                    x / m
-                } else {
-                    Complex::new(0.0, 0.0)
-                }
-            })
+        let image: Vec<f32> = (0..n * n).map(|k| occupied(cand, k) as u8 as f32).collect();
+        let (c, q) = self.spectra2(&image, turned);
+        let unit = |x: Complex<f32>| {
+            let m = x.norm();
+            if m > 1e-6 {
+                x / m
+            } else {
+                Complex::new(0.0, 0.0)
+            }
+        };
+        // e^{−2πik/n}: c·conj(X′) for the reversed image is c·X·e^{−2πi(k₁+k₂)/n}
+        let turn: Vec<Complex<f32>> = (0..n)
+            .map(|k| Complex::from_polar(1.0, -std::f32::consts::TAU * k as f32 / n as f32))
             .collect();
+        let mut r: Vec<Complex<f32>> = Vec::with_capacity(n * n);
+        for k1 in 0..n {
+            for k2 in 0..n {
+                let (c, q) = (c[k1 * n + k2], q[k1 * n + k2]);
+                let straight = unit(c * q.conj());
+                let back = match reversed {
+                    true => unit(c * q * turn[k1] * turn[k2]),
+                    false => Complex::new(0.0, 0.0),
+                };
+                // straight + i·back
+                r.push(Complex::new(straight.re - back.im, straight.im + back.re));
+            }
+        }
         self.fft2(&mut r, &self.plans.grid_inv);
         let scale = 1.0 / (n * n) as f32;
-        let val = |ix: usize, iy: usize| r[(ix % n) * n + iy % n].re * scale;
+        [
+            self.shift_peak(n, |k| r[k].re * scale),
+            self.shift_peak(n, |k| r[k].im * scale),
+        ]
+    }
+
+    /// A correlation surface's peak, refined to a fraction of a cell by a
+    /// parabola through its neighbours: the shift (m) and the height.
+    fn shift_peak(&self, n: usize, surface: impl Fn(usize) -> f32) -> ([f32; 2], f32) {
+        let val = |ix: usize, iy: usize| surface((ix % n) * n + iy % n);
         let (mut best, mut at) = (f32::NEG_INFINITY, (0, 0));
         for ix in 0..n {
             for iy in 0..n {
@@ -693,16 +734,14 @@ impl DescriptorMetric for Ring {
                 agreement: 0.0,
             };
         }
-        let cand = self.spectrum2(&c.bev);
         // the image turned by yaw + π is the one turned by yaw with both
         // axes reversed (the grid's cell centres are symmetric about the
         // sensor), so it is read backwards, not resampled: the turn was
         // a quarter of a full view's verification
         let turned = self.turned(&q.bev, yaw);
-        let flipped: Vec<Complex<f32>> = turned.iter().rev().copied().collect();
+        let both = self.phase_correlate(&turned, &c.bev, true);
         let mut best: Option<CoarsePose> = None;
-        for (y, image) in [(yaw, turned), (yaw + std::f32::consts::PI, flipped)] {
-            let (t, peak) = self.phase_correlate(image, &cand);
+        for (y, (t, peak)) in [yaw, yaw + std::f32::consts::PI].into_iter().zip(both) {
             if best.as_ref().is_none_or(|b| peak > b.agreement) {
                 best = Some(CoarsePose {
                     yaw: crate::math::wrap_angle(y),
@@ -780,6 +819,68 @@ mod tests {
         )
     }
 
+    /// The phase correlation as it was, each image its own FFT: the
+    /// packed one must give what this gives.
+    fn correlate_each(ring: &Ring, turned: &[f32], cand: &[u8]) -> ([f32; 2], f32) {
+        let n = ring.config.cells;
+        let spectrum = |image: &[f32]| {
+            let mut g: Vec<Complex<f32>> = image.iter().map(|&v| Complex::new(v, 0.0)).collect();
+            ring.fft2(&mut g, &ring.plans.grid_fwd);
+            g
+        };
+        let image: Vec<f32> = (0..n * n).map(|k| occupied(cand, k) as u8 as f32).collect();
+        let (c, q) = (spectrum(&image), spectrum(turned));
+        let mut r: Vec<Complex<f32>> = c
+            .iter()
+            .zip(&q)
+            .map(|(c, q)| {
+                let x = c * q.conj();
+                if x.norm() > 1e-6 {
+                    x / x.norm()
+                } else {
+                    Complex::new(0.0, 0.0)
+                }
+            })
+            .collect();
+        ring.fft2(&mut r, &ring.plans.grid_inv);
+        ring.shift_peak(n, |k| r[k].re / (n * n) as f32)
+    }
+
+    #[test]
+    fn one_fft_correlates_the_turned_image_and_its_reverse_as_two_did_each() {
+        let ring = Ring::default();
+        let (street, pg) = street();
+        let d = ring.describe(&street, Some(&pg));
+        // the street from 3 m ahead and 1 m aside, turned
+        let moved = seen_from(&street, 0.4, [3.0, -1.0]);
+        let c = ring.describe(&moved, Some(&pg));
+        for deg in [0.0f32, 23.0, -160.0, 180.0] {
+            let yaw = deg.to_radians();
+            let turned = ring.turned(&d.bev, yaw);
+            let reversed: Vec<f32> = turned.iter().rev().copied().collect();
+            let packed = ring.phase_correlate(&turned, &c.bev, true);
+            // without the reverse, the same straight peak
+            let alone = ring.phase_correlate(&turned, &c.bev, false)[0];
+            for (got, image) in [packed[0], packed[1], alone]
+                .iter()
+                .zip([&turned, &reversed, &turned])
+            {
+                let want = correlate_each(&ring, image, &c.bev);
+                assert!(
+                    (got.1 - want.1).abs() < 1e-4,
+                    "{deg}°: peak {got:?} against {want:?}"
+                );
+                for (a, b) in got.0.iter().zip(want.0) {
+                    assert!(
+                        (a - b).abs() < 1e-3,
+                        "{deg}°: shift {got:?} against {want:?}"
+                    );
+                }
+            }
+            assert!(packed[0].1 > 0.0 && packed[0].1 != packed[1].1);
+        }
+    }
+
     #[test]
     fn an_image_turned_half_a_turn_more_is_the_same_read_backwards() {
         let ring = Ring::default();
@@ -789,9 +890,9 @@ mod tests {
             let yaw = deg.to_radians();
             let turned = ring.turned(&d.bev, yaw);
             let half = ring.turned(&d.bev, yaw + std::f32::consts::PI);
-            assert!(turned.iter().any(|v| v.re > 0.0));
+            assert!(turned.iter().any(|&v| v > 0.0));
             for (a, b) in half.iter().zip(turned.iter().rev()) {
-                assert!((a - b).norm() < 1e-4, "{deg}°: {a} against {b}");
+                assert!((a - b).abs() < 1e-4, "{deg}°: {a} against {b}");
             }
         }
     }
