@@ -142,7 +142,7 @@ pub(super) fn write<T>(l: &RwLock<T>) -> std::sync::RwLockWriteGuard<'_, T> {
 /// under the lock (it gave a query's p50 −22 % at 10k keyframes, stop 33),
 /// or the index's parts copied out of the lock for the parallel step.
 /// What it costs: a writer waits for a moment with no reader, and a
-/// write is a session's records pushed and a tree swapped in.
+/// write is a session's records pushed.
 pub(super) fn read_index(l: &IndexLock<MapIndex>) -> parking_lot::RwLockReadGuard<'_, MapIndex> {
     l.read_recursive()
 }

@@ -132,7 +132,7 @@ impl MapService {
     /// Completes a session: its keyframes enter the map's index. The
     /// session is marked in the store's transaction (a racing add either
     /// lands before it, counted and indexed, or is refused); the inserts
-    /// hold the map's own lock briefly, and a tree rebuild holds none.
+    /// hold the map's own lock briefly.
     ///
     /// An odometry session's increments are checked first (a broken pose
     /// file is refused, naming the keyframe); it is then left `pending`

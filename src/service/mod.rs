@@ -22,8 +22,8 @@
 //! each other.
 //!
 //! Each map has its own state behind its own lock: a session completing on
-//! one map (its inserts buffered briefly, its tree built with no lock
-//! held) never holds up queries on another, nor its own for long. A map's
+//! one map (its inserts, each key coded as it comes) never holds up
+//! queries on another, nor its own for long. A map's
 //! keyframes enter its index only when their session completes, so a
 //! broken upload is never half-indexed.
 

@@ -1,5 +1,5 @@
 //! One map's place index, on [`crate::index`]: Scan Context's ring keys
-//! or RING's invariant keys in a k-d tree, each re-ranked by its exact
+//! or RING's invariant keys, the nearest each re-ranked by its exact
 //! distance and verified by its coarse pose; or a learned map's NetVLAD
 //! descriptors, ranked exhaustively. Beside it, where each indexed
 //! keyframe sits in the map, for priors and answers.
@@ -272,7 +272,7 @@ impl MapIndex {
     }
 
     /// As [`MapIndex::query`], leaving out the ids `exclude` says, through
-    /// the tree (a session's own keyframes near in time, for its loop
+    /// the key pass (a session's own keyframes near in time, for its loop
     /// closures: most of them are allowed, so a search of everything
     /// would be wasted).
     pub fn query_excluding(
@@ -353,7 +353,7 @@ fn sc_code(d: &ScanContextDescriptor) -> (ScanContextCode, IndexCode) {
 }
 
 /// A learned descriptor's code, made once, as the index and the placed
-/// record keep it: no key, its index having no tree.
+/// record keep it: no key, its index searching none.
 fn learned_code(global: &[f32]) -> (VectorCode, IndexCode) {
     let code = VectorCode::of(global);
     let kept = IndexCode {

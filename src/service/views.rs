@@ -112,7 +112,7 @@ pub struct KeyframeSummary {
     pub keypoints: usize,
     pub cloud_points: usize,
     pub feature_dim: u32,
-    /// The global descriptor's invariant key, which the index's tree holds
+    /// The global descriptor's invariant key, which the index searches by
     /// (Scan Context's ring key, or RING's per-frequency means).
     pub ring_key: Vec<f32>,
     pub mean_ground_probability: f64,
