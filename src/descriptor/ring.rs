@@ -126,6 +126,9 @@ impl RingConfig {
     }
 }
 
+/// A phase correlation's peak: the shift (m) and its height.
+pub(super) type Peak = ([f32; 2], f32);
+
 /// One scan's RING.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RingDescriptor {
@@ -610,7 +613,7 @@ impl Ring {
         turned: &[f32],
         cand: &[u8],
         reversed: bool,
-    ) -> [([f32; 2], f32); 2] {
+    ) -> (Peak, Option<Peak>) {
         let n = self.config.cells;
         let image: Vec<f32> = (0..n * n).map(|k| occupied(cand, k) as u8 as f32).collect();
         let (c, q) = self.spectra2(&image, turned);
@@ -623,9 +626,12 @@ impl Ring {
             }
         };
         // e^{−2πik/n}: c·conj(X′) for the reversed image is c·X·e^{−2πi(k₁+k₂)/n}
-        let turn: Vec<Complex<f32>> = (0..n)
-            .map(|k| Complex::from_polar(1.0, -std::f32::consts::TAU * k as f32 / n as f32))
-            .collect();
+        let turn: Vec<Complex<f32>> = match reversed {
+            true => (0..n)
+                .map(|k| Complex::from_polar(1.0, -std::f32::consts::TAU * k as f32 / n as f32))
+                .collect(),
+            false => Vec::new(),
+        };
         let mut r: Vec<Complex<f32>> = Vec::with_capacity(n * n);
         for k1 in 0..n {
             for k2 in 0..n {
@@ -641,15 +647,15 @@ impl Ring {
         }
         self.fft2(&mut r, &self.plans.grid_inv);
         let scale = 1.0 / (n * n) as f32;
-        [
+        (
             self.shift_peak(n, |k| r[k].re * scale),
-            self.shift_peak(n, |k| r[k].im * scale),
-        ]
+            reversed.then(|| self.shift_peak(n, |k| r[k].im * scale)),
+        )
     }
 
     /// A correlation surface's peak, refined to a fraction of a cell by a
     /// parabola through its neighbours: the shift (m) and the height.
-    fn shift_peak(&self, n: usize, surface: impl Fn(usize) -> f32) -> ([f32; 2], f32) {
+    fn shift_peak(&self, n: usize, surface: impl Fn(usize) -> f32) -> Peak {
         let val = |ix: usize, iy: usize| surface((ix % n) * n + iy % n);
         let (mut best, mut at) = (f32::NEG_INFINITY, (0, 0));
         for ix in 0..n {
@@ -739,9 +745,10 @@ impl DescriptorMetric for Ring {
         // sensor), so it is read backwards, not resampled: the turn was
         // a quarter of a full view's verification
         let turned = self.turned(&q.bev, yaw);
-        let both = self.phase_correlate(&turned, &c.bev, true);
+        let (straight, back) = self.phase_correlate(&turned, &c.bev, true);
         let mut best: Option<CoarsePose> = None;
-        for (y, (t, peak)) in [yaw, yaw + std::f32::consts::PI].into_iter().zip(both) {
+        let branches = [(yaw, Some(straight)), (yaw + std::f32::consts::PI, back)];
+        for (y, (t, peak)) in branches.into_iter().filter_map(|(y, b)| Some((y, b?))) {
             if best.as_ref().is_none_or(|b| peak > b.agreement) {
                 best = Some(CoarsePose {
                     yaw: crate::math::wrap_angle(y),
@@ -858,9 +865,11 @@ mod tests {
             let yaw = deg.to_radians();
             let turned = ring.turned(&d.bev, yaw);
             let reversed: Vec<f32> = turned.iter().rev().copied().collect();
-            let packed = ring.phase_correlate(&turned, &c.bev, true);
+            let (straight, back) = ring.phase_correlate(&turned, &c.bev, true);
+            let packed = [straight, back.expect("the reversed image's peak")];
             // without the reverse, the same straight peak
-            let alone = ring.phase_correlate(&turned, &c.bev, false)[0];
+            let (alone, none) = ring.phase_correlate(&turned, &c.bev, false);
+            assert!(none.is_none());
             for (got, image) in [packed[0], packed[1], alone]
                 .iter()
                 .zip([&turned, &reversed, &turned])

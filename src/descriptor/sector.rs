@@ -322,7 +322,7 @@ impl Ring {
                 wrap_angle(other)
             }
         });
-        let [(t, peak), _] = self.phase_correlate(&self.turned(&q.ring.bev, yaw), &seen.bev, false);
+        let ((t, peak), _) = self.phase_correlate(&self.turned(&q.ring.bev, yaw), &seen.bev, false);
         let coarse = CoarsePose {
             yaw,
             x: Some(t[0]),

@@ -76,7 +76,8 @@ impl<const K: usize> KeyScan<K> {
 
     /// Appends a key (finite values), growing a value's grid when the key
     /// falls outside it: to twice the span it needs, so that the codes are
-    /// made again (every key's, some 30 ms at 1M) a few times in all.
+    /// made again (every key's, as long as [`KeyScan::fit`]: 0.24–0.40 s
+    /// at 1M, debug build) a few times in all.
     pub fn push(&mut self, key: [f32; K]) {
         let mut grown = false;
         for (d, &x) in key.iter().enumerate() {
@@ -101,16 +102,6 @@ impl<const K: usize> KeyScan<K> {
             let e = self.code(at);
             self.err = self.err.max(e);
         }
-    }
-
-    /// A key by position.
-    pub fn get(&self, at: usize) -> &[f32; K] {
-        &self.exact[at]
-    }
-
-    /// Every key, by position.
-    pub fn iter(&self) -> impl Iterator<Item = &[f32; K]> {
-        self.exact.iter()
     }
 
     /// Fits each value's grid to the keys held (from their least to their
