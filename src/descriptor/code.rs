@@ -160,19 +160,28 @@ impl RingCode {
             return (1.0, None);
         }
         let row = ring.angular_bins();
-        let steps: Vec<f32> = (0..l.frequencies)
-            .map(|f| f16::from_le_bytes([self.bytes[2 * f], self.bytes[2 * f + 1]]).to_f32())
-            .collect();
-        let bin = |i: usize| {
-            let (f, k) = (i / 2 / row, (i / 2) % row);
-            let at = l.angular + (f * l.harmonics + k) * 2;
-            let v = |b: u8| b as i8 as f32 * steps[f];
-            Complex::new(v(self.bytes[at]), v(self.bytes[at + 1]))
-        };
+        // the kept bins decoded once, frequency-major: the correlation and
+        // the energy each read them all (decoding by the bin's index, two
+        // divisions a read, was half a re-rank)
+        let mut bins = Vec::with_capacity(l.frequencies * l.harmonics);
+        for f in 0..l.frequencies {
+            let step = f16::from_le_bytes([self.bytes[2 * f], self.bytes[2 * f + 1]]).to_f32();
+            let at = l.angular + f * l.harmonics * 2;
+            let v = |b: u8| b as i8 as f32 * step;
+            bins.extend(
+                self.bytes[at..at + l.harmonics * 2]
+                    .chunks_exact(2)
+                    .map(|b| Complex::new(v(b[0]), v(b[1]))),
+            );
+        }
+        let bin = |f: usize, k: usize| bins[f * l.harmonics + k];
         let mut corr = ring.correlate(q, l.harmonics, bin);
         // normalised over the harmonics kept, as the exact correlation is
         // over all of them: a keyframe is then at distance 0 from itself
-        let query = |i: usize| Complex::new(q.angular[i], q.angular[i + 1]);
+        let query = |f: usize, k: usize| {
+            let i = (f * row + k) * 2;
+            Complex::new(q.angular[i], q.angular[i + 1])
+        };
         let norm = (kept_energy(ring, &l, query) * kept_energy(ring, &l, bin)).sqrt();
         if norm <= 0.0 {
             return (1.0, None);
@@ -204,8 +213,7 @@ impl RingCode {
 /// Parseval, as [`Ring::correlate`]'s zero shift of a signal with
 /// itself): the first bin once, the others twice (their conjugates), over
 /// the angles.
-fn kept_energy(ring: &Ring, l: &Layout, bin: impl Fn(usize) -> Complex<f32>) -> f32 {
-    let row = ring.angular_bins();
+fn kept_energy(ring: &Ring, l: &Layout, bin: impl Fn(usize, usize) -> Complex<f32>) -> f32 {
     let mut e = 0.0f32;
     for f in 0..l.frequencies {
         for k in 0..l.harmonics {
@@ -214,7 +222,7 @@ fn kept_energy(ring: &Ring, l: &Layout, bin: impl Fn(usize) -> Complex<f32>) -> 
             } else {
                 2.0
             };
-            e += twice * bin((f * row + k) * 2).norm_sqr();
+            e += twice * bin(f, k).norm_sqr();
         }
     }
     e / ring.config.angles as f32

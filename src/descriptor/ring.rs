@@ -170,6 +170,21 @@ pub(super) fn occupied(bev: &[u8], k: usize) -> bool {
     bev.get(k / 8).is_some_and(|b| b & (1 << (k % 8)) != 0)
 }
 
+/// `to` = `from` transposed, both n × n and row-major, by tiles of 16 ×
+/// 16 (a tile's rows and columns stay in cache).
+fn transpose(n: usize, from: &[Complex<f32>], to: &mut [Complex<f32>]) {
+    const TILE: usize = 16;
+    for i0 in (0..n).step_by(TILE) {
+        for j0 in (0..n).step_by(TILE) {
+            for i in i0..(i0 + TILE).min(n) {
+                for j in j0..(j0 + TILE).min(n) {
+                    to[j * n + i] = from[i * n + j];
+                }
+            }
+        }
+    }
+}
+
 /// The FFT plans a RING needs, made once.
 struct Plans {
     offsets: Arc<dyn RealToComplex<f32>>,
@@ -452,18 +467,21 @@ impl Ring {
         if c.angular.len() != self.config.frequencies * bins * 2 {
             return vec![-1.0; self.config.angles];
         }
-        self.correlate(q, bins, |i| Complex::new(c.angular[i], c.angular[i + 1]))
+        self.correlate(q, bins, |f, k| {
+            let i = (f * bins + k) * 2;
+            Complex::new(c.angular[i], c.angular[i + 1])
+        })
     }
 
-    /// The correlation against a candidate given bin by bin: `candidate(i)`
-    /// is the bin whose re is `angular[i]`, for the first `bins` bins of
+    /// The correlation against a candidate given bin by bin: `candidate(f,
+    /// k)` is bin k of frequency f, for the first `bins` bins of
     /// each frequency (the rest count as zero: a code that keeps only the
     /// low harmonics, [`super::code`]).
     pub(super) fn correlate(
         &self,
         q: &RingDescriptor,
         bins: usize,
-        candidate: impl Fn(usize) -> Complex<f32>,
+        candidate: impl Fn(usize, usize) -> Complex<f32>,
     ) -> Vec<f32> {
         let (na, nf) = (self.config.angles, self.config.frequencies);
         let p = &self.plans;
@@ -477,7 +495,7 @@ impl Ring {
             for f in 0..nf {
                 let i = (f * row + k) * 2;
                 let x = Complex::new(q.angular[i], q.angular[i + 1]);
-                *a += x.conj() * candidate(i);
+                *a += x.conj() * candidate(f, k);
             }
         }
         real_ends(&mut acc, na);
@@ -531,49 +549,59 @@ impl Ring {
     /// the candidate's orientation.
     pub(super) fn turned(&self, bev: &[u8], yaw: f32) -> Vec<f32> {
         let n = self.config.cells;
-        let cell = self.config.cell();
+        let (cell, range) = (self.config.cell(), self.config.range);
         let (s, co) = yaw.sin_cos();
-        let value = |ix: isize, iy: isize| -> f32 {
-            if ix < 0 || iy < 0 || ix >= n as isize || iy >= n as isize {
-                0.0
-            } else {
-                occupied(bev, ix as usize * n + iy as usize) as u8 as f32
-            }
-        };
-        let mut out = vec![0.0; n * n];
+        // the image inside a border of one empty cell: a sample's four
+        // neighbours then need no bounds check of their own
+        let w = n + 2;
+        let mut padded = vec![0.0f32; w * w];
         for ix in 0..n {
             for iy in 0..n {
-                let (x, y) = self.centre(ix, iy);
-                // the source point: R⁻¹ x
-                let (sx, sy) = (co * x + s * y, -s * x + co * y);
-                let fx = (sx + self.config.range) / cell - 0.5;
-                let fy = (sy + self.config.range) / cell - 0.5;
-                let (x0, y0) = (fx.floor(), fy.floor());
-                let (wx, wy) = (fx - x0, fy - y0);
-                let (x0, y0) = (x0 as isize, y0 as isize);
-                out[ix * n + iy] = value(x0, y0) * (1.0 - wx) * (1.0 - wy)
-                    + value(x0 + 1, y0) * wx * (1.0 - wy)
-                    + value(x0, y0 + 1) * (1.0 - wx) * wy
-                    + value(x0 + 1, y0 + 1) * wx * wy;
+                padded[(ix + 1) * w + iy + 1] = occupied(bev, ix * n + iy) as u8 as f32;
             }
         }
+        // R⁻¹ x of a cell centre is co·x + s·y, co·y − s·x: the four
+        // products by axis, once (the centres are the same along both)
+        let at: Vec<f32> = (0..n).map(|i| self.centre(i, i).0).collect();
+        let (c, sn): (Vec<f32>, Vec<f32>) = at.iter().map(|&v| (co * v, s * v)).unzip();
+        let last = (n - 1) as f32;
+        let mut out = vec![0.0; n * n];
+        crate::math::with_avx2(|| {
+            for ix in 0..n {
+                for iy in 0..n {
+                    // the source point: R⁻¹ x
+                    let (sx, sy) = (c[ix] + sn[iy], c[iy] - sn[ix]);
+                    let fx = (sx + range) / cell - 0.5;
+                    let fy = (sy + range) / cell - 0.5;
+                    let (x0, y0) = (fx.floor(), fy.floor());
+                    // all four neighbours outside the image: nothing
+                    if x0 < -1.0 || y0 < -1.0 || x0 > last || y0 > last {
+                        continue;
+                    }
+                    let (wx, wy) = (fx - x0, fy - y0);
+                    let k = (x0 + 1.0) as usize * w + (y0 + 1.0) as usize;
+                    out[ix * n + iy] = padded[k] * (1.0 - wx) * (1.0 - wy)
+                        + padded[k + w] * wx * (1.0 - wy)
+                        + padded[k + 1] * (1.0 - wx) * wy
+                        + padded[k + w + 1] * wx * wy;
+                }
+            }
+        });
         out
     }
 
-    /// A 2-D FFT of an n × n grid, in place: rows, then columns.
+    /// A 2-D FFT of an n × n grid, in place: rows, then columns, each
+    /// pass one batch of n FFTs on rows (the columns transposed to rows
+    /// and back: a column FFT of its own, gathered and scattered, cost
+    /// more than its butterflies).
     fn fft2(&self, grid: &mut [Complex<f32>], fft: &Arc<dyn Fft<f32>>) {
         let n = self.config.cells;
-        fft.process(grid);
-        let mut col = vec![Complex::new(0.0, 0.0); n];
-        for iy in 0..n {
-            for ix in 0..n {
-                col[ix] = grid[ix * n + iy];
-            }
-            fft.process(&mut col);
-            for ix in 0..n {
-                grid[ix * n + iy] = col[ix];
-            }
-        }
+        let mut scratch = vec![Complex::new(0.0, 0.0); fft.get_inplace_scratch_len()];
+        fft.process_with_scratch(grid, &mut scratch);
+        let mut t = vec![Complex::new(0.0, 0.0); n * n];
+        transpose(n, grid, &mut t);
+        fft.process_with_scratch(&mut t, &mut scratch);
+        transpose(n, &t, grid);
     }
 
     /// The spectra of two real n × n images from one complex FFT: of
@@ -617,14 +645,6 @@ impl Ring {
         let n = self.config.cells;
         let image: Vec<f32> = (0..n * n).map(|k| occupied(cand, k) as u8 as f32).collect();
         let (c, q) = self.spectra2(&image, turned);
-        let unit = |x: Complex<f32>| {
-            let m = x.norm();
-            if m > 1e-6 {
-                x / m
-            } else {
-                Complex::new(0.0, 0.0)
-            }
-        };
         // e^{−2πik/n}: c·conj(X′) for the reversed image is c·X·e^{−2πi(k₁+k₂)/n}
         let turn: Vec<Complex<f32>> = match reversed {
             true => (0..n)
@@ -632,40 +652,55 @@ impl Ring {
                 .collect(),
             false => Vec::new(),
         };
-        let mut r: Vec<Complex<f32>> = Vec::with_capacity(n * n);
-        for k1 in 0..n {
-            for k2 in 0..n {
-                let (c, q) = (c[k1 * n + k2], q[k1 * n + k2]);
-                let straight = unit(c * q.conj());
-                let back = match reversed {
-                    true => unit(c * q * turn[k1] * turn[k2]),
-                    false => Complex::new(0.0, 0.0),
-                };
-                // straight + i·back
-                r.push(Complex::new(straight.re - back.im, straight.im + back.re));
+        // each cross-power spectrum over its magnitude, |c|·|q| for both
+        // (the phase ramp has none): one division a bin, where dividing
+        // each by its own hypot made four and two libm calls, half a
+        // verification
+        let mut r = vec![Complex::new(0.0, 0.0); n * n];
+        crate::math::with_avx2(|| {
+            for (k1, ((r, c), q)) in r
+                .chunks_exact_mut(n)
+                .zip(c.chunks_exact(n))
+                .zip(q.chunks_exact(n))
+                .enumerate()
+            {
+                for (k2, ((r, &c), &q)) in r.iter_mut().zip(c).zip(q).enumerate() {
+                    let m2 = c.norm_sqr() * q.norm_sqr();
+                    if m2 <= 1e-12 {
+                        continue;
+                    }
+                    let inv = 1.0 / m2.sqrt();
+                    let straight = c * q.conj() * inv;
+                    let back = match reversed {
+                        true => c * q * turn[k1] * turn[k2] * inv,
+                        false => Complex::new(0.0, 0.0),
+                    };
+                    // straight + i·back
+                    *r = Complex::new(straight.re - back.im, straight.im + back.re);
+                }
             }
-        }
+        });
         self.fft2(&mut r, &self.plans.grid_inv);
         let scale = 1.0 / (n * n) as f32;
+        let straight: Vec<f32> = r.iter().map(|v| v.re * scale).collect();
+        let back = reversed.then(|| r.iter().map(|v| v.im * scale).collect::<Vec<f32>>());
         (
-            self.shift_peak(n, |k| r[k].re * scale),
-            reversed.then(|| self.shift_peak(n, |k| r[k].im * scale)),
+            self.shift_peak(n, &straight),
+            back.map(|b| self.shift_peak(n, &b)),
         )
     }
 
     /// A correlation surface's peak, refined to a fraction of a cell by a
     /// parabola through its neighbours: the shift (m) and the height.
-    fn shift_peak(&self, n: usize, surface: impl Fn(usize) -> f32) -> Peak {
-        let val = |ix: usize, iy: usize| surface((ix % n) * n + iy % n);
-        let (mut best, mut at) = (f32::NEG_INFINITY, (0, 0));
-        for ix in 0..n {
-            for iy in 0..n {
-                let v = val(ix, iy);
-                if v > best {
-                    (best, at) = (v, (ix, iy));
-                }
+    fn shift_peak(&self, n: usize, surface: &[f32]) -> Peak {
+        let val = |ix: usize, iy: usize| surface[(ix % n) * n + iy % n];
+        let (mut best, mut at) = (f32::NEG_INFINITY, 0);
+        for (k, &v) in surface.iter().enumerate() {
+            if v > best {
+                (best, at) = (v, k);
             }
         }
+        let at = (at / n, at % n);
         let sub = |l: f32, m: f32, r: f32| {
             let den = l - 2.0 * m + r;
             if den < 0.0 {
@@ -850,7 +885,72 @@ mod tests {
             })
             .collect();
         ring.fft2(&mut r, &ring.plans.grid_inv);
-        ring.shift_peak(n, |k| r[k].re / (n * n) as f32)
+        let surface: Vec<f32> = r.iter().map(|v| v.re / (n * n) as f32).collect();
+        ring.shift_peak(n, &surface)
+    }
+
+    /// The turn as it was first written: each cell's source point from
+    /// its centre, each neighbour bounds-checked.
+    fn turned_each(ring: &Ring, bev: &[u8], yaw: f32) -> Vec<f32> {
+        let n = ring.config.cells;
+        let cell = ring.config.cell();
+        let (s, co) = yaw.sin_cos();
+        let value = |ix: isize, iy: isize| -> f32 {
+            if ix < 0 || iy < 0 || ix >= n as isize || iy >= n as isize {
+                0.0
+            } else {
+                occupied(bev, ix as usize * n + iy as usize) as u8 as f32
+            }
+        };
+        let mut out = vec![0.0; n * n];
+        for ix in 0..n {
+            for iy in 0..n {
+                let (x, y) = ring.centre(ix, iy);
+                let (sx, sy) = (co * x + s * y, -s * x + co * y);
+                let fx = (sx + ring.config.range) / cell - 0.5;
+                let fy = (sy + ring.config.range) / cell - 0.5;
+                let (x0, y0) = (fx.floor(), fy.floor());
+                let (wx, wy) = (fx - x0, fy - y0);
+                let (x0, y0) = (x0 as isize, y0 as isize);
+                out[ix * n + iy] = value(x0, y0) * (1.0 - wx) * (1.0 - wy)
+                    + value(x0 + 1, y0) * wx * (1.0 - wy)
+                    + value(x0, y0 + 1) * (1.0 - wx) * wy
+                    + value(x0 + 1, y0 + 1) * wx * wy;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn the_turn_and_the_2d_fft_give_what_their_plain_forms_gave_to_the_bit() {
+        let ring = Ring::default();
+        let n = ring.config.cells;
+        let (street, pg) = street();
+        let d = ring.describe(&seen_from(&street, 0.3, [2.0, 1.0]), Some(&pg));
+        for deg in [0.0f32, 17.0, 90.0, -135.0, 180.0, 359.0] {
+            let yaw = deg.to_radians();
+            let turned = ring.turned(&d.bev, yaw);
+            assert_eq!(turned, turned_each(&ring, &d.bev, yaw), "{deg}°");
+            // rows, then each column gathered, transformed and scattered
+            let mut want: Vec<Complex<f32>> = turned
+                .iter()
+                .enumerate()
+                .map(|(k, &v)| Complex::new(v, (k % 7) as f32))
+                .collect();
+            let mut got = want.clone();
+            for fft in [&ring.plans.grid_fwd, &ring.plans.grid_inv] {
+                for row in want.chunks_exact_mut(n) {
+                    fft.process(row);
+                }
+                for iy in 0..n {
+                    let mut col: Vec<_> = (0..n).map(|ix| want[ix * n + iy]).collect();
+                    fft.process(&mut col);
+                    (0..n).for_each(|ix| want[ix * n + iy] = col[ix]);
+                }
+                ring.fft2(&mut got, fft);
+                assert_eq!(got, want, "{deg}°");
+            }
+        }
     }
 
     #[test]

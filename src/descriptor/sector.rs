@@ -32,6 +32,8 @@
 //! columns at every shift (the sector-key alignment would align the empty
 //! part), and its ring key is the mean over the seen columns.
 
+use rayon::prelude::*;
+
 use super::ring::{Ring, RingDescriptor, occupied};
 use super::{CoarsePose, DescriptorMetric, ScanContext, ScanContextDescriptor};
 use crate::error::Result;
@@ -121,13 +123,18 @@ impl SectorSearch for Ring {
                 (d, Some(yaw))
             },
         );
-        for n in &mut found {
-            if let Some(yaw) = n.yaw {
-                let c = index.exact(n.id, fetch)?;
+        // the exact descriptors read one after another, the verifications
+        // on the compute pool, as a full view's ([`PlaceIndex::query_verified`])
+        let exact = found
+            .iter()
+            .map(|n| n.yaw.map(|_| index.exact(n.id, fetch)).transpose())
+            .collect::<Result<Vec<_>>>()?;
+        found.par_iter_mut().zip(exact).for_each(|(n, c)| {
+            if let (Some(yaw), Some(c)) = (n.yaw, c) {
                 let (distance, coarse) = ring.sector_verify(&q, &c, yaw);
                 (n.distance, n.yaw, n.coarse) = (distance, Some(coarse.yaw), Some(coarse));
             }
-        }
+        });
         found.sort_by(Neighbour::nearest_first);
         found.truncate(k);
         Ok(found)

@@ -217,14 +217,19 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
         self.scored(positions, k, |c| self.descriptor.code_distance(query, c))
     }
 
-    /// The top `k` of `positions` by `score` (distance, yaw), ties by id.
+    /// The top `k` of `positions` by `score` (distance, yaw), ties by id:
+    /// scored on the compute pool (a full view's 500 key candidates were
+    /// a fifth of its query, one after another; a partial view's 4 096
+    /// most of it).
     fn scored(
         &self,
         positions: impl Iterator<Item = usize>,
         k: usize,
-        score: impl Fn(&G::Code) -> (f32, Option<f32>),
+        score: impl Fn(&G::Code) -> (f32, Option<f32>) + Sync,
     ) -> Vec<Neighbour> {
+        let positions: Vec<usize> = positions.collect();
         let mut out: Vec<Neighbour> = positions
+            .into_par_iter()
             .map(|p| {
                 let e = &self.entries[p];
                 let (distance, yaw) = score(&e.code);
@@ -250,7 +255,7 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
         n: usize,
         exclude: Option<&(dyn Fn(u64) -> bool + Sync)>,
         k: usize,
-        score: impl Fn(&G::Code) -> (f32, Option<f32>),
+        score: impl Fn(&G::Code) -> (f32, Option<f32>) + Sync,
     ) -> Vec<Neighbour> {
         let positions: Vec<usize> = match key.and_then(|q| <[f32; K]>::try_from(q).ok()) {
             Some(q) if !self.exhaustive => self
