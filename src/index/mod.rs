@@ -44,7 +44,7 @@ pub struct Neighbour {
     /// Yaw turning the query's frame into the candidate's, when known.
     pub yaw: Option<f32>,
     /// The descriptor's coarse pose of the query in the candidate's frame,
-    /// once [`PlaceIndex::coarse_poses`] has found it.
+    /// once [`PlaceIndex::query_verified`] has found it.
     pub coarse: Option<CoarsePose>,
 }
 
@@ -282,29 +282,6 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
         let n = opts.candidates.max(opts.k);
         let cands = self.key_candidates(&key, n, opts.exclude);
         self.rank(query, cands.into_iter().map(|(p, _)| p), opts.k)
-    }
-
-    /// Each ranked candidate's coarse pose, from its yaw: a step of its own
-    /// because it can cost more than the ranking (RING's is a phase
-    /// correlation of two images), so only the top-k pay it.
-    ///
-    /// One after another, not on the compute pool: the service calls this
-    /// under its map's read lock, where parallel work could deadlock (see
-    /// `service::places::MapIndex::describe`); a relocalization batch is
-    /// parallel over its requests already.
-    pub fn coarse_poses(
-        &self,
-        query: &G::Descriptor,
-        found: &mut [Neighbour],
-        fetch: Fetch<'_, G::Descriptor>,
-    ) -> Result<()> {
-        for c in found.iter_mut() {
-            if c.yaw.is_some() {
-                let d = self.exact(c.id, fetch)?;
-                self.coarse_pose(query, c, &d);
-            }
-        }
-        Ok(())
     }
 
     /// A candidate's coarse pose from its exact descriptor, at its yaw.
