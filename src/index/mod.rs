@@ -208,12 +208,7 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
         })
     }
 
-    fn rank(
-        &self,
-        query: &G::Descriptor,
-        positions: impl Iterator<Item = usize>,
-        k: usize,
-    ) -> Vec<Neighbour> {
+    fn rank(&self, query: &G::Descriptor, positions: Vec<usize>, k: usize) -> Vec<Neighbour> {
         self.scored(positions, k, |c| self.descriptor.code_distance(query, c))
     }
 
@@ -223,11 +218,10 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
     /// most of it).
     fn scored(
         &self,
-        positions: impl Iterator<Item = usize>,
+        positions: Vec<usize>,
         k: usize,
         score: impl Fn(&G::Code) -> (f32, Option<f32>) + Sync,
     ) -> Vec<Neighbour> {
-        let positions: Vec<usize> = positions.collect();
         let mut out: Vec<Neighbour> = positions
             .into_par_iter()
             .map(|p| {
@@ -267,7 +261,7 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
                 .filter(|&p| exclude.is_none_or(|f| !f(self.entries[p].id)))
                 .collect(),
         };
-        self.scored(positions.into_iter(), k, score)
+        self.scored(positions, k, score)
     }
 
     /// Two-stage search: key candidates re-ranked by the code's distance
@@ -281,7 +275,7 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
         };
         let n = opts.candidates.max(opts.k);
         let cands = self.key_candidates(&key, n, opts.exclude);
-        self.rank(query, cands.into_iter().map(|(p, _)| p), opts.k)
+        self.rank(query, cands.into_iter().map(|(p, _)| p).collect(), opts.k)
     }
 
     /// A candidate's coarse pose from its exact descriptor, at its yaw.
@@ -364,7 +358,8 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
         opts: QueryOptions<'_>,
     ) -> Vec<Neighbour> {
         let allowed = |p: &usize| opts.exclude.is_none_or(|f| !f(self.entries[*p].id));
-        self.rank(query, (0..self.entries.len()).filter(allowed), opts.k)
+        let positions = (0..self.entries.len()).filter(allowed).collect();
+        self.rank(query, positions, opts.k)
     }
 }
 
