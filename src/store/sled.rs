@@ -39,7 +39,7 @@ const SCHEMA_KEY: &[u8] = b"schema_version";
 pub const DEFAULT_CACHE: u64 = 256 << 20;
 
 /// How long an open waits for a lock this process's closing store may
-/// still hold (see [`SledStore::open_with`]).
+/// still hold (see [`open_db`]).
 const LOCK_WAIT: std::time::Duration = std::time::Duration::from_secs(2);
 
 /// The open store.
@@ -62,10 +62,56 @@ pub struct SledStore {
     query_log_len: std::sync::atomic::AtomicUsize,
     /// The schema this handle writes (older only for test fixtures).
     version: u32,
+    /// sled's page cache, bytes.
+    cache_bytes: u64,
     /// Every write asks it first (see [`space`]).
     pub space: space::Space,
     /// Keyframe payloads, from schema 4 (see [`blobs`]).
     blobs: blobs::Blobs,
+}
+
+/// What a handle keeps beside its database, across [`SledStore::reopened`].
+struct Kept {
+    path: PathBuf,
+    version: u32,
+    cache_bytes: u64,
+    query_log_len: usize,
+    query_log_cap: usize,
+    space: space::Space,
+    blobs: blobs::Blobs,
+}
+
+/// The sled database at `path`, its page cache at `cache_bytes`.
+fn open_db(path: &Path, cache_bytes: u64) -> Result<sled::Db> {
+    let open = || {
+        sled::Config::new()
+            .path(path)
+            .cache_capacity(cache_bytes)
+            .open()
+    };
+    // sled lets go of its file lock when its last thread lets go of the
+    // page cache, a moment after the `Db` is dropped: a store reopened at
+    // once in the same process (a test, once in CI) found it still held.
+    // Another process's lock is still refused, after `LOCK_WAIT`.
+    let started = std::time::Instant::now();
+    let db = loop {
+        match open() {
+            Err(sled::Error::Io(e))
+                if e.to_string().contains("could not acquire lock")
+                    && started.elapsed() < LOCK_WAIT =>
+            {
+                std::thread::sleep(std::time::Duration::from_millis(20))
+            }
+            r => break r,
+        }
+    };
+    db.map_err(|e| match Error::from(e) {
+        Error::StorageFull(why) => Error::StorageFull(format!(
+            "opening {}: {why}; sled writes as it opens: free some space or grow the disk",
+            path.display()
+        )),
+        e => Error::Store(format!("{}: {e}", path.display())),
+    })
 }
 
 /// The folder of keyframe payloads inside a store.
@@ -143,36 +189,7 @@ impl SledStore {
     }
 
     fn open_with(path: &Path, version: u32, cache_bytes: u64) -> Result<SledStore> {
-        let open = || {
-            sled::Config::new()
-                .path(path)
-                .cache_capacity(cache_bytes)
-                .open()
-        };
-        // sled lets go of its file lock when its last thread lets go of
-        // the page cache, a moment after the `Db` is dropped: a store
-        // reopened at once in the same process (a test, once in CI) found
-        // it still held. Another process's lock is still refused, after
-        // `LOCK_WAIT`.
-        let started = std::time::Instant::now();
-        let db = loop {
-            match open() {
-                Err(sled::Error::Io(e))
-                    if e.to_string().contains("could not acquire lock")
-                        && started.elapsed() < LOCK_WAIT =>
-                {
-                    std::thread::sleep(std::time::Duration::from_millis(20))
-                }
-                r => break r,
-            }
-        };
-        let db = db.map_err(|e| match Error::from(e) {
-            Error::StorageFull(why) => Error::StorageFull(format!(
-                "opening {}: {why}; sled writes as it opens: free some space or grow the disk",
-                path.display()
-            )),
-            e => Error::Store(format!("{}: {e}", path.display())),
-        })?;
+        let db = open_db(path, cache_bytes)?;
         let meta = db.open_tree("meta")?;
         let found = meta
             .get(SCHEMA_KEY)?
@@ -214,23 +231,82 @@ impl SledStore {
                 tracing::info!(swept, "removed keyframe payloads that no record names");
             }
         }
+        SledStore::over(
+            db,
+            Kept {
+                path: path.to_path_buf(),
+                version: version.max(found),
+                cache_bytes,
+                query_log_len: query_log.len(),
+                query_log_cap: 10_000,
+                space: space::Space::new(path, 0),
+                blobs,
+            },
+        )
+    }
+
+    /// The store over an open database and what a handle keeps beside it.
+    fn over(db: sled::Db, k: Kept) -> Result<SledStore> {
         Ok(SledStore {
-            blobs,
-            query_log_len: query_log.len().into(),
-            version: version.max(found),
-            path: path.to_path_buf(),
+            meta: db.open_tree("meta")?,
             maps: db.open_tree("maps")?,
             sessions: db.open_tree("sessions")?,
-            keyframes,
+            keyframes: db.open_tree("keyframes")?,
             session_keyframes: db.open_tree("session_keyframes")?,
             placed: db.open_tree("placed")?,
             loop_closures: db.open_tree("loop_closures")?,
-            query_log,
-            meta,
+            query_log: db.open_tree("query_log")?,
             db,
-            query_log_cap: 10_000,
-            space: space::Space::new(path, 0),
+            path: k.path,
+            version: k.version,
+            cache_bytes: k.cache_bytes,
+            query_log_len: k.query_log_len.into(),
+            query_log_cap: k.query_log_cap,
+            space: k.space,
+            blobs: k.blobs,
         })
+    }
+
+    /// This store closed and opened again, as it was but for sled's page
+    /// cache, which starts empty: how a server lets go of what its index
+    /// rebuild read.
+    ///
+    /// sled 0.34 keeps resident every page a read pulled in until its
+    /// cache is full (256 MiB here), and a rebuild reads every placed
+    /// record: at 1514 keyframes the pulled pages held 2.7 MB (heaptrack,
+    /// 1.8 KB a keyframe beside the index's own 1.4 KB), and at 100k some
+    /// 150 MB. A smaller `cache_capacity` does not release them: sled's
+    /// LRU (256 shards) only evicts once 64 accesses have queued in one
+    /// shard, which one pass over a small map never does (measured: 1 and 8
+    /// MiB left the same resident memory). No migration runs and no
+    /// orphan sweep: the first open did both.
+    pub fn reopened(self) -> Result<SledStore> {
+        self.flush()?;
+        let kept = {
+            let s = self;
+            let SledStore {
+                path,
+                version,
+                cache_bytes,
+                query_log_len,
+                query_log_cap,
+                space,
+                blobs,
+                ..
+            } = s;
+            Kept {
+                path,
+                version,
+                cache_bytes,
+                query_log_len: query_log_len.into_inner(),
+                query_log_cap,
+                space,
+                blobs,
+            }
+            // the database and its trees are dropped here, before the open
+        };
+        let db = open_db(&kept.path, kept.cache_bytes)?;
+        SledStore::over(db, kept)
     }
 
     pub fn path(&self) -> &Path {

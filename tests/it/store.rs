@@ -68,6 +68,48 @@ fn the_query_log_is_bounded_and_pages_newest_first() {
     assert_eq!(next.iter().map(|q| q.time).collect::<Vec<_>>(), [4.0, 3.0]);
 }
 
+/// The service opens its sled store again once the rebuild has read it
+/// (to let go of sled's cached pages): the handle it gets back must be the
+/// same store, its records, its query log's count and cap and its disk
+/// reserve, and stay so for the next open.
+#[test]
+fn a_reopened_store_keeps_its_records_its_log_and_its_reserve() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut store = SledStore::open(dir.path()).unwrap();
+    store.query_log_cap = 5;
+    store.space.set_min_free(3 << 20);
+    let map = store.create_map("m", "hdl64", "{}").unwrap();
+    let s = store.create_session(map.id, "s", Frame::Map).unwrap();
+    let kf = keyframe(&store, map.id, s.id, 1);
+    let (_, digest) = store.add_keyframe(&kf).unwrap();
+    crate::conformance::log_queries(&store, 4);
+    let stored = store.keyframe(map.id, kf.id).unwrap();
+
+    let store = store.reopened().unwrap();
+    assert_eq!(store.maps().unwrap(), std::slice::from_ref(&map));
+    assert_eq!(
+        store.placed(map.id).unwrap(),
+        [kf.placed(Some(digest.clone()))]
+    );
+    let read = store.keyframe(map.id, kf.id).unwrap();
+    assert_eq!((read.features, read.cloud), (stored.features, stored.cloud));
+    assert_eq!(store.space.state().min_free_bytes, 3 << 20);
+    // the log's count came across: 4 more make 8, of which the cap keeps
+    // 5 (a count started again at 0 would keep all 8)
+    crate::conformance::log_queries(&store, 4);
+    assert_eq!(store.queries(None, 100).unwrap().len(), 5);
+    // and it writes: a keyframe after the reopen is there at the next open
+    let kf2 = keyframe(&store, map.id, s.id, 2);
+    store.add_keyframe(&kf2).unwrap();
+    drop(store);
+    let again = common::reopen(|| SledStore::open(dir.path()));
+    assert_eq!(
+        again.session_keyframes(map.id, s.id).unwrap(),
+        [kf.id, kf2.id]
+    );
+    assert_eq!(again.queries(None, 100).unwrap().len(), 5);
+}
+
 #[test]
 fn a_store_from_a_newer_build_is_refused_untouched() {
     let dir = tempfile::tempdir().unwrap();
