@@ -145,13 +145,22 @@ impl MapService {
         let mut service = Self::open_store(store.clone(), config)?;
         drop(service.store);
         service.store = match Arc::try_unwrap(store) {
-            Ok(store) => {
-                let t = Instant::now();
-                let store = store.reopened()?;
-                let ms = t.elapsed().as_secs_f64() * 1e3;
-                tracing::info!(ms, "store reopened with an empty page cache");
-                Arc::new(store)
-            }
+            // a store whose flush is refused (a write at start-up met a
+            // full disk, which closes it to writes until a restart) is
+            // served as it is, for reads, as it was before the reopen
+            Ok(store) => match store.flush() {
+                Ok(()) => {
+                    let t = Instant::now();
+                    let store = store.reopened()?;
+                    let ms = t.elapsed().as_secs_f64() * 1e3;
+                    tracing::info!(ms, "store reopened with an empty page cache");
+                    Arc::new(store)
+                }
+                Err(e) => {
+                    tracing::warn!(error = %e, "store not reopened: the rebuild's pages stay in sled's cache");
+                    Arc::new(store)
+                }
+            },
             // nothing holds it at this point; were something to, the
             // rebuild's pages stay cached and nothing else changes
             Err(store) => store,
