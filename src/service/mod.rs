@@ -165,21 +165,25 @@ impl MapService {
             // rebuild's pages stay cached and nothing else changes
             Err(store) => store,
         };
-        give_back_freed_memory();
         Ok(service)
     }
 
     /// The store `store` names (PostgreSQL when it has a `url`, else sled
-    /// in `data`), opened.
+    /// in `data`), opened, and the heap pages its start-up freed given
+    /// back to the kernel: how a server opens its store.
     pub fn open_from(
         store: &crate::store::StoreConfig,
         data: &Path,
         config: &ServiceConfig,
     ) -> Result<MapService> {
-        match &store.url {
-            Some(_) => Self::open_store(Arc::new(crate::store::PgStore::open(store)?), config),
-            None => Self::open_with(data, config),
-        }
+        let service = match &store.url {
+            Some(_) => Self::open_store(Arc::new(crate::store::PgStore::open(store)?), config)?,
+            None => Self::open_with(data, config)?,
+        };
+        // once, after what frees the start-up's reads (the sled store's
+        // reopen among them)
+        give_back_freed_memory();
+        Ok(service)
     }
 
     /// The service over an open store: every served map's index rebuilt
@@ -243,7 +247,6 @@ impl MapService {
             }
         }
         service.maps = RwLock::new(maps);
-        give_back_freed_memory();
         let ms = t.elapsed().as_secs_f64() * 1e3;
         service.opened = (ms, total);
         tracing::info!(keyframes = total, ms, store = %service.store.describe(), "indexes rebuilt from the store");
