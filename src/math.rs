@@ -69,10 +69,29 @@ pub fn with_avx2<R>(f: impl FnOnce() -> R) -> R {
     f()
 }
 
+/// An angle (radians) brought into [0, τ], the value `rem_euclid(τ)`
+/// gives, without its `fmodf` when the angle is within two turns below
+/// [0, τ) (an `atan2`'s, less a seam): `fmodf` is a software loop here, and it
+/// was most of the time a query's sensor inference spent on each point.
+#[inline]
+pub fn wrap_turn(a: f32) -> f32 {
+    let t = std::f32::consts::TAU;
+    if (0.0..t).contains(&a) {
+        a
+    } else if (-t..0.0).contains(&a) {
+        a + t
+    } else if (-2.0 * t..-t).contains(&a) {
+        // fmodf's first step, a + τ, is exact here (Sterbenz)
+        (a + t) + t
+    } else {
+        a.rem_euclid(t)
+    }
+}
+
 /// An angle (radians) brought into (−π, π].
 pub fn wrap_angle(a: f32) -> f32 {
     let t = std::f32::consts::TAU;
-    let mut a = a.rem_euclid(t);
+    let mut a = wrap_turn(a);
     if a > std::f32::consts::PI {
         a -= t;
     }
@@ -99,6 +118,26 @@ mod tests {
         }
         assert_eq!(super::fast_atan2(0.0, 0.0), 0.0);
         assert!((super::fast_atan2(0.0, -1.0) - std::f32::consts::PI).abs() < 1e-6);
+    }
+
+    #[test]
+    fn wrap_turn_is_rem_euclid() {
+        let t = std::f32::consts::TAU;
+        let edges = [0.0, t, -t, 2.0 * t, -2.0 * t, 3.0 * t, -3.0 * t];
+        let near = edges.iter().flat_map(|&e| {
+            let (up, down) = (e.next_up(), e.next_down());
+            [e, up, down, e + 1e-7, e - 1e-7]
+        });
+        let grid = (-40_000..=40_000).map(|i| i as f32 * 0.000_47);
+        for a in near
+            .chain(grid)
+            .chain([1e9, -1e9, f32::MIN_POSITIVE, -f32::MIN_POSITIVE])
+        {
+            let (got, want) = (super::wrap_turn(a), a.rem_euclid(t));
+            // the same value; -0.0 for +0.0 is the only difference allowed
+            assert!(got == want, "{a}: {got} vs {want}");
+        }
+        assert!(super::wrap_turn(f32::NAN).is_nan());
     }
 
     #[test]

@@ -27,8 +27,9 @@ pub struct AzimuthMask {
 }
 
 /// The bin of an azimuth (radians, any turn).
+#[inline(always)]
 fn bin_of(azimuth: f32) -> usize {
-    let a = azimuth.rem_euclid(std::f32::consts::TAU);
+    let a = crate::math::wrap_turn(azimuth);
     ((a / std::f32::consts::TAU * AZIMUTH_BINS as f32) as usize).min(AZIMUTH_BINS - 1)
 }
 
@@ -55,18 +56,41 @@ impl AzimuthMask {
     /// an even share each: a stray reflection does not make a bin seen,
     /// and a bin facing an open field still has its road.
     pub fn of(cloud: &PointCloud) -> AzimuthMask {
-        let mut counts = [0u32; AZIMUTH_BINS];
-        let mut total = 0u32;
-        for p in &cloud.points {
-            if p[0] * p[0] + p[1] * p[1] < 4.0 {
-                continue;
-            }
-            counts[bin_of(crate::math::fast_atan2(p[1], p[0]))] += 1;
-            total += 1;
+        AzimuthMask::of_azimuths(cloud, &azimuths(cloud))
+    }
+
+    /// As [`AzimuthMask::of`], with each point's azimuth already made.
+    fn of_azimuths(cloud: &PointCloud, azimuths: &[f32]) -> AzimuthMask {
+        // the bins first, in a loop that vectorises (a point within the car
+        // gets bin AZIMUTH_BINS, counted apart), then their counts
+        let bins: Vec<u8> = crate::math::with_avx2(|| {
+            (cloud.points.iter().zip(azimuths))
+                .map(|(p, &a)| {
+                    // bin_of for an atan2's [−π, π], without its branch to
+                    // rem_euclid, which keeps a loop from vectorising
+                    let a = if a < 0.0 {
+                        a + std::f32::consts::TAU
+                    } else {
+                        a
+                    };
+                    let bin = ((a / std::f32::consts::TAU * AZIMUTH_BINS as f32) as u32)
+                        .min(AZIMUTH_BINS as u32 - 1);
+                    if p[0] * p[0] + p[1] * p[1] < 4.0 {
+                        AZIMUTH_BINS as u8
+                    } else {
+                        bin as u8
+                    }
+                })
+                .collect()
+        });
+        let mut counts = [0u32; AZIMUTH_BINS + 1];
+        for &b in &bins {
+            counts[b as usize] += 1;
         }
+        let total = cloud.len() as u32 - counts[AZIMUTH_BINS];
         let floor = (total / AZIMUTH_BINS as u32 / 20).max(2);
         let mut bins = 0u128;
-        for (k, &c) in counts.iter().enumerate() {
+        for (k, &c) in counts[..AZIMUTH_BINS].iter().enumerate() {
             if c >= floor {
                 bins |= 1 << k;
             }
@@ -130,11 +154,27 @@ impl AzimuthMask {
 /// order of the points (see the module doc). None for a cloud too small
 /// to tell.
 pub fn beams_of(cloud: &PointCloud) -> Option<Vec<u16>> {
-    beams_seen(cloud, &AzimuthMask::of(cloud))
+    let azimuths = azimuths(cloud);
+    beams_seen(
+        cloud,
+        &AzimuthMask::of_azimuths(cloud, &azimuths),
+        &azimuths,
+    )
 }
 
-/// As [`beams_of`], with the scan's mask already made.
-fn beams_seen(cloud: &PointCloud, mask: &AzimuthMask) -> Option<Vec<u16>> {
+/// Each point's azimuth (radians, in [−π, π]), in one pass that
+/// vectorises: the mask and the beams both read them, and made a point at
+/// a time they were most of a query's sensor inference.
+fn azimuths(cloud: &PointCloud) -> Vec<f32> {
+    crate::math::with_avx2(|| {
+        (cloud.points.iter())
+            .map(|p| crate::math::fast_atan2(p[1], p[0]))
+            .collect()
+    })
+}
+
+/// As [`beams_of`], with the scan's mask and azimuths already made.
+fn beams_seen(cloud: &PointCloud, mask: &AzimuthMask, azimuths: &[f32]) -> Option<Vec<u16>> {
     if let Some(r) = &cloud.ring {
         return Some(r.clone());
     }
@@ -152,14 +192,12 @@ fn beams_seen(cloud: &PointCloud, mask: &AzimuthMask) -> Option<Vec<u16>> {
     } else {
         (centre + std::f32::consts::PI, fov / 4.0, fov / 2.0)
     };
-    let rel = |p: &[f32; 3]| {
-        (crate::math::fast_atan2(p[1], p[0]) - seam).rem_euclid(std::f32::consts::TAU)
-    };
+    let rel = |a: f32| crate::math::wrap_turn(a - seam);
     let mut out = Vec::with_capacity(cloud.len());
     let (mut beam, mut swept) = (0u16, 0.0f32);
-    let mut prev = rel(&cloud.points[0]);
-    for p in &cloud.points {
-        let a = rel(p);
+    let mut prev = rel(azimuths[0]);
+    for &a in azimuths {
+        let a = rel(a);
         let step = a - prev;
         if step < -jump && swept >= travel {
             beam = beam.saturating_add(1);
@@ -175,23 +213,30 @@ fn beams_seen(cloud: &PointCloud, mask: &AzimuthMask) -> Option<Vec<u16>> {
 
 /// Beams with at least ten points (a beam into the sky has few).
 fn count_beams(beams: &[u16]) -> usize {
-    let mut counts = std::collections::HashMap::<u16, usize>::new();
+    // a count a beam number (at most 65 536 of them), not a HashMap: its
+    // hashing of every point was a tenth of a query's sensor inference
+    let Some(&top) = beams.iter().max() else {
+        return 0;
+    };
+    let mut counts = vec![0u32; top as usize + 1];
     for &b in beams {
-        *counts.entry(b).or_default() += 1;
+        counts[b as usize] += 1;
     }
-    counts.values().filter(|&&n| n >= 10).count()
+    counts.iter().filter(|&&n| n >= 10).count()
 }
 
 /// What a scan covers: its beams, its horizontal field of view, and the
 /// elevations its points lie between (the 1st and 99th percentiles).
 pub fn coverage_of(cloud: &PointCloud) -> Coverage {
-    coverage_seen(cloud, &AzimuthMask::of(cloud))
+    seen(cloud).1
 }
 
-/// As [`coverage_of`], with the scan's mask already made (the server
-/// makes it once a query: a pass over every point).
-pub fn coverage_seen(cloud: &PointCloud, mask: &AzimuthMask) -> Coverage {
-    let beams = beams_seen(cloud, mask).map_or(0, |b| count_beams(&b));
+/// The azimuths a scan saw and what it covers, each point's azimuth made
+/// once for both (the server's sensor inference, on every query).
+pub fn seen(cloud: &PointCloud) -> (AzimuthMask, Coverage) {
+    let azimuths = azimuths(cloud);
+    let mask = AzimuthMask::of_azimuths(cloud, &azimuths);
+    let beams = beams_seen(cloud, &mask, &azimuths).map_or(0, |b| count_beams(&b));
     let mut el: Vec<f32> = cloud
         .points
         .iter()
@@ -199,17 +244,23 @@ pub fn coverage_seen(cloud: &PointCloud, mask: &AzimuthMask) -> Coverage {
         .filter(|p| p[0] * p[0] + p[1] * p[1] > 4.0)
         .map(|p| crate::math::fast_atan2(p[2], p[0].hypot(p[1])).to_degrees())
         .collect();
-    el.sort_by(f32::total_cmp);
-    let at = |q: f32| {
-        el.get(((el.len() as f32 - 1.0) * q).round() as usize)
-            .copied()
-            .unwrap_or(0.0)
+    // the two percentiles by selection, not a sort of every elevation:
+    // the same values
+    let mut at = |q: f32| {
+        let k = ((el.len() as f32 - 1.0) * q).round() as usize;
+        if k < el.len() {
+            *el.select_nth_unstable_by(k, f32::total_cmp).1
+        } else {
+            0.0
+        }
     };
-    Coverage {
+    let vertical_deg = (at(0.99), at(0.01));
+    let coverage = Coverage {
         beams,
         horizontal_fov_deg: mask.fov_deg(),
-        vertical_deg: (at(0.99), at(0.01)),
-    }
+        vertical_deg,
+    };
+    (mask, coverage)
 }
 
 /// What `target` would have seen of a scan made by a denser or wider
@@ -278,6 +329,60 @@ mod tests {
             SensorPreset::nearest(&coverage_of(&view(&full, SensorPreset::At128))),
             SensorPreset::At128
         );
+    }
+
+    /// The mask and the coverage as they were made before their passes
+    /// were vectorised: a point at a time, each bin by `bin_of`, the
+    /// elevations sorted.
+    fn reference(cloud: &PointCloud) -> (AzimuthMask, usize, (f32, f32)) {
+        let mut counts = [0u32; AZIMUTH_BINS];
+        let mut total = 0;
+        for p in &cloud.points {
+            if p[0] * p[0] + p[1] * p[1] >= 4.0 {
+                counts[bin_of(crate::math::fast_atan2(p[1], p[0]))] += 1;
+                total += 1;
+            }
+        }
+        let floor = (total / AZIMUTH_BINS as u32 / 20).max(2);
+        let bins = (0..AZIMUTH_BINS)
+            .filter(|&k| counts[k] >= floor)
+            .fold(0u128, |b, k| b | 1 << k);
+        let mask = AzimuthMask { bins };
+        let mut per_beam = std::collections::HashMap::<u16, usize>::new();
+        for b in beams_seen(cloud, &mask, &azimuths(cloud)).unwrap_or_default() {
+            *per_beam.entry(b).or_default() += 1;
+        }
+        let mut el: Vec<f32> = (cloud.points.iter().step_by(7))
+            .filter(|p| p[0] * p[0] + p[1] * p[1] > 4.0)
+            .map(|p| crate::math::fast_atan2(p[2], p[0].hypot(p[1])).to_degrees())
+            .collect();
+        el.sort_by(f32::total_cmp);
+        let at = |q: f32| el[((el.len() as f32 - 1.0) * q).round() as usize];
+        let beams = per_beam.values().filter(|&&n| n >= 10).count();
+        (mask, beams, (at(0.99), at(0.01)))
+    }
+
+    #[test]
+    fn the_vectorised_passes_see_what_a_point_at_a_time_saw() {
+        let full = sweeps(64, 900);
+        let mut rng = crate::rng::Rng::new(7);
+        // points on the bins' edges, within the car, and a partial view
+        let mut edges = full.clone();
+        for k in 0..AZIMUTH_BINS * 40 {
+            let a = (k / 40) as f32 * std::f32::consts::TAU / AZIMUTH_BINS as f32 - 1e-7;
+            let r = [1.0, 1.99, 2.0, 2.01, 30.0][k % 5];
+            edges
+                .points
+                .push([r * a.cos(), r * a.sin(), rng.range(-2.0, 1.0)]);
+        }
+        let partial = view(&full, SensorPreset::At128);
+        for cloud in [full, edges, partial] {
+            let (mask, coverage) = seen(&cloud);
+            let (want, beams, vertical) = reference(&cloud);
+            assert_eq!(mask, want);
+            assert_eq!(AzimuthMask::of(&cloud), want);
+            assert_eq!((coverage.beams, coverage.vertical_deg), (beams, vertical));
+        }
     }
 
     #[test]

@@ -20,7 +20,7 @@ use crate::ground::{GroundConfig, GroundProbability};
 use crate::io::{Format, read_cloud_bytes};
 use crate::relocalize::PreparedScan;
 use crate::sensor::SensorPreset;
-use crate::sensor::view::{AzimuthMask, coverage_seen};
+use crate::sensor::view::{self, AzimuthMask};
 
 use super::places::{Handcrafted, MapIndex, QueryKey};
 use super::views::SensorSeen;
@@ -187,8 +187,7 @@ impl MapService {
 /// What saw a scan: the named sensor, or the preset nearest to what the
 /// scan shows; and the azimuths it saw.
 pub fn sensor_seen(cloud: &PointCloud, named: Option<SensorPreset>) -> (SensorSeen, AzimuthMask) {
-    let mask = AzimuthMask::of(cloud);
-    let coverage = coverage_seen(cloud, &mask);
+    let (mask, coverage) = view::seen(cloud);
     let seen = SensorSeen {
         sensor: named.unwrap_or_else(|| SensorPreset::nearest(&coverage)),
         inferred: named.is_none(),
