@@ -266,34 +266,38 @@ impl GroundProbability {
         ids.par_chunks_mut(8192)
             .enumerate()
             .for_each(|(chunk, out)| {
-                let base = chunk * 8192;
-                for (k, id) in out.iter_mut().enumerate() {
-                    let i = base + k;
-                    let p = cloud.points[i];
-                    let r = (p[0] * p[0] + p[1] * p[1]).sqrt();
-                    // reflected noise: steep, far below the road and dark
-                    if c.enable_rnr
-                        && p[2] < noise_floor
-                        && p[2] < rnr_tan * r
-                        && intensity.is_some_and(|v| v[i] < c.rnr_intensity_thr)
-                    {
-                        continue;
+                // compiled for AVX2, a fifth of P_G's time came off: the
+                // same arithmetic (Rust fuses no multiply-add unasked)
+                crate::math::with_avx2(|| {
+                    let base = chunk * 8192;
+                    for (k, id) in out.iter_mut().enumerate() {
+                        let i = base + k;
+                        let p = cloud.points[i];
+                        let r = (p[0] * p[0] + p[1] * p[1]).sqrt();
+                        // reflected noise: steep, far below the road and dark
+                        if c.enable_rnr
+                            && p[2] < noise_floor
+                            && p[2] < rnr_tan * r
+                            && intensity.is_some_and(|v| v[i] < c.rnr_intensity_thr)
+                        {
+                            continue;
+                        }
+                        if r <= c.min_range || r > c.max_range {
+                            continue;
+                        }
+                        let z = (1..4).take_while(|&k| r >= edges[k]).count();
+                        let nring = c.num_rings_each_zone[z];
+                        let nsec = c.num_sectors_each_zone[z];
+                        let ring = (((r - edges[z]) / layout.ring_size[z]) as usize).min(nring - 1);
+                        let mut theta = fast_atan2(p[1], p[0]);
+                        if theta <= 0.0 {
+                            theta += std::f32::consts::TAU;
+                        }
+                        let sector =
+                            ((theta * nsec as f32 / std::f32::consts::TAU) as usize).min(nsec - 1);
+                        *id = (layout.zone_base[z] + ring * nsec + sector) as u32;
                     }
-                    if r <= c.min_range || r > c.max_range {
-                        continue;
-                    }
-                    let z = (1..4).take_while(|&k| r >= edges[k]).count();
-                    let nring = c.num_rings_each_zone[z];
-                    let nsec = c.num_sectors_each_zone[z];
-                    let ring = (((r - edges[z]) / layout.ring_size[z]) as usize).min(nring - 1);
-                    let mut theta = fast_atan2(p[1], p[0]);
-                    if theta <= 0.0 {
-                        theta += std::f32::consts::TAU;
-                    }
-                    let sector =
-                        ((theta * nsec as f32 / std::f32::consts::TAU) as usize).min(nsec - 1);
-                    *id = (layout.zone_base[z] + ring * nsec + sector) as u32;
-                }
+                })
             });
         ids
     }
