@@ -146,6 +146,7 @@ pub struct RingDescriptor {
     pub key: Vec<f32>,
     /// The bird's-eye occupancy image, a bit a cell (cell `ix * cells +
     /// iy` is bit `k % 8` of byte `k / 8`): 3.2 KB at 160 × 160.
+    #[serde(with = "serde_bytes")]
     pub bev: Vec<u8>,
 }
 

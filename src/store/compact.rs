@@ -83,8 +83,10 @@ struct Compact {
     time: f64,
     dim: u32,
     /// zstd(postcard(Descriptors)).
+    #[serde(with = "serde_bytes")]
     descriptors: Vec<u8>,
     /// zstd(postcard(Bulk)).
+    #[serde(with = "serde_bytes")]
     bulk: Vec<u8>,
 }
 
@@ -103,10 +105,12 @@ struct Bulk {
     cloud: Points,
     /// Two bytes a point ([`octahedral`]), in the cloud's stored order,
     /// each the difference from the point before ([`normal_deltas`]).
+    #[serde(with = "serde_bytes")]
     normals: Vec<u8>,
     keypoints: Keypoints,
     features: Rows,
     /// A byte a keypoint: round(255 · P_G).
+    #[serde(with = "serde_bytes")]
     ground_prob: Vec<u8>,
 }
 
@@ -115,13 +119,14 @@ struct Bulk {
 #[derive(Serialize, Deserialize)]
 struct Points {
     count: u32,
+    #[serde(with = "serde_bytes")]
     deltas: Vec<u8>,
 }
 
 #[derive(Serialize, Deserialize)]
 enum Keypoints {
     /// Varint indices into the stored cloud.
-    InCloud(Vec<u8>),
+    InCloud(#[serde(with = "serde_bytes")] Vec<u8>),
     /// Points of their own, in their order.
     Own(Points),
 }
@@ -133,6 +138,7 @@ struct Rows {
     /// f16 bits, a row each.
     scales: Vec<u16>,
     /// i8 codes, row-major.
+    #[serde(with = "serde_bytes")]
     codes: Vec<u8>,
 }
 
@@ -612,6 +618,114 @@ mod tests {
             ring: None,
             index_code: None,
         }
+    }
+
+    /// The sections as they were declared before their byte vectors were
+    /// read as bytes (`serde_bytes`): every stored compact keyframe was
+    /// written so.
+    mod before {
+        use serde::{Deserialize, Serialize};
+
+        #[derive(Serialize, Deserialize)]
+        pub struct Compact {
+            pub id: u64,
+            pub map: u64,
+            pub session: u64,
+            pub pose: [f64; 12],
+            pub time: f64,
+            pub dim: u32,
+            pub descriptors: Vec<u8>,
+            pub bulk: Vec<u8>,
+        }
+        #[derive(Serialize, Deserialize)]
+        pub struct Bulk {
+            pub cloud: Points,
+            pub normals: Vec<u8>,
+            pub keypoints: Keypoints,
+            pub features: Rows,
+            pub ground_prob: Vec<u8>,
+        }
+        #[derive(Serialize, Deserialize)]
+        pub struct Points {
+            pub count: u32,
+            pub deltas: Vec<u8>,
+        }
+        #[derive(Serialize, Deserialize)]
+        pub enum Keypoints {
+            InCloud(Vec<u8>),
+            Own(Points),
+        }
+        #[derive(Serialize, Deserialize)]
+        pub struct Rows {
+            pub scales: Vec<u16>,
+            pub codes: Vec<u8>,
+        }
+        #[derive(Serialize, Deserialize)]
+        pub struct Ring {
+            pub angular: Vec<f32>,
+            pub key: Vec<f32>,
+            pub bev: Vec<u8>,
+        }
+        #[derive(Serialize, Deserialize)]
+        pub struct IndexCode {
+            pub key: Vec<f32>,
+            pub bytes: Vec<u8>,
+        }
+    }
+
+    #[test]
+    fn byte_vectors_read_as_bytes_keep_the_bytes_written_before() {
+        use crate::descriptor::{GlobalDescriptor, Ring};
+        let mut rng = Rng::new(12);
+        let mut kf = keyframe(&mut rng, 3000, 128, 33);
+        let cloud = crate::cloud::PointCloud::from_points(kf.cloud.clone());
+        kf.ring = Some(Ring::default().describe(&cloud, None));
+        let now = encode(&kf).unwrap();
+        // the record, and the bulk inside it, read by the old declarations
+        // and written again by them: the same bytes
+        let old: before::Compact = postcard::from_bytes(&now).unwrap();
+        assert_eq!(postcard::to_allocvec(&old).unwrap(), now);
+        let raw = zstd::stream::decode_all(&old.bulk[..]).unwrap();
+        let bulk: before::Bulk = postcard::from_bytes(&raw).unwrap();
+        assert!(matches!(bulk.keypoints, before::Keypoints::InCloud(_)));
+        assert_eq!(postcard::to_allocvec(&bulk).unwrap(), raw);
+        let own = Keypoints::Own(Points {
+            count: 2,
+            deltas: vec![1, 2, 3, 200],
+        });
+        let old_own: before::Keypoints =
+            postcard::from_bytes(&postcard::to_allocvec(&own).unwrap()).unwrap();
+        let before::Keypoints::Own(p) = &old_own else {
+            panic!("another variant")
+        };
+        assert_eq!((p.count, &p.deltas[..]), (2, &[1u8, 2, 3, 200][..]));
+        // a RING and an index code as the old declarations wrote them,
+        // read by today's
+        let r = kf.ring.as_ref().unwrap();
+        let old_ring = before::Ring {
+            angular: r.angular.clone(),
+            key: r.key.clone(),
+            bev: r.bev.clone(),
+        };
+        let back: RingDescriptor =
+            postcard::from_bytes(&postcard::to_allocvec(&old_ring).unwrap()).unwrap();
+        assert_eq!(&back, r);
+        assert_eq!(
+            postcard::to_allocvec(&back).unwrap(),
+            postcard::to_allocvec(&old_ring).unwrap()
+        );
+        let code = before::IndexCode {
+            key: vec![0.5; 30],
+            bytes: (0..1500).map(|i| (i * 7) as u8).collect(),
+        };
+        let written = postcard::to_allocvec(&code).unwrap();
+        let read: crate::store::IndexCode = postcard::from_bytes(&written).unwrap();
+        assert_eq!((read.key, read.bytes), (code.key, code.bytes));
+        // and the whole keyframe decodes as it did
+        assert_eq!(
+            decode(&now).unwrap(),
+            decode(&postcard::to_allocvec(&old).unwrap()).unwrap()
+        );
     }
 
     #[test]

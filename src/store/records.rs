@@ -286,6 +286,7 @@ pub struct KeyframeRecord {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct IndexCode {
     pub key: Vec<f32>,
+    #[serde(with = "serde_bytes")]
     pub bytes: Vec<u8>,
 }
 
