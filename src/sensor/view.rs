@@ -27,10 +27,15 @@ pub struct AzimuthMask {
 }
 
 /// The bin of an azimuth (radians, any turn).
-#[inline(always)]
 fn bin_of(azimuth: f32) -> usize {
-    let a = crate::math::wrap_turn(azimuth);
-    ((a / std::f32::consts::TAU * AZIMUTH_BINS as f32) as usize).min(AZIMUTH_BINS - 1)
+    bin_in_turn(crate::math::wrap_turn(azimuth))
+}
+
+/// The bin of an azimuth in [0, τ] (through u32, which a vectorised loop
+/// converts to in one instruction).
+#[inline(always)]
+fn bin_in_turn(a: f32) -> usize {
+    ((a / std::f32::consts::TAU * AZIMUTH_BINS as f32) as u32).min(AZIMUTH_BINS as u32 - 1) as usize
 }
 
 impl AzimuthMask {
@@ -66,15 +71,13 @@ impl AzimuthMask {
         let bins: Vec<u8> = crate::math::with_avx2(|| {
             (cloud.points.iter().zip(azimuths))
                 .map(|(p, &a)| {
-                    // bin_of for an atan2's [−π, π], without its branch to
-                    // rem_euclid, which keeps a loop from vectorising
-                    let a = if a < 0.0 {
+                    // bin_of for an atan2's [−π, π], without the branch to
+                    // rem_euclid that keeps a loop from vectorising
+                    let bin = bin_in_turn(if a < 0.0 {
                         a + std::f32::consts::TAU
                     } else {
                         a
-                    };
-                    let bin = ((a / std::f32::consts::TAU * AZIMUTH_BINS as f32) as u32)
-                        .min(AZIMUTH_BINS as u32 - 1);
+                    });
                     if p[0] * p[0] + p[1] * p[1] < 4.0 {
                         AZIMUTH_BINS as u8
                     } else {
