@@ -137,8 +137,12 @@ impl Place<'_> {
     }
 
     /// The store's size in bytes (PostgreSQL's read over plain TCP: a
-    /// benchmark's database is a local one).
-    fn bytes(&self, rt: &tokio::runtime::Runtime) -> Result<u64> {
+    /// benchmark's database is a local one). `reclaim`: VACUUM FULL first,
+    /// for the empty store's size after an earlier run's map was dropped,
+    /// whose rows would otherwise still fill the database's files (a
+    /// second run on one database once measured 19.5 KB a keyframe, not
+    /// 65.4).
+    fn bytes(&self, rt: &tokio::runtime::Runtime, reclaim: bool) -> Result<u64> {
         let Some(url) = self.url else {
             return Ok(super::rebuild::walk_size(&self.data));
         };
@@ -147,6 +151,12 @@ impl Place<'_> {
                 .await
                 .map_err(|e| Error::Unavailable(format!("the database: {e}")))?;
             tokio::spawn(conn);
+            if reclaim {
+                client
+                    .batch_execute("VACUUM FULL")
+                    .await
+                    .map_err(|e| Error::Unavailable(format!("vacuuming the database: {e}")))?;
+            }
             let row = client
                 .query_one("SELECT pg_database_size(current_database())", &[])
                 .await
@@ -180,7 +190,7 @@ pub fn run(c: &ScaleConfig) -> Result<ScaleReport> {
             )));
         }
     }
-    let empty_bytes = place.bytes(&rt)?;
+    let empty_bytes = place.bytes(&rt, true)?;
     let empty_rss = {
         let s = load::spawn(&exe, &place.data, &place.env())?;
         ready(&s)?;
@@ -336,7 +346,7 @@ fn measure(
     (n, real): (usize, usize),
     (empty_bytes, empty_rss): (u64, Resident),
 ) -> Result<ScaleRow> {
-    let store_bytes = place.bytes(rt)?;
+    let store_bytes = place.bytes(rt, false)?;
     let t = Instant::now();
     let s = load::spawn(exe, &place.data, &place.env())?;
     ready(&s)?;
