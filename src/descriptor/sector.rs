@@ -39,7 +39,7 @@ use super::{CoarsePose, DescriptorMetric, ScanContext, ScanContextDescriptor};
 use crate::error::Result;
 use crate::index::{Fetch, Neighbour, PlaceIndex, QueryOptions};
 use crate::math::{with_avx2, wrap_angle};
-use crate::sensor::view::{AZIMUTH_BINS, AzimuthMask};
+use crate::sensor::view::{AZIMUTH_BINS, AzimuthMask, bin_of};
 
 /// A partial view's search of a place index, one implementation for the
 /// service and the evaluations. A descriptor with no sector form (the
@@ -179,10 +179,7 @@ impl Ring {
             return None;
         }
         let ring = ((r / self.config.range * POLAR_RINGS as f32) as usize).min(POLAR_RINGS - 1);
-        let a = y.atan2(x).rem_euclid(std::f32::consts::TAU);
-        let sector =
-            ((a / std::f32::consts::TAU * AZIMUTH_BINS as f32) as usize).min(AZIMUTH_BINS - 1);
-        Some(sector * POLAR_RINGS + ring)
+        Some(bin_of(y.atan2(x)) * POLAR_RINGS + ring)
     }
 
     /// Each cell's polar bin (`u16::MAX` for none) and each bin's cells.

@@ -26,8 +26,9 @@ pub struct AzimuthMask {
     bins: u128,
 }
 
-/// The bin of an azimuth (radians, any turn).
-fn bin_of(azimuth: f32) -> usize {
+/// The bin of an azimuth (radians, any turn): the mask's, and the
+/// sector search's polar grid's, so that a cell and a mask agree.
+pub fn bin_of(azimuth: f32) -> usize {
     bin_in_turn(crate::math::wrap_turn(azimuth))
 }
 
