@@ -16,8 +16,16 @@ use crate::store::records::KeyframeRecord;
 use crate::store::{SledStore, Store, compact, decode_keyframe};
 
 /// `bench encoding --scans DIR`: every scan of DIR (KITTI `.bin`, PCD,
-/// PLY) a keyframe; sizes and decode times in versions 3 and 4.
-pub fn bench_encoding(scans: &Path, sensor: &str, repeat: usize, json_out: bool) -> Result<()> {
+/// PLY) a keyframe; sizes and decode times in versions 3 and 4, and
+/// version 4's size and encode time at each zstd level of `levels` (the
+/// encoder's, [`compact::LEVEL`], always among them).
+pub fn bench_encoding(
+    scans: &Path,
+    sensor: &str,
+    repeat: usize,
+    levels: &[i32],
+    json_out: bool,
+) -> Result<()> {
     let dir = tempfile::tempdir().map_err(|e| Error::io(Path::new("a temp dir"), e))?;
     let files = crate::io::scan_files(scans)?;
     {
@@ -74,15 +82,31 @@ pub fn bench_encoding(scans: &Path, sensor: &str, repeat: usize, json_out: bool)
     let (d3, d4) = (time(&v3)?, time(&v4)?);
     // encode times (what ingest pays a keyframe), best of `repeat` passes
     // as the decodes are, over the keyframes decoded above, each cloud
-    // shuffled (see [`shuffled`])
-    let mut encode_ms = f64::INFINITY;
-    for _ in 0..repeat.max(1) {
-        let t = Instant::now();
-        for kf in &decoded {
-            std::hint::black_box(compact::encode(kf)?);
-        }
-        encode_ms = encode_ms.min(t.elapsed().as_secs_f64() * 1e3 / n);
+    // shuffled (see [`shuffled`]); and the bytes, at each level
+    let mut levels = levels.to_vec();
+    if !levels.contains(&compact::LEVEL) {
+        levels.push(compact::LEVEL);
     }
+    levels.sort_unstable();
+    levels.dedup();
+    let mut at_levels = Vec::new();
+    for &level in &levels {
+        let mut best = f64::INFINITY;
+        let mut bytes = 0usize;
+        for _ in 0..repeat.max(1) {
+            let t = Instant::now();
+            bytes = 0;
+            for kf in &decoded {
+                bytes += std::hint::black_box(compact::encode_at(kf, level)?).len();
+            }
+            best = best.min(t.elapsed().as_secs_f64() * 1e3 / n);
+        }
+        at_levels.push((level, bytes as f64 / n, best));
+    }
+    let encode_ms = at_levels
+        .iter()
+        .find(|l| l.0 == compact::LEVEL)
+        .map_or(f64::NAN, |l| l.2);
     let t = Instant::now();
     for b in &v3 {
         std::hint::black_box(crate::store::reencoded(b)?);
@@ -102,6 +126,10 @@ pub fn bench_encoding(scans: &Path, sensor: &str, repeat: usize, json_out: bool)
                 "decode_ms": {"v3": d3, "v4": d4},
                 "reencode_ms": reencode_ms,
                 "encode_ms": {"v4": encode_ms},
+                "zstd_level": compact::LEVEL,
+                "levels": at_levels.iter().map(|&(level, bytes, ms)| json!({
+                    "level": level, "v4_bytes": bytes, "encode_ms": ms,
+                })).collect::<Vec<_>>(),
             })
         );
     } else {
@@ -124,7 +152,15 @@ pub fn bench_encoding(scans: &Path, sensor: &str, repeat: usize, json_out: bool)
             b4 / 1024.0,
             b3 / b4
         );
-        println!("encoding version 4 (ingest's work): {encode_ms:.2} ms a keyframe");
+        println!(
+            "encoding version 4 (ingest's work): {encode_ms:.2} ms a keyframe, zstd level {}",
+            compact::LEVEL
+        );
+        println!("| zstd level | bytes a keyframe (re-encoded) | encode (ms) |");
+        println!("|---:|---:|---:|");
+        for (level, bytes, ms) in &at_levels {
+            println!("| {level} | {bytes:.0} | {ms:.2} |");
+        }
         println!("re-encoding (v3 → v4, the migration's work): {reencode_ms:.1} ms a keyframe");
         println!("version 4's bytes, each part zstd'd alone:");
         for (name, bytes) in &parts {

@@ -120,6 +120,10 @@ pub enum BenchCommand {
         /// Decode passes over every keyframe (the best is kept).
         #[arg(long, default_value_t = 5)]
         repeat: usize,
+        /// zstd levels to re-encode every keyframe at, for its bytes and
+        /// encode time beside the encoder's own level.
+        #[arg(long, value_delimiter = ',')]
+        levels: Vec<i32>,
         #[arg(long)]
         json: bool,
     },
@@ -374,8 +378,9 @@ pub fn run(which: BenchCommand) -> Result<()> {
             scans,
             sensor,
             repeat,
+            levels,
             json,
-        } => encoding::bench_encoding(&scans, &sensor, repeat, json),
+        } => encoding::bench_encoding(&scans, &sensor, repeat, &levels, json),
         BenchCommand::Anchor {
             map_trajectory,
             trajectory,

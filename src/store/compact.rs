@@ -55,9 +55,15 @@ use super::records::KeyframeRecord;
 use crate::descriptor::{RingDescriptor, ScanContextDescriptor};
 use crate::error::{Error, Result};
 
-/// zstd's level: 3 (its default) took the payload to within 2 % of 19's,
-/// at a fifth of the encode time.
-const LEVEL: i32 = 3;
+/// zstd's level. 3 (its default) was within 2 % of 19 on the first compact
+/// records; on these (the cloud as Z-order deltas, 7-level features) the
+/// levels part: `placemap bench encoding --levels 3,6,9,12,15,19` on the
+/// 16 real KITTI 00 scans put 9 at 2.2 % under 3 (69 250 bytes against
+/// 70 779; 3.5 % on simulated HDL-64 keyframes) for 3 ms more of the
+/// encode, which ingest pays once a keyframe, and 15's optimal parsing at
+/// 8.4 % under for 23 ms more, a fifth of a keyframe's ingest. Decoding
+/// costs the same at every level, and any level's frames decode.
+pub const LEVEL: i32 = 9;
 
 /// Steps either side of zero a feature takes (7 levels, 3 bits; 15 in the
 /// first compact records, which decode by their own scales all the same;
@@ -146,9 +152,9 @@ fn bad(what: &str, e: impl std::fmt::Display) -> Error {
     Error::Store(format!("a damaged compact keyframe ({what}): {e}"))
 }
 
-fn zstd_of(value: &impl Serialize, what: &str) -> Result<Vec<u8>> {
+fn zstd_of(value: &impl Serialize, level: i32, what: &str) -> Result<Vec<u8>> {
     let raw = postcard::to_stdvec(value).map_err(|e| bad(what, e))?;
-    zstd::bulk::compress(&raw, LEVEL).map_err(|e| Error::Internal(format!("zstd ({what}): {e}")))
+    zstd::bulk::compress(&raw, level).map_err(|e| Error::Internal(format!("zstd ({what}): {e}")))
 }
 
 fn unzstd<T: serde::de::DeserializeOwned>(bytes: &[u8], what: &str) -> Result<T> {
@@ -416,6 +422,11 @@ fn half_precision(v: f32) -> f32 {
 
 /// A keyframe in the compact encoding, after its version.
 pub fn encode(kf: &KeyframeRecord) -> Result<Vec<u8>> {
+    encode_at(kf, LEVEL)
+}
+
+/// [`encode`] at another zstd level (`bench encoding --levels`).
+pub fn encode_at(kf: &KeyframeRecord, level: i32) -> Result<Vec<u8>> {
     let descriptors = Descriptors {
         descriptor: kf.descriptor.clone(),
         global: kf.global.clone(),
@@ -467,8 +478,8 @@ pub fn encode(kf: &KeyframeRecord) -> Result<Vec<u8>> {
         pose: kf.pose,
         time: kf.time,
         dim: kf.dim,
-        descriptors: zstd_of(&descriptors, "descriptors")?,
-        bulk: zstd_of(&bulk, "bulk")?,
+        descriptors: zstd_of(&descriptors, level, "descriptors")?,
+        bulk: zstd_of(&bulk, level, "bulk")?,
     };
     postcard::to_stdvec(&compact).map_err(|e| bad("record", e))
 }
@@ -483,11 +494,17 @@ pub fn breakdown(kf: &KeyframeRecord) -> Result<Vec<(&'static str, usize)>> {
     let alone = |v: &dyn Fn() -> Result<Vec<u8>>| -> Result<usize> { Ok(v()?.len()) };
     Ok(vec![
         ("descriptors", c.descriptors.len()),
-        ("cloud", alone(&|| zstd_of(&b.cloud, "cloud"))?),
-        ("normals", alone(&|| zstd_of(&b.normals, "normals"))?),
-        ("keypoints", alone(&|| zstd_of(&b.keypoints, "keypoints"))?),
-        ("features", alone(&|| zstd_of(&b.features, "features"))?),
-        ("p_g", alone(&|| zstd_of(&b.ground_prob, "p_g"))?),
+        ("cloud", alone(&|| zstd_of(&b.cloud, LEVEL, "cloud"))?),
+        ("normals", alone(&|| zstd_of(&b.normals, LEVEL, "normals"))?),
+        (
+            "keypoints",
+            alone(&|| zstd_of(&b.keypoints, LEVEL, "keypoints"))?,
+        ),
+        (
+            "features",
+            alone(&|| zstd_of(&b.features, LEVEL, "features"))?,
+        ),
+        ("p_g", alone(&|| zstd_of(&b.ground_prob, LEVEL, "p_g"))?),
         ("total", bytes.len()),
     ])
 }
@@ -779,6 +796,31 @@ mod tests {
         for (a, b) in kf.ground_prob.iter().zip(&back.ground_prob) {
             assert!((a - b).abs() <= 0.5 / 255.0 + 1e-6);
         }
+    }
+
+    #[test]
+    fn every_zstd_level_gives_back_the_same_keyframe() {
+        use crate::descriptor::{GlobalDescriptor, Ring};
+        let mut rng = Rng::new(21);
+        let mut kf = keyframe(&mut rng, 3000, 256, 58);
+        let cloud = crate::cloud::PointCloud::from_points(kf.cloud.clone());
+        kf.ring = Some(Ring::default().describe(&cloud, None));
+        // the level is the encoder's alone: each decodes to the same
+        // values, to the bit (version 3's bytes hold every f32 whole)
+        let exact =
+            |bytes: &[u8]| crate::store::keyframe_value_at(&decode(bytes).unwrap(), 6).unwrap();
+        let at_level = encode(&kf).unwrap();
+        let sizes: Vec<usize> = [1, 3, 19]
+            .into_iter()
+            .map(|level| {
+                let bytes = encode_at(&kf, level).unwrap();
+                assert_eq!(exact(&bytes), exact(&at_level), "level {level}");
+                bytes.len()
+            })
+            .collect();
+        assert_eq!(at_level, encode_at(&kf, LEVEL).unwrap());
+        // and the levels do differ: 19 is the smallest
+        assert!(sizes[2] < sizes[0], "{sizes:?}");
     }
 
     #[test]
