@@ -219,6 +219,20 @@ impl UnbalancedSinkhorn {
         d: usize,
         keep: impl Fn(&[f32], usize) -> T + Sync,
     ) -> Result<Vec<Vec<T>>> {
+        self.cosine_plans_in_groups(engine, pairs, d, keep, DEVICE_BATCH_BYTES)
+    }
+
+    /// [`Self::cosine_plans`] with a device tensor of at most
+    /// `device_bytes` (at least one problem a call): the same plans, in as
+    /// many device calls as the bound asks for. The CPU ignores it.
+    pub fn cosine_plans_in_groups<T: Send>(
+        &self,
+        engine: &Engine,
+        pairs: &[(&[f32], &[f32])],
+        d: usize,
+        keep: impl Fn(&[f32], usize) -> T + Sync,
+        device_bytes: usize,
+    ) -> Result<Vec<Vec<T>>> {
         use rayon::prelude::*;
         let rows_of = |f: &[f32]| f.len() / d.max(1);
         let n = pairs.iter().map(|p| rows_of(p.0)).max().unwrap_or(0);
@@ -254,9 +268,10 @@ impl UnbalancedSinkhorn {
                 // a device's buffers are bounded: lavapipe refused the 608 MB
                 // [B, N, M] of 32 batched requests (`bench serve --engine
                 // wgpu`), so the problems go up in groups of at most
-                // DEVICE_BATCH_BYTES a tensor. They are independent, and
-                // padded alike, so the plans are those of one call
-                let group = (DEVICE_BATCH_BYTES / (n * m * 4).max(1)).max(1);
+                // `device_bytes` a tensor (DEVICE_BATCH_BYTES). They are
+                // independent, and padded alike, so the plans are those of
+                // one call
+                let group = (device_bytes / (n * m * 4).max(1)).max(1);
                 let mut rows = Vec::with_capacity(b * n);
                 for k0 in (0..b).step_by(group) {
                     let k1 = (k0 + group).min(b);

@@ -299,23 +299,25 @@ fn serve_engine_wgpu_answers_as_the_cpu_and_falls_back_when_no_adapter_is_found(
 
 #[test]
 fn a_batch_larger_than_a_device_buffer_is_solved_in_groups_as_one() {
-    // 33 problems of 1024 × 1024 are 33 × 4 MiB of plan: more than one
-    // device tensor may hold (`DEVICE_BATCH_BYTES`), so two groups
+    // 5 problems of up to 256 × 256 under a bound of two problems' plans:
+    // three device calls, the last of one problem, each padded to the
+    // batch's largest pair. (It was 33 of 1024 × 1024 against the real
+    // DEVICE_BATCH_BYTES, 32 s on lavapipe, the same grouping.)
     let Some(engine) = wgpu() else { return };
-    let (n, d, b) = (1024, 8, 33);
-    assert!(b * n * n * 4 > placemap::uot::DEVICE_BATCH_BYTES);
+    let (n, d) = (256, 8);
+    let sizes = [(256, 256), (200, 256), (256, 180), (131, 97), (256, 256)];
+    let bound = 2 * n * n * 4;
     let mut rng = placemap::rng::Rng::new(5);
-    let unit = |rng: &mut placemap::rng::Rng| {
-        let mut f: Vec<f32> = (0..n * d).map(|_| rng.range(-1.0, 1.0)).collect();
+    let mut unit = |rows: usize| {
+        let mut f: Vec<f32> = (0..rows * d).map(|_| rng.range(-1.0, 1.0)).collect();
         for row in f.chunks_mut(d) {
             let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt();
             row.iter_mut().for_each(|v| *v /= norm);
         }
         f
     };
-    let query = unit(&mut rng);
-    let maps: Vec<Vec<f32>> = (0..b).map(|_| unit(&mut rng)).collect();
-    let pairs: Vec<(&[f32], &[f32])> = maps.iter().map(|f| (&query[..], &f[..])).collect();
+    let sets: Vec<(Vec<f32>, Vec<f32>)> = sizes.iter().map(|&(a, b)| (unit(a), unit(b))).collect();
+    let pairs: Vec<(&[f32], &[f32])> = sets.iter().map(|(a, b)| (&a[..], &b[..])).collect();
     let solver = UnbalancedSinkhorn {
         lambda: 0.05,
         rho: 1.0,
@@ -323,11 +325,16 @@ fn a_batch_larger_than_a_device_buffer_is_solved_in_groups_as_one() {
     };
     let sum = |row: &[f32], m: usize| row[..m].iter().map(|&v| v as f64).sum::<f64>();
     let want = solver.cosine_plans(&Engine::Cpu, &pairs, d, sum).unwrap();
-    let got = solver.cosine_plans(&engine, &pairs, d, sum).unwrap();
-    assert_eq!(got.len(), b);
-    for (k, (g, w)) in got.iter().zip(&want).enumerate() {
-        assert_eq!(g.len(), n);
+    let whole = solver.cosine_plans(&engine, &pairs, d, sum).unwrap();
+    let grouped = solver
+        .cosine_plans_in_groups(&engine, &pairs, d, sum, bound)
+        .unwrap();
+    assert_eq!(grouped.len(), sizes.len());
+    for (k, ((g, w), one)) in grouped.iter().zip(&want).zip(&whole).enumerate() {
+        assert_eq!(g.len(), sizes[k].0);
         let e = rel_frobenius(g, w);
-        assert!(e < 1e-4, "problem {k}: row masses off by {e:e}");
+        assert!(e < 1e-4, "problem {k}: row masses off the CPU's by {e:e}");
+        let e = rel_frobenius(g, one);
+        assert!(e < 1e-6, "problem {k}: off the one call's by {e:e}");
     }
 }
