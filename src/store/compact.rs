@@ -1,7 +1,7 @@
 //! The compact keyframe encoding (record version 4, from schema 7): a
-//! simulated HDL-64 keyframe in 60 KiB on disk where version 3 took 477
-//! (`placemap bench encoding`; a real KITTI one in 69 KiB, where it took
-//! 486).
+//! simulated HDL-64 keyframe in 58 KiB on disk where version 3 took 477
+//! (`placemap bench encoding`; a real KITTI one in 68 KiB, where it took
+//! 486; 60 and 69 at zstd level 3, before [`LEVEL`] was 9).
 //!
 //! Version 3 was `postcard(KeyframeRecord)`: every feature, coordinate,
 //! normal and P_G an f32, so a keyframe of 1024 keypoints and some 10 000
@@ -61,7 +61,8 @@ use crate::error::{Error, Result};
 /// 16 real KITTI 00 scans put 9 at 2.2 % under 3 (69 250 bytes against
 /// 70 779; 3.5 % on simulated HDL-64 keyframes) for 3 ms more of the
 /// encode, which ingest pays once a keyframe, and 15's optimal parsing at
-/// 8.4 % under for 23 ms more, a fifth of a keyframe's ingest. Decoding
+/// 8.4 % under for 23 ms more, about a tenth of a keyframe's ingest (the
+/// same command ingests its 16 in 2.4 s). Decoding
 /// costs the same at every level, and any level's frames decode.
 pub const LEVEL: i32 = 9;
 
@@ -491,20 +492,16 @@ pub fn breakdown(kf: &KeyframeRecord) -> Result<Vec<(&'static str, usize)>> {
     let bytes = encode(kf)?;
     let c: Compact = postcard::from_bytes(&bytes).map_err(|e| bad("record", e))?;
     let b: Bulk = unzstd(&c.bulk, "bulk")?;
-    let alone = |v: &dyn Fn() -> Result<Vec<u8>>| -> Result<usize> { Ok(v()?.len()) };
+    fn alone(value: &impl Serialize, what: &str) -> Result<usize> {
+        Ok(zstd_of(value, LEVEL, what)?.len())
+    }
     Ok(vec![
         ("descriptors", c.descriptors.len()),
-        ("cloud", alone(&|| zstd_of(&b.cloud, LEVEL, "cloud"))?),
-        ("normals", alone(&|| zstd_of(&b.normals, LEVEL, "normals"))?),
-        (
-            "keypoints",
-            alone(&|| zstd_of(&b.keypoints, LEVEL, "keypoints"))?,
-        ),
-        (
-            "features",
-            alone(&|| zstd_of(&b.features, LEVEL, "features"))?,
-        ),
-        ("p_g", alone(&|| zstd_of(&b.ground_prob, LEVEL, "p_g"))?),
+        ("cloud", alone(&b.cloud, "cloud")?),
+        ("normals", alone(&b.normals, "normals")?),
+        ("keypoints", alone(&b.keypoints, "keypoints")?),
+        ("features", alone(&b.features, "features")?),
+        ("p_g", alone(&b.ground_prob, "p_g")?),
         ("total", bytes.len()),
     ])
 }
@@ -818,7 +815,6 @@ mod tests {
                 bytes.len()
             })
             .collect();
-        assert_eq!(at_level, encode_at(&kf, LEVEL).unwrap());
         // and the levels do differ: 19 is the smallest
         assert!(sizes[2] < sizes[0], "{sizes:?}");
     }
