@@ -109,7 +109,23 @@ impl MapService {
         let reloc = &setup.reloc;
         let learned_key = setup.learned_retrieval();
         let t = Instant::now();
-        let (seen, mask) = sensor_seen(cloud, sensor);
+        // the map's own sensor saw the scan, as a fleet's scans come: its
+        // P_G runs beside the sensor inference (2 ms a full sweep, on one
+        // core) and is thrown away only when the scan proves another's,
+        // or is not made when the request names another. Made after the
+        // inference, a full view's query waited for both one after the
+        // other
+        let named_other = sensor.is_some_and(|s| s.name() != setup.sensor());
+        let own_ground = || {
+            GroundProbability::new(reloc.config.ground.clone()).map(|g| g.estimate_frozen(cloud))
+        };
+        let ((seen, mask), own) = match named_other {
+            true => (sensor_seen(cloud, sensor), None),
+            false => {
+                let (seen, own) = rayon::join(|| sensor_seen(cloud, sensor), own_ground);
+                (seen, Some(own))
+            }
+        };
         // another sensor's scan: its own ground model, and only the
         // elevations the map's sensor could have seen (its beams' and 2°
         // more). An AT128's beams up to +12.9° hit façades an HDL-64 (up
@@ -137,12 +153,10 @@ impl MapService {
             }
             _ => cloud,
         };
-        let ground = if other {
-            GroundConfig::preset(seen.sensor)
-        } else {
-            reloc.config.ground.clone()
+        let pg = match own {
+            Some(own) if !other => own?,
+            _ => GroundProbability::new(GroundConfig::preset(seen.sensor))?.estimate(cloud),
         };
-        let pg = GroundProbability::new(ground)?.estimate(cloud);
         let ground_ms = ms(t);
         let t = Instant::now();
         let handcrafted = (need == Need::Keyframe || !learned_key)
