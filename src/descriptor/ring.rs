@@ -60,6 +60,7 @@
 
 use std::sync::Arc;
 
+use rayon::prelude::*;
 use realfft::{ComplexToReal, RealFftPlanner, RealToComplex};
 use rustfft::num_complex::Complex;
 use rustfft::{Fft, FftPlanner};
@@ -152,6 +153,10 @@ pub struct RingDescriptor {
 
 /// Radon angles averaged into each angle bin ([`Ring::spectrum`]).
 const OVERSAMPLE: usize = 4;
+
+/// Angle bins one task of [`Ring::spectrum`] makes (a quarter of RING's
+/// 60: a task is some 0.6 ms on one core).
+const BINS_A_TASK: usize = 15;
 
 /// A real signal's spectrum has a real first bin (and, for an even length
 /// `n`, a real last one): rounding must not make the inverse refuse it.
@@ -370,23 +375,40 @@ impl Ring {
         // the Radon transform by splatting each occupied cell onto every
         // angle's offset axis, split linearly between the two nearest bins
         // (under `with_avx2`, where `floor` is one instruction and not a
-        // libm call: the same sums)
-        let mut sino = vec![0.0f32; fine * n];
-        crate::math::with_avx2(|| splat(&mut sino, n, centroids, &dirs, (c.range, cell)));
+        // libm call: the same sums), each row's DFT, and the bins' means.
+        // The angles split between tasks, a bin's rows in one: a row gains
+        // its terms centroid by centroid and a bin its rows in their
+        // order, as one pass over every angle summed them, so the spectrum
+        // is the same to the bit. One pass was some 3 ms of every query
+        // on one core (a partial view's verifications, each describing a
+        // candidate, were on both cores already: they gain nothing)
+        let parts: Vec<Vec<f32>> = dirs
+            .par_chunks(OVERSAMPLE * BINS_A_TASK)
+            .map(|dirs| {
+                let mut sino = vec![0.0f32; dirs.len() * n];
+                crate::math::with_avx2(|| splat(&mut sino, n, centroids, dirs, (c.range, cell)));
+                let mut spec = self.plans.offsets.make_output_vec();
+                let mut scratch = self.plans.offsets.make_scratch_vec();
+                // bin-major: [b * nf + f]
+                let mut bins = vec![0.0f32; dirs.len() / OVERSAMPLE * nf];
+                for (a, row) in sino.chunks_exact_mut(n).enumerate() {
+                    // lengths are the plan's own, so this cannot fail
+                    let _ = self
+                        .plans
+                        .offsets
+                        .process_with_scratch(row, &mut spec, &mut scratch);
+                    let bin = &mut bins[a / OVERSAMPLE * nf..(a / OVERSAMPLE + 1) * nf];
+                    for (f, v) in bin.iter_mut().enumerate() {
+                        *v += spec.get(f + 1).map_or(0.0, |z| z.norm().ln_1p()) / OVERSAMPLE as f32;
+                    }
+                }
+                bins
+            })
+            .collect();
         let mut out = vec![0.0f32; nf * na];
-        let mut spec = self.plans.offsets.make_output_vec();
-        let mut scratch = self.plans.offsets.make_scratch_vec();
-        for a in 0..fine {
-            let row = &mut sino[a * n..(a + 1) * n];
-            // lengths are the plan's own, so this cannot fail
-            let _ = self
-                .plans
-                .offsets
-                .process_with_scratch(row, &mut spec, &mut scratch);
-            let bin = a / OVERSAMPLE;
-            for f in 0..nf {
-                out[f * na + bin] +=
-                    spec.get(f + 1).map_or(0.0, |z| z.norm().ln_1p()) / OVERSAMPLE as f32;
+        for (b, bin) in parts.iter().flat_map(|p| p.chunks_exact(nf)).enumerate() {
+            for (f, &v) in bin.iter().enumerate() {
+                out[f * na + b] = v;
             }
         }
         out
@@ -888,6 +910,51 @@ mod tests {
         ring.fft2(&mut r, &ring.plans.grid_inv);
         let surface: Vec<f32> = r.iter().map(|v| v.re / (n * n) as f32).collect();
         ring.shift_peak(n, &surface)
+    }
+
+    /// The spectrum as it was first written: every angle splatted, then
+    /// each row's DFT added into its bin, one after another.
+    fn spectrum_each(ring: &Ring, centroids: &[[f32; 2]]) -> Vec<f32> {
+        let c = &ring.config;
+        let (n, na, nf) = (c.cells, c.angles, c.frequencies);
+        let fine = na * OVERSAMPLE;
+        let dirs: Vec<(f32, f32)> = (0..fine)
+            .map(|a| {
+                let centre = (a % OVERSAMPLE) as f32 + 0.5 - OVERSAMPLE as f32 / 2.0;
+                let bin = (a / OVERSAMPLE) as f32 + centre / OVERSAMPLE as f32;
+                (std::f32::consts::PI * bin / na as f32).sin_cos()
+            })
+            .map(|(s, co)| (co, s))
+            .collect();
+        let mut sino = vec![0.0f32; fine * n];
+        crate::math::with_avx2(|| splat(&mut sino, n, centroids, &dirs, (c.range, c.cell())));
+        let mut out = vec![0.0f32; nf * na];
+        let mut spec = ring.plans.offsets.make_output_vec();
+        for a in 0..fine {
+            ring.plans
+                .offsets
+                .process(&mut sino[a * n..(a + 1) * n], &mut spec)
+                .unwrap();
+            for f in 0..nf {
+                out[f * na + a / OVERSAMPLE] +=
+                    spec.get(f + 1).map_or(0.0, |z| z.norm().ln_1p()) / OVERSAMPLE as f32;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn the_spectrum_made_in_parts_is_the_one_made_in_one_pass_to_the_bit() {
+        let ring = Ring::default();
+        let (street, pg) = street();
+        for (yaw, t) in [(0.3, [2.0, 1.0]), (-2.0, [-7.5, 3.0])] {
+            let (_, centroids) = ring.bird_eye(&seen_from(&street, yaw, t), Some(&pg));
+            assert!(centroids.len() > 100);
+            let bits = |v: Vec<f32>| v.into_iter().map(f32::to_bits).collect::<Vec<_>>();
+            let want = spectrum_each(&ring, &centroids);
+            assert!(want.iter().any(|&v| v > 0.0));
+            assert_eq!(bits(ring.spectrum(&centroids)), bits(want), "{yaw}");
+        }
     }
 
     /// The turn as it was first written: each cell's source point from
