@@ -84,6 +84,12 @@ pub struct ScaleRow {
     pub ready_s: f64,
     pub rebuild_ms: Option<f64>,
     pub query: Latency,
+    /// The same queries apart by what the server inferred of each: full
+    /// turns, and partial views (retrieved over the azimuths they saw, a
+    /// search of its own: every row's p99 was one of them). Absent where
+    /// no query was of that kind.
+    pub query_full: Option<Latency>,
+    pub query_partial: Option<Latency>,
     pub relocalize: Latency,
     /// Relocalizations within 5° and 2 m of the truth.
     pub relocalize_success: f64,
@@ -354,47 +360,62 @@ fn measure(
     std::thread::sleep(Duration::from_secs(2));
     let rss = Resident::of(s.child.id());
     let rebuild_ms = load::rebuild_ms(&s.rest);
-    let (query, hits, elsewhere, elsewhere_made, reloc) = rt.block_on(async {
-        let mut client = connect(&Remote::new(s.grpc.clone())).await?;
-        for (scan, _) in queries.iter().take(2) {
-            client
-                .query(load::query_request(scan, k))
-                .await
-                .map_err(error_of)?;
-        }
-        let (mut ms, mut hits, mut elsewhere, mut elsewhere_made) = (Vec::new(), 0, 0, 0);
-        let t = Instant::now();
-        for (scan, truth) in queries {
-            let q = Instant::now();
-            let r = client
-                .query(load::query_request(scan, k))
-                .await
-                .map_err(error_of)?
-                .into_inner();
-            ms.push(q.elapsed().as_secs_f64() * 1e3);
-            let away: Vec<f64> = r
-                .candidates
-                .iter()
-                .map(|c| {
-                    c.pose
-                        .as_ref()
-                        .and_then(|p| <[f64; 12]>::try_from(p.m.as_slice()).ok())
-                        .map_or(f64::INFINITY, |m| {
-                            (Pose::from_kitti(&m).translation() - truth.translation()).norm()
-                        })
-                })
-                .collect();
-            hits += usize::from(away.first().is_some_and(|&d| d <= PLACE_M));
-            for &d in away.iter().filter(|&&d| d > ELSEWHERE_M) {
-                elsewhere += 1;
-                elsewhere_made += usize::from(d > TILE_M / 2.0);
+    let (query, (query_full, query_partial), hits, elsewhere, elsewhere_made, reloc) = rt
+        .block_on(async {
+            let mut client = connect(&Remote::new(s.grpc.clone())).await?;
+            for (scan, _) in queries.iter().take(2) {
+                client
+                    .query(load::query_request(scan, k))
+                    .await
+                    .map_err(error_of)?;
             }
-        }
-        let query = load::latency(&mut ms, t.elapsed().as_secs_f64());
-        let reloc =
-            load::relocalize_load(&client, &s.rest, queries, 1, queries.len().max(2), k).await?;
-        Ok::<_, Error>((query, hits, elsewhere, elsewhere_made, reloc))
-    })?;
+            let (mut ms, mut hits, mut elsewhere, mut elsewhere_made) = (Vec::new(), 0, 0, 0);
+            let mut partial = Vec::new();
+            let t = Instant::now();
+            for (scan, truth) in queries {
+                let q = Instant::now();
+                let r = client
+                    .query(load::query_request(scan, k))
+                    .await
+                    .map_err(error_of)?
+                    .into_inner();
+                ms.push(q.elapsed().as_secs_f64() * 1e3);
+                partial.push(r.sensor.as_ref().is_some_and(|v| v.partial));
+                let away: Vec<f64> = r
+                    .candidates
+                    .iter()
+                    .map(|c| {
+                        c.pose
+                            .as_ref()
+                            .and_then(|p| <[f64; 12]>::try_from(p.m.as_slice()).ok())
+                            .map_or(f64::INFINITY, |m| {
+                                (Pose::from_kitti(&m).translation() - truth.translation()).norm()
+                            })
+                    })
+                    .collect();
+                hits += usize::from(away.first().is_some_and(|&d| d <= PLACE_M));
+                for &d in away.iter().filter(|&&d| d > ELSEWHERE_M) {
+                    elsewhere += 1;
+                    elsewhere_made += usize::from(d > TILE_M / 2.0);
+                }
+            }
+            let wall = t.elapsed().as_secs_f64();
+            // each kind's rate over its share of the wall time
+            let of_kind = |want: bool| {
+                let mut kind: Vec<f64> = (ms.iter().zip(&partial))
+                    .filter(|&(_, &p)| p == want)
+                    .map(|(&m, _)| m)
+                    .collect();
+                let share = kind.len() as f64 / ms.len().max(1) as f64;
+                (!kind.is_empty()).then(|| load::latency(&mut kind, wall * share))
+            };
+            let (full, part) = (of_kind(false), of_kind(true));
+            let query = load::latency(&mut ms, wall);
+            let reloc =
+                load::relocalize_load(&client, &s.rest, queries, 1, queries.len().max(2), k)
+                    .await?;
+            Ok::<_, Error>((query, (full, part), hits, elsewhere, elsewhere_made, reloc))
+        })?;
     let peak = load::peak_rss_mib(s.child.id()).unwrap_or(0.0);
     let a_keyframe = |mib: f64| mib.max(0.0) * (1 << 20) as f64 / n.max(1) as f64;
     Ok(ScaleRow {
@@ -409,6 +430,8 @@ fn measure(
         ready_s,
         rebuild_ms,
         query,
+        query_full,
+        query_partial,
         relocalize: reloc.latency,
         relocalize_success: reloc.success_rate,
         recall_at_1: hits as f64 / queries.len().max(1) as f64,
@@ -446,6 +469,18 @@ pub fn print(r: &ScaleReport) {
             w.recall_at_1,
             w.elsewhere_made_share * 100.0,
             w.made_share * 100.0
+        );
+    }
+    let view = |l: &Option<Latency>| match l {
+        Some(l) => format!("{:.1} / {:.1} ms ({})", l.p50_ms, l.p99_ms, l.requests),
+        None => "none".into(),
+    };
+    for w in &r.rows {
+        println!(
+            "{} keyframes, Query p50 / p99 by view: full turns {}; partial views {}",
+            w.keyframes,
+            view(&w.query_full),
+            view(&w.query_partial)
         );
     }
 }
