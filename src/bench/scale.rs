@@ -400,14 +400,15 @@ fn measure(
                 }
             }
             let wall = t.elapsed().as_secs_f64();
-            // each kind's rate over its share of the wall time
+            // a kind's rate over its own requests' time (one client, one
+            // request at a time: what it spent is their sum)
             let of_kind = |want: bool| {
                 let mut kind: Vec<f64> = (ms.iter().zip(&partial))
                     .filter(|&(_, &p)| p == want)
                     .map(|(&m, _)| m)
                     .collect();
-                let share = kind.len() as f64 / ms.len().max(1) as f64;
-                (!kind.is_empty()).then(|| load::latency(&mut kind, wall * share))
+                let spent = kind.iter().sum::<f64>() / 1e3;
+                (!kind.is_empty()).then(|| load::latency(&mut kind, spent))
             };
             let (full, part) = (of_kind(false), of_kind(true));
             let query = load::latency(&mut ms, wall);
