@@ -352,6 +352,23 @@ impl Ring {
         )
     }
 
+    /// The Radon transform's directions (cos, sin), [`OVERSAMPLE`] an
+    /// angle bin: each bin is the mean of that many angles across it, so
+    /// that a yaw between two bins moves the spectrum smoothly, where one
+    /// sample a bin would alias (on a real scan turned by 71°, a bin and a
+    /// third, the distance to itself was 0.071 with one).
+    fn directions(&self) -> Vec<(f32, f32)> {
+        let na = self.config.angles;
+        (0..na * OVERSAMPLE)
+            .map(|a| {
+                let centre = (a % OVERSAMPLE) as f32 + 0.5 - OVERSAMPLE as f32 / 2.0;
+                let bin = (a / OVERSAMPLE) as f32 + centre / OVERSAMPLE as f32;
+                (std::f32::consts::PI * bin / na as f32).sin_cos()
+            })
+            .map(|(s, co)| (co, s))
+            .collect()
+    }
+
     /// The translation-invariant spectrum of the sinogram of the occupied
     /// cells (unit mass each, at its centroid), log-compressed,
     /// frequency-major.
@@ -359,19 +376,7 @@ impl Ring {
         let c = &self.config;
         let (n, na, nf) = (c.cells, c.angles, c.frequencies);
         let cell = c.cell();
-        // each angle bin is the mean of OVERSAMPLE angles across it: a
-        // yaw between two bins then moves the spectrum smoothly, where
-        // one sample a bin would alias (on a real scan turned by 71°, a
-        // bin and a third, the distance to itself was 0.071 with one)
-        let fine = na * OVERSAMPLE;
-        let dirs: Vec<(f32, f32)> = (0..fine)
-            .map(|a| {
-                let centre = (a % OVERSAMPLE) as f32 + 0.5 - OVERSAMPLE as f32 / 2.0;
-                let bin = (a / OVERSAMPLE) as f32 + centre / OVERSAMPLE as f32;
-                (std::f32::consts::PI * bin / na as f32).sin_cos()
-            })
-            .map(|(s, co)| (co, s))
-            .collect();
+        let dirs = self.directions();
         // the Radon transform by splatting each occupied cell onto every
         // angle's offset axis, split linearly between the two nearest bins
         // (under `with_avx2`, where `floor` is one instruction and not a
@@ -918,14 +923,7 @@ mod tests {
         let c = &ring.config;
         let (n, na, nf) = (c.cells, c.angles, c.frequencies);
         let fine = na * OVERSAMPLE;
-        let dirs: Vec<(f32, f32)> = (0..fine)
-            .map(|a| {
-                let centre = (a % OVERSAMPLE) as f32 + 0.5 - OVERSAMPLE as f32 / 2.0;
-                let bin = (a / OVERSAMPLE) as f32 + centre / OVERSAMPLE as f32;
-                (std::f32::consts::PI * bin / na as f32).sin_cos()
-            })
-            .map(|(s, co)| (co, s))
-            .collect();
+        let dirs = ring.directions();
         let mut sino = vec![0.0f32; fine * n];
         crate::math::with_avx2(|| splat(&mut sino, n, centroids, &dirs, (c.range, c.cell())));
         let mut out = vec![0.0f32; nf * na];
