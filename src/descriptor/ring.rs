@@ -198,9 +198,28 @@ struct Plans {
     angles_inv: Arc<dyn ComplexToReal<f32>>,
     grid_fwd: Arc<dyn Fft<f32>>,
     grid_inv: Arc<dyn Fft<f32>>,
+    /// The Radon transform's directions ([`directions`]).
+    directions: Vec<(f32, f32)>,
     /// Each cell's polar bin and each bin's cells ([`super::sector`]),
     /// made the first time a partial query needs them.
     polar: std::sync::OnceLock<(Vec<u16>, Vec<f32>)>,
+}
+
+/// The Radon transform's directions (cos, sin) for `na` angle bins,
+/// [`OVERSAMPLE`] a bin: each bin is the mean of that many angles across
+/// it, so that a yaw between two bins moves the spectrum smoothly, where
+/// one sample a bin would alias (on a real scan turned by 71°, a bin and a
+/// third, the distance to itself was 0.071 with one). Made once, with the
+/// FFT plans.
+fn directions(na: usize) -> Vec<(f32, f32)> {
+    (0..na * OVERSAMPLE)
+        .map(|a| {
+            let centre = (a % OVERSAMPLE) as f32 + 0.5 - OVERSAMPLE as f32 / 2.0;
+            let bin = (a / OVERSAMPLE) as f32 + centre / OVERSAMPLE as f32;
+            (std::f32::consts::PI * bin / na as f32).sin_cos()
+        })
+        .map(|(s, co)| (co, s))
+        .collect()
 }
 
 /// [`Ring::spectrum`]'s Radon transform: each centroid's unit mass split
@@ -262,6 +281,7 @@ impl Ring {
             angles_inv: real.plan_fft_inverse(config.angles),
             grid_fwd: complex.plan_fft_forward(config.cells),
             grid_inv: complex.plan_fft_inverse(config.cells),
+            directions: directions(config.angles),
             polar: std::sync::OnceLock::new(),
         };
         Ring {
@@ -352,23 +372,6 @@ impl Ring {
         )
     }
 
-    /// The Radon transform's directions (cos, sin), [`OVERSAMPLE`] an
-    /// angle bin: each bin is the mean of that many angles across it, so
-    /// that a yaw between two bins moves the spectrum smoothly, where one
-    /// sample a bin would alias (on a real scan turned by 71°, a bin and a
-    /// third, the distance to itself was 0.071 with one).
-    fn directions(&self) -> Vec<(f32, f32)> {
-        let na = self.config.angles;
-        (0..na * OVERSAMPLE)
-            .map(|a| {
-                let centre = (a % OVERSAMPLE) as f32 + 0.5 - OVERSAMPLE as f32 / 2.0;
-                let bin = (a / OVERSAMPLE) as f32 + centre / OVERSAMPLE as f32;
-                (std::f32::consts::PI * bin / na as f32).sin_cos()
-            })
-            .map(|(s, co)| (co, s))
-            .collect()
-    }
-
     /// The translation-invariant spectrum of the sinogram of the occupied
     /// cells (unit mass each, at its centroid), log-compressed,
     /// frequency-major.
@@ -376,7 +379,6 @@ impl Ring {
         let c = &self.config;
         let (n, na, nf) = (c.cells, c.angles, c.frequencies);
         let cell = c.cell();
-        let dirs = self.directions();
         // the Radon transform by splatting each occupied cell onto every
         // angle's offset axis, split linearly between the two nearest bins
         // (under `with_avx2`, where `floor` is one instruction and not a
@@ -387,24 +389,28 @@ impl Ring {
         // is the same to the bit. One pass was some 3 ms of every query
         // on one core (a partial view's verifications, each describing a
         // candidate, were on both cores already: they gain nothing)
-        let parts: Vec<Vec<f32>> = dirs
+        let p = &self.plans;
+        let parts: Vec<Vec<f32>> = p
+            .directions
             .par_chunks(OVERSAMPLE * BINS_A_TASK)
             .map(|dirs| {
                 let mut sino = vec![0.0f32; dirs.len() * n];
                 crate::math::with_avx2(|| splat(&mut sino, n, centroids, dirs, (c.range, cell)));
-                let mut spec = self.plans.offsets.make_output_vec();
-                let mut scratch = self.plans.offsets.make_scratch_vec();
-                // bin-major: [b * nf + f]
+                let mut spec = p.offsets.make_output_vec();
+                let mut scratch = p.offsets.make_scratch_vec();
+                // bin-major: [b * nf + f], a bin from its OVERSAMPLE rows
                 let mut bins = vec![0.0f32; dirs.len() / OVERSAMPLE * nf];
-                for (a, row) in sino.chunks_exact_mut(n).enumerate() {
-                    // lengths are the plan's own, so this cannot fail
-                    let _ = self
-                        .plans
-                        .offsets
-                        .process_with_scratch(row, &mut spec, &mut scratch);
-                    let bin = &mut bins[a / OVERSAMPLE * nf..(a / OVERSAMPLE + 1) * nf];
-                    for (f, v) in bin.iter_mut().enumerate() {
-                        *v += spec.get(f + 1).map_or(0.0, |z| z.norm().ln_1p()) / OVERSAMPLE as f32;
+                for (bin, rows) in bins
+                    .chunks_exact_mut(nf)
+                    .zip(sino.chunks_exact_mut(OVERSAMPLE * n))
+                {
+                    for row in rows.chunks_exact_mut(n) {
+                        // lengths are the plan's own, so this cannot fail
+                        let _ = p.offsets.process_with_scratch(row, &mut spec, &mut scratch);
+                        for (f, v) in bin.iter_mut().enumerate() {
+                            *v += spec.get(f + 1).map_or(0.0, |z| z.norm().ln_1p())
+                                / OVERSAMPLE as f32;
+                        }
                     }
                 }
                 bins
@@ -923,7 +929,7 @@ mod tests {
         let c = &ring.config;
         let (n, na, nf) = (c.cells, c.angles, c.frequencies);
         let fine = na * OVERSAMPLE;
-        let dirs = ring.directions();
+        let dirs = directions(na);
         let mut sino = vec![0.0f32; fine * n];
         crate::math::with_avx2(|| splat(&mut sino, n, centroids, &dirs, (c.range, c.cell())));
         let mut out = vec![0.0f32; nf * na];
