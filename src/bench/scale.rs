@@ -210,6 +210,10 @@ pub fn run(c: &ScaleConfig) -> Result<ScaleReport> {
     };
     let mut sizes = vec![real];
     sizes.extend(c.keyframes.iter().copied().filter(|&n| n > real));
+    // each row as it is measured, one JSON line a row: a run to 1M takes
+    // over an hour, and the report comes at its end
+    let rows_file = c.load.work.join("scale-rows.jsonl");
+    let _ = std::fs::remove_file(&rows_file);
     let mut rows = Vec::new();
     let mut grow_seconds = Vec::new();
     let mut bases = Vec::new();
@@ -233,9 +237,16 @@ pub fn run(c: &ScaleConfig) -> Result<ScaleReport> {
             (empty_bytes, empty_rss),
         )?;
         eprintln!(
-            "{n} keyframes: ready in {:.1} s, {:.1} MiB, recall@1 {:.3}",
-            row.ready_s, row.rss_mib, row.recall_at_1
+            "{n} keyframes: ready in {:.1} s, {:.1} MiB, Query p50 / p99 {:.1} / {:.1} ms, Relocalize p50 / p99 {:.1} / {:.1} ms, recall@1 {:.3}",
+            row.ready_s,
+            row.rss_mib,
+            row.query.p50_ms,
+            row.query.p99_ms,
+            row.relocalize.p50_ms,
+            row.relocalize.p99_ms,
+            row.recall_at_1
         );
+        keep_row(&rows_file, &row)?;
         rows.push(row);
     }
     Ok(ScaleReport {
@@ -251,6 +262,18 @@ pub fn run(c: &ScaleConfig) -> Result<ScaleReport> {
         rows,
         grow_seconds,
     })
+}
+
+/// Appends `row` to `path` as one JSON line.
+fn keep_row(path: &Path, row: &ScaleRow) -> Result<()> {
+    use std::io::Write;
+    let line = serde_json::to_string(row).map_err(|e| Error::Internal(format!("a row: {e}")))?;
+    std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .and_then(|mut f| writeln!(f, "{line}"))
+        .map_err(|e| Error::Unavailable(format!("{}: {e}", path.display())))
 }
 
 /// Waits for the replica's `/readyz` to answer 200.
