@@ -173,6 +173,14 @@ impl Place<'_> {
 }
 
 pub fn run(c: &ScaleConfig) -> Result<ScaleReport> {
+    // each row as it is measured, one JSON line a row: a run to 1M takes
+    // over an hour, and the report comes at its end; an earlier run's rows
+    // go first, before any work, so that the two never mix
+    let rows_file = c.load.work.join("scale-rows.jsonl");
+    match std::fs::remove_file(&rows_file) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(Error::io(&rows_file, e)),
+        _ => {}
+    }
     let (map_ds, queries) = load::map_and_queries(&c.load)?;
     let place = Place {
         url: c.load.store.as_deref(),
@@ -210,10 +218,6 @@ pub fn run(c: &ScaleConfig) -> Result<ScaleReport> {
     };
     let mut sizes = vec![real];
     sizes.extend(c.keyframes.iter().copied().filter(|&n| n > real));
-    // each row as it is measured, one JSON line a row: a run to 1M takes
-    // over an hour, and the report comes at its end
-    let rows_file = c.load.work.join("scale-rows.jsonl");
-    let _ = std::fs::remove_file(&rows_file);
     let mut rows = Vec::new();
     let mut grow_seconds = Vec::new();
     let mut bases = Vec::new();
@@ -273,7 +277,7 @@ fn keep_row(path: &Path, row: &ScaleRow) -> Result<()> {
         .append(true)
         .open(path)
         .and_then(|mut f| writeln!(f, "{line}"))
-        .map_err(|e| Error::Unavailable(format!("{}: {e}", path.display())))
+        .map_err(|e| Error::io(path, e))
 }
 
 /// Waits for the replica's `/readyz` to answer 200.
