@@ -32,7 +32,7 @@ use crate::client::{Remote, connect, error_of};
 use crate::descriptor::{Ring, ScanContext, ScanContextConfig};
 use crate::error::{Error, Result};
 use crate::pose::Pose;
-use crate::service::{MapService, ServiceConfig};
+use crate::service::{MapService, QueryTimingsMs, ServiceConfig};
 use crate::store::{Frame, KeyframeMeta, KeyframeRecord, PgStore, SledStore, Store, StoreConfig};
 
 use super::load::{self, Latency, LoadConfig};
@@ -90,6 +90,9 @@ pub struct ScaleRow {
     /// no query was of that kind.
     pub query_full: Option<Latency>,
     pub query_partial: Option<Latency>,
+    /// The server's own Query stages (its answers' timings), each's p50
+    /// over the queries: where a larger map's time goes.
+    pub query_stages_p50: QueryTimingsMs,
     pub relocalize: Latency,
     /// Relocalizations within 5° and 2 m of the truth.
     pub relocalize_success: f64,
@@ -241,11 +244,13 @@ pub fn run(c: &ScaleConfig) -> Result<ScaleReport> {
             (empty_bytes, empty_rss),
         )?;
         eprintln!(
-            "{n} keyframes: ready in {:.1} s, {:.1} MiB, Query p50 / p99 {:.1} / {:.1} ms, Relocalize p50 / p99 {:.1} / {:.1} ms, recall@1 {:.3}",
+            "{n} keyframes: ready in {:.1} s, {:.1} MiB, Query p50 / p99 {:.1} / {:.1} ms (the index {:.1}, its reads {:.1}), Relocalize p50 / p99 {:.1} / {:.1} ms, recall@1 {:.3}",
             row.ready_s,
             row.rss_mib,
             row.query.p50_ms,
             row.query.p99_ms,
+            row.query_stages_p50.index_ms,
+            row.query_stages_p50.read_ms,
             row.relocalize.p50_ms,
             row.relocalize.p99_ms,
             row.recall_at_1
@@ -387,8 +392,8 @@ fn measure(
     std::thread::sleep(Duration::from_secs(2));
     let rss = Resident::of(s.child.id());
     let rebuild_ms = load::rebuild_ms(&s.rest);
-    let (query, (query_full, query_partial), hits, elsewhere, elsewhere_made, reloc) = rt
-        .block_on(async {
+    let (query, (query_full, query_partial), stages, hits, elsewhere, elsewhere_made, reloc) =
+        rt.block_on(async {
             let mut client = connect(&Remote::new(s.grpc.clone())).await?;
             for (scan, _) in queries.iter().take(2) {
                 client
@@ -397,7 +402,7 @@ fn measure(
                     .map_err(error_of)?;
             }
             let (mut ms, mut hits, mut elsewhere, mut elsewhere_made) = (Vec::new(), 0, 0, 0);
-            let mut partial = Vec::new();
+            let (mut partial, mut stages) = (Vec::new(), Vec::new());
             let t = Instant::now();
             for (scan, truth) in queries {
                 let q = Instant::now();
@@ -408,6 +413,7 @@ fn measure(
                     .into_inner();
                 ms.push(q.elapsed().as_secs_f64() * 1e3);
                 partial.push(r.sensor.as_ref().is_some_and(|v| v.partial));
+                stages.extend(r.timings);
                 let away: Vec<f64> = r
                     .candidates
                     .iter()
@@ -442,7 +448,16 @@ fn measure(
             let reloc =
                 load::relocalize_load(&client, &s.rest, queries, 1, queries.len().max(2), k)
                     .await?;
-            Ok::<_, Error>((query, (full, part), hits, elsewhere, elsewhere_made, reloc))
+            let stages = stages_p50(&stages);
+            Ok::<_, Error>((
+                query,
+                (full, part),
+                stages,
+                hits,
+                elsewhere,
+                elsewhere_made,
+                reloc,
+            ))
         })?;
     let peak = load::peak_rss_mib(s.child.id()).unwrap_or(0.0);
     let a_keyframe = |mib: f64| mib.max(0.0) * (1 << 20) as f64 / n.max(1) as f64;
@@ -460,6 +475,7 @@ fn measure(
         query,
         query_full,
         query_partial,
+        query_stages_p50: stages,
         relocalize: reloc.latency,
         relocalize_success: reloc.success_rate,
         recall_at_1: hits as f64 / queries.len().max(1) as f64,
@@ -467,6 +483,22 @@ fn measure(
         made_share: (n - real) as f64 / n.max(1) as f64,
         peak_rss_mib: peak,
     })
+}
+
+/// Each Query stage's p50 over the answers' timings.
+fn stages_p50(t: &[crate::server::grpc::pb::QueryTimings]) -> QueryTimingsMs {
+    let p50 = |of: fn(&crate::server::grpc::pb::QueryTimings) -> f64| {
+        let mut v: Vec<f64> = t.iter().map(of).collect();
+        v.sort_by(f64::total_cmp);
+        crate::stats::percentile(&v, 0.5)
+    };
+    QueryTimingsMs {
+        ground_ms: p50(|t| t.ground_ms),
+        describe_ms: p50(|t| t.describe_ms),
+        index_ms: p50(|t| t.index_ms),
+        read_ms: p50(|t| t.read_ms),
+        total_ms: p50(|t| t.total_ms),
+    }
 }
 
 /// The report as a table.
@@ -504,11 +536,17 @@ pub fn print(r: &ScaleReport) {
         None => "none".into(),
     };
     for w in &r.rows {
+        let t = &w.query_stages_p50;
         println!(
-            "{} keyframes, Query p50 / p99 by view: full turns {}; partial views {}",
+            "{} keyframes, Query p50 / p99 by view: full turns {}; partial views {}; on the server, p50: P_G {:.1}, describe {:.1}, index {:.1} (its reads {:.1}), all {:.1} ms",
             w.keyframes,
             view(&w.query_full),
-            view(&w.query_partial)
+            view(&w.query_partial),
+            t.ground_ms,
+            t.describe_ms,
+            t.index_ms,
+            t.read_ms,
+            t.total_ms
         );
     }
 }

@@ -460,15 +460,24 @@ impl Placemap for GrpcService {
         self.observed("Query", async {
             let (map, scan, k, sensor) = query_request(r)?;
             let s = self.app.service.clone();
-            let (found, seen) = self
+            let answer = self
                 .blocking(move || {
                     let cloud = s.read_scan(scan.format, &scan.bytes)?;
                     s.query_seen(&map, &cloud, k, sensor)
                 })
                 .await?;
+            let t = &answer.timings_ms;
             Ok(pb::QueryResponse {
-                sensor: Some(pb_seen(seen)),
-                candidates: found
+                timings: Some(pb::QueryTimings {
+                    ground_ms: t.ground_ms,
+                    describe_ms: t.describe_ms,
+                    index_ms: t.index_ms,
+                    read_ms: t.read_ms,
+                    total_ms: t.total_ms,
+                }),
+                sensor: Some(pb_seen(answer.sensor)),
+                candidates: answer
+                    .candidates
                     .into_iter()
                     .map(|c| pb::Candidate {
                         keyframe: c.keyframe,

@@ -27,8 +27,8 @@ use crate::io::Format;
 use crate::pose::Pose;
 use crate::sensor::SensorPreset;
 use crate::service::{
-    Candidate, KeyframeEntry, KeyframeSummary, MapSummary, MapTracks, Paging as PageRequest, Prior,
-    QueryRecord, Relocalization, Relocalized, ScanBytes, SensorSeen, Session,
+    KeyframeEntry, KeyframeSummary, MapSummary, MapTracks, Paging as PageRequest, Prior,
+    QueryAnswer, QueryRecord, Relocalization, Relocalized, ScanBytes, Session,
 };
 
 type AppState = Arc<App>;
@@ -237,14 +237,6 @@ pub struct KeyframeCreated {
 pub struct KeyframesPage {
     keyframes: Vec<KeyframeEntry>,
     next_cursor: Option<String>,
-}
-
-#[derive(Serialize, ToSchema)]
-pub struct QueryAnswer {
-    candidates: Vec<Candidate>,
-    /// What saw the scan: the sensor `?sensor=` named, or what the server
-    /// inferred from the scan.
-    sensor: SensorSeen,
 }
 
 /// `?sensor=`: the LiDAR that saw a query's scan, when the request names it.
@@ -718,12 +710,12 @@ async fn query(
     let sensor = sensor_of(&q)?;
     let (scan, _) = scan_of(req).await?;
     let s = app.service.clone();
-    let (candidates, sensor) = blocking(&app, move || {
+    let answer = blocking(&app, move || {
         let cloud = s.read_scan(scan.format, &scan.bytes)?;
         s.query_seen(&map, &cloud, k, sensor)
     })
     .await?;
-    Ok(Json(QueryAnswer { candidates, sensor }).into_response())
+    Ok(Json(answer).into_response())
 }
 
 /// The scan's 6-DoF pose in the map frame, with a confidence. An optional

@@ -2,7 +2,9 @@
 //! its relocalizer, and its place index behind its own lock.
 
 use std::collections::HashSet;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, RwLock};
+use std::time::Instant;
 
 use parking_lot::RwLock as IndexLock;
 
@@ -99,9 +101,32 @@ impl MapSetup {
         k: usize,
         near: Option<(nalgebra::Vector3<f64>, f64)>,
     ) -> Result<Vec<Candidate>> {
+        Ok(self.retrieve_timed(key, k, near)?.0)
+    }
+
+    /// As [`MapSetup::retrieve`], with the milliseconds its reads of exact
+    /// descriptors took: from the first's start to the last's end (a
+    /// query reads them together, side by side:
+    /// [`crate::index::read_side_by_side`]).
+    pub fn retrieve_timed(
+        &self,
+        key: QueryKey,
+        k: usize,
+        near: Option<(nalgebra::Vector3<f64>, f64)>,
+    ) -> Result<(Vec<Candidate>, f64)> {
+        let t0 = Instant::now();
+        let (first, last) = (AtomicU64::new(u64::MAX), AtomicU64::new(0));
+        let fetch = |id| {
+            first.fetch_min(t0.elapsed().as_nanos() as u64, Ordering::Relaxed);
+            let d = self.descriptors(id);
+            last.fetch_max(t0.elapsed().as_nanos() as u64, Ordering::Relaxed);
+            d
+        };
         let index = read_index(&self.entry.index);
-        let found = index.query(key, (k, near), &|id| self.descriptors(id))?;
-        Ok(found
+        let found = index.query(key, (k, near), &fetch)?;
+        let (first, last) = (first.into_inner(), last.into_inner());
+        let read_ms = last.saturating_sub(first) as f64 / 1e6;
+        let found = found
             .into_iter()
             .filter_map(|c| {
                 let (session, pose) = index.placed(c.id)?;
@@ -113,7 +138,8 @@ impl MapSetup {
                     coarse_pose: c.coarse,
                 })
             })
-            .collect())
+            .collect();
+        Ok((found, read_ms))
     }
 }
 

@@ -62,8 +62,8 @@ pub use scan::ScanBytes;
 pub use tracks::{MAX_TRACK_POINTS, MapTracks, TRACK_POINTS, Track};
 pub use views::{
     Alternative, Anchor, Candidate, KeyframeAdded, KeyframeEntry, KeyframeSummary, LoopClosure,
-    MAX_PAGE, MapSummary, Page, Paging, QueryRecord, Relocalized, SensorSeen, Session, TimingsMs,
-    UploadSummary,
+    MAX_PAGE, MapSummary, Page, Paging, QueryAnswer, QueryRecord, QueryTimingsMs, Relocalized,
+    SensorSeen, Session, TimingsMs, UploadSummary,
 };
 
 use entry::{MapEntry, read};

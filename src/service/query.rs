@@ -9,26 +9,26 @@ use crate::cloud::PointCloud;
 use crate::error::{Error, Result};
 use crate::sensor::SensorPreset;
 
-use super::scan::Need;
-use super::views::SensorSeen;
+use super::scan::{Need, ms};
+use super::views::{QueryAnswer, QueryTimingsMs};
 use super::{Candidate, Logged, MapService};
 
 impl MapService {
     /// The top-k keyframes for a scan ([`super::DEFAULT_K`] when none),
     /// its sensor inferred from the scan.
     pub fn query(&self, map: &str, cloud: &PointCloud, k: Option<usize>) -> Result<Vec<Candidate>> {
-        Ok(self.query_seen(map, cloud, k, None)?.0)
+        Ok(self.query_seen(map, cloud, k, None)?.candidates)
     }
 
     /// As [`MapService::query`], by the sensor the request names (None:
-    /// the scan tells), with what saw the scan.
+    /// the scan tells), with what saw the scan and the stages' times.
     pub fn query_seen(
         &self,
         map: &str,
         cloud: &PointCloud,
         k: Option<usize>,
         sensor: Option<SensorPreset>,
-    ) -> Result<(Vec<Candidate>, SensorSeen)> {
+    ) -> Result<QueryAnswer> {
         let t = Instant::now();
         let k = Self::k_of(k)?;
         let cloud = self.check(cloud)?;
@@ -37,10 +37,22 @@ impl MapService {
         let key = described
             .key(&setup)
             .ok_or_else(|| Error::Internal("a query described without its key".into()))?;
-        let found = setup.retrieve(key, k, None)?;
+        let searched = Instant::now();
+        let (found, read_ms) = setup.retrieve_timed(key, k, None)?;
+        let index_ms = ms(searched);
         let best = found.first().map(|c| (c.keyframe, c.score));
         self.log(map, "query", k, Logged { best, pose: None }, t);
-        Ok((found, described.seen))
+        Ok(QueryAnswer {
+            candidates: found,
+            sensor: described.seen,
+            timings_ms: QueryTimingsMs {
+                ground_ms: described.ground_ms,
+                describe_ms: described.describe_ms,
+                index_ms,
+                read_ms,
+                total_ms: ms(t),
+            },
+        })
     }
 }
 

@@ -214,6 +214,7 @@ pub fn sensor_seen(cloud: &PointCloud, named: Option<SensorPreset>) -> (SensorSe
     (seen, mask)
 }
 
-fn ms(t: Instant) -> f64 {
+/// Milliseconds since `t`.
+pub(super) fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }

@@ -40,6 +40,37 @@ pub struct Candidate {
     pub coarse_pose: Option<CoarsePose>,
 }
 
+/// A query's answer: the top-k places, what saw the scan, and where the
+/// server's time went.
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct QueryAnswer {
+    pub candidates: Vec<Candidate>,
+    /// What saw the scan: the sensor `?sensor=` named, or what the server
+    /// inferred from the scan.
+    pub sensor: SensorSeen,
+    pub timings_ms: QueryTimingsMs,
+}
+
+/// A query's stages on the server, from the parsed scan to the answer.
+/// Relocalize's `retrieval_ms` is these stages together. The index's
+/// reads are apart because they are what a map too large for the page
+/// cache pays: at a million keyframes the exact descriptors of a query's
+/// best candidates mostly come from the disk.
+#[derive(Debug, Clone, Serialize, Default, utoipa::ToSchema)]
+pub struct QueryTimingsMs {
+    /// P_G beside the sensor inference (they run side by side).
+    pub ground_ms: f64,
+    /// The global descriptor.
+    pub describe_ms: f64,
+    /// The index search: the key pass, the codes' ranking, the exact
+    /// descriptors' re-rank and the verifications, the reads included.
+    pub index_ms: f64,
+    /// Of `index_ms`, reading the best candidates' exact descriptors
+    /// from the store.
+    pub read_ms: f64,
+    pub total_ms: f64,
+}
+
 /// A relocalization answer: the query scan's pose in the map frame.
 #[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct Relocalized {

@@ -184,6 +184,23 @@ async fn upload_query_relocalize_restart() {
         assert_eq!(r["keyframe"], c.keyframe);
         assert!((r["score"].as_f64().unwrap() - c.score).abs() < 1e-9);
     }
+    // where the server's time went, by both transports: the stages lie
+    // within the whole, the reads within the index, and a RING map's
+    // index read its best candidates' exact descriptors
+    let t = &rest["timings_ms"];
+    let stage = |k: &str| t[k].as_f64().unwrap_or_else(|| panic!("{k} in {t}"));
+    assert!(
+        stage("read_ms") > 0.0 && stage("read_ms") <= stage("index_ms"),
+        "{t}"
+    );
+    let stages = stage("ground_ms") + stage("describe_ms") + stage("index_ms");
+    assert!(stages <= stage("total_ms"), "{t}");
+    let t = grpc.timings.as_ref().unwrap();
+    assert!(t.read_ms > 0.0 && t.read_ms <= t.index_ms, "{t:?}");
+    assert!(
+        t.ground_ms + t.describe_ms + t.index_ms <= t.total_ms,
+        "{t:?}"
+    );
     let near: Vec<u64> = frames
         .iter()
         .zip(&summary.keyframes)
@@ -354,7 +371,16 @@ async fn upload_query_relocalize_restart() {
         .await
         .unwrap()
         .into_inner();
-    assert_eq!(again, grpc, "the answer changed across a restart");
+    // the same answer, but for how long it took
+    let untimed = |r: &pb::QueryResponse| pb::QueryResponse {
+        timings: None,
+        ..r.clone()
+    };
+    assert_eq!(
+        untimed(&again),
+        untimed(&grpc),
+        "the answer changed across a restart"
+    );
     server.stop();
 }
 
