@@ -90,8 +90,8 @@ impl SectorSearch for ScanContext {
         let mut found = index.rank_by(key.as_deref(), wide, exclude, k.max(sc.rescored()), |c| {
             sc.sector_distance(query, &c.descriptor(sc), &seen)
         });
-        for n in &mut found {
-            let exact = index.exact(n.id, fetch)?;
+        let ids: Vec<u64> = found.iter().map(|n| n.id).collect();
+        for (n, exact) in found.iter_mut().zip(index.exact_many(&ids, fetch)?) {
             (n.distance, n.yaw) = sc.sector_distance(query, &exact, &seen);
             n.coarse = n.yaw.map(|yaw| sc.coarse_pose(query, &exact, yaw));
         }
@@ -123,14 +123,12 @@ impl SectorSearch for Ring {
                 (d, Some(yaw))
             },
         );
-        // the exact descriptors read one after another, the verifications
-        // on the compute pool, as a full view's ([`PlaceIndex::query_verified`])
-        let exact = found
-            .iter()
-            .map(|n| n.yaw.map(|_| index.exact(n.id, fetch)).transpose())
-            .collect::<Result<Vec<_>>>()?;
+        // the exact descriptors read side by side, the verifications on
+        // the compute pool, as a full view's ([`PlaceIndex::query_verified`])
+        let ids: Vec<u64> = found.iter().map(|n| n.id).collect();
+        let exact = index.exact_many(&ids, fetch)?;
         found.par_iter_mut().zip(exact).for_each(|(n, c)| {
-            if let (Some(yaw), Some(c)) = (n.yaw, c) {
+            if let Some(yaw) = n.yaw {
                 let (distance, coarse) = ring.sector_verify(&q, &c, yaw);
                 (n.distance, n.yaw, n.coarse) = (distance, Some(coarse.yaw), Some(coarse));
             }

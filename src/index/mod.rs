@@ -84,6 +84,57 @@ struct Entry<C> {
 /// Where a lossy code's exact descriptor is read from, by keyframe id.
 pub type Fetch<'a, D> = &'a (dyn Fn(u64) -> Result<D> + Sync);
 
+/// Threads at most that one query reads exact descriptors on.
+pub const READERS: usize = 8;
+
+/// `fetch` of each of `ids`, in their order, read side by side on up to
+/// [`READERS`] threads of their own.
+///
+/// Why side by side: at a million keyframes the store (61 GB) is thrice
+/// this machine's memory, and most of a query's 20 exact reads are payload
+/// files the page cache does not hold, each a wait on the disk (1.9 ms
+/// each, one after another, measured with the caches dropped). Why not on
+/// the compute pool: a rayon worker blocked on the store would stall the
+/// relocalizations' batches that share it. A thread that cannot be
+/// started leaves its share to this one.
+///
+/// `fetch` must not wait on the compute pool: the caller may be one of its
+/// workers, blocked here until the reads are done, and a batch's requests
+/// can block every worker at once (the store's reads and decodes use none;
+/// kiddo builds a tree on the pool only past 262 144 points).
+pub fn read_side_by_side<D: Send>(ids: &[u64], fetch: Fetch<'_, D>) -> Result<Vec<D>> {
+    if ids.len() < 2 {
+        return ids.iter().map(|&id| fetch(id)).collect();
+    }
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let take = || {
+        let mut got = Vec::new();
+        loop {
+            let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            let Some(&id) = ids.get(i) else { break got };
+            got.push((i, fetch(id)));
+        }
+    };
+    let mut got: Vec<(usize, Result<D>)> = std::thread::scope(|s| {
+        let readers: Vec<_> = (1..READERS.min(ids.len()))
+            .filter_map(|_| std::thread::Builder::new().spawn_scoped(s, take).ok())
+            .collect();
+        let mut got = take();
+        for r in readers {
+            got.extend(
+                r.join()
+                    .map_err(|_| Error::Internal("a reader panicked".into()))?,
+            );
+        }
+        Ok::<_, Error>(got)
+    })?;
+    got.sort_by_key(|g| g.0);
+    if got.len() != ids.len() {
+        return Err(Error::Internal("a read was lost".into()));
+    }
+    got.into_iter().map(|g| g.1).collect()
+}
+
 /// An incremental two-stage index over descriptors with `K`-d keys.
 pub struct PlaceIndex<G: DescriptorMetric, const K: usize> {
     pub descriptor: G,
@@ -142,6 +193,33 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
             Some(d) => Ok(Cow::Borrowed(d)),
             None => fetch(id).map(Cow::Owned),
         }
+    }
+
+    /// [`PlaceIndex::exact`] of each of `ids`, in their order, those that
+    /// `fetch` must read read side by side ([`read_side_by_side`]).
+    pub fn exact_many(
+        &self,
+        ids: &[u64],
+        fetch: Fetch<'_, G::Descriptor>,
+    ) -> Result<Vec<Cow<'_, G::Descriptor>>> {
+        let held: Vec<Option<&G::Descriptor>> = ids
+            .iter()
+            .map(|&id| self.get(id).and_then(|c| self.descriptor.exact(c)))
+            .collect();
+        let wanted: Vec<u64> = (ids.iter().zip(&held))
+            .filter(|(_, h)| h.is_none())
+            .map(|(&id, _)| id)
+            .collect();
+        let mut read = read_side_by_side(&wanted, fetch)?.into_iter();
+        held.into_iter()
+            .map(|h| match h {
+                Some(d) => Ok(Cow::Borrowed(d)),
+                None => read
+                    .next()
+                    .map(Cow::Owned)
+                    .ok_or_else(|| Error::Internal("a read descriptor went missing".into())),
+            })
+            .collect()
     }
 
     /// Ids in insertion order.
@@ -310,20 +388,21 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
             self.query(query, wide)
         };
         // each exact descriptor read once: for the re-rank (a lossy code)
-        // and for the coarse pose. The reads go one after another (a rayon
-        // worker blocked on the store would stall the relocalizations'
-        // batches that share the pool); the correlations run on every
-        // core: the 5 verifications (two 160 × 160 phase correlations
-        // each) were most of a query's p99 at 1M keyframes, one after
-        // another (`bench ring`)
+        // and for the coarse pose. The reads go side by side, off the
+        // compute pool ([`read_side_by_side`]); the correlations run on
+        // every core: the 5 verifications (two 160 × 160 phase
+        // correlations each) were most of a query's p99 at 1M keyframes,
+        // one after another (`bench ring`)
         let lossy = self.descriptor.rescored() > 0;
         if !lossy {
             found.truncate(k.max(verify));
         }
-        let mut exact = found
+        let ids: Vec<u64> = found.iter().map(|c| c.id).collect();
+        let mut exact = self
+            .exact_many(&ids, fetch)?
             .into_iter()
-            .map(|c| Ok((self.exact(c.id, fetch)?, c)))
-            .collect::<Result<Vec<_>>>()?
+            .zip(found)
+            .collect::<Vec<_>>()
             .into_par_iter()
             .map(|(d, mut c)| {
                 if lossy {
@@ -446,6 +525,38 @@ mod tests {
             let linear: Vec<usize> = all[..10].iter().map(|c| c.0).collect();
             assert_eq!(found, linear);
         }
+    }
+
+    #[test]
+    fn reads_side_by_side_come_back_in_order_and_fail_as_one() {
+        use std::sync::{Condvar, Mutex};
+        // every read waits until another is under way: reads one after
+        // another would time out here
+        let (inside, woke) = (Mutex::new(0usize), Condvar::new());
+        let fetch = |id: u64| -> Result<u64> {
+            let mut n = inside.lock().unwrap();
+            *n += 1;
+            woke.notify_all();
+            let (n, wait) = woke
+                .wait_timeout_while(n, std::time::Duration::from_secs(30), |n| *n < 2)
+                .unwrap();
+            drop(n);
+            match wait.timed_out() {
+                true => Err(Error::Internal("no other read was under way".into())),
+                false if id == 13 => Err(Error::NotFound("keyframe 13".into())),
+                false => Ok(id * 10),
+            }
+        };
+        let ids: Vec<u64> = (0..40).rev().filter(|&i| i != 13).collect();
+        let got = read_side_by_side(&ids, &fetch).unwrap();
+        assert_eq!(got, ids.iter().map(|i| i * 10).collect::<Vec<_>>());
+        let with_13: Vec<u64> = (0..20).collect();
+        assert!(matches!(
+            read_side_by_side(&with_13, &fetch),
+            Err(Error::NotFound(_))
+        ));
+        // one read or none: on this thread
+        assert_eq!(read_side_by_side(&[], &fetch).unwrap(), Vec::<u64>::new());
     }
 
     #[test]

@@ -223,11 +223,12 @@ impl MapService {
                 ),
             }));
         }
+        // the candidates read and decoded side by side, as the query's
+        // exact descriptors were (5 one after another were 12–14 ms)
         let t = Instant::now();
-        let prepared = candidates
-            .iter()
-            .map(|c| PreparedScan::from_keyframe(&self.store.keyframe(setup.map_id(), c.keyframe)?))
-            .collect::<Result<Vec<_>>>()?;
+        let ids: Vec<u64> = candidates.iter().map(|c| c.keyframe).collect();
+        let load = |id| PreparedScan::from_keyframe(&self.store.keyframe(setup.map_id(), id)?);
+        let prepared = crate::index::read_side_by_side(&ids, &load)?;
         tm.load_ms = t.elapsed().as_secs_f64() * 1e3;
         // each candidate's search starts from the prior seen from it, or
         // else from the descriptor's coarse pose
