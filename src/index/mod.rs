@@ -92,11 +92,13 @@ pub const READERS: usize = 8;
 ///
 /// Why side by side: at a million keyframes the store (61 GB) is thrice
 /// this machine's memory, and most of a query's 20 exact reads are payload
-/// files the page cache does not hold, each a wait on the disk (1.9 ms
-/// each, one after another, measured with the caches dropped). Why not on
-/// the compute pool: a rayon worker blocked on the store would stall the
-/// relocalizations' batches that share it. A thread that cannot be
-/// started leaves its share to this one.
+/// files the page cache does not hold, each a wait on the disk. At 100k
+/// keyframes with the page cache dropped before each query, the 20 took
+/// 5.5–5.8 ms at the p50 side by side, and the query 5–7 ms less than
+/// one after another (`docs/benchmarks.md`); with the files cached, the
+/// same. Why not on the compute pool: a rayon worker blocked on the store
+/// would stall the relocalizations' batches that share it. A thread that
+/// cannot be started leaves its share to this one.
 ///
 /// `fetch` must not wait on the compute pool: the caller may be one of its
 /// workers, blocked here until the reads are done, and a batch's requests
@@ -117,14 +119,17 @@ pub fn read_side_by_side<D: Send>(ids: &[u64], fetch: Fetch<'_, D>) -> Result<Ve
     };
     let mut got: Vec<(usize, Result<D>)> = std::thread::scope(|s| {
         let readers: Vec<_> = (1..READERS.min(ids.len()))
-            .filter_map(|_| std::thread::Builder::new().spawn_scoped(s, take).ok())
+            .filter_map(|_| {
+                let reader = std::thread::Builder::new().name("placemap-read".into());
+                reader.spawn_scoped(s, take).ok()
+            })
             .collect();
         let mut got = take();
-        for r in readers {
-            got.extend(
-                r.join()
-                    .map_err(|_| Error::Internal("a reader panicked".into()))?,
-            );
+        // every reader joined before any answer: a panicked one left to
+        // the scope's own join would panic this thread
+        let joined: Vec<_> = readers.into_iter().map(|r| r.join()).collect();
+        for r in joined {
+            got.extend(r.map_err(|_| Error::Internal("a reader panicked".into()))?);
         }
         Ok::<_, Error>(got)
     })?;
