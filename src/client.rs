@@ -589,10 +589,7 @@ pub fn query(
             println!(
                 "{}",
                 json!({ "candidates": c, "sensor": r.sensor.as_ref().map(seen_json), "ms": ms,
-                        "timings_ms": r.timings.as_ref().map(|t| json!({
-                            "ground_ms": t.ground_ms, "describe_ms": t.describe_ms,
-                            "index_ms": t.index_ms, "read_ms": t.read_ms, "total_ms": t.total_ms,
-                        })) })
+                        "timings_ms": r.timings.as_ref().map(crate::service::QueryTimingsMs::from) })
             );
         } else {
             println!(

@@ -413,7 +413,7 @@ fn measure(
                     .into_inner();
                 ms.push(q.elapsed().as_secs_f64() * 1e3);
                 partial.push(r.sensor.as_ref().is_some_and(|v| v.partial));
-                stages.extend(r.timings);
+                stages.extend(r.timings.as_ref().map(QueryTimingsMs::from));
                 let away: Vec<f64> = r
                     .candidates
                     .iter()
@@ -486,8 +486,8 @@ fn measure(
 }
 
 /// Each Query stage's p50 over the answers' timings.
-fn stages_p50(t: &[crate::server::grpc::pb::QueryTimings]) -> QueryTimingsMs {
-    let p50 = |of: fn(&crate::server::grpc::pb::QueryTimings) -> f64| {
+fn stages_p50(t: &[QueryTimingsMs]) -> QueryTimingsMs {
+    let p50 = |of: fn(&QueryTimingsMs) -> f64| {
         let mut v: Vec<f64> = t.iter().map(of).collect();
         v.sort_by(f64::total_cmp);
         crate::stats::percentile(&v, 0.5)

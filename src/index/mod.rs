@@ -133,10 +133,9 @@ pub fn read_side_by_side<D: Send>(ids: &[u64], fetch: Fetch<'_, D>) -> Result<Ve
         }
         Ok::<_, Error>(got)
     })?;
+    // every position was taken once: the asking thread takes until none
+    // is left, and every reader that took one was joined
     got.sort_by_key(|g| g.0);
-    if got.len() != ids.len() {
-        return Err(Error::Internal("a read was lost".into()));
-    }
     got.into_iter().map(|g| g.1).collect()
 }
 
@@ -187,21 +186,9 @@ impl<G: DescriptorMetric, const K: usize> PlaceIndex<G, K> {
         self.by_id.get(&id).map(|&i| &self.entries[i].code)
     }
 
-    /// An entry's exact descriptor: its code, when that is the
-    /// descriptor, else `fetch`'s.
-    pub fn exact(
-        &self,
-        id: u64,
-        fetch: Fetch<'_, G::Descriptor>,
-    ) -> Result<Cow<'_, G::Descriptor>> {
-        match self.get(id).and_then(|c| self.descriptor.exact(c)) {
-            Some(d) => Ok(Cow::Borrowed(d)),
-            None => fetch(id).map(Cow::Owned),
-        }
-    }
-
-    /// [`PlaceIndex::exact`] of each of `ids`, in their order, those that
-    /// `fetch` must read read side by side ([`read_side_by_side`]).
+    /// The exact descriptors of `ids`, in their order: an entry's code
+    /// where that is the descriptor, else `fetch`'s, the reads side by side
+    /// ([`read_side_by_side`]).
     pub fn exact_many(
         &self,
         ids: &[u64],

@@ -113,6 +113,32 @@ fn sensor_of(name: &str) -> Result<Option<SensorPreset>> {
         .transpose()
 }
 
+/// A query's stages, both ways: the server sends them, the CLI and the
+/// benchmarks read them back as the service's own.
+impl From<&service::QueryTimingsMs> for pb::QueryTimings {
+    fn from(t: &service::QueryTimingsMs) -> Self {
+        pb::QueryTimings {
+            ground_ms: t.ground_ms,
+            describe_ms: t.describe_ms,
+            index_ms: t.index_ms,
+            read_ms: t.read_ms,
+            total_ms: t.total_ms,
+        }
+    }
+}
+
+impl From<&pb::QueryTimings> for service::QueryTimingsMs {
+    fn from(t: &pb::QueryTimings) -> Self {
+        service::QueryTimingsMs {
+            ground_ms: t.ground_ms,
+            describe_ms: t.describe_ms,
+            index_ms: t.index_ms,
+            read_ms: t.read_ms,
+            total_ms: t.total_ms,
+        }
+    }
+}
+
 fn pb_seen(s: service::SensorSeen) -> pb::SensorSeen {
     pb::SensorSeen {
         sensor: s.sensor.name().to_string(),
@@ -466,15 +492,8 @@ impl Placemap for GrpcService {
                     s.query_seen(&map, &cloud, k, sensor)
                 })
                 .await?;
-            let t = &answer.timings_ms;
             Ok(pb::QueryResponse {
-                timings: Some(pb::QueryTimings {
-                    ground_ms: t.ground_ms,
-                    describe_ms: t.describe_ms,
-                    index_ms: t.index_ms,
-                    read_ms: t.read_ms,
-                    total_ms: t.total_ms,
-                }),
+                timings: Some(pb::QueryTimings::from(&answer.timings_ms)),
                 sensor: Some(pb_seen(answer.sensor)),
                 candidates: answer
                     .candidates
